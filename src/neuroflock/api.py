@@ -1,0 +1,108 @@
+"""The Python API; the CLI is a thin layer over these functions.
+
+>>> from neuroflock import RunConfig, simulate
+>>> result = simulate(RunConfig(runs=4, time=30.0))
+>>> result.metrics.summary()["final_diameter_mean"]  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from neuroflock._version import __version__
+from neuroflock.config import RunConfig, dumps_toml, to_dict, validate
+from neuroflock.controllers import make_controller
+from neuroflock.evaluation.metrics import Metrics, compute_metrics
+from neuroflock.io import save_trajectory, write_json, write_text
+from neuroflock.plants import make_plant
+from neuroflock.scenarios import get_scenario, initial_state
+from neuroflock.simulation import Trajectory, make_dynamics, run_closed_loop
+
+
+@dataclass(frozen=True)
+class Result:
+    """A simulated batch: its config, trajectories and metrics."""
+
+    config: RunConfig
+    trajectory: Trajectory
+    metrics: Metrics
+
+    def summary(self) -> dict[str, Any]:
+        """``metrics.json`` content: run identification plus the metric summary."""
+        c = self.config
+        head = {
+            "scenario": c.scenario.name,
+            "controller": c.controller,
+            "agents": c.scenario.agents,
+            "runs": c.runs,
+            "time": c.time,
+            "control_steps": c.control_steps,
+            "seed": c.seed,
+            "version": __version__,
+        }
+        return {**head, **{k: v for k, v in self.metrics.summary().items() if k not in head}}
+
+
+def trajectory_metrics(traj: Trajectory, cfg: RunConfig) -> Metrics:
+    """Metrics of ``traj`` at control steps, with the thresholds of ``cfg``'s scenario."""
+    s = cfg.scenario
+    scen = get_scenario(s.name)
+    return compute_metrics(
+        traj.control_pos(),
+        traj.control_vel(),
+        pred_pos=traj.control_pred_pos() if scen.has_predator else None,
+        obstacles=traj.obstacles if scen.has_obstacles else None,
+        target=traj.target if scen.has_target else None,
+        dmin=s.dmin,
+        dpred_min=s.dpred_min,
+        r=s.r,
+        target_radius=s.target_radius,
+        control_dt=cfg.plant.control_dt,
+    )
+
+
+def check_config(cfg: RunConfig) -> RunConfig:
+    """Validate ranges and names (scenario, controller, plant) before any work starts."""
+    from neuroflock.controllers import controller_names
+    from neuroflock.errors import ConfigError
+
+    validate(cfg)
+    scen = get_scenario(cfg.scenario.name)
+    if cfg.controller not in controller_names():
+        raise ConfigError(
+            f"unknown controller {cfg.controller!r} (known: {', '.join(controller_names())})"
+        )
+    make_plant(cfg.plant, scen.dim)
+    return cfg
+
+
+def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> Result:
+    """Run ``cfg.runs`` flocks of ``cfg.scenario`` under ``cfg.controller`` for ``cfg.time``.
+
+    Args:
+      cfg: the run's config (validated here).
+      progress: called with the number of control steps completed, chunk by chunk.
+    Returns:
+      A :class:`Result` with the trajectory at every time step and its metrics.
+    """
+    check_config(cfg)
+    scen = get_scenario(cfg.scenario.name)
+    controller, params = make_controller(cfg, scen)
+    plant = make_plant(cfg.plant, scen.dim)
+    dyn = make_dynamics(plant, scen, cfg.scenario.predator_factor)
+    state = initial_state(cfg)
+    traj = run_closed_loop(controller, params, state, dyn, cfg.control_steps, progress=progress)
+    return Result(cfg, traj, trajectory_metrics(traj, cfg))
+
+
+def save_result(result: Result, out: str | Path) -> Path:
+    """Write ``trajectories.npz``, ``metrics.json`` and ``config.toml`` into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_trajectory(out / "trajectories.npz", result.trajectory, to_dict(result.config))
+    write_text(out / "config.toml", dumps_toml(result.config))
+    write_json(out / "metrics.json", result.summary())
+    return out

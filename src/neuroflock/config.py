@@ -1,0 +1,250 @@
+"""Typed, frozen run configuration: the one source of defaults.
+
+A run is fully described by a :class:`RunConfig`. It is saved beside every output
+(``config.toml``) and can be loaded back with :func:`load_config`; the CLI only
+overrides fields of a loaded or default config (``section.field=value``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from neuroflock.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Agent dynamics (SPEC section 1)."""
+
+    kind: str = "point"
+    """Plant model: ``point`` (double integrator, paper Eq. 1) or ``quadrotor``."""
+    dt: float = 0.1
+    """Simulation time step (time units)."""
+    eta: int = 3
+    """Time steps per control step: an acceleration is held for ``eta`` steps."""
+    vmax: float = 2.0
+    """Speed bound (norm, length / time unit)."""
+    amax: float = 1.5
+    """Acceleration bound (norm, length / time unit^2)."""
+
+    @property
+    def control_dt(self) -> float:
+        """Duration of one control step in time units (``eta * dt``)."""
+        return self.eta * self.dt
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Everything about a run's world except the controller (SPEC section 2)."""
+
+    name: str = "basic"
+    """Registered scenario: basic, collision, obstacles, predator (see ``neuroflock.scenarios``)."""
+    agents: int = 30
+    """Number of agents n per flock."""
+    obstacles: int = 5
+    """Number of obstacles (used by scenarios with obstacles only)."""
+    dmin: float = 2.0
+    """Minimum inter-agent and agent-obstacle distance (collision threshold)."""
+    dpred_min: float = 4.0
+    """Minimum agent-predator distance."""
+    r: float = 6.0
+    """Interaction radius: separation cutoff of J1 and the fragmentation graph's edge length."""
+    box: float = 0.0
+    """Side of the initial position box; 0 means 30 for n <= 35, else 30*sqrt(n/30)."""
+    vel_low: float = 0.0
+    """Lower bound of each initial velocity component."""
+    vel_high: float = 1.0
+    """Upper bound of each initial velocity component."""
+    predator_factor: float = 1.25
+    """Predator's vmax and amax relative to the agents' (fp)."""
+    predator_distance: float = 50.0
+    """Predator's initial distance from the flock centre."""
+    target_distance: float = 70.0
+    """Target distance from the origin along the mean initial drift direction (1, 1)."""
+    target_radius: float = 5.0
+    """The flock has reached the target when its centroid is within this distance."""
+
+    def box_side(self) -> float:
+        """Side of the initial position box (same density as 30 agents in 30 x 30)."""
+        if self.box > 0:
+            return self.box
+        return 30.0 if self.agents <= 35 else 30.0 * math.sqrt(self.agents / 30.0)
+
+
+@dataclass(frozen=True)
+class ReynoldsConfig:
+    """Reynolds boids over the N nearest neighbours: a distributed rule-based baseline."""
+
+    neighbors: int = 5
+    """Neighbourhood size N."""
+    separation: float = 1.5
+    """Weight of the separation rule sum_j (p_i - p_j) / |p_ij|^2."""
+    cohesion: float = 0.3
+    """Weight of the cohesion rule (mean neighbour position - own position)."""
+    alignment: float = 3.0
+    """Weight of the alignment rule (mean neighbour velocity - own velocity)."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One closed-loop run of B flocks under one controller."""
+
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    controller: str = "reynolds"
+    """Registered controller name (reynolds, cmpc, dmpc, dnc)."""
+    reynolds: ReynoldsConfig = field(default_factory=ReynoldsConfig)
+    runs: int = 1
+    """Number of flocks B simulated side by side (one initial state each)."""
+    time: float = 100.0
+    """Simulated time in time units; K = ceil(time / (eta * dt)) control steps."""
+    seed: int = 0
+    """Seed of the initial states: run i of seed s is drawn from rng([s, i])."""
+    first_run: int = 0
+    """Index of the first run (lets a batch continue another batch's initial states)."""
+    model: str = ""
+    """Path of a trained model (controller ``dnc`` only)."""
+
+    @property
+    def control_steps(self) -> int:
+        """K = ceil(time / (eta * dt)), robust to float round-off (100 -> 334)."""
+        return math.ceil(round(self.time / self.plant.control_dt, 9))
+
+
+def validate(cfg: RunConfig) -> RunConfig:
+    """Check ranges; raise :class:`ConfigError` with a one-line message. Returns ``cfg``."""
+    p, s = cfg.plant, cfg.scenario
+    positive = {
+        "time": cfg.time,
+        "plant.dt": p.dt,
+        "plant.vmax": p.vmax,
+        "plant.amax": p.amax,
+        "scenario.dmin": s.dmin,
+        "scenario.r": s.r,
+    }
+    for name, value in positive.items():
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise ConfigError(f"{name} must be a positive number, got {value!r}")
+    if not isinstance(p.eta, int) or p.eta < 1:
+        raise ConfigError(f"plant.eta must be a positive integer, got {p.eta!r}")
+    if s.agents < 2:
+        raise ConfigError(f"scenario.agents must be at least 2, got {s.agents}")
+    if cfg.runs < 1:
+        raise ConfigError(f"runs must be at least 1, got {cfg.runs}")
+    if s.obstacles < 0:
+        raise ConfigError(f"scenario.obstacles must be >= 0, got {s.obstacles}")
+    if s.vel_high < s.vel_low:
+        raise ConfigError("scenario.vel_high must be >= scenario.vel_low")
+    if cfg.reynolds.neighbors < 1:
+        raise ConfigError("reynolds.neighbors must be at least 1")
+    return cfg
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A nested plain dict of a config dataclass (TOML/JSON-ready)."""
+    return dataclasses.asdict(cfg)
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, typ: Any, where: str) -> Any:
+    """Coerce a TOML/CLI value to the field's declared type, or raise ConfigError."""
+    if dataclasses.is_dataclass(typ):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where} must be a table")
+        return from_dict(typ, value, where)
+    origin = typing.get_origin(typ)
+    if origin in (types.UnionType, typing.Union):
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        if value is None:
+            return None
+        typ = args[0]
+    if origin is tuple:
+        return tuple(value)
+    try:
+        if typ is bool:
+            if isinstance(value, str):
+                if value.lower() in ("true", "1", "yes"):
+                    return True
+                if value.lower() in ("false", "0", "no"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if typ is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if typ is float:
+            return float(value)
+        if typ is str:
+            return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where} expects {typ.__name__}, got {value!r}") from None
+    return value
+
+
+def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
+    """Build a config dataclass from a nested dict; unknown keys are errors."""
+    hints = _field_types(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else key
+        if key not in names:
+            raise ConfigError(f"unknown config key {path!r} (known: {', '.join(sorted(names))})")
+        kwargs[key] = _coerce(value, hints[key], path)
+    return cls(**kwargs)
+
+
+def override(cfg: Any, dotted: dict[str, Any]) -> Any:
+    """Return ``cfg`` with fields replaced, keys like ``"scenario.agents"``."""
+    for key, value in dotted.items():
+        cfg = _replace_path(cfg, key.split("."), value, key)
+    return cfg
+
+
+def _replace_path(obj: Any, parts: list[str], value: Any, full: str) -> Any:
+    names = {f.name for f in dataclasses.fields(obj)}
+    head = parts[0]
+    if head not in names:
+        raise ConfigError(f"unknown config key {full!r}")
+    hint = _field_types(type(obj))[head]
+    if len(parts) == 1:
+        return dataclasses.replace(obj, **{head: _coerce(value, hint, full)})
+    return dataclasses.replace(obj, **{head: _replace_path(getattr(obj, head), parts[1:], value, full)})
+
+
+def load_config(path: str | Path, cls: type = RunConfig) -> Any:
+    """Read a TOML config; missing fields take the defaults. Raises ConfigError."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} not found") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"cannot read config {str(path)!r}: {exc}") from None
+    return from_dict(cls, data)
+
+
+def dumps_toml(cfg: Any) -> str:
+    """The config as TOML text (``None`` fields are omitted)."""
+
+    def clean(d: dict[str, Any]) -> dict[str, Any]:
+        return {
+            k: clean(v) if isinstance(v, dict) else (list(v) if isinstance(v, tuple) else v)
+            for k, v in d.items()
+            if v is not None
+        }
+
+    return tomli_w.dumps(clean(to_dict(cfg)))

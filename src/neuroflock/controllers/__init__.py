@@ -1,0 +1,11 @@
+"""Controllers behind one protocol, looked up by name (``make_controller``)."""
+
+from neuroflock.controllers import reynolds as _reynolds  # noqa: F401  (registers)
+from neuroflock.controllers.base import (
+    Controller,
+    controller_names,
+    make_controller,
+    register_controller,
+)
+
+__all__ = ["Controller", "controller_names", "make_controller", "register_controller"]

@@ -1,0 +1,68 @@
+"""One controller protocol for teacher and student (STYLE.md item 3).
+
+A controller is a hashable object (so it can be a static argument of ``jax.jit``)
+with two pure functions of its parameters (a pytree of arrays: network weights,
+or ``()``), the flock's state and the controller's carried state (an MPC warm
+start, an LSTM's (h, c), or ``()``):
+
+- ``init(params, state) -> carry``
+- ``step(params, state, carry) -> (acc, carry)`` with ``acc`` shaped ``(B, n, d)``.
+
+The closed-loop runner bounds ``acc`` by ``amax`` before the plant sees it, so a
+controller cannot exceed the plant's limits. Controllers are built by name from a
+:class:`~neuroflock.config.RunConfig` through :func:`make_controller`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol
+
+from neuroflock.config import RunConfig
+from neuroflock.errors import ConfigError
+from neuroflock.scenarios import Scenario
+from neuroflock.state import Array, FlockState
+
+Params = Any
+Carry = Any
+
+
+class Controller(Protocol):
+    """Pure, batched outer-loop controller; see the module docstring."""
+
+    name: str
+
+    def init(self, params: Params, state: FlockState) -> Carry: ...
+
+    def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]: ...
+
+
+Factory = Callable[[RunConfig, Scenario], tuple[Controller, Params]]
+_REGISTRY: dict[str, Factory] = {}
+
+
+def register_controller(name: str) -> Callable[[Factory], Factory]:
+    """Decorator: register ``factory(cfg, scenario) -> (controller, params)`` as ``name``."""
+
+    def wrap(factory: Factory) -> Factory:
+        if name in _REGISTRY:
+            raise ValueError(f"controller {name!r} registered twice")
+        _REGISTRY[name] = factory
+        return factory
+
+    return wrap
+
+
+def controller_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def make_controller(cfg: RunConfig, scenario: Scenario) -> tuple[Controller, Params]:
+    """Build the controller ``cfg.controller`` for ``scenario``; ConfigError if unknown."""
+    try:
+        factory = _REGISTRY[cfg.controller]
+    except KeyError:
+        raise ConfigError(
+            f"unknown controller {cfg.controller!r} (known: {', '.join(controller_names())})"
+        ) from None
+    return factory(cfg, scenario)

@@ -1,0 +1,57 @@
+"""Reynolds boids over the N nearest neighbours: the rule-based baseline.
+
+Each agent i with neighbours N_i (its N nearest) applies
+
+.. math::
+   a_i = w_s \\sum_{j \\in N_i} \\frac{p_i - p_j}{|p_{ij}|^2}
+       + w_c \\Big(\\frac{1}{N}\\sum_{j \\in N_i} p_j - p_i\\Big)
+       + w_a \\Big(\\frac{1}{N}\\sum_{j \\in N_i} v_j - v_i\\Big),
+
+bounded in norm by amax (by the runner). Fully distributed and symmetric: the same
+rule on local information only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+from neuroflock.config import RunConfig
+from neuroflock.controllers.base import register_controller
+from neuroflock.neighbors import gather, knn
+from neuroflock.scenarios import Scenario
+from neuroflock.state import Array, FlockState
+
+
+@dataclass(frozen=True)
+class Reynolds:
+    """Separation, cohesion and alignment over the ``neighbors`` nearest agents."""
+
+    # No defaults here: ReynoldsConfig is the one source of defaults.
+    neighbors: int
+    separation: float
+    cohesion: float
+    alignment: float
+    name: str = "reynolds"
+
+    def init(self, params: tuple, state: FlockState) -> tuple:
+        return ()
+
+    def step(self, params: tuple, state: FlockState, carry: tuple) -> tuple[Array, tuple]:
+        idx = knn(state.pos, self.neighbors)
+        npos = gather(state.pos, idx)  # (B, n, N, d)
+        nvel = gather(state.vel, idx)
+        rel = state.pos[:, :, None, :] - npos
+        d2 = jnp.maximum(jnp.sum(rel * rel, axis=-1, keepdims=True), 1e-6)
+        sep = jnp.sum(rel / d2, axis=2)
+        coh = jnp.mean(npos, axis=2) - state.pos
+        ali = jnp.mean(nvel, axis=2) - state.vel
+        acc = self.separation * sep + self.cohesion * coh + self.alignment * ali
+        return acc, carry
+
+
+@register_controller("reynolds")
+def _make_reynolds(cfg: RunConfig, scenario: Scenario) -> tuple[Reynolds, tuple]:
+    r = cfg.reynolds
+    return Reynolds(r.neighbors, r.separation, r.cohesion, r.alignment), ()
