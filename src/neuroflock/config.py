@@ -95,6 +95,51 @@ class ReynoldsConfig:
 
 
 @dataclass(frozen=True)
+class MPCConfig:
+    """A model-predictive controller: objective weights, horizon and solver (SPEC section 3).
+
+    The paper leaves r, omega_t, lambda, T and the penalty form open; the values here
+    and the reasons for them are documented in :mod:`neuroflock.controllers.mpc`.
+    """
+
+    omega: float = 2000.0
+    """Separation weight of J1 (paper: 2000 for CMPC, 30 for DMPC)."""
+    r: float = 6.0
+    """Separation cutoff radius of J1 (calibrated; see controllers.mpc)."""
+    smooth_cutoff: bool = True
+    """Separation term max(1/d^2 - 1/r^2, 0) instead of the paper's jumping 1/d^2 cutoff."""
+    rho: float = 1e5
+    """Penalty weight of J2-J4."""
+    penalty_form: str = "smooth"
+    """exact (paper's 2-norm), smooth (squared violation) or eps (epsilon-smoothed norm)."""
+    omega_t: float = 10.0
+    """Target weight of J3 (authors' value)."""
+    lam: float = 1.0
+    """Control-effort weight lambda (authors' effective value)."""
+    horizon: int = 6
+    """Prediction horizon T in control steps (authors: 6)."""
+    iterations: int = 50
+    """Maximum projected-gradient iterations per control step."""
+    rule: str = "adam"
+    """Step rule: fixed, adaptive (accept/reject x1.05 / x0.5) or adam."""
+    step: float = 0.1
+    """Initial step: acceleration units per iteration for adam, cost-scaled otherwise."""
+    tol: float = 0.0
+    """Stop early once no acceleration changes by more than tol in an iteration (0: never)."""
+    warm_start: bool = True
+    """Start from the previous solution shifted by one control step."""
+    neighbors: int = 5
+    """DMPC neighbourhood size N."""
+    predator_model: str = "pursuit"
+    """Predator inside the prediction: pursuit (its known rule) or constant_velocity."""
+
+
+def _dmpc_default() -> MPCConfig:
+    # DMPC agents know only their neighbourhood, not the centroid the predator chases.
+    return MPCConfig(omega=30.0, predator_model="constant_velocity")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """One closed-loop run of B flocks under one controller."""
 
@@ -103,6 +148,8 @@ class RunConfig:
     controller: str = "reynolds"
     """Registered controller name (reynolds, cmpc, dmpc, dnc)."""
     reynolds: ReynoldsConfig = field(default_factory=ReynoldsConfig)
+    cmpc: MPCConfig = field(default_factory=MPCConfig)
+    dmpc: MPCConfig = field(default_factory=_dmpc_default)
     runs: int = 1
     """Number of flocks B simulated side by side (one initial state each)."""
     time: float = 100.0
@@ -144,6 +191,24 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise ConfigError(f"scenario.obstacles must be >= 0, got {s.obstacles}")
     if s.vel_high < s.vel_low:
         raise ConfigError("scenario.vel_high must be >= scenario.vel_low")
+    for name, m in (("cmpc", cfg.cmpc), ("dmpc", cfg.dmpc)):
+        if m.horizon < 1 or m.iterations < 1:
+            raise ConfigError(f"{name}.horizon and {name}.iterations must be at least 1")
+        if m.rule not in ("fixed", "adaptive", "adam"):
+            raise ConfigError(f"{name}.rule must be fixed, adaptive or adam, got {m.rule!r}")
+        if m.penalty_form not in ("exact", "smooth", "eps"):
+            raise ConfigError(
+                f"{name}.penalty_form must be exact, smooth or eps, got {m.penalty_form!r}"
+            )
+        if m.predator_model not in ("pursuit", "constant_velocity"):
+            raise ConfigError(
+                f"{name}.predator_model must be pursuit or constant_velocity, "
+                f"got {m.predator_model!r}"
+            )
+        if name == "dmpc" and m.predator_model != "constant_velocity":
+            raise ConfigError("dmpc.predator_model must be constant_velocity (local information)")
+        if not m.step > 0:
+            raise ConfigError(f"{name}.step must be positive")
     if cfg.reynolds.neighbors < 1:
         raise ConfigError("reynolds.neighbors must be at least 1")
     return cfg
@@ -222,7 +287,9 @@ def _replace_path(obj: Any, parts: list[str], value: Any, full: str) -> Any:
     hint = _field_types(type(obj))[head]
     if len(parts) == 1:
         return dataclasses.replace(obj, **{head: _coerce(value, hint, full)})
-    return dataclasses.replace(obj, **{head: _replace_path(getattr(obj, head), parts[1:], value, full)})
+    return dataclasses.replace(
+        obj, **{head: _replace_path(getattr(obj, head), parts[1:], value, full)}
+    )
 
 
 def load_config(path: str | Path, cls: type = RunConfig) -> Any:
