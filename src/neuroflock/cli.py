@@ -130,7 +130,9 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     traj, config = load_trajectory(path)
     scen = get_scenario(config.get("scenario", {}).get("name", "basic"))
     if not 0 <= args.run < traj.pos.shape[0]:
-        raise NeuroflockError(f"--run {args.run} out of range: the file has {traj.pos.shape[0]} runs")
+        raise NeuroflockError(
+            f"--run {args.run} out of range: the file has {traj.pos.shape[0]} runs"
+        )
     suffix = Path(args.out).suffix.lower()
     if suffix not in (".gif", ".mp4"):
         raise NeuroflockError(f"--out must end in .gif or .mp4, got {args.out!r}")
@@ -176,7 +178,10 @@ def make_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``neuroflock`` console script; returns the exit status."""
     parser = make_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: --help/--version (0) or a usage error (2)
+        return int(exc.code or 0)
     try:
         enable_compilation_cache()
         return int(args.func(args))

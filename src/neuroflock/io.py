@@ -68,13 +68,12 @@ def save_trajectory(path: str | Path, traj: Trajectory, config: dict[str, Any]) 
         "eta": traj.eta,
         "config": config,
     }
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(
-                fh,
-                meta=np.array(json.dumps(meta)),
-                **{k: getattr(traj, k) for k in _ARRAYS},
-            )
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(
+            fh,
+            meta=np.array(json.dumps(meta)),
+            **{k: getattr(traj, k) for k in _ARRAYS},
+        )
 
 
 def load_trajectory(path: str | Path) -> tuple[Trajectory, dict[str, Any]]:

@@ -16,7 +16,12 @@ import numpy as np
 
 from neuroflock.config import RunConfig
 from neuroflock.errors import ConfigError
-from neuroflock.scenarios.sampling import run_rng, safe_distance, sample_positions, sample_velocities
+from neuroflock.scenarios.sampling import (
+    run_rng,
+    safe_distance,
+    sample_positions,
+    sample_velocities,
+)
 from neuroflock.state import FlockState
 
 
@@ -72,7 +77,9 @@ def _unit_vector(rng: np.random.Generator, dim: int) -> np.ndarray:
             return u / norm
 
 
-def initial_state(cfg: RunConfig, runs: int | None = None, first_run: int | None = None) -> FlockState:
+def initial_state(
+    cfg: RunConfig, runs: int | None = None, first_run: int | None = None
+) -> FlockState:
     """Seeded initial states of ``runs`` flocks, runs ``first_run ..``, as one batch.
 
     Agents' positions and velocities come from ``rng([seed, run])`` and do not depend
