@@ -48,7 +48,9 @@ def main() -> None:
     ap.add_argument("--scenario", default="basic")
     args = ap.parse_args()
     print(f"jax {jax.__version__}, devices {jax.devices()}, n = {args.agents}")
-    print(f"{'controller':10s} {'flocks':>6s} {'ms/step':>9s} {'ms/flock':>9s} {'iters':>6s} {'cost':>12s}")
+    print(
+        f"{'controller':10s} {'flocks':>6s} {'ms/step':>9s} {'ms/flock':>9s} {'iters':>6s} {'cost':>12s}"
+    )
     for name in ("cmpc", "dmpc"):
         cfg = RunConfig(
             scenario=ScenarioConfig(name=args.scenario, agents=args.agents), controller=name

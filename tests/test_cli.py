@@ -20,8 +20,21 @@ from neuroflock.io import atomic_path, load_trajectory
 def sim_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
     rc = main(
-        ["simulate", "predator", "--runs", "2", "--agents", "12", "--time", "6", "--seed", "5"]
-        + ["--out", str(out), "--quiet"]
+        [
+            "simulate",
+            "predator",
+            "--runs",
+            "2",
+            "--agents",
+            "12",
+            "--time",
+            "6",
+            "--seed",
+            "5",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
     )
     assert rc == 0
     return out
@@ -65,8 +78,15 @@ def test_config_file_reproduces_run(sim_dir, tmp_path):
     out = tmp_path / "again"
     assert (
         main(
-            ["simulate", "predator", "--config", str(sim_dir / "config.toml")]
-            + ["--out", str(out), "--quiet"]
+            [
+                "simulate",
+                "predator",
+                "--config",
+                str(sim_dir / "config.toml"),
+                "--out",
+                str(out),
+                "--quiet",
+            ]
         )
         == 0
     )

@@ -72,7 +72,7 @@ def test_bounds_hold_for_random_inputs(pos, vel, acc):
     n = min(len(pos), len(vel), len(acc))
     pos, vel, acc = pos[:n], vel[:n], acc[:n]
     vel0 = np.asarray(bound_norm(jnp.asarray(vel), PLANT.vmax))
-    p, v, ps, vs = point_mass_substeps(
+    _p, _v, _ps, vs = point_mass_substeps(
         jnp.asarray(pos),
         jnp.asarray(vel0),
         jnp.asarray(acc),

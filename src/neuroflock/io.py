@@ -98,7 +98,7 @@ def load_trajectory(path: str | Path) -> tuple[Trajectory, dict[str, Any]]:
             f"{str(path)!r} has format {meta.get('format') if isinstance(meta, dict) else None!r},"
             f" expected {TRAJECTORY_FORMAT!r}"
         )
-    b, s1 = arrays["pos"].shape[:2]
+    _b, s1 = arrays["pos"].shape[:2]
     if arrays["vel"].shape != arrays["pos"].shape or (s1 - 1) != arrays["acc"].shape[1] * int(
         meta["eta"]
     ):

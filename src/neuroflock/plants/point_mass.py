@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 
 from neuroflock.state import Array, FlockState, bound_norm
 
@@ -81,5 +80,3 @@ class PointMass:
 
         _, (ps, vs) = jax.lax.scan(one, (pos, vel), acc_seq)
         return ps, vs
-
-

@@ -25,9 +25,7 @@ OBSTACLES = register_scenario(
     )
 )
 PREDATOR = register_scenario(
-    Scenario(
-        "predator", 2, "J4", has_predator=True, description="predator avoidance (Eq. 10d)"
-    )
+    Scenario("predator", 2, "J4", has_predator=True, description="predator avoidance (Eq. 10d)")
 )
 BASIC3D = register_scenario(
     Scenario("basic3d", 3, "J1", description="3D basic flocking (paper Sec. V)")
