@@ -151,6 +151,10 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     return 0
 
 
+COMMAND_MODULES: tuple[str, ...] = ()
+"""Modules contributing subcommands (generate, dataset, train, evaluate, ...)."""
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="neuroflock", description=__doc__.splitlines()[0])
     from neuroflock._version import __version__
@@ -172,6 +176,14 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=int, default=20, help="frames per second (default 20)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_animate)
+
+    # Commands of other layers register themselves: each module has
+    # ``register(sub, add_run_flags)``; they import heavy modules lazily, inside
+    # their command functions, so ``neuroflock --help`` stays fast.
+    import importlib
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub, _add_run_flags)
     return parser
 
 
