@@ -146,6 +146,9 @@ def run_closed_loop(
     """
     if steps < 1:
         raise ValueError(f"need at least one control step, got {steps}")
+    if isinstance(state.plant, tuple) and not state.plant:
+        # Richer plants (the quadrotor) keep attitude etc. in state.plant.
+        state = state.replace(plant=dyn.plant.init(state.pos, state.vel))
     carry = _init_carry(controller, params, state)
     init = state
     pieces = []
