@@ -151,7 +151,11 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = (
+    "neuroflock.evaluation.eval_cli",
+    "neuroflock.learning.data_cli",
+    "neuroflock.learning.learn_cli",
+)
 """Modules contributing subcommands (generate, dataset, train, evaluate, ...)."""
 
 

@@ -1,0 +1,52 @@
+"""``neuroflock evaluate``: controllers side by side on the same initial states."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from neuroflock.cli import build_config
+    from neuroflock.evaluation.evaluate import evaluate, parse_controllers
+
+    specs = parse_controllers(args.controllers)
+    cfg = build_config(args)
+    bars: list[tqdm] = []
+
+    def progress(label: str) -> Callable[[int], None]:
+        for bar in bars:
+            bar.close()
+        bar = tqdm(
+            total=cfg.control_steps, desc=label, unit="step", file=sys.stderr, disable=args.quiet
+        )
+        bars.append(bar)
+        return bar.update
+
+    ev = evaluate(
+        cfg, specs, args.out, animate_run=None if args.no_animation else 0, progress=progress
+    )
+    for bar in bars:
+        bar.close()
+    if not args.quiet:
+        print((ev.out / "table.md").read_text(), end="")
+        print(f"wrote {ev.out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
+    p = sub.add_parser("evaluate", help="compare controllers on the same initial states")
+    p.add_argument("scenario", help="basic | collision | obstacles | predator | basic3d | ...")
+    p.add_argument(
+        "--controllers",
+        default="cmpc,dmpc,reynolds",
+        help="comma list: cmpc,dmpc,reynolds,dnc:MODEL[,dnc:MODEL2] (default cmpc,dmpc,reynolds)",
+    )
+    add_run_flags(p)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--no-animation", action="store_true", help="skip the per-controller GIFs")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_evaluate)

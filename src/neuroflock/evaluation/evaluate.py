@@ -1,0 +1,327 @@
+"""Compare controllers on the same initial states (paper Sec. IV).
+
+:func:`evaluate` runs every controller of a list on one scenario from identical
+initial states (the seed's runs), and writes per controller its trajectories,
+``metrics.json`` (with ``step_ms``), plus a combined CSV, the scenario's table in
+the paper's layout (Markdown and CSV), bootstrap 95% intervals on every mean,
+paired differences between controllers, the Fig. 3 curves and one animation per
+controller of run 0.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from neuroflock.api import Result, check_config, save_result, simulate
+from neuroflock.config import RunConfig
+from neuroflock.errors import ConfigError, NeuroflockError
+from neuroflock.evaluation.stats import bootstrap_mean, paired_difference
+from neuroflock.io import write_json, write_text
+from neuroflock.scenarios import get_scenario, initial_state
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A controller to evaluate: a registered name and, for ``dnc``, a model folder."""
+
+    name: str
+    model: str = ""
+
+    @property
+    def label(self) -> str:
+        if self.name != "dnc":
+            return self.name
+        return f"dnc-{Path(self.model).name}"
+
+
+def parse_controllers(text: str) -> list[ControllerSpec]:
+    """Parse ``cmpc,dmpc,reynolds,dnc:MODEL[,dnc:MODEL2]``."""
+    specs = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        name, _, model = item.partition(":")
+        if name == "dnc" and not model:
+            raise ConfigError("controller dnc needs a model: dnc:PATH")
+        if name != "dnc" and model:
+            raise ConfigError(f"only dnc takes a model, got {item!r}")
+        specs.append(ControllerSpec(name, model))
+    if not specs:
+        raise ConfigError("no controllers given")
+    labels = [s.label for s in specs]
+    if len(set(labels)) != len(labels):
+        raise ConfigError(f"controllers repeat: {', '.join(labels)}")
+    return specs
+
+
+def training_runs(model: str) -> set[tuple[int, int]]:
+    """The (seed, run) pairs whose initial states a model's training data used."""
+    path = Path(model) / "model.json"
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        raise NeuroflockError(f"cannot read {str(path)!r}: not a neuroflock model") from None
+    used: set[tuple[int, int]] = set()
+    for block in meta.get("data_seeds", []):
+        seed = int(block["seed"])
+        used.update((seed, int(r)) for r in block["runs"])
+    return used
+
+
+def check_seeds(cfg: RunConfig, specs: list[ControllerSpec]) -> None:
+    """Refuse evaluation seeds that a model's training data used (no test on train)."""
+    wanted = {(cfg.seed, r) for r in range(cfg.first_run, cfg.first_run + cfg.runs)}
+    for spec in specs:
+        if spec.name != "dnc":
+            continue
+        clash = wanted & training_runs(spec.model)
+        if clash:
+            runs = sorted(r for _, r in clash)
+            raise ConfigError(
+                f"seed {cfg.seed} runs {runs[0]}..{runs[-1]} were used to train "
+                f"{spec.model} ({len(clash)} runs): evaluate on another seed"
+            )
+
+
+def step_time_ms(cfg: RunConfig, flocks: int = 1, repeats: int = 10) -> float:
+    """Median wall-clock ms of one jitted control step of ``cfg.controller`` (compile excluded)."""
+    from neuroflock.controllers import make_controller
+    from neuroflock.plants import make_plant
+
+    scen = get_scenario(cfg.scenario.name)
+    ctrl, params = make_controller(cfg, scen)
+    state = initial_state(dataclasses.replace(cfg, runs=flocks))
+    state = state.replace(plant=make_plant(cfg.plant, scen.dim).init(state.pos, state.vel))
+    step = jax.jit(ctrl.step)
+    carry = jax.jit(ctrl.init)(params, state)
+    acc, carry = step(params, state, carry)
+    jax.block_until_ready(acc)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        acc, carry = step(params, state, carry)
+        jax.block_until_ready(acc)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+TABLE_COLUMNS = {
+    "flocking": [
+        ("final_diameter_mean", "Avg converged diameter"),
+        ("final_diameter_sd", "SD of converged diameter"),
+        ("final_vc_mean", "Velocity convergence"),
+        ("final_vc_sd", "SD of velocity convergence"),
+        ("ic_count", "IC count"),
+        ("ic_rate", "IC rate"),
+        ("components_final_mean", "Components"),
+        ("step_ms", "ms / step"),
+    ],
+    "obstacles": [
+        ("oc_count", "OC count"),
+        ("oc_rate", "OC rate"),
+        ("ic_count", "IC count"),
+        ("ic_rate", "IC rate"),
+        ("target_arrived_fraction", "Reached target"),
+        ("target_arrival_time_mean", "Arrival time"),
+        ("final_diameter_mean", "Final diameter"),
+        ("step_ms", "ms / step"),
+    ],
+    "predator": [
+        ("pc_count", "PC count"),
+        ("pc_rate", "PC rate"),
+        ("ic_count", "IC count"),
+        ("ic_rate", "IC rate"),
+        ("min_predator_distance", "Min predator distance"),
+        ("final_diameter_mean", "Final diameter"),
+        ("step_ms", "ms / step"),
+    ],
+}
+
+
+def table_kind(scenario: str) -> str:
+    if scenario == "obstacles":
+        return "obstacles"
+    if scenario == "predator":
+        return "predator"
+    return "flocking"
+
+
+def _fmt(key: str, value: Any) -> str:
+    if value is None:
+        return "-"
+    if key.endswith("_rate"):
+        return f"{100 * value:.2f}%"
+    if isinstance(value, int):
+        return str(value)
+    return f"{value:.4f}"
+
+
+def markdown_table(rows: dict[str, dict[str, Any]], scenario: str) -> str:
+    """The scenario's table (paper layout) as Markdown: one row per controller."""
+    cols = TABLE_COLUMNS[table_kind(scenario)]
+    head = "| Model | " + " | ".join(title for _, title in cols) + " |"
+    sep = "|---|" + "---|" * len(cols)
+    body = [
+        f"| {label} | " + " | ".join(_fmt(k, m.get(k)) for k, _ in cols) + " |"
+        for label, m in rows.items()
+    ]
+    return "\n".join([head, sep, *body]) + "\n"
+
+
+def csv_text(rows: dict[str, dict[str, Any]]) -> str:
+    """All scalar metrics, one row per controller."""
+    keys: list[str] = []
+    for m in rows.values():
+        keys += [k for k in m if k not in keys]
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["controller", *keys])
+    for label, m in rows.items():
+        writer.writerow([label, *(m.get(k, "") for k in keys)])
+    return buf.getvalue()
+
+
+def curves_figure(results: dict[str, Result], out_stem: Path) -> list[Path]:
+    """Fig. 3: diameter and VC over time, mean with an SD band, one line per controller."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2)
+    for label, res in results.items():
+        c = res.metrics.curves
+        t = c["time"]
+        for ax, key in zip(axes, ("diameter", "vc"), strict=True):
+            mean, sd = c[f"{key}_mean"], c[f"{key}_sd"]
+            ok = np.isfinite(mean)
+            (line,) = ax.plot(t[ok], mean[ok], label=label)
+            ax.fill_between(
+                t[ok], (mean - sd)[ok], (mean + sd)[ok], alpha=0.2, color=line.get_color()
+            )
+    axes[0].set(xlabel="time", ylabel="flock diameter", title="Diameter")
+    axes[1].set(xlabel="time", ylabel="velocity convergence", title="Velocity convergence")
+    axes[1].set_yscale("log")
+    axes[0].legend()
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    paths = []
+    for suffix in (".png", ".svg"):
+        path = out_stem.with_suffix(suffix)
+        from neuroflock.io import atomic_path
+
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format=suffix[1:], dpi=110)
+        paths.append(path)
+    return paths
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What :func:`evaluate` produced: per-controller results and the files written."""
+
+    config: RunConfig
+    results: dict[str, Result]
+    rows: dict[str, dict[str, Any]]
+    stats: dict[str, Any]
+    out: Path
+
+
+def evaluate(
+    cfg: RunConfig,
+    specs: list[ControllerSpec],
+    out: str | Path,
+    *,
+    animate_run: int | None = 0,
+    progress: Callable[[str], Callable[[int], None] | None] | None = None,
+) -> Evaluation:
+    """Run every controller in ``specs`` on ``cfg``'s scenario from the same initial states.
+
+    Args:
+      cfg: scenario, agents, runs, time and seed (its ``controller`` is ignored).
+      specs: the controllers.
+      out: output folder.
+      animate_run: which run to animate per controller (None: no animations).
+      progress: ``progress(label)`` returns a per-step callback for that controller.
+    """
+    out = Path(out)
+    check_seeds(cfg, specs)
+    cfgs = {}
+    for spec in specs:
+        cfgs[spec.label] = check_config(
+            dataclasses.replace(cfg, controller=spec.name, model=spec.model)
+        )
+    results: dict[str, Result] = {}
+    rows: dict[str, dict[str, Any]] = {}
+    for label, c in cfgs.items():
+        res = simulate(c, progress=progress(label) if progress else None)
+        results[label] = res
+        summary = res.summary()
+        summary["step_ms"] = step_time_ms(c, flocks=1)
+        summary["controller"] = label
+        rows[label] = summary
+        save_result(res, out / label)
+        write_json(out / label / "metrics.json", summary)
+        if animate_run is not None:
+            from neuroflock.viz.animate import animate
+
+            animate(
+                res.trajectory,
+                animate_run,
+                out / label / "animation.gif",
+                has_target=get_scenario(c.scenario.name).has_target,
+                title=f"{c.scenario.name} / {label}",
+                progress=False,
+            )
+    stats = run_statistics(results)
+    write_json(out / "stats.json", stats)
+    write_text(out / "metrics.csv", csv_text(rows))
+    write_text(out / "table.md", markdown_table(rows, cfg.scenario.name))
+    write_text(out / "table.csv", _table_csv(rows, cfg.scenario.name))
+    curves_figure(results, out / "fig3_curves")
+    write_json(out / "evaluation.json", {"rows": rows, "stats": stats})
+    return Evaluation(cfg, results, rows, stats, out)
+
+
+def _table_csv(rows: dict[str, dict[str, Any]], scenario: str) -> str:
+    cols = TABLE_COLUMNS[table_kind(scenario)]
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["Model", *(t for _, t in cols)])
+    for label, m in rows.items():
+        w.writerow([label, *(m.get(k) for k, _ in cols)])
+    return buf.getvalue()
+
+
+PER_RUN_KEYS = ("final_diameter", "final_vc", "min_distance", "ic_count")
+
+
+def run_statistics(results: dict[str, Result]) -> dict[str, Any]:
+    """Bootstrap 95% intervals of per-run means and paired differences between controllers."""
+    stats: dict[str, Any] = {"means": {}, "paired": {}}
+    for label, res in results.items():
+        pr = res.metrics.per_run
+        stats["means"][label] = {
+            k: bootstrap_mean(pr[k]).as_dict() for k in PER_RUN_KEYS if k in pr
+        }
+    labels = list(results)
+    for i, a in enumerate(labels):
+        for b in labels[i + 1 :]:
+            pa, pb = results[a].metrics.per_run, results[b].metrics.per_run
+            stats["paired"][f"{a} - {b}"] = {
+                k: paired_difference(pa[k], pb[k]).as_dict() for k in ("final_diameter", "final_vc")
+            }
+    return stats
