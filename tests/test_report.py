@@ -1,0 +1,93 @@
+"""The HTML report: numbers recomputed from stored trajectories, rendered by Chromium."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from neuroflock.api import trajectory_metrics
+from neuroflock.config import RunConfig, ScenarioConfig, from_dict
+from neuroflock.evaluation.evaluate import evaluate, parse_controllers
+from neuroflock.evaluation.report import claims, load_evaluation, write_report
+from neuroflock.io import load_trajectory
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    cfg = RunConfig(scenario=ScenarioConfig(name="basic", agents=8), runs=2, time=3.0, seed=21)
+    ev = evaluate(cfg, parse_controllers("reynolds"), root / "basic", animate_run=0)
+    return write_report(root, {"basic": ev.out}, profile="test"), ev
+
+
+def test_report_cell_is_recomputed_from_trajectories(report):
+    index, ev = report
+    traj, config = load_trajectory(ev.out / "reynolds" / "trajectories.npz")
+    d = trajectory_metrics(traj, from_dict(RunConfig, config)).summary()["final_diameter_mean"]
+    # Independent recomputation in plain NumPy.
+    final = traj.pos[:, -1]
+    brute = np.linalg.norm(final[:, :, None] - final[:, None], axis=-1).max(axis=(1, 2)).mean()
+    assert d == pytest.approx(brute, rel=1e-9)
+    page = index.read_text()
+    assert f"<td>{d:.4f}</td>" in page
+    assert "Table I" in page and "Fig. 3" in page and "data:image/gif;base64," in page
+
+
+def test_claims_pass_and_fail():
+    row = {"final_diameter_mean": 22.0, "final_vc_mean": 0.03, "ic_count": 0, "min_distance": 2.5}
+    evals = {
+        "basic": {
+            "rows": {"cmpc": row, "dnc-basic-dnn": {**row, "final_diameter_mean": 25.0}},
+            "stats": {},
+        }
+    }
+    (c,) = claims(evals)
+    assert not c.passed and "13.6%" in c.detail
+    evals["basic"]["rows"]["dnc-basic-dnn"]["final_diameter_mean"] = 23.0
+    assert claims(evals)[0].passed
+
+
+def _chromium() -> str | None:
+    found = shutil.which("chromium") or shutil.which("chromium-browser")
+    if found is None and os.environ.get("CI", "").lower() == "true":
+        pytest.fail("chromium is required under CI (apt-get install chromium)")
+    return found
+
+
+def test_chromium_renders_report(report, tmp_path):
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("chromium not installed")
+    index, _ = report
+    shot = tmp_path / "shot.png"
+    subprocess.run(
+        [
+            exe,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            f"--screenshot={shot}",
+            "--window-size=1000,1400",
+            index.as_uri(),
+        ],
+        capture_output=True,
+        timeout=120,
+        check=False,
+    )
+    from PIL import Image
+
+    with Image.open(shot) as im:
+        px = np.asarray(im.convert("L"), dtype=float)
+    assert px.std() > 5.0  # not blank: text, tables and figures
+    assert (px < 100).mean() > 0.005  # some dark pixels (text)
+    assert load_evaluation(report[1].out)["rows"]["reynolds"]["runs"] == 2
