@@ -70,7 +70,9 @@ def test_parse_controllers():
 def test_training_seeds_are_refused(tmp_path):
     model = tmp_path / "m"
     model.mkdir()
-    (model / "model.json").write_text(json.dumps({"data_seeds": [{"seed": 1, "runs": [0, 1, 2]}]}))
+    (model / "model.json").write_text(
+        json.dumps({"data": {"seeds": {"seed": 1, "runs": [0, 1, 2]}}})
+    )
     spec = [ControllerSpec("dnc", str(model))]
     check_seeds(RunConfig(seed=1, runs=2, first_run=5), spec)  # disjoint runs: fine
     check_seeds(RunConfig(seed=0, runs=10), spec)  # other seed: fine

@@ -73,8 +73,11 @@ def training_runs(model: str) -> set[tuple[int, int]]:
         meta = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         raise NeuroflockError(f"cannot read {str(path)!r}: not a neuroflock model") from None
+    seeds = (meta.get("data") or {}).get("seeds") or []
+    # One dataset gives {"seed": s, "runs": [...]}; aggregated data (DAgger) a list of them.
+    blocks = [seeds] if isinstance(seeds, dict) else list(seeds)
     used: set[tuple[int, int]] = set()
-    for block in meta.get("data_seeds", []):
+    for block in blocks:
         seed = int(block["seed"])
         used.update((seed, int(r)) for r in block["runs"])
     return used
