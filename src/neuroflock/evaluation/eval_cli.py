@@ -37,6 +37,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from neuroflock.evaluation.reproduce import reproduce
+
+    only = tuple(k.strip() for k in args.only.split(",") if k.strip()) if args.only else ()
+    index = reproduce(args.profile, args.out, only=only)
+    print(f"wrote {index}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
     p = sub.add_parser("evaluate", help="compare controllers on the same initial states")
     p.add_argument("scenario", help="basic | collision | obstacles | predator | basic3d | ...")
@@ -50,3 +59,14 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
     p.add_argument("--no-animation", action="store_true", help="skip the per-controller GIFs")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("reproduce", help="the paper's chain: data, training, evaluation, report")
+    p.add_argument(
+        "--profile",
+        choices=("quick", "paper"),
+        default="quick",
+        help="quick: ~10 minutes, 10 runs per controller; paper: the paper's sizes",
+    )
+    p.add_argument("--out", required=True, metavar="REPORT", help="report folder")
+    p.add_argument("--only", help="comma list of evaluations, e.g. basic,collision")
+    p.set_defaults(func=_cmd_reproduce)

@@ -1,0 +1,284 @@
+"""``neuroflock reproduce``: the paper's whole chain in one command, stage by stage.
+
+Stages (each in its own folder under REPORT, each skipped on a rerun when its
+config hash matches a finished stage; generation and training also resume inside a
+stage after a kill):
+
+1. ``data/SCENARIO``: CMPC training data (seed 1; evaluation uses seed 0, so no
+   evaluation state was seen in training);
+2. ``models/SCENARIO-ARCH[-sSEED]``: DNN and LSTM DNCs;
+3. ``eval/KEY``: every controller (CMPC, DMPC, Reynolds, the DNCs) from the same
+   initial states: Tables I-III, Fig. 3, generalisation to 35 agents and to 10
+   obstacles, with step times;
+4. ``index.html``: the self-contained report with the paper's numbers beside ours and
+   a PASS/FAIL line per claim.
+
+The evaluation configs come from ``configs/paper/*.toml`` (one per table/figure);
+a profile scales them: ``quick`` (10 runs per controller, shorter data and training
+budgets; about 10 minutes on 2 cores) or ``paper`` (the paper's sizes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from neuroflock._version import __version__
+from neuroflock.config import RunConfig, load_config, to_dict
+from neuroflock.errors import ConfigError
+from neuroflock.io import write_json
+
+CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs" / "paper"
+"""Where the per-table configs live in a source checkout."""
+
+#: Evaluation key -> (config file, scenario trained on).
+EVALUATIONS: dict[str, tuple[str, str]] = {
+    "basic": ("table1_basic.toml", "basic"),
+    "collision": ("table2_collision.toml", "collision"),
+    "obstacles": ("table3_obstacles.toml", "obstacles"),
+    "predator": ("table3_predator.toml", "predator"),
+    "collision_n35": ("generalisation_35_agents.toml", "collision"),
+    "obstacles_m10": ("generalisation_10_obstacles.toml", "obstacles"),
+}
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How far a reproduction scales the paper's experiment."""
+
+    name: str
+    data_runs: int
+    """CMPC training runs per scenario (paper: 100)."""
+    data_time: float
+    """Time units per training run (paper: 100)."""
+    eval_runs: int
+    """Evaluation runs per controller (paper: 100; never below 10)."""
+    eval_time: float
+    """Time units per evaluation run (paper: 100)."""
+    dnn_minutes: float
+    lstm_minutes: float
+    train_seeds: int
+    """Models per (scenario, architecture) for basic and collision (paper profile: 3)."""
+    lstm_scenarios: tuple[str, ...]
+    scenarios: tuple[str, ...]
+    """Scenarios trained and evaluated (generalisation follows its scenario)."""
+    animate: bool
+    chunk_runs: int
+
+
+PROFILES = {
+    "quick": Profile(
+        name="quick",
+        data_runs=10,
+        data_time=60.0,
+        eval_runs=10,
+        eval_time=60.0,
+        dnn_minutes=0.5,
+        lstm_minutes=0.5,
+        train_seeds=1,
+        lstm_scenarios=("basic", "collision"),
+        scenarios=("basic", "collision", "obstacles", "predator"),
+        animate=False,
+        chunk_runs=10,
+    ),
+    "paper": Profile(
+        name="paper",
+        data_runs=100,
+        data_time=100.0,
+        eval_runs=100,
+        eval_time=100.0,
+        dnn_minutes=15.0,
+        lstm_minutes=30.0,
+        train_seeds=3,
+        lstm_scenarios=("basic", "collision", "obstacles", "predator"),
+        scenarios=("basic", "collision", "obstacles", "predator"),
+        animate=True,
+        chunk_runs=10,
+    ),
+}
+
+TRAIN_SEED = 1
+"""Seed of the training data's initial states (evaluation configs use seed 0)."""
+
+
+def _hash(spec: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def run_stage(
+    folder: Path, spec: dict[str, Any], work: Callable[[Path], None], log: Callable[[str], None]
+) -> bool:
+    """Run ``work(folder)`` unless ``folder/stage.json`` records the same spec as done.
+
+    A folder left by a stage with another spec is cleared first; one left by an
+    interrupted stage with the same spec is kept, so generation and training resume.
+    Returns True if the stage ran.
+    """
+    marker = folder / "stage.json"
+    h = _hash(spec)
+    if marker.exists():
+        done = json.loads(marker.read_text())
+        if done.get("hash") == h:
+            log(f"skip {folder.name}: done with the same config")
+            return False
+        shutil.rmtree(folder)
+    started = folder / "stage-started.json"
+    if started.exists() and json.loads(started.read_text()).get("hash") != h:
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(started, {"hash": h})
+    t0 = time.perf_counter()
+    work(folder)
+    write_json(
+        marker,
+        {"hash": h, "spec": spec, "seconds": time.perf_counter() - t0, "version": __version__},
+    )
+    return True
+
+
+def eval_config(key: str, profile: Profile, config_dir: Path = CONFIG_DIR) -> RunConfig:
+    """The evaluation config of ``key`` from its TOML file, scaled by ``profile``."""
+    path = config_dir / EVALUATIONS[key][0]
+    if not path.exists():
+        raise ConfigError(f"missing paper config {str(path)!r}")
+    cfg = load_config(path)
+    return dataclasses.replace(cfg, runs=profile.eval_runs, time=profile.eval_time)
+
+
+def model_names(profile: Profile, scenario: str) -> list[tuple[str, str, int]]:
+    """(folder name, arch, training seed) of every model trained for ``scenario``."""
+    seeds = profile.train_seeds if scenario in ("basic", "collision") else 1
+    out = []
+    for arch in ("dnn", "lstm"):
+        if arch == "lstm" and scenario not in profile.lstm_scenarios:
+            continue
+        for s in range(seeds):
+            suffix = f"-s{s}" if seeds > 1 else ""
+            out.append((f"{scenario}-{arch}{suffix}", arch, s))
+    return out
+
+
+def reproduce(
+    profile_name: str,
+    out: str | Path,
+    *,
+    config_dir: Path = CONFIG_DIR,
+    log: Callable[[str], None] | None = None,
+    only: tuple[str, ...] = (),
+) -> Path:
+    """Run the chain of ``profile_name`` into ``out``; return the report's path.
+
+    ``only`` restricts the evaluations (keys of :data:`EVALUATIONS`), e.g.
+    ``("basic", "collision")``.
+    """
+    from neuroflock.evaluation.evaluate import evaluate, parse_controllers
+    from neuroflock.evaluation.report import write_report
+    from neuroflock.learning.dataset import generate, open_dataset
+    from neuroflock.learning.train import TrainConfig, fit
+
+    if profile_name not in PROFILES:
+        raise ConfigError(f"unknown profile {profile_name!r} (known: {', '.join(PROFILES)})")
+    profile = PROFILES[profile_name]
+    root = Path(out)
+    say = log or (lambda msg: print(msg, file=sys.stderr))
+    keys = [k for k in EVALUATIONS if EVALUATIONS[k][1] in profile.scenarios]
+    if only:
+        unknown = set(only) - set(EVALUATIONS)
+        if unknown:
+            raise ConfigError(f"unknown evaluation(s) {sorted(unknown)}")
+        keys = [k for k in keys if k in only]
+    scenarios = sorted({EVALUATIONS[k][1] for k in keys}, key=profile.scenarios.index)
+    timings: list[dict[str, Any]] = []
+
+    models: dict[str, list[Path]] = {}
+    for scen in scenarios:
+        base = eval_config(scen, profile, config_dir)
+        data_cfg = dataclasses.replace(
+            base,
+            controller="cmpc",
+            runs=profile.data_runs,
+            time=profile.data_time,
+            seed=TRAIN_SEED,
+            first_run=0,
+        )
+        data_dir = root / "data" / scen
+        say(f"== data {scen}: {profile.data_runs} CMPC runs x {profile.data_time:g} time units")
+        run_stage(
+            data_dir,
+            {"stage": "data", "config": to_dict(data_cfg), "chunk_runs": profile.chunk_runs},
+            lambda folder, c=data_cfg: generate(c, folder / "store", chunk_runs=profile.chunk_runs),
+            say,
+        )
+        models[scen] = []
+        for name, arch, seed in model_names(profile, scen):
+            minutes = profile.dnn_minutes if arch == "dnn" else profile.lstm_minutes
+            tcfg = TrainConfig(arch=arch, seed=seed, budget_minutes=minutes)
+            mdir = root / "models" / name
+
+            def train_work(folder: Path, t: TrainConfig = tcfg, data: Path = data_dir) -> None:
+                ds = open_dataset(data / "store")
+                fit(ds.features, ds.labels, ds.meta, t, folder / "model")
+
+            say(f"== train {name}: {arch}, {minutes:g} min budget")
+            run_stage(
+                mdir,
+                {
+                    "stage": "train",
+                    "train": dataclasses.asdict(tcfg),
+                    "data": _hash({"c": to_dict(data_cfg)}),
+                },
+                train_work,
+                say,
+            )
+            models[scen].append(mdir / "model")
+
+    evals: dict[str, Path] = {}
+    for key in keys:
+        cfg = eval_config(key, profile, config_dir)
+        scen = EVALUATIONS[key][1]
+        specs = ["cmpc", "dmpc", "reynolds"] + [f"dnc:{m}" for m in models[scen]]
+        folder = root / "eval" / key
+        say(f"== evaluate {key}: {', '.join(Path(s).name for s in specs)}")
+        spec = {
+            "stage": "eval",
+            "config": to_dict(cfg),
+            "controllers": specs,
+            "models": [_model_hash(m) for m in models[scen]],
+            "animate": profile.animate,
+        }
+        run_stage(
+            folder,
+            spec,
+            lambda f, c=cfg, s=specs: evaluate(
+                c, parse_controllers(",".join(s)), f, animate_run=0 if profile.animate else None
+            ),
+            say,
+        )
+        evals[key] = folder
+        if key in ("basic", "collision"):
+            rows = json.loads((folder / "evaluation.json").read_text())["rows"]
+            timings += [
+                {"label": f"{label} ({key})", "step_ms": r["step_ms"]} for label, r in rows.items()
+            ]
+    notes = [
+        f"profile {profile.name}: training data {profile.data_runs} runs x "
+        f"{profile.data_time:g} time units per scenario (seed {TRAIN_SEED}); evaluation "
+        f"{profile.eval_runs} runs x {profile.eval_time:g} time units per controller (seed 0); "
+        f"DNN budget {profile.dnn_minutes:g} min, LSTM {profile.lstm_minutes:g} min.",
+        "Step times: median wall-clock ms of one jitted control step for one flock on this "
+        "machine; the paper's are mean CPU ms on theirs.",
+    ]
+    return write_report(root, evals, profile=profile.name, notes=notes, timing_rows=timings)
+
+
+def _model_hash(model: Path) -> str:
+    meta = model / "model.json"
+    return hashlib.sha256(meta.read_bytes()).hexdigest() if meta.exists() else ""
