@@ -70,11 +70,6 @@ _LARGE_N_CURVE_POINTS = 100
 SummaryValue = float | int | None
 
 
-# --------------------------------------------------------------------------------------
-# Public single-quantity helpers
-# --------------------------------------------------------------------------------------
-
-
 def final_stats(values: np.ndarray) -> tuple[float, float]:
     """Mean and population standard deviation (``ddof=0``) over runs.
 
@@ -153,11 +148,6 @@ def components(pos: np.ndarray, r: float) -> int:
     return _components_tree(cKDTree(pos), pos, r)
 
 
-# --------------------------------------------------------------------------------------
-# Result container
-# --------------------------------------------------------------------------------------
-
-
 @dataclass(frozen=True)
 class Metrics:
     """Metrics of a batch of closed-loop trajectories.
@@ -214,11 +204,6 @@ class Metrics:
                 continue
             out[f.name] = _plain(getattr(self, f.name))
         return out
-
-
-# --------------------------------------------------------------------------------------
-# Main entry point
-# --------------------------------------------------------------------------------------
 
 
 def compute_metrics(
@@ -378,11 +363,6 @@ def compute_metrics(
     )
 
 
-# --------------------------------------------------------------------------------------
-# Validation
-# --------------------------------------------------------------------------------------
-
-
 def _validate(
     pos: np.ndarray,
     vel: np.ndarray,
@@ -454,11 +434,6 @@ def _validate(
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{name} must be a finite non-negative number, got {value!r}")
     return pos, vel, pred_pos, obstacles, target
-
-
-# --------------------------------------------------------------------------------------
-# Pairwise agent quantities
-# --------------------------------------------------------------------------------------
 
 
 def _chunks(num: int, per_item: int) -> list[slice]:
@@ -599,11 +574,6 @@ def _pairwise_large(
     return {"diameter": diam, "min_d": min_d, "ic_pairs": ic, "components": comps}
 
 
-# --------------------------------------------------------------------------------------
-# Obstacles and predators
-# --------------------------------------------------------------------------------------
-
-
 def _obstacle_distances(pos: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
     """Signed distance of agents to obstacle boundaries.
 
@@ -675,11 +645,6 @@ def _predator_stats(
             counts[b, sl] = (dist < dpred_min).sum(axis=(-1, -2))
             mins[b, sl] = dist.min(axis=(-1, -2))
     return counts, mins
-
-
-# --------------------------------------------------------------------------------------
-# Small helpers
-# --------------------------------------------------------------------------------------
 
 
 def _nan_stat(values: np.ndarray, fn: Callable[..., np.ndarray]) -> np.ndarray:
