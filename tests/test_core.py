@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from neuroflock.config import PlantConfig, RunConfig, ScenarioConfig
 from neuroflock.controllers import make_controller
 from neuroflock.evaluation.metrics import components, diameter, velocity_convergence
-from neuroflock.neighbors import _knn_one, knn
+from neuroflock.neighbors import knn
 from neuroflock.plants import make_plant
 from neuroflock.plants.point_mass import point_mass_substeps
 from neuroflock.scenarios import get_scenario, initial_state
@@ -164,16 +164,30 @@ def test_knn_matches_brute_force_and_breaks_ties_by_index():
         knn(square, 6)
 
 
-def test_blocked_knn_equals_dense(monkeypatch):
+@pytest.mark.parametrize("layout", ["dense", "sparse", "lattice", "clustered", "3d"])
+def test_large_flock_knn_paths_equal_dense(monkeypatch, layout):
+    """Grid candidates, their exact patching and the blocked fallback all give the dense answer."""
     import neuroflock.neighbors as nb
 
     rng = np.random.default_rng(1)
-    pts = jnp.asarray(rng.uniform(-20, 20, size=(600, 2)).astype(np.float32))
-    dense = np.asarray(_knn_one(pts, 5))
+    if layout == "dense":
+        pts = rng.uniform(-20, 20, size=(600, 2))  # overfull cells: patch or fallback
+    elif layout == "sparse":
+        pts = rng.uniform(-200, 200, size=(600, 2))  # isolated agents: coarser grid
+    elif layout == "lattice":
+        g = np.stack(np.meshgrid(np.arange(25), np.arange(24)), -1).reshape(-1, 2)
+        pts = 2.5 * g  # many exact ties: lower index must win
+    elif layout == "clustered":
+        pts = np.concatenate([rng.normal(0, 3, (500, 2)), rng.uniform(-300, 300, (100, 2))])
+    else:
+        pts = rng.uniform(-30, 30, size=(600, 3))
+    pts = jnp.asarray(pts.astype(np.float32))
+    n = pts.shape[0]
+    dense = np.asarray(nb._knn_rows(pts, jnp.arange(n), pts, 5))
     monkeypatch.setattr(nb, "DENSE_MAX", 100)
     monkeypatch.setattr(nb, "BLOCK", 128)  # 600 is not a multiple: exercises padding
-    blocked = np.asarray(nb._knn_one(pts, 5))
-    np.testing.assert_array_equal(blocked, dense)
+    np.testing.assert_array_equal(np.asarray(nb.knn(pts[None], 5))[0], dense)
+    np.testing.assert_array_equal(np.asarray(nb._knn_blocked(pts, 5)), dense)
 
 
 def test_predator_pursuit_is_zero_safe():
