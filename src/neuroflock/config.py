@@ -22,6 +22,68 @@ from neuroflock.errors import ConfigError
 
 
 @dataclass(frozen=True)
+class QuadrotorConfig:
+    """Quadrotor model (paper Eq. 11-12, Table IV) and its cascaded PID (SPEC section 1).
+
+    Units are SI (kg, m, s, rad): one time unit of the runner is one second. Gains are
+    per unit inertia (the attitude PID commands angular accelerations, multiplied by
+    Ixx, Iyy, Izz into torques), so they do not change when the inertias do. Design
+    and tuned step response: :mod:`neuroflock.plants.quadrotor`.
+    """
+
+    mass: float = 0.650
+    """Total mass m (kg, Table IV)."""
+    ixx: float = 7.5e-3
+    """Roll inertia Ixx (kg m^2)."""
+    iyy: float = 7.5e-3
+    """Pitch inertia Iyy (kg m^2)."""
+    izz: float = 1.3e-2
+    """Yaw inertia Izz (kg m^2)."""
+    jr: float = 6e-5
+    """Rotor (propeller) inertia Jr (kg m^2), the gyroscopic term of Eq. 11."""
+    arm: float = 0.23
+    """Arm length L: rotor centre to centre of gravity (m)."""
+    b: float = 3.13e-5
+    """Thrust factor b: rotor thrust F_i = b Omega_i^2 (N s^2)."""
+    d: float = 7.5e-7
+    """Drag factor d: rotor drag moment Q_i = d Omega_i^2 (N m s^2)."""
+    g: float = 9.81
+    """Gravitational acceleration (m / s^2)."""
+    omega_max: float = 320.0
+    """Largest rotor speed (rad/s); 4 b omega_max^2 = 12.8 N = 2.01 x hover thrust m g."""
+    omega_r: str = "signed"
+    """Gyroscopic rotor speed: signed (O2 + O4 - O1 - O3) or sum (the paper's O1+..+O4)."""
+    substeps: int = 10
+    """RK4 inner steps (= PID updates) per time step dt: dt / 10 = 0.01 s by default."""
+    tilt_max: float = 30.0
+    """Largest commanded tilt of the thrust from vertical (degrees); bounds roll and pitch."""
+    min_lift: float = 0.2
+    """Smallest commanded vertical specific force, as a fraction of g (never free fall)."""
+    vel_p: float = 2.0
+    """Outer loop: P gain on the velocity error to the reference point mass (1/s)."""
+    vel_i: float = 0.5
+    """Outer loop: I gain on the velocity error, i.e. P on the position error (1/s^2)."""
+    vel_err_max: float = 0.5
+    """Anti-windup: the reference is kept within this speed of the quadrotor's (m/s)."""
+    pos_err_max: float = 0.5
+    """Anti-windup: the reference is kept within this distance of the quadrotor (m)."""
+    att_p: float = 625.0
+    """Inner loop: roll/pitch P gain (1/s^2; natural frequency sqrt(att_p) rad/s)."""
+    att_i: float = 50.0
+    """Inner loop: roll/pitch I gain (1/s^3)."""
+    att_d: float = 45.0
+    """Inner loop: roll/pitch D gain on the measured rate (1/s; damping att_d/(2 sqrt(att_p)))."""
+    yaw_p: float = 64.0
+    """Inner loop: yaw P gain (1/s^2); the yaw set point is 0."""
+    yaw_i: float = 0.0
+    """Inner loop: yaw I gain (1/s^3)."""
+    yaw_d: float = 16.0
+    """Inner loop: yaw D gain on the measured rate (1/s)."""
+    int_max: float = 0.02
+    """Anti-windup: bound on each attitude error integral (rad s)."""
+
+
+@dataclass(frozen=True)
 class PlantConfig:
     """Agent dynamics (SPEC section 1)."""
 
@@ -35,6 +97,8 @@ class PlantConfig:
     """Speed bound (norm, length / time unit)."""
     amax: float = 1.5
     """Acceleration bound (norm, length / time unit^2)."""
+    quad: QuadrotorConfig = field(default_factory=QuadrotorConfig)
+    """Quadrotor parameters and PID gains (used when ``kind`` is ``quadrotor``)."""
 
     @property
     def control_dt(self) -> float:
@@ -132,6 +196,8 @@ class MPCConfig:
     """DMPC neighbourhood size N."""
     predator_model: str = "pursuit"
     """Predator inside the prediction: pursuit (its known rule) or constant_velocity."""
+    gradient: str = "analytic"
+    """Gradient of the objective: analytic (hand-derived, fast) or autodiff (jax.vjp)."""
 
 
 def _dmpc_default() -> MPCConfig:

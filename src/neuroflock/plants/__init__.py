@@ -5,13 +5,22 @@ from __future__ import annotations
 from neuroflock.config import PlantConfig
 from neuroflock.errors import ConfigError
 from neuroflock.plants.point_mass import PointMass
+from neuroflock.plants.quadrotor import Quadrotor, QuadState, check_quad_config
 
 
-def make_plant(cfg: PlantConfig, dim: int) -> PointMass:
-    """The plant named ``cfg.kind`` in ``dim`` dimensions."""
+def make_plant(cfg: PlantConfig, dim: int) -> PointMass | Quadrotor:
+    """The plant named ``cfg.kind`` in ``dim`` dimensions (the quadrotor is 3D only)."""
     if cfg.kind == "point":
         return PointMass(dim=dim, dt=cfg.dt, eta=cfg.eta, vmax=cfg.vmax, amax=cfg.amax)
-    raise ConfigError(f"unknown plant {cfg.kind!r} (known: point)")
+    if cfg.kind == "quadrotor":
+        if dim != 3:
+            raise ConfigError(
+                f"plant quadrotor needs a 3D scenario (e.g. basic3d), this one is {dim}D"
+            )
+        return Quadrotor(
+            dt=cfg.dt, eta=cfg.eta, vmax=cfg.vmax, amax=cfg.amax, quad=check_quad_config(cfg.quad)
+        )
+    raise ConfigError(f"unknown plant {cfg.kind!r} (known: point, quadrotor)")
 
 
-__all__ = ["PointMass", "make_plant"]
+__all__ = ["PointMass", "QuadState", "Quadrotor", "make_plant"]
