@@ -90,3 +90,16 @@ def test_bootstrap_interval_covers_mean_and_pairs():
     assert d.mean == pytest.approx(1.0) and d.hi - d.lo < 1e-9
     with pytest.raises(ValueError):
         paired_difference(x, x[:-1])
+
+
+def test_compare_plants_fig5(tmp_path):
+    from neuroflock.evaluation.plants import compare_plants
+
+    cfg = RunConfig(scenario=ScenarioConfig(name="basic3d", agents=6), runs=2, time=3.0)
+    comp = compare_plants(cfg, parse_controllers("reynolds"), tmp_path)
+    dd = comp.delta_d["reynolds"]
+    assert dd.shape == (11,) and dd[0] == 0.0  # same initial states: no difference at t = 0
+    assert np.all(np.isfinite(dd)) and np.abs(dd).max() < 1.0  # the PID tracks closely
+    t = comp.table["reynolds"]
+    assert t["mean_abs_delta_d"] == pytest.approx(np.mean(np.abs(dd)))
+    assert (tmp_path / "fig5.png").stat().st_size > 0 and (tmp_path / "fig5.md").exists()

@@ -15,6 +15,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     specs = parse_controllers(args.controllers)
     cfg = build_config(args)
+    if args.compare_plants:
+        from neuroflock.evaluation.plants import compare_plants
+
+        comp = compare_plants(cfg, specs, args.out)
+        if not args.quiet:
+            from neuroflock.evaluation.plants import markdown
+
+            print(markdown(comp.table), end="")
+            print(f"wrote {args.out}/fig5.png")
+        return 0
     bars: list[tqdm] = []
 
     def progress(label: str) -> Callable[[int], None]:
@@ -57,6 +67,11 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
     add_run_flags(p)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-animation", action="store_true", help="skip the per-controller GIFs")
+    p.add_argument(
+        "--compare-plants",
+        action="store_true",
+        help="paper Fig. 5 (3D scenarios): each controller on point masses and on quadrotors",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_evaluate)
 
