@@ -1,11 +1,13 @@
 """Per-agent feature vectors (SPEC section 4): one code path for data and execution.
 
 Every agent sees itself and its N = 5 nearest neighbours (nearest first, ties to
-the lower index). Per slot ``s = 0..N`` (slot 0 is the agent itself) the layout is:
+the lower index). Per slot ``s = 0..N`` (slot 0 is the agent itself, never its
+nearest neighbour: the authors' ``DNC.py`` got that wrong) the layout is:
 
 - ``basic``/``collision`` (2D: 24 features, 3D: 36): ``[p_s, v_s]`` for every slot;
 - ``obstacles`` (38): ``[p_s, v_s, o_s]`` for every slot, then the target ``g``,
-  where ``o_s`` is the closest obstacle boundary point of agent s;
+  where ``o_s`` is the closest obstacle boundary point of agent s (agent s's own
+  position when it has no obstacle, e.g. a layout of padding rows only);
 - ``predator`` (28): ``[p_s, v_s]`` for every slot, then the predator ``[p_pred, v_pred]``.
 
 Two encodings share this layout:
@@ -15,12 +17,16 @@ Two encodings share this layout:
   target, predator) minus the agent's own position, so slot 0's position is 0.
   Velocities stay absolute.
 
-The same :func:`encode` builds the training data and runs inside the neural
-controller at execution time.
+The same :func:`encode` builds the training data (through :func:`encode_trajectory`,
+which maps it over control steps) and runs inside the neural controller at execution
+time. Units are the state's: positions in length, velocities in length / time.
 """
 
 from __future__ import annotations
 
+from functools import partial
+
+import jax
 import jax.numpy as jnp
 
 from neuroflock.neighbors import gather, knn
@@ -29,9 +35,11 @@ from neuroflock.scenarios.obstacles import nearest_obstacle
 from neuroflock.state import Array, FlockState
 
 ENCODINGS = ("absolute", "relative")
+DEFAULT_NEIGHBORS = 5
+"""Neighbourhood size N of the paper (SPEC section 4)."""
 
 
-def feature_size(scenario: Scenario, neighbors: int = 5) -> int:
+def feature_size(scenario: Scenario, neighbors: int = DEFAULT_NEIGHBORS) -> int:
     """Length F of one agent's feature vector in ``scenario``."""
     d = scenario.dim
     per_slot = 3 * d if scenario.has_obstacles else 2 * d
@@ -39,44 +47,115 @@ def feature_size(scenario: Scenario, neighbors: int = 5) -> int:
     return (neighbors + 1) * per_slot + extra
 
 
+def feature_names(scenario: Scenario, neighbors: int = DEFAULT_NEIGHBORS) -> list[str]:
+    """A name per feature, in layout order: ``s0.px``, ``s0.vx``, ..., ``g.x``, ``pred.vx``.
+
+    Slot ``s0`` is the agent itself, ``s1`` its nearest neighbour; ``o`` is the closest
+    obstacle point, ``g`` the target, ``pred`` the predator.
+    """
+    axes = "xyz"[: scenario.dim]
+    blocks = ["p", "v", "o"] if scenario.has_obstacles else ["p", "v"]
+    names = [f"s{s}.{b}{a}" for s in range(neighbors + 1) for b in blocks for a in axes]
+    if scenario.has_target:
+        names += [f"g.{a}" for a in axes]
+    if scenario.has_predator:
+        names += [f"pred.p{a}" for a in axes] + [f"pred.v{a}" for a in axes]
+    return names
+
+
 def neighbor_slots(pos: Array, neighbors: int) -> Array:
-    """Agent indices of every agent's slots ``(B, n, N+1)``: itself first, then neighbours."""
+    """Agent indices of every agent's slots ``(B, n, N+1)``: itself first, then neighbours.
+
+    ``pos``: ``(B, n, d)``; neighbours are nearest first, equidistant ones by lower index.
+    """
     b, n, _ = pos.shape
-    own = jnp.broadcast_to(jnp.arange(n)[None, :, None], (b, n, 1))
-    return jnp.concatenate([own, knn(pos, neighbors)], axis=-1)
+    own = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :, None], (b, n, 1))
+    return jnp.concatenate([own, knn(pos, neighbors).astype(jnp.int32)], axis=-1)
 
 
 def encode(
-    state: FlockState, scenario: Scenario, encoding: str = "relative", neighbors: int = 5
+    state: FlockState,
+    scenario: Scenario,
+    encoding: str = "relative",
+    neighbors: int = DEFAULT_NEIGHBORS,
 ) -> Array:
     """Feature vectors of every agent of every flock.
 
     Args:
-      state: flock state with positions ``(B, n, d)``.
+      state: flock state with positions ``(B, n, d)``; the predator (``(B, P, d)``,
+        P = 1), obstacles ``(B, M, 6)`` and target ``(B, d)`` are read when the
+        scenario has them (``pred_acc`` is never read).
       scenario: decides which blocks exist (obstacles, target, predator).
       encoding: ``absolute`` or ``relative``.
-      neighbors: N, the neighbourhood size.
+      neighbors: N, the neighbourhood size (``1 <= N <= n - 1``).
     Returns:
-      ``(B, n, F)`` with F = :func:`feature_size`.
+      ``(B, n, F)`` with F = :func:`feature_size`, in the dtype of ``state.pos``.
     """
     if encoding not in ENCODINGS:
         raise ValueError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
     pos, vel = state.pos, state.vel
     b, n, d = pos.shape
+    if d != scenario.dim:
+        raise ValueError(f"state has dimension {d}, scenario {scenario.name!r} has {scenario.dim}")
     slots = neighbor_slots(pos, neighbors)  # (B, n, S)
-    origin = pos[:, :, None, :] if encoding == "relative" else jnp.zeros_like(pos)[:, :, None]
+    # (B, n, 1, d): every agent's own position, or the origin for the paper's encoding
+    origin = pos[:, :, None, :] if encoding == "relative" else jnp.zeros((b, n, 1, d), pos.dtype)
     blocks = [gather(pos, slots) - origin, gather(vel, slots)]
     if scenario.has_obstacles:
-        _, point = nearest_obstacle(pos, state.obstacles)  # (B, n, 2)
-        blocks.append(gather(point, slots) - origin)
+        _, point = nearest_obstacle(pos, state.obstacles)  # (B, n, d)
+        blocks.append(gather(point.astype(pos.dtype), slots) - origin)
     per_slot = jnp.concatenate(blocks, axis=-1).reshape(b, n, -1)
     extra = []
     if scenario.has_target:
         extra.append(state.target[:, None, :] - origin[:, :, 0])
     if scenario.has_predator:
+        if state.pred_pos.shape[1] < 1:
+            raise ValueError(f"scenario {scenario.name!r} needs a predator in the state")
         extra.append(state.pred_pos[:, :1] - origin[:, :, 0])
-        extra.append(jnp.broadcast_to(state.pred_vel[:, :1], (b, n, d)))
+        extra.append(state.pred_vel[:, :1])
     if not extra:
         return per_slot
-    extra = [jnp.broadcast_to(e, (b, n, e.shape[-1])) for e in extra]
+    extra = [jnp.broadcast_to(e, (b, n, e.shape[-1])).astype(pos.dtype) for e in extra]
     return jnp.concatenate([per_slot, *extra], axis=-1)
+
+
+@partial(jax.jit, static_argnames=("scenario", "encoding", "neighbors"))
+def encode_trajectory(
+    pos: Array,
+    vel: Array,
+    pred_pos: Array,
+    pred_vel: Array,
+    obstacles: Array,
+    target: Array,
+    *,
+    scenario: Scenario,
+    encoding: str = "relative",
+    neighbors: int = DEFAULT_NEIGHBORS,
+) -> Array:
+    """Features of every agent at every stored control step, in one jitted call.
+
+    Rebuilds the :class:`FlockState` of each control step from stored trajectories and
+    maps :func:`encode` over the steps (``jax.vmap``), so data generation and the
+    neural controller share one encoder.
+
+    Args:
+      pos, vel: ``(B, K, n, d)`` agents at the start of control steps.
+      pred_pos, pred_vel: ``(B, K, P, d)`` the predator at the same steps.
+      obstacles: ``(B, M, 6)``; target: ``(B, d)`` (constant over a run).
+    Returns:
+      ``(B, K, n, F)``.
+    """
+
+    def at_step(p: Array, v: Array, pp: Array, pv: Array) -> Array:
+        state = FlockState(
+            pos=p,
+            vel=v,
+            pred_pos=pp,
+            pred_vel=pv,
+            pred_acc=jnp.zeros_like(pp),
+            obstacles=obstacles,
+            target=target,
+        )
+        return encode(state, scenario, encoding, neighbors)
+
+    return jax.vmap(at_step, in_axes=1, out_axes=1)(pos, vel, pred_pos, pred_vel)

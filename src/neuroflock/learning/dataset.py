@@ -1,0 +1,932 @@
+"""Training data from CMPC closed loops: a resumable, chunked zarr store (SPEC section 4).
+
+:func:`generate` runs CMPC on ``cfg.runs`` seeded flocks and stores, for every run,
+control step k = 0..K-1 and agent, the agent's feature vector (the shared encoder
+:func:`neuroflock.learning.features.encode` on the state at the start of control
+step k) and CMPC's label, the bounded acceleration it applied at step k
+(``Trajectory.acc[:, k]``), with the raw trajectories at control steps so that
+features can be recomputed with another encoding (:meth:`Dataset.encode`).
+:func:`open_dataset` reads a store back.
+
+Store layout (zarr v3, one directory; R runs, K control steps, n agents, d dims,
+P predators (0 or 1), M obstacles, F features; float32 unless said)::
+
+    DATA/zarr.json      group attributes: the metadata (see ``Dataset.meta``)
+    DATA/features       (R, K, n, F)   encoder output at the start of step k
+    DATA/labels         (R, K, n, d)   CMPC's bounded acceleration at step k
+    DATA/pos, vel       (R, K+1, n, d) agents at control steps 0..K (K: final state)
+    DATA/pred_pos       (R, K+1, P, d) predator at control steps
+    DATA/pred_vel       (R, K+1, P, d)
+    DATA/obstacles      (R, M, 6)      rows [kind, cx, cy, p1, p2, theta]
+    DATA/target         (R, d)         zeros when the scenario has no target
+    DATA/done           (C,) uint8     1 once chunk c is completely written
+
+Every array is chunked by run: one zarr chunk holds ``chunk_runs`` runs (the last
+may hold fewer), and a chunk of runs is also the unit of work: its flocks are
+simulated as one batch of the fixed shape ``chunk_runs`` inside one jitted program
+(a short last chunk is padded with copies of its last flock, which are dropped), by
+the calling process, by ``workers`` local processes, or by Ray tasks, each writing
+its own chunks. Float arrays are filled with NaN until written.
+
+Resumable: all arrays are created up front with their final shapes (in a temporary
+directory renamed into place, so a half-created store never exists under the real
+name); a chunk's arrays are written first and its ``done`` element last, every
+file written atomically by zarr. A chunk counts as done only once its marker is
+set, so a run killed at any moment and started again recomputes exactly the
+unfinished chunks, and, because a chunk's computation depends only on the config
+and its index, ends with the same bytes an uninterrupted run writes. A store made
+with another config (or encoding or chunk size) refuses to be extended.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import multiprocessing
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from neuroflock._version import __version__
+from neuroflock.config import RunConfig, from_dict, to_dict
+from neuroflock.errors import ConfigError, FileFormatError, NeuroflockError
+from neuroflock.learning.features import (
+    DEFAULT_NEIGHBORS,
+    ENCODINGS,
+    encode_trajectory,
+    feature_names,
+    feature_size,
+)
+from neuroflock.scenarios import Scenario, get_scenario
+
+FORMAT = "neuroflock-dataset-v1"
+ARRAYS: tuple[str, ...] = (
+    "features",
+    "labels",
+    "pos",
+    "vel",
+    "pred_pos",
+    "pred_vel",
+    "obstacles",
+    "target",
+)
+MARKER = "done"
+LABEL = "bounded CMPC acceleration applied at control step k (Trajectory.acc[:, k])"
+_DIMS = {
+    "features": ("run", "step", "agent", "feature"),
+    "labels": ("run", "step", "agent", "component"),
+    "pos": ("run", "step", "agent", "component"),
+    "vel": ("run", "step", "agent", "component"),
+    "pred_pos": ("run", "step", "predator", "component"),
+    "pred_vel": ("run", "step", "predator", "component"),
+    "obstacles": ("run", "obstacle", "field"),
+    "target": ("run", "component"),
+}
+
+
+# ----------------------------------------------------------------------------- layout
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Shapes of a store: R runs, K control steps, n agents, d dims, P, M, F, chunking."""
+
+    runs: int
+    control_steps: int
+    agents: int
+    dim: int
+    predators: int
+    obstacles: int
+    features: int
+    chunk_runs: int
+
+    @property
+    def chunks(self) -> int:
+        """Number of chunks of runs C = ceil(R / chunk_runs)."""
+        return -(-self.runs // self.chunk_runs)
+
+    @property
+    def samples(self) -> int:
+        """Number of (state, action) samples R * K * n."""
+        return self.runs * self.control_steps * self.agents
+
+    def chunk_slice(self, chunk: int) -> slice:
+        """The runs (store rows) of ``chunk``."""
+        start = chunk * self.chunk_runs
+        return slice(start, min(start + self.chunk_runs, self.runs))
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        r, k, n, d, p, m = (
+            self.runs,
+            self.control_steps,
+            self.agents,
+            self.dim,
+            self.predators,
+            self.obstacles,
+        )
+        return {
+            "features": (r, k, n, self.features),
+            "labels": (r, k, n, d),
+            "pos": (r, k + 1, n, d),
+            "vel": (r, k + 1, n, d),
+            "pred_pos": (r, k + 1, p, d),
+            "pred_vel": (r, k + 1, p, d),
+            "obstacles": (r, m, 6),
+            "target": (r, d),
+        }
+
+
+def _layout(cfg: RunConfig, scenario: Scenario, chunk_runs: int, neighbors: int) -> Layout:
+    return Layout(
+        runs=cfg.runs,
+        control_steps=cfg.control_steps,
+        agents=cfg.scenario.agents,
+        dim=scenario.dim,
+        predators=1 if scenario.has_predator else 0,
+        obstacles=cfg.scenario.obstacles if scenario.has_obstacles else 0,
+        features=feature_size(scenario, neighbors),
+        chunk_runs=min(chunk_runs, cfg.runs),
+    )
+
+
+def _layout_from_meta(meta: dict[str, Any]) -> Layout:
+    return Layout(**meta["layout"])
+
+
+# ----------------------------------------------------------------------------- metadata
+
+
+def git_commit() -> str | None:
+    """``git rev-parse HEAD`` of the source checkout this package runs from, else None.
+
+    Only a source checkout counts (the folder three levels above this file holds
+    ``.git`` and ``pyproject.toml``), so an installed copy never reports the commit
+    of an unrelated repository around it.
+    """
+    root = Path(__file__).resolve().parents[3]
+    if not ((root / ".git").exists() and (root / "pyproject.toml").is_file()):
+        return None
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = out.stdout.strip()
+    return commit if out.returncode == 0 and len(commit) == 40 else None
+
+
+def _plain(data: Any) -> Any:
+    """``data`` as JSON would give it back (tuples become lists)."""
+    return json.loads(json.dumps(data))
+
+
+def _metadata(
+    cfg: RunConfig, scenario: Scenario, layout: Layout, encoding: str, neighbors: int
+) -> dict[str, Any]:
+    first = cfg.first_run
+    return _plain(
+        {
+            "format": FORMAT,
+            "version": __version__,
+            "git_commit": git_commit(),
+            "config": to_dict(cfg),
+            "scenario": scenario.name,
+            "dim": scenario.dim,
+            "controller": cfg.controller,
+            "encoding": encoding,
+            "neighbors": neighbors,
+            "feature_size": layout.features,
+            "feature_names": feature_names(scenario, neighbors),
+            "label": LABEL,
+            "predator_model": cfg.cmpc.predator_model,
+            "seeds": {
+                "seed": cfg.seed,
+                "runs": list(range(first, first + cfg.runs)),
+                "rule": "agents: numpy default_rng([seed, run]); "
+                "obstacles and predator: default_rng([seed, run, 1])",
+            },
+            "counts": {
+                "runs": layout.runs,
+                "control_steps": layout.control_steps,
+                "agents": layout.agents,
+                "samples": layout.samples,
+                "chunks": layout.chunks,
+                "chunk_runs": layout.chunk_runs,
+            },
+            "layout": dataclasses.asdict(layout),
+            "time": {"dt": cfg.plant.dt, "eta": cfg.plant.eta, "control_dt": cfg.plant.control_dt},
+            "amax": cfg.plant.amax,
+        }
+    )
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def _differences(stored: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
+    """``key: stored -> wanted`` for every differing field of the two metadata dicts."""
+    keys = ("config", "encoding", "neighbors", "layout")
+    a = _flatten({k: stored.get(k) for k in keys})
+    b = _flatten({k: wanted.get(k) for k in keys})
+    diffs = []
+    for key in sorted(set(a) | set(b)):
+        if a.get(key, "<missing>") != b.get(key, "<missing>"):
+            name = key.removeprefix("config.")
+            diffs.append(f"{name}: {a.get(key, '<missing>')!r} -> {b.get(key, '<missing>')!r}")
+    return diffs
+
+
+# ----------------------------------------------------------------------------- store I/O
+
+
+def _open_group(path: Path, mode: str = "r") -> Any:
+    """The store's zarr group and metadata; FileFormatError if it is not a dataset."""
+    import zarr
+
+    if not path.exists():
+        raise FileFormatError(f"dataset {str(path)!r} not found")
+    try:
+        group = zarr.open_group(str(path), mode=mode, zarr_format=3)
+        meta = dict(group.attrs)
+    except Exception:  # zarr raises many types for a foreign or damaged folder
+        raise FileFormatError(
+            f"{str(path)!r} is not a readable neuroflock dataset (corrupt or foreign)"
+        ) from None
+    if meta.get("format") != FORMAT:
+        raise FileFormatError(
+            f"{str(path)!r} is not a neuroflock dataset (format {meta.get('format')!r}, "
+            f"expected {FORMAT!r})"
+        )
+    try:
+        layout = _layout_from_meta(meta)
+        shapes = layout.shapes()
+        for name in (*ARRAYS, MARKER):
+            shape = tuple(group[name].shape)
+            if shape != shapes.get(name, (layout.chunks,)):
+                raise ValueError(name)
+    except Exception:
+        raise FileFormatError(
+            f"{str(path)!r} is a damaged neuroflock dataset (missing or misshapen arrays)"
+        ) from None
+    return group, meta
+
+
+def _create_store(path: Path, meta: dict[str, Any]) -> None:
+    """Create every array of the store with its final shape, then rename it to ``path``."""
+    import zarr
+    from zarr.codecs import BloscCodec, BloscShuffle
+
+    layout = _layout_from_meta(meta)
+    for stale in path.parent.glob(f".{path.name}.creating-*"):
+        shutil.rmtree(stale, ignore_errors=True)  # left by a run killed while creating
+    tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex}"
+    # Byte shuffling groups the float32s' exponent bytes: several times smaller than
+    # plain zstd on trajectories. Deterministic, so equal data gives equal files.
+    compressors = [BloscCodec(cname="zstd", clevel=5, shuffle=BloscShuffle.shuffle)]
+    try:
+        group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+        for name, shape in layout.shapes().items():
+            chunks = (layout.chunk_runs, *(max(s, 1) for s in shape[1:]))
+            group.create_array(
+                name,
+                shape=shape,
+                chunks=chunks,
+                dtype="float32",
+                fill_value=np.nan,
+                compressors=compressors,
+                dimension_names=_DIMS[name],
+            )
+        group.create_array(
+            MARKER,
+            shape=(layout.chunks,),
+            chunks=(1,),
+            dtype="uint8",
+            fill_value=0,
+            compressors=None,
+            dimension_names=("chunk",),
+        )
+        group.attrs.update(meta)
+        if path.is_dir():
+            path.rmdir()  # an empty folder (checked by the caller) is replaced
+        os.rename(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _remove_partial_files(path: Path) -> None:
+    """Delete zarr's temporary ``*.partial`` files left by a killed writer."""
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            if f.endswith(".partial"):
+                with contextlib.suppress(OSError):
+                    os.unlink(os.path.join(root, f))
+
+
+def _chunks_done(group: Any) -> np.ndarray:
+    return np.asarray(group[MARKER][:]) == 1
+
+
+def _mark_done(group: Any, chunk: int) -> None:
+    """Set chunk ``chunk``'s marker: only after all its arrays are written."""
+    group[MARKER][chunk] = 1
+
+
+def _write_chunk(group: Any, layout: Layout, chunk: int, arrays: dict[str, np.ndarray]) -> None:
+    """Write a computed chunk's arrays, then its marker (the order makes resuming exact)."""
+    rows = layout.chunk_slice(chunk)
+    for name in ARRAYS:
+        group[name][rows] = arrays[name]
+    _mark_done(group, chunk)
+
+
+# ----------------------------------------------------------------------------- computing
+
+
+@lru_cache(maxsize=4)
+def _machinery(cfg: RunConfig) -> tuple[Any, Any, Any, Scenario]:
+    """Controller, params, dynamics and scenario of ``cfg`` (cached: equal configs hit
+    the jit caches of the closed-loop runner)."""
+    from neuroflock.controllers import make_controller
+    from neuroflock.plants import make_plant
+    from neuroflock.simulation import make_dynamics
+
+    scen = get_scenario(cfg.scenario.name)
+    controller, params = make_controller(cfg, scen)
+    plant = make_plant(cfg.plant, scen.dim)
+    return controller, params, make_dynamics(plant, scen, cfg.scenario.predator_factor), scen
+
+
+def _steps_per_call(k: int) -> int:
+    """Control steps per jitted call of the runner: a divisor of K near 64 if one exists.
+
+    Equal pieces compile once (K = 334 = 2 x 167 runs as two calls of 167 steps);
+    otherwise 64, at the price of a second compile for the remainder.
+    """
+    divisors = [c for c in range(8, 257) if k % c == 0]
+    return min(divisors, key=lambda c: abs(c - 64)) if divisors else min(k, 64)
+
+
+def compute_chunk(
+    cfg: RunConfig,
+    chunk: int,
+    chunk_runs: int,
+    encoding: str = "relative",
+    neighbors: int = DEFAULT_NEIGHBORS,
+    progress: Callable[[float], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Simulate chunk ``chunk`` (runs ``chunk * chunk_runs ..``) under CMPC and encode it.
+
+    Args:
+      cfg: the dataset's config (controller ``cmpc``).
+      chunk, chunk_runs: which chunk, and the runs per chunk (the batch shape).
+      encoding, neighbors: the feature encoder's settings.
+      progress: called with the (fractional) number of runs just completed.
+    Returns:
+      The chunk's rows of every array in :data:`ARRAYS` (NumPy float32, shapes of
+      :meth:`Layout.shapes` with R = the runs of this chunk).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from neuroflock.scenarios import initial_state
+    from neuroflock.simulation import run_closed_loop
+
+    controller, params, dyn, scen = _machinery(cfg)
+    start = chunk * chunk_runs
+    count = min(chunk_runs, cfg.runs - start)
+    if count < 1:
+        raise ValueError(f"chunk {chunk} is past the last run")
+    state = initial_state(cfg, runs=count, first_run=cfg.first_run + start)
+    if count < chunk_runs:
+        # Pad with copies of the last flock: every chunk has the same batch shape
+        # (one compiled program); the copies' results are dropped below.
+        state = jax.tree_util.tree_map(
+            lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunk_runs - count, axis=0)]), state
+        )
+    k = cfg.control_steps
+    step_progress = None if progress is None else (lambda steps: progress(count * steps / k))
+    traj = run_closed_loop(
+        controller, params, state, dyn, k, chunk=_steps_per_call(k), progress=step_progress
+    )
+    pos, vel = traj.control_pos(), traj.control_vel()
+    pred_pos, pred_vel = traj.control_pred_pos(), traj.pred_vel[:, :: traj.eta]
+    feats = encode_trajectory(
+        pos[:, :k],
+        vel[:, :k],
+        pred_pos[:, :k],
+        pred_vel[:, :k],
+        traj.obstacles,
+        traj.target,
+        scenario=scen,
+        encoding=encoding,
+        neighbors=neighbors,
+    )
+    out = {
+        "features": feats,
+        "labels": traj.acc,
+        "pos": pos,
+        "vel": vel,
+        "pred_pos": pred_pos,
+        "pred_vel": pred_vel,
+        "obstacles": traj.obstacles,
+        "target": traj.target,
+    }
+    return {name: np.asarray(a[:count], dtype=np.float32) for name, a in out.items()}
+
+
+def _config_of(meta: dict[str, Any]) -> RunConfig:
+    try:
+        return from_dict(RunConfig, meta["config"])
+    except (ConfigError, KeyError, TypeError) as exc:
+        raise FileFormatError(
+            f"the dataset's config cannot be read by this version: {exc}"
+        ) from None
+
+
+def _chunk_job(path: str, chunk: int, cache_dir: str | None = None) -> int:
+    """Compute chunk ``chunk`` of the store at ``path`` and write it (worker entry point).
+
+    Everything comes from the store's metadata, so a worker (local process or Ray
+    task) computes exactly what the coordinator would. Returns ``chunk``.
+    """
+    if cache_dir:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    group, meta = _open_group(Path(path), mode="r+")
+    layout = _layout_from_meta(meta)
+    arrays = compute_chunk(
+        _config_of(meta), chunk, layout.chunk_runs, meta["encoding"], meta["neighbors"]
+    )
+    _write_chunk(group, layout, chunk, arrays)
+    return chunk
+
+
+def _worker_init(parent: int) -> None:
+    """Local worker set-up: exit as soon as the coordinating process is gone.
+
+    A SIGKILLed coordinator leaves its pool's workers blocked on (or still working
+    through) its task queue; without this they would outlive it and keep writing.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="neuroflock-parent-watch", daemon=True).start()
+
+
+def _compilation_cache_dir() -> str | None:
+    """The persistent compilation cache of this process, for workers to share."""
+    import jax
+
+    return jax.config.jax_compilation_cache_dir or None
+
+
+# ----------------------------------------------------------------------------- generate
+
+
+def _prepare(
+    cfg: RunConfig, out: Path, chunk_runs: int, encoding: str, neighbors: int
+) -> tuple[Any, dict[str, Any]]:
+    """Open the store at ``out`` for ``cfg`` (creating it), or refuse a foreign one."""
+    scen = get_scenario(cfg.scenario.name)
+    layout = _layout(cfg, scen, chunk_runs, neighbors)
+    wanted = _metadata(cfg, scen, layout, encoding, neighbors)
+    if out.exists() and not out.is_dir():
+        raise FileFormatError(f"{str(out)!r} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        group, meta = _open_group(out, mode="r+")
+        diffs = _differences(meta, wanted)
+        if diffs:
+            raise FileFormatError(
+                f"{out} was made with a different config ({'; '.join(diffs)}): "
+                "use another output folder or the same settings"
+            )
+        code = [(k, meta.get(k), wanted[k]) for k in ("version", "git_commit")]
+        changed = [f"{k} {a} -> {b}" for k, a, b in code if a != b and a and b]
+        if changed and not all(_chunks_done(group)):
+            # Same config, other code: allowed (the metadata keeps the first), but said.
+            print(
+                f"neuroflock: note: finishing {out} with other code ({', '.join(changed)})",
+                file=sys.stderr,
+            )
+        return group, meta
+    _create_store(out, wanted)
+    return _open_group(out, mode="r+")
+
+
+def _check(cfg: RunConfig, chunk_runs: int, workers: int, encoding: str, neighbors: int) -> None:
+    from neuroflock.api import check_config
+
+    check_config(cfg)
+    if encoding not in ENCODINGS:
+        raise ConfigError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
+    if chunk_runs < 1:
+        raise ConfigError(f"chunk_runs must be at least 1, got {chunk_runs}")
+    if workers < 1:
+        raise ConfigError(f"workers must be at least 1, got {workers}")
+    if cfg.scenario.agents < neighbors + 1:
+        raise ConfigError(
+            f"the features need {neighbors} neighbours: scenario.agents must be at least "
+            f"{neighbors + 1}, got {cfg.scenario.agents}"
+        )
+
+
+@contextlib.contextmanager
+def _progress_bar(enabled: bool, total: int, done: int, desc: str) -> Iterator[Any]:
+    from tqdm import tqdm
+
+    with tqdm(
+        total=total,
+        initial=done,
+        desc=desc,
+        unit="run",
+        disable=not enabled,
+        file=sys.stderr,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total} runs "
+        "[{elapsed}<{remaining}, {rate_fmt}]",
+        smoothing=0.1,
+    ) as bar:
+        yield bar
+
+
+def generate(
+    cfg: RunConfig,
+    out: str | Path,
+    *,
+    chunk_runs: int = 10,
+    workers: int = 1,
+    ray_address: str | None = None,
+    encoding: str = "relative",
+    progress: bool = True,
+    neighbors: int = DEFAULT_NEIGHBORS,
+) -> Path:
+    """Generate (or finish) the CMPC training set of ``cfg`` in the zarr store ``out``.
+
+    Args:
+      cfg: the runs: scenario, ``runs`` flocks of ``agents``, ``time``, ``seed`` and
+        ``first_run``; the controller is CMPC whatever ``cfg.controller`` says.
+      out: the store's folder; created, or resumed if it holds an unfinished store of
+        the same config (chunks already marked done are kept).
+      chunk_runs: runs per chunk: one zarr chunk and one jitted batch of flocks.
+      workers: local processes (spawned) computing chunks in parallel; with
+        ``ray_address``, the CPUs of a local Ray cluster.
+      ray_address: spread chunks over a Ray cluster: ``"local"`` starts one on this
+        machine, anything else is passed to ``ray.init(address=...)`` (``out`` must
+        then be on a file system every node sees). Needs ``neuroflock[cluster]``.
+      encoding: feature encoding, ``relative`` or ``absolute``.
+      progress: show a progress bar (runs done, ETA) on stderr.
+      neighbors: the encoder's neighbourhood size N.
+    Returns:
+      The store's path.
+    Raises:
+      ConfigError: bad settings. FileFormatError: ``out`` holds something else, or a
+      store made with another config.
+    """
+    cfg = dataclasses.replace(cfg, controller="cmpc")
+    _check(cfg, chunk_runs, workers, encoding, neighbors)
+    if ray_address is not None:
+        _import_ray(ray_address)  # fail before any work when Ray is missing
+    out = Path(out).absolute()
+    group, meta = _prepare(cfg, out, chunk_runs, encoding, neighbors)
+    layout = _layout_from_meta(meta)
+    done = _chunks_done(group)
+    pending = [c for c in range(layout.chunks) if not done[c]]
+    if pending:
+        _remove_partial_files(out)
+    runs_of = {c: len(range(layout.runs)[layout.chunk_slice(c)]) for c in range(layout.chunks)}
+    done_runs = sum(runs_of[c] for c in range(layout.chunks) if done[c])
+    desc = f"generate {cfg.scenario.name}"
+    with _progress_bar(progress, layout.runs, done_runs, desc) as bar:
+        if not pending:
+            pass
+        elif ray_address is not None:
+            _run_ray(out, pending, runs_of, ray_address, workers, bar)
+        elif workers > 1:
+            _run_processes(out, pending, runs_of, workers, bar)
+        else:
+            for c in pending:
+                before = bar.n
+                arrays = compute_chunk(
+                    cfg, c, layout.chunk_runs, encoding, neighbors, progress=bar.update
+                )
+                _write_chunk(group, layout, c, arrays)
+                bar.n = before + runs_of[c]  # exact count after fractional updates
+                bar.refresh()
+    return out
+
+
+def _run_processes(
+    out: Path, pending: list[int], runs_of: dict[int, int], workers: int, bar: Any
+) -> None:
+    """Chunks over ``workers`` spawned local processes; each writes its own chunks."""
+    ctx = multiprocessing.get_context("spawn")  # fork would copy JAX's threads
+    cache = _compilation_cache_dir()
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(pending)),
+        mp_context=ctx,
+        initializer=_worker_init,
+        initargs=(os.getpid(),),
+    ) as pool:
+        futures = {pool.submit(_chunk_job, str(out), c, cache): c for c in pending}
+        try:
+            while futures:
+                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    c = futures.pop(f)
+                    f.result()  # a worker's exception is raised here
+                    bar.update(runs_of[c])
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def _import_ray(address: str) -> Any:
+    """Import Ray (ImportError -> one-line NeuroflockError)."""
+    if address == "local" and "ray" not in sys.modules:
+        # A throwaway cluster on this machine needs no token: without this Ray writes
+        # one under the home directory (SPEC section 9). Ray reads the variable when
+        # it is imported, and the cluster's daemons inherit it, so it is only set
+        # before the first import (setting it later would split driver and cluster).
+        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    try:
+        import ray
+    except ImportError:
+        raise NeuroflockError(
+            "--ray needs Ray, which is not installed: pip install 'neuroflock[cluster]'"
+        ) from None
+    return ray
+
+
+def _run_ray(
+    out: Path, pending: list[int], runs_of: dict[int, int], address: str, workers: int, bar: Any
+) -> None:
+    """Chunks as Ray tasks (one CPU each); every task writes its own chunk into the store."""
+    import logging
+    import warnings
+
+    ray = _import_ray(address)
+    started = False
+    if not ray.is_initialized():
+        if address == "local":
+            kwargs: dict[str, Any] = {
+                "num_cpus": workers if workers > 1 else os.cpu_count() or 1,
+                "include_dashboard": False,
+            }
+        else:
+            kwargs = {"address": address}
+        try:
+            with warnings.catch_warnings():
+                # Ray starts its daemons by fork + exec, which JAX warns about needlessly.
+                warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+                ray.init(**kwargs, logging_level=logging.WARNING, log_to_driver=False)
+        except Exception as exc:
+            raise NeuroflockError(
+                f"cannot start or reach Ray at {address!r}: {str(exc).splitlines()[0]}"
+            ) from None
+        started = True
+    try:
+        task = ray.remote(num_cpus=1, max_retries=2)(_chunk_job)
+        cache = _compilation_cache_dir()
+        refs = {task.remote(str(out), c, cache): c for c in pending}
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for ref in ready:
+                c = refs.pop(ref)
+                ray.get(ref)
+                bar.update(runs_of[c])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+class Dataset:
+    """A dataset store opened for reading (see the module docstring for its layout).
+
+    Array attributes are lazy zarr arrays (index them, e.g. ``ds.features[:]`` or
+    ``ds.features[0:10]``, to get NumPy float32); runs of unfinished chunks read NaN.
+
+    - ``features`` ``(R, K, n, F)``: the encoder's output at the start of step k;
+    - ``labels`` ``(R, K, n, d)``: CMPC's bounded acceleration at step k;
+    - ``pos``, ``vel`` ``(R, K+1, n, d)``; ``pred_pos``, ``pred_vel`` ``(R, K+1, P, d)``;
+    - ``obstacles`` ``(R, M, 6)``; ``target`` ``(R, d)``;
+    - ``meta``: the metadata dict (config, seeds, encoding, counts, ...).
+    """
+
+    def __init__(self, path: Path, group: Any, meta: dict[str, Any]) -> None:
+        self.path = path
+        self.meta = meta
+        self._group = group
+        self.layout = _layout_from_meta(meta)
+        self.features = group["features"]
+        self.labels = group["labels"]
+        self.pos = group["pos"]
+        self.vel = group["vel"]
+        self.pred_pos = group["pred_pos"]
+        self.pred_vel = group["pred_vel"]
+        self.obstacles = group["obstacles"]
+        self.target = group["target"]
+
+    def __repr__(self) -> str:
+        c = self.meta["counts"]
+        return (
+            f"Dataset({str(self.path)!r}, {self.meta['scenario']}, {c['runs']} runs x "
+            f"{c['control_steps']} steps x {c['agents']} agents, {self.meta['encoding']}, "
+            f"{'complete' if self.complete else 'incomplete'})"
+        )
+
+    @property
+    def config(self) -> RunConfig:
+        """The RunConfig the data was generated with."""
+        return _config_of(self.meta)
+
+    @property
+    def encoding(self) -> str:
+        return str(self.meta["encoding"])
+
+    @property
+    def scenario(self) -> Scenario:
+        return get_scenario(self.meta["scenario"])
+
+    @property
+    def seeds(self) -> list[tuple[int, int]]:
+        """Every initial state's ``(seed, run)`` pair (evaluation refuses these)."""
+        s = self.meta["seeds"]
+        return [(int(s["seed"]), int(r)) for r in s["runs"]]
+
+    @property
+    def chunks_done(self) -> np.ndarray:
+        """``(C,)`` bool: which chunks of runs are completely written."""
+        return _chunks_done(self._group)
+
+    @property
+    def runs_done(self) -> np.ndarray:
+        """``(R,)`` bool: which runs are completely written."""
+        return np.repeat(self.chunks_done, self.layout.chunk_runs)[: self.layout.runs]
+
+    @property
+    def complete(self) -> bool:
+        """True once every chunk is written."""
+        return bool(self.chunks_done.all())
+
+    def load_samples(self) -> tuple[np.ndarray, np.ndarray]:
+        """All finished samples flattened: features ``(N, F)`` and labels ``(N, d)``."""
+        xs, ys = [], []
+        for c in np.flatnonzero(self.chunks_done):
+            rows = self.layout.chunk_slice(int(c))
+            xs.append(np.asarray(self.features[rows]).reshape(-1, self.layout.features))
+            ys.append(np.asarray(self.labels[rows]).reshape(-1, self.layout.dim))
+        if not xs:
+            return (
+                np.zeros((0, self.layout.features), np.float32),
+                np.zeros((0, self.layout.dim), np.float32),
+            )
+        return np.concatenate(xs), np.concatenate(ys)
+
+    def encode(self, encoding: str, runs: slice | None = None) -> np.ndarray:
+        """Recompute the features of ``runs`` with another ``encoding``: ``(r, K, n, F)``."""
+        if encoding not in ENCODINGS:
+            raise ConfigError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
+        rows = runs if runs is not None else slice(None)
+        k = self.layout.control_steps
+        feats = encode_trajectory(
+            np.asarray(self.pos[rows])[:, :k],
+            np.asarray(self.vel[rows])[:, :k],
+            np.asarray(self.pred_pos[rows])[:, :k],
+            np.asarray(self.pred_vel[rows])[:, :k],
+            np.asarray(self.obstacles[rows]),
+            np.asarray(self.target[rows]),
+            scenario=self.scenario,
+            encoding=encoding,
+            neighbors=int(self.meta["neighbors"]),
+        )
+        return np.asarray(feats)
+
+    def label_stats(self) -> dict[str, Any]:
+        """Per-component mean, SD, min, max of the finished labels, and the fraction of
+        samples at the amax bound (|a| within 1e-4 relative of amax)."""
+        d, amax = self.layout.dim, float(self.meta["amax"])
+        n = 0
+        s1, s2 = np.zeros(d), np.zeros(d)
+        lo, hi = np.full(d, np.inf), np.full(d, -np.inf)
+        at_bound = 0
+        for c in np.flatnonzero(self.chunks_done):
+            y = np.asarray(self.labels[self.layout.chunk_slice(int(c))], np.float64).reshape(-1, d)
+            n += len(y)
+            s1 += y.sum(axis=0)
+            s2 += (y * y).sum(axis=0)
+            lo, hi = np.minimum(lo, y.min(axis=0)), np.maximum(hi, y.max(axis=0))
+            at_bound += int(np.sum(np.linalg.norm(y, axis=1) >= amax * (1 - 1e-4)))
+        if n == 0:
+            return {"samples": 0}
+        mean = s1 / n
+        sd = np.sqrt(np.maximum(s2 / n - mean * mean, 0.0))
+        return {
+            "samples": n,
+            "mean": mean.tolist(),
+            "sd": sd.tolist(),
+            "min": lo.tolist(),
+            "max": hi.tolist(),
+            "amax": amax,
+            "at_bound_fraction": at_bound / n,
+        }
+
+    def info(self) -> dict[str, Any]:
+        """Counts, shapes, config summary, seeds, encoding and label statistics."""
+        m, lay = self.meta, self.layout
+        done = self.chunks_done
+        runs_done = int(self.runs_done.sum())
+        cfg = m["config"]
+        cm = cfg.get("cmpc", {})
+        seeds = m["seeds"]
+        return {
+            "path": str(self.path),
+            "format": m["format"],
+            "version": m.get("version"),
+            "git_commit": m.get("git_commit"),
+            "scenario": m["scenario"],
+            "encoding": m["encoding"],
+            "neighbors": m["neighbors"],
+            "feature_size": m["feature_size"],
+            "predator_model": m.get("predator_model"),
+            "complete": bool(done.all()),
+            "counts": {
+                **m["counts"],
+                "chunks_done": int(done.sum()),
+                "runs_done": runs_done,
+                "samples_done": runs_done * lay.control_steps * lay.agents,
+            },
+            "shapes": {name: list(s) for name, s in lay.shapes().items()},
+            "config": {
+                "scenario": cfg["scenario"]["name"],
+                "agents": cfg["scenario"]["agents"],
+                "obstacles": cfg["scenario"]["obstacles"] if lay.obstacles else 0,
+                "time": cfg["time"],
+                "dt": cfg["plant"]["dt"],
+                "eta": cfg["plant"]["eta"],
+                "vmax": cfg["plant"]["vmax"],
+                "amax": cfg["plant"]["amax"],
+                "cmpc": {
+                    k: cm[k]
+                    for k in (
+                        "horizon",
+                        "iterations",
+                        "rule",
+                        "step",
+                        "omega",
+                        "r",
+                        "penalty_form",
+                        "predator_model",
+                    )
+                    if k in cm
+                },
+            },
+            "seeds": {
+                "seed": seeds["seed"],
+                "first_run": seeds["runs"][0] if seeds["runs"] else None,
+                "last_run": seeds["runs"][-1] if seeds["runs"] else None,
+                "runs": len(seeds["runs"]),
+            },
+            "labels": self.label_stats(),
+        }
+
+
+def open_dataset(path: str | Path) -> Dataset:
+    """Open the dataset store at ``path`` for reading.
+
+    Raises FileFormatError when ``path`` is missing, not a neuroflock dataset, or damaged.
+    """
+    path = Path(path)
+    group, meta = _open_group(path, mode="r")
+    return Dataset(path, group, meta)
