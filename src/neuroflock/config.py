@@ -83,6 +83,11 @@ class QuadrotorConfig:
     """Anti-windup: bound on each attitude error integral (rad s)."""
 
 
+TRAIN_SEED = 1
+"""Default seed of training data (``generate``); evaluation uses ``RunConfig.seed`` = 0,
+so no evaluated initial state was seen in training."""
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """Agent dynamics (SPEC section 1)."""

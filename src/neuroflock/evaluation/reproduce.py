@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from neuroflock._version import __version__
-from neuroflock.config import RunConfig, load_config, to_dict
+from neuroflock.config import TRAIN_SEED, RunConfig, load_config, to_dict
 from neuroflock.errors import ConfigError
 from neuroflock.io import write_json
 
@@ -104,9 +104,6 @@ PROFILES = {
         chunk_runs=10,
     ),
 }
-
-TRAIN_SEED = 1
-"""Seed of the training data's initial states (evaluation configs use seed 0)."""
 
 
 def _hash(spec: dict[str, Any]) -> str:

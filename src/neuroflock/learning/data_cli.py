@@ -75,6 +75,10 @@ def cmd_generate(args: argparse.Namespace) -> int:
     if args.controller not in (None, "cmpc"):
         raise ConfigError(f"generate records CMPC, got --controller {args.controller}")
     args.controller = "cmpc"
+    if args.seed is None and not args.config:
+        from neuroflock.config import TRAIN_SEED
+
+        args.seed = TRAIN_SEED  # training data stay off the evaluation seed 0
     cfg = build_config(args)
     t0 = time.perf_counter()
     out = generate(
