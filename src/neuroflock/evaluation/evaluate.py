@@ -43,7 +43,9 @@ class ControllerSpec:
     def label(self) -> str:
         if self.name != "dnc":
             return self.name
-        return f"dnc-{Path(self.model).name}"
+        path = Path(self.model)
+        # reproduce keeps each model in NAME/model beside its stage marker
+        return f"dnc-{path.parent.name if path.name == 'model' else path.name}"
 
 
 def parse_controllers(text: str) -> list[ControllerSpec]:

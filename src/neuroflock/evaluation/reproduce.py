@@ -243,7 +243,8 @@ def reproduce(
         scen = EVALUATIONS[key][1]
         specs = ["cmpc", "dmpc", "reynolds"] + [f"dnc:{m}" for m in models[scen]]
         folder = root / "eval" / key
-        say(f"== evaluate {key}: {', '.join(Path(s).name for s in specs)}")
+        labels = [c.label for c in parse_controllers(",".join(specs))]
+        say(f"== evaluate {key}: {', '.join(labels)}")
         spec = {
             "stage": "eval",
             "config": to_dict(cfg),
