@@ -1,0 +1,114 @@
+"""The distributed neural controller (DNC): one learned network shared by every agent.
+
+Every agent of every flock applies the same network to its own local features
+(:func:`neuroflock.learning.features.encode`: its own state and its N nearest
+neighbours', plus obstacle points, target or predator where the scenario has them).
+The network's dense layers act on the last axis, so one call over ``(B, n, F)`` is
+the per-agent network vmapped over agents and flocks. Per control step:
+
+.. math::
+    a_i = \\mathrm{bound}_{\\bar a}\\big(\\sigma_y \\odot f_\\theta((x_i - \\mu_x) / \\sigma_x)
+          + \\mu_y\\big)
+
+with the normalisers fitted on the training data. The LSTM variant carries its
+``(h, c)``, each ``(B, n, layers, hidden)``, from one control step to the next, from
+zeros at the start (as its training windows start).
+
+The controller object holds only static configuration (it is hashable, a jit static
+argument); the network weights and normalisers are its ``params`` pytree, built from
+the model folder ``cfg.model`` by the registered factory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax.numpy as jnp
+
+from neuroflock.config import RunConfig
+from neuroflock.controllers.base import register_controller
+from neuroflock.errors import ConfigError
+from neuroflock.learning.features import encode, feature_size
+from neuroflock.learning.modelio import ModelSpec, TrainedModel, load_model
+from neuroflock.scenarios import Scenario
+from neuroflock.state import Array, FlockState, bound_norm
+
+
+@dataclass(frozen=True)
+class DNC:
+    """A learned distributed controller; ``params`` come from :func:`dnc_params`."""
+
+    spec: ModelSpec
+    scenario: Scenario
+    encoding: str
+    neighbors: int
+    amax: float
+    name: str = "dnc"
+
+    def init(self, params: dict[str, Any], state: FlockState) -> tuple:
+        if self.spec.arch == "dnn":
+            return ()
+        shape = (state.batch, state.agents, self.spec.layers, self.spec.hidden)
+        return (jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.float32))
+
+    def features(self, state: FlockState) -> Array:
+        """Raw (unnormalised) features ``(B, n, F)``."""
+        return encode(state, self.scenario, self.encoding, self.neighbors)
+
+    def step(self, params: dict[str, Any], state: FlockState, carry: tuple) -> tuple[Array, tuple]:
+        # Imported here (at trace time): flax stays unimported for the other controllers.
+        from neuroflock.learning import models
+
+        x = (self.features(state) - params["x_mean"]) / params["x_std"]
+        if self.spec.arch == "dnn":
+            y = models.apply_dnn(self.spec, params["net"], x)
+        else:
+            y, h, c = models.lstm_step(self.spec, params["net"], x, *carry)
+            carry = (h, c)
+        acc = y * params["y_std"] + params["y_mean"]
+        return bound_norm(acc, self.amax), carry
+
+
+def dnc_params(model: TrainedModel) -> dict[str, Any]:
+    """The controller's params pytree: network weights and normalisers (device arrays)."""
+    from neuroflock.learning.models import from_tensors
+
+    return {
+        "net": from_tensors(model.spec, model.tensors),
+        "x_mean": jnp.asarray(model.x_norm.mean),
+        "x_std": jnp.asarray(model.x_norm.std),
+        "y_mean": jnp.asarray(model.y_norm.mean),
+        "y_std": jnp.asarray(model.y_norm.std),
+    }
+
+
+def check_compatible(model: TrainedModel, scenario: Scenario, agents: int, where: str) -> None:
+    """ConfigError (one line) unless ``model`` can drive ``agents`` agents in ``scenario``."""
+    if model.scenario != scenario.name:
+        raise ConfigError(
+            f"model {where!r} was trained on scenario {model.scenario!r}, not {scenario.name!r}"
+        )
+    want = feature_size(scenario, model.neighbors)
+    if model.spec.inputs != want or model.spec.outputs != scenario.dim:
+        raise ConfigError(
+            f"model {where!r} takes {model.spec.inputs} features / {model.spec.outputs}D, "
+            f"scenario {scenario.name!r} gives {want} / {scenario.dim}D"
+        )
+    if agents <= model.neighbors:
+        raise ConfigError(f"model {where!r} needs more than {model.neighbors} agents per flock")
+
+
+def make_dnc(model: TrainedModel, scenario: Scenario, amax: float) -> tuple[DNC, dict[str, Any]]:
+    """The controller and its params for an in-memory ``model`` (no compatibility check)."""
+    ctrl = DNC(model.spec, scenario, model.encoding, model.neighbors, float(amax))
+    return ctrl, dnc_params(model)
+
+
+@register_controller("dnc")
+def _make_dnc(cfg: RunConfig, scenario: Scenario) -> tuple[DNC, dict[str, Any]]:
+    if not cfg.model:
+        raise ConfigError("controller dnc needs a trained model: --model MODEL")
+    model = load_model(cfg.model)
+    check_compatible(model, scenario, cfg.scenario.agents, cfg.model)
+    return make_dnc(model, scenario, cfg.plant.amax)

@@ -1,0 +1,162 @@
+"""DAgger for the DNC: roll out the learner, label its states with CMPC, retrain.
+
+Round r (Ross et al., 2011, with beta = 0: the learner alone drives the flocks):
+
+1. ``runs`` new flocks (the dataset's config and seed, runs continuing after the
+   dataset's last run, so their ``(seed, run)`` pairs are new) are flown by the
+   current DNC for the dataset's K control steps;
+2. at every visited state CMPC computes its action (warm-started from its own
+   previous solution along the learner's trajectory), bounded by amax: the label;
+3. the new runs join the data (20% of them, by run, join the validation runs; the
+   earlier split is kept), and the model is retrained from its current weights and
+   normalisers.
+
+Recorded per round in ``model.json`` (``dagger``): the learner's on-policy error
+(mean squared difference between its action and CMPC's on the states it visited,
+accel^2) and the retrained validation metrics. DAgger rounds are not checkpointed:
+an interrupted ``train --dagger`` restarts its rounds from the base model (which is
+checkpointed as usual).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from neuroflock.learning.modelio import TrainedModel, save_model
+
+
+@partial(jax.jit, static_argnames=("learner", "teacher", "dyn", "steps"))
+def _rollout(learner, teacher, dyn, steps, l_params, t_params, state):
+    from neuroflock.simulation import world_step
+    from neuroflock.state import bound_norm
+
+    def body(c, _):
+        s, lc, tc = c
+        feats = learner.features(s)
+        acc, lc = learner.step(l_params, s, lc)
+        label, tc = teacher.step(t_params, s, tc)
+        label = bound_norm(label, dyn.plant.amax)
+        s, _ = world_step(dyn, s, acc)
+        return (s, lc, tc), (feats, label, bound_norm(acc, dyn.plant.amax))
+
+    carry = (state, learner.init(l_params, state), teacher.init(t_params, state))
+    _, (feats, labels, acts) = jax.lax.scan(body, carry, None, length=steps)
+    # (K, B, n, .) -> (B, K, n, .)
+    return tuple(jnp.moveaxis(a, 0, 1) for a in (feats, labels, acts))
+
+
+def rollout_and_label(model: TrainedModel, cfg: Any) -> tuple[np.ndarray, np.ndarray, float]:
+    """Fly ``cfg.runs`` flocks with ``model``; CMPC labels every visited state.
+
+    Returns features ``(B, K, n, F)``, labels ``(B, K, n, d)`` and the learner's
+    on-policy MSE against the labels (accel^2).
+    """
+    from neuroflock.controllers import make_controller
+    from neuroflock.controllers.dnc import make_dnc
+    from neuroflock.plants import make_plant
+    from neuroflock.scenarios import get_scenario, initial_state
+    from neuroflock.simulation import make_dynamics
+
+    scen = get_scenario(cfg.scenario.name)
+    teacher, t_params = make_controller(dataclasses.replace(cfg, controller="cmpc"), scen)
+    learner, l_params = make_dnc(model, scen, cfg.plant.amax)
+    dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)
+    feats, labels, acts = _rollout(
+        learner, teacher, dyn, cfg.control_steps, l_params, t_params, initial_state(cfg)
+    )
+    feats, labels = np.asarray(feats, np.float32), np.asarray(labels, np.float32)
+    err = float(np.mean(np.sum((np.asarray(acts) - labels) ** 2, axis=-1)) / labels.shape[-1])
+    return feats, labels, err
+
+
+def dagger(
+    model: TrainedModel,
+    ds: Any,
+    cfg: Any,
+    out: str | Path | None,
+    *,
+    rounds: int,
+    runs: int = 10,
+    progress: bool = True,
+    features: Any = None,
+    meta: dict[str, Any] | None = None,
+) -> TrainedModel:
+    """``rounds`` DAgger rounds from ``model`` trained on dataset ``ds``.
+
+    Args:
+      model: the model trained on ``ds`` (its split is kept).
+      ds: the dataset (``neuroflock.learning.dataset.Dataset``): config and labels.
+      cfg: the :class:`~neuroflock.learning.train.TrainConfig` of every retraining.
+      out: model folder for the final model (None: not saved).
+      rounds, runs: number of rounds and new flocks per round.
+      features: the dataset's features if re-encoded (default ``ds.features``).
+      meta: the dataset metadata as given to :func:`~neuroflock.learning.train.fit`.
+    Returns:
+      The retrained model after the last round.
+    """
+    from neuroflock.learning.train import fit
+
+    base = ds.config
+    if model.encoding != (meta or ds.meta).get("encoding", model.encoding):
+        raise ValueError("model and dataset encodings differ")
+    feats = np.asarray((ds.features if features is None else features)[:], np.float32)
+    labels = np.asarray(ds.labels[:], np.float32)
+    meta = dict(meta or ds.meta)
+    seeds = dict(meta.get("seeds", {}))
+    run_ids = list(seeds.get("runs", range(base.first_run, base.first_run + base.runs)))
+    train_runs = list(model.meta["data"]["train_runs"])
+    val_runs = list(model.meta["data"]["val_runs"])
+    next_run = max(run_ids) + 1 if run_ids else base.first_run + base.runs
+    history = []
+    for r in range(rounds):
+        rc = dataclasses.replace(base, runs=runs, first_run=next_run, controller="cmpc")
+        f_new, l_new, on_policy = rollout_and_label(model, rc)
+        first = feats.shape[0]
+        feats = np.concatenate([feats, f_new])
+        labels = np.concatenate([labels, l_new])
+        new = np.random.default_rng([cfg.seed, 2, r]).permutation(runs) + first
+        n_val = max(1, round(cfg.val_fraction * runs)) if runs > 1 else 0
+        val_runs += sorted(int(i) for i in new[:n_val])
+        train_runs += sorted(int(i) for i in new[n_val:])
+        run_ids += list(range(next_run, next_run + runs))
+        next_run += runs
+        seeds["runs"] = run_ids
+        meta_r = dict(meta, seeds=seeds, dagger_rounds=r + 1)
+        model = fit(
+            feats,
+            labels,
+            meta_r,
+            cfg,
+            None,
+            progress=progress,
+            init=model,
+            split=(np.asarray(train_runs), np.asarray(val_runs)),
+        )
+        m = model.meta["metrics"]
+        history.append(
+            {
+                "round": r + 1,
+                "new_runs": [int(rc.first_run), int(rc.first_run + runs - 1)],
+                "on_policy_mse": on_policy,
+                "val_loss": m["val_loss"],
+                "val_mse": m["val_mse"],
+                "epochs": m["epochs"],
+            }
+        )
+        if progress:
+            print(
+                f"dagger round {r + 1}/{rounds}: on-policy MSE {on_policy:.4g}, "
+                f"retrained val MSE {m['val_mse']:.4g}",
+                flush=True,
+            )
+    model = dataclasses.replace(model, meta={**model.meta, "dagger": history})
+    if out is not None:
+        save_model(out, model)
+    return model

@@ -1,0 +1,210 @@
+"""ONNX export of one DNC control step, built node by node with ``onnx.helper``.
+
+The graph is the controller of one flock's agents for one control step:
+
+- inputs: ``features`` ``(N, F)`` float32, the raw per-agent features in the layout
+  and encoding of the model (``model.json`` ``features``; the graph normalises them
+  with the stored input normaliser); LSTM also ``h``, ``c`` ``(N, layers, hidden)``;
+- outputs: ``acceleration`` ``(N, d)``, denormalised and bounded in norm by amax;
+  LSTM also ``h_out``, ``c_out``.
+
+N (agents) is a symbolic dimension. Every operation mirrors the JAX controller one to
+one (same matmul order, same bound: rows with ``|y|^2 > amax^2`` are rescaled), so
+onnxruntime reproduces it to float32 round-off; :func:`check_onnx` measures that.
+The graph's ``metadata_props`` carry the encoding, neighbours, scenario and amax.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from neuroflock.errors import ConfigError
+from neuroflock.learning.modelio import TrainedModel
+
+OPSET = 17
+_ACT_OP = {"sigmoid": "Sigmoid", "relu": "Relu", "tanh": "Tanh"}
+
+
+def _onnx() -> Any:
+    try:
+        import onnx
+    except ImportError:
+        raise ConfigError(
+            "ONNX export needs the onnx extra: pip install 'neuroflock[onnx]'"
+        ) from None
+    return onnx
+
+
+def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
+    """The ONNX ``ModelProto`` of one control step of ``model`` (see the module doc)."""
+    onnx = _onnx()
+    from onnx import TensorProto, helper, numpy_helper
+
+    spec = model.spec
+    amax = float(model.amax if amax is None else amax)
+    nodes: list[Any] = []
+    inits: list[Any] = []
+    counter = [0]
+
+    def const(name: str, value: np.ndarray) -> str:
+        inits.append(numpy_helper.from_array(np.asarray(value), name))
+        return name
+
+    def op(kind: str, *inputs: str, **attrs: Any) -> str:
+        counter[0] += 1
+        out = f"{kind.lower()}_{counter[0]}"
+        nodes.append(helper.make_node(kind, list(inputs), [out], **attrs))
+        return out
+
+    def dense(prefix: str, x: str) -> str:
+        k = const(f"{prefix}.kernel", model.tensors[f"{prefix}.kernel"])
+        b = const(f"{prefix}.bias", model.tensors[f"{prefix}.bias"])
+        return op("Add", op("MatMul", x, k), b)
+
+    act = _ACT_OP[spec.activation]
+    f32 = np.float32
+    x = op(
+        "Div",
+        op("Sub", "features", const("x_mean", model.x_norm.mean.astype(f32))),
+        const("x_std", model.x_norm.std.astype(f32)),
+    )
+    inputs = [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["N", spec.inputs])]
+    outputs = []
+    if spec.arch == "dnn":
+        for i in range(spec.layers):
+            x = op(act, dense(f"hidden.{i}", x))
+    else:
+        carry = ["N", spec.layers, spec.hidden]
+        inputs += [helper.make_tensor_value_info(s, TensorProto.FLOAT, carry) for s in ("h", "c")]
+        split = const("gate_split", np.full(4, spec.hidden, np.int64))
+        axis1 = const("axis1", np.array([1], np.int64))
+        hs, cs = [], []
+        for i in range(spec.layers):
+            p = f"cells.{i}"
+            idx = const(f"layer{i}", np.array(i, np.int64))
+            h_i = op("Gather", "h", idx, axis=1)
+            c_i = op("Gather", "c", idx, axis=1)
+            z = op(
+                "Add",
+                op(
+                    "Add",
+                    op("MatMul", x, const(f"{p}.kernel", model.tensors[f"{p}.kernel"])),
+                    op(
+                        "MatMul",
+                        h_i,
+                        const(f"{p}.recurrent_kernel", model.tensors[f"{p}.recurrent_kernel"]),
+                    ),
+                ),
+                const(f"{p}.bias", model.tensors[f"{p}.bias"]),
+            )
+            gates = [f"{p}.gate_{g}" for g in "ifgo"]
+            nodes.append(helper.make_node("Split", [z, split], gates, axis=-1))
+            gi, gf, gg, go = gates
+            c_new = op(
+                "Add",
+                op("Mul", op("Sigmoid", gf), c_i),
+                op("Mul", op("Sigmoid", gi), op(act, gg)),
+            )
+            x = op("Mul", op("Sigmoid", go), op(act, c_new))
+            hs.append(op("Unsqueeze", x, axis1))
+            cs.append(op("Unsqueeze", c_new, axis1))
+        nodes.append(helper.make_node("Concat", hs, ["h_out"], axis=1))
+        nodes.append(helper.make_node("Concat", cs, ["c_out"], axis=1))
+        outputs += [
+            helper.make_tensor_value_info(s, TensorProto.FLOAT, carry) for s in ("h_out", "c_out")
+        ]
+    y = op(
+        "Add",
+        op("Mul", dense("head", x), const("y_std", model.y_norm.std.astype(f32))),
+        const("y_mean", model.y_norm.mean.astype(f32)),
+    )
+    # bound_norm: rows with |y|^2 > amax^2 rescaled to length amax, others unchanged.
+    sq = op("ReduceSum", op("Mul", y, y), const("last_axis", np.array([-1], np.int64)), keepdims=1)
+    over = op("Greater", sq, const("amax_sq", np.array(amax * amax, f32)))
+    norm = op("Sqrt", op("Where", over, sq, const("one", np.array(1.0, f32))))
+    scaled = op("Mul", y, op("Div", const("amax", np.array(amax, f32)), norm))
+    nodes.append(helper.make_node("Where", [over, scaled, y], ["acceleration"]))
+    outputs.insert(
+        0, helper.make_tensor_value_info("acceleration", TensorProto.FLOAT, ["N", spec.outputs])
+    )
+    graph = helper.make_graph(nodes, f"neuroflock_dnc_{spec.arch}", inputs, outputs, inits)
+    proto = helper.make_model(
+        graph,
+        opset_imports=[helper.make_opsetid("", OPSET)],
+        producer_name="neuroflock",
+    )
+    proto.ir_version = 8  # readable by onnxruntime releases of the last years
+    meta = {
+        "arch": spec.arch,
+        "encoding": model.encoding,
+        "neighbors": str(model.neighbors),
+        "scenario": model.scenario,
+        "amax": repr(amax),
+        "inputs": "raw features (normalised inside the graph)",
+    }
+    for k, v in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, str(v)
+    onnx.checker.check_model(proto)
+    return proto
+
+
+def export_onnx(model: TrainedModel, path: str | Path, amax: float | None = None) -> Path:
+    """Write the ONNX graph of ``model`` to ``path`` (atomically)."""
+    from neuroflock.io import atomic_path
+
+    proto = build_onnx(model, amax)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(proto.SerializeToString())
+    return path
+
+
+def run_onnx(path: str | Path, features: np.ndarray, carry: tuple = ()) -> tuple:
+    """Run an exported step with onnxruntime: ``(acceleration, *carry)`` as NumPy."""
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        raise ConfigError("checking an ONNX file needs onnxruntime (neuroflock[onnx])") from None
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feeds = {"features": np.asarray(features, np.float32)}
+    if carry:
+        feeds["h"], feeds["c"] = (np.asarray(a, np.float32) for a in carry)
+    return tuple(sess.run(None, feeds))
+
+
+def check_onnx(
+    model: TrainedModel,
+    path: str | Path,
+    amax: float | None = None,
+    agents: int = 64,
+    steps: int = 3,
+    seed: int = 0,
+) -> float:
+    """Max |onnxruntime - NumPy reference| over ``steps`` control steps of random features.
+
+    The features are drawn from the input normaliser's distribution (mean + std * N(0, 1))
+    and, for the LSTM, the carry is fed back.
+    """
+    from neuroflock.learning.numpy_infer import NumpyPolicy
+
+    policy = NumpyPolicy.from_trained(model)
+    if amax is not None:
+        policy.amax = float(amax)
+    rng = np.random.default_rng(seed)
+    ref_carry = policy.init_carry(agents)
+    onnx_carry = ref_carry
+    worst = 0.0
+    for _ in range(steps):
+        x = model.x_norm.mean + model.x_norm.std * rng.normal(size=(agents, model.spec.inputs))
+        x = x.astype(np.float32)
+        acc, ref_carry = policy.step(x, ref_carry)
+        out = run_onnx(path, x, onnx_carry)
+        onnx_carry = tuple(out[1:])
+        diffs = [np.max(np.abs(out[0] - acc))]
+        diffs += [np.max(np.abs(a - b)) for a, b in zip(onnx_carry, ref_carry, strict=True)]
+        worst = max(worst, *map(float, diffs))
+    return worst

@@ -1,0 +1,196 @@
+"""``neuroflock train`` and ``neuroflock export``: learning a DNC on the command line.
+
+Registered through ``neuroflock.cli.COMMAND_MODULES``; JAX, flax, optax and onnx are
+imported inside the command functions so that ``neuroflock --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from neuroflock.errors import ConfigError
+
+
+def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None]) -> None:
+    """Add the ``train`` and ``export`` subcommands to the subparsers ``sub``."""
+    p = sub.add_parser(
+        "train",
+        help="train a distributed neural controller (DNN or LSTM) on CMPC data",
+        description="Supervised learning of a DNC from a dataset made by `neuroflock "
+        "generate`: split by run, normalisers fitted on the training runs, Adam, early "
+        "stopping within an epoch and a wall-clock budget. Checkpoints every epoch into "
+        "MODEL and resumes from it when run again with the same config.",
+    )
+    p.add_argument("data", metavar="DATA", help="dataset folder (neuroflock generate)")
+    p.add_argument("--arch", choices=("dnn", "lstm"), default="dnn", help="default dnn")
+    p.add_argument("--out", required=True, metavar="MODEL", help="model folder to write")
+    p.add_argument("--hidden", type=int, default=0, help="units per layer (0: the paper's)")
+    p.add_argument("--layers", type=int, default=0, help="hidden layers (0: the paper's)")
+    p.add_argument(
+        "--activation",
+        choices=("sigmoid", "relu", "tanh"),
+        help="hidden/cell activation (default: the paper's, sigmoid; relu for the 3D DNN)",
+    )
+    p.add_argument("--window", type=int, default=16, help="LSTM window W (default 16)")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
+    p.add_argument(
+        "--lr-schedule",
+        choices=("constant", "cosine"),
+        default="constant",
+        help="constant (the paper's) or cosine decay over --epochs to 1%% of --lr",
+    )
+    p.add_argument("--batch", type=int, default=500, help="minibatch size (default 500)")
+    p.add_argument("--epochs", type=int, default=10_000, help="epoch budget (default 10000)")
+    p.add_argument(
+        "--budget-minutes",
+        type=float,
+        default=0.0,
+        help="wall-clock budget over all sessions (default 15 for dnn, 30 for lstm)",
+    )
+    p.add_argument("--patience", type=int, default=100, help="early stopping (default 100)")
+    p.add_argument("--val-fraction", type=float, default=0.2, help="runs held out (0.2)")
+    p.add_argument("--seed", type=int, default=0, help="split, init and shuffle seed")
+    p.add_argument(
+        "--encoding",
+        choices=("relative", "absolute"),
+        help="re-encode the dataset's trajectories (default: the dataset's encoding)",
+    )
+    p.add_argument("--resume", action="store_true", help="fail unless MODEL has a checkpoint")
+    p.add_argument(
+        "--fresh", action="store_true", help="discard a checkpoint of another config in MODEL"
+    )
+    p.add_argument(
+        "--dagger",
+        type=int,
+        default=0,
+        metavar="K",
+        help="K DAgger rounds after training: roll out the DNC, label its states with "
+        "CMPC, aggregate, retrain from the current weights (each retraining under the "
+        "same --epochs/--budget-minutes/--patience; rounds are not checkpointed) (default 0)",
+    )
+    p.add_argument(
+        "--dagger-runs", type=int, default=10, help="flocks rolled out per DAgger round (10)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "export",
+        help="export one control step of a trained model to ONNX",
+        description="Write an ONNX graph of one control step: raw features (N, F) in, "
+        "bounded accelerations (N, d) out (LSTM: h, c in and h_out, c_out out); the "
+        "normalisers are inside the graph. Checked against the NumPy reference with "
+        "onnxruntime when it is installed.",
+    )
+    p.add_argument("model", metavar="MODEL", help="model folder (neuroflock train)")
+    p.add_argument("--onnx", required=True, metavar="FILE", help="ONNX file to write")
+    p.add_argument("--amax", type=float, help="acceleration bound (default: the model's)")
+    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime check")
+    p.add_argument("--quiet", action="store_true", help="no summary")
+    p.set_defaults(func=cmd_export)
+
+
+def train_config(args: argparse.Namespace) -> Any:
+    """The :class:`~neuroflock.learning.train.TrainConfig` of the ``train`` flags."""
+    from neuroflock.learning.train import TrainConfig, check_train_config
+
+    return check_train_config(
+        TrainConfig(
+            arch=args.arch,
+            hidden=args.hidden,
+            layers=args.layers,
+            activation=args.activation or "",
+            window=args.window,
+            lr=args.lr,
+            lr_schedule=args.lr_schedule,
+            batch=args.batch,
+            epochs=args.epochs,
+            budget_minutes=args.budget_minutes,
+            patience=args.patience,
+            val_fraction=args.val_fraction,
+            seed=args.seed,
+        )
+    )
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """``neuroflock train DATA --arch A --out MODEL``."""
+    from neuroflock.learning.dataset import open_dataset
+    from neuroflock.learning.train import fit
+
+    cfg = train_config(args)
+    if args.resume and args.fresh:
+        raise ConfigError("--resume and --fresh exclude each other")
+    if args.dagger < 0 or args.dagger_runs < 1:
+        raise ConfigError("--dagger must be >= 0 and --dagger-runs >= 1")
+    ds = open_dataset(args.data)
+    if not ds.complete:
+        raise ConfigError(
+            f"dataset {args.data!r} is incomplete: finish it with the same generate command"
+        )
+    meta = dict(ds.meta, path=str(args.data))
+    features: Any = ds.features
+    if args.encoding and args.encoding != ds.encoding:
+        features = ds.encode(args.encoding)
+        meta["encoding"] = args.encoding
+    model = fit(
+        features,
+        ds.labels,
+        meta,
+        cfg,
+        args.out,
+        progress=not args.quiet,
+        fresh=args.fresh,
+        require_checkpoint=args.resume,
+    )
+    if args.dagger:
+        from neuroflock.learning.dagger import dagger
+
+        model = dagger(
+            model,
+            ds,
+            cfg,
+            args.out,
+            rounds=args.dagger,
+            runs=args.dagger_runs,
+            progress=not args.quiet,
+            features=features,
+            meta=meta,
+        )
+    if not args.quiet:
+        m = model.meta["metrics"]
+        print(
+            f"wrote {args.out}: {model.spec.arch} {model.meta['training']['parameters']:,} "
+            f"parameters, {m['epochs']} epochs (stopped: {m['stopped']}, best "
+            f"{m['best_epoch']}), val loss {m['val_loss']:.4g} (normalised), val MSE "
+            f"{m['val_mse']:.4g} (accel^2), {m['wall_seconds']:.0f} s"
+        )
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """``neuroflock export MODEL --onnx FILE``."""
+    from neuroflock.learning.export import check_onnx, export_onnx
+    from neuroflock.learning.modelio import load_model
+
+    model = load_model(args.model)
+    if args.amax is not None and not args.amax > 0:
+        raise ConfigError(f"--amax must be positive, got {args.amax}")
+    path = export_onnx(model, args.onnx, args.amax)
+    note = "not checked"
+    if not args.no_check:
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            note = "not checked: onnxruntime is not installed"
+        else:
+            worst = check_onnx(model, path, args.amax)
+            if worst > 1e-4:
+                raise ConfigError(f"ONNX check failed: max difference {worst:.3g}")
+            note = f"onnxruntime matches the NumPy reference to {worst:.2g}"
+    if not args.quiet:
+        print(f"wrote {path} ({model.spec.arch}, {note})", file=sys.stdout)
+    return 0

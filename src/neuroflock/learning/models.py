@@ -1,0 +1,257 @@
+"""The distributed neural controllers' networks (flax nnx), paper Sec. III-B and IV.
+
+Architectures (:func:`paper_spec`):
+
+- **DNN** (2D scenarios): 5 hidden layers x 64 units, sigmoid, linear head of d = 2.
+- **3D DNN** (paper Sec. V-A): 5 hidden layers x 84 units, ReLU, linear head of d = 3.
+- **LSTM**: 2 stacked layers x 34 cells and a linear head applied to the last layer's
+  output at every step. Keras ``LSTM(activation="sigmoid")`` semantics: the gates
+  (input, forget, output) are sigmoid as always, and sigmoid replaces tanh for the
+  candidate ``g`` and the output squashing ``h = o * sigmoid(c)``.
+
+Parameter counts (:func:`neuroflock.learning.modelio.param_count`, tested): the DNN has
+``64 F + 16,834`` parameters with 2 outputs, so 24 features give 18,370, the paper's
+figure exactly; the 3D DNN with 36 features and 3 outputs has 31,923, exactly the
+paper's. The paper's other counts do not fit its own feature sizes and are *not*
+reproduced by padding inputs: its obstacle DNN count 19,138 fits 36 inputs, not the
+38 it states; its predator DNN count 19,266 fits 38 inputs, not 28; and no 2 x 34
+LSTM with a 2-unit head gives its 18,644 (a Keras one with 24 inputs has 17,478; the
+paper's LSTM counts 20,324 and 20,604 fit no input size of a 2 x 34 Keras LSTM with a
+2-unit head either, since those counts step by 136 per input feature from 17,478).
+
+Initialisation follows Keras (the authors' framework): Glorot-uniform kernels, zero
+biases, orthogonal recurrent kernels and a forget-gate bias of 1.
+
+Modules are used for construction and by name; every computation outside this file
+goes through the pure functions :func:`apply_dnn`, :func:`lstm_step` and
+:func:`apply_lstm`, which merge a cached graph definition with a params pytree (a plain
+nested dict of arrays) so they can run under ``jax.jit`` with the params as data.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from neuroflock.learning.modelio import ModelSpec, param_count
+from neuroflock.state import Array
+
+__all__ = [
+    "DNN",
+    "LSTM",
+    "ModelSpec",
+    "Params",
+    "apply_dnn",
+    "apply_lstm",
+    "build",
+    "from_tensors",
+    "init_params",
+    "lstm_step",
+    "paper_spec",
+    "param_count",
+    "to_tensors",
+]
+
+Params = Any
+"""A model's trainable arrays as a nested dict (``nnx.to_pure_dict`` of its state)."""
+
+_ACT = {"sigmoid": jax.nn.sigmoid, "relu": jax.nn.relu, "tanh": jnp.tanh}
+
+
+def paper_spec(
+    arch: str,
+    inputs: int,
+    outputs: int,
+    *,
+    hidden: int | None = None,
+    layers: int | None = None,
+    activation: str | None = None,
+    window: int = 16,
+) -> ModelSpec:
+    """The paper's architecture for ``arch`` (``dnn`` or ``lstm``), fields overridable.
+
+    ``dnn`` picks 5 x 64 sigmoid in 2D (``outputs == 2``) and 5 x 84 ReLU in 3D
+    (``outputs == 3``, paper Sec. V-A). ``lstm`` is 2 x 34 with a sigmoid cell
+    activation, trained on windows of ``window`` control steps.
+    """
+    if arch == "dnn":
+        h, n, act = (84, 5, "relu") if outputs == 3 else (64, 5, "sigmoid")
+        window = 0
+    elif arch == "lstm":
+        h, n, act = 34, 2, "sigmoid"
+    else:
+        raise ValueError(f"unknown arch {arch!r} (known: dnn, lstm)")
+    return ModelSpec(
+        arch=arch,
+        inputs=inputs,
+        outputs=outputs,
+        hidden=hidden or h,
+        layers=layers or n,
+        activation=activation or act,
+        window=window,
+    )
+
+
+def _dense(fan_in: int, fan_out: int, rngs: nnx.Rngs) -> nnx.Linear:
+    return nnx.Linear(
+        fan_in,
+        fan_out,
+        kernel_init=nnx.initializers.glorot_uniform(),
+        bias_init=nnx.initializers.zeros_init(),
+        rngs=rngs,
+    )
+
+
+class DNN(nnx.Module):
+    """Dense network ``(..., F) -> (..., d)``: ``layers`` x ``hidden`` + linear head."""
+
+    def __init__(self, spec: ModelSpec, *, rngs: nnx.Rngs):
+        sizes = [spec.inputs] + [spec.hidden] * spec.layers
+        self.hidden = nnx.List([_dense(a, b, rngs) for a, b in itertools.pairwise(sizes)])
+        self.head = _dense(spec.hidden, spec.outputs, rngs)
+        self.activation = spec.activation
+
+    def __call__(self, x: Array) -> Array:
+        act = _ACT[self.activation]
+        for layer in self.hidden:
+            x = act(layer(x))
+        return self.head(x)
+
+
+class KerasLSTMCell(nnx.Module):
+    """One LSTM layer's cell with Keras's fused layout (gate columns i, f, g, o)."""
+
+    def __init__(self, fan_in: int, hidden: int, activation: str, *, rngs: nnx.Rngs):
+        glorot = nnx.initializers.glorot_uniform()
+        ortho = nnx.initializers.orthogonal()
+        self.kernel = nnx.Param(glorot(rngs.params(), (fan_in, 4 * hidden), jnp.float32))
+        # Orthogonal per gate block, as Keras initialises the (h, 4h) recurrent kernel.
+        blocks = [ortho(rngs.params(), (hidden, hidden), jnp.float32) for _ in range(4)]
+        self.recurrent_kernel = nnx.Param(jnp.concatenate(blocks, axis=1))
+        bias = jnp.zeros((4 * hidden,), jnp.float32).at[hidden : 2 * hidden].set(1.0)
+        self.bias = nnx.Param(bias)  # unit forget bias (Keras default)
+        self.activation = activation
+
+    def __call__(self, x: Array, h: Array, c: Array) -> tuple[Array, Array]:
+        """``x (..., fan_in)``, ``h``, ``c (..., hidden)`` -> new ``(h, c)``."""
+        act = _ACT[self.activation]
+        z = x @ self.kernel[...] + h @ self.recurrent_kernel[...] + self.bias[...]
+        i, f, g, o = jnp.split(z, 4, axis=-1)
+        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * act(g)
+        h = jax.nn.sigmoid(o) * act(c)
+        return h, c
+
+
+class LSTM(nnx.Module):
+    """Stacked LSTM + linear head; :meth:`step` is one control step, ``__call__`` a window."""
+
+    def __init__(self, spec: ModelSpec, *, rngs: nnx.Rngs):
+        self.cells = nnx.List(
+            [
+                KerasLSTMCell(
+                    spec.inputs if i == 0 else spec.hidden, spec.hidden, spec.activation, rngs=rngs
+                )
+                for i in range(spec.layers)
+            ]
+        )
+        self.head = _dense(spec.hidden, spec.outputs, rngs)
+
+    def step(self, x: Array, h: Array, c: Array) -> tuple[Array, Array, Array]:
+        """One control step: ``x (..., F)``, ``h``, ``c (..., layers, hidden)``.
+
+        Returns the output ``(..., d)`` and the new ``(h, c)``.
+        """
+        hs, cs = [], []
+        for i, cell in enumerate(self.cells):
+            hi, ci = cell(x, h[..., i, :], c[..., i, :])
+            hs.append(hi)
+            cs.append(ci)
+            x = hi
+        return self.head(x), jnp.stack(hs, axis=-2), jnp.stack(cs, axis=-2)
+
+    def __call__(self, xs: Array) -> Array:
+        """A window from the zero state: ``xs (..., W, F)`` -> outputs ``(..., W, d)``."""
+        lead = xs.shape[:-2]
+        shape = (*lead, len(self.cells), self.head.in_features)
+        zeros = jnp.zeros(shape, xs.dtype)
+
+        def body(carry, x):
+            y, h, c = self.step(x, *carry)
+            return (h, c), y
+
+        _, ys = jax.lax.scan(body, (zeros, zeros), jnp.moveaxis(xs, -2, 0))
+        return jnp.moveaxis(ys, 0, -2)
+
+
+def build(spec: ModelSpec, seed: int = 0) -> DNN | LSTM:
+    """A freshly initialised module for ``spec`` (seeded)."""
+    rngs = nnx.Rngs(params=seed)
+    return DNN(spec, rngs=rngs) if spec.arch == "dnn" else LSTM(spec, rngs=rngs)
+
+
+@functools.lru_cache(maxsize=64)
+def _graphdef(spec: ModelSpec) -> Any:
+    # Shapes only (no initialisation work): the graph definition is all merge needs.
+    abstract = nnx.eval_shape(lambda: build(spec))
+    return nnx.split(abstract)[0]
+
+
+def init_params(spec: ModelSpec, seed: int = 0) -> Params:
+    """Initial trainable arrays of ``spec`` as a nested dict."""
+    return nnx.to_pure_dict(nnx.state(build(spec, seed), nnx.Param))
+
+
+def _module(spec: ModelSpec, params: Params) -> Any:
+    return nnx.merge(_graphdef(spec), params)
+
+
+def apply_dnn(spec: ModelSpec, params: Params, x: Array) -> Array:
+    """DNN forward pass on normalised features ``x (..., F)`` -> ``(..., d)``."""
+    return _module(spec, params)(x)
+
+
+def lstm_step(
+    spec: ModelSpec, params: Params, x: Array, h: Array, c: Array
+) -> tuple[Array, Array, Array]:
+    """One LSTM control step; see :meth:`LSTM.step`."""
+    return _module(spec, params).step(x, h, c)
+
+
+def apply_lstm(spec: ModelSpec, params: Params, xs: Array) -> Array:
+    """LSTM over windows ``xs (..., W, F)`` from the zero state -> ``(..., W, d)``."""
+    return _module(spec, params)(xs)
+
+
+def apply(spec: ModelSpec, params: Params, x: Array) -> Array:
+    """The training forward pass: :func:`apply_dnn` or :func:`apply_lstm` by ``spec``."""
+    return apply_dnn(spec, params, x) if spec.arch == "dnn" else apply_lstm(spec, params, x)
+
+
+def to_tensors(params: Params) -> dict[str, np.ndarray]:
+    """Flat ``name -> float32 array`` (``hidden.0.kernel``) of a params dict."""
+    flat = jax.tree_util.tree_flatten_with_path(params)[0]
+    out = {}
+    for path, leaf in flat:
+        name = ".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+        out[name] = np.asarray(leaf, np.float32)
+    return out
+
+
+def from_tensors(spec: ModelSpec, tensors: dict[str, np.ndarray]) -> Params:
+    """The params dict of ``spec`` filled from flat tensors (names and shapes checked)."""
+    from neuroflock.learning.modelio import check_tensors
+
+    check_tensors(spec, tensors)
+    template = nnx.to_pure_dict(nnx.state(nnx.eval_shape(lambda: build(spec)), nnx.Param))
+
+    def fill(path: tuple, leaf: Any) -> Array:
+        name = ".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+        return jnp.asarray(tensors[name], jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(fill, template)

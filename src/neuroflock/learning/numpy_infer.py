@@ -1,0 +1,227 @@
+"""NumPy-only inference of a trained DNC, for deployment on an agent.
+
+This file depends on NumPy and the standard library only (it reads ``safetensors`` with
+its own few-line parser and never imports JAX, flax or neuroflock), so it can be copied
+next to a model folder and run on a robot. It reproduces the JAX controller
+(:mod:`neuroflock.controllers.dnc`) to float32 round-off (tested to 1e-5).
+
+>>> policy = NumpyPolicy.load("runs/models/basic-dnn")         # doctest: +SKIP
+>>> carry = policy.init_carry(n)                                # () or (h, c)
+>>> feats = encode(pos, vel, neighbors=policy.neighbors,        # (n, F) per agent
+...                encoding=policy.encoding)
+>>> acc, carry = policy.step(feats, carry)                      # (n, d), |acc| <= amax
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+try:  # inside the package: the package's user-facing error type
+    from neuroflock.errors import FileFormatError
+except ImportError:  # standalone copy
+
+    class FileFormatError(ValueError):  # type: ignore[no-redef]
+        """A model folder is missing, corrupt or foreign."""
+
+
+def read_safetensors(path: str | Path) -> dict[str, np.ndarray]:
+    """The float32 tensors of a ``.safetensors`` file, parsed with NumPy only.
+
+    Format: an 8-byte little-endian header length, a JSON header
+    ``{name: {dtype, shape, data_offsets}}``, then the raw little-endian buffers.
+    """
+    raw = Path(path).read_bytes()
+    try:
+        (size,) = struct.unpack("<Q", raw[:8])
+        if size > len(raw) - 8:
+            raise ValueError("header longer than the file")
+        header = json.loads(raw[8 : 8 + size])
+        data = memoryview(raw)[8 + size :]
+        out = {}
+        for name, info in header.items():
+            if name == "__metadata__":
+                continue
+            if info["dtype"] != "F32":
+                raise ValueError(f"tensor {name} has dtype {info['dtype']}, expected F32")
+            begin, end = info["data_offsets"]
+            shape = tuple(int(s) for s in info["shape"])
+            if not 0 <= begin <= end <= len(data) or end - begin != 4 * int(np.prod(shape)):
+                raise ValueError(f"tensor {name} has bad offsets")
+            out[name] = np.frombuffer(data[begin:end], "<f4").reshape(shape).astype(np.float32)
+        return out
+    except (struct.error, ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise FileFormatError(f"{str(path)!r} is not a readable safetensors file: {exc}") from None
+
+
+def _tensor_shapes(a: dict[str, Any]) -> dict[str, tuple[int, ...]]:
+    """Expected tensor shapes of an ``architecture`` entry (as ``ModelSpec.tensor_shapes``)."""
+    f, h, n, d = int(a["inputs"]), int(a["hidden"]), int(a["layers"]), int(a["outputs"])
+    shapes: dict[str, tuple[int, ...]] = {}
+    for i in range(n):
+        fan_in = f if i == 0 else h
+        if a["arch"] == "dnn":
+            shapes |= {f"hidden.{i}.kernel": (fan_in, h), f"hidden.{i}.bias": (h,)}
+        else:
+            shapes |= {
+                f"cells.{i}.kernel": (fan_in, 4 * h),
+                f"cells.{i}.recurrent_kernel": (h, 4 * h),
+                f"cells.{i}.bias": (4 * h,),
+            }
+    return shapes | {"head.kernel": (h, d), "head.bias": (d,)}
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    # Split by sign so exp never overflows.
+    e = np.exp(-np.abs(x))
+    return np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e)).astype(x.dtype)
+
+
+_ACT = {"sigmoid": _sigmoid, "relu": lambda x: np.maximum(x, 0), "tanh": np.tanh}
+
+
+def bound_norm(x: np.ndarray, limit: float) -> np.ndarray:
+    """Rescale rows ``x (..., d)`` longer than ``limit`` to length ``limit``."""
+    sq = np.sum(x * x, axis=-1, keepdims=True)
+    over = sq > limit * limit
+    return np.where(over, x * (np.float32(limit) / np.sqrt(np.where(over, sq, 1.0))), x)
+
+
+class NumpyPolicy:
+    """A trained DNN or LSTM controller evaluated with NumPy (float32).
+
+    ``step`` takes raw (unnormalised) features ``(n, F)`` of n agents and returns the
+    bounded accelerations ``(n, d)`` and the new carry (``()`` for the DNN; ``(h, c)``
+    each ``(n, layers, hidden)`` for the LSTM).
+    """
+
+    def __init__(self, meta: dict[str, Any], tensors: dict[str, np.ndarray]):
+        a = meta["architecture"]
+        self.arch: str = a["arch"]
+        self.layers: int = int(a["layers"])
+        self.hidden: int = int(a["hidden"])
+        self.activation = _ACT[a["activation"]]
+        self.inputs: int = int(a["inputs"])
+        self.outputs: int = int(a["outputs"])
+        self.encoding: str = meta["features"]["encoding"]
+        self.neighbors: int = int(meta["features"]["neighbors"])
+        self.amax: float = float(meta["plant"]["amax"])
+        norm = meta["normalizer"]
+        self.x_mean = np.asarray(norm["inputs"]["mean"], np.float32)
+        self.x_std = np.asarray(norm["inputs"]["std"], np.float32)
+        self.y_mean = np.asarray(norm["outputs"]["mean"], np.float32)
+        self.y_std = np.asarray(norm["outputs"]["std"], np.float32)
+        self.t = tensors
+
+    @classmethod
+    def load(cls, folder: str | Path) -> NumpyPolicy:
+        """Read ``model.json`` and ``weights.safetensors`` of a model folder."""
+        folder = Path(folder)
+        try:
+            meta = json.loads((folder / "model.json").read_text())
+            if meta.get("format") != "neuroflock-model" or meta.get("format_version") != 1:
+                raise ValueError("not a neuroflock-model version 1")
+            weights = (folder / "weights.safetensors").read_bytes()
+            if hashlib.sha256(weights).hexdigest() != meta.get("weights_sha256"):
+                raise ValueError("weights.safetensors does not match model.json")
+            tensors = read_safetensors(folder / "weights.safetensors")
+            want = _tensor_shapes(meta["architecture"])
+            got = {k: v.shape for k, v in tensors.items()}
+            if got != want:
+                raise ValueError("tensors do not fit the architecture")
+            policy = cls(meta, tensors)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise FileFormatError(f"cannot load model {str(folder)!r}: {exc}") from None
+        return policy
+
+    @classmethod
+    def from_trained(cls, model: Any) -> NumpyPolicy:
+        """From an in-memory :class:`neuroflock.learning.modelio.TrainedModel`."""
+        from dataclasses import asdict
+
+        meta = {
+            "architecture": asdict(model.spec),
+            "normalizer": {"inputs": model.x_norm.to_json(), "outputs": model.y_norm.to_json()},
+            **model.meta,
+        }
+        return cls(meta, model.tensors)
+
+    def init_carry(self, n: int) -> tuple:
+        """The zero carry for ``n`` agents."""
+        if self.arch == "dnn":
+            return ()
+        z = np.zeros((n, self.layers, self.hidden), np.float32)
+        return (z, z.copy())
+
+    def _dense(self, name: str, x: np.ndarray) -> np.ndarray:
+        return x @ self.t[f"{name}.kernel"] + self.t[f"{name}.bias"]
+
+    def step(self, features: np.ndarray, carry: tuple) -> tuple[np.ndarray, tuple]:
+        """One control step of every agent: ``features (n, F)`` -> ``(acc (n, d), carry)``."""
+        x = (np.asarray(features, np.float32) - self.x_mean) / self.x_std
+        if self.arch == "dnn":
+            for i in range(self.layers):
+                x = self.activation(self._dense(f"hidden.{i}", x))
+        else:
+            h, c = carry
+            hs, cs = [], []
+            for i in range(self.layers):
+                p = f"cells.{i}"
+                z = (
+                    x @ self.t[f"{p}.kernel"]
+                    + h[:, i] @ self.t[f"{p}.recurrent_kernel"]
+                    + self.t[f"{p}.bias"]
+                )
+                gi, gf, gg, go = np.split(z, 4, axis=-1)
+                ci = _sigmoid(gf) * c[:, i] + _sigmoid(gi) * self.activation(gg)
+                x = _sigmoid(go) * self.activation(ci)
+                hs.append(x)
+                cs.append(ci)
+            carry = (np.stack(hs, axis=1), np.stack(cs, axis=1))
+        y = self._dense("head", x) * self.y_std + self.y_mean
+        return bound_norm(y, self.amax).astype(np.float32), carry
+
+
+def encode(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    *,
+    encoding: str = "relative",
+    neighbors: int = 5,
+    obstacle_points: np.ndarray | None = None,
+    target: np.ndarray | None = None,
+    pred_pos: np.ndarray | None = None,
+    pred_vel: np.ndarray | None = None,
+) -> np.ndarray:
+    """Feature vectors ``(n, F)`` of one flock, the layout of ``neuroflock.learning.features``.
+
+    ``pos``, ``vel``: ``(n, d)``; ``obstacle_points``: ``(n, d)`` each agent's closest
+    obstacle boundary point (the obstacles scenario: an agent's range sensor gives it);
+    ``target``: ``(d,)``; ``pred_pos``, ``pred_vel``: ``(d,)``. Neighbours are the
+    ``neighbors`` nearest other agents, ties to the lower index.
+    """
+    pos = np.asarray(pos, np.float32)
+    vel = np.asarray(vel, np.float32)
+    n = pos.shape[0]
+    diff = pos[:, None, :] - pos[None, :, :]
+    d2 = np.sum(diff * diff, axis=-1)
+    np.fill_diagonal(d2, np.inf)
+    # A stable sort keeps the lower index first among equal distances.
+    slots = np.concatenate([np.arange(n)[:, None], np.argsort(d2, axis=1, kind="stable")], 1)
+    slots = slots[:, : neighbors + 1]
+    origin = pos[:, None, :] if encoding == "relative" else np.zeros_like(pos)[:, None, :]
+    blocks = [pos[slots] - origin, vel[slots]]
+    if obstacle_points is not None:
+        blocks.append(np.asarray(obstacle_points, np.float32)[slots] - origin)
+    feats = [np.concatenate(blocks, axis=-1).reshape(n, -1)]
+    if target is not None:
+        feats.append(np.asarray(target, np.float32)[None, :] - origin[:, 0])
+    if pred_pos is not None:
+        feats.append(np.asarray(pred_pos, np.float32)[None, :] - origin[:, 0])
+        feats.append(np.broadcast_to(np.asarray(pred_vel, np.float32), (n, pos.shape[1])))
+    return np.concatenate(feats, axis=-1).astype(np.float32)

@@ -1,0 +1,171 @@
+"""Training: split by run, normalisers from training runs only, a learning threshold,
+checkpoints that resume to the same result, budgets."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+from neuroflock.errors import ConfigError
+from neuroflock.learning.modelio import load_model
+from neuroflock.learning.train import CHECKPOINT_FILE, TrainConfig, fit, split_runs
+
+META = {
+    "config": {"scenario": {"name": "basic"}, "plant": {"amax": 1.5}},
+    "seeds": {"seed": 0, "runs": list(range(8))},
+    "encoding": "relative",
+}
+SMALL = TrainConfig(hidden=32, layers=2, activation="tanh", lr=3e-3, batch=64, patience=1000)
+
+
+def teacher_data(runs: int = 8, k: int = 30, n: int = 6, f: int = 24, seed: int = 0):
+    """A smooth known teacher: y = 1.2 tanh(x A), x ~ N(0, 1), features (R, K, n, F)."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(runs, k, n, f)).astype(np.float32)
+    a = (rng.normal(size=(f, 2)) / np.sqrt(f)).astype(np.float32)
+    return x, (1.2 * np.tanh(x @ a)).astype(np.float32)
+
+
+def test_split_is_by_run_disjoint_and_seeded():
+    train, val = split_runs(100, 0.2, seed=3)
+    assert len(val) == 20 and len(train) == 80
+    assert set(train) | set(val) == set(range(100)) and not set(train) & set(val)
+    again = split_runs(100, 0.2, seed=3)
+    assert np.array_equal(again[0], train) and np.array_equal(again[1], val)
+    assert not np.array_equal(split_runs(100, 0.2, seed=4)[1], val)
+    assert len(split_runs(2, 0.2, 0)[1]) == 1
+    with pytest.raises(ConfigError):
+        split_runs(1, 0.2, 0)
+
+
+def test_normalisers_are_fitted_on_training_runs_only():
+    x, y = teacher_data()
+    x[..., 0] = 0.0  # a constant slot: floored std
+    model = fit(x, y, META, dataclasses.replace(SMALL, epochs=1), progress=False)
+    train_runs = model.meta["data"]["train_runs"]
+    val_runs = model.meta["data"]["val_runs"]
+    assert not set(train_runs) & set(val_runs) and len(train_runs) + len(val_runs) == 8
+    ref = x[train_runs].reshape(-1, 24)
+    np.testing.assert_allclose(model.x_norm.mean, ref.mean(0), atol=1e-5)
+    np.testing.assert_allclose(model.x_norm.std[1:], ref.std(0)[1:], rtol=1e-4)
+    assert model.x_norm.std[0] == np.float32(1e-3)
+    # Fitting on all runs would differ: the validation runs really are left out.
+    assert np.max(np.abs(x.reshape(-1, 24).mean(0) - model.x_norm.mean)) > 1e-4
+    np.testing.assert_allclose(model.y_norm.mean, y[train_runs].reshape(-1, 2).mean(0), atol=1e-5)
+
+
+def test_small_dnn_fits_a_known_teacher_within_seconds():
+    """Learning threshold: validation MSE (normalised) below 0.01 in 60 epochs."""
+    x, y = teacher_data()
+    t0 = time.perf_counter()
+    model = fit(x, y, META, dataclasses.replace(SMALL, epochs=60), progress=False)
+    m = model.meta["metrics"]
+    assert time.perf_counter() - t0 < 30
+    assert m["val_loss"] < 0.01, m
+    # The first epoch's loss is far above the threshold: the test can fail.
+    assert model.meta["history"][0][2] > 0.1
+
+
+def test_lstm_learns_a_teacher_that_needs_memory():
+    """y_k = x_{k-1}[:2]: a memoryless model cannot beat MSE 1 (normalised); the LSTM does."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(6, 24, 4, 3)).astype(np.float32)
+    y = np.zeros((6, 24, 4, 2), np.float32)
+    y[:, 1:] = x[:, :-1, :, :2]
+    cfg = TrainConfig(
+        arch="lstm", hidden=16, layers=1, activation="tanh", window=8, lr=1e-2, batch=8,
+        epochs=25, patience=1000,
+    )  # fmt: skip
+    model = fit(x, y, META, cfg, progress=False)
+    m = model.meta["metrics"]
+    assert m["val_loss"] < 0.25, m
+    assert m["val_mse_stateful"] < 0.25  # run statefully over whole sequences, as deployed
+
+
+def test_checkpoint_resumes_to_the_uninterrupted_result(tmp_path):
+    x, y = teacher_data(runs=4, k=10, n=4)
+    cfg = dataclasses.replace(SMALL, epochs=4)
+    whole = fit(x, y, META, cfg, tmp_path / "whole", progress=False)
+    # Interrupted after 2 epochs, then the same command with the full epoch budget.
+    fit(x, y, META, dataclasses.replace(cfg, epochs=2), tmp_path / "split", progress=False)
+    assert (tmp_path / "split" / CHECKPOINT_FILE).is_file()
+    resumed = fit(x, y, META, cfg, tmp_path / "split", progress=False, require_checkpoint=True)
+    assert resumed.meta["metrics"]["epochs"] == 4
+    for name, t in whole.tensors.items():
+        np.testing.assert_allclose(resumed.tensors[name], t, rtol=1e-6, atol=1e-7)
+    h1, h2 = np.array(whole.meta["history"]), np.array(resumed.meta["history"])
+    np.testing.assert_allclose(h1[:, 1:3], h2[:, 1:3], rtol=1e-6)
+    saved = load_model(tmp_path / "split")
+    assert all(np.array_equal(saved.tensors[k], resumed.tensors[k]) for k in saved.tensors)
+
+
+def test_checkpoint_of_another_config_is_refused(tmp_path):
+    x, y = teacher_data(runs=4, k=10, n=4)
+    fit(x, y, META, dataclasses.replace(SMALL, epochs=1), tmp_path, progress=False)
+    other = dataclasses.replace(SMALL, epochs=1, lr=1e-3)
+    with pytest.raises(ConfigError, match="another training config"):
+        fit(x, y, META, other, tmp_path, progress=False)
+    fit(x, y, META, other, tmp_path, progress=False, fresh=True)
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        fit(x, y, META, other, tmp_path / "empty", progress=False, require_checkpoint=True)
+
+
+def test_wall_clock_budget_stops_training():
+    x, y = teacher_data(runs=4, k=10, n=4)
+    cfg = dataclasses.replace(SMALL, epochs=10_000, budget_minutes=1e-4)
+    m = fit(x, y, META, cfg, progress=False).meta["metrics"]
+    assert m["stopped"] == "budget" and 1 <= m["epochs"] < 10_000
+
+
+def test_bad_training_inputs_are_one_line_errors():
+    x, y = teacher_data(runs=4, k=10, n=4)
+    with pytest.raises(ConfigError, match="must be"):
+        fit(x, y[..., :1, :], META, SMALL, progress=False)
+    with pytest.raises(ConfigError, match="lr schedule"):
+        fit(x, y, META, dataclasses.replace(SMALL, lr_schedule="step"), progress=False)
+    with pytest.raises(ConfigError, match="window"):
+        fit(x, y, META, TrainConfig(arch="lstm", window=50), progress=False)
+
+
+@pytest.mark.slow
+def test_dagger_labels_the_learners_states_with_cmpc(tmp_path):
+    """One DAgger round: new runs (new seeds) flown by the DNC, labelled by CMPC."""
+    from neuroflock.config import RunConfig, ScenarioConfig
+    from neuroflock.controllers import make_controller
+    from neuroflock.learning.dagger import dagger, rollout_and_label
+    from neuroflock.learning.features import encode
+    from neuroflock.scenarios import get_scenario, initial_state
+
+    class Data:
+        def __init__(self):
+            self.config = RunConfig(scenario=ScenarioConfig(agents=7), runs=3, time=1.5, seed=5)
+            self.features, self.labels = teacher_data(runs=3, k=5, n=7)
+            self.meta = {**META, "seeds": {"seed": 5, "runs": [0, 1, 2]}}
+            self.encoding = "relative"
+
+    data_set = Data()
+
+    d = data_set
+    model = fit(d.features, d.labels, d.meta, dataclasses.replace(SMALL, epochs=2), progress=False)
+    cfg = dataclasses.replace(d.config, runs=2, first_run=3, controller="cmpc")
+    feats, labels, err = rollout_and_label(model, cfg)
+    assert feats.shape == (2, 5, 7, 24) and labels.shape == (2, 5, 7, 2) and err > 0
+    # Step 0 is the initial state: CMPC's first action there is the label.
+    scen = get_scenario("basic")
+    state = initial_state(cfg)
+    cmpc, params = make_controller(cfg, scen)
+    acc, _ = cmpc.step(params, state, cmpc.init(params, state))
+    norm = np.linalg.norm(np.asarray(acc), axis=-1, keepdims=True)
+    want = np.where(norm > 1.5, np.asarray(acc) * 1.5 / norm, np.asarray(acc))
+    np.testing.assert_allclose(labels[:, 0], want, atol=1e-4)
+    np.testing.assert_allclose(feats[:, 0], np.asarray(encode(state, scen)), atol=1e-5)
+    small = dataclasses.replace(SMALL, epochs=2)
+    final = dagger(model, d, small, tmp_path, rounds=1, runs=2, progress=False)
+    data = final.meta["data"]
+    assert data["seeds"]["runs"] == [0, 1, 2, 3, 4] and data["runs"] == 5
+    assert not set(data["train_runs"]) & set(data["val_runs"])
+    assert final.meta["dagger"][0]["new_runs"] == [3, 4]
+    assert load_model(tmp_path).meta["dagger"] == final.meta["dagger"]
