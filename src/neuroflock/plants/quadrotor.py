@@ -96,8 +96,6 @@ from neuroflock.errors import ConfigError
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.state import Array, FlockState, bound_norm
 
-# ------------------------------------------------------------------------------ model
-
 
 def hover_speed(q: QuadrotorConfig) -> float:
     """Rotor speed (rad/s) at which the four rotors together lift ``m g``."""
@@ -179,9 +177,6 @@ def rotor_speeds(u: Array, q: QuadrotorConfig) -> Array:
     scale = jnp.min(jnp.where(mag > room, room / jnp.where(mag > 0, mag, 1.0), 1.0), axis=-1)
     w = base + scale[..., None] * diff
     return jnp.sqrt(jnp.clip(w, 0.0, wmax))
-
-
-# -------------------------------------------------------------------------------- PID
 
 
 @jax.tree_util.register_dataclass
@@ -337,9 +332,6 @@ def check_quad_config(q: QuadrotorConfig) -> QuadrotorConfig:
     return q
 
 
-# ------------------------------------------------------------------------------ plant
-
-
 @dataclass(frozen=True)
 class Quadrotor:
     """Quadrotors under the cascaded PID behind the runner's plant interface (3D only).
@@ -401,8 +393,6 @@ class Quadrotor:
         """MPC's prediction model: the point mass (see :meth:`PointMass.predict`)."""
         return self.point.predict(pos, vel, acc_seq)
 
-
-# ---------------------------------------------------------------------- step response
 
 fly_jit = jax.jit(fly, static_argnames=("q", "h", "vmax"))
 

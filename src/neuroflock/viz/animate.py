@@ -100,7 +100,6 @@ def frame_steps(
     return np.arange(0, n_steps + 1, stride, dtype=np.int64)
 
 
-# --------------------------------------------------------------------------------------
 # Scene: one run's data projected to the plane, sampled at the frames.
 
 
@@ -256,7 +255,6 @@ def _scene(traj: Trajectory, run: int, steps: np.ndarray, has_target: bool, smoo
     )
 
 
-# --------------------------------------------------------------------------------------
 # Drawing.
 
 
@@ -382,7 +380,6 @@ class _Renderer:
         self.ax.set_title("   ".join(parts))
 
 
-# --------------------------------------------------------------------------------------
 # Output.
 
 
