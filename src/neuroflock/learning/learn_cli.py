@@ -25,34 +25,32 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         "MODEL and resumes from it when run again with the same config.",
     )
     p.add_argument("data", metavar="DATA", help="dataset folder (neuroflock generate)")
-    p.add_argument("--arch", choices=("dnn", "lstm"), default="dnn", help="default dnn")
+    p.add_argument("--arch", choices=("dnn", "lstm"), help="default dnn")
     p.add_argument("--out", required=True, metavar="MODEL", help="model folder to write")
-    p.add_argument("--hidden", type=int, default=0, help="units per layer (0: the paper's)")
-    p.add_argument("--layers", type=int, default=0, help="hidden layers (0: the paper's)")
+    p.add_argument("--hidden", type=int, help="units per layer (0: the paper's)")
+    p.add_argument("--layers", type=int, help="hidden layers (0: the paper's)")
     p.add_argument(
         "--activation",
         choices=("sigmoid", "relu", "tanh"),
         help="hidden/cell activation (default: the paper's, sigmoid; relu for the 3D DNN)",
     )
-    p.add_argument("--window", type=int, default=16, help="LSTM window W (default 16)")
-    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4)")
+    p.add_argument("--window", type=int, help="LSTM window W (default 16)")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default 1e-4)")
     p.add_argument(
         "--lr-schedule",
         choices=("constant", "cosine"),
-        default="constant",
         help="constant (the paper's) or cosine decay over --epochs to 1%% of --lr",
     )
-    p.add_argument("--batch", type=int, default=500, help="minibatch size (default 500)")
-    p.add_argument("--epochs", type=int, default=10_000, help="epoch budget (default 10000)")
+    p.add_argument("--batch", type=int, help="minibatch size (default 500)")
+    p.add_argument("--epochs", type=int, help="epoch budget (default 10000)")
     p.add_argument(
         "--budget-minutes",
         type=float,
-        default=0.0,
         help="wall-clock budget over all sessions (default 15 for dnn, 30 for lstm)",
     )
-    p.add_argument("--patience", type=int, default=100, help="early stopping (default 100)")
-    p.add_argument("--val-fraction", type=float, default=0.2, help="runs held out (0.2)")
-    p.add_argument("--seed", type=int, default=0, help="split, init and shuffle seed")
+    p.add_argument("--patience", type=int, help="early stopping (default 100)")
+    p.add_argument("--val-fraction", type=float, help="runs held out (0.2)")
+    p.add_argument("--seed", type=int, help="split, init and shuffle seed")
     p.add_argument(
         "--encoding",
         choices=("relative", "absolute"),
@@ -97,23 +95,24 @@ def train_config(args: argparse.Namespace) -> Any:
     """The :class:`~neuroflock.learning.train.TrainConfig` of the ``train`` flags."""
     from neuroflock.learning.train import TrainConfig, check_train_config
 
-    return check_train_config(
-        TrainConfig(
-            arch=args.arch,
-            hidden=args.hidden,
-            layers=args.layers,
-            activation=args.activation or "",
-            window=args.window,
-            lr=args.lr,
-            lr_schedule=args.lr_schedule,
-            batch=args.batch,
-            epochs=args.epochs,
-            budget_minutes=args.budget_minutes,
-            patience=args.patience,
-            val_fraction=args.val_fraction,
-            seed=args.seed,
-        )
+    # Flags default to None so that TrainConfig stays the one source of defaults.
+    names = (
+        "arch",
+        "hidden",
+        "layers",
+        "activation",
+        "window",
+        "lr",
+        "lr_schedule",
+        "batch",
+        "epochs",
+        "budget_minutes",
+        "patience",
+        "val_fraction",
+        "seed",
     )
+    given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
+    return check_train_config(TrainConfig(**given))
 
 
 def cmd_train(args: argparse.Namespace) -> int:
