@@ -167,32 +167,39 @@ class ReynoldsConfig:
 class MPCConfig:
     """A model-predictive controller: objective weights, horizon and solver (SPEC section 3).
 
-    The paper leaves r, omega_t, lambda, T and the penalty form open; the values here
-    and the reasons for them are documented in :mod:`neuroflock.controllers.mpc`.
+    The paper leaves r, omega_t, lambda, T, the penalty form and the solver open. The
+    defaults are CMPC's, chosen by closed-loop results (30 agents, 100 time units) on
+    calibration seeds 1000+ (``benchmarks/calibrate.py``); the comparison tables are in
+    ``docs/mpc.md``. DMPC's defaults (:func:`_dmpc_default`) differ where stated there.
     """
 
     omega: float = 2000.0
     """Separation weight of J1 (paper: 2000 for CMPC, 30 for DMPC)."""
-    r: float = 6.0
-    """Separation cutoff radius of J1 (calibrated; see controllers.mpc)."""
+    r: float = 3.75
+    """Separation cutoff: 3.75 gives CMPC Table I's final diameter (22.1 vs 22.0 on 40 runs)."""
     smooth_cutoff: bool = True
-    """Separation term max(1/d^2 - 1/r^2, 0) instead of the paper's jumping 1/d^2 cutoff."""
+    """Separation term max(1/d^2 - 1/r^2, 0): the paper's hard cutoff jumps, parking pairs at r."""
+    separation_all: bool = True
+    """Keep omega J_sep in J2-J4 (Eq. 10b-d drop it): else J2 packs at dmin, D 12 (paper: 21.4)."""
     rho: float = 1e5
-    """Penalty weight of J2-J4."""
-    penalty_form: str = "smooth"
-    """exact (paper's 2-norm), smooth (squared violation) or eps (epsilon-smoothed norm)."""
+    """Penalty weight of J2-J4 (the paper's)."""
+    penalty_form: str = "exact"
+    """exact (paper's 2-norm), smooth (squared) or eps: exact has the fewest OC/PC (docs/mpc.md)."""
     omega_t: float = 10.0
     """Target weight of J3 (authors' value)."""
     lam: float = 1.0
     """Control-effort weight lambda (authors' effective value)."""
     horizon: int = 6
     """Prediction horizon T in control steps (authors: 6)."""
-    iterations: int = 50
-    """Maximum projected-gradient iterations per control step."""
+    iterations: int = 25
+    """Gradient iterations per control step: more rotate flocks (VC) and cost time; fewer hit OC."""
     rule: str = "adam"
-    """Step rule: fixed, adaptive (accept/reject x1.05 / x0.5) or adam."""
-    step: float = 0.1
-    """Initial step: acceleration units per iteration for adam, cost-scaled otherwise."""
+    """Step rule fixed, adaptive or adam: adam (scale-free under rho = 1e5); fixed is too slow
+    to contract the flock, adaptive (the authors') fragments it."""
+    step: float = 0.04
+    """First step (adam: acceleration units per iteration): 0.03 lets OC through, 0.05 rotates."""
+    decay: float = 0.1
+    """Last step / first step (geometric): big early steps dodge obstacles, late ones settle."""
     tol: float = 0.0
     """Stop early once no acceleration changes by more than tol in an iteration (0: never)."""
     warm_start: bool = True
@@ -202,12 +209,14 @@ class MPCConfig:
     predator_model: str = "pursuit"
     """Predator inside the prediction: pursuit (its known rule) or constant_velocity."""
     gradient: str = "analytic"
-    """Gradient of the objective: analytic (hand-derived, fast) or autodiff (jax.vjp)."""
+    """Gradient of the objective: analytic (hand-derived, fast) or autodiff (jax.vjp, oracle)."""
 
 
 def _dmpc_default() -> MPCConfig:
-    # DMPC agents know only their neighbourhood, not the centroid the predator chases.
-    return MPCConfig(omega=30.0, predator_model="constant_velocity")
+    # Paper Eq. 8 (omega 30, no cutoff). DMPC agents know only their neighbourhood, not the
+    # centroid the predator chases. The target weight is the authors' DMPC value (their
+    # dmpc.conf wt): 10 per agent piles every agent onto g (docs/mpc.md).
+    return MPCConfig(omega=30.0, r=math.inf, omega_t=0.1, predator_model="constant_velocity")
 
 
 @dataclass(frozen=True)

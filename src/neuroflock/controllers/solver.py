@@ -22,12 +22,16 @@ Step rules:
   acceleration units per iteration, so insensitive to the objective's scale
   (rho = 1e5 and cohesion ~ 1e2 share one step size).
 
+``fixed`` and ``adam`` may shrink their step geometrically over the iterations
+(``decay``).
+
 ``fixed`` and ``adam`` return the best iterate seen (per problem), so none of the
 rules returns a point worse than its start.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -51,6 +55,9 @@ class SolverSettings:
       iterations: gradient iterations per solve (maximum when ``tol > 0``).
       step: initial step (adam: acceleration units per iteration; fixed and adaptive:
         acceleration units per unit of gradient).
+      decay: ratio of the last iteration's step to the first (fixed and adam): the step
+        shrinks geometrically, so early iterations can move far and late ones settle
+        (1: constant step).
       tol: stop once no acceleration component moved more than ``tol`` in an iteration
         (0: always run ``iterations``).
       amax: radius of the acceleration ball (length / time^2).
@@ -62,6 +69,7 @@ class SolverSettings:
     rule: str = "adam"
     iterations: int = 50
     step: float = 0.1
+    decay: float = 1.0
     tol: float = 0.0
     amax: float = 1.5
     vector_axis: int = -1
@@ -139,7 +147,15 @@ def solve(value_and_grad: ValueAndGrad, x0: Array, s: SolverSettings) -> Solutio
 
     if s.rule == "adaptive":
         # Carry: x, f, g, per-problem step, iteration, keep-going flag, history.
-        init = (x0, f0, g0, jnp.full(f0.shape, s.step, x0.dtype), jnp.array(0), jnp.array(True), hist0)
+        init = (
+            x0,
+            f0,
+            g0,
+            jnp.full(f0.shape, s.step, x0.dtype),
+            jnp.array(0),
+            jnp.array(True),
+            hist0,
+        )
 
         def body(c: tuple) -> tuple:
             x, f, g, step, it, _, hist = c
@@ -147,7 +163,8 @@ def solve(value_and_grad: ValueAndGrad, x0: Array, s: SolverSettings) -> Solutio
             ft, gt = value_and_grad(trial)
             ok = ft < f
             okx = expand(ok)
-            moved = jnp.max(jnp.abs(jnp.where(okx, trial - x, 0.0)))
+            # The attempted move, accepted or not: a rejected step is not convergence.
+            moved = jnp.max(jnp.abs(trial - x))
             x = jnp.where(okx, trial, x)
             g = jnp.where(okx, gt, g)
             f = jnp.where(ok, ft, f)
@@ -159,15 +176,19 @@ def solve(value_and_grad: ValueAndGrad, x0: Array, s: SolverSettings) -> Solutio
 
     b1, b2, eps = 0.9, 0.999, 1e-8
 
+    # Geometric schedule step * decay^(i / (iterations - 1)), i = 0 .. iterations - 1.
+    rate = math.log(s.decay) / max(s.iterations - 1, 1)
+
     def update(x: Array, g: Array, m: Array, v: Array, it: Array) -> tuple[Array, Array, Array]:
+        step = s.step * jnp.exp(rate * it.astype(x.dtype)) if s.decay != 1.0 else s.step
         if s.rule == "fixed":
-            return project(x - s.step * g, s.amax, s.vector_axis), m, v
+            return project(x - step * g, s.amax, s.vector_axis), m, v
         m = b1 * m + (1 - b1) * g
         v = b2 * v + (1 - b2) * g * g
         t = (it + 1).astype(x.dtype)
         mh = m / (1 - b1**t)
         vh = v / (1 - b2**t)
-        return project(x - s.step * mh / (jnp.sqrt(vh) + eps), s.amax, s.vector_axis), m, v
+        return project(x - step * mh / (jnp.sqrt(vh) + eps), s.amax, s.vector_axis), m, v
 
     # Adam's moments are only carried by the adam rule (empty placeholders otherwise).
     zeros = jnp.zeros_like(x0) if s.rule == "adam" else jnp.zeros((0,), x0.dtype)

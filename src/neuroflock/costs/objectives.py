@@ -20,24 +20,25 @@ J4     :math:`J_{cohes} + \rho\,P(c_{ca}^+, c_p^+)` (predator avoidance, Eq. 10d
 
 Open choices (the paper is silent or its literal form misbehaves; SPEC sections 3, 7, 8)
 ------------------------------------------------------------------------------------------
-- ``r`` (separation cutoff radius) = 6.0 m, **provisional until calibrated**. The paper
-  gives no value; the authors' code used ``rs`` = 10 (``rc`` = 8.4), and with
-  omega = 2000 their CMPC spread the flock to a diameter of about 49 against the paper's
-  Table I CMPC diameter of 22.0 (n = 30). Neighbours settle near ``r`` (prototype: r = 4
-  gave diameter about 24, r = 7 about 40), so r must be calibrated so that CMPC
-  reproduces Table I; 6.0 is a placeholder inside that range, to be replaced by the
-  calibrated value (on calibration seeds disjoint from evaluation seeds).
+- ``r`` (separation cutoff radius): the paper gives no value; the authors' code used
+  ``rs`` = 10 (``rc`` = 8.4), and with omega = 2000 their CMPC spread the flock to a
+  diameter of about 49 against the paper's Table I CMPC diameter of 22.0 (n = 30).
+  Neighbours settle near ``r``. The MPC controllers take the calibrated value from
+  :class:`neuroflock.config.MPCConfig` (r = 3.75, closed loop on calibration seeds:
+  ``docs/mpc.md``); the 6.0 default here is only this module's default.
 - ``smooth_cutoff`` = True: the separation term is
   :math:`\max(1/d^2 - 1/r^2, 0)` instead of the paper's hard cutoff :math:`1/d^2`,
   :math:`d<r`. The hard cutoff makes the cost jump at ``r``; the optimiser then parks
   pairs exactly at ``r``. The smooth form removes the jump and changes nothing else
   qualitatively. ``smooth_cutoff=False`` gives the paper's form.
-- ``penalty_form`` = "smooth" (squared violation), provisional until the closed-loop
-  comparison (zero collisions, diameter) that SPEC section 3 asks for. The paper's exact
-  penalty (``"exact"``) has a gradient of :math:`\rho` times a unit vector as soon as
-  any pair is too close and 0 otherwise; with gradient-based MPC the prototype
-  chattered and broke dmin (closest pair 1.44 for dmin = 2). ``"eps"`` is the
-  epsilon-smoothed norm; all three are implemented and must be reported side by side.
+- ``penalty_form``: the paper's exact penalty (``"exact"``) has a gradient of
+  :math:`\rho` times a unit vector as soon as any pair is too close and 0 otherwise;
+  with a fixed-step gradient MPC the prototype chattered and broke dmin (closest pair
+  1.44 for dmin = 2). ``"smooth"`` is the squared violation, ``"eps"`` the
+  epsilon-smoothed norm. With the MPC's scale-free Adam solver the exact form gave the
+  fewest collisions in closed loop and is the controllers' default
+  (:class:`neuroflock.config.MPCConfig`, ``docs/mpc.md``); "smooth" is only this
+  module's default.
 - ``lam`` (:math:`\lambda`, control-effort weight) = 1.0: not in the paper; the
   authors' effective value (their code divides both the state cost and the action cost
   by T, so their ratio is 1).
@@ -98,8 +99,8 @@ class CostWeights:
     Attributes:
         omega: separation weight :math:`\omega` (J1), m^4 (so that :math:`\omega J_{sep}`
             is in m^2 like the cohesion term).
-        r: separation cutoff radius, m. PROVISIONAL (6.0) until calibrated against the
-            paper's Table I CMPC diameter; see the module docstring.
+        r: separation cutoff radius, m (the MPC controllers' calibrated value is
+            ``MPCConfig.r``; see the module docstring).
         smooth_cutoff: use :math:`1/d^2 - 1/r^2` (continuous at r) instead of the
             paper's hard cutoff.
         rho: penalty weight :math:`\rho` (J2-J4).
