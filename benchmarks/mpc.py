@@ -30,31 +30,17 @@ if "--xla-default" not in sys.argv:
 
 import argparse  # noqa: E402  (after XLA_FLAGS: JAX reads them when it starts)
 import statistics  # noqa: E402
-import time  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from neuroflock.config import RunConfig, override  # noqa: E402
-from neuroflock.controllers import make_controller  # noqa: E402
-from neuroflock.scenarios import get_scenario, initial_state  # noqa: E402
+from neuroflock.evaluation.evaluate import time_control_step  # noqa: E402
 
 
 def time_controller(cfg: RunConfig, batch: int, repeats: int) -> dict[str, float]:
     """Time ``cfg.controller``'s control step on ``batch`` flocks of ``cfg.scenario``."""
-    scen = get_scenario(cfg.scenario.name)
-    ctrl, params = make_controller(cfg, scen)
-    state = initial_state(override(cfg, {"runs": batch}))
-    step = jax.jit(ctrl.step)
-    carry = jax.jit(ctrl.init)(params, state)
-    acc, carry = step(params, state, carry)  # compile
-    jax.block_until_ready(acc)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        acc, carry = step(params, state, carry)
-        jax.block_until_ready(acc)
-        times.append(time.perf_counter() - t0)
+    times, carry = time_control_step(override(cfg, {"runs": batch}), batch, repeats)
     return {
         "median_ms": 1e3 * statistics.median(times),
         "min_ms": 1e3 * min(times),

@@ -100,8 +100,11 @@ def check_seeds(cfg: RunConfig, specs: list[ControllerSpec]) -> None:
             )
 
 
-def step_time_ms(cfg: RunConfig, flocks: int = 1, repeats: int = 10) -> float:
-    """Median wall-clock ms of one jitted control step of ``cfg.controller`` (compile excluded)."""
+def time_control_step(
+    cfg: RunConfig, flocks: int = 1, repeats: int = 10
+) -> tuple[list[float], Any]:
+    """Wall-clock seconds of ``repeats`` jitted control steps of ``cfg.controller`` on
+    ``flocks`` flocks (compile excluded), and the controller's last carry."""
     from neuroflock.controllers import make_controller
     from neuroflock.plants import make_plant
 
@@ -111,7 +114,7 @@ def step_time_ms(cfg: RunConfig, flocks: int = 1, repeats: int = 10) -> float:
     state = state.replace(plant=make_plant(cfg.plant, scen.dim).init(state.pos, state.vel))
     step = jax.jit(ctrl.step)
     carry = jax.jit(ctrl.init)(params, state)
-    acc, carry = step(params, state, carry)
+    acc, carry = step(params, state, carry)  # compile
     jax.block_until_ready(acc)
     times = []
     for _ in range(repeats):
@@ -119,6 +122,12 @@ def step_time_ms(cfg: RunConfig, flocks: int = 1, repeats: int = 10) -> float:
         acc, carry = step(params, state, carry)
         jax.block_until_ready(acc)
         times.append(time.perf_counter() - t0)
+    return times, carry
+
+
+def step_time_ms(cfg: RunConfig, flocks: int = 1, repeats: int = 10) -> float:
+    """Median wall-clock ms of one jitted control step of ``cfg.controller`` (compile excluded)."""
+    times, _ = time_control_step(cfg, flocks, repeats)
     return 1e3 * statistics.median(times)
 
 
