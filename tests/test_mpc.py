@@ -32,9 +32,6 @@ B = 2
 AMAX = 1.5
 
 
-# ------------------------------------------------------------------------------ helpers
-
-
 def make_cfg(scenario: str, name: str, **mpc: object) -> RunConfig:
     """A small config; ``mpc`` overrides fields of the controller's MPCConfig."""
     cfg = RunConfig(
@@ -106,8 +103,6 @@ def step(ctrl, state, carry):
     return ctrl.step((), state, carry)
 
 
-# ------------------------------------------------------------------------ hand gradient
-
 # (controller, scenario, penalty form, separation in J2-J4): every objective, every
 # penalty form, both predator models (CMPC pursuit, DMPC constant velocity), 2D and 3D.
 GRAD_CASES = [
@@ -166,9 +161,6 @@ def test_obstacle_distance_matches_library() -> None:
         assert np.all(np.asarray(gx[..., 2]) == 0.0)  # padding
 
 
-# ---------------------------------------------------------------------------- the solver
-
-
 @pytest.fixture(scope="module")
 def collision_problem():
     """A crowded J2 problem with the exact penalty active, for CMPC and DMPC (float32)."""
@@ -206,9 +198,6 @@ def test_solver_rules_keep_amax_and_never_worsen(collision_problem, rule: str) -
         assert np.all(np.diff(hist, axis=0) <= 0.0)
         np.testing.assert_array_equal(hist[-1], np.asarray(sol.cost))
         assert np.all(hist[-1] <= f0) and hist[-1].sum() < f0.sum()
-
-
-# ------------------------------------------------------------ CMPC <-> DMPC structure
 
 
 @pytest.mark.parametrize("rule", ["fixed", "adam"])
@@ -269,9 +258,6 @@ def test_dmpc_with_all_neighbours_has_cmpc_gradient(scenario: str) -> None:
             cg = vg(cm, only_i, state)[1]
             np.testing.assert_allclose(cg[..., i] / s, dg[..., i], rtol=1e-9, atol=1e-9)
             assert float(jnp.max(jnp.abs(dg[..., i]))) > 1e-3
-
-
-# ------------------------------------------------------------- penalties and objectives
 
 
 def test_exact_penalty_gradient_finite_at_zero_violation() -> None:
@@ -380,9 +366,6 @@ def test_predator_model_changes_cmpc_cost() -> None:
     assert np.all(np.abs(f_p - f_cv) > 1e-3 * np.abs(f_p))
 
 
-# ---------------------------------------------------------------------------- warm start
-
-
 @pytest.mark.parametrize("name", ["cmpc", "dmpc"])
 def test_warm_start_is_previous_solution_shifted(name: str) -> None:
     """The next solve starts from the carried plan shifted by one control step (the last
@@ -394,9 +377,6 @@ def test_warm_start_is_previous_solution_shifted(name: str) -> None:
     _, carry2 = step(ctrl, state, dataclasses.replace(carry, x=jnp.asarray(x1)))
     np.testing.assert_allclose(np.asarray(carry2.x), np.concatenate([x1[1:], x1[-1:]]), atol=1e-7)
     np.testing.assert_allclose(mpc_mod.warm_start(jnp.asarray(x1))[0], x1[1])
-
-
-# --------------------------------------------------------------------------- closed loop
 
 
 @pytest.mark.parametrize(("scenario", "name"), [("obstacles", "cmpc"), ("basic3d", "dmpc")])

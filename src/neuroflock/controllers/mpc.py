@@ -129,9 +129,6 @@ def warm_start(x: Array) -> Array:
     return jnp.concatenate([x[1:], x[-1:]], axis=0)
 
 
-# ----------------------------------------------------------------------------- dynamics
-
-
 def _speed_bound(u: Vec, vmax: float) -> tuple[Array, Array, Array]:
     """``|u|^2``, whether ``|u| > vmax``, and the factor that rescales ``u`` to the bound."""
     usq = _dot(u, u)
@@ -202,9 +199,6 @@ def rollback(G: Vec, tape: Any, plant: PointMass) -> Vec:
 
     zero = tuple(jnp.zeros_like(g[0]) for g in G)
     return jax.lax.scan(body, (zero, zero), (G, tape), reverse=True)[1]
-
-
-# --------------------------------------------------------------------------- cost terms
 
 
 def _penalty(s: Array, form: str) -> tuple[Array, Array]:
@@ -340,9 +334,6 @@ def _constant_velocity(p: Vec, v: Vec, horizon: int, cdt: float) -> Vec:
     steps = cdt * jnp.arange(1, horizon + 1, dtype=p[0].dtype)
     steps = steps.reshape(horizon, *(1,) * p[0].ndim)
     return tuple(pk + steps * vk for pk, vk in zip(p, v, strict=True))
-
-
-# ------------------------------------------------------------------------- controllers
 
 
 @dataclass(frozen=True)
@@ -575,7 +566,7 @@ class CMPC(_MPCBase):
             xr, s.pos, s.vel, s.pred_pos, s.pred_vel, s.pred_acc, s.obstacles, s.target
         )
 
-    def _reference_predator(self, pos0: Array, ps: Array, pp: Array, pv: Array, pa: Array):
+    def _reference_predator(self, pos0: Array, ps: Array, pp: Array, pv: Array, pa: Array) -> Array:
         """Predator positions ``(T, P, d)`` of one flock, with the library's own functions."""
         plant = self.plant
         if self.predator_model == "constant_velocity":
@@ -701,9 +692,6 @@ class DMPC(_MPCBase):
             sep = terms.separation_pair_term(d2, w.r, smooth=w.smooth_cutoff)
             cost = cost + w.omega * jnp.sum(sep, axis=(-2, -1))
         return cost
-
-
-# ---------------------------------------------------------------------------- factories
 
 
 def cost_weights(m: MPCConfig, cfg: RunConfig) -> CostWeights:
