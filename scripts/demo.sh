@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Set up and run the main job on the embedded defaults; results land in runs/demo.
+# Set up and run the main job: the paper's chain on the quick profile (CMPC data,
+# DNN and LSTM training with DAgger, every controller evaluated on every scenario,
+# the self-contained report) in about 10 minutes on 2 cores. Output: runs/report.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-out=${1:-runs/demo}
-.venv/bin/neuroflock simulate basic --controller cmpc --runs 10 --out "$out/cmpc"
-.venv/bin/neuroflock simulate basic --controller reynolds --runs 10 --out "$out/reynolds"
-.venv/bin/neuroflock animate "$out/cmpc" --out "$out/cmpc/flock.gif"
-echo "results: $out/*/metrics.json, animation: $out/cmpc/flock.gif"
+out=${1:-runs/report}
+.venv/bin/neuroflock reproduce --profile quick --out "$out"
+echo "report: $out/index.html"

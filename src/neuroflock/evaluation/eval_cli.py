@@ -6,6 +6,8 @@ import argparse
 import sys
 from collections.abc import Callable
 
+from neuroflock.errors import ConfigError
+
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
@@ -15,6 +17,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     specs = parse_controllers(args.controllers)
     cfg = build_config(args)
+    if args.sizes:
+        from neuroflock.evaluation.sizes import size_sweep, sizes_markdown
+
+        try:
+            sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+        except ValueError:
+            msg = f"--sizes takes a comma list of integers, got {args.sizes!r}"
+            raise ConfigError(msg) from None
+        rows = size_sweep(cfg, specs, sizes, args.out, mpc_max_agents=args.mpc_max_agents)
+        if not args.quiet:
+            print(sizes_markdown(rows), end="")
+            print(f"wrote {args.out}/sizes.json")
+        return 0
     if args.compare_plants:
         from neuroflock.evaluation.plants import compare_plants
 
@@ -71,6 +86,17 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         "--compare-plants",
         action="store_true",
         help="paper Fig. 5 (3D scenarios): each controller on point masses and on quadrotors",
+    )
+    p.add_argument(
+        "--sizes",
+        help="flock-size sweep instead of one table, e.g. 30,35,100,1000: metrics and "
+        "step time per controller and size (2 runs at 500 agents and more)",
+    )
+    p.add_argument(
+        "--mpc-max-agents",
+        type=int,
+        default=100,
+        help="with --sizes: skip CMPC/DMPC above this many agents (default 100)",
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_evaluate)

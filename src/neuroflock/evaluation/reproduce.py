@@ -65,6 +65,16 @@ class Profile:
     """Time units per evaluation run (paper: 100)."""
     dnn_minutes: float
     lstm_minutes: float
+    """Wall-clock budget of each fit (the first and every DAgger retraining)."""
+    epochs: int
+    """Epoch budget of the first fit (Adam lr 1e-3, cosine decay: a documented deviation
+    from the paper's constant 1e-4, which learns far slower within the budget)."""
+    dagger_rounds: int
+    """DAgger rounds after the first fit (0: plain behaviour cloning, as the paper)."""
+    dagger_runs: int
+    """New flocks rolled out by the learner and labelled by CMPC per round."""
+    dagger_epochs: int
+    """Epoch budget of each DAgger retraining."""
     train_seeds: int
     """Models per (scenario, architecture) for basic and collision (paper profile: 3)."""
     lstm_scenarios: tuple[str, ...]
@@ -83,6 +93,10 @@ PROFILES = {
         eval_time=60.0,
         dnn_minutes=0.5,
         lstm_minutes=0.5,
+        epochs=30,
+        dagger_rounds=2,
+        dagger_runs=4,
+        dagger_epochs=10,
         train_seeds=1,
         lstm_scenarios=("basic", "collision"),
         scenarios=("basic", "collision", "obstacles", "predator"),
@@ -97,6 +111,10 @@ PROFILES = {
         eval_time=100.0,
         dnn_minutes=15.0,
         lstm_minutes=30.0,
+        epochs=60,
+        dagger_rounds=5,
+        dagger_runs=20,
+        dagger_epochs=20,
         train_seeds=3,
         lstm_scenarios=("basic", "collision", "obstacles", "predator"),
         scenarios=("basic", "collision", "obstacles", "predator"),
@@ -178,6 +196,7 @@ def reproduce(
     """
     from neuroflock.evaluation.evaluate import evaluate, parse_controllers
     from neuroflock.evaluation.report import write_report
+    from neuroflock.learning.dagger import dagger
     from neuroflock.learning.dataset import generate, open_dataset
     from neuroflock.learning.train import TrainConfig, fit
 
@@ -217,12 +236,29 @@ def reproduce(
         models[scen] = []
         for name, arch, seed in model_names(profile, scen):
             minutes = profile.dnn_minutes if arch == "dnn" else profile.lstm_minutes
-            tcfg = TrainConfig(arch=arch, seed=seed, budget_minutes=minutes)
+            tcfg = TrainConfig(
+                arch=arch,
+                seed=seed,
+                budget_minutes=minutes,
+                lr=1e-3,
+                lr_schedule="cosine",
+                epochs=profile.epochs,
+            )
             mdir = root / "models" / name
 
             def train_work(folder: Path, t: TrainConfig = tcfg, data: Path = data_dir) -> None:
                 ds = open_dataset(data / "store")
-                fit(ds.features, ds.labels, ds.meta, t, folder / "model")
+                model = fit(ds.features, ds.labels, ds.meta, t, folder / "model")
+                if profile.dagger_rounds:
+                    retrain = dataclasses.replace(t, epochs=profile.dagger_epochs)
+                    dagger(
+                        model,
+                        ds,
+                        retrain,
+                        folder / "model",
+                        rounds=profile.dagger_rounds,
+                        runs=profile.dagger_runs,
+                    )
 
             say(f"== train {name}: {arch}, {minutes:g} min budget")
             run_stage(
@@ -230,6 +266,7 @@ def reproduce(
                 {
                     "stage": "train",
                     "train": dataclasses.asdict(tcfg),
+                    "dagger": [profile.dagger_rounds, profile.dagger_runs, profile.dagger_epochs],
                     "data": _hash({"c": to_dict(data_cfg)}),
                 },
                 train_work,
@@ -270,7 +307,10 @@ def reproduce(
         f"profile {profile.name}: training data {profile.data_runs} runs x "
         f"{profile.data_time:g} time units per scenario (seed {TRAIN_SEED}); evaluation "
         f"{profile.eval_runs} runs x {profile.eval_time:g} time units per controller (seed 0); "
-        f"DNN budget {profile.dnn_minutes:g} min, LSTM {profile.lstm_minutes:g} min.",
+        f"DNN budget {profile.dnn_minutes:g} min, LSTM {profile.lstm_minutes:g} min per fit; "
+        f"Adam lr 1e-3 with cosine decay, {profile.epochs} epochs, then "
+        f"{profile.dagger_rounds} DAgger rounds of {profile.dagger_runs} learner-flown "
+        f"flocks labelled by CMPC ({profile.dagger_epochs} epochs each).",
         "Step times: median wall-clock ms of one jitted control step for one flock on this "
         "machine; the paper's are mean CPU ms on theirs.",
     ]

@@ -7,6 +7,7 @@ imported inside the command functions so that ``neuroflock --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -66,11 +67,18 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         default=0,
         metavar="K",
         help="K DAgger rounds after training: roll out the DNC, label its states with "
-        "CMPC, aggregate, retrain from the current weights (each retraining under the "
-        "same --epochs/--budget-minutes/--patience; rounds are not checkpointed) (default 0)",
+        "CMPC, aggregate, retrain from the current weights (each retraining under "
+        "--dagger-epochs and the same --budget-minutes/--patience; rounds are not "
+        "checkpointed) (default 0)",
     )
     p.add_argument(
         "--dagger-runs", type=int, default=10, help="flocks rolled out per DAgger round (10)"
+    )
+    p.add_argument(
+        "--dagger-epochs",
+        type=int,
+        default=0,
+        help="epoch budget of each DAgger retraining (default 0: --epochs)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=cmd_train)
@@ -123,8 +131,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = train_config(args)
     if args.resume and args.fresh:
         raise ConfigError("--resume and --fresh exclude each other")
-    if args.dagger < 0 or args.dagger_runs < 1:
-        raise ConfigError("--dagger must be >= 0 and --dagger-runs >= 1")
+    if args.dagger < 0 or args.dagger_runs < 1 or args.dagger_epochs < 0:
+        raise ConfigError("--dagger and --dagger-epochs must be >= 0, --dagger-runs >= 1")
     ds = open_dataset(args.data)
     if not ds.complete:
         raise ConfigError(
@@ -148,10 +156,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.dagger:
         from neuroflock.learning.dagger import dagger
 
+        retrain = cfg
+        if args.dagger_epochs:
+            retrain = dataclasses.replace(cfg, epochs=args.dagger_epochs)
         model = dagger(
             model,
             ds,
-            cfg,
+            retrain,
             args.out,
             rounds=args.dagger,
             runs=args.dagger_runs,

@@ -1,0 +1,107 @@
+"""Metrics and step time against flock size (issue: 30, 35, 100, 1000 agents).
+
+Every controller flies the same seeded initial states at each size (the initial box
+grows with sqrt(n), keeping 30 agents' density). A controller whose one control step
+would be too slow at a size (the MPCs' dense pair arrays grow as n^2 per iteration)
+is skipped above ``mpc_max_agents`` and the table says so, rather than silently
+missing. Step time is the median of jitted control steps on one flock, compile
+excluded (:func:`neuroflock.evaluation.evaluate.step_time_ms`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from neuroflock.api import check_config, simulate
+from neuroflock.config import RunConfig
+from neuroflock.errors import ConfigError
+from neuroflock.evaluation.evaluate import ControllerSpec, check_seeds, step_time_ms
+from neuroflock.io import write_json, write_text
+
+SIZE_KEYS = (
+    "final_diameter_mean",
+    "final_diameter_sd",
+    "final_vc_mean",
+    "ic_count",
+    "ic_rate",
+    "components_final_mean",
+    "min_distance",
+)
+MPC_NAMES = ("cmpc", "dmpc")
+
+
+def size_sweep(
+    cfg: RunConfig,
+    specs: Sequence[ControllerSpec],
+    sizes: Sequence[int],
+    out: str | Path,
+    *,
+    mpc_max_agents: int = 100,
+    large_runs: int = 2,
+    large_from: int = 500,
+    repeats: int = 5,
+) -> list[dict[str, Any]]:
+    """Run every controller at every flock size; write ``sizes.json`` and ``sizes.md``.
+
+    Args:
+      cfg: scenario, runs (per size below ``large_from``), time and seed.
+      specs: the controllers.
+      sizes: agents per flock, e.g. ``(30, 35, 100, 1000)``.
+      out: output folder.
+      mpc_max_agents: CMPC/DMPC are skipped above this size (recorded as skipped).
+      large_runs: flocks per controller at sizes of at least ``large_from`` agents.
+      repeats: timed control steps per (controller, size).
+    Returns:
+      One row per (size, controller): the metrics of :data:`SIZE_KEYS`, ``step_ms``
+      (median ms per control step, one flock), ``runs``, or ``skipped`` with a reason.
+    """
+    if not sizes or min(sizes) < 2:
+        raise ConfigError(f"flock sizes must be at least 2 agents, got {list(sizes)}")
+    check_seeds(cfg, list(specs))
+    rows: list[dict[str, Any]] = []
+    for n in sizes:
+        runs = large_runs if n >= large_from else cfg.runs
+        for spec in specs:
+            row: dict[str, Any] = {"agents": int(n), "controller": spec.label, "runs": runs}
+            if spec.name in MPC_NAMES and n > mpc_max_agents:
+                row["skipped"] = f"{spec.name} above {mpc_max_agents} agents (n^2 per iteration)"
+                rows.append(row)
+                continue
+            c = dataclasses.replace(
+                cfg,
+                controller=spec.name,
+                model=spec.model,
+                runs=runs,
+                scenario=dataclasses.replace(cfg.scenario, agents=int(n)),
+            )
+            c = check_config(c)
+            summary = simulate(c).summary()
+            row.update({k: summary.get(k) for k in SIZE_KEYS})
+            row["step_ms"] = step_time_ms(c, flocks=1, repeats=repeats)
+            rows.append(row)
+    out = Path(out)
+    write_json(out / "sizes.json", {"config": dataclasses.asdict(cfg), "rows": rows})
+    write_text(out / "sizes.md", sizes_markdown(rows))
+    return rows
+
+
+def sizes_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The sweep as a Markdown table, one line per (agents, controller)."""
+    buf = io.StringIO()
+    buf.write("| Agents | Model | Runs | Diameter | SD | VC | IC rate | Components | ms / step |\n")
+    buf.write("|---|---|---|---|---|---|---|---|---|\n")
+    for r in rows:
+        if "skipped" in r:
+            buf.write(f"| {r['agents']} | {r['controller']} | - | skipped: {r['skipped']} |||||\n")
+            continue
+        buf.write(
+            f"| {r['agents']} | {r['controller']} | {r['runs']} | "
+            f"{r['final_diameter_mean']:.2f} | {r['final_diameter_sd']:.2f} | "
+            f"{r['final_vc_mean']:.4f} | {100 * r['ic_rate']:.2f}% | "
+            f"{r['components_final_mean']:.2f} | {r['step_ms']:.3f} |\n"
+        )
+    return buf.getvalue()

@@ -1,0 +1,56 @@
+"""``reproduce``'s stage bookkeeping and profiles (the chain itself runs in the slow suite)."""
+
+from __future__ import annotations
+
+import pytest
+
+from neuroflock.errors import ConfigError
+from neuroflock.evaluation.reproduce import EVALUATIONS, PROFILES, eval_config, run_stage
+
+
+def test_stage_skips_same_spec_and_reruns_changed_spec(tmp_path):
+    calls = []
+
+    def work(folder):
+        calls.append(folder.name)
+        (folder / "out.txt").write_text(str(len(calls)))
+
+    stage = tmp_path / "stage"
+    assert run_stage(stage, {"a": 1}, work, lambda m: None)
+    assert not run_stage(stage, {"a": 1}, work, lambda m: None)
+    assert calls == ["stage"]
+    assert run_stage(stage, {"a": 2}, work, lambda m: None)
+    assert (stage / "out.txt").read_text() == "2"
+
+
+def test_interrupted_stage_keeps_its_files_for_resume(tmp_path):
+    stage = tmp_path / "stage"
+
+    def crash(folder):
+        (folder / "partial").write_text("half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_stage(stage, {"a": 1}, crash, lambda m: None)
+    seen = []
+    run_stage(stage, {"a": 1}, lambda f: seen.append((f / "partial").exists()), lambda m: None)
+    assert seen == [True]
+    # Another spec clears the leftovers before running.
+    run_stage(tmp_path / "stage", {"a": 3}, lambda f: seen.append((f / "partial").exists()), print)
+    assert seen == [True, False]
+
+
+def test_profiles_keep_at_least_ten_runs_and_configs_exist():
+    for profile in PROFILES.values():
+        assert profile.eval_runs >= 10
+        for key in EVALUATIONS:
+            cfg = eval_config(key, profile)
+            assert cfg.runs == profile.eval_runs
+    assert PROFILES["paper"].data_runs == 100 and PROFILES["paper"].eval_runs == 100
+    assert eval_config("collision_n35", PROFILES["quick"]).scenario.agents == 35
+    assert eval_config("obstacles_m10", PROFILES["quick"]).scenario.obstacles == 10
+
+
+def test_missing_config_dir_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="missing paper config"):
+        eval_config("basic", PROFILES["quick"], tmp_path)

@@ -1,0 +1,39 @@
+"""The flock-size sweep: same seeded states as simulate, MPC skipped above its limit."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from neuroflock.api import simulate
+from neuroflock.config import RunConfig, ScenarioConfig
+from neuroflock.errors import ConfigError
+from neuroflock.evaluation.evaluate import ControllerSpec
+from neuroflock.evaluation.sizes import size_sweep
+
+
+def test_sweep_matches_simulate_and_skips_large_mpc(tmp_path):
+    cfg = RunConfig(scenario=ScenarioConfig(name="basic", agents=30), runs=2, time=3.0, seed=0)
+    specs = [ControllerSpec("reynolds"), ControllerSpec("cmpc")]
+    rows = size_sweep(cfg, specs, [6, 8], tmp_path, mpc_max_agents=6, repeats=2)
+    assert [(r["agents"], r["controller"]) for r in rows] == [
+        (6, "reynolds"),
+        (6, "cmpc"),
+        (8, "reynolds"),
+        (8, "cmpc"),
+    ]
+    assert "skipped" in rows[3] and "skipped" not in rows[1]
+    direct = simulate(
+        RunConfig(scenario=ScenarioConfig(name="basic", agents=8), runs=2, time=3.0, seed=0)
+    ).summary()
+    assert rows[2]["final_diameter_mean"] == pytest.approx(direct["final_diameter_mean"])
+    assert rows[2]["step_ms"] > 0
+    stored = json.loads((tmp_path / "sizes.json").read_text())
+    assert stored["rows"] == rows
+    assert "skipped" in (tmp_path / "sizes.md").read_text()
+
+
+def test_sweep_rejects_tiny_flocks(tmp_path):
+    with pytest.raises(ConfigError, match="at least 2 agents"):
+        size_sweep(RunConfig(), [ControllerSpec("reynolds")], [1, 30], tmp_path)
