@@ -51,6 +51,30 @@ def test_claims_pass_and_fail():
     assert claims(evals)[0].passed
 
 
+def test_fig5_claim_and_section(tmp_path, report):
+    import json
+
+    _, ev = report
+    table = {
+        "cmpc": {"mean_abs_delta_d": 0.5, "mean_abs_delta_vc": 0.01},
+        "dnc-basic3d-dnn": {"mean_abs_delta_d": 0.2, "mean_abs_delta_vc": 0.004},
+    }
+    for t in table.values():
+        t.update(final_diameter_point=14.0, final_diameter_quad=14.1, ic_count_point=0)
+        t["ic_count_quad"] = 0
+    fig5 = tmp_path / "fig5"
+    fig5.mkdir()
+    (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
+    index = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test")
+    page = index.read_text()
+    assert "Fig. 5" in page and "<td>0.2000</td>" in page and "missing: fig5.png" in page
+    assert '<span class="pass">PASS</span> Fig. 5: dnc-basic3d-dnn' in page
+    table["dnc-basic3d-dnn"]["mean_abs_delta_vc"] = 0.02
+    (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
+    page = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test").read_text()
+    assert '<span class="fail">FAIL</span> Fig. 5' in page
+
+
 def _chromium() -> str | None:
     found = shutil.which("chromium") or shutil.which("chromium-browser")
     if found is None and os.environ.get("CI", "").lower() == "true":

@@ -66,7 +66,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from neuroflock.evaluation.reproduce import reproduce
 
     only = tuple(k.strip() for k in args.only.split(",") if k.strip()) if args.only else ()
-    index = reproduce(args.profile, args.out, only=only)
+    index = reproduce(
+        args.profile, args.out, only=only, train_seeds=args.train_seeds, workers=args.workers
+    )
     print(f"wrote {index}")
     return 0
 
@@ -110,4 +112,13 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
     )
     p.add_argument("--out", required=True, metavar="REPORT", help="report folder")
     p.add_argument("--only", help="comma list of evaluations, e.g. basic,collision")
+    p.add_argument(
+        "--train-seeds",
+        type=int,
+        help="models per (scenario, architecture) for basic and collision "
+        "(default: the profile's; paper 3, quick 1)",
+    )
+    p.add_argument(
+        "--workers", type=int, default=1, help="local processes generating data (default 1)"
+    )
     p.set_defaults(func=_cmd_reproduce)

@@ -121,6 +121,42 @@ def claims(evals: dict[str, dict[str, Any]]) -> list[Claim]:
     return result
 
 
+def fig5_claim(table: dict[str, dict[str, Any]]) -> Claim | None:
+    """Section V: the DNC's point-vs-quadrotor differences stay closer to zero than CMPC's."""
+    cmpc = table.get("cmpc")
+    dncs = [(k, v) for k, v in table.items() if k.startswith("dnc")]
+    if cmpc is None or not dncs:
+        return None
+    label, d = dncs[0]
+    ok = (
+        d["mean_abs_delta_d"] < cmpc["mean_abs_delta_d"]
+        and d["mean_abs_delta_vc"] < cmpc["mean_abs_delta_vc"]
+    )
+    return Claim(
+        f"Fig. 5: {label} on quadrotors stays closer to its point-mass flock than CMPC",
+        ok,
+        f"mean |Delta D| {d['mean_abs_delta_d']:.4f} vs CMPC {cmpc['mean_abs_delta_d']:.4f}, "
+        f"mean |Delta VC| {d['mean_abs_delta_vc']:.5f} vs CMPC {cmpc['mean_abs_delta_vc']:.5f}",
+    )
+
+
+def _fig5_section(folder: Path) -> str:
+    table = json.loads((folder / "fig5.json").read_text())["table"]
+    rows = "".join(
+        f"<tr><td>{html.escape(k)}</td><td>{v['mean_abs_delta_d']:.4f}</td>"
+        f"<td>{v['mean_abs_delta_vc']:.5f}</td><td>{v['final_diameter_point']:.3f}</td>"
+        f"<td>{v['final_diameter_quad']:.3f}</td><td>{v['ic_count_point']}</td>"
+        f"<td>{v['ic_count_quad']}</td></tr>"
+        for k, v in table.items()
+    )
+    return (
+        "<h3>Fig. 5: 3D point masses vs quadrotors (signed Delta D(t), Delta VC(t))</h3>"
+        + _img(folder / "fig5.png", "Fig. 5")
+        + "<table><tr><th>Controller</th><th>mean |Delta D|</th><th>mean |Delta VC|</th>"
+        "<th>D point</th><th>D quad</th><th>IC point</th><th>IC quad</th></tr>" + rows + "</table>"
+    )
+
+
 def _img(path: Path, alt: str) -> str:
     if not path.exists():
         return f"<p><em>missing: {html.escape(path.name)}</em></p>"
@@ -200,13 +236,17 @@ def write_report(
     profile: str,
     notes: list[str] | None = None,
     timing_rows: list[dict[str, Any]] | None = None,
+    sizes_rows: list[dict[str, Any]] | None = None,
 ) -> Path:
     """Write ``root/index.html`` from the evaluation folders ``evals`` (key -> folder).
 
     Keys: ``basic``, ``collision``, ``obstacles``, ``predator``, ``collision_n35``,
-    ``obstacles_m10``, ``basic3d`` (any subset).
+    ``obstacles_m10``, ``basic3d`` (any subset); ``fig5`` is a folder of
+    :func:`~neuroflock.evaluation.plants.compare_plants`.
     """
     root = Path(root)
+    evals = dict(evals)
+    fig5 = evals.pop("fig5", None)
     loaded = {k: load_evaluation(p) for k, p in evals.items()}
     parts = [
         f"<h1>neuroflock report ({html.escape(profile)} profile)</h1>",
@@ -214,6 +254,9 @@ def write_report(
         "stored trajectories; the paper's numbers are from its Tables I-III.</p>",
     ]
     cl = claims(loaded)
+    if fig5 is not None:
+        c5 = fig5_claim(json.loads((fig5 / "fig5.json").read_text())["table"])
+        cl += [c5] if c5 is not None else []
     parts.append("<h2>The paper's claims</h2><ul>")
     for c in cl:
         cls = "pass" if c.passed else "fail"
@@ -252,7 +295,27 @@ def write_report(
                 f"<td>{p if p is not None else '-'}</td></tr>"
             )
         parts.append("</table>")
+    if sizes_rows:
+        parts.append(
+            "<h3>Flock size (basic flocking): metrics and ms per control step</h3>"
+            "<table><tr><th>Agents</th><th>Model</th><th>Runs</th><th>Diameter</th>"
+            "<th>VC</th><th>IC rate</th><th>Components</th><th>ms / step</th></tr>"
+        )
+        for r in sizes_rows:
+            head = f"<tr><td>{r['agents']}</td><td>{html.escape(r['controller'])}</td>"
+            if "skipped" in r:
+                why = html.escape(r["skipped"])
+                parts.append(f"{head}<td colspan='7'>skipped: {why}</td></tr>")
+                continue
+            parts.append(
+                f"{head}<td>{r['runs']}</td><td>{_num(r['final_diameter_mean'])}</td>"
+                f"<td>{_num(r['final_vc_mean'])}</td><td>{_num(r['ic_rate'], rate=True)}</td>"
+                f"<td>{_num(r['components_final_mean'])}</td><td>{r['step_ms']:.3f}</td></tr>"
+            )
+        parts.append("</table>")
     parts.append("<h2>Figures</h2>")
+    if fig5 is not None:
+        parts.append(_fig5_section(fig5))
     for key, folder in evals.items():
         parts.append(f"<h3>Fig. 3 ({html.escape(key)}): diameter and VC over time</h3>")
         parts.append(_img(folder / "fig3_curves.png", f"Fig. 3 {key}"))

@@ -82,6 +82,14 @@ class Profile:
     """Scenarios trained and evaluated (generalisation follows its scenario)."""
     animate: bool
     chunk_runs: int
+    sizes: tuple[int, ...] = (30, 35, 100, 1000)
+    """Flock sizes of the basic-flocking size sweep (empty: none)."""
+    data3d_runs: int = 400
+    """3D CMPC training runs (paper: 20 agents, 400 runs of 400 control steps)."""
+    data3d_time: float = 120.0
+    fig5_runs: int = 20
+    """Runs per controller and plant in Fig. 5 (at least 20 in the paper profile)."""
+    fig5_time: float = 120.0
 
 
 PROFILES = {
@@ -102,6 +110,11 @@ PROFILES = {
         scenarios=("basic", "collision", "obstacles", "predator"),
         animate=False,
         chunk_runs=10,
+        sizes=(30, 35, 100, 1000),
+        data3d_runs=10,
+        data3d_time=30.0,
+        fig5_runs=10,
+        fig5_time=30.0,
     ),
     "paper": Profile(
         name="paper",
@@ -188,24 +201,33 @@ def reproduce(
     config_dir: Path = CONFIG_DIR,
     log: Callable[[str], None] | None = None,
     only: tuple[str, ...] = (),
+    train_seeds: int | None = None,
+    workers: int = 1,
 ) -> Path:
     """Run the chain of ``profile_name`` into ``out``; return the report's path.
 
     ``only`` restricts the evaluations (keys of :data:`EVALUATIONS`), e.g.
-    ``("basic", "collision")``.
+    ``("basic", "collision")``; ``train_seeds`` overrides the profile's models per
+    (scenario, architecture); ``workers`` local processes generate the data (the
+    stores are identical for any number).
     """
     from neuroflock.evaluation.evaluate import evaluate, parse_controllers
     from neuroflock.evaluation.report import write_report
-    from neuroflock.learning.dagger import dagger
-    from neuroflock.learning.dataset import generate, open_dataset
-    from neuroflock.learning.train import TrainConfig, fit
 
     if profile_name not in PROFILES:
         raise ConfigError(f"unknown profile {profile_name!r} (known: {', '.join(PROFILES)})")
     profile = PROFILES[profile_name]
+    if train_seeds is not None:
+        if train_seeds < 1:
+            raise ConfigError(f"train seeds must be at least 1, got {train_seeds}")
+        profile = dataclasses.replace(profile, train_seeds=train_seeds)
+    if workers < 1:
+        raise ConfigError(f"workers must be at least 1, got {workers}")
     root = Path(out)
     say = log or (lambda msg: print(msg, file=sys.stderr))
     keys = [k for k in EVALUATIONS if EVALUATIONS[k][1] in profile.scenarios]
+    fig5 = not only or "fig5" in only
+    only = tuple(k for k in only if k != "fig5")
     if only:
         unknown = set(only) - set(EVALUATIONS)
         if unknown:
@@ -216,63 +238,12 @@ def reproduce(
 
     models: dict[str, list[Path]] = {}
     for scen in scenarios:
-        base = eval_config(scen, profile, config_dir)
         data_cfg = dataclasses.replace(
-            base,
-            controller="cmpc",
-            runs=profile.data_runs,
-            time=profile.data_time,
-            seed=TRAIN_SEED,
-            first_run=0,
+            eval_config(scen, profile, config_dir), runs=profile.data_runs, time=profile.data_time
         )
-        data_dir = root / "data" / scen
-        say(f"== data {scen}: {profile.data_runs} CMPC runs x {profile.data_time:g} time units")
-        run_stage(
-            data_dir,
-            {"stage": "data", "config": to_dict(data_cfg), "chunk_runs": profile.chunk_runs},
-            lambda folder, c=data_cfg: generate(c, folder / "store", chunk_runs=profile.chunk_runs),
-            say,
+        models[scen] = _data_and_models(
+            root, scen, data_cfg, model_names(profile, scen), profile, workers, say
         )
-        models[scen] = []
-        for name, arch, seed in model_names(profile, scen):
-            minutes = profile.dnn_minutes if arch == "dnn" else profile.lstm_minutes
-            tcfg = TrainConfig(
-                arch=arch,
-                seed=seed,
-                budget_minutes=minutes,
-                lr=1e-3,
-                lr_schedule="cosine",
-                epochs=profile.epochs,
-            )
-            mdir = root / "models" / name
-
-            def train_work(folder: Path, t: TrainConfig = tcfg, data: Path = data_dir) -> None:
-                ds = open_dataset(data / "store")
-                model = fit(ds.features, ds.labels, ds.meta, t, folder / "model")
-                if profile.dagger_rounds:
-                    retrain = dataclasses.replace(t, epochs=profile.dagger_epochs)
-                    dagger(
-                        model,
-                        ds,
-                        retrain,
-                        folder / "model",
-                        rounds=profile.dagger_rounds,
-                        runs=profile.dagger_runs,
-                    )
-
-            say(f"== train {name}: {arch}, {minutes:g} min budget")
-            run_stage(
-                mdir,
-                {
-                    "stage": "train",
-                    "train": dataclasses.asdict(tcfg),
-                    "dagger": [profile.dagger_rounds, profile.dagger_runs, profile.dagger_epochs],
-                    "data": _hash({"c": to_dict(data_cfg)}),
-                },
-                train_work,
-                say,
-            )
-            models[scen].append(mdir / "model")
 
     evals: dict[str, Path] = {}
     for key in keys:
@@ -303,6 +274,33 @@ def reproduce(
             timings += [
                 {"label": f"{label} ({key})", "step_ms": r["step_ms"]} for label, r in rows.items()
             ]
+    if fig5:
+        evals["fig5"] = _fig5(root, profile, config_dir, workers, say)
+    sizes_rows = None
+    if "basic" in keys and profile.sizes:
+        from neuroflock.evaluation.sizes import size_sweep
+
+        cfg = dataclasses.replace(
+            eval_config("basic", profile, config_dir), runs=min(profile.eval_runs, 10)
+        )
+        specs = ["cmpc", "dmpc", "reynolds"] + [f"dnc:{m}" for m in models["basic"]]
+        folder = root / "eval" / "sizes"
+        say(f"== flock sizes {', '.join(map(str, profile.sizes))}: basic")
+        run_stage(
+            folder,
+            {
+                "stage": "sizes",
+                "config": to_dict(cfg),
+                "sizes": list(profile.sizes),
+                "controllers": specs,
+                "models": [_model_hash(m) for m in models["basic"]],
+            },
+            lambda f, c=cfg, s=specs: size_sweep(
+                c, parse_controllers(",".join(s)), profile.sizes, f
+            ),
+            say,
+        )
+        sizes_rows = json.loads((folder / "sizes.json").read_text())["rows"]
     notes = [
         f"profile {profile.name}: training data {profile.data_runs} runs x "
         f"{profile.data_time:g} time units per scenario (seed {TRAIN_SEED}); evaluation "
@@ -314,9 +312,117 @@ def reproduce(
         "Step times: median wall-clock ms of one jitted control step for one flock on this "
         "machine; the paper's are mean CPU ms on theirs.",
     ]
-    return write_report(root, evals, profile=profile.name, notes=notes, timing_rows=timings)
+    return write_report(
+        root,
+        evals,
+        profile=profile.name,
+        notes=notes,
+        timing_rows=timings,
+        sizes_rows=sizes_rows,
+    )
 
 
 def _model_hash(model: Path) -> str:
     meta = model / "model.json"
     return hashlib.sha256(meta.read_bytes()).hexdigest() if meta.exists() else ""
+
+
+def _fig5(
+    root: Path, profile: Profile, config_dir: Path, workers: int, say: Callable[[str], None]
+) -> Path:
+    """Section V: 3D data and DNN, then CMPC and the DNC on point masses and quadrotors."""
+    from neuroflock.evaluation.evaluate import parse_controllers
+    from neuroflock.evaluation.plants import compare_plants
+
+    path = config_dir / "fig5_quadrotor.toml"
+    if not path.exists():
+        raise ConfigError(f"missing paper config {str(path)!r}")
+    base = load_config(path)
+    data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
+    (model,) = _data_and_models(
+        root, "basic3d", data_cfg, [("basic3d-dnn", "dnn", 0)], profile, workers, say
+    )
+    cfg = dataclasses.replace(base, runs=profile.fig5_runs, time=profile.fig5_time)
+    specs = ["cmpc", f"dnc:{model}"]
+    folder = root / "eval" / "fig5"
+    say("== Fig. 5: cmpc and dnc-basic3d-dnn on point masses and quadrotors")
+    run_stage(
+        folder,
+        {
+            "stage": "fig5",
+            "config": to_dict(cfg),
+            "controllers": specs,
+            "model": _model_hash(model),
+        },
+        lambda f: compare_plants(cfg, parse_controllers(",".join(specs)), f),
+        say,
+    )
+    return folder
+
+
+def _data_and_models(
+    root: Path,
+    scen: str,
+    data_cfg: RunConfig,
+    names: list[tuple[str, str, int]],
+    profile: Profile,
+    workers: int,
+    say: Callable[[str], None],
+) -> list[Path]:
+    """Stages ``data/SCEN`` (CMPC on the training seed) and ``models/NAME``; model paths."""
+    from neuroflock.learning.dagger import dagger
+    from neuroflock.learning.dataset import generate, open_dataset
+    from neuroflock.learning.train import TrainConfig, fit
+
+    data_cfg = dataclasses.replace(data_cfg, controller="cmpc", seed=TRAIN_SEED, first_run=0)
+    data_dir = root / "data" / scen
+    say(f"== data {scen}: {data_cfg.runs} CMPC runs x {data_cfg.time:g} time units")
+    run_stage(
+        data_dir,
+        {"stage": "data", "config": to_dict(data_cfg), "chunk_runs": profile.chunk_runs},
+        lambda folder: generate(
+            data_cfg, folder / "store", chunk_runs=profile.chunk_runs, workers=workers
+        ),
+        say,
+    )
+    paths = []
+    for name, arch, seed in names:
+        minutes = profile.dnn_minutes if arch == "dnn" else profile.lstm_minutes
+        tcfg = TrainConfig(
+            arch=arch,
+            seed=seed,
+            budget_minutes=minutes,
+            lr=1e-3,
+            lr_schedule="cosine",
+            epochs=profile.epochs,
+        )
+
+        def train_work(folder: Path, t: TrainConfig = tcfg) -> None:
+            ds = open_dataset(data_dir / "store")
+            model = fit(ds.features, ds.labels, ds.meta, t, folder / "model")
+            if profile.dagger_rounds:
+                retrain = dataclasses.replace(t, epochs=profile.dagger_epochs)
+                dagger(
+                    model,
+                    ds,
+                    retrain,
+                    folder / "model",
+                    rounds=profile.dagger_rounds,
+                    runs=profile.dagger_runs,
+                )
+
+        say(f"== train {name}: {arch}, {minutes:g} min budget per fit")
+        mdir = root / "models" / name
+        run_stage(
+            mdir,
+            {
+                "stage": "train",
+                "train": dataclasses.asdict(tcfg),
+                "dagger": [profile.dagger_rounds, profile.dagger_runs, profile.dagger_epochs],
+                "data": _hash({"c": to_dict(data_cfg)}),
+            },
+            train_work,
+            say,
+        )
+        paths.append(mdir / "model")
+    return paths
