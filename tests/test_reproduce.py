@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from neuroflock.errors import ConfigError
@@ -54,3 +56,42 @@ def test_profiles_keep_at_least_ten_runs_and_configs_exist():
 def test_missing_config_dir_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match="missing paper config"):
         eval_config("basic", PROFILES["quick"], tmp_path)
+
+
+@pytest.mark.slow
+def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
+    import dataclasses
+
+    from neuroflock.evaluation import reproduce as rep
+
+    micro = dataclasses.replace(
+        PROFILES["quick"],
+        name="micro",
+        data_runs=2,
+        data_time=6.0,
+        eval_runs=2,
+        eval_time=3.0,
+        epochs=2,
+        dagger_rounds=1,
+        dagger_runs=2,
+        dagger_epochs=1,
+        scenarios=("basic",),
+        sizes=(6,),
+        data3d_runs=2,
+        data3d_time=3.0,
+        fig5_runs=2,
+        fig5_time=3.0,
+        chunk_runs=2,
+    )
+    monkeypatch.setitem(rep.PROFILES, "micro", micro)
+    index = rep.reproduce("micro", tmp_path, only=("basic", "fig5"), log=lambda m: None)
+    page = index.read_text()
+    for text in ("Table I", "Fig. 3", "Fig. 5", "Flock size", "dnc-basic-dnn", "dnc-basic-lstm"):
+        assert text in page
+    model = json.loads((tmp_path / "models" / "basic-dnn" / "model" / "model.json").read_text())
+    assert len(model["dagger"]) == 1
+    # A rerun skips every stage.
+    said = []
+    rep.reproduce("micro", tmp_path, only=("basic", "fig5"), log=said.append)
+    assert all(not m.startswith("skip") or "same config" in m for m in said)
+    assert sum(m.startswith("skip") for m in said) >= 7
