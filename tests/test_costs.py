@@ -450,16 +450,15 @@ def test_horizon_costs_sum_stages_and_weight_effort() -> None:
     assert float(got) == pytest.approx(stages + 0.7 * float(jnp.sum(acc[:, 0] ** 2)), rel=1e-5)
 
 
-def test_default_weights() -> None:
-    w = obj.CostWeights()
-    assert (w.omega, w.r, w.smooth_cutoff, w.rho, w.penalty_form) == (
-        2000.0,
-        6.0,
-        True,
-        1e5,
-        "smooth",
-    )
-    assert (w.omega_t, w.lam, w.dmin, w.dpred_min) == (10.0, 1.0, 2.0, 4.0)
+def test_default_weights_come_from_the_configs() -> None:
+    from neuroflock.config import MPCConfig, ScenarioConfig
+
+    w, m, sc = obj.CostWeights(), MPCConfig(), ScenarioConfig()
+    fields = ("omega", "r", "smooth_cutoff", "rho", "penalty_form", "omega_t", "lam")
+    assert all(getattr(w, f) == getattr(m, f) for f in fields)
+    assert (w.omega, w.r, w.penalty_form) == (2000.0, 3.75, "exact")
+    assert (w.dmin, w.dpred_min) == (sc.dmin, sc.dpred_min) == (2.0, 4.0)
+    assert obj.OMEGA_DMPC == 30.0
     hash(w)  # usable as a static jit argument
 
 

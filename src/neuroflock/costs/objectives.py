@@ -23,9 +23,9 @@ Open choices (the paper is silent or its literal form misbehaves; SPEC sections 
 - ``r`` (separation cutoff radius): the paper gives no value; the authors' code used
   ``rs`` = 10 (``rc`` = 8.4), and with omega = 2000 their CMPC spread the flock to a
   diameter of about 49 against the paper's Table I CMPC diameter of 22.0 (n = 30).
-  Neighbours settle near ``r``. The MPC controllers take the calibrated value from
-  :class:`neuroflock.config.MPCConfig` (r = 3.75, closed loop on calibration seeds:
-  ``docs/mpc.md``); the 6.0 default here is only this module's default.
+  Neighbours settle near ``r``. :class:`CostWeights` takes its defaults from
+  :class:`neuroflock.config.MPCConfig` (r = 3.75, calibrated in closed loop on
+  calibration seeds: ``docs/mpc.md``).
 - ``smooth_cutoff`` = True: the separation term is
   :math:`\max(1/d^2 - 1/r^2, 0)` instead of the paper's hard cutoff :math:`1/d^2`,
   :math:`d<r`. The hard cutoff makes the cost jump at ``r``; the optimiser then parks
@@ -36,9 +36,8 @@ Open choices (the paper is silent or its literal form misbehaves; SPEC sections 
   with a fixed-step gradient MPC the prototype chattered and broke dmin (closest pair
   1.44 for dmin = 2). ``"smooth"`` is the squared violation, ``"eps"`` the
   epsilon-smoothed norm. With the MPC's scale-free Adam solver the exact form gave the
-  fewest collisions in closed loop and is the controllers' default
-  (:class:`neuroflock.config.MPCConfig`, ``docs/mpc.md``); "smooth" is only this
-  module's default.
+  fewest collisions in closed loop and is the default
+  (:class:`neuroflock.config.MPCConfig`, ``docs/mpc.md``).
 - ``lam`` (:math:`\lambda`, control-effort weight) = 1.0: not in the paper; the
   authors' effective value (their code divides both the state cost and the action cost
   by T, so their ratio is 1).
@@ -68,6 +67,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from neuroflock.config import MPCConfig, RunConfig, ScenarioConfig
 from neuroflock.costs import terms
 
 __all__ = [
@@ -86,10 +86,14 @@ Kind = Literal["J1", "J2", "J3", "J4"]
 #: Valid objective kinds.
 KINDS: tuple[str, ...] = ("J1", "J2", "J3", "J4")
 
+# The defaults below come from the configs, the one source of defaults.
+_CMPC = MPCConfig()
+_SCENARIO = ScenarioConfig()
+
 #: Separation weight of the centralized basic-flocking cost (authors' ``ws``).
-OMEGA_CMPC: float = 2000.0
+OMEGA_CMPC: float = _CMPC.omega
 #: Separation weight of the distributed basic-flocking cost (SPEC section 3).
-OMEGA_DMPC: float = 30.0
+OMEGA_DMPC: float = RunConfig().dmpc.omega
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,8 +103,7 @@ class CostWeights:
     Attributes:
         omega: separation weight :math:`\omega` (J1), m^4 (so that :math:`\omega J_{sep}`
             is in m^2 like the cohesion term).
-        r: separation cutoff radius, m (the MPC controllers' calibrated value is
-            ``MPCConfig.r``; see the module docstring).
+        r: separation cutoff radius, m (default: CMPC's calibrated ``MPCConfig.r``).
         smooth_cutoff: use :math:`1/d^2 - 1/r^2` (continuous at r) instead of the
             paper's hard cutoff.
         rho: penalty weight :math:`\rho` (J2-J4).
@@ -111,15 +114,15 @@ class CostWeights:
         dpred_min: minimum agent-predator distance, m.
     """
 
-    omega: float = OMEGA_CMPC
-    r: float = 6.0
-    smooth_cutoff: bool = True
-    rho: float = 1e5
-    penalty_form: str = "smooth"
-    omega_t: float = 10.0
-    lam: float = 1.0
-    dmin: float = 2.0
-    dpred_min: float = 4.0
+    omega: float = _CMPC.omega
+    r: float = _CMPC.r
+    smooth_cutoff: bool = _CMPC.smooth_cutoff
+    rho: float = _CMPC.rho
+    penalty_form: str = _CMPC.penalty_form
+    omega_t: float = _CMPC.omega_t
+    lam: float = _CMPC.lam
+    dmin: float = _SCENARIO.dmin
+    dpred_min: float = _SCENARIO.dpred_min
 
     def __post_init__(self) -> None:
         # Only the string is checked: numeric fields may legitimately be traced values.
