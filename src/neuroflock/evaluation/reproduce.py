@@ -75,6 +75,10 @@ class Profile:
     """New flocks rolled out by the learner and labelled by CMPC per round."""
     dagger_epochs: int
     """Epoch budget of each DAgger retraining."""
+    lstm_epochs: int = 0
+    """The LSTM's first-fit epochs (0: ``epochs``); an LSTM epoch costs ~5 DNN epochs."""
+    lstm_dagger_epochs: int = 0
+    """The LSTM's epochs per DAgger retraining (0: ``dagger_epochs``)."""
     train_seeds: int
     """Models per (scenario, architecture) for basic and collision (paper profile: 3)."""
     lstm_scenarios: tuple[str, ...]
@@ -128,6 +132,8 @@ PROFILES = {
         dagger_rounds=5,
         dagger_runs=20,
         dagger_epochs=20,
+        lstm_epochs=25,
+        lstm_dagger_epochs=8,
         train_seeds=3,
         lstm_scenarios=("basic", "collision", "obstacles", "predator"),
         scenarios=("basic", "collision", "obstacles", "predator"),
@@ -387,21 +393,23 @@ def _data_and_models(
     )
     paths = []
     for name, arch, seed in names:
-        minutes = profile.dnn_minutes if arch == "dnn" else profile.lstm_minutes
+        lstm = arch == "lstm"
+        minutes = profile.lstm_minutes if lstm else profile.dnn_minutes
         tcfg = TrainConfig(
             arch=arch,
             seed=seed,
             budget_minutes=minutes,
             lr=1e-3,
             lr_schedule="cosine",
-            epochs=profile.epochs,
+            epochs=(lstm and profile.lstm_epochs) or profile.epochs,
         )
+        retrain_epochs = (lstm and profile.lstm_dagger_epochs) or profile.dagger_epochs
 
-        def train_work(folder: Path, t: TrainConfig = tcfg) -> None:
+        def train_work(folder: Path, t: TrainConfig = tcfg, re: int = retrain_epochs) -> None:
             ds = open_dataset(data_dir / "store")
             model = fit(ds.features, ds.labels, ds.meta, t, folder / "model")
             if profile.dagger_rounds:
-                retrain = dataclasses.replace(t, epochs=profile.dagger_epochs)
+                retrain = dataclasses.replace(t, epochs=re)
                 dagger(
                     model,
                     ds,
@@ -418,7 +426,7 @@ def _data_and_models(
             {
                 "stage": "train",
                 "train": dataclasses.asdict(tcfg),
-                "dagger": [profile.dagger_rounds, profile.dagger_runs, profile.dagger_epochs],
+                "dagger": [profile.dagger_rounds, profile.dagger_runs, retrain_epochs],
                 "data": _hash({"c": to_dict(data_cfg)}),
             },
             train_work,
