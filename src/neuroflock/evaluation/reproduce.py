@@ -75,10 +75,6 @@ class Profile:
     """New flocks rolled out by the learner and labelled by CMPC per round."""
     dagger_epochs: int
     """Epoch budget of each DAgger retraining."""
-    lstm_epochs: int = 0
-    """The LSTM's first-fit epochs (0: ``epochs``); an LSTM epoch costs ~5 DNN epochs."""
-    lstm_dagger_epochs: int = 0
-    """The LSTM's epochs per DAgger retraining (0: ``dagger_epochs``)."""
     train_seeds: int
     """Models per (scenario, architecture) for basic and collision (paper profile: 3)."""
     lstm_scenarios: tuple[str, ...]
@@ -94,6 +90,10 @@ class Profile:
     fig5_runs: int = 20
     """Runs per controller and plant in Fig. 5 (at least 20 in the paper profile)."""
     fig5_time: float = 120.0
+    lstm_epochs: int = 0
+    """The LSTM's first-fit epochs (0: ``epochs``); an LSTM epoch costs ~5 DNN epochs."""
+    lstm_dagger_epochs: int = 0
+    """The LSTM's epochs per DAgger retraining (0: ``dagger_epochs``)."""
 
 
 PROFILES = {
