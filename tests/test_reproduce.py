@@ -95,3 +95,14 @@ def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
     rep.reproduce("micro", tmp_path, only=("basic", "fig5"), log=said.append)
     assert all(not m.startswith("skip") or "same config" in m for m in said)
     assert sum(m.startswith("skip") for m in said) >= 7
+
+
+def test_only_takes_known_keys(tmp_path):
+    from neuroflock.evaluation.reproduce import reproduce
+
+    with pytest.raises(ConfigError, match="unknown evaluation"):
+        reproduce("quick", tmp_path, only=("basic", "tabel1"))
+    with pytest.raises(ConfigError, match="unknown profile"):
+        reproduce("fast", tmp_path)
+    with pytest.raises(ConfigError, match="train seeds"):
+        reproduce("quick", tmp_path, train_seeds=0)

@@ -212,10 +212,10 @@ def reproduce(
 ) -> Path:
     """Run the chain of ``profile_name`` into ``out``; return the report's path.
 
-    ``only`` restricts the evaluations (keys of :data:`EVALUATIONS`), e.g.
-    ``("basic", "collision")``; ``train_seeds`` overrides the profile's models per
-    (scenario, architecture); ``workers`` local processes generate the data (the
-    stores are identical for any number).
+    ``only`` restricts the evaluations (keys of :data:`EVALUATIONS`, and ``fig5``
+    for Section V), e.g. ``("basic", "collision")``; ``train_seeds`` overrides the
+    profile's models per (scenario, architecture); ``workers`` local processes
+    generate the data (the stores are identical for any number).
     """
     from neuroflock.evaluation.evaluate import evaluate, parse_controllers
     from neuroflock.evaluation.report import write_report
@@ -232,13 +232,13 @@ def reproduce(
     root = Path(out)
     say = log or (lambda msg: print(msg, file=sys.stderr))
     keys = [k for k in EVALUATIONS if EVALUATIONS[k][1] in profile.scenarios]
-    fig5 = not only or "fig5" in only
-    only = tuple(k for k in only if k != "fig5")
+    fig5 = True
     if only:
-        unknown = set(only) - set(EVALUATIONS)
+        unknown = set(only) - set(EVALUATIONS) - {"fig5"}
         if unknown:
             raise ConfigError(f"unknown evaluation(s) {sorted(unknown)}")
         keys = [k for k in keys if k in only]
+        fig5 = "fig5" in only
     scenarios = sorted({EVALUATIONS[k][1] for k in keys}, key=profile.scenarios.index)
     timings: list[dict[str, Any]] = []
 
