@@ -76,7 +76,7 @@ def test_lstm_learns_a_teacher_that_needs_memory():
     y = np.zeros((6, 24, 4, 2), np.float32)
     y[:, 1:] = x[:, :-1, :, :2]
     cfg = TrainConfig(
-        arch="lstm", hidden=16, layers=1, activation="tanh", window=8, lr=1e-2, batch=8,
+        arch="lstm", hidden=16, layers=1, activation="tanh", window=8, lr=1e-2, batch=64,
         epochs=25, patience=1000,
     )  # fmt: skip
     model = fit(x, y, META, cfg, progress=False)
@@ -169,3 +169,15 @@ def test_dagger_labels_the_learners_states_with_cmpc(tmp_path):
     assert not set(data["train_runs"]) & set(data["val_runs"])
     assert final.meta["dagger"][0]["new_runs"] == [3, 4]
     assert load_model(tmp_path).meta["dagger"] == final.meta["dagger"]
+
+
+def test_lstm_minibatch_counts_samples_not_windows():
+    """batch 500 means 500 (state, action) samples per step for both architectures."""
+    x, y = teacher_data(runs=4, k=16, n=4)
+    base = dict(hidden=8, layers=1, activation="tanh", epochs=1, patience=1000)
+    dnn = fit(x, y, META, TrainConfig(batch=16, **base), progress=False)
+    lstm = fit(x, y, META, TrainConfig(arch="lstm", window=4, batch=16, **base), progress=False)
+    # 3 training runs x 16 steps x 4 agents = 192 samples -> 12 steps of 16 samples;
+    # the LSTM: 3 runs x 4 agents x 3 windows of 4 = 36 windows -> 9 steps of 4 windows.
+    assert dnn.meta["metrics"]["steps_per_epoch"] == 192 // 16
+    assert lstm.meta["metrics"]["steps_per_epoch"] == 36 // 4

@@ -427,6 +427,8 @@ def _data_and_models(
                 "stage": "train",
                 "train": dataclasses.asdict(tcfg),
                 "dagger": [profile.dagger_rounds, profile.dagger_runs, retrain_epochs],
+                # The LSTM's minibatch became batch // window windows (was: batch windows).
+                **({"minibatch": "samples"} if lstm else {}),
                 "data": _hash({"c": to_dict(data_cfg)}),
             },
             train_work,

@@ -13,7 +13,8 @@ Procedure (:func:`fit`):
 - **Normalisers** (mean, std per feature, std floored at ``std_floor``) are fitted on
   the training runs only, for inputs and outputs, and stored with the model. The
   loss is the MSE of normalised outputs.
-- **Optimiser**: Adam, lr 1e-4, betas (0.9, 0.999), eps 1e-8, batch 500 (the paper's).
+- **Optimiser**: Adam, lr 1e-4, betas (0.9, 0.999), eps 1e-8, batch 500 samples (the
+  paper's; for the LSTM 500 // W windows of W steps).
   Optional, documented deviations: ``lr_schedule = "cosine"`` decays the lr over the
   epoch budget to 1% of its start, and a larger ``lr``.
 - **One epoch is one jitted call**: the training data stay on the device; a seeded
@@ -87,7 +88,8 @@ class TrainConfig:
     b2: float = 0.999
     eps: float = 1e-8
     batch: int = 500
-    """Minibatch size: samples for the DNN, windows for the LSTM."""
+    """Minibatch size in (state, action) samples (the paper's 500); the LSTM's minibatch
+    is ``batch // window`` windows (500 // 16 = 31), the same samples per step."""
     epochs: int = 10_000
     """Epoch budget (the paper's 10,000)."""
     budget_minutes: float = 0.0
@@ -456,7 +458,11 @@ def fit(
     else:
         evaluate = _Evaluator(spec, Xv, Yv, cfg.eval_chunk)
         units = Xt.shape[0]
-    steps_per_epoch = max(1, units // min(cfg.batch, units))
+    # Minibatch in samples for the DNN, in windows for the LSTM (same samples per step):
+    # 500 windows of 16 per step gave the LSTM 16x fewer updates per epoch than the DNN,
+    # and it underfitted within its budget.
+    per_step = max(1, cfg.batch // spec.window) if spec.arch == "lstm" else cfg.batch
+    steps_per_epoch = max(1, units // min(per_step, units))
 
     decay = cfg.epochs * steps_per_epoch if cfg.lr_schedule == "cosine" else 0
     opt = Adam(cfg.lr, cfg.b1, cfg.b2, cfg.eps, decay)
@@ -491,7 +497,7 @@ def fit(
     elif require_checkpoint:
         raise ConfigError(f"--resume: no checkpoint in {str(out)!r}")
 
-    epoch_fn = make_epoch(spec, opt, cfg.batch, k_steps if spec.arch == "lstm" else 0)
+    epoch_fn = make_epoch(spec, opt, per_step, k_steps if spec.arch == "lstm" else 0)
     X, Y = jnp.asarray(Xt), jnp.asarray(Yt)
     key = jax.random.key(cfg.seed)
     budget = cfg.budget_seconds()
