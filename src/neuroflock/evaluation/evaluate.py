@@ -31,6 +31,11 @@ from neuroflock.evaluation.stats import bootstrap_mean, paired_difference
 from neuroflock.io import write_json, write_text
 from neuroflock.scenarios import get_scenario, initial_state
 
+ANIMATION_FRAMES = 60
+"""At most about this many frames per evaluation animation."""
+ANIMATION_DPI = 45
+"""Resolution of evaluation animations (270 x 270 pixels)."""
+
 
 @dataclass(frozen=True)
 class ControllerSpec:
@@ -292,13 +297,20 @@ def evaluate(
         if animate_run is not None:
             from neuroflock.viz.animate import animate
 
+            traj = res.trajectory
+            steps = traj.pos.shape[1] - 1
             animate(
-                res.trajectory,
+                traj,
                 animate_run,
                 out / label / "animation.gif",
                 has_target=get_scenario(c.scenario.name).has_target,
                 title=f"{c.scenario.name} / {label}",
                 progress=False,
+                # Small enough to embed 15 in one self-contained report: 0.65 MB each
+                # (334 frames at dpi 80 with 15-frame trails were 5.5 MB each).
+                stride=max(traj.eta, -(-steps // ANIMATION_FRAMES)),
+                dpi=ANIMATION_DPI,
+                trail=5,
             )
     stats = run_statistics(results)
     write_json(out / "stats.json", stats)
