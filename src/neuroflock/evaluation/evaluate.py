@@ -32,7 +32,7 @@ from neuroflock.io import write_json, write_text
 from neuroflock.scenarios import get_scenario, initial_state
 
 ANIMATION_FRAMES = 60
-"""At most about this many frames per evaluation animation."""
+"""Frame budget of each evaluation animation (frames land on control steps)."""
 ANIMATION_DPI = 45
 """Resolution of evaluation animations (270 x 270 pixels)."""
 
@@ -297,10 +297,8 @@ def evaluate(
         if animate_run is not None:
             from neuroflock.viz.animate import animate
 
-            traj = res.trajectory
-            steps = traj.pos.shape[1] - 1
             animate(
-                traj,
+                res.trajectory,
                 animate_run,
                 out / label / "animation.gif",
                 has_target=get_scenario(c.scenario.name).has_target,
@@ -308,7 +306,7 @@ def evaluate(
                 progress=False,
                 # Small enough to embed 15 in one self-contained report: 0.65 MB each
                 # (334 frames at dpi 80 with 15-frame trails were 5.5 MB each).
-                stride=max(traj.eta, -(-steps // ANIMATION_FRAMES)),
+                max_frames=ANIMATION_FRAMES,
                 dpi=ANIMATION_DPI,
                 trail=5,
             )

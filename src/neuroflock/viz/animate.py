@@ -409,6 +409,7 @@ def animate(
     has_target: bool,
     fps: int = 20,
     stride: int | None = None,
+    max_frames: int = MAX_FRAMES,
     trail: int = 15,
     title: str = "",
     progress: bool = True,
@@ -428,6 +429,7 @@ def animate(
       stride: time steps between frames; None gives one frame per control step (eta),
         widened for long runs to at most :data:`MAX_FRAMES` frames (see
         :func:`frame_steps`). The animation has ``S // stride + 1`` frames.
+      max_frames: frame budget of the default stride.
       trail: length of the fading trails, in frames.
       title: text shown before the time ``t = k * dt`` in each frame's title.
       progress: show a tqdm progress bar over frames on stderr.
@@ -452,7 +454,7 @@ def animate(
         raise ValueError(f"trail must be >= 0 frames, got {trail}")
     if dpi < 1:
         raise ValueError(f"dpi must be >= 1, got {dpi}")
-    steps = frame_steps(traj.pos.shape[1] - 1, int(traj.eta), stride)
+    steps = frame_steps(traj.pos.shape[1] - 1, int(traj.eta), stride, max_frames)
     scene = _scene(traj, run, steps, has_target, max(1, round(_SMOOTH_SECONDS * fps)))
     renderer = _Renderer(scene, trail=trail, title=title, dpi=dpi)
 
