@@ -140,8 +140,7 @@ def fig5_claim(table: dict[str, dict[str, Any]]) -> Claim | None:
     )
 
 
-def _fig5_section(folder: Path) -> str:
-    table = json.loads((folder / "fig5.json").read_text())["table"]
+def _fig5_section(folder: Path, table: dict[str, dict[str, Any]]) -> str:
     rows = "".join(
         f"<tr><td>{html.escape(k)}</td><td>{v['mean_abs_delta_d']:.4f}</td>"
         f"<td>{v['mean_abs_delta_vc']:.5f}</td><td>{v['final_diameter_point']:.3f}</td>"
@@ -254,9 +253,9 @@ def write_report(
         "stored trajectories; the paper's numbers are from its Tables I-III.</p>",
     ]
     cl = claims(loaded)
-    if fig5 is not None:
-        c5 = fig5_claim(json.loads((fig5 / "fig5.json").read_text())["table"])
-        cl += [c5] if c5 is not None else []
+    fig5_table = json.loads((fig5 / "fig5.json").read_text())["table"] if fig5 else {}
+    c5 = fig5_claim(fig5_table)
+    cl += [c5] if c5 is not None else []
     parts.append("<h2>The paper's claims</h2><ul>")
     for c in cl:
         cls = "pass" if c.passed else "fail"
@@ -315,7 +314,7 @@ def write_report(
         parts.append("</table>")
     parts.append("<h2>Figures</h2>")
     if fig5 is not None:
-        parts.append(_fig5_section(fig5))
+        parts.append(_fig5_section(fig5, fig5_table))
     for key, folder in evals.items():
         parts.append(f"<h3>Fig. 3 ({html.escape(key)}): diameter and VC over time</h3>")
         parts.append(_img(folder / "fig3_curves.png", f"Fig. 3 {key}"))

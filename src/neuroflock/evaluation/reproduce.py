@@ -178,12 +178,17 @@ def run_stage(
     return True
 
 
-def eval_config(key: str, profile: Profile, config_dir: Path = CONFIG_DIR) -> RunConfig:
-    """The evaluation config of ``key`` from its TOML file, scaled by ``profile``."""
-    path = config_dir / EVALUATIONS[key][0]
+def paper_config(name: str, config_dir: Path = CONFIG_DIR) -> RunConfig:
+    """The config in ``config_dir/name`` (a ``configs/paper`` file); ConfigError if missing."""
+    path = config_dir / name
     if not path.exists():
         raise ConfigError(f"missing paper config {str(path)!r}")
-    cfg = load_config(path)
+    return load_config(path)
+
+
+def eval_config(key: str, profile: Profile, config_dir: Path = CONFIG_DIR) -> RunConfig:
+    """The evaluation config of ``key`` from its TOML file, scaled by ``profile``."""
+    cfg = paper_config(EVALUATIONS[key][0], config_dir)
     return dataclasses.replace(cfg, runs=profile.eval_runs, time=profile.eval_time)
 
 
@@ -340,10 +345,7 @@ def _fig5(
     from neuroflock.evaluation.evaluate import parse_controllers
     from neuroflock.evaluation.plants import compare_plants
 
-    path = config_dir / "fig5_quadrotor.toml"
-    if not path.exists():
-        raise ConfigError(f"missing paper config {str(path)!r}")
-    base = load_config(path)
+    base = paper_config("fig5_quadrotor.toml", config_dir)
     data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
     (model,) = _data_and_models(
         root, "basic3d", data_cfg, [("basic3d-dnn", "dnn", 0)], profile, workers, say
@@ -409,14 +411,14 @@ def _data_and_models(
             ds = open_dataset(data_dir / "store")
             model = fit(ds.features, ds.labels, ds.meta, t, folder / "model")
             if profile.dagger_rounds:
-                retrain = dataclasses.replace(t, epochs=re)
                 dagger(
                     model,
                     ds,
-                    retrain,
+                    t,
                     folder / "model",
                     rounds=profile.dagger_rounds,
                     runs=profile.dagger_runs,
+                    epochs=re,
                 )
 
         say(f"== train {name}: {arch}, {minutes:g} min budget per fit")

@@ -84,6 +84,7 @@ def dagger(
     *,
     rounds: int,
     runs: int = 10,
+    epochs: int = 0,
     progress: bool = True,
     features: Any = None,
     meta: dict[str, Any] | None = None,
@@ -96,6 +97,7 @@ def dagger(
       cfg: the :class:`~neuroflock.learning.train.TrainConfig` of every retraining.
       out: model folder for the final model (None: not saved).
       rounds, runs: number of rounds and new flocks per round.
+      epochs: epoch budget of each retraining (0: ``cfg.epochs``).
       features: the dataset's features if re-encoded (default ``ds.features``).
       meta: the dataset metadata as given to :func:`~neuroflock.learning.train.fit`.
     Returns:
@@ -103,6 +105,8 @@ def dagger(
     """
     from neuroflock.learning.train import fit
 
+    if epochs:
+        cfg = dataclasses.replace(cfg, epochs=epochs)
     base = ds.config
     if model.encoding != (meta or ds.meta).get("encoding", model.encoding):
         raise ValueError("model and dataset encodings differ")

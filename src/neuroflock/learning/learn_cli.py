@@ -7,12 +7,12 @@ imported inside the command functions so that ``neuroflock --help`` stays fast.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from collections.abc import Callable
 from typing import Any
 
 from neuroflock.errors import ConfigError
+from neuroflock.learning.data_cli import ENCODING_CHOICES
 
 
 def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -54,7 +54,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     p.add_argument("--seed", type=int, help="split, init and shuffle seed")
     p.add_argument(
         "--encoding",
-        choices=("relative", "absolute"),
+        choices=ENCODING_CHOICES,
         help="re-encode the dataset's trajectories (default: the dataset's encoding)",
     )
     p.add_argument("--resume", action="store_true", help="fail unless MODEL has a checkpoint")
@@ -156,16 +156,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.dagger:
         from neuroflock.learning.dagger import dagger
 
-        retrain = cfg
-        if args.dagger_epochs:
-            retrain = dataclasses.replace(cfg, epochs=args.dagger_epochs)
         model = dagger(
             model,
             ds,
-            retrain,
+            cfg,
             args.out,
             rounds=args.dagger,
             runs=args.dagger_runs,
+            epochs=args.dagger_epochs,
             progress=not args.quiet,
             features=features,
             meta=meta,
