@@ -171,6 +171,55 @@ def test_dagger_labels_the_learners_states_with_cmpc(tmp_path):
     assert load_model(tmp_path).meta["dagger"] == final.meta["dagger"]
 
 
+class _TeacherData:
+    """A dataset stand-in for DAgger: 3 runs of the known teacher, basic config."""
+
+    def __init__(self):
+        from neuroflock.config import RunConfig, ScenarioConfig
+
+        self.config = RunConfig(scenario=ScenarioConfig(agents=6), runs=3, time=1.5, seed=5)
+        self.features, self.labels = teacher_data(runs=3, k=30, n=6)
+        self.meta = {**META, "seeds": {"seed": 5, "runs": [0, 1, 2]}}
+        self.encoding = "relative"
+
+
+def test_dagger_rounds_are_kept_and_resumed(tmp_path, monkeypatch):
+    """A DAgger run killed after round 2 goes on from its files to the same model."""
+    from neuroflock.learning import dagger as dg
+
+    calls = []
+
+    def fake_rollout(model, cfg):
+        # Stand-in for CMPC: the known teacher on fresh inputs seeded by the new runs.
+        calls.append(cfg.first_run)
+        x, y = teacher_data(runs=cfg.runs, k=30, n=6, seed=cfg.first_run)
+        return x, y, float(cfg.first_run)
+
+    monkeypatch.setattr(dg, "rollout_and_label", fake_rollout)
+    d = _TeacherData()
+    cfg = dataclasses.replace(SMALL, epochs=2)
+    base = fit(d.features, d.labels, d.meta, cfg, progress=False)
+    whole = dg.dagger(base, d, cfg, tmp_path / "a", rounds=3, runs=2, progress=False)
+    assert calls == [3, 5, 7]
+    # The "killed" run: 2 rounds kept, then asked for 3.
+    calls.clear()
+    dg.dagger(base, d, cfg, tmp_path / "b", rounds=2, runs=2, progress=False)
+    assert (tmp_path / "b/dagger/round-002/round.json").is_file()
+    resumed = dg.dagger(base, d, cfg, tmp_path / "b", rounds=3, runs=2, progress=False)
+    assert calls == [3, 5, 7]  # rounds 1 and 2 were read back, not flown again
+    assert resumed.meta["dagger"] == whole.meta["dagger"]
+    for name, w in whole.tensors.items():
+        np.testing.assert_array_equal(resumed.tensors[name], w)
+    assert resumed.meta["data"]["train_runs"] == whole.meta["data"]["train_runs"]
+    # Rounds of another retraining config are refused, --fresh discards them.
+    other = dataclasses.replace(cfg, lr=1e-3)
+    with pytest.raises(ConfigError, match="another base model or training config"):
+        dg.dagger(base, d, other, tmp_path / "b", rounds=1, runs=2, progress=False)
+    calls.clear()
+    dg.dagger(base, d, other, tmp_path / "b", rounds=1, runs=2, progress=False, fresh=True)
+    assert calls == [3] and not (tmp_path / "b/dagger/round-002").exists()
+
+
 def test_lstm_minibatch_counts_samples_not_windows():
     """batch 500 means 500 (state, action) samples per step for both architectures."""
     x, y = teacher_data(runs=4, k=16, n=4)

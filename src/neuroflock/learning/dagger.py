@@ -13,14 +13,24 @@ Round r (Ross et al., 2011, with beta = 0: the learner alone drives the flocks):
 
 Recorded per round in ``model.json`` (``dagger``): the learner's on-policy error
 (mean squared difference between its action and CMPC's on the states it visited,
-accel^2) and the retrained validation metrics. DAgger rounds are not checkpointed:
-an interrupted ``train --dagger`` restarts its rounds from the base model (which is
-checkpointed as usual).
+accel^2) and the retrained validation metrics.
+
+Every finished round is kept in ``OUT/dagger/round-RRR/``: ``data.npz`` (the round's
+features and CMPC labels, read back with ``allow_pickle=False``), ``model/`` (the
+model retrained in that round) and ``round.json`` (written last: the round's record
+and a fingerprint of the base model, the training config and the runs per round).
+Run again, ``dagger`` reuses the finished rounds whose fingerprint matches and goes
+on from the last one: a killed run loses at most the round in progress, and asking
+for more rounds extends a finished run. Rounds of another base model or config stop
+it with a clear error (``fresh=True``, ``train --fresh``, discards them).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import shutil
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -29,7 +39,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.learning.modelio import TrainedModel, save_model
+from neuroflock.errors import ConfigError
+from neuroflock.io import atomic_path, write_json
+from neuroflock.learning.modelio import TrainedModel, load_model, save_model
+
+ROUNDS_DIR = "dagger"
+ROUND_FORMAT = "neuroflock-dagger-round-v1"
 
 
 @partial(jax.jit, static_argnames=("learner", "teacher", "dyn", "steps"))
@@ -88,6 +103,7 @@ def dagger(
     progress: bool = True,
     features: Any = None,
     meta: dict[str, Any] | None = None,
+    fresh: bool = False,
 ) -> TrainedModel:
     """``rounds`` DAgger rounds from ``model`` trained on dataset ``ds``.
 
@@ -100,6 +116,7 @@ def dagger(
       epochs: epoch budget of each retraining (0: ``cfg.epochs``).
       features: the dataset's features if re-encoded (default ``ds.features``).
       meta: the dataset metadata as given to :func:`~neuroflock.learning.train.fit`.
+      fresh: discard the finished rounds kept in ``out`` instead of resuming them.
     Returns:
       The retrained model after the last round.
     """
@@ -118,10 +135,19 @@ def dagger(
     train_runs = list(model.meta["data"]["train_runs"])
     val_runs = list(model.meta["data"]["val_runs"])
     next_run = max(run_ids) + 1 if run_ids else base.first_run + base.runs
+    tag = _fingerprint(model, cfg, runs)
+    kept = _kept_rounds(Path(out) / ROUNDS_DIR, tag, fresh) if out is not None else []
     history = []
     for r in range(rounds):
         rc = dataclasses.replace(base, runs=runs, first_run=next_run, controller="cmpc")
-        f_new, l_new, on_policy = rollout_and_label(model, rc)
+        rdir = Path(out) / ROUNDS_DIR / f"round-{r + 1:03d}" if out is not None else None
+        resumed = r < len(kept)
+        if resumed:
+            with np.load(rdir / "data.npz", allow_pickle=False) as z:
+                f_new, l_new = z["features"], z["labels"]
+            on_policy = kept[r]["on_policy_mse"]
+        else:
+            f_new, l_new, on_policy = rollout_and_label(model, rc)
         first = feats.shape[0]
         feats = np.concatenate([feats, f_new])
         labels = np.concatenate([labels, l_new])
@@ -132,6 +158,12 @@ def dagger(
         run_ids += list(range(next_run, next_run + runs))
         next_run += runs
         seeds["runs"] = run_ids
+        if resumed:
+            model = load_model(rdir / "model")
+            history.append({k: v for k, v in kept[r].items() if k not in ("format", "tag")})
+            if progress:
+                print(f"dagger round {r + 1}/{rounds}: kept from {rdir}", flush=True)
+            continue
         meta_r = dict(meta, seeds=seeds, dagger_rounds=r + 1)
         model = fit(
             feats,
@@ -144,16 +176,17 @@ def dagger(
             split=(np.asarray(train_runs), np.asarray(val_runs)),
         )
         m = model.meta["metrics"]
-        history.append(
-            {
-                "round": r + 1,
-                "new_runs": [int(rc.first_run), int(rc.first_run + runs - 1)],
-                "on_policy_mse": on_policy,
-                "val_loss": m["val_loss"],
-                "val_mse": m["val_mse"],
-                "epochs": m["epochs"],
-            }
-        )
+        entry = {
+            "round": r + 1,
+            "new_runs": [int(rc.first_run), int(rc.first_run + runs - 1)],
+            "on_policy_mse": on_policy,
+            "val_loss": m["val_loss"],
+            "val_mse": m["val_mse"],
+            "epochs": m["epochs"],
+        }
+        history.append(entry)
+        if rdir is not None:
+            _keep_round(rdir, f_new, l_new, model, {"format": ROUND_FORMAT, "tag": tag, **entry})
         if progress:
             print(
                 f"dagger round {r + 1}/{rounds}: on-policy MSE {on_policy:.4g}, "
@@ -164,3 +197,57 @@ def dagger(
     if out is not None:
         save_model(out, model)
     return model
+
+
+def _fingerprint(model: TrainedModel, cfg: Any, runs: int) -> str:
+    """Identity of a DAgger run: the base model's weights, the retraining config, runs."""
+    h = hashlib.sha256()
+    for name in sorted(model.tensors):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(model.tensors[name], np.float32).tobytes())
+    for norm in (model.x_norm, model.y_norm):
+        h.update(np.ascontiguousarray(norm.mean, np.float32).tobytes())
+        h.update(np.ascontiguousarray(norm.std, np.float32).tobytes())
+    # Budgets and patience may change between sessions without changing the rounds.
+    fields = {
+        k: v
+        for k, v in dataclasses.asdict(cfg).items()
+        if k not in ("budget_minutes", "patience", "eval_chunk")
+    }
+    h.update(json.dumps([fields, runs], sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+def _kept_rounds(folder: Path, tag: str, fresh: bool) -> list[dict[str, Any]]:
+    """Records of the finished rounds 1, 2, ... kept in ``folder`` (consecutive, this tag)."""
+    if fresh and folder.exists():
+        shutil.rmtree(folder)
+    kept: list[dict[str, Any]] = []
+    while True:
+        path = folder / f"round-{len(kept) + 1:03d}" / "round.json"
+        if not path.is_file():
+            return kept
+        try:
+            entry = json.loads(path.read_text())
+            ok = entry["format"] == ROUND_FORMAT and entry["round"] == len(kept) + 1
+        except (OSError, ValueError, KeyError, TypeError):
+            ok = False
+        if not ok:
+            raise ConfigError(f"{str(path)!r} is not a DAgger round record of this version")
+        if entry["tag"] != tag:
+            raise ConfigError(
+                f"{str(folder)!r} holds DAgger rounds of another base model or training "
+                "config; use another --out or --fresh to discard them"
+            )
+        kept.append(entry)
+
+
+def _keep_round(
+    rdir: Path, feats: np.ndarray, labels: np.ndarray, model: TrainedModel, entry: dict
+) -> None:
+    """Write one finished round; ``round.json`` last, so a partial round is not reused."""
+    rdir.mkdir(parents=True, exist_ok=True)
+    with atomic_path(rdir / "data.npz") as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, features=feats, labels=labels)
+    save_model(rdir / "model", model)
+    write_json(rdir / "round.json", entry)

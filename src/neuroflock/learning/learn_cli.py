@@ -59,7 +59,9 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     )
     p.add_argument("--resume", action="store_true", help="fail unless MODEL has a checkpoint")
     p.add_argument(
-        "--fresh", action="store_true", help="discard a checkpoint of another config in MODEL"
+        "--fresh",
+        action="store_true",
+        help="discard a checkpoint or DAgger rounds of another config in MODEL",
     )
     p.add_argument(
         "--dagger",
@@ -68,8 +70,9 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         metavar="K",
         help="K DAgger rounds after training: roll out the DNC, label its states with "
         "CMPC, aggregate, retrain from the current weights (each retraining under "
-        "--dagger-epochs and the same --budget-minutes/--patience; rounds are not "
-        "checkpointed) (default 0)",
+        "--dagger-epochs and the same --budget-minutes/--patience). Finished rounds are "
+        "kept in MODEL/dagger/ and reused when run again: a killed run goes on from its "
+        "last round, a larger K extends a finished run (default 0)",
     )
     p.add_argument(
         "--dagger-runs", type=int, default=10, help="flocks rolled out per DAgger round (10)"
@@ -167,6 +170,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             features=features,
             meta=meta,
+            fresh=args.fresh,
         )
     if not args.quiet:
         m = model.meta["metrics"]
