@@ -1,15 +1,27 @@
 """Microseconds per DNC control step (the controller step alone: features + network).
 
-Usage: python benchmarks/dnc.py [--repeats 200] [--arch dnn lstm]
+Usage: python benchmarks/dnc.py [--repeats 200] [--arch dnn lstm] [--dispatch both]
+       [--threads 1]
 
 Cases: 30 agents in one flock; 30 agents per flock in a batch of 100 flocks (reported
 per flock and per batch); 10,000 agents in one flock (neighbours by blocked brute force,
 ``neuroflock.neighbors``). The paper's architectures with freshly initialised weights
 (speed does not depend on the values). Each figure is the median (and the minimum,
 which shows the speed when no other process preempts ours on a shared machine) wall
-time of one call of the jitted ``controller.step`` (dispatch included, compile excluded by a warm-up
-call, result waited for with ``block_until_ready``). XLA uses every core of the machine
-unless ``XLA_FLAGS`` pins it; set ``--threads 1`` to pin one thread (this must happen
+time of one call (compile excluded by a warm-up call, result waited for with
+``block_until_ready``) of two forms of the step:
+
+- ``jit``: ``jax.jit(controller.step)(params, state, carry)``, the weights passed as a
+  pytree at every call (as the simulator's scan uses it);
+- ``compiled``: :func:`neuroflock.controllers.dnc.compile_step`, the weights built into
+  a program compiled ahead of time for the flock's shape (a deployment loop's form).
+
+And under two dispatch modes of JAX on CPU (``--dispatch both`` runs the script once per
+mode, as the mode is fixed when JAX starts): ``async`` (JAX's default: the call returns
+at once, a worker thread runs the program, ``block_until_ready`` waits for it) and
+``sync`` (``jax_cpu_enable_async_dispatch`` off: the program runs in the calling thread).
+For one small step per call, the thread hand-off of async dispatch costs more than the
+step itself on this machine. XLA uses every core unless ``--threads N`` pins it (set
 before JAX starts, so the flag re-executes the script with XLA_FLAGS set).
 """
 
@@ -18,6 +30,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import subprocess
 import sys
 import time
 
@@ -35,25 +48,15 @@ def _timings(fn, args, repeats: int) -> tuple[float, float]:
     return statistics.median(times), min(times)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=200)
-    ap.add_argument("--arch", nargs="+", default=["dnn", "lstm"], choices=["dnn", "lstm"])
-    ap.add_argument("--threads", type=int, default=0, help="pin XLA to N threads (0: all)")
-    args = ap.parse_args()
-    if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
-        env = dict(os.environ, NEUROFLOCK_BENCH_PINNED="1")
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
-            f"intra_op_parallelism_threads={args.threads}"
-        ).strip()
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
-
+def run(arches: list[str], repeats: int, dispatch: str, threads: int) -> None:
+    """Time every case under one dispatch mode and print a line per case and form."""
     import jax
+
+    jax.config.update("jax_cpu_enable_async_dispatch", dispatch == "async")
     import numpy as np
 
     from neuroflock.config import RunConfig, ScenarioConfig
-    from neuroflock.controllers.dnc import make_dnc
+    from neuroflock.controllers.dnc import compile_step, make_dnc
     from neuroflock.learning import models
     from neuroflock.learning.features import feature_size
     from neuroflock.learning.modelio import Normalizer, TrainedModel
@@ -61,9 +64,12 @@ def main() -> None:
 
     scen = get_scenario("basic")
     f = feature_size(scen)
-    threads = f"XLA threads pinned to {args.threads}" if args.threads else "XLA on all cores"
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs, {threads}")
-    for arch in args.arch:
+    pinned = f"XLA threads pinned to {threads}" if threads else "XLA on all cores"
+    print(
+        f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs, "
+        f"{pinned}, {dispatch} dispatch"
+    )
+    for arch in arches:
         spec = models.paper_spec(arch, f, 2)
         ones = Normalizer(np.zeros(f, np.float32), np.ones(f, np.float32), 1e-3)
         out = Normalizer(np.zeros(2, np.float32), np.ones(2, np.float32), 1e-3)
@@ -79,14 +85,44 @@ def main() -> None:
             cfg = RunConfig(scenario=ScenarioConfig(agents=agents), runs=flocks)
             state = initial_state(cfg)
             carry = ctrl.init(params, state)
-            reps = args.repeats if agents * flocks <= 3000 else max(5, args.repeats // 20)
-            sec, best = _timings(step, (params, state, carry), reps)
-            per_flock = f", {1e6 * sec / flocks:7.1f} us per flock" if flocks > 1 else ""
-            print(
-                f"dnc-{arch:4s} {agents:6d} agents x {flocks:3d} flocks: median "
-                f"{1e6 * sec:10.1f} us per control step{per_flock} (min {1e6 * best:.1f} us, "
-                f"{reps} calls)"
+            reps = repeats if agents * flocks <= 3000 else max(5, repeats // 20)
+            forms = (
+                ("jit", step, (params, state, carry)),
+                ("compiled", compile_step(ctrl, params, state), (state, carry)),
             )
+            for form, fn, call_args in forms:
+                sec, best = _timings(fn, call_args, reps)
+                per_flock = f", {1e6 * sec / flocks:7.1f} us per flock" if flocks > 1 else ""
+                print(
+                    f"{dispatch:5s} {form:8s} dnc-{arch:4s} {agents:6d} agents x {flocks:3d} "
+                    f"flocks: median {1e6 * sec:10.1f} us per control step{per_flock} "
+                    f"(min {1e6 * best:.1f} us, {reps} calls)",
+                    flush=True,
+                )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--arch", nargs="+", default=["dnn", "lstm"], choices=["dnn", "lstm"])
+    ap.add_argument("--dispatch", choices=["both", "async", "sync"], default="both")
+    ap.add_argument("--threads", type=int, default=0, help="pin XLA to N threads (0: all)")
+    args = ap.parse_args()
+    if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
+        env = dict(os.environ, NEUROFLOCK_BENCH_PINNED="1")
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
+            f"intra_op_parallelism_threads={args.threads}"
+        ).strip()
+        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+    if args.dispatch == "both":
+        # One process per mode: JAX fixes the mode when its CPU client starts.
+        for mode in ("async", "sync"):
+            cmd = [sys.executable, __file__, "--dispatch", mode, "--repeats", str(args.repeats)]
+            cmd += ["--arch", *args.arch, "--threads", str(args.threads)]
+            subprocess.run(cmd, check=True)
+        return
+    run(args.arch, args.repeats, args.dispatch, args.threads)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import pytest
 from conftest import require
 from neuroflock.cli import main
 from neuroflock.config import RunConfig, ScenarioConfig
-from neuroflock.controllers.dnc import make_dnc
+from neuroflock.controllers.dnc import compile_step, make_dnc
 from neuroflock.errors import FileFormatError
 from neuroflock.learning import models
 from neuroflock.learning.features import feature_size
@@ -113,6 +113,21 @@ def test_onnx_and_numpy_equal_jax(arch, tmp_path):
             for got_np, got_onnx, ref in zip(np_carry, onnx_carry, carry, strict=True):
                 np.testing.assert_allclose(got_np, np.asarray(ref)[b], atol=1e-5)
                 np.testing.assert_allclose(got_onnx, np.asarray(ref)[b], atol=1e-5)
+
+
+@pytest.mark.parametrize("arch", ["dnn", "lstm"])
+def test_compiled_step_with_built_in_weights_equals_the_step(arch):
+    """compile_step: the same actions and carries as ctrl.step; other shapes refused."""
+    _, ctrl, params, visited = closed_loop_states(arch=arch)
+    step = compile_step(ctrl, params, visited[0][0])
+    for state, carry, acc, new_carry in visited:
+        got, got_carry = step(state, carry)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(acc), atol=1e-6)
+        for g, w in zip(got_carry, new_carry, strict=True):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=1e-6)
+    other = initial_state(RunConfig(scenario=ScenarioConfig(agents=13), runs=2))
+    with pytest.raises(TypeError):
+        step(other, ctrl.init(params, other))
 
 
 def test_lstm_stateful_execution_equals_the_windowed_training_pass():

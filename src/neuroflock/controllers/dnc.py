@@ -21,9 +21,11 @@ the model folder ``cfg.model`` by the registered factory.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 
 from neuroflock.config import RunConfig
@@ -81,6 +83,25 @@ def dnc_params(model: TrainedModel) -> dict[str, Any]:
         "y_mean": jnp.asarray(model.y_norm.mean),
         "y_std": jnp.asarray(model.y_norm.std),
     }
+
+
+def compile_step(
+    ctrl: DNC, params: dict[str, Any], state: FlockState
+) -> Callable[[FlockState, tuple], tuple[Array, tuple]]:
+    """The control step for ``state``'s shapes, compiled now, the weights built in.
+
+    For a deployment loop that calls the controller once per control step: the
+    weights and normalisers become constants of the compiled program (no params
+    pytree to flatten and transfer at every call), and the program is compiled here,
+    not at the first step. The result is called as ``step(state, carry) -> (acc,
+    carry)`` with states of the same shapes (``(B, n, d)`` as ``state``; another
+    shape is a TypeError) and the carry from ``ctrl.init``. On CPU, also switch JAX's
+    asynchronous dispatch off at program start
+    (``jax.config.update("jax_cpu_enable_async_dispatch", False)``): handing each
+    small step to a worker thread costs more than the step (``benchmarks/dnc.py``).
+    """
+    fn = jax.jit(lambda s, c: ctrl.step(params, s, c))
+    return fn.lower(state, ctrl.init(params, state)).compile()
 
 
 def check_compatible(model: TrainedModel, scenario: Scenario, agents: int, where: str) -> None:
