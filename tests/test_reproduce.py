@@ -42,6 +42,22 @@ def test_interrupted_stage_keeps_its_files_for_resume(tmp_path):
     assert seen == [True, False]
 
 
+def test_stage_differing_only_in_resumable_keys_keeps_its_files(tmp_path):
+    stage, seen = tmp_path / "stage", []
+
+    def work(folder):
+        seen.append(sorted(p.name for p in folder.iterdir() if not p.name.startswith("stage")))
+        (folder / f"round{len(seen)}").write_text("kept")
+
+    run_stage(stage, {"a": 1, "rounds": 2}, work, print, resumable=("rounds",))
+    run_stage(stage, {"a": 1, "rounds": 4}, work, print, resumable=("rounds",))
+    assert seen == [[], ["round1"]]
+    assert not run_stage(stage, {"a": 1, "rounds": 4}, work, print, resumable=("rounds",))
+    # Any other key still clears the folder.
+    run_stage(stage, {"a": 2, "rounds": 4}, work, print, resumable=("rounds",))
+    assert seen[-1] == []
+
+
 def test_profiles_keep_at_least_ten_runs_and_configs_exist():
     for profile in PROFILES.values():
         assert profile.eval_runs >= 10

@@ -148,32 +148,46 @@ def _hash(spec: dict[str, Any]) -> str:
 
 
 def run_stage(
-    folder: Path, spec: dict[str, Any], work: Callable[[Path], None], log: Callable[[str], None]
+    folder: Path,
+    spec: dict[str, Any],
+    work: Callable[[Path], None],
+    log: Callable[[str], None],
+    resumable: tuple[str, ...] = (),
 ) -> bool:
     """Run ``work(folder)`` unless ``folder/stage.json`` records the same spec as done.
 
     A folder left by a stage with another spec is cleared first; one left by an
     interrupted stage with the same spec is kept, so generation and training resume.
+    So is a folder whose spec differs only in the ``resumable`` keys (work that picks
+    up what it finds, as DAgger's kept rounds when only their number changes).
     Returns True if the stage ran.
     """
     marker = folder / "stage.json"
     h = _hash(spec)
+    base = _hash({k: v for k, v in spec.items() if k not in resumable})
     if marker.exists():
         done = json.loads(marker.read_text())
         if done.get("hash") == h:
             log(f"skip {folder.name}: done with the same config")
             return False
-        shutil.rmtree(folder)
+        if done.get("base") != base:
+            shutil.rmtree(folder)
     started = folder / "stage-started.json"
-    if started.exists() and json.loads(started.read_text()).get("hash") != h:
+    if started.exists() and json.loads(started.read_text()).get("base") != base:
         shutil.rmtree(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    write_json(started, {"hash": h})
+    write_json(started, {"hash": h, "base": base})
     t0 = time.perf_counter()
     work(folder)
     write_json(
         marker,
-        {"hash": h, "spec": spec, "seconds": time.perf_counter() - t0, "version": __version__},
+        {
+            "hash": h,
+            "base": base,
+            "spec": spec,
+            "seconds": time.perf_counter() - t0,
+            "version": __version__,
+        },
     )
     return True
 
@@ -428,13 +442,16 @@ def _data_and_models(
             {
                 "stage": "train",
                 "train": dataclasses.asdict(tcfg),
-                "dagger": [profile.dagger_rounds, profile.dagger_runs, retrain_epochs],
+                "dagger": [profile.dagger_runs, retrain_epochs],
+                "dagger_rounds": profile.dagger_rounds,
                 # The LSTM's minibatch became batch // window windows (was: batch windows).
                 **({"minibatch": "samples"} if lstm else {}),
                 "data": _hash({"c": to_dict(data_cfg)}),
             },
             train_work,
             say,
+            # Kept DAgger rounds are reused when only their number changes.
+            resumable=("dagger_rounds",),
         )
         paths.append(mdir / "model")
     return paths
