@@ -129,11 +129,13 @@ PROFILES = {
         dnn_minutes=15.0,
         lstm_minutes=30.0,
         epochs=60,
-        dagger_rounds=9,
+        # 20 rounds: collision DNN 17.7% over CMPC's diameter after 9 rounds, 9.5% after
+        # 20 (docs/learning.md); kept rounds make a longer run an extension.
+        dagger_rounds=20,
         dagger_runs=20,
-        dagger_epochs=12,
+        dagger_epochs=10,
         lstm_epochs=25,
-        lstm_dagger_epochs=8,
+        lstm_dagger_epochs=12,
         train_seeds=3,
         lstm_scenarios=("basic", "collision", "obstacles", "predator"),
         scenarios=("basic", "collision", "obstacles", "predator"),
