@@ -83,7 +83,7 @@ def main() -> None:
             print(curve_line(args.ref, m))
     print("| round | on-policy MSE | D | SD | D / ref | VC | IC states | seconds |")
     print("|---|---|---|---|---|---|---|---|")
-    curves = []
+    curves, scores = [], []
     for rec, folder in picked:
         t0 = time.perf_counter()
         run = dataclasses.replace(cfg, controller="dnc", model=str(folder))
@@ -96,8 +96,13 @@ def main() -> None:
             flush=True,
         )
         curves.append(curve_line(f"round {rec['round']}", m))
+        scores.append((m.final_diameter_mean, m.ic_count, rec["round"], folder))
     if args.curve:
         print("\n".join(curves))
+    # Model selection on these validation flocks: the smallest diameter without collisions.
+    ok = [x for x in scores if x[1] == 0] or scores
+    d, _, r, folder = min(ok, key=lambda x: x[0])
+    print(f"smallest D without IC on seed {args.seed}: round {r} ({folder}), D {d:.2f}")
 
 
 if __name__ == "__main__":
