@@ -208,12 +208,10 @@ def _fingerprint(model: TrainedModel, cfg: Any, runs: int) -> str:
     for norm in (model.x_norm, model.y_norm):
         h.update(np.ascontiguousarray(norm.mean, np.float32).tobytes())
         h.update(np.ascontiguousarray(norm.std, np.float32).tobytes())
+    from neuroflock.learning.train import SESSION_FIELDS
+
     # Budgets and patience may change between sessions without changing the rounds.
-    fields = {
-        k: v
-        for k, v in dataclasses.asdict(cfg).items()
-        if k not in ("budget_minutes", "patience", "eval_chunk")
-    }
+    fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in SESSION_FIELDS}
     h.update(json.dumps([fields, runs], sort_keys=True).encode())
     return h.hexdigest()[:16]
 

@@ -291,12 +291,16 @@ class _Evaluator:
         return np.asarray(self.fn(params, self.X, self.Y, self.M), np.float64) / self.count
 
 
+SESSION_FIELDS = ("budget_minutes", "patience", "eval_chunk")
+"""TrainConfig fields that may change between sessions of one resumable job."""
+
+
 def _fingerprint(
     cfg: TrainConfig, spec: ModelSpec, shape: tuple, sample: np.ndarray, meta: dict
 ) -> str:
     # Budgets and patience may change on resume; the cosine schedule depends on epochs.
     fields = dataclasses.asdict(cfg)
-    for k in ("budget_minutes", "patience", "eval_chunk"):
+    for k in SESSION_FIELDS:
         fields.pop(k)
     if cfg.lr_schedule != "cosine":
         fields.pop("epochs")
