@@ -45,21 +45,12 @@ def main() -> None:
     b, k, n, f = xn.shape
     spec, w = model.spec, model.spec.window
 
-    def stateful(net, xs):  # xs (K, B * n, F): one scan over the whole run
-        h = jnp.zeros((xs.shape[1], spec.layers, spec.hidden), xs.dtype)
-
-        def body(hc, x):
-            y, h1, c1 = models.lstm_step(spec, net, x, *hc)
-            return (h1, c1), y
-
-        return jax.lax.scan(body, (h, h), xs)[1]
-
-    xs = jnp.asarray(xn.transpose(1, 0, 2, 3).reshape(k, b * n, f))
-    ys = np.asarray(jax.jit(stateful)(p["net"], xs)).reshape(k, b, n, -1).transpose(1, 0, 2, 3)
+    lstm = jax.jit(lambda net, x: models.apply_lstm(spec, net, x))  # from the zero state
+    # The whole run as one sequence per agent: (B, n, K, F), as the controller runs it.
+    ys = np.asarray(lstm(p["net"], jnp.asarray(xn.transpose(0, 2, 1, 3)))).transpose(0, 2, 1, 3)
     kw = (k // w) * w  # windows of W steps from the zero state, as in training
     xw = xn[:, :kw].reshape(b, kw // w, w, n, f).transpose(0, 1, 3, 2, 4)
-    yw = jax.jit(lambda net, x: models.apply_lstm(spec, net, x))(p["net"], jnp.asarray(xw))
-    yw = np.asarray(yw).transpose(0, 1, 3, 2, 4).reshape(b, kw, n, -1)
+    yw = np.asarray(lstm(p["net"], jnp.asarray(xw))).transpose(0, 1, 3, 2, 4).reshape(b, kw, n, -1)
     scale, shift = np.asarray(p["y_std"]), np.asarray(p["y_mean"])
     print(f"{args.model} round {args.round}: {b} flocks x {k} control steps, W = {w}")
     for name, y in (("stateful", ys[:, :kw]), ("windowed", yw)):
