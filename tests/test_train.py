@@ -130,25 +130,31 @@ def test_bad_training_inputs_are_one_line_errors():
         fit(x, y, META, TrainConfig(arch="lstm", window=50), progress=False)
 
 
+class _TeacherData:
+    """A dataset stand-in for DAgger: 3 runs of the known teacher, basic config, seed 5.
+
+    ``k`` control steps of ``agents`` agents (the config's 1.5 time units are 5 control
+    steps: where CMPC really flies the config, ``k`` must be 5).
+    """
+
+    def __init__(self, agents: int, k: int):
+        from neuroflock.config import RunConfig, ScenarioConfig
+
+        self.config = RunConfig(scenario=ScenarioConfig(agents=agents), runs=3, time=1.5, seed=5)
+        self.features, self.labels = teacher_data(runs=3, k=k, n=agents)
+        self.meta = {**META, "seeds": {"seed": 5, "runs": [0, 1, 2]}}
+        self.encoding = "relative"
+
+
 @pytest.mark.slow
 def test_dagger_labels_the_learners_states_with_cmpc(tmp_path):
     """One DAgger round: new runs (new seeds) flown by the DNC, labelled by CMPC."""
-    from neuroflock.config import RunConfig, ScenarioConfig
     from neuroflock.controllers import make_controller
     from neuroflock.learning.dagger import dagger, rollout_and_label
     from neuroflock.learning.features import encode
     from neuroflock.scenarios import get_scenario, initial_state
 
-    class Data:
-        def __init__(self):
-            self.config = RunConfig(scenario=ScenarioConfig(agents=7), runs=3, time=1.5, seed=5)
-            self.features, self.labels = teacher_data(runs=3, k=5, n=7)
-            self.meta = {**META, "seeds": {"seed": 5, "runs": [0, 1, 2]}}
-            self.encoding = "relative"
-
-    data_set = Data()
-
-    d = data_set
+    d = _TeacherData(agents=7, k=5)
     model = fit(d.features, d.labels, d.meta, dataclasses.replace(SMALL, epochs=2), progress=False)
     cfg = dataclasses.replace(d.config, runs=2, first_run=3, controller="cmpc")
     feats, labels, err = rollout_and_label(model, cfg)
@@ -171,18 +177,6 @@ def test_dagger_labels_the_learners_states_with_cmpc(tmp_path):
     assert load_model(tmp_path).meta["dagger"] == final.meta["dagger"]
 
 
-class _TeacherData:
-    """A dataset stand-in for DAgger: 3 runs of the known teacher, basic config."""
-
-    def __init__(self):
-        from neuroflock.config import RunConfig, ScenarioConfig
-
-        self.config = RunConfig(scenario=ScenarioConfig(agents=6), runs=3, time=1.5, seed=5)
-        self.features, self.labels = teacher_data(runs=3, k=30, n=6)
-        self.meta = {**META, "seeds": {"seed": 5, "runs": [0, 1, 2]}}
-        self.encoding = "relative"
-
-
 def test_dagger_rounds_are_kept_and_resumed(tmp_path, monkeypatch):
     """A DAgger run killed after round 2 goes on from its files to the same model."""
     from neuroflock.learning import dagger as dg
@@ -196,7 +190,7 @@ def test_dagger_rounds_are_kept_and_resumed(tmp_path, monkeypatch):
         return x, y, float(cfg.first_run)
 
     monkeypatch.setattr(dg, "rollout_and_label", fake_rollout)
-    d = _TeacherData()
+    d = _TeacherData(agents=6, k=30)
     cfg = dataclasses.replace(SMALL, epochs=2)
     base = fit(d.features, d.labels, d.meta, cfg, progress=False)
     whole = dg.dagger(base, d, cfg, tmp_path / "a", rounds=3, runs=2, progress=False)
