@@ -11,7 +11,7 @@ round started from, the final diameter (mean, SD), VC and IC states.
 Usage::
 
     python benchmarks/dagger_rounds.py runs/models/collision-dnn-k --runs 20 [--every 2]
-        [--agents 35] [--ref cmpc]
+        [--agents 35] [--ref cmpc] [--first 31] [--last 40]
 
 ``--ref cmpc`` also flies CMPC on the same flocks for the ratio column; ``--curve``
 adds a line per model with the mean diameter at t = 3, 10, 20, 40, 70, 100.
@@ -44,6 +44,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2)
     ap.add_argument("--agents", type=int, default=0, help="flock size (0: the config's)")
     ap.add_argument("--every", type=int, default=1, help="every k-th round (and the last)")
+    ap.add_argument("--first", type=int, default=1, help="skip the rounds before this one")
+    ap.add_argument("--last", type=int, default=0, help="skip the rounds after this one")
     ap.add_argument("--ref", default="", help="a reference controller, e.g. cmpc")
     ap.add_argument("--curve", action="store_true", help="diameter over time per model")
     args = ap.parse_args()
@@ -53,10 +55,12 @@ def main() -> None:
     from neuroflock.learning.modelio import load_model
 
     rounds = sorted((args.model / "dagger").glob("round-*/round.json"))
+    # Rounds are numbered from 1 without gaps (train --dagger writes them in order).
+    rounds = rounds[args.first - 1 : args.last or None]
     if rounds:
         picked = [
             (json.loads(p.read_text()), p.parent / "model")
-            for i, p in enumerate(rounds, 1)
+            for i, p in enumerate(rounds, args.first)
             if i % args.every == 0 or p == rounds[-1]
         ]
     else:  # a model without kept rounds: its own record of the last round, if any
