@@ -91,6 +91,7 @@ def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
         dagger_rounds=1,
         dagger_runs=2,
         dagger_epochs=1,
+        lstm_dagger_rounds=2,
         scenarios=("basic",),
         sizes=(6,),
         data3d_runs=2,
@@ -106,6 +107,8 @@ def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
         assert text in page
     model = json.loads((tmp_path / "models" / "basic-dnn" / "model" / "model.json").read_text())
     assert len(model["dagger"]) == 1
+    lstm = json.loads((tmp_path / "models" / "basic-lstm" / "model" / "model.json").read_text())
+    assert len(lstm["dagger"]) == 2  # the LSTM's own round count
     # A rerun skips every stage.
     said = []
     rep.reproduce("micro", tmp_path, only=("basic", "fig5"), log=said.append)

@@ -94,6 +94,8 @@ class Profile:
     """The LSTM's first-fit epochs (0: ``epochs``); an LSTM epoch costs ~5 DNN epochs."""
     lstm_dagger_epochs: int = 0
     """The LSTM's epochs per DAgger retraining (0: ``dagger_epochs``)."""
+    lstm_dagger_rounds: int = 0
+    """The LSTM's DAgger rounds (0: ``dagger_rounds``)."""
 
 
 PROFILES = {
@@ -136,6 +138,9 @@ PROFILES = {
         dagger_epochs=10,
         lstm_epochs=25,
         lstm_dagger_epochs=12,
+        # The LSTMs improve more slowly: collision LSTM 13.1% over CMPC after 20 rounds,
+        # 9.3% after 40 (docs/learning.md).
+        lstm_dagger_rounds=40,
         train_seeds=3,
         lstm_scenarios=("basic", "collision", "obstacles", "predator"),
         scenarios=("basic", "collision", "obstacles", "predator"),
@@ -335,7 +340,9 @@ def reproduce(
         f"DNN budget {profile.dnn_minutes:g} min, LSTM {profile.lstm_minutes:g} min per fit; "
         f"Adam lr 1e-3 with cosine decay, {profile.epochs} epochs, then "
         f"{profile.dagger_rounds} DAgger rounds of {profile.dagger_runs} learner-flown "
-        f"flocks labelled by CMPC ({profile.dagger_epochs} epochs each).",
+        f"flocks labelled by CMPC ({profile.dagger_epochs} epochs each; LSTM "
+        f"{profile.lstm_dagger_rounds or profile.dagger_rounds} rounds, "
+        f"{profile.lstm_dagger_epochs or profile.dagger_epochs} epochs each).",
         "Step times: median wall-clock ms of one jitted control step for one flock on this "
         "machine; the paper's are mean CPU ms on theirs.",
     ]
@@ -422,17 +429,20 @@ def _data_and_models(
             epochs=(lstm and profile.lstm_epochs) or profile.epochs,
         )
         retrain_epochs = (lstm and profile.lstm_dagger_epochs) or profile.dagger_epochs
+        rounds = (lstm and profile.lstm_dagger_rounds) or profile.dagger_rounds
 
-        def train_work(folder: Path, t: TrainConfig = tcfg, re: int = retrain_epochs) -> None:
+        def train_work(
+            folder: Path, t: TrainConfig = tcfg, re: int = retrain_epochs, k: int = rounds
+        ) -> None:
             ds = open_dataset(data_dir / "store")
             model = fit(ds.features, ds.labels, ds.meta, t, folder / "model")
-            if profile.dagger_rounds:
+            if k:
                 dagger(
                     model,
                     ds,
                     t,
                     folder / "model",
-                    rounds=profile.dagger_rounds,
+                    rounds=k,
                     runs=profile.dagger_runs,
                     epochs=re,
                 )
@@ -445,7 +455,7 @@ def _data_and_models(
                 "stage": "train",
                 "train": dataclasses.asdict(tcfg),
                 "dagger": [profile.dagger_runs, retrain_epochs],
-                "dagger_rounds": profile.dagger_rounds,
+                "dagger_rounds": rounds,
                 # The LSTM's minibatch became batch // window windows (was: batch windows).
                 **({"minibatch": "samples"} if lstm else {}),
                 "data": _hash({"c": to_dict(data_cfg)}),
