@@ -139,8 +139,8 @@ PROFILES = {
         lstm_epochs=25,
         lstm_dagger_epochs=12,
         # The LSTMs improve more slowly: collision LSTM 13.1% over CMPC after 20 rounds,
-        # 9.3% after 40 (docs/learning.md).
-        lstm_dagger_rounds=40,
+        # 9.3% after 40; basic LSTM 11.5% after 40, 9.9% after 50 (docs/learning.md).
+        lstm_dagger_rounds=50,
         train_seeds=3,
         lstm_scenarios=("basic", "collision", "obstacles", "predator"),
         scenarios=("basic", "collision", "obstacles", "predator"),
