@@ -54,9 +54,11 @@ def main() -> None:
     from neuroflock.evaluation.reproduce import EVALUATIONS, paper_config
     from neuroflock.learning.modelio import load_model
 
-    rounds = sorted((args.model / "dagger").glob("round-*/round.json"))
+    kept = sorted((args.model / "dagger").glob("round-*/round.json"))
     # Rounds are numbered from 1 without gaps (train --dagger writes them in order).
-    rounds = rounds[args.first - 1 : args.last or None]
+    rounds = kept[args.first - 1 : args.last or None]
+    if kept and not rounds:
+        raise SystemExit(f"{args.model}: no kept round in {args.first}..{args.last or len(kept)}")
     if rounds:
         picked = [
             (json.loads(p.read_text()), p.parent / "model")

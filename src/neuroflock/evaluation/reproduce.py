@@ -97,6 +97,15 @@ class Profile:
     lstm_dagger_rounds: int = 0
     """The LSTM's DAgger rounds (0: ``dagger_rounds``)."""
 
+    def retraining(self, arch: str) -> tuple[int, int]:
+        """``(DAgger rounds, epochs per retraining)`` of ``arch`` (the LSTM's own if set)."""
+        if arch == "lstm":
+            return (
+                self.lstm_dagger_rounds or self.dagger_rounds,
+                self.lstm_dagger_epochs or self.dagger_epochs,
+            )
+        return self.dagger_rounds, self.dagger_epochs
+
 
 PROFILES = {
     "quick": Profile(
@@ -333,6 +342,7 @@ def reproduce(
             say,
         )
         sizes_rows = json.loads((folder / "sizes.json").read_text())["rows"]
+    lstm_rounds, lstm_epochs = profile.retraining("lstm")
     notes = [
         f"profile {profile.name}: training data {profile.data_runs} runs x "
         f"{profile.data_time:g} time units per scenario (seed {TRAIN_SEED}); evaluation "
@@ -341,8 +351,7 @@ def reproduce(
         f"Adam lr 1e-3 with cosine decay, {profile.epochs} epochs, then "
         f"{profile.dagger_rounds} DAgger rounds of {profile.dagger_runs} learner-flown "
         f"flocks labelled by CMPC ({profile.dagger_epochs} epochs each; LSTM "
-        f"{profile.lstm_dagger_rounds or profile.dagger_rounds} rounds, "
-        f"{profile.lstm_dagger_epochs or profile.dagger_epochs} epochs each).",
+        f"{lstm_rounds} rounds, {lstm_epochs} epochs each).",
         "Step times: median wall-clock ms of one jitted control step for one flock on this "
         "machine; the paper's are mean CPU ms on theirs.",
     ]
@@ -428,8 +437,7 @@ def _data_and_models(
             lr_schedule="cosine",
             epochs=(lstm and profile.lstm_epochs) or profile.epochs,
         )
-        retrain_epochs = (lstm and profile.lstm_dagger_epochs) or profile.dagger_epochs
-        rounds = (lstm and profile.lstm_dagger_rounds) or profile.dagger_rounds
+        rounds, retrain_epochs = profile.retraining(arch)
 
         def train_work(
             folder: Path, t: TrainConfig = tcfg, re: int = retrain_epochs, k: int = rounds
