@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from neuroflock.api import simulate
-from neuroflock.config import RunConfig, override
+from neuroflock.core.config import RunConfig, override
 
 CALIBRATION_SEED = 1000
 EVALUATION_SEED = 0

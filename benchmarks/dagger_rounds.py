@@ -51,8 +51,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from neuroflock.api import simulate
-    from neuroflock.evaluation.reproduce import EVALUATIONS, paper_config
     from neuroflock.learning.modelio import load_model
+    from neuroflock.workflows.reproduce import EVALUATIONS, paper_config
 
     kept = sorted((args.model / "dagger").glob("round-*/round.json"))
     # Rounds are numbered from 1 without gaps (train --dagger writes them in order).

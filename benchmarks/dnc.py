@@ -5,7 +5,7 @@ Usage: python benchmarks/dnc.py [--repeats 200] [--arch dnn lstm] [--dispatch bo
 
 Cases: 30 agents in one flock; 30 agents per flock in a batch of 100 flocks (reported
 per flock and per batch); 10,000 agents in one flock (neighbours by blocked brute force,
-``neuroflock.neighbors``). The paper's architectures with freshly initialised weights
+``neuroflock.core.neighbors``). The paper's architectures with freshly initialised weights
 (speed does not depend on the values). Each figure is the median (and the minimum,
 which shows the speed when no other process preempts ours on a shared machine) wall
 time of one call (compile excluded by a warm-up call, result waited for with
@@ -55,8 +55,8 @@ def run(arches: list[str], repeats: int, dispatch: str, threads: int) -> None:
     jax.config.update("jax_cpu_enable_async_dispatch", dispatch == "async")
     import numpy as np
 
-    from neuroflock.config import RunConfig, ScenarioConfig
     from neuroflock.controllers.dnc import compile_step, make_dnc
+    from neuroflock.core.config import RunConfig, ScenarioConfig
     from neuroflock.learning import models
     from neuroflock.learning.features import feature_size
     from neuroflock.learning.modelio import Normalizer, TrainedModel

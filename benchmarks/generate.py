@@ -43,9 +43,9 @@ def main() -> None:
 
     import jax
 
-    from neuroflock.cli import enable_compilation_cache
-    from neuroflock.config import RunConfig, ScenarioConfig, override
-    from neuroflock.learning.dataset import generate, open_dataset
+    from neuroflock.commands.common import enable_compilation_cache
+    from neuroflock.core.config import RunConfig, ScenarioConfig, override
+    from neuroflock.workflows.dataset import generate, open_dataset
 
     enable_compilation_cache()
     cfg = RunConfig(

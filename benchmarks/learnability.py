@@ -51,10 +51,10 @@ def main() -> None:
     ap.add_argument("--skip-from", type=int, default=0, help="ignore control steps before")
     args = ap.parse_args()
 
-    from neuroflock.config import RunConfig, override, validate
-    from neuroflock.evaluation.metrics import diameter, velocity_convergence
-    from neuroflock.learning.dataset import generate, open_dataset
-    from neuroflock.learning.train import TrainConfig, fit, split_runs
+    from neuroflock.core.config import RunConfig, override, validate
+    from neuroflock.core.metrics import diameter, velocity_convergence
+    from neuroflock.workflows.dataset import generate, open_dataset
+    from neuroflock.workflows.train import TrainConfig, fit, split_runs
 
     cfg = RunConfig()
     cfg = override(

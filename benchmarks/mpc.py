@@ -34,8 +34,8 @@ import statistics  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from neuroflock.config import RunConfig, override  # noqa: E402
-from neuroflock.evaluation.evaluate import time_control_step  # noqa: E402
+from neuroflock.core.config import RunConfig, override  # noqa: E402
+from neuroflock.workflows.evaluate import time_control_step  # noqa: E402
 
 
 def time_controller(cfg: RunConfig, batch: int, repeats: int) -> dict[str, float]:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from neuroflock.config import QuadrotorConfig
+from neuroflock.core.config import QuadrotorConfig
 from neuroflock.plants.quadrotor import hover_speed, step_response
 
 STEPS = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}

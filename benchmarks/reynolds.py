@@ -3,7 +3,7 @@
 Usage: python benchmarks/reynolds.py [--steps 100] [--repeats 5]
 
 Cases: 30 agents x 100 flocks, and 10,000 agents x 1 flock. Neighbours at 10,000
-agents are found by blocked brute force (``neuroflock.neighbors``: 256 query rows at a
+agents are found by blocked brute force (``neuroflock.core.neighbors``: 256 query rows at a
 time against all agents, so memory is 256 x n, never n x n). Compile time is excluded
 (one warm-up call). XLA uses all cores of this machine (2) unless XLA_FLAGS pins it.
 """
@@ -16,8 +16,8 @@ import time
 
 import jax
 
-from neuroflock.config import RunConfig, ScenarioConfig
 from neuroflock.controllers import make_controller
+from neuroflock.core.config import RunConfig, ScenarioConfig
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import get_scenario, initial_state
 from neuroflock.simulation import _run_chunk, make_dynamics

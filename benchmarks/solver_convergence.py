@@ -50,10 +50,10 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from neuroflock.config import override
     from neuroflock.controllers import make_controller
-    from neuroflock.learning.dataset import open_dataset
+    from neuroflock.core.config import override
     from neuroflock.scenarios import get_scenario, initial_state
+    from neuroflock.workflows.dataset import open_dataset
 
     ds = open_dataset(args.data)
     steps = [int(k) for k in args.steps.split(",")]

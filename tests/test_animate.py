@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from neuroflock.simulation import Trajectory
+from neuroflock.core.trajectory import Trajectory
 from neuroflock.viz.animate import animate, frame_steps, snapshot
 
 B, N, D, ETA, K = 2, 5, 2, 3, 6

@@ -11,9 +11,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from neuroflock.cli import main
-from neuroflock.config import RunConfig, dumps_toml, load_config
-from neuroflock.io import atomic_path, load_trajectory
+from neuroflock.commands.cli import main
+from neuroflock.core.config import RunConfig, dumps_toml, load_config
+from neuroflock.core.io import atomic_path, load_trajectory
 
 
 @pytest.fixture(scope="module")
@@ -177,7 +177,7 @@ def test_console_script_exit_status(tmp_path):
         [
             sys.executable,
             "-m",
-            "neuroflock.cli",
+            "neuroflock.commands.cli",
             "simulate",
             "basic",
             "--time",

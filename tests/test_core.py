@@ -13,17 +13,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from neuroflock.config import PlantConfig, RunConfig, ScenarioConfig
 from neuroflock.controllers import make_controller
-from neuroflock.evaluation.metrics import components, diameter, velocity_convergence
-from neuroflock.neighbors import knn
+from neuroflock.core.config import PlantConfig, RunConfig, ScenarioConfig
+from neuroflock.core.metrics import components, diameter, velocity_convergence
+from neuroflock.core.neighbors import knn
+from neuroflock.core.state import bound_norm
 from neuroflock.plants import make_plant
 from neuroflock.plants.point_mass import point_mass_substeps
 from neuroflock.scenarios import get_scenario, initial_state
 from neuroflock.scenarios.predator import pursuit_acceleration
 from neuroflock.scenarios.sampling import run_rng, safe_distance, sample_positions
 from neuroflock.simulation import make_dynamics, run_closed_loop
-from neuroflock.state import bound_norm
 
 PLANT = PlantConfig()
 
@@ -167,7 +167,7 @@ def test_knn_matches_brute_force_and_breaks_ties_by_index():
 @pytest.mark.parametrize("layout", ["dense", "sparse", "lattice", "clustered", "3d"])
 def test_large_flock_knn_paths_equal_dense(monkeypatch, layout):
     """Grid candidates, their exact patching and the blocked fallback all give the dense answer."""
-    import neuroflock.neighbors as nb
+    import neuroflock.core.neighbors as nb
 
     rng = np.random.default_rng(1)
     if layout == "dense":

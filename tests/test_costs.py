@@ -451,7 +451,7 @@ def test_horizon_costs_sum_stages_and_weight_effort() -> None:
 
 
 def test_default_weights_come_from_the_configs() -> None:
-    from neuroflock.config import MPCConfig, ScenarioConfig
+    from neuroflock.core.config import MPCConfig, ScenarioConfig
 
     w, m, sc = obj.CostWeights(), MPCConfig(), ScenarioConfig()
     fields = ("omega", "r", "smooth_cutoff", "rho", "penalty_form", "omega_t", "lam")

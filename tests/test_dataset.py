@@ -20,14 +20,14 @@ import pytest
 
 from conftest import require
 from neuroflock.api import simulate
-from neuroflock.cli import main
-from neuroflock.config import RunConfig, ScenarioConfig
-from neuroflock.errors import ConfigError, FileFormatError, NeuroflockError
-from neuroflock.learning import dataset as ds_mod
-from neuroflock.learning.dataset import ARRAYS, generate, open_dataset
+from neuroflock.commands.cli import main
+from neuroflock.core.config import RunConfig, ScenarioConfig
+from neuroflock.core.errors import ConfigError, FileFormatError, NeuroflockError
+from neuroflock.core.state import FlockState
 from neuroflock.learning.features import encode
 from neuroflock.scenarios import get_scenario
-from neuroflock.state import FlockState
+from neuroflock.workflows import dataset as ds_mod
+from neuroflock.workflows.dataset import ARRAYS, generate, open_dataset
 
 # 3 runs in chunks of 2: the second chunk is short (padded to the batch shape).
 _BASE = RunConfig(
@@ -182,7 +182,7 @@ def test_killed_run_resumes_to_the_identical_store(reference, tmp_path, monkeypa
     script = textwrap.dedent(
         f"""
         import sys, time
-        import neuroflock.learning.dataset as d
+        import neuroflock.workflows.dataset as d
         mark = d._mark_done
         def slow_mark(group, chunk):
             if chunk == 1:
@@ -190,7 +190,7 @@ def test_killed_run_resumes_to_the_identical_store(reference, tmp_path, monkeypa
                 time.sleep(600)
             mark(group, chunk)
         d._mark_done = slow_mark
-        from neuroflock.cli import main
+        from neuroflock.commands.cli import main
         sys.exit(main({[*ARGV, "--out", str(out)]!r}))
         """
     )
@@ -233,7 +233,7 @@ def test_killed_run_resumes_to_the_identical_store(reference, tmp_path, monkeypa
 
 
 def _info_text(path: Path) -> str:
-    from neuroflock.learning.data_cli import format_info
+    from neuroflock.commands.data import format_info
 
     return format_info(open_dataset(path).info())
 

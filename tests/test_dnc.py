@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from conftest import require
-from neuroflock.cli import main
-from neuroflock.config import RunConfig, ScenarioConfig
+from neuroflock.commands.cli import main
 from neuroflock.controllers.dnc import compile_step, make_dnc
-from neuroflock.errors import FileFormatError
+from neuroflock.core.config import RunConfig, ScenarioConfig
+from neuroflock.core.errors import FileFormatError
 from neuroflock.learning import models
 from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import (
@@ -89,7 +89,7 @@ def closed_loop_states(agents: int = 12, flocks: int = 2, steps: int = WINDOW, a
 @pytest.mark.parametrize("arch", ["dnn", "lstm"])
 def test_onnx_and_numpy_equal_jax(arch, tmp_path):
     ort = require("onnxruntime")
-    from neuroflock.learning.export import export_onnx
+    from neuroflock.workflows.export import export_onnx
 
     model, ctrl, _, visited = closed_loop_states(arch=arch)
     path = export_onnx(model, tmp_path / "step.onnx")
@@ -166,7 +166,7 @@ def test_save_then_load_gives_identical_outputs(arch, saved):
 
 def test_dnc_flies_the_closed_loop_within_amax(saved, tmp_path):
     """``neuroflock simulate basic --controller dnc --model MODEL``, accelerations <= amax."""
-    from neuroflock.io import load_trajectory
+    from neuroflock.core.io import load_trajectory
 
     args = ["simulate", "basic", "--controller", "dnc", "--model", str(saved["dnn"])]
     args += ["--agents", "10", "--runs", "2", "--time", "3", "--seed", "1"]
@@ -266,7 +266,7 @@ def test_cli_rejects_bad_and_mismatched_models_with_status_2(saved, tmp_path, ca
 
 
 class FakeDataset:
-    """What ``neuroflock.learning.dataset.open_dataset`` returns, for a CLI test."""
+    """What ``neuroflock.workflows.dataset.open_dataset`` returns, for a CLI test."""
 
     def __init__(self, runs: int = 4, k: int = 12, n: int = 8):
         rng = np.random.default_rng(0)
@@ -286,9 +286,9 @@ class FakeDataset:
 
 def test_cli_train_and_export(tmp_path, monkeypatch, capsys):
     pytest.importorskip("onnx")
-    import neuroflock.learning.dataset as dataset
+    import neuroflock.commands.learn as learn
 
-    monkeypatch.setattr(dataset, "open_dataset", lambda path: FakeDataset())
+    monkeypatch.setattr(learn, "open_dataset", lambda path: FakeDataset())
     model = tmp_path / "model"
     args = ["--hidden", "8", "--layers", "1", "--epochs", "2", "--batch", "32", "--lr", "1e-3"]
     assert main(["train", "DATA", "--arch", "dnn", "--out", str(model), *args]) == 0

@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 
 from neuroflock.api import trajectory_metrics
-from neuroflock.config import RunConfig, ScenarioConfig, from_dict
-from neuroflock.errors import ConfigError
-from neuroflock.evaluation.evaluate import (
+from neuroflock.core.config import RunConfig, ScenarioConfig, from_dict
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.io import load_trajectory
+from neuroflock.workflows.evaluate import (
     ControllerSpec,
     check_seeds,
     evaluate,
     parse_controllers,
 )
-from neuroflock.evaluation.stats import bootstrap_mean, paired_difference
-from neuroflock.io import load_trajectory
+from neuroflock.workflows.stats import bootstrap_mean, paired_difference
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,7 @@ def test_bootstrap_interval_covers_mean_and_pairs():
 
 
 def test_compare_plants_fig5(tmp_path):
-    from neuroflock.evaluation.plants import compare_plants
+    from neuroflock.workflows.compare_plants import compare_plants
 
     cfg = RunConfig(scenario=ScenarioConfig(name="basic3d", agents=6), runs=2, time=3.0)
     comp = compare_plants(cfg, parse_controllers("reynolds"), tmp_path)

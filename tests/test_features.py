@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from neuroflock.config import RunConfig, ScenarioConfig
+from neuroflock.core.config import RunConfig, ScenarioConfig
+from neuroflock.core.state import FlockState
 from neuroflock.learning import features
 from neuroflock.learning.features import (
     ENCODINGS,
@@ -19,7 +20,6 @@ from neuroflock.learning.features import (
     feature_size,
 )
 from neuroflock.scenarios import get_scenario, initial_state
-from neuroflock.state import FlockState
 
 SCENARIOS = ("basic", "collision", "obstacles", "predator", "basic3d")
 

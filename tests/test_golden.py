@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_dnc import make_model
 
 from neuroflock.api import simulate
-from neuroflock.config import RunConfig, ScenarioConfig
+from neuroflock.core.config import RunConfig, ScenarioConfig
 from neuroflock.learning.modelio import save_model
+from test_dnc import make_model
 
 GOLDEN = Path(__file__).parent / "golden" / "closed_loop.json"
 REGEN = os.environ.get("NEUROFLOCK_REGEN_GOLDEN") == "1"

@@ -18,13 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from neuroflock.config import MPCConfig, RunConfig, ScenarioConfig, override
 from neuroflock.controllers import make_controller
 from neuroflock.controllers import mpc as mpc_mod
 from neuroflock.controllers.solver import RULES, autodiff, project, solve
+from neuroflock.core.config import MPCConfig, RunConfig, ScenarioConfig, override
+from neuroflock.core.state import FlockState
 from neuroflock.scenarios import get_scenario
 from neuroflock.scenarios.obstacles import signed_distance_and_closest
-from neuroflock.state import FlockState
 
 N = 8
 T = 3

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from neuroflock.config import (
+from neuroflock.controllers import make_controller
+from neuroflock.core.config import (
     PlantConfig,
     QuadrotorConfig,
     RunConfig,
@@ -19,8 +20,7 @@ from neuroflock.config import (
     from_dict,
     override,
 )
-from neuroflock.controllers import make_controller
-from neuroflock.errors import ConfigError
+from neuroflock.core.errors import ConfigError
 from neuroflock.plants import PointMass, Quadrotor, make_plant
 from neuroflock.plants.quadrotor import (
     fly_jit,

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from neuroflock.api import trajectory_metrics
-from neuroflock.config import RunConfig, ScenarioConfig, from_dict
-from neuroflock.evaluation.evaluate import evaluate, parse_controllers
-from neuroflock.evaluation.report import claims, load_evaluation, write_report
-from neuroflock.io import load_trajectory
+from neuroflock.core.config import RunConfig, ScenarioConfig, from_dict
+from neuroflock.core.io import load_trajectory
+from neuroflock.workflows.evaluate import evaluate, parse_controllers
+from neuroflock.workflows.report import claims, load_evaluation, write_report
 
 
 @pytest.fixture(scope="module")

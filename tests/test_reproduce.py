@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from neuroflock.errors import ConfigError
-from neuroflock.evaluation.reproduce import EVALUATIONS, PROFILES, eval_config, run_stage
+from neuroflock.core.errors import ConfigError
+from neuroflock.workflows.reproduce import EVALUATIONS, PROFILES, eval_config, run_stage
 
 
 def test_stage_skips_same_spec_and_reruns_changed_spec(tmp_path):
@@ -78,7 +78,7 @@ def test_missing_config_dir_is_a_clear_error(tmp_path):
 def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
     import dataclasses
 
-    from neuroflock.evaluation import reproduce as rep
+    from neuroflock.workflows import reproduce as rep
 
     micro = dataclasses.replace(
         PROFILES["quick"],
@@ -117,7 +117,7 @@ def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
 
 
 def test_only_takes_known_keys(tmp_path):
-    from neuroflock.evaluation.reproduce import reproduce
+    from neuroflock.workflows.reproduce import reproduce
 
     with pytest.raises(ConfigError, match="unknown evaluation"):
         reproduce("quick", tmp_path, only=("basic", "tabel1"))

@@ -7,10 +7,10 @@ import json
 import pytest
 
 from neuroflock.api import simulate
-from neuroflock.config import RunConfig, ScenarioConfig
-from neuroflock.errors import ConfigError
-from neuroflock.evaluation.evaluate import ControllerSpec
-from neuroflock.evaluation.sizes import size_sweep
+from neuroflock.core.config import RunConfig, ScenarioConfig
+from neuroflock.core.errors import ConfigError
+from neuroflock.workflows.evaluate import ControllerSpec
+from neuroflock.workflows.sizes import size_sweep
 
 
 def test_sweep_matches_simulate_and_skips_large_mpc(tmp_path):

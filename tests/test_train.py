@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from neuroflock.errors import ConfigError
+from neuroflock.core.errors import ConfigError
 from neuroflock.learning.modelio import load_model
-from neuroflock.learning.train import CHECKPOINT_FILE, TrainConfig, fit, split_runs
+from neuroflock.workflows.train import CHECKPOINT_FILE, TrainConfig, fit, split_runs
 
 META = {
     "config": {"scenario": {"name": "basic"}, "plant": {"amax": 1.5}},
@@ -138,7 +138,7 @@ class _TeacherData:
     """
 
     def __init__(self, agents: int, k: int):
-        from neuroflock.config import RunConfig, ScenarioConfig
+        from neuroflock.core.config import RunConfig, ScenarioConfig
 
         self.config = RunConfig(scenario=ScenarioConfig(agents=agents), runs=3, time=1.5, seed=5)
         self.features, self.labels = teacher_data(runs=3, k=k, n=agents)
@@ -150,9 +150,9 @@ class _TeacherData:
 def test_dagger_labels_the_learners_states_with_cmpc(tmp_path):
     """One DAgger round: new runs (new seeds) flown by the DNC, labelled by CMPC."""
     from neuroflock.controllers import make_controller
-    from neuroflock.learning.dagger import dagger, rollout_and_label
     from neuroflock.learning.features import encode
     from neuroflock.scenarios import get_scenario, initial_state
+    from neuroflock.workflows.dagger import dagger, rollout_and_label
 
     d = _TeacherData(agents=7, k=5)
     model = fit(d.features, d.labels, d.meta, dataclasses.replace(SMALL, epochs=2), progress=False)
@@ -179,7 +179,7 @@ def test_dagger_labels_the_learners_states_with_cmpc(tmp_path):
 
 def test_dagger_rounds_are_kept_and_resumed(tmp_path, monkeypatch):
     """A DAgger run killed after round 2 goes on from its files to the same model."""
-    from neuroflock.learning import dagger as dg
+    from neuroflock.workflows import dagger as dg
 
     calls = []
 

@@ -4,9 +4,8 @@ The public API mirrors the CLI: :func:`simulate` runs a config, :func:`save_resu
 writes its files, :func:`load_config` reads a TOML config.
 """
 
-from neuroflock._version import __version__
 from neuroflock.api import Result, save_result, simulate, trajectory_metrics
-from neuroflock.config import (
+from neuroflock.core.config import (
     PlantConfig,
     ReynoldsConfig,
     RunConfig,
@@ -14,7 +13,8 @@ from neuroflock.config import (
     load_config,
     override,
 )
-from neuroflock.errors import NeuroflockError
+from neuroflock.core.errors import NeuroflockError
+from neuroflock.core.version import __version__
 
 __all__ = [
     "NeuroflockError",

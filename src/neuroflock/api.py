@@ -12,14 +12,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from neuroflock._version import __version__
-from neuroflock.config import RunConfig, dumps_toml, to_dict, validate
-from neuroflock.controllers import make_controller
-from neuroflock.evaluation.metrics import Metrics, compute_metrics
-from neuroflock.io import save_trajectory, write_json, write_text
+from neuroflock.controllers import controller_names, make_controller
+from neuroflock.core.config import RunConfig, dumps_toml, to_dict, validate
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.io import save_trajectory, write_json, write_text
+from neuroflock.core.metrics import Metrics, compute_metrics
+from neuroflock.core.trajectory import Trajectory
+from neuroflock.core.version import __version__
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import get_scenario, initial_state
-from neuroflock.simulation import Trajectory, make_dynamics, run_closed_loop
+from neuroflock.simulation import make_dynamics, run_closed_loop
 
 
 @dataclass(frozen=True)
@@ -66,8 +68,6 @@ def trajectory_metrics(traj: Trajectory, cfg: RunConfig) -> Metrics:
 
 def check_config(cfg: RunConfig) -> RunConfig:
     """Validate ranges and names (scenario, controller, plant) before any work starts."""
-    from neuroflock.controllers import controller_names
-    from neuroflock.errors import ConfigError
 
     validate(cfg)
     scen = get_scenario(cfg.scenario.name)

@@ -19,10 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from neuroflock.controllers.base import Carry, Controller, Params
+from neuroflock.core.state import Array, FlockState, bound_norm
+from neuroflock.core.trajectory import Trajectory
 from neuroflock.plants.point_mass import point_mass_substeps
 from neuroflock.scenarios import Scenario
 from neuroflock.scenarios.predator import pursuit_acceleration
-from neuroflock.state import Array, FlockState, bound_norm
 
 
 @dataclass(frozen=True)
@@ -33,43 +34,6 @@ class Dynamics:
     predator_vmax: float
     predator_amax: float
     has_predator: bool
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """A batch of closed-loop trajectories as NumPy arrays, batch first.
-
-    - ``pos``, ``vel``: ``(B, S+1, n, d)`` at every time step, S = K * eta (index 0 is
-      the initial state);
-    - ``acc``: ``(B, K, n, d)`` bounded accelerations applied at each control step;
-    - ``pred_pos``, ``pred_vel``: ``(B, S+1, P, d)``;
-    - ``obstacles``: ``(B, M, 6)``; ``target``: ``(B, d)``;
-    - ``dt``, ``eta``: time step and time steps per control step.
-    """
-
-    pos: np.ndarray
-    vel: np.ndarray
-    acc: np.ndarray
-    pred_pos: np.ndarray
-    pred_vel: np.ndarray
-    obstacles: np.ndarray
-    target: np.ndarray
-    dt: float
-    eta: int
-
-    @property
-    def control_steps(self) -> int:
-        return self.acc.shape[1]
-
-    def control_pos(self) -> np.ndarray:
-        """Positions at control steps k = 0..K: ``(B, K+1, n, d)``."""
-        return self.pos[:, :: self.eta]
-
-    def control_vel(self) -> np.ndarray:
-        return self.vel[:, :: self.eta]
-
-    def control_pred_pos(self) -> np.ndarray:
-        return self.pred_pos[:, :: self.eta]
 
 
 def world_step(dyn: Dynamics, state: FlockState, acc: Array) -> tuple[FlockState, tuple]:

@@ -10,7 +10,7 @@ start, an LSTM's (h, c), or ``()``):
 
 The closed-loop runner bounds ``acc`` by ``amax`` before the plant sees it, so a
 controller cannot exceed the plant's limits. Controllers are built by name from a
-:class:`~neuroflock.config.RunConfig` through :func:`make_controller`.
+:class:`~neuroflock.core.config.RunConfig` through :func:`make_controller`.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from neuroflock.config import RunConfig
-from neuroflock.errors import ConfigError
+from neuroflock.core.config import RunConfig
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.state import Array, FlockState
 from neuroflock.scenarios import Scenario
-from neuroflock.state import Array, FlockState
 
 Params = Any
 Carry = Any

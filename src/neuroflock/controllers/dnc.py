@@ -28,13 +28,15 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from neuroflock.config import RunConfig
 from neuroflock.controllers.base import register_controller
-from neuroflock.errors import ConfigError
+from neuroflock.core.config import RunConfig
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.state import Array, FlockState, bound_norm
+from neuroflock.learning import models
 from neuroflock.learning.features import encode, feature_size
 from neuroflock.learning.modelio import ModelSpec, TrainedModel, load_model
+from neuroflock.learning.models import from_tensors
 from neuroflock.scenarios import Scenario
-from neuroflock.state import Array, FlockState, bound_norm
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,6 @@ class DNC:
 
     def step(self, params: dict[str, Any], state: FlockState, carry: tuple) -> tuple[Array, tuple]:
         # Imported here (at trace time): flax stays unimported for the other controllers.
-        from neuroflock.learning import models
 
         x = (self.features(state) - params["x_mean"]) / params["x_std"]
         if self.spec.arch == "dnn":
@@ -74,7 +75,6 @@ class DNC:
 
 def dnc_params(model: TrainedModel) -> dict[str, Any]:
     """The controller's params pytree: network weights and normalisers (device arrays)."""
-    from neuroflock.learning.models import from_tensors
 
     return {
         "net": from_tensors(model.spec, model.tensors),

@@ -41,7 +41,7 @@ ball, where the bound is the identity.
 
 The open choices (r, separation in J2-J4, penalty form, solver rule, step, decay,
 iterations) are calibrated in closed loop; the values and one-line reasons are in the
-field docstrings of :class:`neuroflock.config.MPCConfig`, the measurements in
+field docstrings of :class:`neuroflock.core.config.MPCConfig`, the measurements in
 ``docs/mpc.md``.
 """
 
@@ -53,18 +53,18 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from neuroflock.config import MPCConfig, RunConfig
 from neuroflock.controllers.base import register_controller
 from neuroflock.controllers.solver import SolverSettings, autodiff, solve
+from neuroflock.core.config import MPCConfig, RunConfig
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.state import Array, FlockState
 from neuroflock.costs import terms
 from neuroflock.costs.objectives import CostWeights, agent_horizon_cost, horizon_cost
-from neuroflock.errors import ConfigError
-from neuroflock.neighbors import gather, knn
 from neuroflock.plants.point_mass import PointMass, point_mass_substeps
 from neuroflock.scenarios import Scenario
 from neuroflock.scenarios.obstacles import FAR, signed_distance_and_closest
 from neuroflock.scenarios.predator import pursuit_acceleration
-from neuroflock.state import Array, FlockState
 
 Vec = tuple[Array, ...]
 """One array per spatial component (the planar layout), all of the same shape."""

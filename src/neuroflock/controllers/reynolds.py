@@ -17,11 +17,11 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from neuroflock.config import RunConfig
 from neuroflock.controllers.base import register_controller
-from neuroflock.neighbors import gather, knn
+from neuroflock.core.config import RunConfig
+from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.state import Array, FlockState
 from neuroflock.scenarios import Scenario
-from neuroflock.state import Array, FlockState
 
 
 @dataclass(frozen=True)

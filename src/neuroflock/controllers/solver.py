@@ -39,7 +39,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from neuroflock.state import Array
+from neuroflock.core.state import Array
 
 ValueAndGrad = Callable[[Array], tuple[Array, Array]]
 

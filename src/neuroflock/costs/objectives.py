@@ -24,7 +24,7 @@ Open choices (the paper is silent or its literal form misbehaves; SPEC sections 
   ``rs`` = 10 (``rc`` = 8.4), and with omega = 2000 their CMPC spread the flock to a
   diameter of about 49 against the paper's Table I CMPC diameter of 22.0 (n = 30).
   Neighbours settle near ``r``. :class:`CostWeights` takes its defaults from
-  :class:`neuroflock.config.MPCConfig` (r = 3.75, calibrated in closed loop on
+  :class:`neuroflock.core.config.MPCConfig` (r = 3.75, calibrated in closed loop on
   calibration seeds: ``docs/mpc.md``).
 - ``smooth_cutoff`` = True: the separation term is
   :math:`\max(1/d^2 - 1/r^2, 0)` instead of the paper's hard cutoff :math:`1/d^2`,
@@ -37,7 +37,7 @@ Open choices (the paper is silent or its literal form misbehaves; SPEC sections 
   1.44 for dmin = 2). ``"smooth"`` is the squared violation, ``"eps"`` the
   epsilon-smoothed norm. With the MPC's scale-free Adam solver the exact form gave the
   fewest collisions in closed loop and is the default
-  (:class:`neuroflock.config.MPCConfig`, ``docs/mpc.md``).
+  (:class:`neuroflock.core.config.MPCConfig`, ``docs/mpc.md``).
 - ``lam`` (:math:`\lambda`, control-effort weight) = 1.0: not in the paper; the
   authors' effective value (their code divides both the state cost and the action cost
   by T, so their ratio is 1).
@@ -67,7 +67,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from neuroflock.config import MPCConfig, RunConfig, ScenarioConfig
+from neuroflock.core.config import MPCConfig, RunConfig, ScenarioConfig
 from neuroflock.costs import terms
 
 __all__ = [

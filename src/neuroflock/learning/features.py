@@ -29,10 +29,10 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from neuroflock.neighbors import gather, knn
+from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.state import Array, FlockState
 from neuroflock.scenarios import Scenario
 from neuroflock.scenarios.obstacles import nearest_obstacle
-from neuroflock.state import Array, FlockState
 
 ENCODINGS = ("absolute", "relative")
 DEFAULT_NEIGHBORS = 5

@@ -19,11 +19,11 @@ Layout of ``MODEL/``:
   and, after DAgger, ``dagger`` (per round); ``weights_sha256`` ties the JSON to its
   weights file.
 - ``checkpoint.safetensors`` (training only, ignored by the loaders): the state to
-  resume or extend training (:mod:`neuroflock.learning.train`).
+  resume or extend training (:mod:`neuroflock.workflows.train`).
 
 ``model.json`` is written last, so a folder with a ``model.json`` is complete. Every
 problem with a folder (missing file, corrupt JSON or weights, foreign format, tensors
-that do not fit the stated architecture) raises :class:`~neuroflock.errors.FileFormatError`
+that do not fit the stated architecture) raises :class:`~neuroflock.core.errors.FileFormatError`
 with a one-line message.
 """
 
@@ -38,8 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from neuroflock._version import __version__
-from neuroflock.errors import FileFormatError
+from neuroflock.core.errors import FileFormatError
+from neuroflock.core.io import atomic_path, write_json
+from neuroflock.core.version import __version__
 
 MODEL_FORMAT = "neuroflock-model"
 MODEL_VERSION = 1
@@ -196,8 +197,6 @@ def save_model(path: str | Path, model: TrainedModel) -> Path:
     The weights go first and ``model.json`` (with the weights' SHA-256) last.
     """
     from safetensors.numpy import save
-
-    from neuroflock.io import atomic_path, write_json
 
     check_tensors(model.spec, model.tensors)
     out = Path(path)

@@ -39,8 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from neuroflock.learning.modelio import ModelSpec, param_count
-from neuroflock.state import Array
+from neuroflock.core.state import Array
+from neuroflock.learning.modelio import ModelSpec, check_tensors, param_count
 
 __all__ = [
     "DNN",
@@ -245,7 +245,6 @@ def to_tensors(params: Params) -> dict[str, np.ndarray]:
 
 def from_tensors(spec: ModelSpec, tensors: dict[str, np.ndarray]) -> Params:
     """The params dict of ``spec`` filled from flat tensors (names and shapes checked)."""
-    from neuroflock.learning.modelio import check_tensors
 
     check_tensors(spec, tensors)
     template = nnx.to_pure_dict(nnx.state(nnx.eval_shape(lambda: build(spec)), nnx.Param))

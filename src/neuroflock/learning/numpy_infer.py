@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 try:  # inside the package: the package's user-facing error type
-    from neuroflock.errors import FileFormatError
+    from neuroflock.core.errors import FileFormatError
 except ImportError:  # standalone copy
 
     class FileFormatError(ValueError):  # type: ignore[no-redef]

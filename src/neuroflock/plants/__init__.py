@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from neuroflock.config import PlantConfig
-from neuroflock.errors import ConfigError
+from neuroflock.core.config import PlantConfig
+from neuroflock.core.errors import ConfigError
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.plants.quadrotor import Quadrotor, QuadState, check_quad_config
 

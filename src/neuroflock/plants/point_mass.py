@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import jax
 
-from neuroflock.state import Array, FlockState, bound_norm
+from neuroflock.core.state import Array, FlockState, bound_norm
 
 
 def point_mass_substeps(

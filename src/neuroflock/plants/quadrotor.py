@@ -91,10 +91,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.config import QuadrotorConfig
-from neuroflock.errors import ConfigError
+from neuroflock.core.config import QuadrotorConfig
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.state import Array, FlockState, bound_norm
 from neuroflock.plants.point_mass import PointMass
-from neuroflock.state import Array, FlockState, bound_norm
 
 
 def hover_speed(q: QuadrotorConfig) -> float:

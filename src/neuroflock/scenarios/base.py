@@ -14,15 +14,16 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.config import RunConfig
-from neuroflock.errors import ConfigError
+from neuroflock.core.config import RunConfig
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.state import FlockState
+from neuroflock.scenarios.obstacles import generate_layout, pad_obstacles
 from neuroflock.scenarios.sampling import (
     run_rng,
     safe_distance,
     sample_positions,
     sample_velocities,
 )
-from neuroflock.state import FlockState
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,8 @@ class Scenario:
     dim: int
     objective: str
     """The paper's cost: J1 basic, J2 collision, J3 obstacles + target, J4 predator."""
+    terms: tuple[str, ...] = ()
+    """Names of the registered cost terms whose sum is the objective (paper Eq. 10)."""
     has_obstacles: bool = False
     has_predator: bool = False
     has_target: bool = False
@@ -87,7 +90,6 @@ def initial_state(
     same agents; obstacles and the predator come from a second stream
     ``rng([seed, run, 1])``. Float32 arrays, see :class:`FlockState` for shapes.
     """
-    from neuroflock.scenarios.obstacles import generate_layout, pad_obstacles
 
     scen = get_scenario(cfg.scenario.name)
     s, p = cfg.scenario, cfg.plant

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from neuroflock.state import Array
+from neuroflock.core.state import Array
 
 
 def pursuit_acceleration(pos: Array, pred_pos: Array, prev_acc: Array, amax_pred: float) -> Array:

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from neuroflock.errors import ConfigError
+from neuroflock.core.errors import ConfigError
 
 
 def safe_distance(dmin: float, amax: float, vel_low: float, vel_high: float, dim: int) -> float:

@@ -44,7 +44,7 @@ from matplotlib.patches import Circle, Rectangle
 from tqdm.auto import tqdm
 
 if TYPE_CHECKING:
-    from neuroflock.simulation import Trajectory
+    from neuroflock.core.trajectory import Trajectory
 
 __all__ = ["MAX_FRAMES", "VIDEO_SUFFIXES", "animate", "frame_steps", "snapshot"]
 

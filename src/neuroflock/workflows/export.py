@@ -21,8 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from neuroflock.errors import ConfigError
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.io import atomic_path
 from neuroflock.learning.modelio import TrainedModel
+from neuroflock.learning.numpy_infer import NumpyPolicy
 
 OPSET = 17
 _ACT_OP = {"sigmoid": "Sigmoid", "relu": "Relu", "tanh": "Tanh"}
@@ -154,7 +156,6 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
 
 def export_onnx(model: TrainedModel, path: str | Path, amax: float | None = None) -> Path:
     """Write the ONNX graph of ``model`` to ``path`` (atomically)."""
-    from neuroflock.io import atomic_path
 
     proto = build_onnx(model, amax)
     path = Path(path)
@@ -189,7 +190,6 @@ def check_onnx(
     The features are drawn from the input normaliser's distribution (mean + std * N(0, 1))
     and, for the LSTM, the carry is fed back.
     """
-    from neuroflock.learning.numpy_infer import NumpyPolicy
 
     policy = NumpyPolicy.from_trained(model)
     if amax is not None:

@@ -31,10 +31,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from neuroflock._version import __version__
-from neuroflock.config import TRAIN_SEED, RunConfig, load_config, to_dict
-from neuroflock.errors import ConfigError
-from neuroflock.io import write_json
+from neuroflock.core.config import TRAIN_SEED, RunConfig, load_config, to_dict
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.io import write_json
+from neuroflock.core.version import __version__
+from neuroflock.workflows.compare_plants import compare_plants
+from neuroflock.workflows.dagger import dagger
+from neuroflock.workflows.dataset import generate, open_dataset
+from neuroflock.workflows.evaluate import evaluate, parse_controllers
+from neuroflock.workflows.report import write_report
+from neuroflock.workflows.sizes import size_sweep
+from neuroflock.workflows.train import TrainConfig, fit
 
 CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs" / "paper"
 """Where the per-table configs live in a source checkout."""
@@ -252,8 +259,6 @@ def reproduce(
     profile's models per (scenario, architecture); ``workers`` local processes
     generate the data (the stores are identical for any number).
     """
-    from neuroflock.evaluation.evaluate import evaluate, parse_controllers
-    from neuroflock.evaluation.report import write_report
 
     if profile_name not in PROFILES:
         raise ConfigError(f"unknown profile {profile_name!r} (known: {', '.join(PROFILES)})")
@@ -319,8 +324,6 @@ def reproduce(
         evals["fig5"] = _fig5(root, profile, config_dir, workers, say)
     sizes_rows = None
     if "basic" in keys and profile.sizes:
-        from neuroflock.evaluation.sizes import size_sweep
-
         cfg = dataclasses.replace(
             eval_config("basic", profile, config_dir), runs=min(profile.eval_runs, 10)
         )
@@ -374,8 +377,6 @@ def _fig5(
     root: Path, profile: Profile, config_dir: Path, workers: int, say: Callable[[str], None]
 ) -> Path:
     """Section V: 3D data and DNN, then CMPC and the DNC on point masses and quadrotors."""
-    from neuroflock.evaluation.evaluate import parse_controllers
-    from neuroflock.evaluation.plants import compare_plants
 
     base = paper_config("fig5_quadrotor.toml", config_dir)
     data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
@@ -410,9 +411,6 @@ def _data_and_models(
     say: Callable[[str], None],
 ) -> list[Path]:
     """Stages ``data/SCEN`` (CMPC on the training seed) and ``models/NAME``; model paths."""
-    from neuroflock.learning.dagger import dagger
-    from neuroflock.learning.dataset import generate, open_dataset
-    from neuroflock.learning.train import TrainConfig, fit
 
     data_cfg = dataclasses.replace(data_cfg, controller="cmpc", seed=TRAIN_SEED, first_run=0)
     data_dir = root / "data" / scen

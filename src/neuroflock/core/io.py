@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from neuroflock._version import __version__
-from neuroflock.errors import FileFormatError
-from neuroflock.simulation import Trajectory
+from neuroflock.core.errors import FileFormatError
+from neuroflock.core.trajectory import Trajectory
+from neuroflock.core.version import __version__
 
 TRAJECTORY_FORMAT = "neuroflock-trajectory-v1"
 _ARRAYS = ("pos", "vel", "acc", "pred_pos", "pred_vel", "obstacles", "target")

@@ -1,6 +1,6 @@
 """``neuroflock train`` and ``neuroflock export``: learning a DNC on the command line.
 
-Registered through ``neuroflock.cli.COMMAND_MODULES``; JAX, flax, optax and onnx are
+Registered through ``neuroflock.commands.cli.COMMAND_MODULES``; JAX, flax, optax and onnx are
 imported inside the command functions so that ``neuroflock --help`` stays fast.
 """
 
@@ -11,8 +11,13 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from neuroflock.errors import ConfigError
-from neuroflock.learning.data_cli import ENCODING_CHOICES
+from neuroflock.commands.data import ENCODING_CHOICES
+from neuroflock.core.errors import ConfigError
+from neuroflock.learning.modelio import load_model
+from neuroflock.workflows.dagger import dagger
+from neuroflock.workflows.dataset import open_dataset
+from neuroflock.workflows.export import check_onnx, export_onnx
+from neuroflock.workflows.train import TrainConfig, check_train_config, fit
 
 
 def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -103,8 +108,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
 
 
 def train_config(args: argparse.Namespace) -> Any:
-    """The :class:`~neuroflock.learning.train.TrainConfig` of the ``train`` flags."""
-    from neuroflock.learning.train import TrainConfig, check_train_config
+    """The :class:`~neuroflock.workflows.train.TrainConfig` of the ``train`` flags."""
 
     # Flags default to None so that TrainConfig stays the one source of defaults.
     names = (
@@ -128,8 +132,6 @@ def train_config(args: argparse.Namespace) -> Any:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """``neuroflock train DATA --arch A --out MODEL``."""
-    from neuroflock.learning.dataset import open_dataset
-    from neuroflock.learning.train import fit
 
     cfg = train_config(args)
     if args.resume and args.fresh:
@@ -157,8 +159,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         require_checkpoint=args.resume,
     )
     if args.dagger:
-        from neuroflock.learning.dagger import dagger
-
         model = dagger(
             model,
             ds,
@@ -185,8 +185,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """``neuroflock export MODEL --onnx FILE``."""
-    from neuroflock.learning.export import check_onnx, export_onnx
-    from neuroflock.learning.modelio import load_model
 
     model = load_model(args.model)
     if args.amax is not None and not args.amax > 0:

@@ -39,9 +39,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.errors import ConfigError
-from neuroflock.io import atomic_path, write_json
+from neuroflock.controllers import make_controller
+from neuroflock.controllers.dnc import make_dnc
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.io import atomic_path, write_json
+from neuroflock.core.state import bound_norm
 from neuroflock.learning.modelio import TrainedModel, load_model, save_model
+from neuroflock.plants import make_plant
+from neuroflock.scenarios import get_scenario, initial_state
+from neuroflock.simulation import make_dynamics, world_step
+from neuroflock.workflows.train import SESSION_FIELDS, fit
 
 ROUNDS_DIR = "dagger"
 ROUND_FORMAT = "neuroflock-dagger-round-v1"
@@ -49,8 +56,6 @@ ROUND_FORMAT = "neuroflock-dagger-round-v1"
 
 @partial(jax.jit, static_argnames=("learner", "teacher", "dyn", "steps"))
 def _rollout(learner, teacher, dyn, steps, l_params, t_params, state):
-    from neuroflock.simulation import world_step
-    from neuroflock.state import bound_norm
 
     def body(c, _):
         s, lc, tc = c
@@ -73,11 +78,6 @@ def rollout_and_label(model: TrainedModel, cfg: Any) -> tuple[np.ndarray, np.nda
     Returns features ``(B, K, n, F)``, labels ``(B, K, n, d)`` and the learner's
     on-policy MSE against the labels (accel^2).
     """
-    from neuroflock.controllers import make_controller
-    from neuroflock.controllers.dnc import make_dnc
-    from neuroflock.plants import make_plant
-    from neuroflock.scenarios import get_scenario, initial_state
-    from neuroflock.simulation import make_dynamics
 
     scen = get_scenario(cfg.scenario.name)
     teacher, t_params = make_controller(dataclasses.replace(cfg, controller="cmpc"), scen)
@@ -109,18 +109,17 @@ def dagger(
 
     Args:
       model: the model trained on ``ds`` (its split is kept).
-      ds: the dataset (``neuroflock.learning.dataset.Dataset``): config and labels.
-      cfg: the :class:`~neuroflock.learning.train.TrainConfig` of every retraining.
+      ds: the dataset (``neuroflock.workflows.dataset.Dataset``): config and labels.
+      cfg: the :class:`~neuroflock.workflows.train.TrainConfig` of every retraining.
       out: model folder for the final model (None: not saved).
       rounds, runs: number of rounds and new flocks per round.
       epochs: epoch budget of each retraining (0: ``cfg.epochs``).
       features: the dataset's features if re-encoded (default ``ds.features``).
-      meta: the dataset metadata as given to :func:`~neuroflock.learning.train.fit`.
+      meta: the dataset metadata as given to :func:`~neuroflock.workflows.train.fit`.
       fresh: discard the finished rounds kept in ``out`` instead of resuming them.
     Returns:
       The retrained model after the last round.
     """
-    from neuroflock.learning.train import fit
 
     if epochs:
         cfg = dataclasses.replace(cfg, epochs=epochs)
@@ -208,7 +207,6 @@ def _fingerprint(model: TrainedModel, cfg: Any, runs: int) -> str:
     for norm in (model.x_norm, model.y_norm):
         h.update(np.ascontiguousarray(norm.mean, np.float32).tobytes())
         h.update(np.ascontiguousarray(norm.std, np.float32).tobytes())
-    from neuroflock.learning.train import SESSION_FIELDS
 
     # Budgets and patience may change between sessions without changing the rounds.
     fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in SESSION_FIELDS}

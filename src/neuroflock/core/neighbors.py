@@ -24,7 +24,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from neuroflock.state import Array
+from neuroflock.core.state import Array
 
 DENSE_MAX = 1024
 BLOCK = 256

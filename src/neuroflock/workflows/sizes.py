@@ -5,7 +5,7 @@ grows with sqrt(n), keeping 30 agents' density). A controller whose one control 
 would be too slow at a size (the MPCs' dense pair arrays grow as n^2 per iteration)
 is skipped above ``mpc_max_agents`` and the table says so, rather than silently
 missing. Step time is the median of jitted control steps on one flock, compile
-excluded (:func:`neuroflock.evaluation.evaluate.step_time_ms`).
+excluded (:func:`neuroflock.workflows.evaluate.step_time_ms`).
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from neuroflock.api import check_config, simulate
-from neuroflock.config import RunConfig
-from neuroflock.errors import ConfigError
-from neuroflock.evaluation.evaluate import ControllerSpec, check_seeds, step_time_ms
-from neuroflock.io import write_json, write_text
+from neuroflock.core.config import RunConfig
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.io import write_json, write_text
+from neuroflock.workflows.evaluate import ControllerSpec, check_seeds, step_time_ms
 
 SIZE_KEYS = (
     "final_diameter_mean",

@@ -59,9 +59,11 @@ from typing import Any
 
 import numpy as np
 
-from neuroflock._version import __version__
-from neuroflock.config import RunConfig, from_dict, to_dict
-from neuroflock.errors import ConfigError, FileFormatError, NeuroflockError
+from neuroflock.api import check_config
+from neuroflock.controllers import make_controller
+from neuroflock.core.config import RunConfig, from_dict, to_dict
+from neuroflock.core.errors import ConfigError, FileFormatError, NeuroflockError
+from neuroflock.core.version import __version__
 from neuroflock.learning.features import (
     DEFAULT_NEIGHBORS,
     ENCODINGS,
@@ -69,7 +71,9 @@ from neuroflock.learning.features import (
     feature_names,
     feature_size,
 )
-from neuroflock.scenarios import Scenario, get_scenario
+from neuroflock.plants import make_plant
+from neuroflock.scenarios import Scenario, get_scenario, initial_state
+from neuroflock.simulation import make_dynamics, run_closed_loop
 
 FORMAT = "neuroflock-dataset-v1"
 ARRAYS: tuple[str, ...] = (
@@ -371,9 +375,6 @@ def _write_chunk(group: Any, layout: Layout, chunk: int, arrays: dict[str, np.nd
 def _machinery(cfg: RunConfig) -> tuple[Any, Any, Any, Scenario]:
     """Controller, params, dynamics and scenario of ``cfg`` (cached: equal configs hit
     the jit caches of the closed-loop runner)."""
-    from neuroflock.controllers import make_controller
-    from neuroflock.plants import make_plant
-    from neuroflock.simulation import make_dynamics
 
     scen = get_scenario(cfg.scenario.name)
     controller, params = make_controller(cfg, scen)
@@ -412,9 +413,6 @@ def compute_chunk(
     """
     import jax
     import jax.numpy as jnp
-
-    from neuroflock.scenarios import initial_state
-    from neuroflock.simulation import run_closed_loop
 
     controller, params, dyn, scen = _machinery(cfg)
     start = chunk * chunk_runs
@@ -544,7 +542,6 @@ def _prepare(
 
 
 def _check(cfg: RunConfig, chunk_runs: int, workers: int, encoding: str, neighbors: int) -> None:
-    from neuroflock.api import check_config
 
     check_config(cfg)
     if encoding not in ENCODINGS:

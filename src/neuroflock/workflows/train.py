@@ -57,9 +57,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from neuroflock.errors import ConfigError, FileFormatError
+from neuroflock.core.errors import ConfigError, FileFormatError
+from neuroflock.core.io import atomic_path
 from neuroflock.learning import models
-from neuroflock.learning.modelio import ModelSpec, Normalizer, TrainedModel, param_count
+from neuroflock.learning.modelio import ModelSpec, Normalizer, TrainedModel, param_count, save_model
 
 CHECKPOINT_FILE = "checkpoint.safetensors"
 CHECKPOINT_FORMAT = "neuroflock-train-checkpoint-v1"
@@ -329,8 +330,6 @@ def _jsonable(x: Any) -> Any:
 def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     from safetensors.numpy import save
 
-    from neuroflock.io import atomic_path
-
     tensors = {}
     for prefix in ("params", "best"):
         for k, v in models.to_tensors(state[prefix]).items():
@@ -598,7 +597,5 @@ def fit(
         },
     )
     if out is not None:
-        from neuroflock.learning.modelio import save_model
-
         save_model(out, model)
     return model

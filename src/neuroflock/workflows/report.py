@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from neuroflock._version import __version__
-from neuroflock.evaluation import paper
-from neuroflock.io import write_text
+from neuroflock.core.io import write_text
+from neuroflock.core.version import __version__
+from neuroflock.workflows import paper
 
 
 def paper_name(label: str) -> str:
@@ -241,7 +241,7 @@ def write_report(
 
     Keys: ``basic``, ``collision``, ``obstacles``, ``predator``, ``collision_n35``,
     ``obstacles_m10``, ``basic3d`` (any subset); ``fig5`` is a folder of
-    :func:`~neuroflock.evaluation.plants.compare_plants`.
+    :func:`~neuroflock.workflows.compare_plants.compare_plants`.
     """
     root = Path(root)
     evals = dict(evals)

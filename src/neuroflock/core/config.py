@@ -18,7 +18,7 @@ from typing import Any
 
 import tomli_w
 
-from neuroflock.errors import ConfigError
+from neuroflock.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -6,20 +6,20 @@ import argparse
 import sys
 from collections.abc import Callable
 
-from neuroflock.errors import ConfigError
+from neuroflock.commands.common import build_config
+from neuroflock.core.errors import ConfigError
+from neuroflock.workflows.compare_plants import compare_plants, markdown
+from neuroflock.workflows.evaluate import evaluate, parse_controllers
+from neuroflock.workflows.reproduce import reproduce
+from neuroflock.workflows.sizes import size_sweep, sizes_markdown
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from neuroflock.cli import build_config
-    from neuroflock.evaluation.evaluate import evaluate, parse_controllers
-
     specs = parse_controllers(args.controllers)
     cfg = build_config(args)
     if args.sizes:
-        from neuroflock.evaluation.sizes import size_sweep, sizes_markdown
-
         try:
             sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
         except ValueError:
@@ -31,12 +31,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             print(f"wrote {args.out}/sizes.json")
         return 0
     if args.compare_plants:
-        from neuroflock.evaluation.plants import compare_plants
-
         comp = compare_plants(cfg, specs, args.out)
         if not args.quiet:
-            from neuroflock.evaluation.plants import markdown
-
             print(markdown(comp.table), end="")
             print(f"wrote {args.out}/fig5.png")
         return 0
@@ -63,7 +59,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from neuroflock.evaluation.reproduce import reproduce
 
     only = tuple(k.strip() for k in args.only.split(",") if k.strip()) if args.only else ()
     index = reproduce(

@@ -1,6 +1,6 @@
 """``neuroflock generate`` and ``neuroflock dataset info``: CMPC training data on the CLI.
 
-Registered through ``neuroflock.cli.COMMAND_MODULES``; heavy modules (JAX, zarr,
+Registered through ``neuroflock.commands.cli.COMMAND_MODULES``; heavy modules (JAX, zarr,
 Ray) are imported inside the command functions so that ``neuroflock --help`` stays
 fast.
 """
@@ -14,7 +14,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from neuroflock.errors import ConfigError
+from neuroflock.commands.common import build_config
+from neuroflock.core.config import TRAIN_SEED
+from neuroflock.core.errors import ConfigError
+from neuroflock.workflows.dataset import generate, open_dataset
 
 ENCODING_CHOICES = ("relative", "absolute")  # = features.ENCODINGS, without importing JAX
 
@@ -69,15 +72,11 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
 
 def cmd_generate(args: argparse.Namespace) -> int:
     """``neuroflock generate``: build the config (controller cmpc) and run :func:`generate`."""
-    from neuroflock.cli import build_config
-    from neuroflock.learning.dataset import generate, open_dataset
 
     if args.controller not in (None, "cmpc"):
         raise ConfigError(f"generate records CMPC, got --controller {args.controller}")
     args.controller = "cmpc"
     if args.seed is None and not args.config:
-        from neuroflock.config import TRAIN_SEED
-
         args.seed = TRAIN_SEED  # training data stay off the evaluation seed 0
     cfg = build_config(args)
     t0 = time.perf_counter()
@@ -145,7 +144,6 @@ def format_info(info: dict[str, Any]) -> str:
 
 def cmd_dataset_info(args: argparse.Namespace) -> int:
     """``neuroflock dataset info DATA``: print the store's summary."""
-    from neuroflock.learning.dataset import open_dataset
 
     info = open_dataset(args.data).info()
     if args.json:

@@ -25,11 +25,14 @@ import jax
 import numpy as np
 
 from neuroflock.api import Result, check_config, save_result, simulate
-from neuroflock.config import RunConfig
-from neuroflock.errors import ConfigError, NeuroflockError
-from neuroflock.evaluation.stats import bootstrap_mean, paired_difference
-from neuroflock.io import write_json, write_text
+from neuroflock.controllers import make_controller
+from neuroflock.core.config import RunConfig
+from neuroflock.core.errors import ConfigError, NeuroflockError
+from neuroflock.core.io import atomic_path, write_json, write_text
+from neuroflock.plants import make_plant
 from neuroflock.scenarios import get_scenario, initial_state
+from neuroflock.viz.animate import animate
+from neuroflock.workflows.stats import bootstrap_mean, paired_difference
 
 ANIMATION_FRAMES = 60
 """Frame budget of each evaluation animation (frames land on control steps)."""
@@ -110,8 +113,6 @@ def time_control_step(
 ) -> tuple[list[float], Any]:
     """Wall-clock seconds of ``repeats`` jitted control steps of ``cfg.controller`` on
     ``flocks`` flocks (compile excluded), and the controller's last carry."""
-    from neuroflock.controllers import make_controller
-    from neuroflock.plants import make_plant
 
     scen = get_scenario(cfg.scenario.name)
     ctrl, params = make_controller(cfg, scen)
@@ -240,7 +241,6 @@ def curves_figure(results: dict[str, Result], out_stem: Path) -> list[Path]:
     paths = []
     for suffix in (".png", ".svg"):
         path = out_stem.with_suffix(suffix)
-        from neuroflock.io import atomic_path
 
         with atomic_path(path) as tmp:
             fig.savefig(tmp, format=suffix[1:], dpi=110)
@@ -295,8 +295,6 @@ def evaluate(
         save_result(res, out / label)
         write_json(out / label / "metrics.json", summary)
         if animate_run is not None:
-            from neuroflock.viz.animate import animate
-
             animate(
                 res.trajectory,
                 animate_run,

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from neuroflock.api import Result, check_config, simulate
-from neuroflock.config import RunConfig
-from neuroflock.evaluation.evaluate import ControllerSpec, check_seeds
-from neuroflock.io import atomic_path, write_json, write_text
+from neuroflock.core.config import RunConfig
+from neuroflock.core.io import atomic_path, write_json, write_text
+from neuroflock.workflows.evaluate import ControllerSpec, check_seeds
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,1 @@
+"""Top layer: the command-line interface (``neuroflock`` and its sub-commands)."""

@@ -1,0 +1,1 @@
+"""Bottom layer: typed configs, state, trajectories, file formats, errors, metrics, kNN."""

@@ -1,0 +1,1 @@
+"""Workflows over the API: datasets, training, DAgger, evaluation, reproduce, report."""
