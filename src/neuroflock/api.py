@@ -20,7 +20,7 @@ from neuroflock.core.metrics import Metrics, compute_metrics
 from neuroflock.core.trajectory import Trajectory
 from neuroflock.core.version import __version__
 from neuroflock.plants import make_plant
-from neuroflock.scenarios import get_scenario, initial_state
+from neuroflock.scenarios import initial_state, scenario_of, world_metric_inputs
 from neuroflock.simulation import make_dynamics, run_closed_loop
 
 
@@ -51,13 +51,10 @@ class Result:
 def trajectory_metrics(traj: Trajectory, cfg: RunConfig) -> Metrics:
     """Metrics of ``traj`` at control steps, with the thresholds of ``cfg``'s scenario."""
     s = cfg.scenario
-    scen = get_scenario(s.name)
     return compute_metrics(
         traj.control_pos(),
         traj.control_vel(),
-        pred_pos=traj.control_pred_pos() if scen.has_predator else None,
-        obstacles=traj.obstacles if scen.has_obstacles else None,
-        target=traj.target if scen.has_target else None,
+        **world_metric_inputs(scenario_of(cfg), traj),
         dmin=s.dmin,
         dpred_min=s.dpred_min,
         r=s.r,
@@ -70,7 +67,7 @@ def check_config(cfg: RunConfig) -> RunConfig:
     """Validate ranges and names (scenario, controller, plant) before any work starts."""
 
     validate(cfg)
-    scen = get_scenario(cfg.scenario.name)
+    scen = scenario_of(cfg)
     if cfg.controller not in controller_names():
         raise ConfigError(
             f"unknown controller {cfg.controller!r} (known: {', '.join(controller_names())})"
@@ -89,7 +86,7 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
       A :class:`Result` with the trajectory at every time step and its metrics.
     """
     check_config(cfg)
-    scen = get_scenario(cfg.scenario.name)
+    scen = scenario_of(cfg)
     controller, params = make_controller(cfg, scen)
     plant = make_plant(cfg.plant, scen.dim)
     dyn = make_dynamics(plant, scen, cfg.scenario.predator_factor)

@@ -18,7 +18,7 @@ from neuroflock.commands.common import Parser, add_run_flags, build_config, enab
 from neuroflock.core.errors import NeuroflockError
 from neuroflock.core.io import load_trajectory
 from neuroflock.core.version import __version__
-from neuroflock.scenarios import get_scenario
+from neuroflock.scenarios import get_scenario, scenario_names
 from neuroflock.viz.animate import animate
 
 
@@ -48,7 +48,9 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     src = Path(args.dir)
     path = src / "trajectories.npz" if src.is_dir() else src
     traj, config = load_trajectory(path)
-    scen = get_scenario(config.get("scenario", {}).get("name", "basic"))
+    name = str(config.get("scenario", {}).get("name", "basic"))
+    # A user's scenario is not imported on a file's word: without it, no target is drawn.
+    scen = get_scenario(name) if name in scenario_names() else None
     if not 0 <= args.run < traj.pos.shape[0]:
         raise NeuroflockError(
             f"--run {args.run} out of range: the file has {traj.pos.shape[0]} runs"
@@ -56,12 +58,12 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     suffix = Path(args.out).suffix.lower()
     if suffix not in (".gif", ".mp4"):
         raise NeuroflockError(f"--out must end in .gif or .mp4, got {args.out!r}")
-    title = f"{scen.name} / {config.get('controller', '?')} / run {args.run}"
+    title = f"{name} / {config.get('controller', '?')} / run {args.run}"
     animate(
         traj,
         args.run,
         args.out,
-        has_target=scen.has_target,
+        has_target=scen is not None and scen.has_target,
         fps=args.fps,
         title=title,
         progress=not args.quiet,

@@ -47,6 +47,7 @@ def _run_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "amax": "plant.amax",
         "plant": "plant.kind",
         "model": "model",
+        "scenario_module": "scenario.module",
     }
     out: dict[str, Any] = {}
     for attr, key in flags.items():
@@ -84,6 +85,11 @@ def add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vmax", type=float, help="speed bound (default 2.0)")
     p.add_argument("--amax", type=float, help="acceleration bound (default 1.5)")
     p.add_argument("--plant", help="plant model: point (default) or quadrotor")
+    p.add_argument(
+        "--scenario-module",
+        metavar="FILE.py|MODULE",
+        help="a scenario of your own: the Python file or module that registers it",
+    )
     p.add_argument(
         "--set",
         action="append",

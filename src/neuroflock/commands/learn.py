@@ -14,6 +14,7 @@ from typing import Any
 from neuroflock.commands.data import ENCODING_CHOICES
 from neuroflock.core.errors import ConfigError
 from neuroflock.learning.modelio import load_model
+from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset import open_dataset
 from neuroflock.workflows.export import check_onnx, export_onnx
@@ -31,6 +32,11 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         "MODEL and resumes from it when run again with the same config.",
     )
     p.add_argument("data", metavar="DATA", help="dataset folder (neuroflock generate)")
+    p.add_argument(
+        "--scenario-module",
+        metavar="FILE.py|MODULE",
+        help="the file or module that registers the data's scenario, if it is your own",
+    )
     p.add_argument("--arch", choices=("dnn", "lstm"), help="default dnn")
     p.add_argument("--out", required=True, metavar="MODEL", help="model folder to write")
     p.add_argument("--hidden", type=int, help="units per layer (0: the paper's)")
@@ -138,6 +144,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError("--resume and --fresh exclude each other")
     if args.dagger < 0 or args.dagger_runs < 1 or args.dagger_epochs < 0:
         raise ConfigError("--dagger and --dagger-epochs must be >= 0, --dagger-runs >= 1")
+    load_scenario_module(args.scenario_module or "")
     ds = open_dataset(args.data)
     if not ds.complete:
         raise ConfigError(

@@ -116,7 +116,11 @@ class ScenarioConfig:
     """Everything about a run's world except the controller (SPEC section 2)."""
 
     name: str = "basic"
-    """Registered scenario: basic, collision, obstacles, predator (see ``neuroflock.scenarios``)."""
+    """Registered scenario: basic, collision, obstacles, predator, basic3d, collision3d, or
+    one registered by ``module``."""
+    module: str = ""
+    """A scenario of one's own: the Python file (``.py``) or importable module that
+    registers it (``docs/scenarios.md``); empty for the built-in scenarios."""
     agents: int = 30
     """Number of agents n per flock."""
     obstacles: int = 5
@@ -161,6 +165,13 @@ class ReynoldsConfig:
     """Weight of the cohesion rule (mean neighbour position - own position)."""
     alignment: float = 3.0
     """Weight of the alignment rule (mean neighbour velocity - own velocity)."""
+
+
+RULES: tuple[str, ...] = ("fixed", "adaptive", "adam")
+"""The solver's step rules (:mod:`neuroflock.controllers.solver`)."""
+
+PENALTY_FORMS: tuple[str, ...] = ("exact", "smooth", "eps")
+"""Penalty forms of the constraint terms (:func:`neuroflock.costs.terms.penalty`)."""
 
 
 @dataclass(frozen=True)
@@ -274,11 +285,12 @@ def validate(cfg: RunConfig) -> RunConfig:
     for name, m in (("cmpc", cfg.cmpc), ("dmpc", cfg.dmpc)):
         if m.horizon < 1 or m.iterations < 1:
             raise ConfigError(f"{name}.horizon and {name}.iterations must be at least 1")
-        if m.rule not in ("fixed", "adaptive", "adam"):
-            raise ConfigError(f"{name}.rule must be fixed, adaptive or adam, got {m.rule!r}")
-        if m.penalty_form not in ("exact", "smooth", "eps"):
+        if m.rule not in RULES:
+            raise ConfigError(f"{name}.rule must be one of {', '.join(RULES)}, got {m.rule!r}")
+        if m.penalty_form not in PENALTY_FORMS:
             raise ConfigError(
-                f"{name}.penalty_form must be exact, smooth or eps, got {m.penalty_form!r}"
+                f"{name}.penalty_form must be one of {', '.join(PENALTY_FORMS)}, "
+                f"got {m.penalty_form!r}"
             )
         if m.predator_model not in ("pursuit", "constant_velocity"):
             raise ConfigError(

@@ -32,7 +32,6 @@ import jax.numpy as jnp
 from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
 from neuroflock.scenarios import Scenario
-from neuroflock.scenarios.obstacles import nearest_obstacle
 
 ENCODINGS = ("absolute", "relative")
 DEFAULT_NEIGHBORS = 5
@@ -41,25 +40,22 @@ DEFAULT_NEIGHBORS = 5
 
 def feature_size(scenario: Scenario, neighbors: int = DEFAULT_NEIGHBORS) -> int:
     """Length F of one agent's feature vector in ``scenario``."""
-    d = scenario.dim
-    per_slot = 3 * d if scenario.has_obstacles else 2 * d
-    extra = (d if scenario.has_target else 0) + (2 * d if scenario.has_predator else 0)
-    return (neighbors + 1) * per_slot + extra
+    return len(feature_names(scenario, neighbors))
 
 
 def feature_names(scenario: Scenario, neighbors: int = DEFAULT_NEIGHBORS) -> list[str]:
     """A name per feature, in layout order: ``s0.px``, ``s0.vx``, ..., ``g.x``, ``pred.vx``.
 
-    Slot ``s0`` is the agent itself, ``s1`` its nearest neighbour; ``o`` is the closest
-    obstacle point, ``g`` the target, ``pred`` the predator.
+    Slot ``s0`` is the agent itself, ``s1`` its nearest neighbour; the scenario's world
+    elements add their blocks (``o`` the closest obstacle point per slot, ``g`` the
+    target, ``pred`` the predator).
     """
     axes = "xyz"[: scenario.dim]
-    blocks = ["p", "v", "o"] if scenario.has_obstacles else ["p", "v"]
+    blocks = ["p", "v"] + [b for e in scenario.elements for b in e.slot_blocks]
     names = [f"s{s}.{b}{a}" for s in range(neighbors + 1) for b in blocks for a in axes]
-    if scenario.has_target:
-        names += [f"g.{a}" for a in axes]
-    if scenario.has_predator:
-        names += [f"pred.p{a}" for a in axes] + [f"pred.v{a}" for a in axes]
+    for e in scenario.elements:
+        for b in e.flock_blocks:
+            names += [f"{b}{a}" if "." in b else f"{b}.{a}" for a in axes]
     return names
 
 
@@ -85,7 +81,7 @@ def encode(
       state: flock state with positions ``(B, n, d)``; the predator (``(B, P, d)``,
         P = 1), obstacles ``(B, M, 6)`` and target ``(B, d)`` are read when the
         scenario has them (``pred_acc`` is never read).
-      scenario: decides which blocks exist (obstacles, target, predator).
+      scenario: its world elements add their blocks (obstacles, target, predator).
       encoding: ``absolute`` or ``relative``.
       neighbors: N, the neighbourhood size (``1 <= N <= n - 1``).
     Returns:
@@ -101,18 +97,15 @@ def encode(
     # (B, n, 1, d): every agent's own position, or the origin for the paper's encoding
     origin = pos[:, :, None, :] if encoding == "relative" else jnp.zeros((b, n, 1, d), pos.dtype)
     blocks = [gather(pos, slots) - origin, gather(vel, slots)]
-    if scenario.has_obstacles:
-        _, point = nearest_obstacle(pos, state.obstacles)  # (B, n, d)
-        blocks.append(gather(point.astype(pos.dtype), slots) - origin)
+    for element in scenario.elements:
+        for value, is_position in element.slot_features(state):
+            blocks.append(gather(value, slots) - origin if is_position else gather(value, slots))
     per_slot = jnp.concatenate(blocks, axis=-1).reshape(b, n, -1)
-    extra = []
-    if scenario.has_target:
-        extra.append(state.target[:, None, :] - origin[:, :, 0])
-    if scenario.has_predator:
-        if state.pred_pos.shape[1] < 1:
-            raise ValueError(f"scenario {scenario.name!r} needs a predator in the state")
-        extra.append(state.pred_pos[:, :1] - origin[:, :, 0])
-        extra.append(state.pred_vel[:, :1])
+    extra = [
+        value - origin[:, :, 0] if is_position else value
+        for element in scenario.elements
+        for value, is_position in element.flock_features(state)
+    ]
     if not extra:
         return per_slot
     extra = [jnp.broadcast_to(e, (b, n, e.shape[-1])).astype(pos.dtype) for e in extra]

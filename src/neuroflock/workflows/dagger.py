@@ -46,7 +46,7 @@ from neuroflock.core.io import atomic_path, write_json
 from neuroflock.core.state import bound_norm
 from neuroflock.learning.modelio import TrainedModel, load_model, save_model
 from neuroflock.plants import make_plant
-from neuroflock.scenarios import get_scenario, initial_state
+from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.simulation import make_dynamics, world_step
 from neuroflock.workflows.train import SESSION_FIELDS, fit
 
@@ -79,7 +79,7 @@ def rollout_and_label(model: TrainedModel, cfg: Any) -> tuple[np.ndarray, np.nda
     on-policy MSE against the labels (accel^2).
     """
 
-    scen = get_scenario(cfg.scenario.name)
+    scen = scenario_of(cfg)
     teacher, t_params = make_controller(dataclasses.replace(cfg, controller="cmpc"), scen)
     learner, l_params = make_dnc(model, scen, cfg.plant.amax)
     dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)

@@ -72,7 +72,12 @@ from neuroflock.learning.features import (
     feature_size,
 )
 from neuroflock.plants import make_plant
-from neuroflock.scenarios import Scenario, get_scenario, initial_state
+from neuroflock.scenarios import (
+    Scenario,
+    get_scenario,
+    initial_state,
+    scenario_of,
+)
 from neuroflock.simulation import make_dynamics, run_closed_loop
 
 FORMAT = "neuroflock-dataset-v1"
@@ -376,7 +381,7 @@ def _machinery(cfg: RunConfig) -> tuple[Any, Any, Any, Scenario]:
     """Controller, params, dynamics and scenario of ``cfg`` (cached: equal configs hit
     the jit caches of the closed-loop runner)."""
 
-    scen = get_scenario(cfg.scenario.name)
+    scen = scenario_of(cfg)
     controller, params = make_controller(cfg, scen)
     plant = make_plant(cfg.plant, scen.dim)
     return controller, params, make_dynamics(plant, scen, cfg.scenario.predator_factor), scen
@@ -515,7 +520,7 @@ def _prepare(
     cfg: RunConfig, out: Path, chunk_runs: int, encoding: str, neighbors: int
 ) -> tuple[Any, dict[str, Any]]:
     """Open the store at ``out`` for ``cfg`` (creating it), or refuse a foreign one."""
-    scen = get_scenario(cfg.scenario.name)
+    scen = scenario_of(cfg)
     layout = _layout(cfg, scen, chunk_runs, neighbors)
     wanted = _metadata(cfg, scen, layout, encoding, neighbors)
     if out.exists() and not out.is_dir():

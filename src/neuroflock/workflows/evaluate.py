@@ -30,7 +30,7 @@ from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import atomic_path, write_json, write_text
 from neuroflock.plants import make_plant
-from neuroflock.scenarios import get_scenario, initial_state
+from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.viz.animate import animate
 from neuroflock.workflows.stats import bootstrap_mean, paired_difference
 
@@ -114,7 +114,7 @@ def time_control_step(
     """Wall-clock seconds of ``repeats`` jitted control steps of ``cfg.controller`` on
     ``flocks`` flocks (compile excluded), and the controller's last carry."""
 
-    scen = get_scenario(cfg.scenario.name)
+    scen = scenario_of(cfg)
     ctrl, params = make_controller(cfg, scen)
     state = initial_state(dataclasses.replace(cfg, runs=flocks))
     state = state.replace(plant=make_plant(cfg.plant, scen.dim).init(state.pos, state.vel))
@@ -170,14 +170,6 @@ TABLE_COLUMNS = {
 }
 
 
-def table_kind(scenario: str) -> str:
-    if scenario == "obstacles":
-        return "obstacles"
-    if scenario == "predator":
-        return "predator"
-    return "flocking"
-
-
 def _fmt(key: str, value: Any) -> str:
     if value is None:
         return "-"
@@ -188,9 +180,12 @@ def _fmt(key: str, value: Any) -> str:
     return f"{value:.4f}"
 
 
-def markdown_table(rows: dict[str, dict[str, Any]], scenario: str) -> str:
-    """The scenario's table (paper layout) as Markdown: one row per controller."""
-    cols = TABLE_COLUMNS[table_kind(scenario)]
+def markdown_table(rows: dict[str, dict[str, Any]], table: str) -> str:
+    """A table of :data:`TABLE_COLUMNS` (paper layout) as Markdown: one row per controller.
+
+    ``table``: the layout, a scenario's :attr:`~neuroflock.scenarios.Scenario.table_kind`.
+    """
+    cols = TABLE_COLUMNS[table]
     head = "| Model | " + " | ".join(title for _, title in cols) + " |"
     sep = "|---|" + "---|" * len(cols)
     body = [
@@ -299,7 +294,7 @@ def evaluate(
                 res.trajectory,
                 animate_run,
                 out / label / "animation.gif",
-                has_target=get_scenario(c.scenario.name).has_target,
+                has_target=scenario_of(c).has_target,
                 title=f"{c.scenario.name} / {label}",
                 progress=False,
                 # Small enough to embed 15 in one self-contained report: 0.65 MB each
@@ -311,15 +306,15 @@ def evaluate(
     stats = run_statistics(results)
     write_json(out / "stats.json", stats)
     write_text(out / "metrics.csv", csv_text(rows))
-    write_text(out / "table.md", markdown_table(rows, cfg.scenario.name))
-    write_text(out / "table.csv", _table_csv(rows, cfg.scenario.name))
+    write_text(out / "table.md", markdown_table(rows, scenario_of(cfg).table_kind))
+    write_text(out / "table.csv", _table_csv(rows, scenario_of(cfg).table_kind))
     curves_figure(results, out / "fig3_curves")
     write_json(out / "evaluation.json", {"rows": rows, "stats": stats})
     return Evaluation(cfg, results, rows, stats, out)
 
 
-def _table_csv(rows: dict[str, dict[str, Any]], scenario: str) -> str:
-    cols = TABLE_COLUMNS[table_kind(scenario)]
+def _table_csv(rows: dict[str, dict[str, Any]], table: str) -> str:
+    cols = TABLE_COLUMNS[table]
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["Model", *(t for _, t in cols)])
