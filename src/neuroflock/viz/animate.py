@@ -31,7 +31,6 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import matplotlib
 import numpy as np
@@ -43,8 +42,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 from tqdm.auto import tqdm
 
-if TYPE_CHECKING:
-    from neuroflock.core.trajectory import Trajectory
+from neuroflock.core.trajectory import Trajectory
+from neuroflock.scenarios.obstacles import bounding_radius
 
 __all__ = ["MAX_FRAMES", "VIDEO_SUFFIXES", "animate", "frame_steps", "snapshot"]
 
@@ -179,12 +178,6 @@ def _sliding_max(x: np.ndarray, h: int) -> np.ndarray:
     return np.lib.stride_tricks.sliding_window_view(pad, 2 * h + 1).max(axis=-1)
 
 
-def _bounding_radius(obstacles: np.ndarray) -> np.ndarray:
-    """Bounding-circle radius ``(M,)`` of valid obstacle rows ``(M, 6)``."""
-    rect = np.rint(obstacles[:, 0]) == 1
-    return np.where(rect, np.hypot(obstacles[:, 3], obstacles[:, 4]), obstacles[:, 3])
-
-
 def _view(
     pos: np.ndarray,
     pred: np.ndarray,
@@ -213,7 +206,7 @@ def _view(
 
     # Items: (F, I, 2) points with (I,) radii; far/near edge distances from the centre.
     pts = [np.broadcast_to(obstacles[None, :, 1:3], (len(pos), len(obstacles), 2))]
-    rad = [_bounding_radius(obstacles)]
+    rad = [bounding_radius(obstacles)]
     if target is not None:
         pts.append(np.broadcast_to(target, (len(pos), 1, 2)))
         rad.append(np.zeros(1))
