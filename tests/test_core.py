@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-import time
 
 import jax
 import jax.numpy as jnp
@@ -61,26 +61,33 @@ def test_zero_acceleration_is_straight_line_motion():
     np.testing.assert_allclose(traj.pos, line, rtol=0, atol=1e-4)
 
 
-vectors = st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50)), min_size=1, max_size=8).map(
-    lambda xs: np.array(xs, dtype=np.float32)
+# A few fixed flock sizes: the jitted plant step compiles once per size, not once per
+# example (a new shape per example made this test recompile 40 times, about 5 s).
+SIZES = (1, 3, 8)
+coordinate = st.floats(-50, 50, width=32)
+
+
+@st.composite
+def flocks(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(pos, vel, acc)``, each ``(n, 2)`` float32 with ``n`` one of :data:`SIZES`."""
+    n = draw(st.sampled_from(SIZES))
+    vectors = st.lists(st.tuples(coordinate, coordinate), min_size=n, max_size=n)
+    return tuple(np.array(draw(vectors), dtype=np.float32) for _ in range(3))
+
+
+substeps = jax.jit(
+    functools.partial(
+        point_mass_substeps, dt=PLANT.dt, eta=PLANT.eta, vmax=PLANT.vmax, amax=PLANT.amax
+    )
 )
 
 
 @settings(max_examples=40, deadline=None)
-@given(pos=vectors, vel=vectors, acc=vectors)
-def test_bounds_hold_for_random_inputs(pos, vel, acc):
-    n = min(len(pos), len(vel), len(acc))
-    pos, vel, acc = pos[:n], vel[:n], acc[:n]
+@given(flock=flocks())
+def test_bounds_hold_for_random_inputs(flock):
+    pos, vel, acc = flock
     vel0 = np.asarray(bound_norm(jnp.asarray(vel), PLANT.vmax))
-    _p, _v, _ps, vs = point_mass_substeps(
-        jnp.asarray(pos),
-        jnp.asarray(vel0),
-        jnp.asarray(acc),
-        dt=PLANT.dt,
-        eta=PLANT.eta,
-        vmax=PLANT.vmax,
-        amax=PLANT.amax,
-    )
+    _p, _v, _ps, vs = substeps(jnp.asarray(pos), jnp.asarray(vel0), jnp.asarray(acc))
     speeds = np.linalg.norm(np.asarray(vs), axis=-1)
     assert np.all(speeds <= PLANT.vmax * (1 + 1e-6))
     # The applied acceleration (dv/dt before the speed bound) never exceeds amax.
@@ -100,15 +107,29 @@ def test_bound_norm_keeps_direction_and_small_vectors():
     assert np.all(np.isfinite(np.asarray(g)))
 
 
+class CountingRng:
+    """A numpy Generator that counts the sampler's draws (one ``uniform`` call per draw)."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng, self.draws = rng, 0
+
+    def uniform(self, *args, **kwargs):
+        self.draws += 1
+        return self.rng.uniform(*args, **kwargs)
+
+
 @pytest.mark.parametrize("n", [30, 35, 100, 10_000])
 def test_sampler_keeps_safe_distance_and_is_fast(n):
     s = ScenarioConfig(agents=n)
     spacing = safe_distance(s.dmin, PLANT.amax, s.vel_low, s.vel_high, 2)
     assert spacing >= s.dmin
-    t0 = time.perf_counter()
-    pos = sample_positions(run_rng(7, 0), n, 2, s.box_side(), spacing)
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 5.0
+    rng = CountingRng(run_rng(7, 0))
+    pos = sample_positions(rng, n, 2, s.box_side(), spacing)
+    # Fast, counted instead of timed: at the scenarios' density an agent is redrawn
+    # rarely (1.17 draws per agent at 30, 1.41 at 10,000), and each draw checks only
+    # the 3^d grid cells around it, so the work grows linearly with n.
+    assert n <= rng.draws < 2 * n
+    np.testing.assert_array_equal(pos, sample_positions(run_rng(7, 0), n, 2, s.box_side(), spacing))
     half = s.box_side() / 2
     assert np.all(np.abs(pos) <= half)
     from scipy.spatial import cKDTree

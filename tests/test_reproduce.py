@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import subprocess
+from pathlib import Path
 
 import pytest
 
 from neuroflock.core.errors import ConfigError
-from neuroflock.workflows.reproduce import EVALUATIONS, PROFILES, eval_config, run_stage
+from neuroflock.workflows import reproduce as rep
+from neuroflock.workflows.reproduce import PROFILES, eval_config, load_profile, run_stage
+from neuroflock.workflows.train import TrainConfig
 
 
 def test_stage_skips_same_spec_and_reruns_changed_spec(tmp_path):
@@ -59,14 +64,51 @@ def test_stage_differing_only_in_resumable_keys_keeps_its_files(tmp_path):
 
 
 def test_profiles_keep_at_least_ten_runs_and_configs_exist():
+    assert set(PROFILES) == {"paper", "quick"}
     for profile in PROFILES.values():
         assert profile.eval_runs >= 10
-        for key in EVALUATIONS:
+        for key in profile.evaluations:
             cfg = eval_config(key, profile)
             assert cfg.runs == profile.eval_runs
     assert PROFILES["paper"].data_runs == 100 and PROFILES["paper"].eval_runs == 100
     assert eval_config("collision_n35", PROFILES["quick"]).scenario.agents == 35
     assert eval_config("obstacles_m10", PROFILES["quick"]).scenario.obstacles == 10
+
+
+def test_quick_extends_paper_and_train_overrides_only_what_differs():
+    quick, paper = PROFILES["quick"], PROFILES["paper"]
+    # Set in quick.toml ...
+    assert (quick.data_runs, quick.train_seeds, quick.lstm_dagger_rounds) == (10, 1, 2)
+    assert quick.lstm_scenarios == ("basic", "collision")
+    # ... and inherited from paper.toml.
+    assert quick.evaluations == paper.evaluations and len(paper.evaluations) == 6
+    assert quick.sizes == paper.sizes == (30, 35, 100, 1000)
+    assert quick.dnn_dagger_epochs == paper.dnn_dagger_epochs == 10
+    assert paper.seeded_scenarios == ("basic", "collision")
+    # [train] changes lr and schedule; every other field is TrainConfig's default.
+    for profile in (quick, paper):
+        assert profile.train == dataclasses.replace(TrainConfig(), lr=1e-3, lr_schedule="cosine")
+    assert TrainConfig().lr == 1e-4
+
+
+def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):
+    monkeypatch.setattr(rep, "PROFILE_DIR", tmp_path)
+    (tmp_path / "paper.toml").write_text((rep.CONFIGS / "profiles" / "paper.toml").read_text())
+    assert load_profile("paper") == PROFILES["paper"]
+    (tmp_path / "loop.toml").write_text('extends = "loop"\n')
+    with pytest.raises(ConfigError, match="extends itself"):
+        load_profile("loop")
+    (tmp_path / "short.toml").write_text("eval_runs = 10\n")
+    with pytest.raises(ConfigError, match=r"lacks .*animate"):
+        load_profile("short")
+    (tmp_path / "seeded.toml").write_text('extends = "paper"\n[train]\nseed = 4\n')
+    with pytest.raises(ConfigError, match=r"\[train\] may not set seed"):
+        load_profile("seeded")
+    (tmp_path / "typo.toml").write_text('extends = "paper"\neval_run = 10\n')
+    with pytest.raises(ConfigError, match="unknown config key"):
+        load_profile("typo")
+    with pytest.raises(ConfigError, match=r"unknown profile 'nope'.*known: .*paper"):
+        load_profile("nope")
 
 
 def test_missing_config_dir_is_a_clear_error(tmp_path):
@@ -75,11 +117,7 @@ def test_missing_config_dir_is_a_clear_error(tmp_path):
 
 
 @pytest.mark.slow
-def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
-    import dataclasses
-
-    from neuroflock.workflows import reproduce as rep
-
+def test_micro_chain_writes_every_section(tmp_path):
     micro = dataclasses.replace(
         PROFILES["quick"],
         name="micro",
@@ -87,11 +125,13 @@ def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
         data_time=6.0,
         eval_runs=2,
         eval_time=3.0,
-        epochs=2,
-        dagger_rounds=1,
-        dagger_runs=2,
-        dagger_epochs=1,
+        dnn_epochs=2,
+        dnn_dagger_rounds=1,
+        dnn_dagger_epochs=1,
+        lstm_epochs=2,
         lstm_dagger_rounds=2,
+        lstm_dagger_epochs=1,
+        dagger_runs=2,
         scenarios=("basic",),
         sizes=(6,),
         data3d_runs=2,
@@ -100,8 +140,7 @@ def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
         fig5_time=3.0,
         chunk_runs=2,
     )
-    monkeypatch.setitem(rep.PROFILES, "micro", micro)
-    index = rep.reproduce("micro", tmp_path, only=("basic", "fig5"), log=lambda m: None)
+    index = rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=lambda m: None)
     page = index.read_text()
     for text in ("Table I", "Fig. 3", "Fig. 5", "Flock size", "dnc-basic-dnn", "dnc-basic-lstm"):
         assert text in page
@@ -111,17 +150,26 @@ def test_micro_chain_writes_every_section(tmp_path, monkeypatch):
     assert len(lstm["dagger"]) == 2  # the LSTM's own round count
     # A rerun skips every stage.
     said = []
-    rep.reproduce("micro", tmp_path, only=("basic", "fig5"), log=said.append)
+    rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=said.append)
     assert all(not m.startswith("skip") or "same config" in m for m in said)
     assert sum(m.startswith("skip") for m in said) >= 7
 
 
 def test_only_takes_known_keys(tmp_path):
-    from neuroflock.workflows.reproduce import reproduce
-
     with pytest.raises(ConfigError, match="unknown evaluation"):
-        reproduce("quick", tmp_path, only=("basic", "tabel1"))
+        rep.reproduce("quick", tmp_path, only=("basic", "tabel1"))
     with pytest.raises(ConfigError, match="unknown profile"):
-        reproduce("fast", tmp_path)
+        rep.reproduce("fast", tmp_path)
     with pytest.raises(ConfigError, match="train seeds"):
-        reproduce("quick", tmp_path, train_seeds=0)
+        rep.reproduce("quick", tmp_path, train_seeds=0)
+
+
+@pytest.mark.slow
+def test_wheel_installs_and_reproduces_outside_the_checkout():
+    """``scripts/check_wheel.sh``: a non-editable install runs the quick basic chain."""
+    script = Path(__file__).resolve().parents[1] / "scripts" / "check_wheel.sh"
+    done = subprocess.run(
+        ["bash", str(script)], capture_output=True, text=True, timeout=3600, check=False
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "check_wheel: OK" in done.stdout

@@ -184,8 +184,15 @@ def git_commit() -> str | None:
     ``.git`` and ``pyproject.toml``), so an installed copy never reports the commit
     of an unrelated repository around it.
     """
-    root = Path(__file__).resolve().parents[3]
-    if not ((root / ".git").exists() and (root / "pyproject.toml").is_file()):
+    here = Path(__file__).resolve()
+    # src/neuroflock/workflows/dataset.py in a checkout; an installed copy may sit fewer
+    # than four folders deep, or in site-packages with no .git/src beside it.
+    root = here.parents[3] if len(here.parents) > 3 else here.parent
+    if not (
+        (root / ".git").exists()
+        and (root / "pyproject.toml").is_file()
+        and (root / "src" / "neuroflock" / here.parent.name / here.name).is_file()
+    ):
         return None
     try:
         out = subprocess.run(

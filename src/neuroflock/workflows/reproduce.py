@@ -13,9 +13,11 @@ stage after a kill):
 4. ``index.html``: the self-contained report with the paper's numbers beside ours and
    a PASS/FAIL line per claim.
 
-The evaluation configs come from ``configs/paper/*.toml`` (one per table/figure);
-a profile scales them: ``quick`` (10 runs per controller, shorter data and training
-budgets; about 10 minutes on 2 cores) or ``paper`` (the paper's sizes).
+The evaluation configs are package data, ``neuroflock/configs/paper/*.toml`` (one per
+table/figure); a profile, ``neuroflock/configs/profiles/NAME.toml``, chooses the
+evaluations and scales them: ``quick`` (10 runs per controller, shorter data and
+training budgets; about 10 minutes on 2 cores) or ``paper`` (the paper's sizes). Both
+are read through :mod:`importlib.resources`, so they work from an installed wheel.
 """
 
 from __future__ import annotations
@@ -26,12 +28,15 @@ import json
 import shutil
 import sys
 import time
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
+from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
-from neuroflock.core.config import TRAIN_SEED, RunConfig, load_config, to_dict
+from neuroflock.core.config import TRAIN_SEED, RunConfig, from_dict, load_config, to_dict
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import write_json
 from neuroflock.core.version import __version__
@@ -43,127 +48,142 @@ from neuroflock.workflows.report import write_report
 from neuroflock.workflows.sizes import size_sweep
 from neuroflock.workflows.train import TrainConfig, fit
 
-CONFIG_DIR = Path(__file__).resolve().parents[3] / "configs" / "paper"
-"""Where the per-table configs live in a source checkout."""
+CONFIGS: Traversable = resources.files("neuroflock") / "configs"
+"""The package's config data (a folder in a checkout and in an installed wheel)."""
+CONFIG_DIR: Traversable = CONFIGS / "paper"
+"""The per-table run configs."""
+PROFILE_DIR: Traversable = CONFIGS / "profiles"
+"""One TOML per profile."""
+ARCHS = ("dnn", "lstm")
 
-#: Evaluation key -> (config file, scenario trained on).
-EVALUATIONS: dict[str, tuple[str, str]] = {
-    "basic": ("table1_basic.toml", "basic"),
-    "collision": ("table2_collision.toml", "collision"),
-    "obstacles": ("table3_obstacles.toml", "obstacles"),
-    "predator": ("table3_predator.toml", "predator"),
-    "collision_n35": ("generalisation_35_agents.toml", "collision"),
-    "obstacles_m10": ("generalisation_10_obstacles.toml", "obstacles"),
-}
+# Set per model by the profile's per-architecture fields, so [train] may not set them.
+_PER_MODEL = ("arch", "seed", "epochs", "budget_minutes")
 
 
 @dataclass(frozen=True)
 class Profile:
-    """How far a reproduction scales the paper's experiment."""
+    """How far a reproduction scales the paper's experiment.
+
+    The values live in ``configs/profiles/NAME.toml`` (:func:`load_profile`); the
+    fields are documented there, beside the numbers.
+    """
 
     name: str
+    scenarios: tuple[str, ...]
+    """Scenarios trained and evaluated, in order (generalisation follows its scenario)."""
+    evaluations: dict[str, tuple[str, str]]
+    """Evaluation key -> (config file in ``configs/paper``, scenario trained on)."""
+    baselines: tuple[str, ...]
+    """Controllers evaluated beside the DNCs."""
+    timed_evaluations: tuple[str, ...]
+    """Evaluations whose step times make the report's timing table."""
+    sizes_evaluation: str
+    sizes: tuple[int, ...]
+    """Flock sizes of the size sweep of ``sizes_evaluation`` (empty: none)."""
+    animate: bool
     data_runs: int
-    """CMPC training runs per scenario (paper: 100)."""
+    """CMPC training runs per scenario."""
     data_time: float
-    """Time units per training run (paper: 100)."""
+    """Time units per training run."""
+    chunk_runs: int
+    data3d_runs: int
+    data3d_time: float
     eval_runs: int
-    """Evaluation runs per controller (paper: 100; never below 10)."""
+    """Evaluation runs per controller (never below 10)."""
     eval_time: float
-    """Time units per evaluation run (paper: 100)."""
+    fig5_config: str
+    fig5_runs: int
+    fig5_time: float
+    train_seeds: int
+    """Models per (scenario, architecture) for ``seeded_scenarios`` (others: one)."""
+    seeded_scenarios: tuple[str, ...]
+    lstm_scenarios: tuple[str, ...]
     dnn_minutes: float
-    lstm_minutes: float
-    """Wall-clock budget of each fit (the first and every DAgger retraining)."""
-    epochs: int
-    """Epoch budget of the first fit (Adam lr 1e-3, cosine decay: a documented deviation
-    from the paper's constant 1e-4, which learns far slower within the budget)."""
-    dagger_rounds: int
+    """Wall-clock budget of each DNN fit (the first and every DAgger retraining)."""
+    dnn_epochs: int
+    """Epoch budget of the DNN's first fit."""
+    dnn_dagger_rounds: int
     """DAgger rounds after the first fit (0: plain behaviour cloning, as the paper)."""
+    dnn_dagger_epochs: int
+    """Epoch budget of each DAgger retraining."""
+    lstm_minutes: float
+    lstm_epochs: int
+    lstm_dagger_rounds: int
+    lstm_dagger_epochs: int
     dagger_runs: int
     """New flocks rolled out by the learner and labelled by CMPC per round."""
-    dagger_epochs: int
-    """Epoch budget of each DAgger retraining."""
-    train_seeds: int
-    """Models per (scenario, architecture) for basic and collision (paper profile: 3)."""
-    lstm_scenarios: tuple[str, ...]
-    scenarios: tuple[str, ...]
-    """Scenarios trained and evaluated (generalisation follows its scenario)."""
-    animate: bool
-    chunk_runs: int
-    sizes: tuple[int, ...] = (30, 35, 100, 1000)
-    """Flock sizes of the basic-flocking size sweep (empty: none)."""
-    data3d_runs: int = 400
-    """3D CMPC training runs (paper: 20 agents, 400 runs of 400 control steps)."""
-    data3d_time: float = 120.0
-    fig5_runs: int = 20
-    """Runs per controller and plant in Fig. 5 (at least 20 in the paper profile)."""
-    fig5_time: float = 120.0
-    lstm_epochs: int = 0
-    """The LSTM's first-fit epochs (0: ``epochs``); an LSTM epoch costs ~5 DNN epochs."""
-    lstm_dagger_epochs: int = 0
-    """The LSTM's epochs per DAgger retraining (0: ``dagger_epochs``)."""
-    lstm_dagger_rounds: int = 0
-    """The LSTM's DAgger rounds (0: ``dagger_rounds``)."""
+    train: TrainConfig
+    """TrainConfig with the profile's ``[train]`` overrides (shared by every model)."""
 
-    def retraining(self, arch: str) -> tuple[int, int]:
-        """``(DAgger rounds, epochs per retraining)`` of ``arch`` (the LSTM's own if set)."""
-        if arch == "lstm":
-            return (
-                self.lstm_dagger_rounds or self.dagger_rounds,
-                self.lstm_dagger_epochs or self.dagger_epochs,
-            )
-        return self.dagger_rounds, self.dagger_epochs
+    def budget(self, arch: str) -> tuple[float, int, int, int]:
+        """``(minutes per fit, first-fit epochs, DAgger rounds, epochs per retraining)``."""
+        return (
+            getattr(self, f"{arch}_minutes"),
+            getattr(self, f"{arch}_epochs"),
+            getattr(self, f"{arch}_dagger_rounds"),
+            getattr(self, f"{arch}_dagger_epochs"),
+        )
 
 
-PROFILES = {
-    "quick": Profile(
-        name="quick",
-        data_runs=10,
-        data_time=60.0,
-        eval_runs=10,
-        eval_time=60.0,
-        dnn_minutes=0.5,
-        lstm_minutes=0.5,
-        epochs=30,
-        dagger_rounds=2,
-        dagger_runs=4,
-        dagger_epochs=10,
-        train_seeds=1,
-        lstm_scenarios=("basic", "collision"),
-        scenarios=("basic", "collision", "obstacles", "predator"),
-        animate=False,
-        chunk_runs=10,
-        sizes=(30, 35, 100, 1000),
-        data3d_runs=10,
-        data3d_time=30.0,
-        fig5_runs=10,
-        fig5_time=30.0,
-    ),
-    "paper": Profile(
-        name="paper",
-        data_runs=100,
-        data_time=100.0,
-        eval_runs=100,
-        eval_time=100.0,
-        dnn_minutes=15.0,
-        lstm_minutes=30.0,
-        epochs=60,
-        # 20 rounds: collision DNN 17.7% over CMPC's diameter after 9 rounds, 9.5% after
-        # 20 (docs/learning.md); kept rounds make a longer run an extension.
-        dagger_rounds=20,
-        dagger_runs=20,
-        dagger_epochs=10,
-        lstm_epochs=25,
-        lstm_dagger_epochs=12,
-        # The LSTMs improve more slowly: collision LSTM 13.1% over CMPC after 20 rounds,
-        # 9.3% after 40; basic LSTM 11.5% after 40, 9.9% after 50 (docs/learning.md).
-        lstm_dagger_rounds=50,
-        train_seeds=3,
-        lstm_scenarios=("basic", "collision", "obstacles", "predator"),
-        scenarios=("basic", "collision", "obstacles", "predator"),
-        animate=True,
-        chunk_runs=10,
-    ),
-}
+def profile_names() -> list[str]:
+    """The profiles shipped with the package (``configs/profiles/*.toml``)."""
+    return sorted(
+        p.name[: -len(".toml")] for p in PROFILE_DIR.iterdir() if p.name.endswith(".toml")
+    )
+
+
+def _profile_table(name: str, seen: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The TOML table of profile ``name`` with its ``extends`` chain merged in."""
+    res = PROFILE_DIR / f"{name}.toml"
+    if not res.is_file():
+        raise ConfigError(f"unknown profile {name!r} (known: {', '.join(profile_names())})")
+    try:
+        data = tomllib.loads(res.read_text())
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"cannot read profile {name!r}: {exc}") from None
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if base in (*seen, name):
+        raise ConfigError(f"profile {name!r} extends itself through {base!r}")
+    merged = _profile_table(str(base), (*seen, name))
+    for key, value in data.items():
+        # Tables ([train], [evaluations]) merge key by key; everything else replaces.
+        old = merged.get(key)
+        merged[key] = (
+            {**old, **value} if isinstance(old, dict) and isinstance(value, dict) else value
+        )
+    return merged
+
+
+def load_profile(name: str) -> Profile:
+    """Profile ``name`` from ``configs/profiles/NAME.toml``; ConfigError if bad or unknown."""
+    data = _profile_table(name)
+    data["name"] = name
+    data.setdefault("train", {})
+    fixed = sorted(set(data["train"]) & set(_PER_MODEL))
+    if fixed:
+        raise ConfigError(f"profile {name!r}: [train] may not set {', '.join(fixed)}")
+    missing = sorted({f.name for f in dataclasses.fields(Profile)} - set(data))
+    if missing:
+        raise ConfigError(f"profile {name!r} lacks {', '.join(missing)}")
+    evals = data["evaluations"]
+    if not all(
+        isinstance(v, list) and len(v) == 2 and all(isinstance(x, str) for x in v)
+        for v in evals.values()
+    ):
+        raise ConfigError(f"profile {name!r}: each evaluation is [config file, scenario]")
+    data["evaluations"] = {k: (v[0], v[1]) for k, v in evals.items()}
+    profile = from_dict(Profile, data, f"profile {name}")
+    for scen in profile.scenarios:
+        # A scenario's training data use its own evaluation config.
+        if profile.evaluations.get(scen, ("", ""))[1] != scen:
+            raise ConfigError(f"profile {name!r}: no evaluation {scen!r} trained on {scen!r}")
+    return profile
+
+
+PROFILES: dict[str, Profile] = {name: load_profile(name) for name in profile_names()}
+"""Every shipped profile by name, read once at import."""
 
 
 def _hash(spec: dict[str, Any]) -> str:
@@ -215,25 +235,29 @@ def run_stage(
     return True
 
 
-def paper_config(name: str, config_dir: Path = CONFIG_DIR) -> RunConfig:
+def paper_config(name: str, config_dir: Traversable | Path = CONFIG_DIR) -> RunConfig:
     """The config in ``config_dir/name`` (a ``configs/paper`` file); ConfigError if missing."""
-    path = config_dir / name
-    if not path.exists():
-        raise ConfigError(f"missing paper config {str(path)!r}")
-    return load_config(path)
+    res = config_dir / name
+    if not res.is_file():
+        raise ConfigError(f"missing paper config {str(res)!r}")
+    # A real file for load_config also when the package is imported from a zip.
+    with resources.as_file(res) as path:
+        return load_config(path)
 
 
-def eval_config(key: str, profile: Profile, config_dir: Path = CONFIG_DIR) -> RunConfig:
+def eval_config(
+    key: str, profile: Profile, config_dir: Traversable | Path = CONFIG_DIR
+) -> RunConfig:
     """The evaluation config of ``key`` from its TOML file, scaled by ``profile``."""
-    cfg = paper_config(EVALUATIONS[key][0], config_dir)
+    cfg = paper_config(profile.evaluations[key][0], config_dir)
     return dataclasses.replace(cfg, runs=profile.eval_runs, time=profile.eval_time)
 
 
 def model_names(profile: Profile, scenario: str) -> list[tuple[str, str, int]]:
     """(folder name, arch, training seed) of every model trained for ``scenario``."""
-    seeds = profile.train_seeds if scenario in ("basic", "collision") else 1
+    seeds = profile.train_seeds if scenario in profile.seeded_scenarios else 1
     out = []
-    for arch in ("dnn", "lstm"):
+    for arch in ARCHS:
         if arch == "lstm" and scenario not in profile.lstm_scenarios:
             continue
         for s in range(seeds):
@@ -243,26 +267,30 @@ def model_names(profile: Profile, scenario: str) -> list[tuple[str, str, int]]:
 
 
 def reproduce(
-    profile_name: str,
+    profile_name: str | Profile,
     out: str | Path,
     *,
-    config_dir: Path = CONFIG_DIR,
+    config_dir: Traversable | Path = CONFIG_DIR,
     log: Callable[[str], None] | None = None,
     only: tuple[str, ...] = (),
     train_seeds: int | None = None,
     workers: int = 1,
 ) -> Path:
-    """Run the chain of ``profile_name`` into ``out``; return the report's path.
+    """Run the chain of ``profile_name`` (a name in :data:`PROFILES` or a Profile) into
+    ``out``; return the report's path.
 
-    ``only`` restricts the evaluations (keys of :data:`EVALUATIONS`, and ``fig5``
-    for Section V), e.g. ``("basic", "collision")``; ``train_seeds`` overrides the
+    ``only`` restricts the evaluations (keys of the profile's ``evaluations``, and
+    ``fig5`` for Section V), e.g. ``("basic", "collision")``; ``train_seeds`` overrides the
     profile's models per (scenario, architecture); ``workers`` local processes
     generate the data (the stores are identical for any number).
     """
 
-    if profile_name not in PROFILES:
+    if isinstance(profile_name, Profile):
+        profile = profile_name
+    elif profile_name in PROFILES:
+        profile = PROFILES[profile_name]
+    else:
         raise ConfigError(f"unknown profile {profile_name!r} (known: {', '.join(PROFILES)})")
-    profile = PROFILES[profile_name]
     if train_seeds is not None:
         if train_seeds < 1:
             raise ConfigError(f"train seeds must be at least 1, got {train_seeds}")
@@ -271,15 +299,16 @@ def reproduce(
         raise ConfigError(f"workers must be at least 1, got {workers}")
     root = Path(out)
     say = log or (lambda msg: print(msg, file=sys.stderr))
-    keys = [k for k in EVALUATIONS if EVALUATIONS[k][1] in profile.scenarios]
+    evaluations = profile.evaluations
+    keys = [k for k in evaluations if evaluations[k][1] in profile.scenarios]
     fig5 = True
     if only:
-        unknown = set(only) - set(EVALUATIONS) - {"fig5"}
+        unknown = set(only) - set(evaluations) - {"fig5"}
         if unknown:
             raise ConfigError(f"unknown evaluation(s) {sorted(unknown)}")
         keys = [k for k in keys if k in only]
         fig5 = "fig5" in only
-    scenarios = sorted({EVALUATIONS[k][1] for k in keys}, key=profile.scenarios.index)
+    scenarios = sorted({evaluations[k][1] for k in keys}, key=profile.scenarios.index)
     timings: list[dict[str, Any]] = []
 
     models: dict[str, list[Path]] = {}
@@ -294,8 +323,8 @@ def reproduce(
     evals: dict[str, Path] = {}
     for key in keys:
         cfg = eval_config(key, profile, config_dir)
-        scen = EVALUATIONS[key][1]
-        specs = ["cmpc", "dmpc", "reynolds"] + [f"dnc:{m}" for m in models[scen]]
+        scen = evaluations[key][1]
+        specs = [*profile.baselines] + [f"dnc:{m}" for m in models[scen]]
         folder = root / "eval" / key
         labels = [c.label for c in parse_controllers(",".join(specs))]
         say(f"== evaluate {key}: {', '.join(labels)}")
@@ -315,7 +344,7 @@ def reproduce(
             say,
         )
         evals[key] = folder
-        if key in ("basic", "collision"):
+        if key in profile.timed_evaluations:
             rows = json.loads((folder / "evaluation.json").read_text())["rows"]
             timings += [
                 {"label": f"{label} ({key})", "step_ms": r["step_ms"]} for label, r in rows.items()
@@ -323,13 +352,15 @@ def reproduce(
     if fig5:
         evals["fig5"] = _fig5(root, profile, config_dir, workers, say)
     sizes_rows = None
-    if "basic" in keys and profile.sizes:
+    sizes_key = profile.sizes_evaluation
+    if sizes_key in keys and profile.sizes:
         cfg = dataclasses.replace(
-            eval_config("basic", profile, config_dir), runs=min(profile.eval_runs, 10)
+            eval_config(sizes_key, profile, config_dir), runs=min(profile.eval_runs, 10)
         )
-        specs = ["cmpc", "dmpc", "reynolds"] + [f"dnc:{m}" for m in models["basic"]]
+        sized = models[evaluations[sizes_key][1]]
+        specs = [*profile.baselines] + [f"dnc:{m}" for m in sized]
         folder = root / "eval" / "sizes"
-        say(f"== flock sizes {', '.join(map(str, profile.sizes))}: basic")
+        say(f"== flock sizes {', '.join(map(str, profile.sizes))}: {sizes_key}")
         run_stage(
             folder,
             {
@@ -337,7 +368,7 @@ def reproduce(
                 "config": to_dict(cfg),
                 "sizes": list(profile.sizes),
                 "controllers": specs,
-                "models": [_model_hash(m) for m in models["basic"]],
+                "models": [_model_hash(m) for m in sized],
             },
             lambda f, c=cfg, s=specs: size_sweep(
                 c, parse_controllers(",".join(s)), profile.sizes, f
@@ -345,16 +376,19 @@ def reproduce(
             say,
         )
         sizes_rows = json.loads((folder / "sizes.json").read_text())["rows"]
-    lstm_rounds, lstm_epochs = profile.retraining("lstm")
+    _, dnn_epochs, dnn_rounds, dnn_retrain = profile.budget("dnn")
+    _, lstm_epochs, lstm_rounds, lstm_retrain = profile.budget("lstm")
+    t = profile.train
+    schedule = "with cosine decay" if t.lr_schedule == "cosine" else f"({t.lr_schedule})"
     notes = [
         f"profile {profile.name}: training data {profile.data_runs} runs x "
         f"{profile.data_time:g} time units per scenario (seed {TRAIN_SEED}); evaluation "
         f"{profile.eval_runs} runs x {profile.eval_time:g} time units per controller (seed 0); "
         f"DNN budget {profile.dnn_minutes:g} min, LSTM {profile.lstm_minutes:g} min per fit; "
-        f"Adam lr 1e-3 with cosine decay, {profile.epochs} epochs, then "
-        f"{profile.dagger_rounds} DAgger rounds of {profile.dagger_runs} learner-flown "
-        f"flocks labelled by CMPC ({profile.dagger_epochs} epochs each; LSTM "
-        f"{lstm_rounds} rounds, {lstm_epochs} epochs each).",
+        f"Adam lr {t.lr:g} {schedule}, {dnn_epochs} epochs, then "
+        f"{dnn_rounds} DAgger rounds of {profile.dagger_runs} learner-flown "
+        f"flocks labelled by CMPC ({dnn_retrain} epochs each; LSTM {lstm_epochs} epochs, "
+        f"{lstm_rounds} rounds, {lstm_retrain} epochs each).",
         "Step times: median wall-clock ms of one jitted control step for one flock on this "
         "machine; the paper's are mean CPU ms on theirs.",
     ]
@@ -425,17 +459,11 @@ def _data_and_models(
     )
     paths = []
     for name, arch, seed in names:
-        lstm = arch == "lstm"
-        minutes = profile.lstm_minutes if lstm else profile.dnn_minutes
-        tcfg = TrainConfig(
-            arch=arch,
-            seed=seed,
-            budget_minutes=minutes,
-            lr=1e-3,
-            lr_schedule="cosine",
-            epochs=(lstm and profile.lstm_epochs) or profile.epochs,
+        minutes, epochs, rounds, retrain_epochs = profile.budget(arch)
+        # The profile's [train] overrides, completed per model: the spec hashes all of it.
+        tcfg = dataclasses.replace(
+            profile.train, arch=arch, seed=seed, budget_minutes=minutes, epochs=epochs
         )
-        rounds, retrain_epochs = profile.retraining(arch)
 
         def train_work(
             folder: Path, t: TrainConfig = tcfg, re: int = retrain_epochs, k: int = rounds
@@ -463,7 +491,7 @@ def _data_and_models(
                 "dagger": [profile.dagger_runs, retrain_epochs],
                 "dagger_rounds": rounds,
                 # The LSTM's minibatch became batch // window windows (was: batch windows).
-                **({"minibatch": "samples"} if lstm else {}),
+                **({"minibatch": "samples"} if arch == "lstm" else {}),
                 "data": _hash({"c": to_dict(data_cfg)}),
             },
             train_work,

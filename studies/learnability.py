@@ -8,18 +8,20 @@ prints for it:
   flock's centroid and mean velocity (global information no DNC sees) -- low values
   mean the labels are not a smooth function of the state at all;
 - ``R2 local``: ridge regression on the DNC's own (relative) features;
-- ``DNN val nMSE``: a short training of the paper's DNN (lr 1e-3, cosine), validation
-  loss in normalised units (1 = predicting the mean).
+- ``DNN val nMSE``: a short training of the paper's DNN with the ``reproduce`` paper
+  profile's ``[train]`` settings (lr 1e-3, cosine), validation loss in normalised
+  units (1 = predicting the mean).
 
 Usage::
 
-    python benchmarks/learnability.py --runs 12 --set cmpc.warm_start=false \
+    python studies/learnability.py --runs 12 --set cmpc.warm_start=false \
         --set cmpc.iterations=100 --out /tmp/learn/cold100
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -54,7 +56,8 @@ def main() -> None:
     from neuroflock.core.config import RunConfig, override, validate
     from neuroflock.core.metrics import diameter, velocity_convergence
     from neuroflock.workflows.dataset import generate, open_dataset
-    from neuroflock.workflows.train import TrainConfig, fit, split_runs
+    from neuroflock.workflows.reproduce import load_profile
+    from neuroflock.workflows.train import fit, split_runs
 
     cfg = RunConfig()
     cfg = override(
@@ -97,8 +100,8 @@ def main() -> None:
     y = lab[:, s].reshape(-1, lab.shape[-1]).astype(np.float64)
     r2g = ridge_r2(glob.reshape(-1, glob.shape[-1]), y, rows)
     r2l = ridge_r2(feat[:, s].reshape(-1, feat.shape[-1]), y, rows)
-    tcfg = TrainConfig(
-        lr=1e-3, lr_schedule="cosine", epochs=args.epochs, patience=args.epochs, val_fraction=0.25
+    tcfg = dataclasses.replace(
+        load_profile("paper").train, epochs=args.epochs, patience=args.epochs, val_fraction=0.25
     )
     model = fit(feat[:, s], lab[:, s], ds.meta, tcfg, progress=False)
     m = model.meta["metrics"]

@@ -9,8 +9,8 @@ state (docs/learning.md).
 
 Usage::
 
-    python benchmarks/learnability.py --runs 12 --out runs/learn/base   # the dataset
-    python benchmarks/solver_convergence.py runs/learn/base --steps 20,100,200
+    python studies/learnability.py --runs 12 --out runs/learn/base   # the dataset
+    python studies/solver_convergence.py runs/learn/base --steps 20,100,200
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ never to choose a value).
 
 Usage::
 
-    python benchmarks/calibrate.py basic --controller cmpc --runs 20 \\
+    python studies/calibrate.py basic --controller cmpc --runs 20 \\
         --grid cmpc.r=3.5,3.75,4 --grid cmpc.rule=adam,fixed --set cmpc.iterations=30
 
 ``--grid KEY=V1,V2`` sweeps (the product of all grids); ``--set KEY=V`` fixes a field.

@@ -10,7 +10,7 @@ round started from, the final diameter (mean, SD), VC and IC states.
 
 Usage::
 
-    python benchmarks/dagger_rounds.py runs/models/collision-dnn-k --runs 20 [--every 2]
+    python studies/dagger_rounds.py runs/models/collision-dnn-k --runs 20 [--every 2]
         [--agents 35] [--ref cmpc] [--first 31] [--last 40]
 
 ``--ref cmpc`` also flies CMPC on the same flocks for the ratio column; ``--curve``
@@ -52,7 +52,7 @@ def main() -> None:
 
     from neuroflock.api import simulate
     from neuroflock.learning.modelio import load_model
-    from neuroflock.workflows.reproduce import EVALUATIONS, paper_config
+    from neuroflock.workflows.reproduce import PROFILES, paper_config
 
     kept = sorted((args.model / "dagger").glob("round-*/round.json"))
     # Rounds are numbered from 1 without gaps (train --dagger writes them in order).
@@ -71,7 +71,7 @@ def main() -> None:
         ]
         picked = [(history[-1], args.model)]
     scenario = load_model(picked[0][1]).scenario
-    cfg = paper_config(EVALUATIONS[scenario][0])
+    cfg = paper_config(PROFILES["paper"].evaluations[scenario][0])
     scen = cfg.scenario
     if args.agents:
         scen = dataclasses.replace(scen, agents=args.agents)

@@ -7,7 +7,7 @@ error (accel^2) against CMPC's labels of both executions per span of control ste
 if the stateful one grows worse than the windowed one late in the run, the state
 drifts into values training never produced.
 
-Usage: python benchmarks/lstm_state.py MODEL R [--flocks 6]
+Usage: python studies/lstm_state.py MODEL R [--flocks 6]
 (``MODEL`` written by ``train --arch lstm --dagger K`` with ``K > R``.)
 """
 
