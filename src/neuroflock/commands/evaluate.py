@@ -10,7 +10,7 @@ from neuroflock.commands.common import build_config
 from neuroflock.core.errors import ConfigError
 from neuroflock.workflows.compare_plants import compare_plants, markdown
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
-from neuroflock.workflows.reproduce import reproduce
+from neuroflock.workflows.reproduce import profile_names, reproduce
 from neuroflock.workflows.sizes import size_sweep, sizes_markdown
 
 
@@ -101,9 +101,10 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
     p = sub.add_parser("reproduce", help="the paper's chain: data, training, evaluation, report")
     p.add_argument(
         "--profile",
-        choices=("quick", "paper"),
+        choices=profile_names(),
         default="quick",
-        help="quick: ~10 minutes, 10 runs per controller; paper: the paper's sizes",
+        help="a profile of src/neuroflock/configs/profiles/: quick (~10 minutes, 10 runs "
+        "per controller) or paper (the paper's sizes)",
     )
     p.add_argument("--out", required=True, metavar="REPORT", help="report folder")
     p.add_argument("--only", help="comma list of evaluations, e.g. basic,collision")
