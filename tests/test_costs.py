@@ -1,4 +1,5 @@
-"""Tests of neuroflock.costs: terms (terms.py) and objectives J1..J4 (objectives.py)."""
+"""Tests of neuroflock.costs: the term functions (terms.py) and the paper's objectives
+J1..J4 as sums of the registered cost terms (base.py, builtin.py)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from neuroflock.costs import objectives as obj
-from neuroflock.costs import terms
+from neuroflock.core.errors import ConfigError
+from neuroflock.costs import base as obj
+from neuroflock.costs import builtin, terms
+from neuroflock.costs.base import CostTerm, World, agent_cost, flock_cost, get_term
 
 KINDS = ("J1", "J2", "J3", "J4")
 FORMS = ("exact", "smooth", "eps")
@@ -21,6 +24,68 @@ FORMS = ("exact", "smooth", "eps")
 # sides of the cutoff; the same weights otherwise.
 W_TEST = obj.CostWeights(r=3.0)
 MARGIN = 0.05  # m: distance kept from every kink (dmin, r, dpred_min) at FD test points
+
+
+@dataclasses.dataclass(frozen=True)
+class GivenObstacleDistances(CostTerm):
+    """Test stand-in for the obstacle term: ``world.obstacles`` holds signed distances
+    ``(n, M)`` (flock) or ``(M,)`` (agent) directly."""
+
+    name = "given_obstacle_distances"
+    constraint = True
+
+    def violations(self, pos: jax.Array, world: World, w: obj.CostWeights) -> jax.Array:
+        return terms.obstacle_violation(world.obstacles, w.dmin)
+
+    def agent_violations(self, pos_i, nbr, world: World, w: obj.CostWeights) -> jax.Array:
+        return jnp.maximum(w.dmin - world.obstacles, 0.0)
+
+
+# The paper's objectives (Eq. 10) as sums of terms.
+KIND_TERMS = {
+    "J1": (builtin.Cohesion(), builtin.Separation()),
+    "J2": (builtin.Cohesion(), builtin.Collision()),
+    "J3": (builtin.Cohesion(), builtin.Target(), builtin.Collision(), GivenObstacleDistances()),
+    "J4": (builtin.Cohesion(), builtin.Collision(), builtin.Predator()),
+}
+
+
+def _batched(f: Callable, args: tuple, ndims: tuple[int, ...]) -> jax.Array:
+    """``f`` of one configuration, vmapped over the leading axes of ``args[0]``."""
+    if args[0].ndim == ndims[0]:
+        return f(*args)
+    axes = tuple(0 if a.ndim > nd else None for a, nd in zip(args, ndims, strict=True))
+    return jax.vmap(lambda *a: _batched(f, a, ndims), in_axes=axes)(*args)
+
+
+def stage_cost(kind, pos, w, *, obs_dist=None, pred_pos=None, target=None) -> jax.Array:
+    """J_kind of configurations ``pos (..., n, d)`` from :func:`flock_cost`."""
+    pos = jnp.asarray(pos)
+    n, d = pos.shape[-2:]
+    obs = jnp.zeros((n, 0)) if obs_dist is None else jnp.asarray(obs_dist)
+    pred = jnp.zeros((0, d)) if pred_pos is None else jnp.asarray(pred_pos)
+    g = jnp.zeros(d) if target is None else jnp.asarray(target)
+    ts = KIND_TERMS[kind]
+    return _batched(
+        lambda p, o, q, t: flock_cost(ts, p, World(o, q, t), w), (pos, obs, pred, g), (2, 2, 2, 1)
+    )
+
+
+def agent_stage_cost(
+    kind, pos_i, nbr, w, *, obs_dist_i=None, pred_pos=None, target=None
+) -> jax.Array:
+    """J^D_kind of agent i from :func:`agent_cost`."""
+    pos_i, nbr = jnp.asarray(pos_i), jnp.asarray(nbr)
+    d = pos_i.shape[-1]
+    obs = jnp.zeros(0) if obs_dist_i is None else jnp.asarray(obs_dist_i)
+    pred = jnp.zeros((0, d)) if pred_pos is None else jnp.asarray(pred_pos)
+    g = jnp.zeros(d) if target is None else jnp.asarray(target)
+    ts = KIND_TERMS[kind]
+    return _batched(
+        lambda p, nb, o, q, t: agent_cost(ts, p, nb, World(o, q, t), w),
+        (pos_i, nbr, obs, pred, g),
+        (1, 2, 1, 2, 1),
+    )
 
 
 # --------------------------------------------------------------------------- helpers
@@ -47,8 +112,8 @@ def fd_check(f: Callable[[jax.Array], jax.Array], x: np.ndarray, h: float = 1e-6
 
 # Jitted entry points shared by the tests, so each (kind, weights, shape) compiles once
 # instead of dispatching op by op.
-STAGE = jax.jit(obj.stage_cost, static_argnums=(0, 2))
-AGENT = jax.jit(obj.agent_stage_cost, static_argnums=(0, 3))
+STAGE = jax.jit(stage_cost, static_argnums=(0, 2))
+AGENT = jax.jit(agent_stage_cost, static_argnums=(0, 3))
 
 
 def disc_dist(pos: jax.Array, centres: jax.Array, radii: jax.Array) -> jax.Array:
@@ -201,7 +266,7 @@ def test_stage_cost_gradient_matches_finite_differences(kind: str, form: str, sm
         c, rr, g, pp = (jnp.asarray(a) for a in (centres, radii, goal, pred))
 
         def f(p: jax.Array) -> jax.Array:
-            return obj.stage_cost(kind, p, w, obs_dist=disc_dist(p, c, rr), pred_pos=pp, target=g)
+            return stage_cost(kind, p, w, obs_dist=disc_dist(p, c, rr), pred_pos=pp, target=g)
 
         fd_check(f, pos)
         if kind != "J1":  # the penalty is really active at this point
@@ -220,7 +285,7 @@ def test_agent_stage_cost_gradient_matches_finite_differences(
         x = np.concatenate([pos, pred])  # agent 0, its 4 neighbours, the predator
 
         def f(x: jax.Array) -> jax.Array:
-            return obj.agent_stage_cost(
+            return agent_stage_cost(
                 kind,
                 x[0],
                 x[1:n],
@@ -247,7 +312,7 @@ def test_exact_penalty_gradient_is_zero_at_zero_violation() -> None:
     pos = jnp.array([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]])
     w = obj.CostWeights(penalty_form="exact")
     g_j2, g_coh = jax.jit(
-        lambda p: (jax.grad(lambda p: obj.stage_cost("J2", p, w))(p), jax.grad(terms.cohesion)(p))
+        lambda p: (jax.grad(lambda p: stage_cost("J2", p, w))(p), jax.grad(terms.cohesion)(p))
     )(pos)
     np.testing.assert_allclose(np.asarray(g_j2), np.asarray(g_coh), rtol=1e-6)
 
@@ -289,10 +354,10 @@ def test_coincident_agents_give_finite_values_and_gradients(kind: str) -> None:
         @jax.jit
         def both(p: jax.Array, w: obj.CostWeights = w) -> tuple:
             def f(p: jax.Array) -> jax.Array:
-                return obj.stage_cost(kind, p, w, obs_dist=obs, pred_pos=pred, target=goal)
+                return stage_cost(kind, p, w, obs_dist=obs, pred_pos=pred, target=goal)
 
             def fa(p: jax.Array) -> jax.Array:
-                return obj.agent_stage_cost(
+                return agent_stage_cost(
                     kind, p[0], p[1:], w, obs_dist_i=obs[0], pred_pos=pred, target=goal
                 )
 
@@ -338,7 +403,7 @@ def test_obstacle_padding_gives_zero_violation_and_gradient() -> None:
 def test_gradient_descent_on_j2_separates_a_close_pair(form: str) -> None:
     w = obj.CostWeights(penalty_form=form)
     pos = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.5, 8.0]])
-    grad = jax.jit(jax.grad(lambda p: obj.stage_cost("J2", p, w)))
+    grad = jax.jit(jax.grad(lambda p: stage_cost("J2", p, w)))
     dist = [1.0]
     for _ in range(3):
         pos = pos - 1e-6 * grad(pos)  # 1/rho-scaled step: stable for every form
@@ -373,7 +438,7 @@ def test_agent_j1_with_infinite_r_is_paper_eq8() -> None:
     nb = jnp.array([[4.0, 6.0], [1.0, 12.0], [-20.0, 2.0]])
     d2 = np.sum((np.asarray(nb) - np.asarray(pi)) ** 2, axis=-1)
     expected = d2.mean() + 30.0 * np.sum(1.0 / d2)
-    assert float(obj.agent_stage_cost("J1", pi, nb, w)) == pytest.approx(expected, rel=1e-5)
+    assert float(agent_stage_cost("J1", pi, nb, w)) == pytest.approx(expected, rel=1e-5)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -423,31 +488,10 @@ def test_j3_penalty_combines_ca_and_oa_as_one_norm() -> None:
     obs = jnp.array([[0.5, 1e6], [3.0, 1e6], [3.0, 1e6]])
     goal = jnp.zeros(2)
     w = obj.CostWeights(penalty_form="exact", rho=1.0, omega_t=0.0)
-    got = obj.stage_cost("J3", pos, w, obs_dist=obs, target=goal)
+    got = stage_cost("J3", pos, w, obs_dist=obs, target=goal)
     ca, oa = 0.5, 1.5  # pair (0,1) violates by 0.5, agent 0 / obstacle 0 by 1.5
     expected = float(terms.cohesion(pos)) + np.hypot(ca, oa)
     assert float(got) == pytest.approx(expected, rel=1e-6)
-
-
-def test_horizon_costs_sum_stages_and_weight_effort() -> None:
-    rng = np.random.default_rng(6)
-    t, n = 3, 4
-    traj = jnp.asarray(rng.uniform(-3, 3, size=(t, n, 2)), dtype=jnp.float32)
-    acc = jnp.asarray(rng.normal(size=(t, n, 2)), dtype=jnp.float32)
-    obs = jnp.asarray(rng.uniform(0, 4, size=(t, n, 2)), dtype=jnp.float32)
-    pred = jnp.asarray(rng.uniform(-3, 3, size=(t, 1, 2)), dtype=jnp.float32)
-    goal = jnp.array([5.0, 5.0])
-    w = obj.CostWeights(lam=0.7)
-    got = jax.jit(obj.horizon_cost, static_argnums=(0, 3))(
-        "J3", traj, acc, w, obs_dist=obs, target=goal
-    )
-    stages = sum(float(STAGE("J3", traj[k], w, obs_dist=obs[k], target=goal)) for k in range(t))
-    assert float(got) == pytest.approx(stages + 0.7 * float(jnp.sum(acc**2)), rel=1e-5)
-    got = jax.jit(obj.agent_horizon_cost, static_argnums=(0, 4))(
-        "J4", traj[:, 0], traj[:, 1:], acc[:, 0], w, pred_pos=pred
-    )
-    stages = sum(float(AGENT("J4", traj[k, 0], traj[k, 1:], w, pred_pos=pred[k])) for k in range(t))
-    assert float(got) == pytest.approx(stages + 0.7 * float(jnp.sum(acc[:, 0] ** 2)), rel=1e-5)
 
 
 def test_default_weights_come_from_the_configs() -> None:
@@ -465,35 +509,11 @@ def test_default_weights_come_from_the_configs() -> None:
 # --------------------------------------------------------------------------- errors
 
 
-def test_unknown_kind_and_form_raise() -> None:
-    pos = jnp.zeros((3, 2))
-    with pytest.raises(ValueError, match="J1, J2, J3, J4"):
-        obj.stage_cost("J5", pos, W_TEST)
-    with pytest.raises(ValueError, match="J1, J2, J3, J4"):
-        obj.agent_stage_cost("j1", pos[0], pos[1:], W_TEST)
-    with pytest.raises(ValueError, match="exact, smooth, eps"):
-        terms.penalty([jnp.zeros(3)], "l1")
-    with pytest.raises(ValueError, match="exact, smooth, eps"):
+def test_unknown_term_and_form_raise() -> None:
+    with pytest.raises(ConfigError, match=r"unknown cost term 'J5'.*cohesion.*separation"):
+        get_term("J5")
+    with pytest.raises(ValueError, match="unknown penalty form"):
         obj.CostWeights(penalty_form="squared")
-    with pytest.raises(ValueError):
-        terms.penalty([], "exact")
-
-
-def test_missing_inputs_raise() -> None:
-    pos, obs, goal, pred = jnp.zeros((3, 2)), jnp.ones((3, 2)), jnp.ones(2), jnp.ones((1, 2))
-    with pytest.raises(ValueError, match="obs_dist"):
-        obj.stage_cost("J3", pos, W_TEST, target=goal)
-    with pytest.raises(ValueError, match="target"):
-        obj.stage_cost("J3", pos, W_TEST, obs_dist=obs)
-    with pytest.raises(ValueError, match="pred_pos"):
-        obj.stage_cost("J4", pos, W_TEST)
-    with pytest.raises(ValueError, match="obs_dist_i"):
-        obj.agent_stage_cost("J3", pos[0], pos[1:], W_TEST, target=goal)
-    with pytest.raises(ValueError, match="target"):
-        obj.agent_stage_cost("J3", pos[0], pos[1:], W_TEST, obs_dist_i=obs[0])
-    with pytest.raises(ValueError, match="pred_pos"):
-        obj.agent_stage_cost("J4", pos[0], pos[1:], W_TEST)
-    with pytest.raises(ValueError, match="pred_pos"):
-        obj.horizon_cost("J4", pos[None], pos[None], W_TEST)
-    # Inputs a kind does not need are accepted and ignored.
-    assert np.isfinite(float(obj.stage_cost("J1", pos, W_TEST, pred_pos=pred)))
+    with pytest.raises(ValueError, match="unknown penalty form"):
+        terms.penalty([jnp.ones(2)], "squared")
+    assert get_term("collision").constraint and not get_term("cohesion").constraint

@@ -1,11 +1,12 @@
 """CMPC and DMPC: hand gradients, the solver's promises, structure and closed loop.
 
-The reference objective is :mod:`neuroflock.costs.objectives` (written independently in
-the ``(n, d)`` layout); ``jax.grad`` of it is the oracle for the controllers'
-hand-derived gradients. Small shapes (n = 8 agents, T = 3 control steps, 2 flocks)
-keep the default suite fast: every jitted function takes the controller as a static
-argument, so tests that build equal controllers share one compilation. The
-paper-scale closed loop is ``@pytest.mark.slow``.
+The reference objective is the sum of the scenario's cost terms' reference values
+(:mod:`neuroflock.costs`, written independently in the ``(n, d)`` layout); ``jax.grad``
+of it is the oracle for the controllers' hand-derived gradients. Small shapes (n = 8
+agents, T = 3 control steps, 2 flocks) keep the default suite fast: every jitted
+function takes the controller as a static argument, so tests that build equal
+controllers share one compilation. The paper-scale closed loop is
+``@pytest.mark.slow``.
 """
 
 from __future__ import annotations
@@ -21,10 +22,13 @@ import pytest
 from neuroflock.controllers import make_controller
 from neuroflock.controllers import mpc as mpc_mod
 from neuroflock.controllers.solver import RULES, autodiff, project, solve
+from neuroflock.core import geometry
 from neuroflock.core.config import MPCConfig, RunConfig, ScenarioConfig, override
 from neuroflock.core.state import FlockState
-from neuroflock.scenarios import get_scenario
+from neuroflock.plants.point_mass import point_mass_substeps
+from neuroflock.scenarios import get_scenario, scenario_of
 from neuroflock.scenarios.obstacles import signed_distance_and_closest
+from neuroflock.scenarios.predator import pursuit_acceleration
 
 N = 8
 T = 3
@@ -44,7 +48,7 @@ def make_cfg(scenario: str, name: str, **mpc: object) -> RunConfig:
 
 
 def controller(cfg: RunConfig):
-    return make_controller(cfg, get_scenario(cfg.scenario.name))[0]
+    return make_controller(cfg, scenario_of(cfg))[0]
 
 
 def make_state(scenario: str, seed: int = 0) -> FlockState:
@@ -143,11 +147,14 @@ def test_hand_gradient_equals_autodiff(name: str, scenario: str, form: str, sep:
 
 
 def test_obstacle_distance_matches_library() -> None:
-    """Planar signed distance and gradient equal the obstacles module's and its jax.grad."""
+    """The shared planar signed distance and gradient equal the obstacles module's and its
+    jax.grad."""
     with jax.enable_x64(True):
         obs = make_state("obstacles").obstacles[:1]
         p = jnp.asarray(np.random.default_rng(5).uniform(-5.0, 4.0, (1, 200, 2)))
-        dist, gx, gy = jax.jit(mpc_mod.obstacle_distance)(p[..., 0], p[..., 1], obs[:, None])
+        dist, gx, gy = jax.jit(partial(geometry.obstacle_distance, xp=jnp))(
+            p[..., 0], p[..., 1], obs[:, None]
+        )
 
         def lib(q):
             return jnp.sum(signed_distance_and_closest(q, obs)[0][..., :2])
@@ -415,3 +422,31 @@ def test_closed_loop_acceptance(scenario: str) -> None:
     # DMPC need not be good (the paper's fragments on collision) but must work.
     md = simulate(dataclasses.replace(base, controller="dmpc")).metrics
     assert np.isfinite(md.final_diameter_mean) and np.isfinite(md.final_vc_mean)
+
+
+def test_predicted_pursuit_equals_the_simulated_rule() -> None:
+    """CMPC's planar predator prediction (one implementation, also inside the reference
+    cost) equals the library's pursuit rule and point-mass substeps, step by step."""
+    with jax.enable_x64(True):
+        ctrl = controller(make_cfg("predator", "cmpc"))
+        state = make_state("predator", seed=2)
+        x = random_x(2, seed=3)
+        acc = jnp.transpose(x, (0, 2, 3, 1))
+        ps, _ = ctrl.plant.predict(state.pos, state.vel, acc)  # (T, B, n, d)
+        ctx = ctrl.context(state)
+        got = jnp.stack(ctrl._predator(mpc_mod.planes(ps), ctx)[0], axis=-1)  # (T, B, P, d)
+        p, v, a = state.pred_pos, state.pred_vel, state.pred_acc
+        plant = ctrl.plant
+        for t, agents in enumerate(jnp.concatenate([state.pos[None], ps[:-1]])):
+            a = pursuit_acceleration(agents, p, a, ctrl.predator_amax)
+            p, v, _, _ = point_mass_substeps(
+                p,
+                v,
+                a,
+                dt=plant.dt,
+                eta=plant.eta,
+                vmax=ctrl.predator_vmax,
+                amax=ctrl.predator_amax,
+            )
+            np.testing.assert_allclose(got[t], p, rtol=1e-12, atol=1e-12)
+        assert float(jnp.max(jnp.abs(got[-1] - state.pred_pos))) > 0.1  # it moved

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,16 +52,21 @@ class Result:
 def trajectory_metrics(traj: Trajectory, cfg: RunConfig) -> Metrics:
     """Metrics of ``traj`` at control steps, with the thresholds of ``cfg``'s scenario."""
     s = cfg.scenario
-    return compute_metrics(
+    scen = scenario_of(cfg)
+    metrics = compute_metrics(
         traj.control_pos(),
         traj.control_vel(),
-        **world_metric_inputs(scenario_of(cfg), traj),
+        **world_metric_inputs(scen, traj),
         dmin=s.dmin,
         dpred_min=s.dpred_min,
         r=s.r,
         target_radius=s.target_radius,
         control_dt=cfg.plant.control_dt,
     )
+    if scen.metrics is None:
+        return metrics
+    extra = {str(k): float(v) for k, v in scen.metrics(traj, s).items()}
+    return dataclasses.replace(metrics, extra=extra)
 
 
 def check_config(cfg: RunConfig) -> RunConfig:

@@ -69,6 +69,10 @@ def build_config(args: argparse.Namespace) -> Any:
     overrides = _run_overrides(args)
     if getattr(args, "scenario", None):
         overrides["scenario.name"] = args.scenario
+    module = str(overrides.get("scenario.module", ""))
+    if module.endswith(".py"):
+        # An absolute path: the saved config and worker processes find it from anywhere.
+        overrides["scenario.module"] = str(Path(module).expanduser().resolve())
     return check_config(override(cfg, overrides))
 
 

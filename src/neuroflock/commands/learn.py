@@ -150,6 +150,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"dataset {args.data!r} is incomplete: finish it with the same generate command"
         )
+    if args.dagger or args.encoding:
+        # DAgger flies the data's scenario, re-encoding needs it: check it before any work.
+        _ = ds.scenario
     meta = dict(ds.meta, path=str(args.data))
     features: Any = ds.features
     if args.encoding and args.encoding != ds.encoding:

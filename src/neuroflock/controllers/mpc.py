@@ -1,7 +1,8 @@
 r"""Centralized and distributed MPC (paper Sec. II-A, Eq. 5-8, 10; SPEC section 3).
 
 **CMPC** optimises all agents' acceleration sequences of each flock jointly against the
-flock-wide objective (J1-J4, chosen by the scenario), predicting the agents with the
+flock-wide objective (the sum of the scenario's cost terms, :mod:`neuroflock.costs`),
+predicting the agents with the
 point-mass model and the predator with its known pursuit rule (or constant velocity).
 **DMPC** gives every agent its own problem over its own sequence and its N nearest
 neighbours, predicted at zero acceleration (constant velocity); all agents' problems
@@ -30,7 +31,7 @@ Implementation (why it is fast):
   applied as ``p_i sum_j w_ij - (w p)_i`` (a matrix-vector product, cheaper for XLA on
   CPU than reducing ``w_ij (p_i - p_j)`` over ``j``, and insensitive to its YNNPACK
   fusions). ``jax.grad`` of the reference objective
-  (:mod:`neuroflock.costs.objectives`) is the test oracle (``tests/test_mpc.py``) and
+  (the cost terms of :mod:`neuroflock.costs`) is the test oracle (``tests/test_mpc.py``) and
   the ``gradient = "autodiff"`` option.
 
 The decision variable ``x`` of both controllers is ``(T, d, B, n)``: control step,
@@ -47,6 +48,7 @@ field docstrings of :class:`neuroflock.core.config.MPCConfig`, the measurements 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -60,14 +62,23 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
 from neuroflock.costs import terms
-from neuroflock.costs.objectives import CostWeights, agent_horizon_cost, horizon_cost
-from neuroflock.plants.point_mass import PointMass, point_mass_substeps
+from neuroflock.costs.base import (
+    CostTerm,
+    CostWeights,
+    Part,
+    Planar,
+    World,
+    agent_cost,
+    fallback_cmpc,
+    fallback_dmpc,
+    flock_cost,
+    resolve_terms,
+)
+from neuroflock.costs.planar import Vec, planes
+from neuroflock.costs.planar import add as _add
+from neuroflock.costs.planar import dot as _dot
+from neuroflock.plants.point_mass import PointMass
 from neuroflock.scenarios import Scenario
-from neuroflock.scenarios.obstacles import FAR, signed_distance_and_closest
-from neuroflock.scenarios.predator import pursuit_acceleration
-
-Vec = tuple[Array, ...]
-"""One array per spatial component (the planar layout), all of the same shape."""
 
 GRADIENTS: tuple[str, ...] = ("analytic", "autodiff")
 
@@ -103,22 +114,6 @@ class Context(NamedTuple):
     obstacles: Array
     target: Vec
     nbr: Vec
-
-
-def planes(a: Array) -> Vec:
-    """``(..., d)`` -> one ``(...)`` array per component."""
-    return tuple(a[..., k] for k in range(a.shape[-1]))
-
-
-def _dot(a: Vec, b: Vec) -> Array:
-    out = a[0] * b[0]
-    for ak, bk in zip(a[1:], b[1:], strict=True):
-        out = out + ak * bk
-    return out
-
-
-def _add(a: Vec, b: Vec) -> Vec:
-    return tuple(ak + bk for ak, bk in zip(a, b, strict=True))
 
 
 def warm_start(x: Array) -> Array:
@@ -201,139 +196,19 @@ def rollback(G: Vec, tape: Any, plant: PointMass) -> Vec:
     return jax.lax.scan(body, (zero, zero), (G, tape), reverse=True)[1]
 
 
-def _penalty(s: Array, form: str) -> tuple[Array, Array]:
-    """Penalty ``P(s)`` of the summed squared violations ``s`` and its slope ``dP/ds``.
-
-    Same forms as :func:`neuroflock.costs.terms.penalty`; the exact form's slope is 0 at
-    ``s = 0`` (where ``ds`` is 0 too), so the gradient is finite everywhere.
-    """
-    if form == "smooth":
-        return s, jnp.ones_like(s)
-    if form == "eps":
-        e = terms.PENALTY_EPS
-        root = jnp.sqrt(s + e * e)
-        return root - e, 0.5 / root
-    pos = s > 0.0
-    root = jnp.sqrt(jnp.where(pos, s, 1.0))
-    return jnp.where(pos, root, 0.0), jnp.where(pos, 0.5 / root, 0.0)
-
-
-def _violation(d2: Array, limit: float, mask: Array | None = None) -> tuple[Array, Array]:
-    """Violations ``max(limit - |d|, 0)`` from squared distances, and their gradient weight.
-
-    ``w`` is such that ``d(viol^2) / d(diff) = w * diff``.
-
-    Coincident points (``d2 = 0``) violate by ``limit`` with a zero gradient, as the safe
-    norm of :mod:`neuroflock.costs.terms` does.
-    """
-    close = d2 < limit * limit
-    if mask is not None:
-        close = close & mask
-    inv = jax.lax.rsqrt(jnp.where(close & (d2 > 0.0), d2, 1.0))
-    viol = jnp.where(close, limit - d2 * jnp.where(d2 > 0.0, inv, 0.0), 0.0)
-    # d viol^2 = 2 viol d viol, d |diff| / d diff = diff / |diff|.
-    w = jnp.where(close & (d2 > 0.0), -2.0 * viol * inv, 0.0)
-    return viol, w
-
-
-def _separation(d2: Array, w: CostWeights, mask: Array | None = None) -> tuple[Array, Array]:
-    """J_sep's pair terms and their gradient weight ``wp`` (``d term / d diff = wp diff``).
-
-    ``omega`` is applied to both; pairs closer than ``r`` (and inside ``mask``) count.
-    """
-    r2 = w.r * w.r
-    inside = d2 < r2
-    if mask is not None:
-        inside = inside & mask
-    inv = 1.0 / jnp.maximum(d2, terms.D2_FLOOR)
-    sep = jnp.where(inside, inv - (1.0 / r2 if w.smooth_cutoff else 0.0), 0.0)
-    wp = jnp.where(inside & (d2 > terms.D2_FLOOR), -2.0 * w.omega * inv * inv, 0.0)
-    return w.omega * sep, wp
-
-
-def obstacle_distance(px: Array, py: Array, obstacles: Array) -> tuple[Array, Array, Array]:
-    """Signed distance of 2D points to every obstacle and its gradient, planar layout.
-
-    Same encoding and values as
-    :func:`neuroflock.scenarios.obstacles.signed_distance_and_closest` (circles,
-    rotated rectangles, padding rows at :data:`FAR` with zero gradient).
-
-    Args:
-      px, py: ``(...)`` point coordinates (length).
-      obstacles: ``(..., M, 6)``, leading axes broadcasting against ``px``'s.
-    Returns:
-      ``(dist, gx, gy)`` each ``(..., M)``: signed distance (negative inside) and its
-      gradient wrt the point.
-    """
-    kind, cx, cy, p1, p2, th = (obstacles[..., k] for k in range(6))
-    pad = kind < -0.5
-    rect = kind > 0.5
-    dx = px[..., None] - cx
-    dy = py[..., None] - cy
-    tiny = float(jnp.finfo(dx.dtype).tiny)
-    # Circle: |p - c| - r, gradient the unit vector (zero at the centre).
-    sq = dx * dx + dy * dy
-    nz = sq > tiny
-    inv = jax.lax.rsqrt(jnp.where(nz, sq, 1.0))
-    dist_c = jnp.where(nz, sq * inv, 0.0) - p1
-    gcx = jnp.where(nz, dx * inv, 0.0)
-    gcy = jnp.where(nz, dy * inv, 0.0)
-    # Rectangle in its local frame q = R^T (p - c); e > 0 beyond a pair of faces.
-    cos, sin = jnp.cos(th), jnp.sin(th)
-    qx = cos * dx + sin * dy
-    qy = -sin * dx + cos * dy
-    ex = jnp.abs(qx) - p1
-    ey = jnp.abs(qy) - p2
-    mx, my = jnp.maximum(ex, 0.0), jnp.maximum(ey, 0.0)
-    osq = mx * mx + my * my
-    onz = osq > tiny
-    oinv = jax.lax.rsqrt(jnp.where(onz, osq, 1.0))
-    emax = jnp.maximum(ex, ey)
-    dist_r = jnp.where(onz, osq * oinv, 0.0) + jnp.minimum(emax, 0.0)
-    inside = emax < 0.0
-    dex = jnp.where(onz, mx * oinv, 0.0) + jnp.where(inside & (ex > ey), 1.0, 0.0)
-    dey = jnp.where(onz, my * oinv, 0.0) + jnp.where(inside & (ey > ex), 1.0, 0.0)
-    gqx = jnp.sign(qx) * dex
-    gqy = jnp.sign(qy) * dey
-    grx = cos * gqx - sin * gqy
-    gry = sin * gqx + cos * gqy
-    dist = jnp.where(pad, FAR, jnp.where(rect, dist_r, dist_c))
-    gx = jnp.where(pad, 0.0, jnp.where(rect, grx, gcx))
-    gy = jnp.where(pad, 0.0, jnp.where(rect, gry, gcy))
-    return dist, gx, gy
-
-
-def _obstacle_terms(P: Vec, obstacles: Array, dmin: float) -> tuple[Array, Vec]:
-    """Squared obstacle violations summed over obstacles and their gradient wrt ``P``.
-
-    ``P``: ``(T, B, n)`` per component; ``obstacles``: ``(B, M, 6)``. Returns ``(T, B, n)``.
-    """
-    dist, gx, gy = obstacle_distance(P[0], P[1], obstacles[:, None])
-    viol = jnp.maximum(dmin - dist, 0.0)
-    w = -2.0 * viol
-    return jnp.sum(viol * viol, axis=-1), (jnp.sum(w * gx, axis=-1), jnp.sum(w * gy, axis=-1))
-
-
-def _predator_terms(P: Vec, Q: Vec, dpred: float) -> tuple[Array, Vec, Vec]:
-    """Agent-predator violations ``s (T, B, n)`` summed over predators, ``ds/dP``, ``ds/dQ``.
-
-    ``P``: agents ``(T, B, n)``; ``Q``: predators ``(T, B, P)`` per component.
-    """
-    diff = tuple(p[..., :, None] - q[..., None, :] for p, q in zip(P, Q, strict=True))
-    viol, w = _violation(_dot(diff, diff), dpred)
-    wd = tuple(w * dk for dk in diff)
-    return (
-        jnp.sum(viol * viol, axis=-1),
-        tuple(jnp.sum(x, axis=-1) for x in wd),
-        tuple(-jnp.sum(x, axis=-2) for x in wd),
-    )
-
-
 def _constant_velocity(p: Vec, v: Vec, horizon: int, cdt: float) -> Vec:
     """Positions ``(T, ...)`` after each control step at constant velocity, from ``(...)``."""
     steps = cdt * jnp.arange(1, horizon + 1, dtype=p[0].dtype)
     steps = steps.reshape(horizon, *(1,) * p[0].ndim)
     return tuple(pk + steps * vk for pk, vk in zip(p, v, strict=True))
+
+
+def _with_separation(names: tuple[str, ...], separation_all: bool) -> tuple[str, ...]:
+    """``names`` with "separation" after "cohesion" when ``separation_all`` asks for it."""
+    if not separation_all or "separation" in names:
+        return names
+    at = names.index("cohesion") + 1 if "cohesion" in names else 0
+    return (*names[:at], "separation", *names[at:])
 
 
 @dataclass(frozen=True)
@@ -353,6 +228,19 @@ class _MPCBase:
     """Weight of J_cohes: 1 in every paper objective (0 makes CMPC separable: tests)."""
     separation_all: bool = False
     """Keep J1's ``omega J_sep`` in J2-J4 too (paper Eq. 10b-d drop it)."""
+    terms: tuple[CostTerm, ...] = ()
+    """The objective's terms; empty: resolved at construction from ``scenario.terms``
+    (plus "separation" when ``separation_all``)."""
+
+    def __post_init__(self) -> None:
+        if not self.terms:
+            names = _with_separation(tuple(self.scenario.terms), self.separation_all)
+            object.__setattr__(self, "terms", resolve_terms(names))
+
+    @property
+    def cost_weights(self) -> CostWeights:
+        """The weights the terms see (the controller's cohesion weight included)."""
+        return dataclasses.replace(self.weights, cohesion=self.cohesion)
 
     def init(self, params: Any, state: FlockState) -> MPCCarry:
         b, n, d = state.pos.shape
@@ -386,6 +274,82 @@ class _MPCBase:
         effort = _dot(acc, acc)
         grad = jnp.stack([gk + 2.0 * lam * ak for gk, ak in zip(g, acc, strict=True)], axis=1)
         return val + lam * self._problem_sum(effort), grad
+
+    def _parts(self, flock: Planar) -> list[Part]:
+        """Every term's contribution: its hand gradient, else ``jax.vjp`` of its reference."""
+        w = self.cost_weights
+        hand = self._hand
+        fallback = fallback_cmpc if flock.layout == "cmpc" else fallback_dmpc
+        return [hand(t, flock, w) or fallback(t, flock, w) for t in self.terms]
+
+    def _combine(self, flock: Planar, val: Array, G: Vec) -> tuple[Array, Vec]:
+        """Sum the terms' parts: additive values, one joint penalty of the constraint terms.
+
+        Returns the value and the gradient wrt ``P``; all pair weights are summed and
+        reduced once (:meth:`_reduce_pairs`). The order of the sums is that of
+        the hand-written objective before terms existed (the same float round-off): the
+        penalty and its gradient enter at the last constraint term, the pair reduction
+        right after, later additive gradients after that.
+        """
+        parts = self._parts(flock)
+        cons = [i for i, t in enumerate(self.terms) if t.constraint]
+        last = cons[-1] if cons else len(parts)
+        pair_w = None
+        late: list[Vec] = []
+        for i, (t, part) in enumerate(zip(self.terms, parts, strict=True)):
+            if part.pair_w is not None and not t.constraint:
+                pair_w = part.pair_w if pair_w is None else pair_w + part.pair_w
+            if t.constraint:
+                if i == last:
+                    val, G, pair_w = self._penalty(flock, val, G, pair_w, cons, parts)
+                continue
+            val = val + part.value
+            if part.grad is not None:
+                if i < last:
+                    G = _add(G, part.grad)
+                else:
+                    late.append(part.grad)
+        G = self._reduce_pairs(flock, G, pair_w)
+        for g in late:
+            G = _add(G, g)
+        return val, G
+
+    def _penalty(
+        self, flock: Planar, val: Array, G: Vec, pair_w: Array | None, cons: list, parts: list
+    ) -> tuple[Array, Vec, Array | None]:
+        """``rho P(s)`` of the constraint parts' summed squared violations ``s``, and its
+        gradient: ``k ds`` on P, ``k`` times their pair weights, ``back(k)``."""
+        w = self.weights
+        s = None
+        wv = None
+        ds: Vec = tuple(jnp.zeros_like(p) for p in flock.P)
+        for i in cons:
+            part = parts[i]
+            s = part.value if s is None else s + part.value
+            if part.pair_w is not None:
+                wv = part.pair_w if wv is None else wv + part.pair_w
+            if part.grad is not None:
+                ds = _add(ds, part.grad)
+        pen, slope = terms.penalty_slope(s, w.penalty_form)
+        val = val + w.rho * self._penalty_sum(pen)
+        k = w.rho * slope[..., None] if flock.layout == "cmpc" else w.rho * slope
+        if wv is not None:
+            wv = k[..., None] * wv
+            pair_w = wv if pair_w is None else pair_w + wv
+        G = tuple(g + k * d for g, d in zip(G, ds, strict=True))
+        for i in cons:
+            if parts[i].back is not None:
+                G = _add(G, parts[i].back(k))
+        return val, G, pair_w
+
+    def _hand(self, term: CostTerm, flock: Planar, w: CostWeights) -> Part | None:
+        raise NotImplementedError
+
+    def _penalty_sum(self, pen: Array) -> Array:
+        raise NotImplementedError
+
+    def _reduce_pairs(self, flock: Planar, G: Vec, pair_w: Array | None) -> Vec:
+        raise NotImplementedError
 
     def _stage(self, P: Vec, ctx: Context) -> tuple[Array, Vec]:
         raise NotImplementedError
@@ -480,115 +444,72 @@ class CMPC(_MPCBase):
         # Step t's centroid is that of P[t - 1]; step 0's is the constant p0.
         return tuple(jnp.concatenate([g[1:], jnp.zeros_like(g[:1])]) for g in gc)
 
-    def _stage(self, P: Vec, ctx: Context) -> tuple[Array, Vec]:
-        """Sum over the horizon of J_k ``(B,)`` and its gradient wrt ``P (T, B, n)``."""
-        w, sc = self.weights, self.scenario
-        n = P[0].shape[-1]
-        val = jnp.zeros(P[0].shape[1], P[0].dtype)
-        G = tuple(jnp.zeros_like(p) for p in P)
-        # Positions relative to the centroid: the cohesion term's, and better conditioned for
-        # the pair terms far from the origin.
-        c = tuple(p - jnp.mean(p, axis=-1, keepdims=True) for p in P)
-        if self.cohesion:
-            # J_cohes = 2/(n(n-1)) sum_{i<j} |p_ij|^2 = 2/(n-1) sum_i |p_i - mean p|^2.
-            k = 2.0 * self.cohesion / (n - 1)
-            val = val + k * jnp.sum(_dot(c, c), axis=(0, 2))
-            G = tuple(g + 2.0 * k * ck for g, ck in zip(G, c, strict=True))
-        # Full (n, n) pair matrices: each unordered pair appears twice (halve the value).
-        # All pair terms' gradients are summed into one weight matrix, reduced once.
-        diff = tuple(p[..., :, None] - p[..., None, :] for p in c)  # (T, B, n, n)
-        d2 = _dot(diff, diff)
-        off = ~jnp.eye(n, dtype=bool)
-        pair_w = None
-        if sc.objective == "J1" or self.separation_all:
-            sep, pair_w = _separation(d2, w, off)
-            val = val + 0.5 * jnp.sum(sep, axis=(0, 2, 3))
-        if sc.objective != "J1":
-            viol, wv = _violation(d2, w.dmin, off)
-            s = 0.5 * jnp.sum(viol * viol, axis=(-2, -1))  # (T, B)
-            ds: Vec = tuple(jnp.zeros_like(p) for p in P)
-            if sc.has_obstacles:
-                so, dso = _obstacle_terms(P, ctx.obstacles, w.dmin)
-                s = s + jnp.sum(so, axis=-1)
-                ds = _add(ds, dso)
-            if sc.has_predator:
-                Q, ptape = self._predator(P, ctx)
-                sp, dsp, dsq = _predator_terms(P, Q, w.dpred_min)
-                s = s + jnp.sum(sp, axis=-1)
-                ds = _add(ds, dsp)
-            pen, slope = _penalty(s, w.penalty_form)
-            val = val + w.rho * jnp.sum(pen, axis=0)
-            k = w.rho * slope[..., None]
-            wv = k[..., None] * wv
-            pair_w = wv if pair_w is None else pair_w + wv
-            G = tuple(g + k * d for g, d in zip(G, ds, strict=True))
-            if sc.has_predator and ptape is not None:
-                GQ = tuple(k * d for d in dsq)
-                G = _add(G, self._predator_back(GQ, ptape, n))
+    def _hand(self, term: CostTerm, flock: Planar, w: CostWeights) -> Part | None:
+        return term.cmpc(flock, w)
+
+    def _penalty_sum(self, pen: Array) -> Array:
+        return jnp.sum(pen, axis=0)
+
+    def _reduce_pairs(self, flock: Planar, G: Vec, pair_w: Array | None) -> Vec:
+        if pair_w is None:
+            return G
         # sum_j w_ij (p_i - p_j) = p_i sum_j w_ij - (w p)_i: a matrix-vector product is
         # cheaper for XLA on CPU than reducing w_ij (p_i - p_j) over j.
         wsum = jnp.sum(pair_w, axis=-1)
-        G = tuple(
-            g + p * wsum - jnp.einsum("tbij,tbj->tbi", pair_w, p) for g, p in zip(G, c, strict=True)
+        return tuple(
+            g + p * wsum - jnp.einsum("tbij,tbj->tbi", pair_w, p)
+            for g, p in zip(G, flock.centred, strict=True)
         )
-        if sc.has_target:
-            gd = tuple(p - g[:, None] for p, g in zip(P, ctx.target, strict=True))
-            val = val + (w.omega_t / n) * jnp.sum(_dot(gd, gd), axis=(0, 2))
-            G = tuple(g + (2.0 * w.omega_t / n) * dk for g, dk in zip(G, gd, strict=True))
-        return val, G
+
+    def _stage(self, P: Vec, ctx: Context) -> tuple[Array, Vec]:
+        """Sum over the horizon of J_k ``(B,)`` and its gradient wrt ``P (T, B, n)``."""
+        n = P[0].shape[-1]
+        # Positions relative to the centroid: the cohesion term's, and better conditioned for
+        # the pair terms far from the origin.
+        c = tuple(p - jnp.mean(p, axis=-1, keepdims=True) for p in P)
+        # Full (n, n) pair matrices: each unordered pair appears twice.
+        diff = tuple(p[..., :, None] - p[..., None, :] for p in c)  # (T, B, n, n)
+
+        def predator() -> tuple[Vec, Any]:
+            Q, tape = self._predator(P, ctx)
+            if tape is None:
+                return Q, None
+            return Q, lambda GQ: self._predator_back(GQ, tape, n)
+
+        flock = Planar(
+            "cmpc",
+            P,
+            diff=diff,
+            d2=_dot(diff, diff),
+            mask=~jnp.eye(n, dtype=bool),
+            centred=c,
+            nbr=(),
+            obstacles=ctx.obstacles,
+            target=ctx.target,
+            predator=predator,
+        )
+        val = jnp.zeros(P[0].shape[1], P[0].dtype)
+        G = tuple(jnp.zeros_like(p) for p in P)
+        return self._combine(flock, val, G)
 
     def reference_cost(self, x: Array, state: FlockState) -> Array:
-        """The same objective from :func:`neuroflock.costs.objectives.horizon_cost` ``(B,)``.
+        """The same objective from the terms' reference values, ``(B,)``.
 
-        ``x``: ``(T, d, B, n)``. Differentiable with ``jax.grad``: the test oracle.
+        ``x``: ``(T, d, B, n)``. Differentiable with ``jax.grad``: the test oracle. The
+        predator is predicted by the same :meth:`_predator` (differentiated by JAX here).
         """
-        sc = self.scenario
-        xr = jnp.transpose(x, (2, 0, 3, 1))  # (B, T, n, d)
+        w = self.cost_weights
+        acc = jnp.transpose(x, (0, 2, 3, 1))  # (T, B, n, d)
+        ps, _ = self.plant.predict(state.pos, state.vel, acc)  # (T, B, n, d)
+        ctx = self.context(state)
+        q = jnp.stack(self._predator(planes(ps), ctx)[0], axis=-1)  # (T, B, P, d)
 
-        def one(xb, pos, vel, pp, pv, pa, obstacles, target):
-            ps, _ = self.plant.predict(pos, vel, xb)  # (T, n, d)
-            kw = {}
-            if sc.has_obstacles:
-                kw["obs_dist"] = signed_distance_and_closest(ps, obstacles[None])[0]
-            if sc.has_predator:
-                kw["pred_pos"] = self._reference_predator(pos, ps, pp, pv, pa)
-            if sc.has_target:
-                kw["target"] = target
-            cost = horizon_cost(sc.objective, ps, xb, self.weights, **kw)
-            if self.separation_all and sc.objective != "J1":
-                w = self.weights
-                sep = terms.separation(ps, w.r, smooth=w.smooth_cutoff)
-                cost = cost + w.omega * jnp.sum(sep, axis=-1)
-            return cost
+        def one(p: Array, qq: Array, o: Array, g: Array) -> Array:
+            return flock_cost(self.terms, p, World(o, qq, g), w)
 
-        s = state
-        return jax.vmap(one)(
-            xr, s.pos, s.vel, s.pred_pos, s.pred_vel, s.pred_acc, s.obstacles, s.target
-        )
-
-    def _reference_predator(self, pos0: Array, ps: Array, pp: Array, pv: Array, pa: Array) -> Array:
-        """Predator positions ``(T, P, d)`` of one flock, with the library's own functions."""
-        plant = self.plant
-        if self.predator_model == "constant_velocity":
-            steps = jnp.arange(1, self.horizon + 1, dtype=pp.dtype)[:, None, None]
-            return pp + steps * plant.eta * plant.dt * pv
-        starts = jnp.concatenate([pos0[None], ps[:-1]])
-
-        def one(c, agents):
-            p, v, a = c
-            a = pursuit_acceleration(agents, p, a, self.predator_amax)
-            p, v, _, _ = point_mass_substeps(
-                p,
-                v,
-                a,
-                dt=plant.dt,
-                eta=plant.eta,
-                vmax=self.predator_vmax,
-                amax=self.predator_amax,
-            )
-            return (p, v, a), p
-
-        return jax.lax.scan(one, (pp, pv, pa), starts)[1]
+        per_step = jax.vmap(jax.vmap(one), in_axes=(0, 0, None, None))
+        stage = per_step(ps, q, state.obstacles, state.target)  # (T, B)
+        return jnp.sum(stage, axis=0) + w.lam * jnp.sum(acc * acc, axis=(0, 2, 3))
 
 
 @dataclass(frozen=True)
@@ -619,79 +540,59 @@ class DMPC(_MPCBase):
         nbr = _constant_velocity(planes(npos), planes(nvel), self.horizon, cdt)  # (T, B, n, N)
         return super().context(state)._replace(nbr=nbr)
 
+    def _predator_cv(self, ctx: Context) -> Vec:
+        pp, pv, _ = ctx.pred
+        return _constant_velocity(pp, pv, self.horizon, self.plant.eta * self.plant.dt)
+
+    def _hand(self, term: CostTerm, flock: Planar, w: CostWeights) -> Part | None:
+        return term.dmpc(flock, w)
+
+    def _penalty_sum(self, pen: Array) -> Array:
+        return pen
+
+    def _reduce_pairs(self, flock: Planar, G: Vec, pair_w: Array | None) -> Vec:
+        if pair_w is None:
+            return G
+        return tuple(g + jnp.sum(pair_w * dk, axis=-1) for g, dk in zip(G, flock.diff, strict=True))
+
     def _stage(self, P: Vec, ctx: Context) -> tuple[Array, Vec]:
         """Per-agent sum over the horizon of J^D ``(B, n)`` and its gradient wrt ``P``."""
-        w, sc = self.weights, self.scenario
         diff = tuple(p[..., None] - q for p, q in zip(P, ctx.nbr, strict=True))  # (T, B, n, N)
-        d2 = _dot(diff, diff)
-        nn = diff[0].shape[-1]
-        # Eq. 8's cohesion: 1/N sum_j |p_ij|^2.
-        k = self.cohesion / nn
-        stage = k * jnp.sum(d2, axis=-1)  # (T, B, n)
-        pair_w = 2.0 * k * jnp.ones_like(d2)  # the cohesion term's
-        if sc.objective == "J1" or self.separation_all:
-            sep, wp = _separation(d2, w)
-            stage = stage + jnp.sum(sep, axis=-1)
-            pair_w = pair_w + wp
-        if sc.objective != "J1":
-            viol, wv = _violation(d2, w.dmin)
-            s = jnp.sum(viol * viol, axis=-1)
-            ds: Vec = tuple(jnp.zeros_like(p) for p in P)
-            if sc.has_obstacles:
-                so, dso = _obstacle_terms(P, ctx.obstacles, w.dmin)
-                s = s + so
-                ds = _add(ds, dso)
-            if sc.has_predator:
-                pp, pv, _ = ctx.pred
-                Q = _constant_velocity(pp, pv, self.horizon, self.plant.eta * self.plant.dt)
-                sp, dsp, _ = _predator_terms(P, Q, w.dpred_min)
-                s = s + sp
-                ds = _add(ds, dsp)
-            pen, slope = _penalty(s, w.penalty_form)
-            stage = stage + w.rho * pen
-            k = w.rho * slope
-            pair_w = pair_w + k[..., None] * wv
-            G = tuple(k * d for d in ds)
-        else:
-            G = tuple(jnp.zeros_like(p) for p in P)
-        G = tuple(g + jnp.sum(pair_w * dk, axis=-1) for g, dk in zip(G, diff, strict=True))
-        if sc.has_target:
-            gd = tuple(p - g[:, None] for p, g in zip(P, ctx.target, strict=True))
-            stage = stage + w.omega_t * _dot(gd, gd)
-            G = tuple(g + 2.0 * w.omega_t * dk for g, dk in zip(G, gd, strict=True))
+        flock = Planar(
+            "dmpc",
+            P,
+            diff=diff,
+            d2=_dot(diff, diff),
+            mask=None,
+            centred=P,
+            nbr=ctx.nbr,
+            obstacles=ctx.obstacles,
+            target=ctx.target,
+            predator=lambda: (self._predator_cv(ctx), None),
+        )
+        G = tuple(jnp.zeros_like(p) for p in P)
+        stage, G = self._combine(flock, 0.0, G)
         return jnp.sum(stage, axis=0), G
 
     def reference_cost(self, x: Array, state: FlockState) -> Array:
-        """The same objective from :func:`~neuroflock.costs.objectives.agent_horizon_cost`.
+        """The same objective from the terms' agent restrictions, ``(B, n)``: the test oracle.
 
-        ``x``: ``(T, d, B, n)``; returns ``(B, n)``. The test oracle.
+        ``x``: ``(T, d, B, n)``.
         """
-        sc, plant = self.scenario, self.plant
-        cdt = plant.eta * plant.dt
-        npos, nvel = self._neighbours(state)
-        steps = jnp.arange(1, self.horizon + 1, dtype=state.pos.dtype)
-        nbr = npos[:, :, None] + steps[None, None, :, None, None] * cdt * nvel[:, :, None]
-        xr = jnp.transpose(x, (2, 3, 0, 1))  # (B, n, T, d)
-        ps, _ = plant.predict(state.pos, state.vel, jnp.moveaxis(xr, 2, 0))
-        own = jnp.moveaxis(ps, 0, 2)  # (B, n, T, d)
-        kw = {}
-        if sc.has_obstacles:
-            kw["obs_dist_i"] = signed_distance_and_closest(own, state.obstacles[:, None])[0]
-        if sc.has_predator:
-            pred = (
-                state.pred_pos[:, None]
-                + steps[None, :, None, None] * cdt * (state.pred_vel[:, None])
-            )  # (B, T, P, d)
-            kw["pred_pos"] = jnp.broadcast_to(pred[:, None], (*own.shape[:2], *pred.shape[1:]))
-        if sc.has_target:
-            kw["target"] = jnp.broadcast_to(state.target[:, None], own.shape[:2] + own.shape[-1:])
-        cost = agent_horizon_cost(sc.objective, own, nbr, xr, self.weights, **kw)
-        if self.separation_all and sc.objective != "J1":
-            w = self.weights
-            d2 = jnp.sum((own[..., None, :] - nbr) ** 2, axis=-1)  # (B, n, T, N)
-            sep = terms.separation_pair_term(d2, w.r, smooth=w.smooth_cutoff)
-            cost = cost + w.omega * jnp.sum(sep, axis=(-2, -1))
-        return cost
+        w = self.cost_weights
+        ctx = self.context(state)
+        acc = jnp.transpose(x, (0, 2, 3, 1))  # (T, B, n, d)
+        ps, _ = self.plant.predict(state.pos, state.vel, acc)  # (T, B, n, d)
+        nbr = jnp.stack(ctx.nbr, axis=-1)  # (T, B, n, N, d)
+        q = jnp.stack(self._predator_cv(ctx), axis=-1)  # (T, B, P, d)
+
+        def one(p: Array, nb: Array, qq: Array, o: Array, g: Array) -> Array:
+            return agent_cost(self.terms, p, nb, World(o, qq, g), w)
+
+        per_flock = jax.vmap(jax.vmap(one, in_axes=(0, 0, None, None, None)))
+        per_step = jax.vmap(per_flock, in_axes=(0, 0, 0, None, None))
+        stage = per_step(ps, nbr, q, state.obstacles, state.target)  # (T, B, n)
+        return jnp.sum(stage, axis=0) + w.lam * jnp.sum(acc * acc, axis=(0, 3))
 
 
 def cost_weights(m: MPCConfig, cfg: RunConfig) -> CostWeights:

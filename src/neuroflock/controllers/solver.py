@@ -39,11 +39,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from neuroflock.core.config import RULES
 from neuroflock.core.state import Array
 
-ValueAndGrad = Callable[[Array], tuple[Array, Array]]
+__all__ = ["RULES", "Solution", "SolverSettings", "autodiff", "project", "solve"]
 
-RULES: tuple[str, ...] = ("fixed", "adaptive", "adam")
+ValueAndGrad = Callable[[Array], tuple[Array, Array]]
 
 
 @dataclass(frozen=True)

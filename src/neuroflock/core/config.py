@@ -180,7 +180,7 @@ class MPCConfig:
 
     The paper leaves r, omega_t, lambda, T, the penalty form and the solver open. The
     defaults are CMPC's, chosen by closed-loop results (30 agents, 100 time units) on
-    calibration seeds 1000+ (``benchmarks/calibrate.py``); the comparison tables are in
+    calibration seeds 1000+ (``studies/calibrate.py``); the comparison tables are in
     ``docs/mpc.md``. DMPC's defaults (:func:`_dmpc_default`) differ where stated there.
     """
 

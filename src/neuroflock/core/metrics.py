@@ -50,6 +50,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from neuroflock.core import geometry
+
 __all__ = [
     "Metrics",
     "components",
@@ -195,14 +197,18 @@ class Metrics:
     target_arrival_time_mean: float | None
     curves: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
     per_run: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    extra: dict[str, float] = field(default_factory=dict)
+    """A scenario's own metrics (``Scenario.metrics``), by name; summarised beside the rest."""
 
     def summary(self) -> dict[str, SummaryValue]:
         """All scalar fields as a JSON-serialisable dict (plain ints/floats, NaN -> None)."""
         out: dict[str, SummaryValue] = {}
         for f in dataclasses.fields(self):
-            if f.name in ("curves", "per_run"):
+            if f.name in ("curves", "per_run", "extra"):
                 continue
             out[f.name] = _plain(getattr(self, f.name))
+        for name, value in self.extra.items():
+            out.setdefault(name, _plain(value))
         return out
 
 
@@ -575,7 +581,7 @@ def _pairwise_large(
 
 
 def _obstacle_distances(pos: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
-    """Signed distance of agents to obstacle boundaries.
+    """Signed distance of agents to obstacle boundaries (:func:`geometry.signed_distance`).
 
     Args:
         pos: ``(..., n, 2)`` agent positions [length].
@@ -586,25 +592,7 @@ def _obstacle_distances(pos: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
         ``(..., n, M)`` distances [length]: positive outside, negative inside, ``+inf`` for
         padding rows (kind -1).
     """
-    kind = obstacles[..., None, :, 0]
-    centre = obstacles[..., None, :, 1:3]
-    p1 = obstacles[..., None, :, 3]
-    p2 = obstacles[..., None, :, 4]
-    theta = obstacles[..., None, :, 5]
-    rel = pos[..., :, None, :] - centre  # (..., n, M, 2)
-    rx, ry = rel[..., 0], rel[..., 1]
-
-    circle = np.hypot(rx, ry) - p1
-
-    # Rotate into the rectangle frame (by -theta), then use the box SDF on |local| coords.
-    c, s = np.cos(theta), np.sin(theta)
-    qx = np.abs(c * rx + s * ry) - p1
-    qy = np.abs(-s * rx + c * ry) - p2
-    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
-    inside = np.minimum(np.maximum(qx, qy), 0.0)
-    rect = outside + inside
-
-    return np.where(kind == 0, circle, np.where(kind == 1, rect, np.inf))
+    return geometry.signed_distance(pos, obstacles, xp=np, pad=np.inf)
 
 
 def _obstacle_stats(

@@ -24,6 +24,8 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from neuroflock.core.config import PENALTY_FORMS
+
 __all__ = [
     "D2_FLOOR",
     "PENALTY_EPS",
@@ -35,6 +37,7 @@ __all__ = [
     "obstacle_violation",
     "pair_diffs",
     "penalty",
+    "penalty_slope",
     "predator_violation",
     "safe_norm",
     "separation",
@@ -48,9 +51,6 @@ D2_FLOOR: float = 1e-6
 
 #: Smoothing length (m) of the ``"eps"`` penalty form.
 PENALTY_EPS: float = 1e-2
-
-#: Valid values of ``penalty(..., form=...)``.
-PENALTY_FORMS: tuple[str, ...] = ("exact", "smooth", "eps")
 
 
 def safe_norm(x: ArrayLike, axis: int = -1) -> Array:
@@ -284,13 +284,26 @@ def penalty(violations: Sequence[ArrayLike], form: str) -> Array:
     # Sum squares per vector then add: same value as the norm of the concatenation,
     # without requiring equal leading shapes.
     s = sum(jnp.sum(jnp.square(jnp.asarray(v)), axis=-1) for v in violations)
+    return penalty_slope(s, form)[0]
+
+
+def penalty_slope(s: ArrayLike, form: str) -> tuple[Array, Array]:
+    """Penalty ``P(s)`` of summed squared violations ``s (...)`` and its slope ``dP/ds``.
+
+    The one implementation of the forms of :func:`penalty` (which differentiates its
+    value with ``jax.grad``; the MPC's hand gradients use the slope). The exact form's
+    slope is 0 at ``s = 0`` (where ``ds`` is 0 too), so gradients are finite everywhere;
+    a double ``where`` keeps ``sqrt`` away from 0 in the discarded branch.
+    """
+    s = jnp.asarray(s)
     if form == "smooth":
-        return s
+        return s, jnp.ones_like(s)
     if form == "eps":
-        return jnp.sqrt(s + PENALTY_EPS**2) - PENALTY_EPS
+        root = jnp.sqrt(s + PENALTY_EPS * PENALTY_EPS)
+        return root - PENALTY_EPS, 0.5 / root
     pos = s > 0.0
-    # Double `where` so the discarded branch never differentiates sqrt at 0.
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
+    root = jnp.sqrt(jnp.where(pos, s, 1.0))
+    return jnp.where(pos, root, 0.0), jnp.where(pos, 0.5 / root, 0.0)
 
 
 def control_effort(acc: ArrayLike) -> Array:

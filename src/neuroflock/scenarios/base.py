@@ -118,6 +118,9 @@ class Scenario:
     description: str = ""
     table: str = ""
     """Evaluation table layout; empty: the first element's, else ``flocking``."""
+    metrics: Callable[[Trajectory, ScenarioConfig], dict[str, float]] | None = None
+    """The scenario's own metrics of a trajectory batch (NumPy, outside jit), by name:
+    reported beside the built-in ones in ``metrics.json`` and the evaluation CSV."""
 
     def element(self, name: str) -> WorldElement | None:
         """The element called ``name``, or None."""
@@ -134,14 +137,6 @@ class Scenario:
     @property
     def has_target(self) -> bool:
         return self.element("target") is not None
-
-    @property
-    def objective(self) -> str:
-        """TRANSITIONAL (removed once the controllers read ``terms``): J1-J4 of the terms."""
-        for term, kind in (("obstacle", "J3"), ("predator", "J4"), ("collision", "J2")):
-            if term in self.terms:
-                return kind
-        return "J1"
 
     @property
     def table_kind(self) -> str:

@@ -24,8 +24,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-FAR: float = 1e6
-"""Distance reported for padding rows and for empty layouts (units of length)."""
+from neuroflock.core.geometry import FAR, signed_distance
 
 KIND_PAD: int = -1
 KIND_CIRCLE: int = 0
@@ -95,12 +94,13 @@ def signed_distance_and_closest(pos: ArrayLike, obstacles: ArrayLike) -> tuple[A
     dx = px - cx
     dy = py - cy
 
-    # Circle: d = |p - c| - r; the direction is undefined at the centre, so pick +x there.
+    # The signed distance is the shared one (core.geometry); only the closest points are
+    # computed here. Circle: the direction is undefined at the centre, so pick +x there.
+    dist = signed_distance(pos, jnp.concatenate([obstacles[..., :1], obs[..., 1:]], -1), xp=jnp)
     norm_c, nz_c = _safe_norm(dx, dy, tiny)
     inv_c = 1.0 / jnp.where(nz_c, norm_c, 1.0)
     ux = jnp.where(nz_c, dx * inv_c, 1.0)
     uy = jnp.where(nz_c, dy * inv_c, 0.0)
-    dist_c = norm_c - p1
     close_cx = cx + p1 * ux
     close_cy = cy + p1 * uy
 
@@ -111,8 +111,6 @@ def signed_distance_and_closest(pos: ArrayLike, obstacles: ArrayLike) -> tuple[A
     qy = -sin_t * dx + cos_t * dy
     ex = jnp.abs(qx) - p1  # > 0: beyond the local-x faces
     ey = jnp.abs(qy) - p2
-    out_norm, _ = _safe_norm(jnp.maximum(ex, 0.0), jnp.maximum(ey, 0.0), tiny)
-    dist_r = out_norm + jnp.minimum(jnp.maximum(ex, ey), 0.0)
     inside = jnp.maximum(ex, ey) <= 0.0
     sx = jnp.where(qx >= 0.0, 1.0, -1.0)
     sy = jnp.where(qy >= 0.0, 1.0, -1.0)
@@ -122,8 +120,6 @@ def signed_distance_and_closest(pos: ArrayLike, obstacles: ArrayLike) -> tuple[A
     close_rx = cx + cos_t * lx - sin_t * ly
     close_ry = cy + sin_t * lx + cos_t * ly
 
-    far = jnp.asarray(FAR, dtype)
-    dist = jnp.where(is_pad[..., None, :], far, jnp.where(is_rect[..., None, :], dist_r, dist_c))
     close_x = jnp.where(is_rect[..., None, :], close_rx, close_cx)
     close_y = jnp.where(is_rect[..., None, :], close_ry, close_cy)
     close_x = jnp.where(is_pad[..., None, :], px, close_x)

@@ -74,8 +74,8 @@ from neuroflock.learning.features import (
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import (
     Scenario,
-    get_scenario,
     initial_state,
+    scenario_names,
     scenario_of,
 )
 from neuroflock.simulation import make_dynamics, run_closed_loop
@@ -777,8 +777,21 @@ class Dataset:
 
     @property
     def config(self) -> RunConfig:
-        """The RunConfig the data was generated with."""
-        return _config_of(self.meta)
+        """The RunConfig the data was generated with.
+
+        A store never makes neuroflock import code: a scenario of one's own must be
+        registered first (``--scenario-module``), or this is a :class:`ConfigError`.
+        (Generate's own workers do import the module its coordinator was given.)
+        """
+        cfg = _config_of(self.meta)
+        s = cfg.scenario
+        if s.module and s.name not in scenario_names():
+            raise ConfigError(
+                f"the dataset's scenario {s.name!r} is not registered: pass "
+                f"--scenario-module with the file that defines it (the data was made with "
+                f"{s.module!r})"
+            )
+        return cfg
 
     @property
     def encoding(self) -> str:
@@ -786,7 +799,7 @@ class Dataset:
 
     @property
     def scenario(self) -> Scenario:
-        return get_scenario(self.meta["scenario"])
+        return scenario_of(self.config)
 
     @property
     def seeds(self) -> list[tuple[int, int]]:
