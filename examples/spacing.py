@@ -7,9 +7,12 @@ as tight as the collision term allows (a "lattice" flock):
 .. math::
     J_{sp}(p) = \\frac{1}{n} \\sum_{i<j} \\big(\\min(|p_{ij}|, c) - s\\big)^2 - (c - s)^2,
 
-zero for pairs beyond the cutoff ``c`` and continuous there. The scenario's objective
-is cohesion + collision avoidance + this term. Only the value is written: CMPC and
-DMPC differentiate it with ``jax.grad`` (the built-in terms keep their hand gradients).
+zero for pairs beyond the cutoff ``c`` and continuous there, weighted by ``weight``.
+The scenario's objective is collision avoidance + this term: no cohesion term, since
+the spacing term's pull within the cutoff holds the flock together (with cohesion the
+centroid's pull wins and neighbours stay as close as in the collision scenario). Only
+the value is written: CMPC and DMPC differentiate it with ``jax.grad`` (the built-in
+terms keep their hand gradients).
 
 Use it from the command line by naming this file (docs/scenarios.md)::
 
@@ -30,20 +33,21 @@ from neuroflock.core.trajectory import Trajectory
 from neuroflock.costs.base import CostTerm, CostWeights, World, register_term
 from neuroflock.scenarios import Scenario, register_scenario
 
-SPACING = 4.0
+SPACING = 6.0
 """Desired distance between neighbours (length; the collision threshold dmin is 2)."""
-CUTOFF = 6.0
+CUTOFF = 8.0
 """Pairs farther apart than this do not interact through the spacing term (length)."""
 
 
 @dataclass(frozen=True)
 class Spacing(CostTerm):
-    """Pairs within ``cutoff`` are pulled or pushed towards ``spacing`` (weight ``weight``)."""
+    """Pairs within ``cutoff`` are pulled or pushed towards ``spacing``; ``weight`` 30 makes
+    it about as strong, per agent, as collision CMPC's cohesion over a 30-agent flock."""
 
     name: ClassVar[str] = "spacing"
     spacing: float = SPACING
     cutoff: float = CUTOFF
-    weight: float = 1.0
+    weight: float = 30.0
 
     def value(self, pos: jnp.ndarray, world: World, w: CostWeights) -> jnp.ndarray:
         """``()`` at one configuration ``pos (n, d)``; ``world`` and ``w`` are not needed."""
@@ -76,7 +80,7 @@ SCENARIO = register_scenario(
     Scenario(
         "spacing",
         2,
-        terms=("cohesion", "collision", "spacing"),
+        terms=("collision", "spacing"),
         metrics=spacing_metrics,
         description="flocking at a given spacing (examples/spacing.py, not in the paper)",
     )
