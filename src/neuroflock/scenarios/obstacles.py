@@ -79,9 +79,10 @@ def signed_distance_and_closest(pos: ArrayLike, obstacles: ArrayLike) -> tuple[A
     kind = obstacles[..., 0]
     is_pad = kind < -0.5
     is_rect = kind > 0.5
-    # Zero the parameters of padding rows so that garbage there can never leak NaN into the
-    # (discarded) branches' gradients.
-    obs = jnp.where(is_pad[..., None], 0.0, obstacles)
+    # Zero the parameters (not the kind) of padding rows so that garbage there can never
+    # leak NaN into the (discarded) branches' gradients.
+    params = jnp.arange(6) > 0
+    obs = jnp.where(is_pad[..., None] & params, 0.0, obstacles)
 
     # Broadcast to (..., n, M): agents along axis -2, obstacles along axis -1.
     px = pos[..., :, None, 0]
@@ -96,7 +97,7 @@ def signed_distance_and_closest(pos: ArrayLike, obstacles: ArrayLike) -> tuple[A
 
     # The signed distance is the shared one (core.geometry); only the closest points are
     # computed here. Circle: the direction is undefined at the centre, so pick +x there.
-    dist = signed_distance(pos, jnp.concatenate([obstacles[..., :1], obs[..., 1:]], -1), xp=jnp)
+    dist = signed_distance(pos, obs, xp=jnp)
     norm_c, nz_c = _safe_norm(dx, dy, tiny)
     inv_c = 1.0 / jnp.where(nz_c, norm_c, 1.0)
     ux = jnp.where(nz_c, dx * inv_c, 1.0)
