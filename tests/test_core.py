@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from neuroflock.controllers import make_controller
+from neuroflock.controllers.solver import project
 from neuroflock.core.config import PlantConfig, RunConfig, ScenarioConfig
 from neuroflock.core.metrics import components, diameter, velocity_convergence
 from neuroflock.core.neighbors import knn
@@ -105,6 +106,22 @@ def test_bound_norm_keeps_direction_and_small_vectors():
     np.testing.assert_array_equal(y[1:], np.asarray(x[1:]))
     g = jax.grad(lambda z: jnp.sum(bound_norm(z, 1.0)))(jnp.zeros((1, 2)))
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.parametrize("bound", ["bound_norm", "project"])
+def test_bound_never_turns_a_huge_vector_into_zero(bound):
+    """|x|^2 overflows float32 above ~1.8e19: such vectors (and infinite ones) still come
+    out at the bound in their direction, never as 0 (#17: --set cmpc.step=1e30)."""
+    f = bound_norm if bound == "bound_norm" else project
+    x = jnp.array(
+        [[1e30, 1e30], [-3e20, 4e20], [np.inf, -5.0], [np.inf, -np.inf], [1e19, 0.0]],
+        jnp.float32,
+    )
+    y = np.asarray(f(x, 1.5))
+    np.testing.assert_allclose(np.linalg.norm(y, axis=-1), 1.5, rtol=1e-6)
+    expect = np.array([[1, 1], [-3, 4], [1, 0], [1, -1], [1, 0]], float)
+    expect *= 1.5 / np.linalg.norm(expect, axis=-1, keepdims=True)
+    np.testing.assert_allclose(y, expect, rtol=1e-6, atol=1e-7)
 
 
 class CountingRng:

@@ -25,10 +25,12 @@ from neuroflock.controllers.solver import RULES, autodiff, project, solve
 from neuroflock.core import geometry
 from neuroflock.core.config import MPCConfig, RunConfig, ScenarioConfig, override
 from neuroflock.core.state import FlockState
+from neuroflock.plants import make_plant
 from neuroflock.plants.point_mass import point_mass_substeps
 from neuroflock.scenarios import get_scenario, scenario_of
 from neuroflock.scenarios.obstacles import signed_distance_and_closest
 from neuroflock.scenarios.predator import pursuit_acceleration
+from neuroflock.simulation import make_dynamics, run_closed_loop
 
 N = 8
 T = 3
@@ -144,6 +146,63 @@ def test_hand_gradient_equals_autodiff(name: str, scenario: str, form: str, sep:
         if ctrl.scenario.has_obstacles:
             od = signed_distance_and_closest(jnp.asarray(ps), state.obstacles[None])[0]
             assert float(jnp.min(od)) < 0.0  # an agent inside an obstacle
+
+
+@partial(jax.jit, static_argnums=0)
+def vg_plans(ctrl, x, state, plans):
+    return ctrl.value_and_grad(x, ctrl.context(state, plans))
+
+
+@partial(jax.jit, static_argnums=0)
+def ref_vg_plans(ctrl, x, state, plans):
+    return autodiff(lambda y: ctrl.reference_cost(y, state, plans))(x)
+
+
+# DMPC over a sensed neighbourhood: 2 nearest plus everyone within 3.5 in 5 slots (the
+# masks differ per agent on the fixture), with and without plan sharing and cohesion
+# over the nearest only.
+SENSED = {"neighbors": 2, "sensing_radius": 3.5, "max_neighbors": 5}
+SENSED_CASES = [
+    ("basic", {}),
+    ("collision", {"plan_sharing": True}),
+    ("obstacles", {"cohesion_nearest": True}),
+    ("predator", {"plan_sharing": True, "cohesion_nearest": True}),
+]
+
+
+@pytest.mark.parametrize(("scenario", "extra"), SENSED_CASES)
+def test_sensed_dmpc_gradient_equals_autodiff(scenario: str, extra: dict) -> None:
+    """The masked neighbourhood's hand gradient equals jax.grad of the agent costs."""
+    with jax.enable_x64(True):
+        ctrl = controller(make_cfg(scenario, "dmpc", penalty_form="exact", **SENSED, **extra))
+        state = make_state(scenario)
+        _, mask = ctrl.neighbourhood(state.pos)
+        # Some agent has a slot outside its neighbourhood, some a sensed one beyond the 2.
+        assert not bool(jnp.all(mask)) and bool(jnp.any(mask[..., 2:]))
+        x, plans = random_x(ctrl.plant.dim), random_x(ctrl.plant.dim, seed=2)
+        f, g = vg_plans(ctrl, x, state, plans)
+        fr, gr = ref_vg_plans(ctrl, x, state, plans)
+        np.testing.assert_allclose(f, fr, rtol=1e-10)
+        np.testing.assert_allclose(g, gr, rtol=1e-8, atol=1e-10 * float(jnp.max(jnp.abs(gr))))
+        if extra.get("plan_sharing"):
+            # The neighbours' predictions follow the shared plans, not constant velocity.
+            f0, _ = vg_plans(ctrl, x, state, jnp.zeros_like(plans))
+            assert not np.allclose(f, f0)
+
+
+def test_sensed_neighbourhood_mask() -> None:
+    """Slots hold the nearest first; a slot is a neighbour iff among the k nearest or
+    closer than the sensing radius."""
+    ctrl = controller(make_cfg("basic", "dmpc", **SENSED))
+    state = make_state("basic", seed=3)
+    idx, mask = ctrl.neighbourhood(state.pos)
+    pos = np.asarray(state.pos)
+    dist = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=-1) + 1e9 * np.eye(N)
+    ranked = np.sort(dist, axis=-1)[..., :5]
+    got = np.take_along_axis(dist, np.asarray(idx), axis=-1)
+    np.testing.assert_allclose(got, ranked, rtol=1e-6)
+    expect = (np.arange(5) < 2) | (ranked < 3.5)
+    np.testing.assert_array_equal(np.asarray(mask), expect)
 
 
 def test_obstacle_distance_matches_library() -> None:
@@ -450,3 +509,34 @@ def test_predicted_pursuit_equals_the_simulated_rule() -> None:
             )
             np.testing.assert_allclose(got[t], p, rtol=1e-12, atol=1e-12)
         assert float(jnp.max(jnp.abs(got[-1] - state.pred_pos))) > 0.1  # it moved
+
+
+def _head_on(sensing_radius: float) -> float:
+    """Two rows of three agents (plus one behind each) closing head-on at 3 m/s, 14 m
+    apart; each agent's 3 nearest are its own row. Returns the least distance between
+    the rows over 30 control steps of DMPC (collision scenario, its default weights)."""
+    rows = np.array([[-7.0, -2.5], [-7.0, 0.0], [-7.0, 2.5], [-9.5, 0.0]])
+    pos = np.concatenate([rows, -rows])[None]
+    vel = np.concatenate([np.tile([1.5, 0.0], (4, 1)), np.tile([-1.5, 0.0], (4, 1))])[None]
+    cfg = override(
+        RunConfig(scenario=ScenarioConfig(name="collision", agents=N), controller="dmpc"),
+        {"dmpc.neighbors": 3, "dmpc.sensing_radius": sensing_radius, "dmpc.max_neighbors": 7},
+    )
+    scen = scenario_of(cfg)
+    ctrl, params = make_controller(cfg, scen)
+    dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)
+    z = np.zeros((1, 0, 2))
+    state = FlockState(
+        *(jnp.asarray(a) for a in (pos, vel, z, z, z, np.zeros((1, 0, 6)))), jnp.zeros((1, 2))
+    )
+    traj = run_closed_loop(ctrl, params, state, dyn, 30)
+    p = traj.pos[0]  # (K eta + 1, 8, 2)
+    return float(np.linalg.norm(p[:, :4, None] - p[:, None, 4:], axis=-1).min())
+
+
+def test_dmpc_sensing_radius_keeps_a_head_on_pair_apart() -> None:
+    """Agents outside each other's k nearest but inside the sensing radius avoid each
+    other; with the k nearest alone they meet too late and collide."""
+    dmin = ScenarioConfig().dmin
+    assert _head_on(10.0) >= dmin
+    assert _head_on(0.0) < dmin

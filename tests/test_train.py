@@ -201,7 +201,11 @@ def test_dagger_rounds_are_kept_and_resumed(tmp_path, monkeypatch):
     assert (tmp_path / "b/dagger/round-002/round.json").is_file()
     resumed = dg.dagger(base, d, cfg, tmp_path / "b", rounds=3, runs=2, progress=False)
     assert calls == [3, 5, 7]  # rounds 1 and 2 were read back, not flown again
-    assert resumed.meta["dagger"] == whole.meta["dagger"]
+
+    def record(m):  # a round's record but its wall time
+        return [{k: v for k, v in e.items() if k != "wall_seconds"} for e in m.meta["dagger"]]
+
+    assert record(resumed) == record(whole)
     for name, w in whole.tensors.items():
         np.testing.assert_array_equal(resumed.tensors[name], w)
     assert resumed.meta["data"]["train_runs"] == whole.meta["data"]["train_runs"]
@@ -224,3 +228,24 @@ def test_lstm_minibatch_counts_samples_not_windows():
     # the LSTM: 3 runs x 4 agents x 3 windows of 4 = 36 windows -> 9 steps of 4 windows.
     assert dnn.meta["metrics"]["steps_per_epoch"] == 192 // 16
     assert lstm.meta["metrics"]["steps_per_epoch"] == 36 // 4
+
+
+def test_dagger_round_cost_does_not_grow(tmp_path, monkeypatch):
+    """With epoch_steps every retraining takes the same number of optimiser steps,
+    however much data the rounds have gathered; without it the steps grow per round."""
+    from neuroflock.workflows import dagger as dg
+
+    def fake_rollout(model, cfg):
+        x, y = teacher_data(runs=cfg.runs, k=30, n=6, seed=cfg.first_run)
+        return x, y, 0.0
+
+    monkeypatch.setattr(dg, "rollout_and_label", fake_rollout)
+    d = _TeacherData(agents=6, k=30)
+    steps = {}
+    for name, epoch_steps in (("fixed", 3), ("pass", 0)):
+        cfg = dataclasses.replace(SMALL, epochs=2, patience=10, epoch_steps=epoch_steps)
+        base = fit(d.features, d.labels, d.meta, cfg, progress=False)
+        final = dg.dagger(base, d, cfg, tmp_path / name, rounds=5, runs=4, progress=False)
+        steps[name] = [e["optimizer_steps"] for e in final.meta["dagger"]]
+    assert steps["fixed"] == [6] * 5  # 2 epochs x 3 steps, round 1 as round 5
+    assert steps["pass"][4] > steps["pass"][0]

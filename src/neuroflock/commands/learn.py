@@ -61,6 +61,17 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         help="wall-clock budget over all sessions (default 15 for dnn, 30 for lstm)",
     )
     p.add_argument("--patience", type=int, help="early stopping (default 100)")
+    p.add_argument(
+        "--epoch-steps",
+        type=int,
+        help="optimiser steps per epoch, drawn from all the training data (default 0: one "
+        "pass); keeps every DAgger retraining's cost constant",
+    )
+    p.add_argument(
+        "--val-max",
+        type=int,
+        help="validation samples per epoch at most, a seeded subset (default 0: all)",
+    )
     p.add_argument("--val-fraction", type=float, help="runs held out (0.2)")
     p.add_argument("--seed", type=int, help="split, init and shuffle seed")
     p.add_argument(
@@ -131,6 +142,8 @@ def train_config(args: argparse.Namespace) -> Any:
         "patience",
         "val_fraction",
         "seed",
+        "epoch_steps",
+        "val_max",
     )
     given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
     return check_train_config(TrainConfig(**given))

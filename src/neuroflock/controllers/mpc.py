@@ -63,12 +63,14 @@ from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
 from neuroflock.costs import terms
 from neuroflock.costs.base import (
+    FAR,
     CostTerm,
     CostWeights,
     Part,
     Planar,
     World,
     agent_cost,
+    agent_map,
     fallback_cmpc,
     fallback_dmpc,
     flock_cost,
@@ -114,6 +116,7 @@ class Context(NamedTuple):
     obstacles: Array
     target: Vec
     nbr: Vec
+    nbr_mask: Array | None = None
 
 
 def warm_start(x: Array) -> Array:
@@ -253,8 +256,8 @@ class _MPCBase:
     def _cost_shape(self, b: int, n: int) -> tuple[int, ...]:
         raise NotImplementedError
 
-    def context(self, state: FlockState) -> Context:
-        """The control step's :class:`Context` of ``state``."""
+    def context(self, state: FlockState, plans: Array | None = None) -> Context:
+        """The control step's :class:`Context` of ``state`` (``plans``: DMPC only)."""
         return Context(
             p0=planes(state.pos),
             v0=planes(state.vel),
@@ -357,16 +360,17 @@ class _MPCBase:
     def _problem_sum(self, a: Array) -> Array:
         raise NotImplementedError
 
-    def reference_cost(self, x: Array, state: FlockState) -> Array:
+    def reference_cost(self, x: Array, state: FlockState, plans: Array | None = None) -> Array:
         raise NotImplementedError
 
     def step(self, params: Any, state: FlockState, carry: MPCCarry) -> tuple[Array, MPCCarry]:
         """Solve this control step's problems; the first accelerations ``(B, n, d)``."""
-        x0 = warm_start(carry.x) if self.warm_start else jnp.zeros_like(carry.x)
+        shifted = warm_start(carry.x)
+        x0 = shifted if self.warm_start else jnp.zeros_like(carry.x)
         if self.gradient == "autodiff":
-            fg = autodiff(lambda x: self.reference_cost(x, state))
+            fg = autodiff(lambda x: self.reference_cost(x, state, shifted))
         else:
-            ctx = self.context(state)
+            ctx = self.context(state, shifted)
             fg = lambda x: self.value_and_grad(x, ctx)  # noqa: E731
         sol = solve(fg, x0, self.solver)
         acc = jnp.transpose(sol.x[0], (1, 2, 0))
@@ -492,7 +496,7 @@ class CMPC(_MPCBase):
         G = tuple(jnp.zeros_like(p) for p in P)
         return self._combine(flock, val, G)
 
-    def reference_cost(self, x: Array, state: FlockState) -> Array:
+    def reference_cost(self, x: Array, state: FlockState, plans: Array | None = None) -> Array:
         """The same objective from the terms' reference values, ``(B,)``.
 
         ``x``: ``(T, d, B, n)``. Differentiable with ``jax.grad``: the test oracle. The
@@ -514,13 +518,26 @@ class CMPC(_MPCBase):
 
 @dataclass(frozen=True)
 class DMPC(_MPCBase):
-    """Distributed MPC: every agent over its own sequence and N nearest neighbours.
+    """Distributed MPC: every agent over its own sequence and its sensed neighbours.
 
-    Costs per agent ``(B, n)``. Neighbours are chosen once per control step (the N
-    nearest now) and predicted at zero acceleration, as is the predator.
+    Costs per agent ``(B, n)``. Neighbours are chosen once per control step: the
+    ``neighbors`` nearest now, and every other agent closer than ``sensing_radius``,
+    in ``slots`` slots ordered nearest first (a slot beyond both holds no neighbour:
+    masked, and parked :data:`~neuroflock.costs.base.FAR` away). They are predicted at
+    zero acceleration (constant velocity), as is the predator, or with
+    ``plan_sharing`` by their own previous plan shifted one control step (the usual
+    fix in distributed MPC: agents broadcast their plans).
     """
 
     neighbors: int = 5
+    sensing_radius: float = 0.0
+    slots: int = 0
+    """Neighbour slots per agent (0: ``neighbors``); more than ``neighbors`` only with a
+    sensing radius."""
+    plan_sharing: bool = False
+    cohesion_nearest: bool = False
+    """Cohesion over the ``neighbors`` nearest only (separation and collision over the
+    whole sensed neighbourhood)."""
     name: str = "dmpc"
 
     def _cost_shape(self, b: int, n: int) -> tuple[int, ...]:
@@ -529,16 +546,51 @@ class DMPC(_MPCBase):
     def _problem_sum(self, a: Array) -> Array:
         return jnp.sum(a, axis=0)
 
-    def _neighbours(self, state: FlockState) -> tuple[Array, Array]:
-        """Neighbour positions and velocities ``(B, n, N, d)``."""
-        idx = knn(state.pos, self.neighbors)
-        return gather(state.pos, idx), gather(state.vel, idx)
+    def neighbourhood(self, pos: Array) -> tuple[Array, Array | None]:
+        """Neighbour slots ``(B, n, S)`` (indices, nearest first) and their mask.
 
-    def context(self, state: FlockState) -> Context:
+        The mask ``(B, n, S)`` is True where the slot holds a neighbour: one of the
+        ``neighbors`` nearest or closer than ``sensing_radius``; None when every slot
+        does (no sensing radius).
+        """
+        slots = max(self.slots, self.neighbors) if self.sensing_radius > 0 else self.neighbors
+        idx = knn(pos, slots)
+        if slots == self.neighbors:
+            return idx, None
+        d2 = jnp.sum((gather(pos, idx) - pos[:, :, None]) ** 2, axis=-1)
+        rank = jnp.arange(slots) < self.neighbors
+        return idx, rank | (d2 < self.sensing_radius**2)
+
+    def context(self, state: FlockState, plans: Array | None = None) -> Context:
+        """:class:`Context` with the neighbours' predicted positions ``(T, B, n, S)``.
+
+        ``plans``: every agent's previous solution shifted one control step
+        ``(T, d, B, n)`` (:func:`warm_start`), used when ``plan_sharing``.
+        """
         cdt = self.plant.eta * self.plant.dt
-        npos, nvel = self._neighbours(state)
-        nbr = _constant_velocity(planes(npos), planes(nvel), self.horizon, cdt)  # (T, B, n, N)
-        return super().context(state)._replace(nbr=nbr)
+        idx, mask = self.neighbourhood(state.pos)
+        if self.plan_sharing:
+            if plans is None:
+                plans = jnp.zeros((self.horizon, state.pos.shape[-1], *state.pos.shape[:2]))
+            acc = tuple(plans[:, k] for k in range(plans.shape[1]))
+            own, _ = rollout(planes(state.pos), planes(state.vel), acc, self.plant)  # (T, B, n)
+            # (T, B, n) -> (T, B, n, S): each agent's neighbours' predicted positions.
+            take = jax.vmap(jax.vmap(lambda q, i: q[i]), in_axes=(0, None))
+            nbr = tuple(take(q, idx) for q in own)
+        else:
+            nbr = _constant_velocity(
+                planes(gather(state.pos, idx)), planes(gather(state.vel, idx)), self.horizon, cdt
+            )
+        if mask is not None:
+            # A slot without a neighbour follows the agent's own constant-velocity path
+            # FAR away, out of reach of any short-range term that ignores the mask.
+            mine = _constant_velocity(planes(state.pos), planes(state.vel), self.horizon, cdt)
+            far = (FAR,) + (0.0,) * (len(nbr) - 1)
+            nbr = tuple(
+                jnp.where(mask[None], q, m[..., None] + f)
+                for q, m, f in zip(nbr, mine, far, strict=True)
+            )
+        return super().context(state)._replace(nbr=nbr, nbr_mask=mask)
 
     def _predator_cv(self, ctx: Context) -> Vec:
         pp, pv, _ = ctx.pred
@@ -563,7 +615,8 @@ class DMPC(_MPCBase):
             P,
             diff=diff,
             d2=_dot(diff, diff),
-            mask=None,
+            mask=None if ctx.nbr_mask is None else ctx.nbr_mask[None],
+            nearest=self.neighbors if self.cohesion_nearest else 0,
             centred=P,
             nbr=ctx.nbr,
             obstacles=ctx.obstacles,
@@ -574,24 +627,22 @@ class DMPC(_MPCBase):
         stage, G = self._combine(flock, 0.0, G)
         return jnp.sum(stage, axis=0), G
 
-    def reference_cost(self, x: Array, state: FlockState) -> Array:
+    def reference_cost(self, x: Array, state: FlockState, plans: Array | None = None) -> Array:
         """The same objective from the terms' agent restrictions, ``(B, n)``: the test oracle.
 
-        ``x``: ``(T, d, B, n)``.
+        ``x``: ``(T, d, B, n)``; ``plans``: as for :meth:`context`.
         """
         w = self.cost_weights
-        ctx = self.context(state)
+        ctx = self.context(state, plans)
         acc = jnp.transpose(x, (0, 2, 3, 1))  # (T, B, n, d)
         ps, _ = self.plant.predict(state.pos, state.vel, acc)  # (T, B, n, d)
         nbr = jnp.stack(ctx.nbr, axis=-1)  # (T, B, n, N, d)
         q = jnp.stack(self._predator_cv(ctx), axis=-1)  # (T, B, P, d)
-
-        def one(p: Array, nb: Array, qq: Array, o: Array, g: Array) -> Array:
-            return agent_cost(self.terms, p, nb, World(o, qq, g), w)
-
-        per_flock = jax.vmap(jax.vmap(one, in_axes=(0, 0, None, None, None)))
-        per_step = jax.vmap(per_flock, in_axes=(0, 0, 0, None, None))
-        stage = per_step(ps, nbr, q, state.obstacles, state.target)  # (T, B, n)
+        per_step = agent_map(
+            lambda p, nb, world: agent_cost(self.terms, p, nb, world, w),
+            self.neighbors if self.cohesion_nearest else 0,
+        )
+        stage = per_step(ps, nbr, q, state.obstacles, state.target, ctx.nbr_mask)  # (T, B, n)
         return jnp.sum(stage, axis=0) + w.lam * jnp.sum(acc * acc, axis=(0, 3))
 
 
@@ -656,8 +707,13 @@ def make_cmpc(cfg: RunConfig, scenario: Scenario) -> tuple[CMPC, tuple]:
 def make_dmpc(cfg: RunConfig, scenario: Scenario) -> tuple[DMPC, tuple]:
     """DMPC from ``cfg.dmpc`` for ``scenario``."""
     m = cfg.dmpc
+    n = cfg.scenario.agents
     ctrl = DMPC(
         **_common(m, cfg, scenario, (2, 3)),
-        neighbors=min(m.neighbors, cfg.scenario.agents - 1),
+        neighbors=min(m.neighbors, n - 1),
+        sensing_radius=m.sensing_radius,
+        slots=min(m.max_neighbors, n - 1),
+        plan_sharing=m.plan_sharing,
+        cohesion_nearest=m.cohesion_nearest,
     )
     return ctrl, ()

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from neuroflock.core.config import RULES
-from neuroflock.core.state import Array
+from neuroflock.core.state import Array, overflow_safe
 
 __all__ = ["RULES", "Solution", "SolverSettings", "autodiff", "project", "solve"]
 
@@ -95,11 +95,14 @@ class Solution(NamedTuple):
 def project(x: Array, amax: float, axis: int = -1) -> Array:
     """Rescale every vector of ``x`` (components on ``axis``) with norm over ``amax`` to it.
 
-    A safe square root keeps the result finite (and differentiable) at zero vectors.
+    A safe square root keeps the result finite (and differentiable) at zero vectors; an
+    overflowing vector comes out at length ``amax`` too
+    (:func:`~neuroflock.core.state.bound_norm`).
     """
     sq = jnp.sum(x * x, axis=axis, keepdims=True)
     over = sq > amax * amax
-    return jnp.where(over, x * (amax * jax.lax.rsqrt(jnp.where(over, sq, 1.0))), x)
+    out = jnp.where(over, x * (amax * jax.lax.rsqrt(jnp.where(over, sq, 1.0))), x)
+    return overflow_safe(x, sq, out, amax, axis)
 
 
 def autodiff(cost: Callable[[Array], Array]) -> ValueAndGrad:

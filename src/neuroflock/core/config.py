@@ -185,7 +185,7 @@ class MPCConfig:
     """
 
     omega: float = 2000.0
-    """Separation weight of J1 (paper: 2000 for CMPC, 30 for DMPC)."""
+    """Separation weight of J1 (paper: 2000 for CMPC, 30 for DMPC; ours 150 for DMPC)."""
     r: float = 3.75
     """Separation cutoff: 3.75 gives CMPC Table I's final diameter (22.1 vs 22.0 on 40 runs)."""
     smooth_cutoff: bool = True
@@ -216,7 +216,17 @@ class MPCConfig:
     warm_start: bool = True
     """Start from the previous solution shifted by one control step."""
     neighbors: int = 5
-    """DMPC neighbourhood size N."""
+    """DMPC: the N nearest agents are always neighbours (the floor of the neighbourhood)."""
+    sensing_radius: float = 0.0
+    """DMPC: every agent closer than this is a neighbour too (0: the N nearest only)."""
+    max_neighbors: int = 24
+    """DMPC: neighbour slots per agent, nearest first (caps the sensing neighbourhood)."""
+    cohesion_nearest: bool = False
+    """DMPC: cohesion over the N nearest only; separation and collision over every sensed
+    neighbour."""
+    plan_sharing: bool = False
+    """DMPC: predict a neighbour by its last plan shifted one control step, not at constant
+    velocity (beyond the paper: neighbours share their plans)."""
     predator_model: str = "pursuit"
     """Predator inside the prediction: pursuit (its known rule) or constant_velocity."""
     gradient: str = "analytic"
@@ -224,10 +234,19 @@ class MPCConfig:
 
 
 def _dmpc_default() -> MPCConfig:
-    # Paper Eq. 8 (omega 30, no cutoff). DMPC agents know only their neighbourhood, not the
-    # centroid the predator chases. The target weight is the authors' DMPC value (their
-    # dmpc.conf wt): 10 per agent piles every agent onto g (docs/mpc.md).
-    return MPCConfig(omega=30.0, r=math.inf, omega_t=0.1, predator_model="constant_velocity")
+    # Paper Eq. 8 (no cutoff) over the agents within a sensing radius of 10, the 5 nearest
+    # as a floor: with the 5 nearest alone agents collide with agents just outside them
+    # (IC 5%). Averaged over that wider neighbourhood, the paper's omega 30 packs the flock
+    # below dmin (D 13); 150 gives Table I's diameter (docs/mpc.md). DMPC agents know only
+    # their neighbourhood, not the centroid the predator chases. The target weight is the
+    # authors' DMPC value (their dmpc.conf wt): 10 per agent piles every agent onto g.
+    return MPCConfig(
+        omega=150.0,
+        r=math.inf,
+        omega_t=0.1,
+        predator_model="constant_velocity",
+        sensing_radius=10.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -301,6 +320,13 @@ def validate(cfg: RunConfig) -> RunConfig:
             raise ConfigError("dmpc.predator_model must be constant_velocity (local information)")
         if not m.step > 0:
             raise ConfigError(f"{name}.step must be positive")
+        if m.neighbors < 1 or m.max_neighbors < m.neighbors:
+            raise ConfigError(
+                f"{name}.neighbors must be at least 1 and {name}.max_neighbors at least "
+                f"{name}.neighbors, got {m.neighbors} and {m.max_neighbors}"
+            )
+        if not m.sensing_radius >= 0:
+            raise ConfigError(f"{name}.sensing_radius must be >= 0, got {m.sensing_radius!r}")
     if cfg.reynolds.neighbors < 1:
         raise ConfigError("reynolds.neighbors must be at least 1")
     return cfg

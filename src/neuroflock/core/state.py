@@ -59,13 +59,30 @@ class FlockState:
         return jax.tree_util.tree_map(lambda x: x[index], self)
 
 
-def bound_norm(x: Array, limit: float | Array) -> Array:
+def bound_norm(x: Array, limit: float | Array, axis: int = -1) -> Array:
     """Rescale vectors over their norm bound to the bound (direction kept).
 
-    ``x``: ``(..., d)``; vectors with ``|x| <= limit`` are returned unchanged. The
-    norm is computed with a safe square root so that the gradient is finite at 0.
+    ``x``: ``(..., d)`` (components on ``axis``); vectors with ``|x| <= limit`` are
+    returned unchanged. The norm is computed with a safe square root so that the
+    gradient is finite at 0. A vector whose squared norm overflows (``|x|`` above about
+    1.8e19 in float32, or an infinite component) still comes out at length ``limit``:
+    its direction is taken from ``x`` divided by its largest component (the signs of
+    its infinite components). NaN stays NaN.
     """
-    sq = jnp.sum(x * x, axis=-1, keepdims=True)
+    sq = jnp.sum(x * x, axis=axis, keepdims=True)
     over = sq > limit * limit
     norm = jnp.sqrt(jnp.where(over, sq, 1.0))
-    return jnp.where(over, x * (limit / norm), x)
+    return overflow_safe(x, sq, jnp.where(over, x * (limit / norm), x), limit, axis)
+
+
+def overflow_safe(x: Array, sq: Array, out: Array, limit: float | Array, axis: int = -1) -> Array:
+    """``out`` (``x`` bounded to ``limit``), with the vectors whose squared norm ``sq``
+    overflowed replaced by ``limit`` times their direction (see :func:`bound_norm`)."""
+    big = jnp.max(jnp.abs(x), axis=axis, keepdims=True)
+    huge = jnp.isinf(sq) & ~jnp.isnan(big)
+    unit = jnp.where(
+        jnp.isinf(big), jnp.where(jnp.isinf(x), jnp.sign(x), 0.0), x / jnp.where(huge, big, 1.0)
+    )
+    usq = jnp.sum(unit * unit, axis=axis, keepdims=True)
+    scaled = unit * (limit / jnp.sqrt(jnp.where(huge, usq, 1.0)))
+    return jnp.where(huge, scaled, out)

@@ -138,12 +138,25 @@ class World(NamedTuple):
     """What a reference value sees besides the agents, at one configuration.
 
     ``obstacles``: ``(M, 6)`` rows (2D; M may be 0); ``predator``: predicted predator
-    positions ``(P, d)`` (P = 0 or 1), m; ``target``: ``(d,)``, m.
+    positions ``(P, d)`` (P = 0 or 1), m; ``target``: ``(d,)``, m. ``nbr_mask``: DMPC
+    only, ``(N,)`` bool, which rows of the neighbour array are agent i's neighbours
+    (None: all). DMPC keeps a fixed number of neighbour slots; a slot outside the
+    sensing neighbourhood holds a point :data:`FAR` away from agent i, so a term that
+    ignores the mask still sees no short-range interaction with it (a term over all
+    neighbours, like cohesion, must honour the mask).
     """
 
     obstacles: Array
     predator: Array
     target: Array
+    nbr_mask: Array | None = None
+    nearest: int = 0
+    """DMPC: the first ``nearest`` neighbour rows are the agent's nearest neighbours
+    (always inside the mask), the ones cohesion averages over (0: every neighbour)."""
+
+
+FAR = 1.0e4
+"""Distance (m) at which DMPC parks a neighbour slot that holds no neighbour."""
 
 
 class Part(NamedTuple):
@@ -173,7 +186,10 @@ class Planar:
       P: predicted positions ``(T, B, n)`` per component, m.
       diff, d2: CMPC: centred pair differences ``(T, B, n, n)`` per component; DMPC:
         differences to the neighbours ``(T, B, n, N)``; and their squared norms.
-      mask: CMPC's off-diagonal ``(n, n)`` mask (DMPC: None).
+      mask: CMPC's off-diagonal ``(n, n)`` mask; DMPC: ``(1, B, n, N)``, which
+        neighbour slots hold neighbours (None: all of them).
+      nearest: DMPC: the first ``nearest`` slots hold the nearest neighbours, the
+        ones cohesion averages over (0: all slots).
       centred: CMPC: positions relative to the centroid, per component (DMPC: P).
       nbr: DMPC: neighbours predicted at constant velocity ``(T, B, n, N)`` per
         component (CMPC: ``()``).
@@ -188,6 +204,7 @@ class Planar:
         diff: Vec,
         d2: Array,
         mask: Array | None,
+        nearest: int = 0,
         centred: Vec,
         nbr: Vec,
         obstacles: Array,
@@ -195,7 +212,7 @@ class Planar:
         predator: Callable[[], tuple[Vec, Callable[[Vec], Vec] | None]],
     ) -> None:
         self.layout = layout
-        self.P, self.diff, self.d2, self.mask = P, diff, d2, mask
+        self.P, self.diff, self.d2, self.mask, self.nearest = P, diff, d2, mask, nearest
         self.centred, self.nbr = centred, nbr
         self.obstacles, self.target = obstacles, target
         self._predict = predator
@@ -334,6 +351,23 @@ def agent_cost(
     return _penalised(add_, con, w)
 
 
+def agent_map(fn: Callable[[Array, Array, World], Array], nearest: int = 0) -> Callable[..., Array]:
+    """``fn(pos_i, nbr, world)`` over every control step, flock and agent.
+
+    The result takes positions ``(T, B, n, d)``, neighbours ``(T, B, n, N, d)``, the
+    predator ``(T, B, P, d)``, obstacles ``(B, M, 6)``, target ``(B, d)`` and the
+    neighbour mask ``(B, n, N)`` (or None) and returns ``(T, B, n)``; ``nearest`` as
+    in :class:`World`.
+    """
+
+    def one(p: Array, nb: Array, qq: Array, o: Array, g: Array, m: Array | None) -> Array:
+        return fn(p, nb, World(o, qq, g, m, nearest))
+
+    per_agent = jax.vmap(one, in_axes=(0, 0, None, None, None, 0))
+    per_flock = jax.vmap(per_agent)
+    return jax.vmap(per_flock, in_axes=(0, 0, 0, None, None, None))
+
+
 def _stack(v: Vec) -> Array:
     return jnp.stack(v, axis=-1)
 
@@ -379,12 +413,7 @@ def fallback_dmpc(term: CostTerm, flock: Planar, w: CostWeights) -> Part:
     nbr = _stack(flock.nbr)  # (T, B, n, N, d)
     q = _stack(flock.predator()[0])  # (T, B, P, d)
     obstacles, target = flock.obstacles, _stack(flock.target)
-
-    def one(p: Array, nb: Array, qq: Array, o: Array, g: Array) -> Array:
-        return term.agent_scalar(p, nb, World(o, qq, g), w)
-
-    per_agent = jax.vmap(one, in_axes=(0, 0, None, None, None))
-    per_flock = jax.vmap(per_agent)
-    per_step = jax.vmap(per_flock, in_axes=(0, 0, 0, None, None))  # (T, B, n)
-    val, pull = jax.vjp(lambda p: per_step(p, nbr, q, obstacles, target), pos)
+    per_step = agent_map(lambda p, nb, world: term.agent_scalar(p, nb, world, w), flock.nearest)
+    mask = None if flock.mask is None else flock.mask[0]
+    val, pull = jax.vjp(lambda p: per_step(p, nbr, q, obstacles, target, mask), pos)
     return Part(val, planes(pull(jnp.ones_like(val))[0]))

@@ -58,8 +58,14 @@ class Cohesion(CostTerm):
 
     def agent_value(self, pos_i: Array, nbr: Array, world: World, w: CostWeights) -> Array:
         d2 = jnp.sum((pos_i - nbr) ** 2, axis=-1)
-        # Eq. 8 normalisation 1/|N_i|; no neighbours means an empty (zero) sum.
-        return w.cohesion * jnp.sum(d2, axis=-1) / max(nbr.shape[0], 1)
+        # Eq. 8 normalisation 1/|N_i| over the neighbours (or only the nearest ones, see
+        # World.nearest); no neighbours means an empty (zero) sum.
+        if world.nearest:
+            d2 = d2[: world.nearest]
+        elif world.nbr_mask is not None:
+            m = world.nbr_mask
+            return w.cohesion * jnp.sum(jnp.where(m, d2, 0.0)) / jnp.maximum(jnp.sum(m), 1)
+        return w.cohesion * jnp.sum(d2, axis=-1) / max(d2.shape[0], 1)
 
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
@@ -75,8 +81,18 @@ class Cohesion(CostTerm):
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
-        k = w.cohesion / flock.d2.shape[-1]
-        return Part(k * jnp.sum(flock.d2, axis=-1), None, 2.0 * k * jnp.ones_like(flock.d2))
+        slots = flock.d2.shape[-1]
+        if flock.mask is not None and not flock.nearest:
+            m = flock.mask  # (1, B, n, N)
+            k = w.cohesion / jnp.maximum(jnp.sum(m, axis=-1), 1)  # (1, B, n)
+            wp = jnp.where(m, 2.0 * k[..., None], 0.0) * jnp.ones_like(flock.d2)
+            return Part(k * jnp.sum(jnp.where(m, flock.d2, 0.0), axis=-1), None, wp)
+        near = min(flock.nearest or slots, slots)
+        k = w.cohesion / near
+        wp = 2.0 * k * jnp.ones_like(flock.d2)
+        if near < slots:
+            wp = jnp.where(jnp.arange(slots) < near, wp, 0.0)
+        return Part(k * jnp.sum(flock.d2[..., :near], axis=-1), None, wp)
 
 
 @register_term
@@ -93,6 +109,8 @@ class Separation(CostTerm):
     def agent_value(self, pos_i: Array, nbr: Array, world: World, w: CostWeights) -> Array:
         d2 = jnp.sum((pos_i - nbr) ** 2, axis=-1)
         sep = terms.separation_pair_term(d2, w.r, smooth=w.smooth_cutoff)
+        if world.nbr_mask is not None:
+            sep = jnp.where(world.nbr_mask, sep, 0.0)
         return w.omega * jnp.sum(sep, axis=-1)
 
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
@@ -105,7 +123,7 @@ class Separation(CostTerm):
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
-        sep, wp = planar.separation(flock.d2, w.omega, w.r, w.smooth_cutoff)
+        sep, wp = planar.separation(flock.d2, w.omega, w.r, w.smooth_cutoff, flock.mask)
         return Part(jnp.sum(sep, axis=-1), None, wp)
 
 
@@ -122,7 +140,8 @@ class Collision(CostTerm):
         return terms.collision_violation(pos, w.dmin)
 
     def agent_violations(self, pos_i: Array, nbr: Array, world: World, w: CostWeights) -> Array:
-        return jnp.maximum(w.dmin - terms.safe_norm(pos_i - nbr, axis=-1), 0.0)
+        viol = jnp.maximum(w.dmin - terms.safe_norm(pos_i - nbr, axis=-1), 0.0)
+        return viol if world.nbr_mask is None else jnp.where(world.nbr_mask, viol, 0.0)
 
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
@@ -134,7 +153,7 @@ class Collision(CostTerm):
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
-        viol, wv = planar.violation(flock.d2, w.dmin)
+        viol, wv = planar.violation(flock.d2, w.dmin, flock.mask)
         return Part(jnp.sum(viol * viol, axis=-1), None, wv)
 
 

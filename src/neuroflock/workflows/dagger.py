@@ -31,6 +31,7 @@ import dataclasses
 import hashlib
 import json
 import shutil
+import time
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -141,6 +142,7 @@ def dagger(
         rc = dataclasses.replace(base, runs=runs, first_run=next_run, controller="cmpc")
         rdir = Path(out) / ROUNDS_DIR / f"round-{r + 1:03d}" if out is not None else None
         resumed = r < len(kept)
+        t0 = time.perf_counter()
         if resumed:
             with np.load(rdir / "data.npz", allow_pickle=False) as z:
                 f_new, l_new = z["features"], z["labels"]
@@ -182,6 +184,8 @@ def dagger(
             "val_loss": m["val_loss"],
             "val_mse": m["val_mse"],
             "epochs": m["epochs"],
+            "optimizer_steps": m["optimizer_steps"],
+            "wall_seconds": round(time.perf_counter() - t0, 2),
         }
         history.append(entry)
         if rdir is not None:

@@ -20,7 +20,10 @@ Procedure (:func:`fit`):
 - **One epoch is one jitted call**: the training data stay on the device; a seeded
   key (``fold_in(seed, epoch)``) shuffles them, and ``lax.scan`` runs every full
   minibatch (the ``S mod batch`` remainder is left out of that epoch, a different
-  remainder each epoch).
+  remainder each epoch). With ``epoch_steps`` an epoch is that many minibatches
+  instead, drawn from the whole training set, and ``val_max`` bounds the validation
+  samples: an epoch then costs the same on any amount of data, which keeps every
+  DAgger retraining as cheap as the first one (docs/learning.md).
 - **Stopping**: early stopping on the validation loss (``patience`` epochs without
   improvement; the best epoch's weights are kept), the epoch budget ``epochs`` and a
   wall-clock budget ``budget_minutes`` (cumulative over resumed sessions; default 15
@@ -105,6 +108,13 @@ class TrainConfig:
     """Floor under every normaliser std."""
     eval_chunk: int = 8192
     """Samples (windows) per chunk when evaluating the validation loss."""
+    epoch_steps: int = 0
+    """Optimiser steps per epoch, their minibatches drawn without replacement from the
+    whole training set (a new permutation per pass); 0: one pass over the training set.
+    Set, an epoch costs the same however much data DAgger has gathered."""
+    val_max: int = 0
+    """At most this many validation samples (a seeded subset; LSTM: ``val_max // window``
+    windows); 0: all of them. Bounds the cost of each epoch's validation pass."""
 
     def budget_seconds(self) -> float:
         minutes = self.budget_minutes or (15.0 if self.arch == "dnn" else 30.0)
@@ -133,6 +143,9 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
     for name in ("batch", "epochs", "patience", "window", "eval_chunk"):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"{name} must be at least 1, got {getattr(cfg, name)}")
+    for name in ("epoch_steps", "val_max"):
+        if getattr(cfg, name) < 0:
+            raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
     if min(cfg.hidden, cfg.layers) < 0 or not cfg.lr > 0 or cfg.budget_minutes < 0:
         raise ConfigError("hidden, layers and budget must be >= 0 and lr > 0")
     if not 0 < cfg.val_fraction < 1:
@@ -193,13 +206,32 @@ class Adam:
         return optax.adam(lr, b1=self.b1, b2=self.b2, eps=self.eps)
 
 
+def _minibatches(key: jax.Array, total: int, batch: int, steps: int) -> jax.Array:
+    """Sample indices ``(steps, b)`` into ``total`` units, ``b = min(batch, total)``.
+
+    ``steps`` 0: one pass (``total // b`` minibatches, the remainder left out). Else
+    exactly ``steps`` minibatches from as many seeded permutations as they need, so
+    no unit repeats before every unit was drawn once.
+    """
+    b = min(batch, total)
+    if not steps:
+        return jax.random.permutation(key, total)[: (total // b) * b].reshape(-1, b)
+    passes = -(-steps * b // total)
+    perms = [jax.random.permutation(k, total) for k in jax.random.split(key, passes)]
+    return jnp.concatenate(perms)[: steps * b].reshape(steps, b)
+
+
 @functools.lru_cache(maxsize=32)
-def make_epoch(spec: ModelSpec, opt: Adam, batch: int, sequence_len: int = 0) -> Callable:
+def make_epoch(
+    spec: ModelSpec, opt: Adam, batch: int, sequence_len: int = 0, steps: int = 0
+) -> Callable:
     """The jitted epoch ``(params, opt_state, key, X, Y) -> (params, opt_state, loss)``.
 
     DNN: ``X (S, F)``, ``Y (S, d)``. LSTM: ``X (N, K, F)``, ``Y (N, K, d)`` sequences
-    of ``sequence_len`` steps, windows drawn inside. ``loss`` is the mean minibatch
-    loss of the epoch. Cached: fits with equal settings reuse the compiled epoch.
+    of ``sequence_len`` steps, windows drawn inside. ``steps``: optimiser steps per
+    epoch (0: one pass over the data, see :func:`_minibatches`). ``loss`` is the mean
+    minibatch loss of the epoch. Cached: fits with equal settings reuse the compiled
+    epoch.
     """
     tx = opt.transform()
     grad = jax.value_and_grad(lambda p, x, y: _loss(spec, p, x, y))
@@ -213,9 +245,7 @@ def make_epoch(spec: ModelSpec, opt: Adam, batch: int, sequence_len: int = 0) ->
     if spec.arch == "dnn":
 
         def epoch(params, opt_state, key, X, Y):
-            s = X.shape[0]
-            b = min(batch, s)
-            perm = jax.random.permutation(key, s)[: (s // b) * b].reshape(-1, b)
+            perm = _minibatches(key, X.shape[0], batch, steps)
 
             def body(c, idx):
                 return update(c, (X[idx], Y[idx]))
@@ -230,9 +260,7 @@ def make_epoch(spec: ModelSpec, opt: Adam, batch: int, sequence_len: int = 0) ->
         def epoch(params, opt_state, key, X, Y):
             k_off, k_perm = jax.random.split(key)
             offset = jax.random.randint(k_off, (), 0, offsets)
-            total = X.shape[0] * j
-            b = min(batch, total)
-            perm = jax.random.permutation(k_perm, total)[: (total // b) * b].reshape(-1, b)
+            perm = _minibatches(k_perm, X.shape[0] * j, batch, steps)
 
             def body(c, ids):
                 seq = ids // j
@@ -268,6 +296,13 @@ def make_eval(spec: ModelSpec) -> Callable:
 def _stateful(spec: ModelSpec) -> Callable:
     """Jitted LSTM over whole sequences ``(N, K, F)`` from the zero state."""
     return jax.jit(lambda p, x: models.apply_lstm(spec, p, x))
+
+
+def _val_subset(total: int, cap: int, seed: int) -> np.ndarray | slice:
+    """Sorted seeded choice of ``cap`` of ``total`` validation rows (all if cap is 0)."""
+    if not cap or cap >= total:
+        return slice(None)
+    return np.sort(np.random.default_rng([seed, 3]).choice(total, cap, replace=False))
 
 
 def _chunked(x: np.ndarray, chunk: int) -> np.ndarray:
@@ -456,16 +491,18 @@ def fit(
         w = spec.window
         Xw = np.stack([Xv[:, i * w : (i + 1) * w] for i in range(j)], 1).reshape(-1, w, f)
         Yw = np.stack([Yv[:, i * w : (i + 1) * w] for i in range(j)], 1).reshape(-1, w, d)
-        evaluate = _Evaluator(spec, Xw, Yw, max(1, cfg.eval_chunk // w))
+        keep = _val_subset(Xw.shape[0], cfg.val_max // w if cfg.val_max else 0, cfg.seed)
+        evaluate = _Evaluator(spec, Xw[keep], Yw[keep], max(1, cfg.eval_chunk // w))
         units = Xt.shape[0] * j
     else:
-        evaluate = _Evaluator(spec, Xv, Yv, cfg.eval_chunk)
+        keep = _val_subset(Xv.shape[0], cfg.val_max, cfg.seed)
+        evaluate = _Evaluator(spec, Xv[keep], Yv[keep], cfg.eval_chunk)
         units = Xt.shape[0]
     # Minibatch in samples for the DNN, in windows for the LSTM (same samples per step):
     # 500 windows of 16 per step gave the LSTM 16x fewer updates per epoch than the DNN,
     # and it underfitted within its budget.
     per_step = max(1, cfg.batch // spec.window) if spec.arch == "lstm" else cfg.batch
-    steps_per_epoch = max(1, units // min(per_step, units))
+    steps_per_epoch = cfg.epoch_steps or max(1, units // min(per_step, units))
 
     decay = cfg.epochs * steps_per_epoch if cfg.lr_schedule == "cosine" else 0
     opt = Adam(cfg.lr, cfg.b1, cfg.b2, cfg.eps, decay)
@@ -500,7 +537,9 @@ def fit(
     elif require_checkpoint:
         raise ConfigError(f"--resume: no checkpoint in {str(out)!r}")
 
-    epoch_fn = make_epoch(spec, opt, per_step, k_steps if spec.arch == "lstm" else 0)
+    epoch_fn = make_epoch(
+        spec, opt, per_step, k_steps if spec.arch == "lstm" else 0, cfg.epoch_steps
+    )
     X, Y = jnp.asarray(Xt), jnp.asarray(Yt)
     key = jax.random.key(cfg.seed)
     budget = cfg.budget_seconds()
@@ -562,15 +601,18 @@ def fit(
         "wall_seconds": round(state["elapsed"], 2),
         "seconds_per_epoch": round(state["elapsed"] / max(1, len(history)), 4),
         "steps_per_epoch": steps_per_epoch,
+        "optimizer_steps": steps_per_epoch * len(history),
         "train_samples": int(xt.shape[0] * k_steps * agents),
         "val_samples": int(xv.shape[0] * k_steps * agents),
         "device": str(jax.devices()[0].platform),
         "jax": jax.__version__,
     }
     if spec.arch == "lstm":
-        # Stateful execution over whole runs, as the controller runs it.
-        ys = _stateful(spec)(best, jnp.asarray(Xv))
-        err = (np.asarray(ys) - Yv) ** 2
+        # Stateful execution over whole runs, as the controller runs it (on at most
+        # val_max samples' worth of sequences, so its cost is bounded too).
+        seqs = _val_subset(Xv.shape[0], -(-cfg.val_max // k_steps) if cfg.val_max else 0, cfg.seed)
+        ys = _stateful(spec)(best, jnp.asarray(Xv[seqs]))
+        err = (np.asarray(ys) - Yv[seqs]) ** 2
         metrics["val_mse_stateful"] = float(np.mean(err.mean(axis=(0, 1)) * y_norm.std**2))
     model = TrainedModel(
         spec,
