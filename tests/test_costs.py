@@ -502,7 +502,8 @@ def test_default_weights_come_from_the_configs() -> None:
     assert all(getattr(w, f) == getattr(m, f) for f in fields)
     assert (w.omega, w.r, w.penalty_form) == (2000.0, 3.75, "exact")
     assert (w.dmin, w.dpred_min) == (sc.dmin, sc.dpred_min) == (2.0, 4.0)
-    assert obj.OMEGA_DMPC == 30.0
+    # DMPC: 150 over the sensed neighbourhood (the paper's 30 packs it; docs/mpc.md).
+    assert obj.OMEGA_DMPC == 150.0
     hash(w)  # usable as a static jit argument
 
 

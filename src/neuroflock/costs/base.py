@@ -81,7 +81,8 @@ _SCENARIO = ScenarioConfig()
 
 #: Separation weight of the centralized basic-flocking cost (authors' ``ws``).
 OMEGA_CMPC: float = _CMPC.omega
-#: Separation weight of the distributed basic-flocking cost (SPEC section 3).
+#: Separation weight of the distributed basic-flocking cost over the sensed neighbourhood
+#: (SPEC section 3; the paper's 30 packs it below dmin, docs/mpc.md).
 OMEGA_DMPC: float = RunConfig().dmpc.omega
 
 
