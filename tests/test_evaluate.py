@@ -12,6 +12,7 @@ from neuroflock.api import trajectory_metrics
 from neuroflock.core.config import RunConfig, ScenarioConfig, from_dict
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import load_trajectory
+from neuroflock.learning.modelio import save_model
 from neuroflock.workflows.evaluate import (
     ControllerSpec,
     check_seeds,
@@ -19,6 +20,7 @@ from neuroflock.workflows.evaluate import (
     parse_controllers,
 )
 from neuroflock.workflows.stats import bootstrap_mean, paired_difference
+from test_dnc import make_model
 
 
 @pytest.fixture(scope="module")
@@ -68,11 +70,9 @@ def test_parse_controllers():
 
 
 def test_training_seeds_are_refused(tmp_path):
-    model = tmp_path / "m"
-    model.mkdir()
-    (model / "model.json").write_text(
-        json.dumps({"data": {"seeds": {"seed": 1, "runs": [0, 1, 2]}}})
-    )
+    m = make_model("dnn")
+    m.meta["data"] = {"seeds": {"seed": 1, "runs": [0, 1, 2]}}
+    model = save_model(tmp_path / "m", m)
     spec = [ControllerSpec("dnc", str(model))]
     check_seeds(RunConfig(seed=1, runs=2, first_run=5), spec)  # disjoint runs: fine
     check_seeds(RunConfig(seed=0, runs=10), spec)  # other seed: fine

@@ -239,7 +239,8 @@ def test_quadrotor_tracks_point_mass_in_runner(quad_run):
 
 
 def test_runner_keeps_flock_state_consistent(quad_run):
-    _, traj, final, (ps, vs, acc, _, _) = quad_run
+    _, traj, final, (ps, vs, acc, _, _, finite) = quad_run
+    assert np.asarray(finite).all()  # the runner's per-flock finite flags
     eta = 3
     assert ps.shape == vs.shape == (10, eta, 2, 10, 3)  # (K, eta, B, n, d)
     np.testing.assert_allclose(np.asarray(acc[:, 0, 0]), [ConstantAcceleration.acc] * 10)

@@ -27,14 +27,30 @@ from neuroflock.simulation import make_dynamics, run_closed_loop
 
 @dataclass(frozen=True)
 class Result:
-    """A simulated batch: its config, trajectories and metrics."""
+    """A simulated batch: its config, trajectories and metrics.
+
+    When the run's state went non-finite, :attr:`nonfinite` says where (see
+    :class:`~neuroflock.core.trajectory.Trajectory`): the trajectory stops before that
+    control step and the metrics describe that finite part, every flock over the
+    same ``nonfinite["step"]`` control steps (the flocks that stayed finite are not
+    run further: the batch advances together).
+    """
 
     config: RunConfig
     trajectory: Trajectory
     metrics: Metrics
 
+    @property
+    def nonfinite(self) -> dict[str, Any] | None:
+        """``{"step": k, "flocks": [...]}`` if the run stopped at a non-finite state."""
+        return self.trajectory.nonfinite
+
     def summary(self) -> dict[str, Any]:
-        """``metrics.json`` content: run identification plus the metric summary."""
+        """``metrics.json`` content: run identification plus the metric summary.
+
+        ``control_steps`` is the run's requested number; a stopped run adds
+        ``nonfinite`` (its metrics cover control steps ``0..step-1``).
+        """
         c = self.config
         head = {
             "scenario": c.scenario.name,
@@ -46,7 +62,29 @@ class Result:
             "seed": c.seed,
             "version": __version__,
         }
+        if self.nonfinite is not None:
+            head["nonfinite"] = self.nonfinite
         return {**head, **{k: v for k, v in self.metrics.summary().items() if k not in head}}
+
+    def nonfinite_message(self, out: str | Path | None = None) -> str | None:
+        """One line naming the control step and flocks that went non-finite (or None).
+
+        ``out``: where the finite part was saved, to say so.
+        """
+        nf = self.nonfinite
+        if nf is None:
+            return None
+        c, k, flocks = self.config, nf["step"], nf["flocks"]
+        who = f"flock{'s' if len(flocks) > 1 else ''} {', '.join(map(str, flocks))}"
+        if c.first_run:
+            who += f" (run{'s' if len(flocks) > 1 else ''} "
+            who += f"{', '.join(str(c.first_run + b) for b in flocks)})"
+        t = k * c.plant.control_dt
+        kept = f"; saved its {k} finite control steps in {str(out)!r}" if out else ""
+        return (
+            f"the state of {who} went non-finite (NaN or inf) at control step {k} of "
+            f"{c.control_steps} (t = {t:g}), so the run stopped there{kept}"
+        )
 
 
 def trajectory_metrics(traj: Trajectory, cfg: RunConfig) -> Metrics:
@@ -89,7 +127,13 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
       cfg: the run's config (validated here).
       progress: called with the number of control steps completed, chunk by chunk.
     Returns:
-      A :class:`Result` with the trajectory at every time step and its metrics.
+      A :class:`Result` with the trajectory at every time step and its metrics. A run
+      whose state goes non-finite stops at that control step and is returned, with
+      :attr:`Result.nonfinite` set and metrics of its finite part (callers decide
+      whether that is an error: the CLI saves it, then exits with status 2).
+    Raises:
+      ConfigError: for a bad config, or a state non-finite in the very first control
+        step (nothing finite to return).
     """
     check_config(cfg)
     scen = scenario_of(cfg)
@@ -98,11 +142,21 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
     dyn = make_dynamics(plant, scen, cfg.scenario.predator_factor)
     state = initial_state(cfg)
     traj = run_closed_loop(controller, params, state, dyn, cfg.control_steps, progress=progress)
+    if traj.control_steps == 0:  # nonfinite at step 0: no finite step to measure or keep
+        flocks = ", ".join(map(str, traj.nonfinite["flocks"])) if traj.nonfinite else "?"
+        raise ConfigError(
+            f"the state of flock(s) {flocks} went non-finite (NaN or inf) in the first "
+            "control step: check the config's gains, limits and time step"
+        )
     return Result(cfg, traj, trajectory_metrics(traj, cfg))
 
 
 def save_result(result: Result, out: str | Path) -> Path:
-    """Write ``trajectories.npz``, ``metrics.json`` and ``config.toml`` into ``out``."""
+    """Write ``trajectories.npz``, ``metrics.json`` and ``config.toml`` into ``out``.
+
+    A stopped run is saved too (its finite part), with its ``nonfinite`` marker in
+    the trajectory file's metadata and in ``metrics.json``.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_trajectory(out / "trajectories.npz", result.trajectory, to_dict(result.config))

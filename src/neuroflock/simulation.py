@@ -5,6 +5,11 @@ the runner bounds them by amax, the predator (if any) picks its pursuit
 acceleration, and both are held for eta time steps of their plants. The loop is a
 ``lax.scan`` inside ``jax.jit``; long runs are cut into chunks of control steps so a
 progress bar can advance between them (the chunk function compiles once).
+
+Each control step also reports, per flock, whether its accelerations and states
+stayed finite; after each chunk the runner looks for the first control step that
+did not, and stops there (see :func:`run_closed_loop`), so a diverging run keeps
+its finite part instead of filling the rest with NaN.
 """
 
 from __future__ import annotations
@@ -75,10 +80,26 @@ def _run_chunk(
         s, cc = c
         acc, cc = controller.step(params, s, cc)
         s, out = world_step(dyn, s, acc)
-        return (s, cc), out
+        return (s, cc), (*out, _all_finite_per_flock(out))
 
     (state, carry), outs = jax.lax.scan(body, (state, carry), None, length=steps)
     return state, carry, outs
+
+
+def _all_finite_per_flock(out: tuple) -> Array:
+    """``(B,)`` bool: whether one control step's outputs are all finite, per flock.
+
+    ``out`` is :func:`world_step`'s ``(pos, vel, acc, pred_pos, pred_vel)``, batch on
+    axis 1 of the per-time-step sequences and axis 0 of ``acc``. A few reductions
+    per control step: negligible beside the controller.
+    """
+    ps, vs, acc, pps, pvs = out
+    per_flock = [
+        jnp.isfinite(a).all(axis=tuple(i for i in range(a.ndim) if i != 1))
+        for a in (ps, vs, pps, pvs)
+    ]
+    per_flock.append(jnp.isfinite(acc).all(axis=tuple(range(1, acc.ndim))))
+    return jnp.stack(per_flock).all(axis=0)
 
 
 @partial(jax.jit, static_argnames=("controller",))
@@ -106,7 +127,12 @@ def run_closed_loop(
       chunk: control steps per jitted call (progress granularity).
       progress: called with the number of control steps just completed.
     Returns:
-      The :class:`Trajectory` at every time step.
+      The :class:`Trajectory` at every time step. A run whose state goes non-finite
+      (NaN or inf: a diverging controller, an overflowing plant) stops there: the
+      trajectory keeps the control steps before the first bad one, k, and carries
+      ``nonfinite = {"step": k, "flocks": [...]}`` (the flocks bad at step k). k can
+      be 0: then the trajectory holds the initial state only (which is where the
+      problem lies if that state was not finite to begin with).
     """
     if steps < 1:
         raise ValueError(f"need at least one control step, got {steps}")
@@ -117,10 +143,21 @@ def run_closed_loop(
     init = state
     pieces = []
     done = 0
+    nonfinite = None
     while done < steps:
         n = min(chunk, steps - done)
         state, carry, outs = _run_chunk(controller, dyn, n, params, state, carry)
-        pieces.append(jax.device_get(outs))
+        # The outputs come to the host anyway; the finite flags (n, B) ride along.
+        *outs, ok = jax.device_get(outs)
+        bad_steps = np.flatnonzero(~ok.all(axis=1))
+        if bad_steps.size:
+            j = int(bad_steps[0])
+            nonfinite = {"step": done + j, "flocks": np.flatnonzero(~ok[j]).tolist()}
+            pieces.append([o[:j] for o in outs])
+            if progress is not None and j:
+                progress(j)
+            break
+        pieces.append(outs)
         done += n
         if progress is not None:
             progress(n)
@@ -142,6 +179,7 @@ def run_closed_loop(
         target=np.asarray(init.target),
         dt=dyn.plant.dt,
         eta=dyn.plant.eta,
+        nonfinite=nonfinite,
     )
 
 

@@ -14,25 +14,42 @@ from tqdm import tqdm
 
 from neuroflock.api import save_result, simulate
 from neuroflock.commands import data, evaluate, learn
-from neuroflock.commands.common import Parser, add_run_flags, build_config, enable_compilation_cache
-from neuroflock.core.errors import NeuroflockError
+from neuroflock.commands.common import (
+    Parser,
+    add_run_flags,
+    build_config,
+    enable_compilation_cache,
+    run_budget,
+)
+from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import load_trajectory
+from neuroflock.core.locks import folder_lock
+from neuroflock.core.paths import check_output_dir, check_output_file
 from neuroflock.core.version import __version__
 from neuroflock.scenarios import get_scenario, scenario_names
-from neuroflock.viz.animate import animate
+from neuroflock.viz.animate import MAX_FRAMES, animate, frame_steps
+
+FRAME_BYTES = 480 * 480
+"""Upper estimate of one animation frame on disk (one byte per pixel at dpi 80)."""
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     cfg = build_config(args)
-    with tqdm(
-        total=cfg.control_steps,
-        desc=f"{cfg.scenario.name}/{cfg.controller}",
-        unit="step",
-        disable=args.quiet,
-        file=sys.stderr,
-    ) as bar:
-        result = simulate(cfg, progress=bar.update)
-    out = save_result(result, args.out)
+    est = run_budget(cfg)
+    # Before the work: a bad --out must not cost the simulation.
+    check_output_dir(args.out, est.disk)
+    with folder_lock(args.out, what="simulate"):
+        with tqdm(
+            total=cfg.control_steps,
+            desc=f"{cfg.scenario.name}/{cfg.controller}",
+            unit="step",
+            disable=args.quiet,
+            file=sys.stderr,
+        ) as bar:
+            result = simulate(cfg, progress=bar.update)
+        out = save_result(result, args.out)
+    if result.nonfinite is not None:  # after saving: the finite part is kept
+        raise NeuroflockError(result.nonfinite_message(out))
     s = result.summary()
     if not args.quiet:
         print(
@@ -45,6 +62,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_animate(args: argparse.Namespace) -> int:
 
+    if args.fps < 1:
+        raise ConfigError(f"--fps must be a positive integer, got {args.fps}")
+    suffix = Path(args.out).suffix.lower()
+    if suffix not in (".gif", ".mp4"):
+        raise NeuroflockError(f"--out must end in .gif or .mp4, got {args.out!r}")
     src = Path(args.dir)
     path = src / "trajectories.npz" if src.is_dir() else src
     traj, config = load_trajectory(path)
@@ -55,9 +77,8 @@ def _cmd_animate(args: argparse.Namespace) -> int:
         raise NeuroflockError(
             f"--run {args.run} out of range: the file has {traj.pos.shape[0]} runs"
         )
-    suffix = Path(args.out).suffix.lower()
-    if suffix not in (".gif", ".mp4"):
-        raise NeuroflockError(f"--out must end in .gif or .mp4, got {args.out!r}")
+    frames = len(frame_steps(traj.pos.shape[1] - 1, int(traj.eta), None, MAX_FRAMES))
+    check_output_file(args.out, frames * FRAME_BYTES)
     title = f"{name} / {config.get('controller', '?')} / run {args.run}"
     animate(
         traj,

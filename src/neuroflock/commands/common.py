@@ -1,9 +1,11 @@
-"""What every ``neuroflock`` command shares: the one-line error parser, the run flags
-and the run config they build."""
+"""What every ``neuroflock`` command shares: the one-line error parser, the run flags,
+the run config they build and the checks made before any work (the controller can be
+built, the run fits in memory, the output can be written)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -12,8 +14,19 @@ from typing import Any, NoReturn
 import jax
 
 from neuroflock.api import check_config
+from neuroflock.controllers import make_controller
+from neuroflock.core.budget import (
+    Estimate,
+    check_memory,
+    long_run_warning,
+    run_estimate,
+)
 from neuroflock.core.config import RunConfig, load_config, override
-from neuroflock.core.errors import NeuroflockError
+from neuroflock.core.errors import ConfigError, NeuroflockError
+from neuroflock.core.paths import check_output_dir
+from neuroflock.learning.features import DEFAULT_NEIGHBORS, feature_size
+from neuroflock.learning.modelio import load_model
+from neuroflock.scenarios import scenario_of
 
 
 class Parser(argparse.ArgumentParser):
@@ -63,7 +76,12 @@ def _run_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def build_config(args: argparse.Namespace) -> Any:
-    """The run config: defaults or ``--config FILE``, then the flags, then the scenario."""
+    """The run config: defaults or ``--config FILE``, then the flags, then the scenario.
+
+    Checked whole before it is returned: ranges and names (:func:`check_config`),
+    ``--model`` only with controller dnc, and the controller built once
+    (:func:`check_controller`: a dnc model loads and fits the flock).
+    """
 
     cfg = load_config(args.config) if args.config else RunConfig()
     overrides = _run_overrides(args)
@@ -73,7 +91,111 @@ def build_config(args: argparse.Namespace) -> Any:
     if module.endswith(".py"):
         # An absolute path: the saved config and worker processes find it from anywhere.
         overrides["scenario.module"] = str(Path(module).expanduser().resolve())
-    return check_config(override(cfg, overrides))
+    cfg = override(cfg, overrides)
+    if getattr(args, "model", None) is not None and cfg.controller != "dnc":
+        raise ConfigError(f"--model is only for controller dnc, not {cfg.controller!r}")
+    return check_controller(check_config(cfg))
+
+
+def check_controller(cfg: RunConfig) -> RunConfig:
+    """Build ``cfg``'s controller once, before any work: every setting it reads is
+    checked, and a dnc model is loaded and must fit the flock. Returns ``cfg``."""
+    scen = scenario_of(cfg)
+    if cfg.controller == "dnc":
+        if not cfg.model:
+            raise ConfigError("controller dnc needs a trained model: --model MODEL")
+        k = load_model(cfg.model).neighbors
+        if cfg.scenario.agents <= k:
+            # The network reads exactly its k nearest neighbours: smaller flocks have none
+            # to give it (unlike Reynolds and DMPC, which use the n - 1 others).
+            raise ConfigError(
+                f"model {cfg.model!r} reads its {k} nearest neighbours: it needs flocks of "
+                f"at least {k + 1} agents, got {cfg.scenario.agents}"
+            )
+    make_controller(cfg, scen)
+    return cfg
+
+
+def warn(line: str | None) -> None:
+    """Print a one-line warning on stderr (nothing for None)."""
+    if line:
+        print(line, file=sys.stderr)
+
+
+def check_budget(est: Estimate) -> Estimate:
+    """Refuse ``est`` when it needs more memory than the machine has (ConfigError);
+    warn on stderr when it will obviously take long on a CPU. Returns ``est``."""
+    check_memory(est)
+    if jax.default_backend() == "cpu":
+        # Calibrated on CPUs: an accelerator runs the MPCs' pair arrays far faster.
+        warn(long_run_warning(est))
+    return est
+
+
+def run_budget(cfg: RunConfig) -> Estimate:
+    """:func:`check_budget` of one closed loop of ``cfg`` (simulate)."""
+    return check_budget(run_estimate(cfg, scenario_of(cfg).dim))
+
+
+def generate_estimate(
+    cfg: RunConfig, *, chunk_runs: int, workers: int = 1, neighbors: int = DEFAULT_NEIGHBORS
+) -> Estimate:
+    """The estimate of ``generate``: each worker holds one chunk of ``chunk_runs``
+    flocks (trajectory, CMPC working set, features); the store holds features, labels
+    and positions and velocities at every control step of every run."""
+    cfg = dataclasses.replace(cfg, controller="cmpc")
+    scen = scenario_of(cfg)
+    d, n, k = scen.dim, cfg.scenario.agents, cfg.control_steps
+    f = feature_size(scen, neighbors)
+    batch = max(1, min(chunk_runs, cfg.runs))
+    one = run_estimate(cfg, d, runs=batch)
+    # A chunk's features (and their float32 copy) beside its closed loop.
+    per_worker = one.memory + 2 * batch * k * n * f * 4
+    # features and labels per control step; pos, vel and the predator's at K + 1 steps.
+    stored = cfg.runs * (k * n * (f + d) + 2 * (k + 1) * (n + 1) * d) * 4
+    return Estimate(
+        memory=per_worker * max(1, workers),
+        disk=stored,
+        seconds=run_estimate(cfg, d).seconds / max(1, workers),
+        step_seconds=one.step_seconds,
+        what=(
+            f"generate, {cfg.runs} runs x {n} agents x {k} control steps (chunks of {batch} runs)"
+        ),
+    )
+
+
+def check_generate(
+    cfg: RunConfig,
+    out: str | Path,
+    *,
+    chunk_runs: int,
+    workers: int = 1,
+    neighbors: int = DEFAULT_NEIGHBORS,
+) -> Path:
+    """Every check of ``neuroflock generate`` that must come before the store exists.
+
+    Chunk and worker counts, enough agents for the features' ``neighbors``, the memory
+    of a chunk per worker, a warning for a long run, and the output folder (created,
+    probed, free space for the whole store unless it is resumed). ``workers``: the
+    processes on this machine (1 when the chunks run on a remote Ray cluster).
+    Returns the folder.
+    """
+    if chunk_runs < 1:
+        raise ConfigError(f"--chunk-runs must be at least 1, got {chunk_runs}")
+    if workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
+    if cfg.scenario.agents < neighbors + 1:
+        raise ConfigError(
+            f"the features need {neighbors} neighbours: scenario.agents must be at least "
+            f"{neighbors + 1}, got {cfg.scenario.agents}"
+        )
+    est = check_budget(
+        generate_estimate(cfg, chunk_runs=chunk_runs, workers=workers, neighbors=neighbors)
+    )
+    path = Path(out)
+    # A store being resumed already holds its layout: only probe the folder then.
+    resumed = path.is_dir() and any(path.iterdir())
+    return check_output_dir(path, 0 if resumed else est.disk)
 
 
 def add_run_flags(p: argparse.ArgumentParser) -> None:

@@ -14,10 +14,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from neuroflock.commands.common import build_config
+from neuroflock.commands.common import build_config, check_generate
 from neuroflock.core.config import TRAIN_SEED
-from neuroflock.core.errors import ConfigError
-from neuroflock.workflows.dataset import generate, open_dataset
+from neuroflock.core.errors import ConfigError, FileFormatError
+from neuroflock.workflows.dataset import damage_message, generate, open_dataset
 
 ENCODING_CHOICES = ("relative", "absolute")  # = features.ENCODINGS, without importing JAX
 
@@ -67,6 +67,12 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     q = dsub.add_parser("info", help="counts, shapes, config, seeds and label statistics")
     q.add_argument("data", metavar="DATA", help="the dataset's folder")
     q.add_argument("--json", action="store_true", help="print the info as JSON")
+    q.add_argument(
+        "--verify",
+        action="store_true",
+        help="check every finished chunk's files against their checksums; list the "
+        "damaged ones (status 2); the same generate command regenerates them",
+    )
     q.set_defaults(func=cmd_dataset_info)
 
 
@@ -79,6 +85,10 @@ def cmd_generate(args: argparse.Namespace) -> int:
     if args.seed is None and not args.config:
         args.seed = TRAIN_SEED  # training data stay off the evaluation seed 0
     cfg = build_config(args)
+    # Before the store exists: chunk/worker counts, memory, a long-run warning, and --out
+    # (created, probed, free space). A remote Ray cluster's memory is not this machine's.
+    local = args.workers if args.ray in (None, "local") else 1
+    check_generate(cfg, args.out, chunk_runs=args.chunk_runs, workers=local)
     t0 = time.perf_counter()
     out = generate(
         cfg,
@@ -127,6 +137,12 @@ def format_info(info: dict[str, Any]) -> str:
         + ("" if info["shapes"]["pred_pos"][2] else " (no predator in this scenario)"),
         f"seeds     seed {s['seed']}, runs {s['first_run']}..{s['last_run']} ({s['runs']})",
         "shapes    " + ", ".join(f"{k} {tuple(v)}" for k, v in info["shapes"].items()),
+        "integrity "
+        + (
+            f"{info['integrity']} checksum of every chunk file (checked with --verify)"
+            if info.get("integrity")
+            else "no checksums (written before they existed): altered bytes go unnoticed"
+        ),
     ]
     if lab.get("samples"):
         lines += [
@@ -143,12 +159,41 @@ def format_info(info: dict[str, Any]) -> str:
 
 
 def cmd_dataset_info(args: argparse.Namespace) -> int:
-    """``neuroflock dataset info DATA``: print the store's summary."""
+    """``neuroflock dataset info DATA [--verify]``: print the store's summary.
 
-    info = open_dataset(args.data).info()
+    With ``--verify`` every done chunk's files are checked first; damaged ones are
+    listed on stdout, one line each, and the command fails (status 2) with one error
+    line naming them and the repair.
+    """
+
+    ds = open_dataset(args.data)
+    verified = None
+    if args.verify:
+        damaged = ds.verify(full=True)
+        if damaged:
+            if not args.json:
+                for d in damaged:
+                    print(f"damaged   {d.describe()}")
+            raise FileFormatError(damage_message(args.data, damaged, ds.layout.chunks))
+        done = int(ds.chunks_done.sum())
+        verified = {
+            "chunks": done,
+            "checksums": ds.checksums,
+            "damaged": 0,
+        }
+    info = ds.info()
+    if verified is not None:
+        info["verified"] = verified
     if args.json:
         json.dump(info, sys.stdout, indent=2)
         print()
     else:
         print(format_info(info))
+        if verified is not None:
+            how = (
+                "sizes and checksums"
+                if verified["checksums"]
+                else "sizes and headers; no checksums"
+            )
+            print(f"verified  {verified['chunks']} chunks ({how}): no damage found")
     return 0

@@ -3,28 +3,113 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
 import sys
 from collections.abc import Callable
 
-from neuroflock.commands.common import build_config
+from neuroflock.api import check_config
+from neuroflock.commands.common import build_config, check_budget, check_controller
+from neuroflock.core.budget import Estimate, run_estimate, sequence_estimate
+from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
+from neuroflock.core.locks import folder_lock
+from neuroflock.core.paths import check_output_dir
+from neuroflock.scenarios import scenario_of
 from neuroflock.workflows.compare_plants import compare_plants, markdown
-from neuroflock.workflows.evaluate import evaluate, parse_controllers
-from neuroflock.workflows.reproduce import profile_names, reproduce
-from neuroflock.workflows.sizes import size_sweep, sizes_markdown
+from neuroflock.workflows.evaluate import (
+    ANIMATION_FRAMES,
+    ControllerSpec,
+    check_seeds,
+    evaluate,
+    parse_controllers,
+)
+from neuroflock.workflows.reproduce import (
+    PROFILES,
+    eval_config,
+    model_names,
+    profile_names,
+    reproduce,
+)
+from neuroflock.workflows.sizes import MPC_NAMES, size_sweep, sizes_markdown
+
+ANIMATION_BYTES = ANIMATION_FRAMES * 270 * 270
+"""Upper estimate of one evaluation animation on disk (270 x 270 pixels a frame)."""
+FIGURE_BYTES = 2 * 2**20
+"""Upper estimate of the figures and tables an evaluation writes beside its runs."""
+# The size sweep's flocks per size at large sizes, read from its own defaults.
+_SWEEP = inspect.signature(size_sweep).parameters
+_LARGE_RUNS: int = _SWEEP["large_runs"].default
+_LARGE_FROM: int = _SWEEP["large_from"].default
+
+
+def _parse_sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise ConfigError(f"--sizes takes a comma list of integers, got {text!r}") from None
+    if not sizes or min(sizes) < 2:
+        raise ConfigError(f"--sizes takes flock sizes of at least 2 agents, got {text!r}")
+    return sizes
+
+
+def _variant(cfg: RunConfig, spec: ControllerSpec, **changes: object) -> RunConfig:
+    """``cfg`` under ``spec``'s controller, checked whole (a dnc model must load)."""
+    c = dataclasses.replace(cfg, controller=spec.name, model=spec.model, **changes)
+    return check_controller(check_config(c))
+
+
+def _plan(
+    cfg: RunConfig, specs: list[ControllerSpec], args: argparse.Namespace
+) -> tuple[list[RunConfig], bool, int]:
+    """Every run the evaluation will simulate, checked, before any of them starts.
+
+    Returns the runs' configs, whether their results are kept in memory together,
+    and the bytes written beside their trajectories.
+    """
+    if args.sizes:
+        sizes = _parse_sizes(args.sizes)
+        runs = []
+        for n in sizes:
+            for spec in specs:
+                if spec.name in MPC_NAMES and n > args.mpc_max_agents:
+                    continue  # skipped by the sweep (and said so in its table)
+                scen = dataclasses.replace(cfg.scenario, agents=n)
+                b = _LARGE_RUNS if n >= _LARGE_FROM else cfg.runs
+                runs.append(_variant(cfg, spec, runs=b, scenario=scen))
+        return runs, False, 0
+    if args.compare_plants:
+        runs = [
+            _variant(cfg, spec, plant=dataclasses.replace(cfg.plant, kind=kind))
+            for spec in specs
+            for kind in ("point", "quadrotor")
+        ]
+        return runs, False, FIGURE_BYTES
+    runs = [_variant(cfg, spec) for spec in specs]
+    gifs = 0 if args.no_animation else len(runs) * ANIMATION_BYTES
+    return runs, True, FIGURE_BYTES + gifs
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    if args.model is not None:
+        raise ConfigError("evaluate takes its models in --controllers dnc:MODEL, not --model")
     specs = parse_controllers(args.controllers)
     cfg = build_config(args)
+    # Every controller, size and plant is checked before the first simulation: a bad
+    # dnc model or size must not surface after minutes of work or a partial folder.
+    runs, kept, extra = _plan(cfg, specs, args)
+    check_seeds(cfg, specs)
+    ests = [run_estimate(c, scenario_of(c).dim) for c in runs]
+    what = (
+        f"evaluate {cfg.scenario.name}, {len(runs)} closed loops of "
+        f"{', '.join(s.label for s in specs)}"
+    )
+    est = check_budget(sequence_estimate(ests, what, keep_results=kept, extra_disk=extra))
+    check_output_dir(args.out, est.disk)
     if args.sizes:
-        try:
-            sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
-        except ValueError:
-            msg = f"--sizes takes a comma list of integers, got {args.sizes!r}"
-            raise ConfigError(msg) from None
+        sizes = _parse_sizes(args.sizes)
         rows = size_sweep(cfg, specs, sizes, args.out, mpc_max_agents=args.mpc_max_agents)
         if not args.quiet:
             print(sizes_markdown(rows), end="")
@@ -47,9 +132,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         bars.append(bar)
         return bar.update
 
-    ev = evaluate(
-        cfg, specs, args.out, animate_run=None if args.no_animation else 0, progress=progress
-    )
+    with folder_lock(args.out, what="evaluate"):
+        ev = evaluate(
+            cfg, specs, args.out, animate_run=None if args.no_animation else 0, progress=progress
+        )
     for bar in bars:
         bar.close()
     if not args.quiet:
@@ -58,12 +144,51 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def reproduce_estimate(name: str, only: tuple[str, ...]) -> Estimate:
+    """A lower estimate of what ``reproduce`` writes: each evaluation's trajectories
+    (every baseline and model) and each scenario's training data at the profile's
+    sizes. Models, size sweeps and figures come on top."""
+    profile = PROFILES[name]
+    keys = [k for k, (_, scen) in profile.evaluations.items() if scen in profile.scenarios]
+    if only:
+        keys = [k for k in keys if k in only]
+    ests = []
+    for key in keys:
+        cfg = eval_config(key, profile)
+        scen = scenario_of(cfg)
+        models = model_names(profile, profile.evaluations[key][1])
+        controllers = len(profile.baselines) + len(models)
+        one = run_estimate(cfg, scen.dim)
+        ests += [one] * controllers
+        if key in profile.scenarios:
+            data = dataclasses.replace(cfg, runs=profile.data_runs, time=profile.data_time)
+            ests.append(run_estimate(data, scen.dim))
+    return sequence_estimate(ests, f"reproduce {name}", keep_results=False)
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
 
-    only = tuple(k.strip() for k in args.only.split(",") if k.strip()) if args.only else ()
-    index = reproduce(
-        args.profile, args.out, only=only, train_seeds=args.train_seeds, workers=args.workers
-    )
+    profile = PROFILES[args.profile]
+    known = [*profile.evaluations, "fig5"]
+    only: tuple[str, ...] = ()
+    if args.only is not None:
+        only = tuple(k.strip() for k in args.only.split(",") if k.strip())
+        if not only:
+            raise ConfigError(f"--only names no evaluation (known: {', '.join(known)})")
+        unknown = [k for k in only if k not in known]
+        if unknown:
+            raise ConfigError(
+                f"--only: unknown evaluation {', '.join(unknown)} (known: {', '.join(known)})"
+            )
+    if args.train_seeds is not None and args.train_seeds < 1:
+        raise ConfigError(f"--train-seeds must be at least 1, got {args.train_seeds}")
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+    check_output_dir(args.out, reproduce_estimate(args.profile, only).disk)
+    with folder_lock(args.out, what="reproduce"):
+        index = reproduce(
+            args.profile, args.out, only=only, train_seeds=args.train_seeds, workers=args.workers
+        )
     print(f"wrote {index}")
     return 0
 

@@ -7,12 +7,17 @@ imported inside the command functions so that ``neuroflock --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable
 from typing import Any
 
+from neuroflock.commands.common import check_budget
 from neuroflock.commands.data import ENCODING_CHOICES
+from neuroflock.core.budget import RUNTIME_BYTES, Estimate
 from neuroflock.core.errors import ConfigError
+from neuroflock.core.locks import folder_lock
+from neuroflock.core.paths import check_output_dir, check_output_file
 from neuroflock.learning.modelio import load_model
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.dagger import dagger
@@ -149,6 +154,29 @@ def train_config(args: argparse.Namespace) -> Any:
     return check_train_config(TrainConfig(**given))
 
 
+MODEL_BYTES = 16 * 2**20
+"""Upper estimate of a model folder without DAgger rounds (weights, checkpoint, JSON)."""
+
+
+def train_estimate(ds: Any, features: Any, dagger_rounds: int, dagger_runs: int) -> Estimate:
+    """Memory and disk of ``train`` on the dataset ``ds``: its features and labels are
+    read whole (with a float32 copy of each split), every DAgger round writes its
+    ``dagger_runs`` flocks' features and labels and keeps them for the next fit."""
+    shape = features.shape  # (R, K, n, F)
+    runs, k, n, f = (int(x) for x in shape)
+    d = int(ds.labels.shape[-1])
+    per_run = k * n * (f + d) * 4
+    data = runs * per_run
+    rounds = dagger_rounds * dagger_runs * per_run
+    return Estimate(
+        memory=RUNTIME_BYTES + 2 * (data + rounds),
+        disk=MODEL_BYTES * (1 + dagger_rounds) + rounds,
+        seconds=0.0,  # bounded by --budget-minutes
+        step_seconds=0.0,
+        what=f"train on {runs} runs x {k} control steps x {n} agents",
+    )
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     """``neuroflock train DATA --arch A --out MODEL``."""
 
@@ -168,33 +196,38 @@ def cmd_train(args: argparse.Namespace) -> int:
         _ = ds.scenario
     meta = dict(ds.meta, path=str(args.data))
     features: Any = ds.features
-    if args.encoding and args.encoding != ds.encoding:
-        features = ds.encode(args.encoding)
-        meta["encoding"] = args.encoding
-    model = fit(
-        features,
-        ds.labels,
-        meta,
-        cfg,
-        args.out,
-        progress=not args.quiet,
-        fresh=args.fresh,
-        require_checkpoint=args.resume,
-    )
-    if args.dagger:
-        model = dagger(
-            model,
-            ds,
+    est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs))
+    # Before re-encoding or fitting: a bad MODEL folder must not cost the training.
+    check_output_dir(args.out, est.disk)
+    # One writer per model folder: a second train on it gets a one-line error.
+    with folder_lock(args.out, what="train"):
+        if args.encoding and args.encoding != ds.encoding:
+            features = ds.encode(args.encoding)
+            meta["encoding"] = args.encoding
+        model = fit(
+            features,
+            ds.labels,
+            meta,
             cfg,
             args.out,
-            rounds=args.dagger,
-            runs=args.dagger_runs,
-            epochs=args.dagger_epochs,
             progress=not args.quiet,
-            features=features,
-            meta=meta,
             fresh=args.fresh,
+            require_checkpoint=args.resume,
         )
+        if args.dagger:
+            model = dagger(
+                model,
+                ds,
+                cfg,
+                args.out,
+                rounds=args.dagger,
+                runs=args.dagger_runs,
+                epochs=args.dagger_epochs,
+                progress=not args.quiet,
+                features=features,
+                meta=meta,
+                fresh=args.fresh,
+            )
     if not args.quiet:
         m = model.meta["metrics"]
         print(
@@ -210,8 +243,11 @@ def cmd_export(args: argparse.Namespace) -> int:
     """``neuroflock export MODEL --onnx FILE``."""
 
     model = load_model(args.model)
-    if args.amax is not None and not args.amax > 0:
-        raise ConfigError(f"--amax must be positive, got {args.amax}")
+    if args.amax is not None and not (math.isfinite(args.amax) and args.amax > 0):
+        raise ConfigError(f"--amax must be a positive finite number, got {args.amax}")
+    # The graph holds the weights as constants: their size, twice for headroom.
+    weights = sum(int(getattr(t, "nbytes", 0)) for t in model.tensors.values())
+    check_output_file(args.onnx, 2 * weights + 2**20, what="--onnx")
     path = export_onnx(model, args.onnx, args.amax)
     note = "not checked"
     if not args.no_check:

@@ -705,7 +705,12 @@ def make_cmpc(cfg: RunConfig, scenario: Scenario) -> tuple[CMPC, tuple]:
 
 @register_controller("dmpc")
 def make_dmpc(cfg: RunConfig, scenario: Scenario) -> tuple[DMPC, tuple]:
-    """DMPC from ``cfg.dmpc`` for ``scenario``."""
+    """DMPC from ``cfg.dmpc`` for ``scenario``.
+
+    ``neighbors`` and ``max_neighbors`` are clamped to n - 1 in flocks of n agents: an
+    agent's neighbourhood is at most every other agent, and the objective is a sum
+    over whatever neighbours it has.
+    """
     m = cfg.dmpc
     n = cfg.scenario.agents
     ctrl = DMPC(

@@ -53,5 +53,11 @@ class Reynolds:
 
 @register_controller("reynolds")
 def _make_reynolds(cfg: RunConfig, scenario: Scenario) -> tuple[Reynolds, tuple]:
+    """Reynolds from ``cfg.reynolds``; N is clamped to n - 1 in flocks of n <= N agents.
+
+    The rules are means and sums over whatever neighbours an agent has, so a small
+    flock's agents simply use all their n - 1 others (no agent has more).
+    """
     r = cfg.reynolds
-    return Reynolds(r.neighbors, r.separation, r.cohesion, r.alignment), ()
+    neighbors = min(r.neighbors, cfg.scenario.agents - 1)
+    return Reynolds(neighbors, r.separation, r.cohesion, r.alignment), ()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import tomllib
 import types
 import typing
@@ -132,7 +133,8 @@ class ScenarioConfig:
     r: float = 6.0
     """Interaction radius: separation cutoff of J1 and the fragmentation graph's edge length."""
     box: float = 0.0
-    """Side of the initial position box; 0 means 30 for n <= 35, else 30*sqrt(n/30)."""
+    """Side of the initial position box, > 0; 0 (the only other value) means automatic:
+    30 for n <= 35, else 30*sqrt(n/30)."""
     vel_low: float = 0.0
     """Lower bound of each initial velocity component."""
     vel_high: float = 1.0
@@ -158,7 +160,8 @@ class ReynoldsConfig:
     """Reynolds boids over the N nearest neighbours: a distributed rule-based baseline."""
 
     neighbors: int = 5
-    """Neighbourhood size N."""
+    """Neighbourhood size N; a flock of n <= N agents uses its n - 1 others (an agent
+    cannot have more neighbours than there are other agents)."""
     separation: float = 1.5
     """Weight of the separation rule sum_j (p_i - p_j) / |p_ij|^2."""
     cohesion: float = 0.3
@@ -185,9 +188,11 @@ class MPCConfig:
     """
 
     omega: float = 2000.0
-    """Separation weight of J1 (paper: 2000 for CMPC, 30 for DMPC; ours 150 for DMPC)."""
+    """Separation weight of J1 (paper: 2000 for CMPC, 30 for DMPC; ours 150 for DMPC).
+    Every objective weight (omega, rho, omega_t, lam) is in [0, :data:`MAX_WEIGHT`]."""
     r: float = 3.75
-    """Separation cutoff: 3.75 gives CMPC Table I's final diameter (22.1 vs 22.0 on 40 runs)."""
+    """Separation cutoff, > 0: 3.75 gives CMPC Table I's final diameter (22.1 vs 22.0 on
+    40 runs); inf is allowed and means no cutoff (paper Eq. 8, DMPC's default)."""
     smooth_cutoff: bool = True
     """Separation term max(1/d^2 - 1/r^2, 0): the paper's hard cutoff jumps, parking pairs at r."""
     separation_all: bool = True
@@ -208,19 +213,24 @@ class MPCConfig:
     """Step rule fixed, adaptive or adam: adam (scale-free under rho = 1e5); fixed is too slow
     to contract the flock, adaptive (the authors') fragments it."""
     step: float = 0.04
-    """First step (adam: acceleration units per iteration): 0.03 lets OC through, 0.05 rotates."""
+    """First step, > 0 and finite (adam: acceleration units per iteration): 0.03 lets OC
+    through, 0.05 rotates. A huge step is allowed: its iterates land on |a| = amax."""
     decay: float = 0.1
-    """Last step / first step (geometric): big early steps dodge obstacles, late ones settle."""
+    """Last step / first step (geometric), in (0, 1]: big early steps dodge obstacles,
+    late ones settle (1: constant step; a growing step would never settle)."""
     tol: float = 0.0
-    """Stop early once no acceleration changes by more than tol in an iteration (0: never)."""
+    """Stop early once no acceleration changes by more than tol in an iteration (0: never);
+    >= 0."""
     warm_start: bool = True
     """Start from the previous solution shifted by one control step."""
     neighbors: int = 5
-    """DMPC: the N nearest agents are always neighbours (the floor of the neighbourhood)."""
+    """DMPC: the N nearest agents are always neighbours (the floor of the neighbourhood);
+    a flock of n <= N agents uses its n - 1 others."""
     sensing_radius: float = 0.0
     """DMPC: every agent closer than this is a neighbour too (0: the N nearest only)."""
     max_neighbors: int = 24
-    """DMPC: neighbour slots per agent, nearest first (caps the sensing neighbourhood)."""
+    """DMPC: neighbour slots per agent, nearest first (caps the sensing neighbourhood);
+    at most n - 1 are used in a flock of n agents."""
     cohesion_nearest: bool = False
     """DMPC: cohesion over the N nearest only; separation and collision over every sensed
     neighbour."""
@@ -265,11 +275,12 @@ class RunConfig:
     time: float = 100.0
     """Simulated time in time units; K = ceil(time / (eta * dt)) control steps."""
     seed: int = 0
-    """Seed of the initial states: run i of seed s is drawn from rng([s, i])."""
+    """Seed of the initial states, >= 0: run i of seed s is drawn from rng([s, i])."""
     first_run: int = 0
-    """Index of the first run (lets a batch continue another batch's initial states)."""
+    """Index of the first run, >= 0 (lets a batch continue another batch's initial
+    states)."""
     model: str = ""
-    """Path of a trained model (controller ``dnc`` only)."""
+    """Path of a trained model (controller ``dnc`` only; empty for the others)."""
 
     @property
     def control_steps(self) -> int:
@@ -277,8 +288,91 @@ class RunConfig:
         return math.ceil(round(self.time / self.plant.control_dt, 9))
 
 
+MAX_WEIGHT = 1e15
+"""Largest MPC objective weight (omega, rho, omega_t, lam). The objective and Adam's
+squared gradients are float32 (largest 3.4e38): beyond about 1e16 a weight overflows
+them, and an overflowing iteration silently moves nowhere (the flock flies
+uncontrolled)."""
+
+INFINITE_OK: frozenset[tuple[type, str]] = frozenset({(MPCConfig, "r")})
+"""Float fields that may be ``inf`` (their docstrings say so); every other float field
+of a config must be finite."""
+
+
+def _check_fields(obj: Any, where: str = "") -> None:
+    """Every field of the config dataclass ``obj`` has its declared type; floats are
+    finite except :data:`INFINITE_OK` (NaN never is)."""
+    hints = _field_types(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        path = f"{where}.{f.name}" if where else f.name
+        typ = hints[f.name]
+        if dataclasses.is_dataclass(typ):
+            if not isinstance(value, typ):
+                raise ConfigError(f"{path} must be a table")
+            _check_fields(value, path)
+        elif typ is float:
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ConfigError(f"{path} must be a number, got {value!r}")
+            if math.isnan(value) or (math.isinf(value) and (type(obj), f.name) not in INFINITE_OK):
+                raise ConfigError(f"{path} must be a finite number, got {value!r}")
+        elif typ is int:
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise ConfigError(f"{path} must be an integer, got {value!r}")
+        elif typ is bool:
+            if not isinstance(value, bool):
+                raise ConfigError(f"{path} must be true or false, got {value!r}")
+        elif typ is str and not isinstance(value, str):
+            raise ConfigError(f"{path} must be a string, got {value!r}")
+
+
+def _check_mpc(name: str, m: MPCConfig) -> None:
+    if m.horizon < 1 or m.iterations < 1:
+        raise ConfigError(f"{name}.horizon and {name}.iterations must be at least 1")
+    if m.rule not in RULES:
+        raise ConfigError(f"{name}.rule must be one of {', '.join(RULES)}, got {m.rule!r}")
+    if m.penalty_form not in PENALTY_FORMS:
+        raise ConfigError(
+            f"{name}.penalty_form must be one of {', '.join(PENALTY_FORMS)}, got {m.penalty_form!r}"
+        )
+    if m.predator_model not in ("pursuit", "constant_velocity"):
+        raise ConfigError(
+            f"{name}.predator_model must be pursuit or constant_velocity, got {m.predator_model!r}"
+        )
+    if name == "dmpc" and m.predator_model != "constant_velocity":
+        raise ConfigError("dmpc.predator_model must be constant_velocity (local information)")
+    for weight in ("omega", "rho", "omega_t", "lam"):
+        value = getattr(m, weight)
+        if not 0 <= value <= MAX_WEIGHT:
+            raise ConfigError(
+                f"{name}.{weight} must be in [0, {MAX_WEIGHT:g}] (float32 overflows "
+                f"beyond), got {value!r}"
+            )
+    if not m.r > 0:
+        raise ConfigError(f"{name}.r must be positive (inf: no cutoff), got {m.r!r}")
+    if not m.step > 0:
+        raise ConfigError(f"{name}.step must be positive, got {m.step!r}")
+    if not 0 < m.decay <= 1:
+        raise ConfigError(f"{name}.decay must be in (0, 1], got {m.decay!r}")
+    if not m.tol >= 0:
+        raise ConfigError(f"{name}.tol must be >= 0, got {m.tol!r}")
+    if m.neighbors < 1 or m.max_neighbors < m.neighbors:
+        raise ConfigError(
+            f"{name}.neighbors must be at least 1 and {name}.max_neighbors at least "
+            f"{name}.neighbors, got {m.neighbors} and {m.max_neighbors}"
+        )
+    if not m.sensing_radius >= 0:
+        raise ConfigError(f"{name}.sensing_radius must be >= 0, got {m.sensing_radius!r}")
+
+
 def validate(cfg: RunConfig) -> RunConfig:
-    """Check ranges; raise :class:`ConfigError` with a one-line message. Returns ``cfg``."""
+    """Check types and ranges; raise :class:`ConfigError` with a one-line message.
+
+    Every field must have its declared type (no bool for a number, no number for a
+    string) and every float must be finite unless :data:`INFINITE_OK` says otherwise.
+    Returns ``cfg``.
+    """
+    _check_fields(cfg)
     p, s = cfg.plant, cfg.scenario
     positive = {
         "time": cfg.time,
@@ -297,38 +391,26 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise ConfigError(f"scenario.agents must be at least 2, got {s.agents}")
     if cfg.runs < 1:
         raise ConfigError(f"runs must be at least 1, got {cfg.runs}")
+    # Seeds feed numpy's SeedSequence, which takes non-negative integers only.
+    if cfg.seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed}")
+    if cfg.first_run < 0:
+        raise ConfigError(f"first_run must be a non-negative integer, got {cfg.first_run}")
     if s.obstacles < 0:
         raise ConfigError(f"scenario.obstacles must be >= 0, got {s.obstacles}")
+    if s.box < 0:
+        raise ConfigError(f"scenario.box must be positive, or 0 for automatic, got {s.box!r}")
     if s.vel_high < s.vel_low:
         raise ConfigError("scenario.vel_high must be >= scenario.vel_low")
-    for name, m in (("cmpc", cfg.cmpc), ("dmpc", cfg.dmpc)):
-        if m.horizon < 1 or m.iterations < 1:
-            raise ConfigError(f"{name}.horizon and {name}.iterations must be at least 1")
-        if m.rule not in RULES:
-            raise ConfigError(f"{name}.rule must be one of {', '.join(RULES)}, got {m.rule!r}")
-        if m.penalty_form not in PENALTY_FORMS:
-            raise ConfigError(
-                f"{name}.penalty_form must be one of {', '.join(PENALTY_FORMS)}, "
-                f"got {m.penalty_form!r}"
-            )
-        if m.predator_model not in ("pursuit", "constant_velocity"):
-            raise ConfigError(
-                f"{name}.predator_model must be pursuit or constant_velocity, "
-                f"got {m.predator_model!r}"
-            )
-        if name == "dmpc" and m.predator_model != "constant_velocity":
-            raise ConfigError("dmpc.predator_model must be constant_velocity (local information)")
-        if not m.step > 0:
-            raise ConfigError(f"{name}.step must be positive")
-        if m.neighbors < 1 or m.max_neighbors < m.neighbors:
-            raise ConfigError(
-                f"{name}.neighbors must be at least 1 and {name}.max_neighbors at least "
-                f"{name}.neighbors, got {m.neighbors} and {m.max_neighbors}"
-            )
-        if not m.sensing_radius >= 0:
-            raise ConfigError(f"{name}.sensing_radius must be >= 0, got {m.sensing_radius!r}")
+    _check_mpc("cmpc", cfg.cmpc)
+    _check_mpc("dmpc", cfg.dmpc)
     if cfg.reynolds.neighbors < 1:
         raise ConfigError("reynolds.neighbors must be at least 1")
+    if cfg.model and cfg.controller != "dnc":
+        raise ConfigError(
+            f"model is only used by controller dnc, not {cfg.controller!r} "
+            f"(got model {cfg.model!r}; clear it with --set model=)"
+        )
     return cfg
 
 
@@ -341,8 +423,18 @@ def _field_types(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
-def _coerce(value: Any, typ: Any, where: str) -> Any:
-    """Coerce a TOML/CLI value to the field's declared type, or raise ConfigError."""
+_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def _coerce(value: Any, typ: Any, where: str, text: bool = False) -> Any:
+    """Check a TOML/CLI value against the field's declared type, or raise ConfigError.
+
+    ``text``: the value is command-line text (``--set KEY=VALUE``), parsed as the
+    field's type. Otherwise (TOML, JSON, Python) the value must already have it: no
+    bool for a number (``seed = true`` is not seed 1), no number for a string
+    (``model = 3`` is not ``"3"``); an integer counts as a float, and a float with an
+    integral value as an integer.
+    """
     if dataclasses.is_dataclass(typ):
         if not isinstance(value, dict):
             raise ConfigError(f"{where} must be a table")
@@ -353,32 +445,57 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
         if value is None:
             return None
         typ = args[0]
+        origin = typing.get_origin(typ)
     if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where} must be a list, got {value!r}")
+        args = typing.get_args(typ)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         return tuple(value)
-    try:
-        if typ is bool:
-            if isinstance(value, str):
-                if value.lower() in ("true", "1", "yes"):
-                    return True
-                if value.lower() in ("false", "0", "no"):
-                    return False
-                raise ValueError(value)
-            return bool(value)
-        if typ is int:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError(value)
+    if typ not in _TYPE_WORDS:
+        return value
+    bad = ConfigError(f"{where} expects {_TYPE_WORDS[typ]}, got {value!r}")
+    if typ is str:
+        if not isinstance(value, str):
+            raise bad
+        return value
+    if text and isinstance(value, str):
+        return _parse(value.strip(), typ, bad)
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    # numbers.Real / Integral: NumPy scalars count as numbers, bools never do.
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise bad
+    if typ is int:
+        if isinstance(value, numbers.Integral):
             return int(value)
-        if typ is float:
-            return float(value)
-        if typ is str:
-            return str(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where} expects {typ.__name__}, got {value!r}") from None
-    return value
+        if not float(value).is_integer():
+            raise bad
+        return int(value)
+    return float(value)
+
+
+def _parse(word: str, typ: type, bad: ConfigError) -> Any:
+    """Command-line text as ``typ`` (bool, int or float)."""
+    if typ is bool:
+        if word.lower() in ("true", "1", "yes"):
+            return True
+        if word.lower() in ("false", "0", "no"):
+            return False
+        raise bad
+    try:
+        return int(word) if typ is int else float(word)
+    except ValueError:
+        raise bad from None
 
 
 def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
     """Build a config dataclass from a nested dict; unknown keys are errors."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'the config'} must be a table")
     hints = _field_types(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     kwargs = {}
@@ -391,22 +508,32 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
 
 
 def override(cfg: Any, dotted: dict[str, Any]) -> Any:
-    """Return ``cfg`` with fields replaced, keys like ``"scenario.agents"``."""
+    """Return ``cfg`` with fields replaced, keys like ``"scenario.agents"``.
+
+    A string value is command-line text for a field of another type (``"7"`` for an
+    int); other values must have the field's type.
+    """
     for key, value in dotted.items():
         cfg = _replace_path(cfg, key.split("."), value, key)
     return cfg
 
 
-def _replace_path(obj: Any, parts: list[str], value: Any, full: str) -> Any:
+def _replace_path(obj: Any, parts: list[str], value: Any, full: str, done: str = "") -> Any:
+    if not dataclasses.is_dataclass(obj):
+        # e.g. scenario.agents.x: scenario.agents is a number, not a table of fields.
+        raise ConfigError(f"unknown config key {full!r}: {done!r} is a value, not a table")
     names = {f.name for f in dataclasses.fields(obj)}
     head = parts[0]
     if head not in names:
         raise ConfigError(f"unknown config key {full!r}")
     hint = _field_types(type(obj))[head]
     if len(parts) == 1:
-        return dataclasses.replace(obj, **{head: _coerce(value, hint, full)})
+        return dataclasses.replace(
+            obj, **{head: _coerce(value, hint, full, text=isinstance(value, str))}
+        )
+    here = f"{done}.{head}" if done else head
     return dataclasses.replace(
-        obj, **{head: _replace_path(getattr(obj, head), parts[1:], value, full)}
+        obj, **{head: _replace_path(getattr(obj, head), parts[1:], value, full, here)}
     )
 
 

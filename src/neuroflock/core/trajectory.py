@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -16,7 +17,13 @@ class Trajectory:
     - ``acc``: ``(B, K, n, d)`` bounded accelerations applied at each control step;
     - ``pred_pos``, ``pred_vel``: ``(B, S+1, P, d)``;
     - ``obstacles``: ``(B, M, 6)``; ``target``: ``(B, d)``;
-    - ``dt``, ``eta``: time step and time steps per control step.
+    - ``dt``, ``eta``: time step and time steps per control step;
+    - ``nonfinite``: ``None`` for a complete run; for a run stopped because its state
+      went non-finite (NaN or inf), ``{"step": k, "flocks": [b, ...]}``: control step
+      k (0-based) is the first whose accelerations or states were not all finite, in
+      the flocks listed (sorted). Then the arrays hold control steps ``0..k-1`` only
+      (K = k, every value finite unless the initial state was not) and ``k`` is less
+      than the run's requested steps.
     """
 
     pos: np.ndarray
@@ -28,6 +35,7 @@ class Trajectory:
     target: np.ndarray
     dt: float
     eta: int
+    nonfinite: dict[str, Any] | None = None
 
     @property
     def control_steps(self) -> int:

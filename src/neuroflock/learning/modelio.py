@@ -25,13 +25,20 @@ Layout of ``MODEL/``:
 problem with a folder (missing file, corrupt JSON or weights, foreign format, tensors
 that do not fit the stated architecture) raises :class:`~neuroflock.core.errors.FileFormatError`
 with a one-line message.
+
+Loading treats both files as hostile: ``model.json`` is read with a size cap, its
+nesting bounded and the whole document checked against a schema (:func:`check_meta`:
+types, finite numbers in range, known names, sizes bounded so the implied parameter
+count stays under :data:`MAX_PARAMETERS`) before any number in it sizes anything;
+the weights file is bounded by that architecture before it is read and its header
+checked against it (names, shapes, F32, buffer offsets) before a tensor is built.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import math
+import struct
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from neuroflock.core.errors import FileFormatError
-from neuroflock.core.io import atomic_path, write_json
+from neuroflock.core.io import atomic_path, loads_json, write_json
 from neuroflock.core.version import __version__
 
 MODEL_FORMAT = "neuroflock-model"
@@ -48,6 +55,32 @@ WEIGHTS_FILE = "weights.safetensors"
 META_FILE = "model.json"
 ARCHS = ("dnn", "lstm")
 ACTIVATIONS = ("sigmoid", "relu", "tanh")
+ENCODINGS = ("absolute", "relative")
+"""Feature encodings (as :data:`neuroflock.learning.features.ENCODINGS`; repeated here so
+the loader needs no JAX; a test keeps the two equal)."""
+DIMS = (2, 3)
+"""Spatial dimensions a model can act in (the scenarios')."""
+
+# Bounds of the model.json schema (:func:`check_meta`). Generous for real models (the
+# paper's have under 32,000 parameters) but small enough that a hostile file is refused
+# before anything is allocated from its numbers.
+MAX_META_BYTES = 16 * 2**20
+"""Largest ``model.json`` read (bytes); its history and metrics are well under 1 MiB."""
+MAX_JSON_DEPTH = 32
+"""Deepest nesting of lists/objects accepted in ``model.json``."""
+MAX_HEADER_BYTES = 2**20
+"""Largest safetensors header (bytes); 64 layers of names and shapes take about 20 KiB."""
+MAX_INPUTS = 4096
+MAX_HIDDEN = 4096
+MAX_LAYERS = 64
+MAX_WINDOW = 100_000
+MAX_NEIGHBORS = 1024
+MAX_ETA = 10_000
+MAX_PARAMETERS = 2**26
+"""Most trainable parameters a model may have (256 MiB of float32)."""
+MAX_MAGNITUDE = 1e6
+"""Largest dt, vmax or amax accepted (the plant's units)."""
+F32_MAX = float(np.finfo(np.float32).max)
 
 
 @dataclass(frozen=True)
@@ -231,74 +264,400 @@ def check_tensors(spec: ModelSpec, tensors: dict[str, np.ndarray]) -> None:
             raise ValueError(f"tensor {name} has shape {np.shape(tensors[name])}, expected {shape}")
 
 
+# ---------------------------------------------------------------------------------------
+# The model.json schema. Everything a loader or a later stage relies on is checked here,
+# before anything is sized from the file: a hostile or damaged file is refused in
+# microseconds with the name of its first bad field, never with an allocation, a
+# RecursionError or a ValueError from deep inside JAX.
+
+
+class _SchemaError(Exception):
+    """A ``model.json`` field breaks the schema; ``field`` is its dotted path."""
+
+    def __init__(self, field: str, problem: str):
+        super().__init__(f"{field} {problem}")
+        self.field = field
+        self.problem = problem
+
+
+def _type_name(value: Any) -> str:
+    return "null" if value is None else type(value).__name__
+
+
+def _get(doc: dict[str, Any], key: str, field: str) -> Any:
+    if key not in doc:
+        raise _SchemaError(field, "is missing")
+    return doc[key]
+
+
+def _as_dict(value: Any, field: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise _SchemaError(field, f"must be an object, got {_type_name(value)}")
+    return value
+
+
+def _as_int(value: Any, field: str, lo: int, hi: int | None = None) -> int:
+    # bool is an int subclass: true/false are not counts.
+    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+        rng = f">= {lo}" if hi is None else f"in {lo}..{hi}"
+        raise _SchemaError(field, f"must be an integer {rng}, got {value!r:.40}")
+    if hi is not None and value > hi:
+        raise _SchemaError(field, f"must be an integer in {lo}..{hi}, got {value!r:.40}")
+    return value
+
+
+def _as_number(value: Any, field: str, *, positive: bool, hi: float = MAX_MAGNITUDE) -> float:
+    """A finite number, > 0 (``positive``) or >= 0, at most ``hi``."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    # int -> float can overflow for a 300-digit integer; such a value is out of range.
+    x = float(value) if ok and abs(value) <= hi else math.nan
+    if not (math.isfinite(x) and (x > 0 if positive else x >= 0)):
+        sign = "> 0" if positive else ">= 0"
+        raise _SchemaError(
+            field, f"must be a finite number {sign} and <= {hi:g}, got {value!r:.40}"
+        )
+    return x
+
+
+def _as_choice(value: Any, field: str, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise _SchemaError(field, f"must be one of {', '.join(choices)}, got {value!r:.40}")
+    return value
+
+
+def _as_str(value: Any, field: str, max_len: int = 4096) -> str:
+    if not isinstance(value, str) or not 0 < len(value) <= max_len:
+        raise _SchemaError(field, f"must be a non-empty string, got {_type_name(value)}")
+    return value
+
+
+def _as_int_list(value: Any, field: str) -> list[int]:
+    if not isinstance(value, list):
+        raise _SchemaError(field, f"must be a list of integers >= 0, got {_type_name(value)}")
+    return [_as_int(v, f"{field}[{i}]", 0) for i, v in enumerate(value)]
+
+
+def _finite_f32(v: Any) -> bool:
+    """Whether ``v`` is a JSON number that is finite as a float32."""
+    # Compare before converting: float(10**400) raises OverflowError.
+    return (
+        isinstance(v, int | float)
+        and not isinstance(v, bool)
+        and abs(v) <= F32_MAX
+        and math.isfinite(float(v))
+    )
+
+
+def _as_vector(value: Any, field: str, size: int, *, positive: bool) -> np.ndarray:
+    """A list of ``size`` finite numbers (> 0 if ``positive``), as float32 ``(size,)``."""
+    if not isinstance(value, list) or len(value) != size:
+        got = f"{len(value)} entries" if isinstance(value, list) else _type_name(value)
+        raise _SchemaError(field, f"must be a list of {size} numbers, got {got}")
+    for i, v in enumerate(value):
+        if not _finite_f32(v):
+            raise _SchemaError(f"{field}[{i}]", f"must be a finite float32 number, got {v!r:.40}")
+    out = np.asarray(value, np.float32)
+    if positive and not np.all(out > 0):
+        # 1e-50 is > 0 as a float64 but 0 as a float32: a division by zero later.
+        raise _SchemaError(field, "must hold numbers > 0 (in float32)")
+    return out
+
+
+def _check_seed_block(block: Any, field: str) -> None:
+    block = _as_dict(block, field)
+    _as_int(_get(block, "seed", f"{field}.seed"), f"{field}.seed", 0)
+    _as_int_list(_get(block, "runs", f"{field}.runs"), f"{field}.runs")
+
+
+def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
+    """Check every field of a parsed ``model.json`` (format and version already checked).
+
+    Returns the architecture and the input and output normalisers; raises
+    :class:`_SchemaError` naming the first bad field.
+    """
+    a = _as_dict(_get(doc, "architecture", "architecture"), "architecture")
+    arch = _as_choice(_get(a, "arch", "architecture.arch"), "architecture.arch", ARCHS)
+    activation = _as_choice(
+        _get(a, "activation", "architecture.activation"), "architecture.activation", ACTIVATIONS
+    )
+    sizes = {}
+    for key, lo, hi in (
+        ("inputs", 1, MAX_INPUTS),
+        ("outputs", min(DIMS), max(DIMS)),
+        ("hidden", 1, MAX_HIDDEN),
+        ("layers", 1, MAX_LAYERS),
+    ):
+        sizes[key] = _as_int(_get(a, key, f"architecture.{key}"), f"architecture.{key}", lo, hi)
+    window = _as_int(a.get("window", 0), "architecture.window", 1 if arch == "lstm" else 0)
+    if window > MAX_WINDOW:
+        raise _SchemaError("architecture.window", f"must be at most {MAX_WINDOW}, got {window}")
+    if "parameters" in a:  # informational (the weights file is checked against the shapes)
+        _as_int(a["parameters"], "architecture.parameters", 0)
+    spec = ModelSpec(arch=arch, activation=activation, window=window, **sizes)
+    count = param_count(spec)
+    if count > MAX_PARAMETERS:
+        raise _SchemaError(
+            "architecture",
+            f"implies {count:,} parameters, more than the {MAX_PARAMETERS:,} this loader accepts",
+        )
+
+    norm = _as_dict(_get(doc, "normalizer", "normalizer"), "normalizer")
+    norms = []
+    for key, size in (("inputs", spec.inputs), ("outputs", spec.outputs)):
+        field = f"normalizer.{key}"
+        n = _as_dict(_get(norm, key, field), field)
+        mean = _as_vector(_get(n, "mean", f"{field}.mean"), f"{field}.mean", size, positive=False)
+        std = _as_vector(_get(n, "std", f"{field}.std"), f"{field}.std", size, positive=True)
+        floor = _as_number(n.get("floor", 0.0), f"{field}.floor", positive=False)
+        norms.append(Normalizer(mean, std, floor))
+
+    feats = _as_dict(_get(doc, "features", "features"), "features")
+    _as_choice(_get(feats, "encoding", "features.encoding"), "features.encoding", ENCODINGS)
+    _as_int(_get(feats, "neighbors", "features.neighbors"), "features.neighbors", 0, MAX_NEIGHBORS)
+    size = _as_int(_get(feats, "size", "features.size"), "features.size", 1, MAX_INPUTS)
+    if size != spec.inputs:
+        raise _SchemaError(
+            "features.size", f"is {size}, but the network takes {spec.inputs} inputs"
+        )
+
+    scen = _as_dict(_get(doc, "scenario", "scenario"), "scenario")
+    _as_str(_get(scen, "name", "scenario.name"), "scenario.name", 200)
+    dim = _as_int(_get(scen, "dim", "scenario.dim"), "scenario.dim", min(DIMS), max(DIMS))
+    if dim != spec.outputs:
+        raise _SchemaError("scenario.dim", f"is {dim}, but the network has {spec.outputs} outputs")
+
+    plant = _as_dict(_get(doc, "plant", "plant"), "plant")
+    for key in ("dt", "vmax", "amax"):
+        _as_number(_get(plant, key, f"plant.{key}"), f"plant.{key}", positive=True)
+    _as_int(_get(plant, "eta", "plant.eta"), "plant.eta", 1, MAX_ETA)
+
+    if "data" in doc:
+        data = _as_dict(doc["data"], "data")
+        seeds = data.get("seeds", [])
+        # One dataset gives {"seed": s, "runs": [...]}; aggregated data a list of them.
+        if isinstance(seeds, list):
+            for i, block in enumerate(seeds):
+                _check_seed_block(block, f"data.seeds[{i}]")
+        else:
+            _check_seed_block(seeds, "data.seeds")
+        for key in ("train_runs", "val_runs"):
+            if key in data:
+                _as_int_list(data[key], f"data.{key}")
+        if "path" in data and not isinstance(data["path"], str):
+            raise _SchemaError("data.path", f"must be a string, got {_type_name(data['path'])}")
+    for key in ("training", "metrics"):
+        if key in doc:
+            _as_dict(doc[key], key)
+    for key in ("history", "dagger"):
+        if key in doc and not isinstance(doc[key], list):
+            raise _SchemaError(key, f"must be a list, got {_type_name(doc[key])}")
+    if "package_version" in doc:
+        _as_str(doc["package_version"], "package_version", 200)
+    sha = _get(doc, "weights_sha256", "weights_sha256")
+    if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        raise _SchemaError("weights_sha256", "must be 64 lowercase hex digits")
+    return spec, norms[0], norms[1]
+
+
+def check_meta(doc: Any, where: str = META_FILE) -> ModelSpec:
+    """Check a parsed ``model.json`` against the schema; returns its :class:`ModelSpec`.
+
+    Checked: format and version; architecture (known arch and activation, sizes within
+    :data:`MAX_INPUTS`, :data:`MAX_HIDDEN`, :data:`MAX_LAYERS`, :data:`MAX_WINDOW`, and
+    an implied parameter count within :data:`MAX_PARAMETERS`); normalisers (finite
+    means, finite positive stds, one per input / output); ``features`` (a known
+    encoding of :data:`ENCODINGS`, neighbours, size = inputs); ``scenario`` (name, dim
+    2 or 3 = outputs); ``plant`` (dt, vmax, amax finite and > 0, eta an integer >= 1);
+    ``data`` (seeds: ``{"seed": int, "runs": [int, ...]}`` or a list of those, train
+    and validation run lists of ints); the types of ``training``, ``metrics``,
+    ``history``, ``dagger``; and the weights' SHA-256. ``where`` names the file in the
+    FileFormatError (one line, with the field's dotted path).
+    """
+    if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else None
+        raise FileFormatError(f"{where!r} has format {got!r:.60}, expected {MODEL_FORMAT!r}")
+    version = doc.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool) or version != MODEL_VERSION:
+        raise FileFormatError(
+            f"{where!r} has format version {version!r:.40}; this neuroflock reads version "
+            f"{MODEL_VERSION}"
+        )
+    try:
+        spec, _, _ = _check_doc(doc)
+    except _SchemaError as exc:
+        raise FileFormatError(
+            f"{where!r} has an invalid field {exc.field}: {exc.problem}"
+        ) from None
+    return spec
+
+
+def check_model(model: TrainedModel) -> None:
+    """ValueError (one line, naming the field) unless the in-memory ``model`` is sound.
+
+    The checks of :func:`check_meta` on the document ``save_model`` would write, plus
+    finite float32 tensors of exactly the architecture's names and shapes. For code
+    that builds or edits a :class:`TrainedModel` in memory (the ONNX export).
+    """
+    doc = {
+        **model.meta,
+        "architecture": {**asdict(model.spec)},
+        "normalizer": {"inputs": model.x_norm.to_json(), "outputs": model.y_norm.to_json()},
+        "weights_sha256": "0" * 64,
+    }
+    try:
+        spec, _, _ = _check_doc(doc)
+    except _SchemaError as exc:
+        raise ValueError(f"field {exc.field}: {exc.problem}") from None
+    if spec != model.spec:  # defensive: the spec is rebuilt from the same fields
+        raise ValueError(f"architecture {spec} differs from the model's {model.spec}")
+    check_tensors(model.spec, model.tensors)
+    for name, t in model.tensors.items():
+        if np.asarray(t).dtype != np.float32 or not np.all(np.isfinite(t)):
+            raise ValueError(f"tensor {name} is not finite float32")
+
+
+def _read_capped(path: Path, cap: int) -> bytes:
+    """The bytes of ``path``, refusing (FileFormatError) a file larger than ``cap``."""
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(cap + 1)
+    except OSError as exc:
+        raise FileFormatError(f"{str(path)!r} is not readable: {exc.strerror or exc}") from None
+    if len(raw) > cap:
+        raise FileFormatError(f"{str(path)!r} is larger than {cap:,} bytes: not a model file")
+    return raw
+
+
 def read_meta(path: str | Path) -> dict[str, Any]:
-    """The parsed ``model.json`` of the model folder ``path`` (format checked)."""
+    """The parsed and schema-checked ``model.json`` of the model folder ``path``.
+
+    The file is read with a size cap (:data:`MAX_META_BYTES`) and its nesting bounded
+    (:data:`MAX_JSON_DEPTH`); then :func:`check_meta`. Any problem is a
+    FileFormatError naming the file (and the field).
+    """
     folder = Path(path)
     meta_path = folder / META_FILE
     if not folder.is_dir() or not meta_path.is_file():
         raise FileFormatError(f"{str(folder)!r} is not a model folder (no {META_FILE})")
-    try:
-        doc = json.loads(meta_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FileFormatError(f"{str(meta_path)!r} is not readable JSON: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
-        got = doc.get("format") if isinstance(doc, dict) else None
-        raise FileFormatError(f"{str(meta_path)!r} has format {got!r}, expected {MODEL_FORMAT!r}")
-    if doc.get("format_version") != MODEL_VERSION:
-        raise FileFormatError(
-            f"{str(meta_path)!r} has format version {doc.get('format_version')!r}; this "
-            f"neuroflock reads version {MODEL_VERSION}"
-        )
+    doc = loads_json(_read_capped(meta_path, MAX_META_BYTES), str(meta_path), MAX_JSON_DEPTH)
+    check_meta(doc, str(meta_path))
     return doc
 
 
-def load_model(path: str | Path) -> TrainedModel:
-    """Read the model folder ``path``; FileFormatError (one line) for any problem."""
-    from safetensors import SafetensorError
-    from safetensors.numpy import load_file
+def _read_weights(path: Path, spec: ModelSpec, sha256: str, where: str) -> dict[str, np.ndarray]:
+    """The tensors of the safetensors file ``path``, checked against ``spec`` before use.
 
-    folder = Path(path)
-    doc = read_meta(folder)
-    where = str(folder)
+    Safetensors layout: an 8-byte little-endian header length N, N bytes of JSON
+    ``{name: {"dtype", "shape", "data_offsets": [begin, end]}, "__metadata__": {...}}``,
+    then the raw buffers (offsets relative to their start). The file's size is bounded
+    by the architecture before it is read, N by the file's size and
+    :data:`MAX_HEADER_BYTES` before the header is parsed; names, shapes and dtype
+    (F32) must match ``spec`` exactly, the buffers must tile the data section, and
+    every value must be finite.
+    """
+    unreadable = f"model {where!r}: unreadable {WEIGHTS_FILE}"
+    misfit = f"model {where!r} does not fit its architecture"
+    data_bytes = 4 * param_count(spec)
     try:
-        a = doc["architecture"]
-        spec = ModelSpec(
-            arch=a["arch"],
-            inputs=int(a["inputs"]),
-            outputs=int(a["outputs"]),
-            hidden=int(a["hidden"]),
-            layers=int(a["layers"]),
-            activation=a["activation"],
-            window=int(a.get("window", 0)),
+        size = path.stat().st_size
+    except OSError as exc:
+        raise FileFormatError(f"{unreadable}: {exc.strerror or exc}") from None
+    if size > 8 + MAX_HEADER_BYTES + data_bytes:
+        raise FileFormatError(
+            f"{misfit}: {WEIGHTS_FILE} has {size:,} bytes, more than "
+            f"{param_count(spec):,} float32 parameters and a header need"
         )
-        x_norm = Normalizer.from_json(doc["normalizer"]["inputs"], spec.inputs)
-        y_norm = Normalizer.from_json(doc["normalizer"]["outputs"], spec.outputs)
-        feats, scen, plant = doc["features"], doc["scenario"], doc["plant"]
-        if int(feats["size"]) != spec.inputs:
-            raise ValueError(f"feature size {feats['size']} != network inputs {spec.inputs}")
-        if int(scen["dim"]) != spec.outputs:
-            raise ValueError(f"scenario dim {scen['dim']} != network outputs {spec.outputs}")
-        float(plant["amax"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise FileFormatError(f"model {where!r} has an invalid model.json: {exc}") from None
-    weights = folder / WEIGHTS_FILE
-    if not weights.is_file():
-        raise FileFormatError(f"model {where!r} has no {WEIGHTS_FILE}")
-    if doc.get("weights_sha256") != _sha256(weights):
+    raw = _read_capped(path, 8 + MAX_HEADER_BYTES + data_bytes)
+    if hashlib.sha256(raw).hexdigest() != sha256:
         raise FileFormatError(
             f"model {where!r}: {WEIGHTS_FILE} does not match model.json (corrupt or replaced)"
         )
+    if len(raw) < 8:
+        raise FileFormatError(f"{unreadable}: {len(raw)} bytes, shorter than its header length")
+    (n,) = struct.unpack("<Q", raw[:8])
+    if n > min(MAX_HEADER_BYTES, len(raw) - 8):
+        raise FileFormatError(
+            f"{unreadable}: header length {n:,} in a file of {len(raw):,} bytes "
+            f"(at most {MAX_HEADER_BYTES:,})"
+        )
     try:
-        tensors = load_file(str(weights))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise FileFormatError(f"model {where!r}: unreadable {WEIGHTS_FILE}: {exc}") from None
-    try:
-        check_tensors(spec, tensors)
-    except ValueError as exc:
-        raise FileFormatError(f"model {where!r} does not fit its architecture: {exc}") from None
-    for name, t in tensors.items():
-        if t.dtype != np.float32 or not np.all(np.isfinite(t)):
+        # A flat map: depth 3 suffices; more is hostile (and would recurse in repr).
+        header = loads_json(raw[8 : 8 + n], WEIGHTS_FILE, max_depth=3)
+    except FileFormatError:
+        raise FileFormatError(f"{unreadable}: its header is not flat JSON") from None
+    if not isinstance(header, dict):
+        raise FileFormatError(f"{unreadable}: its header is not a JSON object")
+    extra_meta = header.pop("__metadata__", {})
+    if not isinstance(extra_meta, dict) or not all(isinstance(v, str) for v in extra_meta.values()):
+        raise FileFormatError(f"{unreadable}: __metadata__ is not a string map")
+    want = spec.tensor_shapes()
+    missing, extra = sorted(set(want) - set(header)), sorted(set(header) - set(want))
+    if missing or extra:
+        raise FileFormatError(f"{misfit}: tensors missing {missing} / unexpected {extra}"[:300])
+    spans = []
+    for name, shape in want.items():
+        info = header[name]
+        if not isinstance(info, dict) or set(info) != {"dtype", "shape", "data_offsets"}:
+            raise FileFormatError(f"{unreadable}: entry {name} is not dtype/shape/data_offsets")
+        if info["dtype"] != "F32":
+            raise FileFormatError(
+                f"model {where!r}: tensor {name} is {info['dtype']!r:.20}, not finite float32"
+            )
+        got = info["shape"]
+        if not (
+            isinstance(got, list)
+            and all(isinstance(s, int) and not isinstance(s, bool) for s in got)
+            and tuple(got) == shape
+        ):
+            raise FileFormatError(
+                f"{misfit}: tensor {name} has shape {got!r:.60}, expected {shape}"
+            )
+        offsets = info["data_offsets"]
+        if not (
+            isinstance(offsets, list)
+            and len(offsets) == 2
+            and all(isinstance(o, int) and not isinstance(o, bool) for o in offsets)
+            and offsets[1] - offsets[0] == 4 * math.prod(shape)
+        ):
+            raise FileFormatError(f"{unreadable}: tensor {name} has bad data_offsets")
+        spans.append((offsets[0], offsets[1], name))
+    # The buffers must cover the data section exactly, in order, without overlap.
+    end = 0
+    for begin, stop, name in sorted(spans):
+        if begin != end:
+            raise FileFormatError(f"{unreadable}: tensor {name}'s buffer is misplaced")
+        end = stop
+    if end != len(raw) - 8 - n:
+        raise FileFormatError(
+            f"{unreadable}: data section of {len(raw) - 8 - n:,} bytes, the tensors need {end:,}"
+        )
+    base = 8 + n
+    tensors = {}
+    for begin, _, name in spans:
+        count = math.prod(want[name])
+        t = np.frombuffer(raw, "<f4", count, base + begin).reshape(want[name]).astype(np.float32)
+        if not np.all(np.isfinite(t)):
             raise FileFormatError(f"model {where!r}: tensor {name} is not finite float32")
+        tensors[name] = t
+    return tensors
+
+
+def load_model(path: str | Path) -> TrainedModel:
+    """Read the model folder ``path``; FileFormatError (one line) for any problem.
+
+    ``model.json`` is checked whole (:func:`read_meta`) before the weights file is
+    sized from it; the weights are then checked against the architecture
+    (:func:`_read_weights`) before any tensor is built. Nothing in either file is
+    executed or unpickled.
+    """
+    folder = Path(path)
+    doc = read_meta(folder)
+    where = str(folder)
+    spec, x_norm, y_norm = _check_doc(doc)  # checked by read_meta: cannot raise here
+    weights = folder / WEIGHTS_FILE
+    if not weights.is_file():
+        raise FileFormatError(f"model {where!r} has no {WEIGHTS_FILE}")
+    tensors = _read_weights(weights, spec, doc["weights_sha256"], where)
     keep = ("architecture", "normalizer", "format", "format_version", "weights_sha256")
     meta = {k: v for k, v in doc.items() if k not in keep}
     return TrainedModel(spec, tensors, x_norm, y_norm, meta)

@@ -30,17 +30,43 @@ except ImportError:  # standalone copy
         """A model folder is missing, corrupt or foreign."""
 
 
+MAX_FILE_BYTES = 1 << 28
+"""Largest model.json or weights file read (256 MiB; the paper's models are ~100 KB)."""
+MAX_HEADER_BYTES = 1 << 20
+"""Largest safetensors JSON header read."""
+
+
+def _check_policy(p: NumpyPolicy) -> None:
+    """ValueError unless the loaded policy's numbers can drive an agent."""
+    if not (np.isfinite(p.amax) and p.amax > 0):
+        raise ValueError(f"plant.amax must be a finite number > 0, got {p.amax}")
+    if p.encoding not in ("relative", "absolute") or p.neighbors < 1:
+        raise ValueError(f"unknown features {p.encoding!r} with {p.neighbors} neighbours")
+    for name, v, size in (
+        ("inputs mean", p.x_mean, p.inputs),
+        ("inputs std", p.x_std, p.inputs),
+        ("outputs mean", p.y_mean, p.outputs),
+        ("outputs std", p.y_std, p.outputs),
+    ):
+        if v.shape != (size,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"normalizer {name} must be {size} finite numbers")
+    if np.any(p.x_std <= 0) or np.any(p.y_std <= 0):
+        raise ValueError("normalizer stds must be > 0")
+
+
 def read_safetensors(path: str | Path) -> dict[str, np.ndarray]:
     """The float32 tensors of a ``.safetensors`` file, parsed with NumPy only.
 
     Format: an 8-byte little-endian header length, a JSON header
     ``{name: {dtype, shape, data_offsets}}``, then the raw little-endian buffers.
     """
-    raw = Path(path).read_bytes()
     try:
+        if Path(path).stat().st_size > MAX_FILE_BYTES:
+            raise ValueError(f"larger than {MAX_FILE_BYTES} bytes")
+        raw = Path(path).read_bytes()
         (size,) = struct.unpack("<Q", raw[:8])
-        if size > len(raw) - 8:
-            raise ValueError("header longer than the file")
+        if size > min(len(raw) - 8, MAX_HEADER_BYTES):
+            raise ValueError(f"header length {size} in a file of {len(raw)} bytes")
         header = json.loads(raw[8 : 8 + size])
         data = memoryview(raw)[8 + size :]
         out = {}
@@ -54,8 +80,19 @@ def read_safetensors(path: str | Path) -> dict[str, np.ndarray]:
             if not 0 <= begin <= end <= len(data) or end - begin != 4 * int(np.prod(shape)):
                 raise ValueError(f"tensor {name} has bad offsets")
             out[name] = np.frombuffer(data[begin:end], "<f4").reshape(shape).astype(np.float32)
+            if not np.all(np.isfinite(out[name])):
+                raise ValueError(f"tensor {name} holds NaN or inf")
         return out
-    except (struct.error, ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+    except (
+        OSError,
+        struct.error,
+        ValueError,
+        KeyError,
+        TypeError,
+        AttributeError,
+        RecursionError,
+        UnicodeDecodeError,
+    ) as exc:
         raise FileFormatError(f"{str(path)!r} is not a readable safetensors file: {exc}") from None
 
 
@@ -123,6 +160,8 @@ class NumpyPolicy:
         """Read ``model.json`` and ``weights.safetensors`` of a model folder."""
         folder = Path(folder)
         try:
+            if (folder / "model.json").stat().st_size > MAX_FILE_BYTES:
+                raise ValueError(f"model.json is larger than {MAX_FILE_BYTES} bytes")
             meta = json.loads((folder / "model.json").read_text())
             if meta.get("format") != "neuroflock-model" or meta.get("format_version") != 1:
                 raise ValueError("not a neuroflock-model version 1")
@@ -135,7 +174,8 @@ class NumpyPolicy:
             if got != want:
                 raise ValueError("tensors do not fit the architecture")
             policy = cls(meta, tensors)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+            _check_policy(policy)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError) as exc:
             raise FileFormatError(f"cannot load model {str(folder)!r}: {exc}") from None
         return policy
 

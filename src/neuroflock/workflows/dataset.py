@@ -20,6 +20,9 @@ P predators (0 or 1), M obstacles, F features; float32 unless said)::
     DATA/obstacles      (R, M, 6)      rows [kind, cx, cy, p1, p2, theta]
     DATA/target         (R, d)         zeros when the scenario has no target
     DATA/done           (C,) uint8     1 once chunk c is completely written
+    DATA/integrity      (C, A, 40) uint8  chunk c's record: per array a of ARRAYS, the
+                        size (uint64, little-endian) and blake2b-256 digest of its
+                        stored chunk file (size 2**64-1: no file was stored)
 
 Every array is chunked by run: one zarr chunk holds ``chunk_runs`` runs (the last
 may hold fewer), and a chunk of runs is also the unit of work: its flocks are
@@ -36,12 +39,30 @@ set, so a run killed at any moment and started again recomputes exactly the
 unfinished chunks, and, because a chunk's computation depends only on the config
 and its index, ends with the same bytes an uninterrupted run writes. A store made
 with another config (or encoding or chunk size) refuses to be extended.
+
+Integrity: a chunk is committed by writing its arrays, then its integrity record
+(the size and checksum of every chunk file it stored, read back from disk), then its
+``done`` element. Every read through :class:`Dataset` checks the files of the done
+chunks it touches against their record before zarr decodes them (once per chunk and
+array per opened Dataset), so a deleted, truncated, emptied or altered chunk file is
+a :class:`FileFormatError` naming the store, array and runs, never NaN, garbage or a
+crash in the decompressor. ``generate`` checks every done chunk when it starts and
+regenerates exactly the damaged ones, which (being deterministic) then hold the same
+bytes as before. Stores written before the records existed (no ``integrity`` in the
+metadata) are read with a warning: only missing or truncated files (sizes against
+the blosc header) can be found there, not altered bytes.
+
+One writer at a time: ``generate`` holds :func:`neuroflock.core.locks.folder_lock`
+on its output folder (a second one gets a ConfigError naming the holder). Temporary
+files are zarr's ``*.partial`` files inside the store and ``.NAME.creating-*``
+folders beside it; a killed run's leftovers are removed when the next run starts.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import multiprocessing
 import os
@@ -63,6 +84,7 @@ from neuroflock.api import check_config
 from neuroflock.controllers import make_controller
 from neuroflock.core.config import RunConfig, from_dict, to_dict
 from neuroflock.core.errors import ConfigError, FileFormatError, NeuroflockError
+from neuroflock.core.locks import folder_lock
 from neuroflock.core.version import __version__
 from neuroflock.learning.features import (
     DEFAULT_NEIGHBORS,
@@ -92,6 +114,13 @@ ARRAYS: tuple[str, ...] = (
     "target",
 )
 MARKER = "done"
+INTEGRITY = "integrity"
+HASH = "blake2b-256"
+_DIGEST = 32
+_ENTRY = 8 + _DIGEST  # uint64 little-endian file size, then the file's digest
+_ABSENT = 2**64 - 1  # the size recorded for a chunk that zarr stored no file for
+_BLOSC_HEADER = 16  # c-blosc frame header; bytes 12..16 hold the frame's total size
+REPAIR = "run the same generate command again to regenerate the damaged chunks"
 LABEL = "bounded CMPC acceleration applied at control step k (Trajectory.acc[:, k])"
 _DIMS = {
     "features": ("run", "step", "agent", "feature"),
@@ -250,6 +279,8 @@ def _metadata(
             "layout": dataclasses.asdict(layout),
             "time": {"dt": cfg.plant.dt, "eta": cfg.plant.eta, "control_dt": cfg.plant.control_dt},
             "amax": cfg.plant.amax,
+            # Stores without this key predate integrity records (read with a warning).
+            "integrity": HASH,
         }
     )
 
@@ -299,10 +330,14 @@ def _open_group(path: Path, mode: str = "r") -> Any:
         )
     try:
         layout = _layout_from_meta(meta)
-        shapes = layout.shapes()
-        for name in (*ARRAYS, MARKER):
-            shape = tuple(group[name].shape)
-            if shape != shapes.get(name, (layout.chunks,)):
+        shapes = {
+            **layout.shapes(),
+            MARKER: (layout.chunks,),
+            INTEGRITY: (layout.chunks, len(ARRAYS), _ENTRY),
+        }
+        names = (*ARRAYS, MARKER, *((INTEGRITY,) if meta.get("integrity") else ()))
+        for name in names:
+            if tuple(group[name].shape) != shapes[name]:
                 raise ValueError(name)
     except Exception:
         raise FileFormatError(
@@ -312,13 +347,15 @@ def _open_group(path: Path, mode: str = "r") -> Any:
 
 
 def _create_store(path: Path, meta: dict[str, Any]) -> None:
-    """Create every array of the store with its final shape, then rename it to ``path``."""
+    """Create every array of the store with its final shape, then rename it to ``path``.
+
+    Only under the output folder's lock (another run's temporary folder is not
+    created beside it meanwhile).
+    """
     import zarr
     from zarr.codecs import BloscCodec, BloscShuffle
 
     layout = _layout_from_meta(meta)
-    for stale in path.parent.glob(f".{path.name}.creating-*"):
-        shutil.rmtree(stale, ignore_errors=True)  # left by a run killed while creating
     tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex}"
     # Byte shuffling groups the float32s' exponent bytes: several times smaller than
     # plain zstd on trajectories. Deterministic, so equal data gives equal files.
@@ -345,6 +382,22 @@ def _create_store(path: Path, meta: dict[str, Any]) -> None:
             compressors=None,
             dimension_names=("chunk",),
         )
+        # One chunk (one file) per chunk of runs: workers write their own rows only.
+        group.create_array(
+            INTEGRITY,
+            shape=(layout.chunks, len(ARRAYS), _ENTRY),
+            chunks=(1, len(ARRAYS), _ENTRY),
+            dtype="uint8",
+            fill_value=0,
+            compressors=None,
+            dimension_names=("chunk", "array", "byte"),
+            attributes={
+                "hash": HASH,
+                "arrays": list(ARRAYS),
+                "entry": "uint64 little-endian size of the array's chunk file, then its "
+                f"{HASH} digest; size {_ABSENT} if zarr stored no file",
+            },
+        )
         group.attrs.update(meta)
         if path.is_dir():
             path.rmdir()  # an empty folder (checked by the caller) is replaced
@@ -355,7 +408,11 @@ def _create_store(path: Path, meta: dict[str, Any]) -> None:
 
 
 def _remove_partial_files(path: Path) -> None:
-    """Delete zarr's temporary ``*.partial`` files left by a killed writer."""
+    """Delete zarr's temporary ``*.partial`` files left by a killed writer.
+
+    Every file of the store (arrays, markers, integrity records) is written by zarr
+    under such a name and renamed into place, so this covers all of them.
+    """
     for root, _dirs, files in os.walk(path):
         for f in files:
             if f.endswith(".partial"):
@@ -363,20 +420,220 @@ def _remove_partial_files(path: Path) -> None:
                     os.unlink(os.path.join(root, f))
 
 
+@dataclasses.dataclass(frozen=True)
+class Damage:
+    """One damaged chunk file: the array, the chunk, its runs (store rows, inclusive)."""
+
+    array: str
+    chunk: int
+    runs: tuple[int, int]
+    reason: str
+
+    def describe(self) -> str:
+        a, b = self.runs
+        return f"{self.array} chunk {self.chunk} (runs {a}..{b}): {self.reason}"
+
+
+def _digest(data: bytes) -> bytes:
+    return hashlib.blake2b(data, digest_size=_DIGEST).digest()
+
+
+def _blosc_problem(size: int, head: bytes) -> str | None:
+    """Why a blosc frame of ``size`` bytes starting with ``head`` cannot be whole.
+
+    A c-blosc frame's header records its total size; the decompressor trusts it, so a
+    truncated file must be refused before it is decoded.
+    """
+    if size < _BLOSC_HEADER:
+        return f"is {'empty' if size == 0 else 'truncated'} ({size} bytes)"
+    total = int.from_bytes(head[12:16], "little")
+    if head[0] not in (1, 2) or total != size:
+        return f"is truncated or corrupted ({size} bytes, its header says {total})"
+    return None
+
+
+class _Files:
+    """Where a store keeps each chunk's files, and their checks against the records."""
+
+    def __init__(self, root: Path, group: Any, meta: dict[str, Any]) -> None:
+        self.root = root
+        self.layout = _layout_from_meta(meta)
+        self.checksums = bool(meta.get("integrity"))
+        self._meta = {name: group[name].metadata for name in (*ARRAYS, MARKER)}
+        if self.checksums:
+            self._meta[INTEGRITY] = group[INTEGRITY].metadata
+        # An array with a zero-sized axis (no predator, no obstacles) stores no chunks.
+        self._stored = {name: all(group[name].cdata_shape[1:]) for name in ARRAYS}
+
+    @classmethod
+    def of(cls, group: Any) -> _Files:
+        return cls(Path(group.store.root) / group.path, group, dict(group.attrs))
+
+    def runs(self, chunk: int) -> tuple[int, int]:
+        rows = range(self.layout.runs)[self.layout.chunk_slice(chunk)]
+        return rows[0], rows[-1]
+
+    def key(self, name: str, chunk: int) -> str | None:
+        """The store-relative path of ``name``'s file of ``chunk`` (None: it has none)."""
+        if name in ARRAYS and not self._stored[name]:
+            return None
+        ndim = {MARKER: 1, INTEGRITY: 3}.get(name) or len(self.layout.shapes()[name])
+        return f"{name}/{self._meta[name].encode_chunk_key((chunk, *([0] * (ndim - 1))))}"
+
+    def path(self, name: str, chunk: int) -> Path | None:
+        key = self.key(name, chunk)
+        return None if key is None else self.root / key
+
+    def done(self, chunk: int) -> bool:
+        """Chunk ``chunk``'s marker, read as raw bytes (uncompressed: one byte, 1)."""
+        try:
+            return self.path(MARKER, chunk).read_bytes() == b"\x01"  # type: ignore[union-attr]
+        except OSError:
+            return False  # missing (not done) or unreadable (redone)
+
+    def entry(self, name: str, chunk: int) -> bytes:
+        """The record entry of ``name``'s file of ``chunk`` as it is on disk now."""
+        path = self.path(name, chunk)
+        try:
+            data = path.read_bytes() if path is not None else None
+        except FileNotFoundError:
+            data = None
+        if data is None:
+            return _ABSENT.to_bytes(8, "little") + bytes(_DIGEST)
+        return len(data).to_bytes(8, "little") + _digest(data)
+
+    def record(self, chunk: int) -> dict[str, tuple[int, bytes]] | str:
+        """Chunk ``chunk``'s recorded ``{array: (size, digest)}``, or why it is unusable."""
+        try:
+            raw = self.path(INTEGRITY, chunk).read_bytes()  # type: ignore[union-attr]
+        except FileNotFoundError:
+            return "its integrity record is missing"
+        except OSError as exc:
+            return f"its integrity record cannot be read ({exc.strerror})"
+        if len(raw) != len(ARRAYS) * _ENTRY:
+            return f"its integrity record is damaged ({len(raw)} bytes)"
+        out = {}
+        for i, name in enumerate(ARRAYS):
+            e = raw[i * _ENTRY : (i + 1) * _ENTRY]
+            out[name] = (int.from_bytes(e[:8], "little"), e[8:])
+        return out
+
+    def check(
+        self,
+        name: str,
+        chunk: int,
+        *,
+        done: bool,
+        full: bool = True,
+        record: dict[str, tuple[int, bytes]] | str | None = None,
+    ) -> str | None:
+        """Why ``name``'s file of ``chunk`` must not be decoded, or None if it may.
+
+        A done chunk of a store with records is checked against them (``full``: size
+        and checksum; else the size only). Other chunks (unfinished ones, or a store
+        without records) get the checks that need no record: a done chunk's file
+        exists, and a present file is a whole blosc frame.
+        """
+        path = self.path(name, chunk)
+        key = self.key(name, chunk)
+        if done and self.checksums:
+            rec = self.record(chunk) if record is None else record
+            if isinstance(rec, str):
+                return rec
+            size, digest = rec[name]
+            try:
+                if full:
+                    data = path.read_bytes() if path is not None else None
+                    now = None if data is None else len(data)
+                else:
+                    now = path.stat().st_size if path is not None else None
+            except FileNotFoundError:
+                now = None
+            if size == _ABSENT:
+                return None if now is None else f"file {key} exists but none was recorded"
+            if now is None:
+                return f"file {key} is missing"
+            if now != size:
+                what = "is empty" if now == 0 else f"has {now} bytes"
+                return f"file {key} {what}, {size} recorded (truncated or replaced)"
+            if full and _digest(data) != digest:
+                return f"file {key} does not match its checksum (altered)"
+            return None
+        if path is None:
+            return None
+        try:
+            with open(path, "rb") as fh:
+                size = os.fstat(fh.fileno()).st_size
+                head = fh.read(_BLOSC_HEADER)
+        except FileNotFoundError:
+            # zarr would read the fill value (NaN) for the runs of a done chunk.
+            return f"file {key} is missing" if done else None
+        problem = _blosc_problem(size, head)
+        return None if problem is None else f"file {key} {problem}"
+
+    def damage(self, chunks: list[int], *, full: bool = True) -> list[Damage]:
+        """Every damaged file of the done chunks ``chunks``, one Damage per file."""
+        found = []
+        for c in chunks:
+            rec = self.record(c) if self.checksums else None
+            if isinstance(rec, str):  # no usable record: the whole chunk is suspect
+                found.append(Damage("integrity", c, self.runs(c), rec))
+                continue
+            for name in ARRAYS:
+                why = self.check(name, c, done=True, full=full, record=rec)
+                if why is not None:
+                    found.append(Damage(name, c, self.runs(c), why))
+        return found
+
+    def reset(self, chunks: list[int]) -> None:
+        """Make ``chunks`` unfinished and empty: marker first, then record and data.
+
+        Rewriting a short last chunk makes zarr read the old file to merge into it;
+        deleting the files first means a damaged one is never decoded.
+        """
+        for c in chunks:
+            for name in (MARKER, INTEGRITY, *ARRAYS):
+                path = self.path(name, c) if name != INTEGRITY or self.checksums else None
+                if path is not None:
+                    with contextlib.suppress(FileNotFoundError):
+                        path.unlink()
+
+
+def damage_message(path: str | Path, damaged: list[Damage], chunks: int | None = None) -> str:
+    """One line: the store, its damaged chunks (the first few), and how to repair them."""
+    head = "; ".join(d.describe() for d in damaged[:3])
+    more = f"; and {len(damaged) - 3} more" if len(damaged) > 3 else ""
+    bad = len({d.chunk for d in damaged})
+    count = f"{bad} chunk" if chunks is None else f"{bad} of {chunks} chunk"
+    plural = "s" if (bad if chunks is None else chunks) != 1 else ""
+    return f"dataset {str(path)!r} is damaged ({count}{plural}): {head}{more}; {REPAIR}"
+
+
 def _chunks_done(group: Any) -> np.ndarray:
-    return np.asarray(group[MARKER][:]) == 1
+    files = _Files.of(group)
+    return np.array([files.done(c) for c in range(files.layout.chunks)], dtype=bool)
 
 
 def _mark_done(group: Any, chunk: int) -> None:
-    """Set chunk ``chunk``'s marker: only after all its arrays are written."""
+    """Set chunk ``chunk``'s marker: only after all its arrays and its record are written."""
     group[MARKER][chunk] = 1
 
 
+def _write_record(group: Any, chunk: int) -> None:
+    """Record the size and checksum of every file of ``chunk``, as read back from disk."""
+    files = _Files.of(group)
+    row = b"".join(files.entry(name, chunk) for name in ARRAYS)
+    group[INTEGRITY][chunk] = np.frombuffer(row, np.uint8).reshape(len(ARRAYS), _ENTRY)
+
+
 def _write_chunk(group: Any, layout: Layout, chunk: int, arrays: dict[str, np.ndarray]) -> None:
-    """Write a computed chunk's arrays, then its marker (the order makes resuming exact)."""
+    """Write a computed chunk's arrays, its record, then its marker (the order makes
+    resuming exact: a chunk counts as done only once all of it is on disk)."""
     rows = layout.chunk_slice(chunk)
     for name in ARRAYS:
         group[name][rows] = arrays[name]
+    if group.attrs.get("integrity"):  # a store from before records gets none
+        _write_record(group, chunk)
     _mark_done(group, chunk)
 
 
@@ -443,6 +700,14 @@ def compute_chunk(
     traj = run_closed_loop(
         controller, params, state, dyn, k, chunk=_steps_per_call(k), progress=step_progress
     )
+    if traj.nonfinite is not None:
+        # A diverging CMPC run would store NaN labels (or a short chunk): refuse it.
+        runs = [cfg.first_run + start + b for b in traj.nonfinite["flocks"] if b < count]
+        raise ConfigError(
+            f"CMPC's state went non-finite (NaN or inf) at control step "
+            f"{traj.nonfinite['step']} of run(s) {runs} of seed {cfg.seed}: check the "
+            "cmpc.* and scenario.* values of this config"
+        )
     pos, vel = traj.control_pos(), traj.control_vel()
     pred_pos, pred_vel = traj.control_pred_pos(), traj.pred_vel[:, :: traj.eta]
     feats = encode_trajectory(
@@ -603,8 +868,10 @@ def generate(
     Args:
       cfg: the runs: scenario, ``runs`` flocks of ``agents``, ``time``, ``seed`` and
         ``first_run``; the controller is CMPC whatever ``cfg.controller`` says.
-      out: the store's folder; created, or resumed if it holds an unfinished store of
-        the same config (chunks already marked done are kept).
+      out: the store's folder; created, or resumed if it holds a store of the same
+        config: chunks marked done whose files match their integrity records are
+        kept, damaged ones (and unfinished ones) are computed again. While it runs,
+        ``out`` is locked (:func:`neuroflock.core.locks.folder_lock`).
       chunk_runs: runs per chunk: one zarr chunk and one jitted batch of flocks.
       workers: local processes (spawned) computing chunks in parallel; with
         ``ray_address``, the CPUs of a local Ray cluster.
@@ -617,20 +884,58 @@ def generate(
     Returns:
       The store's path.
     Raises:
-      ConfigError: bad settings. FileFormatError: ``out`` holds something else, or a
-      store made with another config.
+      ConfigError: bad settings, or another process writes to ``out`` (the message
+      names its pid, host and start time). FileFormatError: ``out`` holds something
+      else, or a store made with another config.
     """
     cfg = dataclasses.replace(cfg, controller="cmpc")
     _check(cfg, chunk_runs, workers, encoding, neighbors)
     if ray_address is not None:
         _import_ray(ray_address)  # fail before any work when Ray is missing
     out = Path(out).absolute()
+    # One writer per folder: a second generate on it would redo (or, creating it,
+    # delete) the first one's work. Workers write under their coordinator's lock.
+    with folder_lock(out, what="generate"):
+        _generate_locked(cfg, out, chunk_runs, workers, ray_address, encoding, progress, neighbors)
+    return out
+
+
+def _generate_locked(
+    cfg: RunConfig,
+    out: Path,
+    chunk_runs: int,
+    workers: int,
+    ray_address: str | None,
+    encoding: str,
+    progress: bool,
+    neighbors: int,
+) -> None:
+    """:func:`generate`'s work, under the output folder's lock."""
+    # Under the lock no other run creates this store, so any creation folder of it is
+    # a killed run's (removing live ones here was the race of two generates).
+    for stale in out.parent.glob(f".{out.name}.creating-*"):
+        shutil.rmtree(stale, ignore_errors=True)
     group, meta = _prepare(cfg, out, chunk_runs, encoding, neighbors)
     layout = _layout_from_meta(meta)
+    files = _Files.of(group)
+    _remove_partial_files(out)
     done = _chunks_done(group)
+    damaged = files.damage([int(c) for c in np.flatnonzero(done)], full=True)
+    if damaged:
+        bad = sorted({d.chunk for d in damaged})
+        listed = "; ".join(d.describe() for d in damaged[:3])
+        more = f"; and {len(damaged) - 3} more" if len(damaged) > 3 else ""
+        print(
+            f"neuroflock: note: {out}: regenerating {len(bad)} damaged chunk"
+            f"{'s' if len(bad) != 1 else ''} ({listed}{more})",
+            file=sys.stderr,
+        )
+        done[bad] = False
+    if not files.checksums:
+        _warn_no_records(out)
     pending = [c for c in range(layout.chunks) if not done[c]]
-    if pending:
-        _remove_partial_files(out)
+    # Damaged chunks and any leftovers of unfinished ones go before they are redone.
+    files.reset(pending)
     runs_of = {c: len(range(layout.runs)[layout.chunk_slice(c)]) for c in range(layout.chunks)}
     done_runs = sum(runs_of[c] for c in range(layout.chunks) if done[c])
     desc = f"generate {cfg.scenario.name}"
@@ -650,7 +955,6 @@ def generate(
                 _write_chunk(group, layout, c, arrays)
                 bar.n = before + runs_of[c]  # exact count after fractional updates
                 bar.refresh()
-    return out
 
 
 def _run_processes(
@@ -680,12 +984,10 @@ def _run_processes(
 
 def _import_ray(address: str) -> Any:
     """Import Ray (ImportError -> one-line NeuroflockError)."""
-    if address == "local" and "ray" not in sys.modules:
-        # A throwaway cluster on this machine needs no token: without this Ray writes
-        # one under the home directory (SPEC section 9). Ray reads the variable when
-        # it is imported, and the cluster's daemons inherit it, so it is only set
-        # before the first import (setting it later would split driver and cluster).
-        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    # Ray's own authentication setting (RAY_AUTH_MODE, or its default) is kept, also
+    # for ``local``: with it disabled, anyone who reaches the cluster's ports can run
+    # code as this user. Under token authentication (the default of Ray 2.61; 2.52
+    # introduced it, off by default) a local ray.init() creates ~/.ray/auth_token.
     try:
         import ray
     except ImportError:
@@ -740,11 +1042,102 @@ def _run_ray(
 # ----------------------------------------------------------------------------- reading
 
 
+_WARNED: set[str] = set()
+
+
+def _warn_no_records(path: Path) -> None:
+    """Say once per process and store that it has no integrity records."""
+    if str(path) in _WARNED:
+        return
+    _WARNED.add(str(path))
+    print(
+        f"neuroflock: warning: {path} has no integrity records (written before they "
+        "existed): missing or truncated chunk files are found, altered bytes are not; "
+        "for a checked store, run the same generate command with a new --out",
+        file=sys.stderr,
+    )
+
+
+def _rows_of(key: Any, runs: int) -> np.ndarray:
+    """The store rows (runs) that indexing an ``(R, ...)`` array with ``key`` reads."""
+    first = (key[0] if key else slice(None)) if isinstance(key, tuple) else key
+    if first is Ellipsis or first is None:
+        return np.arange(runs)
+    if isinstance(first, slice):
+        return np.arange(runs)[first]
+    if isinstance(first, int | np.integer):
+        i = int(first)
+        return np.array([i % runs] if -runs <= i < runs else [], int)  # zarr raises
+    try:
+        return np.arange(runs)[np.asarray(first)].ravel()
+    except (IndexError, ValueError, TypeError):
+        return np.arange(runs)  # a selector zarr may still accept: check every run
+
+
+class StoreArray:
+    """One array of a store, read through its integrity checks.
+
+    Indexed like the zarr array it wraps (``a[:]``, ``a[2:5]``, ``a[:, k]``), it gives
+    NumPy arrays; before zarr decodes anything, the files of the chunks the index
+    touches are checked (a done chunk against its integrity record, once per
+    :class:`Dataset`), and a damaged one is a :class:`FileFormatError` naming the
+    store, the array, the chunk and its runs.
+    """
+
+    def __init__(self, name: str, array: Any, owner: Dataset) -> None:
+        self.name = name
+        self._array = array
+        self._owner = owner
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self._array.shape)
+
+    @property
+    def dtype(self) -> np.dtype:
+        return np.dtype(self._array.dtype)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def chunks(self) -> tuple[int, ...]:
+        return tuple(self._array.chunks)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __repr__(self) -> str:
+        return f"StoreArray({self.name!r}, shape={self.shape}, dtype={self.dtype})"
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        a = self[...]
+        return a if dtype is None else a.astype(dtype)
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        lay = self._owner.layout
+        chunks = np.unique(_rows_of(key, lay.runs) // lay.chunk_runs)
+        for c in chunks:
+            self._owner._check_file(self.name, int(c))
+        try:
+            return np.asarray(self._array[key])
+        except (IndexError, TypeError):
+            raise  # a bad index, as NumPy says it
+        except Exception as exc:  # the decoder's own error, for a file damaged meanwhile
+            ends = (int(chunks[0]), int(chunks[-1])) if chunks.size else (0, 0)
+            a, b = (lay.chunk_slice(c) for c in ends)
+            bad = Damage(self.name, ends[0], (a.start, b.stop - 1), f"cannot be decoded ({exc})")
+            raise FileFormatError(damage_message(self._owner.path, [bad])) from None
+
+
 class Dataset:
     """A dataset store opened for reading (see the module docstring for its layout).
 
-    Array attributes are lazy zarr arrays (index them, e.g. ``ds.features[:]`` or
-    ``ds.features[0:10]``, to get NumPy float32); runs of unfinished chunks read NaN.
+    Array attributes are :class:`StoreArray` views of the store (index them, e.g.
+    ``ds.features[:]`` or ``ds.features[0:10]``, to get NumPy float32); the files of
+    the chunks read are checked first (a damaged one: FileFormatError). Runs of
+    unfinished chunks read NaN (or what a killed run wrote of them).
 
     - ``features`` ``(R, K, n, F)``: the encoder's output at the start of step k;
     - ``labels`` ``(R, K, n, d)``: CMPC's bounded acceleration at step k;
@@ -758,14 +1151,43 @@ class Dataset:
         self.meta = meta
         self._group = group
         self.layout = _layout_from_meta(meta)
-        self.features = group["features"]
-        self.labels = group["labels"]
-        self.pos = group["pos"]
-        self.vel = group["vel"]
-        self.pred_pos = group["pred_pos"]
-        self.pred_vel = group["pred_vel"]
-        self.obstacles = group["obstacles"]
-        self.target = group["target"]
+        self._files = _Files(Path(path), group, meta)
+        self._verified: set[tuple[str, int]] = set()  # (array, chunk) checked in full
+        self.features = StoreArray("features", group["features"], self)
+        self.labels = StoreArray("labels", group["labels"], self)
+        self.pos = StoreArray("pos", group["pos"], self)
+        self.vel = StoreArray("vel", group["vel"], self)
+        self.pred_pos = StoreArray("pred_pos", group["pred_pos"], self)
+        self.pred_vel = StoreArray("pred_vel", group["pred_vel"], self)
+        self.obstacles = StoreArray("obstacles", group["obstacles"], self)
+        self.target = StoreArray("target", group["target"], self)
+        if not self._files.checksums:
+            _warn_no_records(self.path)
+
+    def _check_file(self, name: str, chunk: int) -> None:
+        """FileFormatError unless ``name``'s file of ``chunk`` is safe to decode."""
+        if (name, chunk) in self._verified:
+            return
+        done = self._files.done(chunk)
+        why = self._files.check(name, chunk, done=done, full=True)
+        if why is not None:
+            bad = Damage(name, chunk, self._files.runs(chunk), why)
+            raise FileFormatError(damage_message(self.path, [bad]))
+        if done and self._files.checksums:
+            self._verified.add((name, chunk))  # unfinished chunks may still change
+
+    def verify(self, full: bool = True) -> list[Damage]:
+        """Check every done chunk's files: ``full`` sizes and checksums, else sizes.
+
+        Returns one :class:`Damage` per damaged file (empty: all intact). In a store
+        without records (``checksums`` False) only missing or truncated files count.
+        """
+        return self._files.damage([int(c) for c in np.flatnonzero(self.chunks_done)], full=full)
+
+    @property
+    def checksums(self) -> bool:
+        """Whether the store has integrity records (written since they exist)."""
+        return self._files.checksums
 
     def __repr__(self) -> str:
         c = self.meta["counts"]
@@ -810,7 +1232,8 @@ class Dataset:
     @property
     def chunks_done(self) -> np.ndarray:
         """``(C,)`` bool: which chunks of runs are completely written."""
-        return _chunks_done(self._group)
+        files = self._files
+        return np.array([files.done(c) for c in range(self.layout.chunks)], dtype=bool)
 
     @property
     def runs_done(self) -> np.ndarray:
@@ -865,6 +1288,12 @@ class Dataset:
         at_bound = 0
         for c in np.flatnonzero(self.chunks_done):
             y = np.asarray(self.labels[self.layout.chunk_slice(int(c))], np.float64).reshape(-1, d)
+            if not np.isfinite(y).all():
+                # Never a mean of NaN: a done chunk's labels are all written and bounded.
+                nan = int((~np.isfinite(y)).any(axis=1).sum())
+                why = f"NaN or infinite labels in {nan} of {len(y)} samples of a done chunk"
+                bad = Damage("labels", int(c), self._files.runs(int(c)), why)
+                raise FileFormatError(damage_message(self.path, [bad]))
             n += len(y)
             s1 += y.sum(axis=0)
             s2 += (y * y).sum(axis=0)
@@ -885,7 +1314,14 @@ class Dataset:
         }
 
     def info(self) -> dict[str, Any]:
-        """Counts, shapes, config summary, seeds, encoding and label statistics."""
+        """Counts, shapes, config summary, seeds, encoding and label statistics.
+
+        Checks the sizes of every done chunk's files first (FileFormatError naming the
+        damaged chunks); :meth:`verify` also compares their checksums.
+        """
+        damaged = self.verify(full=False)
+        if damaged:
+            raise FileFormatError(damage_message(self.path, damaged, self.layout.chunks))
         m, lay = self.meta, self.layout
         done = self.chunks_done
         runs_done = int(self.runs_done.sum())
@@ -940,6 +1376,7 @@ class Dataset:
                 "last_run": seeds["runs"][-1] if seeds["runs"] else None,
                 "runs": len(seeds["runs"]),
             },
+            "integrity": m.get("integrity"),
             "labels": self.label_stats(),
         }
 

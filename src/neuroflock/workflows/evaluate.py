@@ -13,7 +13,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import statistics
 import time
 from collections.abc import Callable
@@ -29,6 +28,7 @@ from neuroflock.controllers import make_controller
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import atomic_path, write_json, write_text
+from neuroflock.learning.modelio import read_meta
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.viz.animate import animate
@@ -78,11 +78,8 @@ def parse_controllers(text: str) -> list[ControllerSpec]:
 
 def training_runs(model: str) -> set[tuple[int, int]]:
     """The (seed, run) pairs whose initial states a model's training data used."""
-    path = Path(model) / "model.json"
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        raise NeuroflockError(f"cannot read {str(path)!r}: not a neuroflock model") from None
+    # The schema-checked document: seeds are ints (or lists of them) once read.
+    meta = read_meta(model)
     seeds = (meta.get("data") or {}).get("seeds") or []
     # One dataset gives {"seed": s, "runs": [...]}; aggregated data (DAgger) a list of them.
     blocks = [seeds] if isinstance(seeds, dict) else list(seeds)
@@ -289,7 +286,7 @@ def evaluate(
         rows[label] = summary
         save_result(res, out / label)
         write_json(out / label / "metrics.json", summary)
-        if animate_run is not None:
+        if animate_run is not None and res.nonfinite is None:
             animate(
                 res.trajectory,
                 animate_run,
@@ -303,6 +300,14 @@ def evaluate(
                 dpi=ANIMATION_DPI,
                 trail=5,
             )
+    broken = [
+        f"{label}: {r.nonfinite_message(out / label)}"
+        for label, r in results.items()
+        if r.nonfinite is not None
+    ]
+    if broken:
+        # Every controller's runs are saved; tables over runs of unequal length would lie.
+        raise NeuroflockError("; ".join(broken))
     stats = run_statistics(results)
     write_json(out / "stats.json", stats)
     write_text(out / "metrics.csv", csv_text(rows))

@@ -16,6 +16,7 @@ The graph's ``metadata_props`` carry the encoding, neighbours, scenario and amax
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,7 @@ import numpy as np
 
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import atomic_path
-from neuroflock.learning.modelio import TrainedModel
+from neuroflock.learning.modelio import MAX_MAGNITUDE, TrainedModel, check_model
 from neuroflock.learning.numpy_infer import NumpyPolicy
 
 OPSET = 17
@@ -40,13 +41,42 @@ def _onnx() -> Any:
     return onnx
 
 
+def checked_amax(model: TrainedModel, amax: float | None = None) -> float:
+    """The acceleration bound to bake into an export: ``amax`` or the model's own.
+
+    ConfigError unless ``model`` passes :func:`~neuroflock.learning.modelio.check_model`
+    (the schema of ``model.json`` and finite tensors: an in-memory model may have
+    been edited after loading) and the bound is a finite number > 0. A NaN or
+    negative bound would otherwise be exported silently, and :func:`check_onnx` would
+    find it "equal" to a NumPy reference that has the same bound.
+    """
+    try:
+        check_model(model)
+    except ValueError as exc:
+        raise ConfigError(f"cannot export the model: {exc}") from None
+    value = model.amax if amax is None else amax
+    ok = isinstance(value, int | float | np.floating) and not isinstance(value, bool)
+    # The graph squares amax in float32: keep amax^2 finite there too.
+    if not (ok and math.isfinite(value) and 0 < value <= MAX_MAGNITUDE):
+        src = "plant.amax of the model" if amax is None else "--amax"
+        raise ConfigError(
+            f"cannot export the model: {src} must be a finite number in (0, {MAX_MAGNITUDE:g}]"
+            f", got {value!r}"
+        )
+    return float(value)
+
+
 def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
-    """The ONNX ``ModelProto`` of one control step of ``model`` (see the module doc)."""
+    """The ONNX ``ModelProto`` of one control step of ``model`` (see the module doc).
+
+    ``amax`` overrides the model's bound; ConfigError for an unsound model or bound
+    (:func:`checked_amax`).
+    """
+    amax = checked_amax(model, amax)
     onnx = _onnx()
     from onnx import TensorProto, helper, numpy_helper
 
     spec = model.spec
-    amax = float(model.amax if amax is None else amax)
     nodes: list[Any] = []
     inits: list[Any] = []
     counter = [0]
@@ -188,12 +218,12 @@ def check_onnx(
     """Max |onnxruntime - NumPy reference| over ``steps`` control steps of random features.
 
     The features are drawn from the input normaliser's distribution (mean + std * N(0, 1))
-    and, for the LSTM, the carry is fed back.
+    and, for the LSTM, the carry is fed back. Infinite when either side gives a
+    non-finite value (NaN equals nothing: it must fail the check, not pass it).
     """
 
     policy = NumpyPolicy.from_trained(model)
-    if amax is not None:
-        policy.amax = float(amax)
+    policy.amax = checked_amax(model, amax)
     rng = np.random.default_rng(seed)
     ref_carry = policy.init_carry(agents)
     onnx_carry = ref_carry
@@ -204,7 +234,8 @@ def check_onnx(
         acc, ref_carry = policy.step(x, ref_carry)
         out = run_onnx(path, x, onnx_carry)
         onnx_carry = tuple(out[1:])
-        diffs = [np.max(np.abs(out[0] - acc))]
-        diffs += [np.max(np.abs(a - b)) for a, b in zip(onnx_carry, ref_carry, strict=True)]
-        worst = max(worst, *map(float, diffs))
+        pairs = [(out[0], acc), *zip(onnx_carry, ref_carry, strict=True)]
+        if not all(np.all(np.isfinite(a)) and np.all(np.isfinite(b)) for a, b in pairs):
+            return math.inf
+        worst = max(worst, *(float(np.max(np.abs(a - b))) for a, b in pairs))
     return worst

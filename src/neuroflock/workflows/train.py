@@ -133,7 +133,17 @@ class TrainConfig:
 
 
 def check_train_config(cfg: TrainConfig) -> TrainConfig:
-    """ConfigError (one line) for an out-of-range training config."""
+    """ConfigError (one line) for an out-of-range training config.
+
+    Every number must be finite (``lr = inf`` would train nothing and save the initial
+    weights), counts integers (not bools), and the seed non-negative (numpy seeds).
+    """
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, bool) or not isinstance(value, int | float | str):
+            raise ConfigError(f"{f.name} must be a number or a name, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{f.name} must be a finite number, got {value!r}")
     if cfg.arch not in ("dnn", "lstm"):
         raise ConfigError(f"arch must be dnn or lstm, got {cfg.arch!r}")
     if cfg.lr_schedule not in SCHEDULES:
@@ -146,6 +156,8 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
     for name in ("epoch_steps", "val_max"):
         if getattr(cfg, name) < 0:
             raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
+    if cfg.seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed}")
     if min(cfg.hidden, cfg.layers) < 0 or not cfg.lr > 0 or cfg.budget_minutes < 0:
         raise ConfigError("hidden, layers and budget must be >= 0 and lr > 0")
     if not 0 < cfg.val_fraction < 1:
