@@ -194,3 +194,19 @@ def test_console_script_exit_status(tmp_path):
     assert proc.stderr.strip().splitlines() == [
         "neuroflock: error: time must be a positive number, got -1.0"
     ]
+
+
+def test_help_is_plain_text_and_lists_every_scenario_and_evaluation(capsys):
+    """--help shows no reST markup, every registered scenario, and reproduce's --only names."""
+    from neuroflock.scenarios import scenario_names
+
+    assert main(["--help"]) == 0
+    top = capsys.readouterr().out
+    assert "``" not in top and ":mod:" not in top
+    for cmd in ("simulate", "evaluate", "generate"):
+        assert main([cmd, "--help"]) == 0
+        text = " ".join(capsys.readouterr().out.split())
+        assert all(name in text for name in scenario_names()), cmd
+    assert main(["reproduce", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert all(k in text for k in ("collision_n35", "obstacles_m10", "fig5"))

@@ -571,3 +571,20 @@ def test_numpy_policy_refuses_what_load_model_refuses(saved, tmp_path):
         with pytest.raises(FileFormatError) as info:
             NumpyPolicy.load(folder)
         assert "\n" not in str(info.value), folder.name
+
+
+def test_a_model_path_one_level_off_names_the_folder_to_use(saved, tmp_path):
+    """Too high (a folder of models), too low (a file or subfolder of one): the error
+    names the model folder meant."""
+    models = tmp_path / "models"
+    one = _copy(saved, models / "basic-dnn")
+    (one / "dagger").mkdir()
+    cases = {
+        models: "use one of",
+        one / META_FILE: "use its folder",
+        one / "dagger": "use the model folder",
+    }
+    for path, hint in cases.items():
+        with pytest.raises(FileFormatError, match="not a model folder") as info:
+            load_model(path)
+        assert hint in str(info.value) and str(one) in str(info.value)

@@ -1,4 +1,6 @@
-"""The ``neuroflock`` command line: a thin layer over :mod:`neuroflock.api`.
+"""neuroflock: learn distributed flocking controllers from a centralized MPC.
+
+The command line is a thin layer over the package's API (neuroflock.api).
 
 Every user error (unknown name, bad value, unreadable or foreign file) prints one
 line ``neuroflock: error: ...`` on stderr and exits with status 2, with no traceback.
@@ -20,6 +22,7 @@ from neuroflock.commands.common import (
     build_config,
     enable_compilation_cache,
     run_budget,
+    scenario_help,
 )
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import load_trajectory
@@ -105,7 +108,7 @@ def make_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     p = sub.add_parser("simulate", help="simulate flocks under a controller, write trajectories")
-    p.add_argument("scenario", help="basic | collision | obstacles | predator | basic3d | ...")
+    p.add_argument("scenario", help=scenario_help())
     add_run_flags(p)
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")

@@ -26,7 +26,7 @@ from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.paths import check_output_dir
 from neuroflock.learning.features import DEFAULT_NEIGHBORS, feature_size
 from neuroflock.learning.modelio import load_model
-from neuroflock.scenarios import scenario_of
+from neuroflock.scenarios import scenario_names, scenario_of
 
 
 class Parser(argparse.ArgumentParser):
@@ -196,6 +196,11 @@ def check_generate(
     # A store being resumed already holds its layout: only probe the folder then.
     resumed = path.is_dir() and any(path.iterdir())
     return check_output_dir(path, 0 if resumed else est.disk)
+
+
+def scenario_help() -> str:
+    """Help text of a scenario argument: every registered scenario, by name."""
+    return " | ".join(scenario_names()) + " (or your own, with --scenario-module)"
 
 
 def add_run_flags(p: argparse.ArgumentParser) -> None:

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from neuroflock.commands.common import build_config, check_generate
+from neuroflock.commands.common import build_config, check_generate, scenario_help
 from neuroflock.core.config import TRAIN_SEED
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.workflows.dataset import damage_message, generate, open_dataset
@@ -31,7 +31,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         "CMPC's acceleration at every control step. Resumable: run the same command "
         "again to finish an interrupted store.",
     )
-    p.add_argument("scenario", help="basic | collision | obstacles | predator | basic3d | ...")
+    p.add_argument("scenario", help=scenario_help())
     add_run_flags(p)
     p.add_argument("--out", required=True, help="the dataset's folder (a zarr v3 store)")
     p.add_argument(

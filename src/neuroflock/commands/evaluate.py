@@ -9,7 +9,7 @@ import sys
 from collections.abc import Callable
 
 from neuroflock.api import check_config
-from neuroflock.commands.common import build_config, check_budget, check_controller
+from neuroflock.commands.common import build_config, check_budget, check_controller, scenario_help
 from neuroflock.core.budget import Estimate, run_estimate, sequence_estimate
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
@@ -195,7 +195,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
     p = sub.add_parser("evaluate", help="compare controllers on the same initial states")
-    p.add_argument("scenario", help="basic | collision | obstacles | predator | basic3d | ...")
+    p.add_argument("scenario", help=scenario_help())
     p.add_argument(
         "--controllers",
         default="cmpc,dmpc,reynolds",
@@ -232,7 +232,12 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         "per controller) or paper (the paper's sizes)",
     )
     p.add_argument("--out", required=True, metavar="REPORT", help="report folder")
-    p.add_argument("--only", help="comma list of evaluations, e.g. basic,collision")
+    names = sorted({k for prof in PROFILES.values() for k in prof.evaluations} | {"fig5"})
+    p.add_argument(
+        "--only",
+        help=f"comma list of evaluations to run: {', '.join(names)} (default: all of the "
+        "profile's)",
+    )
     p.add_argument(
         "--train-seeds",
         type=int,

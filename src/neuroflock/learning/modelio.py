@@ -528,6 +528,25 @@ def _read_capped(path: Path, cap: int) -> bytes:
     return raw
 
 
+def _nearby_model(folder: Path) -> str:
+    """A hint naming the model folder a path one level too high or too low meant."""
+    if folder.is_file() and (folder.parent / META_FILE).is_file():
+        return f": use its folder {str(folder.parent)!r}"
+    for up in (folder.parent, folder.parent.parent):
+        if up != folder and (up / META_FILE).is_file():
+            return f": use the model folder {str(up)!r}"
+    if folder.is_dir():
+        try:
+            subs = sorted(p for p in folder.iterdir() if (p / META_FILE).is_file())
+        except OSError:
+            return ""
+        if subs:
+            named = ", ".join(repr(str(p)) for p in subs[:4])
+            more = f" and {len(subs) - 4} more" if len(subs) > 4 else ""
+            return f": it holds model folders, use one of {named}{more}"
+    return ""
+
+
 def read_meta(path: str | Path) -> dict[str, Any]:
     """The parsed and schema-checked ``model.json`` of the model folder ``path``.
 
@@ -538,7 +557,9 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     folder = Path(path)
     meta_path = folder / META_FILE
     if not folder.is_dir() or not meta_path.is_file():
-        raise FileFormatError(f"{str(folder)!r} is not a model folder (no {META_FILE})")
+        raise FileFormatError(
+            f"{str(folder)!r} is not a model folder (no {META_FILE}){_nearby_model(folder)}"
+        )
     doc = loads_json(_read_capped(meta_path, MAX_META_BYTES), str(meta_path), MAX_JSON_DEPTH)
     check_meta(doc, str(meta_path))
     return doc
