@@ -252,6 +252,13 @@ def test_generate_negative_seed_leaves_no_store(here, capsys):
     assert not Path("store").exists()
 
 
+@pytest.mark.parametrize(("k", "needle"), [(0, "at least 1 neighbour"), (50, "at least 51")])
+def test_generate_neighbors_out_of_range_leaves_no_store(here, capsys, k, needle):
+    argv = ["generate", "basic", *TINY, "--neighbors", str(k), "--out", "store"]
+    fails(capsys, argv, needle)
+    assert not Path("store").exists()
+
+
 def test_check_output_file_and_dir_accept_good_paths(here):
     assert paths.check_output_file("a/b/c.gif", 10) == Path("a/b/c.gif")
     assert Path("a/b").is_dir() and list(Path("a/b").iterdir()) == []  # probe removed

@@ -184,6 +184,8 @@ def check_generate(
         raise ConfigError(f"--chunk-runs must be at least 1, got {chunk_runs}")
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
+    if neighbors < 1:
+        raise ConfigError(f"the features need at least 1 neighbour, got {neighbors}")
     if cfg.scenario.agents < neighbors + 1:
         raise ConfigError(
             f"the features need {neighbors} neighbours: scenario.agents must be at least "

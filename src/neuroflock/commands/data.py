@@ -17,6 +17,7 @@ from typing import Any
 from neuroflock.commands.common import build_config, check_generate, scenario_help
 from neuroflock.core.config import TRAIN_SEED
 from neuroflock.core.errors import ConfigError, FileFormatError
+from neuroflock.learning.features import DEFAULT_NEIGHBORS
 from neuroflock.workflows.dataset import damage_message, generate, open_dataset
 
 ENCODING_CHOICES = ("relative", "absolute")  # = features.ENCODINGS, without importing JAX
@@ -59,6 +60,13 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         default="relative",
         help="feature encoding (default relative: positions relative to the agent)",
     )
+    p.add_argument(
+        "--neighbors",
+        type=int,
+        default=DEFAULT_NEIGHBORS,
+        help=f"nearest neighbours in each agent's features (default {DEFAULT_NEIGHBORS}, "
+        "the paper's; more is a view beyond the paper)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=cmd_generate)
 
@@ -88,7 +96,9 @@ def cmd_generate(args: argparse.Namespace) -> int:
     # Before the store exists: chunk/worker counts, memory, a long-run warning, and --out
     # (created, probed, free space). A remote Ray cluster's memory is not this machine's.
     local = args.workers if args.ray in (None, "local") else 1
-    check_generate(cfg, args.out, chunk_runs=args.chunk_runs, workers=local)
+    check_generate(
+        cfg, args.out, chunk_runs=args.chunk_runs, workers=local, neighbors=args.neighbors
+    )
     t0 = time.perf_counter()
     out = generate(
         cfg,
@@ -97,6 +107,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         workers=args.workers,
         ray_address=args.ray,
         encoding=args.encoding,
+        neighbors=args.neighbors,
         progress=not args.quiet,
     )
     wall = time.perf_counter() - t0

@@ -827,6 +827,8 @@ def _check(cfg: RunConfig, chunk_runs: int, workers: int, encoding: str, neighbo
         raise ConfigError(f"chunk_runs must be at least 1, got {chunk_runs}")
     if workers < 1:
         raise ConfigError(f"workers must be at least 1, got {workers}")
+    if neighbors < 1:
+        raise ConfigError(f"the features need at least 1 neighbour, got {neighbors}")
     if cfg.scenario.agents < neighbors + 1:
         raise ConfigError(
             f"the features need {neighbors} neighbours: scenario.agents must be at least "
