@@ -83,12 +83,15 @@ def test_quick_extends_paper_and_train_overrides_only_what_differs():
     # ... and inherited from paper.toml.
     assert quick.evaluations == paper.evaluations and len(paper.evaluations) == 6
     assert quick.sizes == paper.sizes == (30, 35, 100, 1000)
-    assert quick.dnn_dagger_epochs == paper.dnn_dagger_epochs == 10
+    assert quick.dnn_epochs == 30 and paper.dnn_epochs == 60
+    assert quick.lstm_dagger_epochs == 10 and paper.lstm_dagger_epochs == 6
     assert paper.seeded_scenarios == ("basic", "collision")
-    # [train] changes lr and schedule; every other field is TrainConfig's default.
-    for profile in (quick, paper):
-        assert profile.train == dataclasses.replace(TrainConfig(), lr=1e-3, lr_schedule="cosine")
-    assert TrainConfig().lr == 1e-4
+    # [train] changes lr, schedule and (paper) the constant-cost epochs; every other
+    # field is TrainConfig's default. quick's [train] merges into paper's key by key.
+    cosine = dataclasses.replace(TrainConfig(), lr=1e-3, lr_schedule="cosine")
+    assert quick.train == cosine
+    assert paper.train == dataclasses.replace(cosine, epoch_steps=2000, val_max=200_000)
+    assert TrainConfig().lr == 1e-4 and TrainConfig().epoch_steps == 0
 
 
 def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):

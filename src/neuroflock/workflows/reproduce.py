@@ -392,6 +392,15 @@ def reproduce(
         "Step times: median wall-clock ms of one jitted control step for one flock on this "
         "machine; the paper's are mean CPU ms on theirs.",
     ]
+    if t.epoch_steps:
+        notes.append(f"Every epoch is {t.epoch_steps} optimiser steps (constant-cost rounds).")
+    trained = _training_times(root / "models")
+    if trained:
+        notes.append(
+            "Training wall time per model (data labelling and DAgger included): "
+            + ", ".join(f"{name} {sec / 60:.1f} min" for name, sec in trained)
+            + "."
+        )
     return write_report(
         root,
         evals,
@@ -400,6 +409,20 @@ def reproduce(
         timing_rows=timings,
         sizes_rows=sizes_rows,
     )
+
+
+def _training_times(models: Path) -> list[tuple[str, float]]:
+    """(model name, seconds of its finished training stage) for every model folder.
+
+    The seconds of the session that finished the stage (a resumed stage counts from its
+    resumption)."""
+    out = []
+    for marker in sorted(models.glob("*/stage.json")):
+        try:
+            out.append((marker.parent.name, float(json.loads(marker.read_text())["seconds"])))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return out
 
 
 def _model_hash(model: Path) -> str:
