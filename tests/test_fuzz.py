@@ -119,15 +119,19 @@ CONTROLLERS = ("reynolds", "cmpc", "dmpc")
 SIM = ["simulate", "basic", "--agents", "6", "--time", "0.6", "--runs", "1"]
 """A tiny closed loop (2 control steps); the MPCs get 2 iterations (SPEED)."""
 SPEED = ["--set", "cmpc.iterations=2", "--set", "dmpc.iterations=2"]
+QUAD = ["--plant", "quadrotor"]
+"""With scenario basic3d: the plant whose fields (plant.quad.*) the point mass ignores."""
 
 # Fields that size the work. A valid value in the middle of their range runs for many
 # seconds to hours, and the budget only warns about it (it refuses what does not fit
 # in memory): measured on 2 CPU cores, runs=100000 takes 25 s, time=1e5 13 s,
 # scenario.agents=100000 9 s, cmpc.iterations=100000 7 s, and 1e13 iterations would
 # only be warned about. So their numbers are drawn small (at most the bound here) or
-# absurd (at least ABSURD, which no machine's memory check lets through; iterations
-# only beyond float range), never in between. plant.dt is the other way round: a tiny
-# step means many steps, so it is drawn >= 0.01 or <= 1e-13.
+# absurd (at least ABSURD, which no machine's memory check lets through), never in
+# between. Iterations and quadrotor substeps size no memory: their absurd values start
+# at 2**31, where the jitted loops overflow (a bug found here: they should be refused);
+# below that, 1e7 substeps run for minutes without a warning. plant.dt is the other
+# way round: a tiny step means many steps, so it is drawn >= 0.01 or <= 1e-13.
 SMALL = {
     "scenario.agents": 40,
     "runs": 4,
@@ -137,8 +141,11 @@ SMALL = {
     "dmpc.horizon": 8,
     "cmpc.iterations": 8,
     "dmpc.iterations": 8,
+    "plant.quad.substeps": 100,
 }
-ABSURD = {key: 10**13 for key in SMALL} | {"cmpc.iterations": 2**1024, "dmpc.iterations": 2**1024}
+ABSURD = {key: 10**13 for key in SMALL} | {
+    key: 2**31 for key in ("cmpc.iterations", "dmpc.iterations", "plant.quad.substeps")
+}
 DT_MIN, DT_ABSURD = 0.01, 1e-13
 
 SPECIAL = [
@@ -261,19 +268,20 @@ WORDS = {
 def typed(key: str) -> st.SearchStrategy[str]:
     """Text of a plausible value of the field's own type: mostly valid runs."""
     typ = FIELDS.get(key)
+    hi = SMALL.get(key, 100)
     if typ is bool:
         return st.sampled_from(["true", "false", "1", "0", "yes", "NO"])
     if typ is int:
-        return st.integers(-3, 50).map(str)
+        return st.integers(-3, min(50, int(hi))).map(str)
     if typ is float:
-        return st.floats(-10, 100).map(repr) | st.sampled_from(["0", "1e-9", "-0.0", "1e6"])
+        return st.floats(-10, hi).map(repr) | st.sampled_from(["0", "1e-9", "-0.0", "1e6"])
     words = WORDS.get(key) or WORDS.get(key.rsplit(".", 1)[-1]) or ["", "x"]
     return st.sampled_from(words)
 
 
 def values_for(key: str) -> st.SearchStrategy[str]:
     """Text for ``--set key=TEXT``: any type, bounded where it sizes the work."""
-    extra = [typed(key), typed(key)]
+    extra = [typed(key)] * 3
     if key in SMALL:
         hi = SMALL[key]
         extra += [
@@ -286,24 +294,26 @@ def values_for(key: str) -> st.SearchStrategy[str]:
     return st.one_of(*extra, VALUES).filter(lambda v: affordable(key, v))
 
 
-KEYS = st.one_of(
-    st.sampled_from(sorted(FIELDS)),
-    st.sampled_from(sorted(FIELDS)),
-    st.sampled_from(sorted(FIELDS)),
-    # Not a field: tables, too deep, typos, empty.
-    st.sampled_from([*TABLES, "scenario.agents.x", "nope", "", "scenario..agents", " runs "]),
-)
+NOT_FIELDS = [*TABLES, "scenario.agents.x", "nope", "", "scenario..agents", "runs ", "RUNS"]
+"""Keys that are no field: tables, too deep, empty, typos (the CLI strips spaces)."""
 
 
 @st.composite
 def overrides(draw: st.DrawFn) -> list[str]:
-    """One or two ``KEY=VALUE`` items of distinct keys."""
-    keys = draw(st.lists(KEYS, min_size=1, max_size=2, unique_by=str.strip))
+    """One or two ``KEY=VALUE`` items of distinct fields; now and then a key that is no
+    field."""
+    keys = draw(st.lists(st.sampled_from(sorted(FIELDS)), min_size=1, max_size=2, unique=True))
+    if draw(st.integers(0, 9)) == 0:
+        keys[-1] = draw(st.sampled_from(NOT_FIELDS))
     return [f"{k}={draw(values_for(k.strip()))}" for k in keys]
 
 
-def _simulate(controller: str, items: list[str], quiet: bool, out: str) -> list[str]:
+def _simulate(
+    controller: str, items: list[str], quiet: bool, out: str, quad: bool = False
+) -> list[str]:
     argv = [*SIM, "--controller", controller, *SPEED, "--out", out]
+    if quad:
+        argv = [*argv[:1], "basic3d", *argv[2:], *QUAD]
     for item in items:
         argv += ["--set", item]
     return argv + (["--quiet"] if quiet else [])
@@ -317,27 +327,77 @@ def test_the_fuzzed_fields_are_the_config_s():
         assert key in FIELDS
 
 
-@pytest.mark.parametrize("value", ["nan", "[1, 2]", "\u00e9", "9" * 400, "-1e308"])
+@pytest.mark.parametrize(
+    "value",
+    ["nan", "[1, 2]", "\u00e9", "9" * 400, "-1e308"],
+    ids=["nan", "list", "unicode", "int-beyond-float", "-1e308"],
+)
 def test_every_field_with_junk_runs_or_fails_in_one_line(value):
-    """Each field once with junk of each kind (a fuzzed example sees one or two)."""
+    """Each field once with junk of each kind (a fuzzed example sees one or two);
+    every field that breaks the rule is listed."""
+    broken = []
     for key in FIELDS:
         with tempfile.TemporaryDirectory() as tmp:
             argv = _simulate("reynolds", [f"{key}={value}"], True, f"{tmp}/out")
-            status, out, err = run_cli(argv)
             try:
-                check_outcome(status, out, err)
-            except AssertionError as exc:
-                raise AssertionError(f"--set {key}={value[:20]!r}: {exc}") from None
+                check_outcome(*run_cli(argv))
+            except Exception as exc:  # an assertion, or what escaped main
+                broken.append(f"--set {key}={value[:12]!r}: {type(exc).__name__}: {exc}"[:300])
+    assert not broken, "\n".join(broken)
 
 
-@budget(40)
-@given(controller=st.sampled_from(CONTROLLERS), items=overrides(), quiet=st.booleans())
-def test_simulate_with_random_settings_runs_or_fails_in_one_line(controller, items, quiet):
+@budget(80)
+@given(
+    controller=st.sampled_from(CONTROLLERS),
+    items=overrides(),
+    quiet=st.booleans(),
+    quad=st.integers(0, 2).map(lambda i: i == 0),
+)
+def test_simulate_with_random_settings_runs_or_fails_in_one_line(controller, items, quiet, quad):
+    # A third of the settings of the quadrotor's fields run on it (basic3d).
+    quad = quad and any(item.startswith("plant.quad.") for item in items)
     with tempfile.TemporaryDirectory() as tmp:
-        status, out, err = run_cli(_simulate(controller, items, quiet, f"{tmp}/out"))
+        status, out, err = run_cli(_simulate(controller, items, quiet, f"{tmp}/out", quad))
         check_outcome(status, out, err)
         if status == 0:
             assert (Path(tmp) / "out" / "trajectories.npz").is_file()
+
+
+# Crashes this file found (issue #17 follow-up): each a traceback where a run, or status
+# 2 and one line, was due. Kept as fixed cases, so that each shows until it is fixed.
+HUGE = "9" * 400  # an integer beyond float range
+FOUND = [
+    # OverflowError in core/budget.py: the estimate multiplies the int as a float.
+    pytest.param("reynolds", [f"runs={HUGE}"], id="runs-beyond-float"),
+    pytest.param("reynolds", [f"scenario.agents={HUGE}"], id="agents-beyond-float"),
+    pytest.param("reynolds", [f"plant.eta={HUGE}"], id="eta-beyond-float"),
+    pytest.param("cmpc", [f"cmpc.horizon={HUGE}"], id="cmpc-horizon-beyond-float"),
+    pytest.param("dmpc", [f"dmpc.iterations={HUGE}"], id="dmpc-iterations-beyond-float"),
+    # OverflowError in RunConfig.control_steps: time / control_dt is inf.
+    pytest.param("reynolds", ["time=1e308"], id="time-1e308"),
+    # ValueError "need at least one control step, got 0" from run_closed_loop.
+    pytest.param("reynolds", ["time=1e-308"], id="time-1e-308"),
+    pytest.param("reynolds", ["plant.dt=1e15"], id="dt-1e15"),
+    # ValueError from core/metrics.py, after the whole closed loop has run.
+    pytest.param("reynolds", ["scenario.dpred_min=-1"], id="dpred-min-negative"),
+    pytest.param("reynolds", ["scenario.target_radius=-1"], id="target-radius-negative"),
+    # ValueError "high - low < 0" from numpy's rng.uniform in scenarios/sampling.py.
+    pytest.param("reynolds", ["scenario.vel_high=-0"], id="vel-high-minus-zero"),
+    # OverflowError from JAX: a loop length beyond int32 in controllers/solver.py (after
+    # a long-run warning) and plants/quadrotor.py (basic3d, quadrotor; no warning).
+    pytest.param("cmpc", ["cmpc.iterations=2147483648"], id="cmpc-iterations-2-31"),
+    pytest.param("reynolds", ["plant.quad.substeps=2147483648"], id="quad-substeps-2-31"),
+    # ZeroDivisionError in costs/planar.py: 1 / r**2 with r**2 == 0.0.
+    pytest.param("cmpc", ["cmpc.r=1e-200"], id="cmpc-r-tiny"),
+    pytest.param("dmpc", ["dmpc.r=1e-200"], id="dmpc-r-tiny"),
+]
+
+
+@pytest.mark.parametrize(("controller", "items"), FOUND)
+def test_settings_that_crashed_run_or_fail_in_one_line(controller, items):
+    quad = any(item.startswith("plant.quad.") for item in items)
+    with tempfile.TemporaryDirectory() as tmp:
+        check_outcome(*run_cli(_simulate(controller, items, True, f"{tmp}/out", quad)))
 
 
 # --- byte mutations -----------------------------------------------------------------------
@@ -378,7 +438,9 @@ JSON_VALUES = st.recursive(
     | st.sampled_from([0, -1, 1, 2**31, 2**63, 10**400])
     | st.floats()
     | st.text(max_size=8),
-    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3)
+    ),
     max_leaves=6,
 )
 
@@ -475,7 +537,7 @@ def model_files(draw: st.DrawFn, files: dict[str, bytes]) -> dict[str, bytes]:
     return {META_FILE: meta, WEIGHTS_FILE: weights}
 
 
-@budget(40)
+@budget(60)
 @given(data=st.data(), arch=st.sampled_from(("dnn", "lstm")))
 @example(data=None, arch="dnn").via("the sound model: a valid run")
 def test_damaged_model_files_load_or_fail_in_one_line(models, data, arch):
@@ -533,8 +595,7 @@ SMALL_ARRAYS = st.builds(
 def member_mutation(draw: st.DrawFn, raw: bytes) -> bytes:
     """The archive ``raw`` rebuilt (consistent CRCs) with one member changed: its npy
     bytes edited, a random small array, removed, or (meta) its JSON mutated."""
-    with zipfile.ZipFile(io.BytesIO(raw)) as zf:
-        members = {name: zf.read(name) for name in zf.namelist()}
+    members = unzip(raw)
     name = draw(st.sampled_from(sorted(members)))
     how = draw(st.sampled_from(("edits", "array", "drop", "json", "json")))
     if how == "json" and name == "meta.npy":
@@ -546,8 +607,16 @@ def member_mutation(draw: st.DrawFn, raw: bytes) -> bytes:
         del members[name]
     else:
         members[name] = apply_edits(members[name], draw(EDITS))
+    return rezip(members, draw(st.sampled_from((zipfile.ZIP_DEFLATED, zipfile.ZIP_STORED))))
+
+
+def unzip(raw: bytes) -> dict[str, bytes]:
+    with zipfile.ZipFile(io.BytesIO(raw)) as zf:
+        return {name: zf.read(name) for name in zf.namelist()}
+
+
+def rezip(members: dict[str, bytes], method: int = zipfile.ZIP_DEFLATED) -> bytes:
     buf = io.BytesIO()
-    method = draw(st.sampled_from((zipfile.ZIP_DEFLATED, zipfile.ZIP_STORED)))
     with zipfile.ZipFile(buf, "w", method) as zf:
         for key, value in members.items():
             zf.writestr(key, value)
@@ -572,7 +641,7 @@ def _write_trajectory(tmp: str, raw: bytes) -> Path:
     return folder
 
 
-@budget(150)
+@budget(200)
 @given(data=st.data())
 def test_damaged_trajectory_files_load_or_fail_in_one_line(trajectory, data):
     raw = data.draw(trajectory_bytes(trajectory.read_bytes()))
@@ -599,6 +668,20 @@ def test_animate_of_damaged_trajectory_files_runs_or_fails_in_one_line(trajector
             assert status == 0, err
 
 
+def test_a_trajectory_with_an_unbalanced_npy_header_fails_in_one_line(trajectory):
+    """Found: numpy's npy header parser raises tokenize.TokenError for an unbalanced
+    bracket, which load_trajectory let through (a traceback from animate)."""
+    members = unzip(trajectory.read_bytes())
+    members["pos.npy"] = members["pos.npy"].replace(b"'shape': (", b"'shape': ((", 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = _write_trajectory(tmp, rezip(members))
+        with pytest.raises(FileFormatError) as info:
+            load_trajectory(folder / "trajectories.npz")
+        one_line(info.value)
+        status, out, err = run_cli(["animate", str(folder), "--out", f"{tmp}/x.gif", "--quiet"])
+        assert check_outcome(status, out, err) is not None
+
+
 # --- 4. dataset stores ------------------------------------------------------------------
 
 
@@ -614,9 +697,7 @@ def store(tmp_path_factory) -> Path:
 
 def chunk_files(store: Path) -> list[str]:
     """Store-relative paths of every chunk file (``labels/c/0/0/0/0``, ``done/c/1``)."""
-    return sorted(
-        str(p.relative_to(store)) for p in store.glob("*/c/**/*") if p.is_file()
-    )
+    return sorted(str(p.relative_to(store)) for p in store.glob("*/c/**/*") if p.is_file())
 
 
 def test_the_fuzzed_store_has_the_files_expected(store):
@@ -661,7 +742,7 @@ def _read(ds: Any, array: str) -> bool:
     return True
 
 
-@budget(40)
+@budget(60)
 @given(data=st.data())
 def test_a_damaged_chunk_is_named_by_verify_and_refused_on_read(store, data):
     name, raw = data.draw(chunk_damage(store))

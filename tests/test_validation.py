@@ -269,9 +269,11 @@ def test_check_output_file_and_dir_accept_good_paths(here):
 
 
 def test_huge_time_is_refused_for_memory(here, no_work, capsys):
-    line = fails(capsys, ["simulate", "basic", "--time", "1e9", "--out", "o"], "of memory")
-    assert "3333333334 control steps" in line and "available" in line
+    line = fails(capsys, ["simulate", "basic", "--time", "1e8", "--out", "o"], "of memory")
+    assert "333333334 control steps" in line and "available" in line
     assert not Path("o").exists()
+    # Beyond int32 control steps the count itself is refused.
+    fails(capsys, ["simulate", "basic", "--time", "1e9", "--out", "o"], "control steps")
 
 
 def test_a_billion_agents_is_refused_for_memory(here, no_work, capsys):
@@ -364,7 +366,7 @@ def test_dnc_refuses_flocks_smaller_than_its_neighbourhood(here, model, capsys):
         (["--set", "cmpc.step=0"], "cmpc.step must be positive"),
         (["--set", "dmpc.omega=1e30"], "dmpc.omega must be in [0, 1e+15]"),
         (["--set", "cmpc.lam=-1"], "cmpc.lam must be in [0, 1e+15]"),
-        (["--set", "dmpc.r=0"], "dmpc.r must be positive"),
+        (["--set", "dmpc.r=0"], "dmpc.r must be at least 0.001"),
         (["--set", "runs=2.5"], "runs expects an integer, got '2.5'"),
         (["--set", "cmpc.warm_start=maybe"], "cmpc.warm_start expects true or false"),
         (["--model", "garbage/path"], "--model is only for controller dnc, not 'reynolds'"),

@@ -52,6 +52,8 @@ LONG_SECONDS = 600.0
 _CMPC_PAIR_SECONDS = 6.5e-7
 _DMPC_AGENT_SECONDS = 7e-5
 _LOCAL_AGENT_SECONDS = 2e-5
+_QUAD_SUBSTEP_SECONDS = 2e-8
+"""Rough seconds of one quadrotor inner step (PID + RK4) per agent, vectorised."""
 _DEFAULT_ITERATION_HORIZON = 150.0
 
 
@@ -129,6 +131,14 @@ def step_seconds(cfg: RunConfig, flocks: int | None = None) -> float:
     """Rough CPU seconds of one control step of ``cfg.controller`` over ``flocks`` flocks."""
     b = cfg.runs if flocks is None else flocks
     n = cfg.scenario.agents
+    plant = 0.0
+    if cfg.plant.kind == "quadrotor":
+        # eta time steps of quad.substeps PID + RK4 inner steps per agent.
+        plant = b * n * cfg.plant.eta * cfg.plant.quad.substeps * _QUAD_SUBSTEP_SECONDS
+    return plant + _controller_seconds(cfg, b, n)
+
+
+def _controller_seconds(cfg: RunConfig, b: int, n: int) -> float:
     if cfg.controller in ("cmpc", "dmpc"):
         m = cfg.cmpc if cfg.controller == "cmpc" else cfg.dmpc
         work = m.iterations * m.horizon / _DEFAULT_ITERATION_HORIZON

@@ -288,6 +288,12 @@ class RunConfig:
         return math.ceil(round(self.time / self.plant.control_dt, 9))
 
 
+MAX_INT = 2**31 - 1
+"""Largest integer config value (JAX's int32 loop counters and sizes)."""
+MIN_RADIUS = 1e-3
+"""Smallest MPC separation radius r: 1 / r^2 overflows float32 below about 1e-19, and
+nothing physical in the flock is smaller than a millimetre."""
+
 MAX_WEIGHT = 1e15
 """Largest MPC objective weight (omega, rho, omega_t, lam). The objective and Adam's
 squared gradients are float32 (largest 3.4e38): beyond about 1e16 a weight overflows
@@ -319,6 +325,12 @@ def _check_fields(obj: Any, where: str = "") -> None:
         elif typ is int:
             if isinstance(value, bool) or not isinstance(value, numbers.Integral):
                 raise ConfigError(f"{path} must be an integer, got {value!r}")
+            if abs(value) > MAX_INT:
+                # Counts become int32 loop lengths and array sizes inside JAX.
+                # (str() of a huge int is itself refused by Python beyond 4300 digits)
+                bits = int(value).bit_length()
+                shown = str(value) if bits <= 64 else f"an integer of {bits} bits"
+                raise ConfigError(f"{path} must be at most {MAX_INT} in size, got {shown}")
         elif typ is bool:
             if not isinstance(value, bool):
                 raise ConfigError(f"{path} must be true or false, got {value!r}")
@@ -348,8 +360,8 @@ def _check_mpc(name: str, m: MPCConfig) -> None:
                 f"{name}.{weight} must be in [0, {MAX_WEIGHT:g}] (float32 overflows "
                 f"beyond), got {value!r}"
             )
-    if not m.r > 0:
-        raise ConfigError(f"{name}.r must be positive (inf: no cutoff), got {m.r!r}")
+    if not m.r >= MIN_RADIUS:
+        raise ConfigError(f"{name}.r must be at least {MIN_RADIUS:g} (inf: no cutoff), got {m.r!r}")
     if not m.step > 0:
         raise ConfigError(f"{name}.step must be positive, got {m.step!r}")
     if not 0 < m.decay <= 1:
@@ -381,6 +393,8 @@ def validate(cfg: RunConfig) -> RunConfig:
         "plant.amax": p.amax,
         "scenario.dmin": s.dmin,
         "scenario.r": s.r,
+        "scenario.dpred_min": s.dpred_min,
+        "scenario.target_radius": s.target_radius,
     }
     for name, value in positive.items():
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -400,8 +414,19 @@ def validate(cfg: RunConfig) -> RunConfig:
         raise ConfigError(f"scenario.obstacles must be >= 0, got {s.obstacles}")
     if s.box < 0:
         raise ConfigError(f"scenario.box must be positive, or 0 for automatic, got {s.box!r}")
+    # Speeds; -0.0 would pass a comparison with 0.0 but not numpy's uniform(low, high).
+    if math.copysign(1.0, s.vel_low) < 0 or math.copysign(1.0, s.vel_high) < 0:
+        raise ConfigError(
+            f"scenario.vel_low and vel_high are speeds (>= 0), got {s.vel_low!r}, {s.vel_high!r}"
+        )
     if s.vel_high < s.vel_low:
         raise ConfigError("scenario.vel_high must be >= scenario.vel_low")
+    steps = cfg.time / p.control_dt
+    if not (math.isfinite(steps) and 1 <= math.ceil(round(steps, 9)) <= MAX_INT):
+        raise ConfigError(
+            f"time / (eta * dt) must give 1 to {MAX_INT} control steps, got {steps:.3g} "
+            f"(time {cfg.time!r}, eta {p.eta}, dt {p.dt!r})"
+        )
     _check_mpc("cmpc", cfg.cmpc)
     _check_mpc("dmpc", cfg.dmpc)
     if cfg.reynolds.neighbors < 1:

@@ -24,6 +24,7 @@ import re
 import secrets
 import socket
 import time
+import tokenize
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -60,6 +61,8 @@ _ERRORS = (
     RuntimeError,  # an encrypted archive member
     OverflowError,
     MemoryError,
+    SyntaxError,  # a mangled .npy header (NumPy parses it as a Python literal)
+    tokenize.TokenError,  # ... or cannot even tokenize it
 )
 """What zipfile and NumPy's npy reader raise on damaged input."""
 
