@@ -115,3 +115,30 @@ def test_chromium_renders_report(report, tmp_path):
     assert px.std() > 5.0  # not blank: text, tables and figures
     assert (px < 100).mean() > 0.005  # some dark pixels (text)
     assert load_evaluation(report[1].out)["rows"]["reynolds"]["runs"] == 2
+
+
+def test_seeded_models_get_their_across_seed_mean_and_sd():
+    """Rows NAME-s0, NAME-s1, ... make one row of mean and SD over the seeds; a single
+    seed or an unseeded label makes none."""
+    from neuroflock.workflows.report import _seed_table, seed_groups
+
+    def row(d, vc):
+        return {
+            "final_diameter_mean": d,
+            "final_vc_mean": vc,
+            "ic_rate": 0.0,
+            "components_final_mean": 1.0,
+        }
+
+    rows = {
+        "cmpc": row(22.0, 0.03),
+        "dnc-basic-dnn-s0": row(23.0, 0.01),
+        "dnc-basic-dnn-s1": row(24.0, 0.02),
+        "dnc-basic-dnn-s2": row(25.0, 0.03),
+        "dnc-basic-lstm-s0": row(26.0, 0.02),
+    }
+    groups = seed_groups(rows)
+    assert list(groups) == ["dnc-basic-dnn"] and len(groups["dnc-basic-dnn"]) == 3
+    html_ = _seed_table("Table I", {"rows": rows})
+    assert "dnc-basic-dnn" in html_ and "24.0000" in html_ and "1.0000" in html_  # mean, SD
+    assert "lstm" not in html_ and _seed_table("T", {"rows": {"cmpc": rows["cmpc"]}}) == ""

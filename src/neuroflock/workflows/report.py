@@ -11,9 +11,12 @@ from __future__ import annotations
 import base64
 import html
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from neuroflock.core.io import write_text
 from neuroflock.core.version import __version__
@@ -197,6 +200,49 @@ def _flocking_table(key: str, ev: dict[str, Any], title: str) -> str:
     return f"<h3>{html.escape(title)}</h3><table>{head}{''.join(body)}</table>"
 
 
+SEED_SUFFIX = re.compile(r"^(?P<model>.+)-s(?P<seed>\d+)$")
+"""A model trained with several seeds is labelled ``NAME-sK`` (reproduce's model_names)."""
+SEED_METRICS = (
+    ("final_diameter_mean", "diameter"),
+    ("final_vc_mean", "VC"),
+    ("ic_rate", "IC rate"),
+    ("components_final_mean", "components"),
+)
+
+
+def seed_groups(rows: dict[str, dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Rows of one model over its training seeds, by the label without ``-sK``; only
+    models with at least two seeds."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for label, row in rows.items():
+        m = SEED_SUFFIX.match(label)
+        if m:
+            groups.setdefault(m.group("model"), []).append(row)
+    return {k: v for k, v in groups.items() if len(v) > 1}
+
+
+def _seed_table(title: str, ev: dict[str, Any]) -> str:
+    """Mean and SD over training seeds of each seeded DNC's row ('' if none)."""
+    groups = seed_groups(ev["rows"])
+    if not groups:
+        return ""
+    head = "<tr><th>Model</th><th>seeds</th>" + "".join(
+        f"<th>{html.escape(name)}: mean</th><th>SD</th>" for _, name in SEED_METRICS
+    )
+    body = []
+    for label, rows in groups.items():
+        cells = []
+        for key, _ in SEED_METRICS:
+            v = np.array([float(r[key]) for r in rows])
+            cells.append(f"<td>{_num(v.mean(), rate=key == 'ic_rate')}</td>")
+            cells.append(f"<td>{_num(v.std(ddof=1), rate=key == 'ic_rate')}</td>")
+        body.append(f"<tr><td>{html.escape(label)}</td><td>{len(rows)}</td>{''.join(cells)}</tr>")
+    return (
+        f"<h3>{html.escape(title)}: across training seeds</h3><table>{head}</tr>"
+        f"{''.join(body)}</table>"
+    )
+
+
 def _collision_table(evals: dict[str, dict[str, Any]]) -> str:
     head = (
         "<tr><th>Model</th><th>IC count</th><th>IC rate</th><th>OC count</th>"
@@ -274,6 +320,7 @@ def write_report(
     for key, title in titles.items():
         if key in loaded:
             parts.append(_flocking_table(key, loaded[key], title))
+            parts.append(_seed_table(title, loaded[key]))
     if any(k in loaded for k in ("collision", "obstacles", "predator")):
         parts.append(_collision_table(loaded))
     for key in ("obstacles_m10",):
