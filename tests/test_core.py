@@ -278,3 +278,24 @@ def test_trajectory_layout(reynolds_runs):
     assert traj.acc.shape == (8, k, 30, 2)
     assert traj.control_pos().shape == (8, k + 1, 30, 2)
     assert np.all(np.linalg.norm(traj.acc, axis=-1) <= cfg.plant.amax * (1 + 1e-6))
+
+
+def test_progress_bars_redraw_rarely_into_a_log():
+    """A bar written to a file (not a terminal) redraws every 30 s, not 10 times a
+    second; on a terminal tqdm's own interval stays."""
+    import io
+
+    from neuroflock.core.progress import LOG_INTERVAL, progress_bar
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    log = io.StringIO()
+    with progress_bar(total=1000, file=log) as bar:
+        for _ in range(1000):
+            bar.update(1)
+        assert bar.mininterval == LOG_INTERVAL
+    assert log.getvalue().count("\r") <= 3  # first draw, final draw
+    with progress_bar(total=10, file=Tty()) as bar:
+        assert bar.mininterval < 1

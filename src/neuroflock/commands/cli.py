@@ -12,8 +12,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
-
 from neuroflock.api import save_result, simulate
 from neuroflock.commands import data, evaluate, learn
 from neuroflock.commands.common import (
@@ -28,6 +26,7 @@ from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import load_trajectory
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir, check_output_file
+from neuroflock.core.progress import progress_bar
 from neuroflock.core.version import __version__
 from neuroflock.scenarios import get_scenario, scenario_names
 from neuroflock.viz.animate import MAX_FRAMES, animate, frame_steps
@@ -42,7 +41,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     # Before the work: a bad --out must not cost the simulation.
     check_output_dir(args.out, est.disk)
     with folder_lock(args.out, what="simulate"):
-        with tqdm(
+        with progress_bar(
             total=cfg.control_steps,
             desc=f"{cfg.scenario.name}/{cfg.controller}",
             unit="step",

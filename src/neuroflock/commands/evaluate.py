@@ -7,6 +7,7 @@ import dataclasses
 import inspect
 import sys
 from collections.abc import Callable
+from typing import Any
 
 from neuroflock.api import check_config
 from neuroflock.commands.common import build_config, check_budget, check_controller, scenario_help
@@ -15,6 +16,7 @@ from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir
+from neuroflock.core.progress import progress_bar
 from neuroflock.scenarios import scenario_of
 from neuroflock.workflows.compare_plants import compare_plants, markdown
 from neuroflock.workflows.evaluate import (
@@ -91,7 +93,6 @@ def _plan(
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
 
     if args.model is not None:
         raise ConfigError("evaluate takes its models in --controllers dnc:MODEL, not --model")
@@ -121,12 +122,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             print(markdown(comp.table), end="")
             print(f"wrote {args.out}/fig5.png")
         return 0
-    bars: list[tqdm] = []
+    bars: list[Any] = []
 
     def progress(label: str) -> Callable[[int], None]:
         for bar in bars:
             bar.close()
-        bar = tqdm(
+        bar = progress_bar(
             total=cfg.control_steps, desc=label, unit="step", file=sys.stderr, disable=args.quiet
         )
         bars.append(bar)

@@ -40,8 +40,8 @@ from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
-from tqdm.auto import tqdm
 
+from neuroflock.core.progress import progress_bar
 from neuroflock.core.trajectory import Trajectory
 from neuroflock.scenarios.obstacles import bounding_radius
 
@@ -467,7 +467,7 @@ def animate(
         with matplotlib.rc_context({**rc, "savefig.bbox": None}):
             writer.setup(renderer.fig, str(tmp), dpi)
             try:
-                with tqdm(
+                with progress_bar(
                     total=len(steps),
                     desc=f"animate {out.name}",
                     unit="frame",

@@ -85,6 +85,7 @@ from neuroflock.controllers import make_controller
 from neuroflock.core.config import RunConfig, from_dict, to_dict
 from neuroflock.core.errors import ConfigError, FileFormatError, NeuroflockError
 from neuroflock.core.locks import folder_lock
+from neuroflock.core.progress import progress_bar
 from neuroflock.core.version import __version__
 from neuroflock.learning.features import (
     DEFAULT_NEIGHBORS,
@@ -838,9 +839,8 @@ def _check(cfg: RunConfig, chunk_runs: int, workers: int, encoding: str, neighbo
 
 @contextlib.contextmanager
 def _progress_bar(enabled: bool, total: int, done: int, desc: str) -> Iterator[Any]:
-    from tqdm import tqdm
 
-    with tqdm(
+    with progress_bar(
         total=total,
         initial=done,
         desc=desc,

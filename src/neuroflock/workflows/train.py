@@ -62,6 +62,7 @@ import optax
 
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.io import atomic_path
+from neuroflock.core.progress import progress_bar
 from neuroflock.learning import models
 from neuroflock.learning.modelio import ModelSpec, Normalizer, TrainedModel, param_count, save_model
 
@@ -557,9 +558,7 @@ def fit(
     budget = cfg.budget_seconds()
     stopped = "epochs"
 
-    from tqdm import tqdm
-
-    bar = tqdm(
+    bar = progress_bar(
         total=cfg.epochs,
         initial=state["epoch"],
         desc=f"train {spec.arch}",
