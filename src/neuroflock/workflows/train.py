@@ -110,9 +110,9 @@ class TrainConfig:
     eval_chunk: int = 8192
     """Samples (windows) per chunk when evaluating the validation loss."""
     epoch_steps: int = 0
-    """Optimiser steps per epoch, their minibatches drawn without replacement from the
-    whole training set (a new permutation per pass); 0: one pass over the training set.
-    Set, an epoch costs the same however much data DAgger has gathered."""
+    """Optimiser steps per epoch, their minibatches drawn uniformly (with replacement)
+    from the whole training set; 0: one pass over the training set. Set, an epoch costs
+    the same however much data DAgger has gathered."""
     val_max: int = 0
     """At most this many validation samples (a seeded subset; LSTM: ``val_max // window``
     windows); 0: all of them. Bounds the cost of each epoch's validation pass."""
@@ -222,13 +222,17 @@ class Adam:
 def _minibatches(key: jax.Array, total: int, batch: int, steps: int) -> jax.Array:
     """Sample indices ``(steps, b)`` into ``total`` units, ``b = min(batch, total)``.
 
-    ``steps`` 0: one pass (``total // b`` minibatches, the remainder left out). Else
-    exactly ``steps`` minibatches from as many seeded permutations as they need, so
-    no unit repeats before every unit was drawn once.
+    ``steps`` 0: one pass (a permutation: ``total // b`` minibatches, the remainder left
+    out). ``steps`` minibatches that fit in the data: drawn uniformly with replacement,
+    at a cost independent of ``total`` (a permutation of DAgger's aggregate, millions of
+    samples, took longer than the steps themselves: 13 s for 8.4 M samples on one core).
+    More than the data hold: whole permutations, concatenated.
     """
     b = min(batch, total)
     if not steps:
         return jax.random.permutation(key, total)[: (total // b) * b].reshape(-1, b)
+    if steps * b <= total:
+        return jax.random.randint(key, (steps, b), 0, total)
     passes = -(-steps * b // total)
     perms = [jax.random.permutation(k, total) for k in jax.random.split(key, passes)]
     return jnp.concatenate(perms)[: steps * b].reshape(steps, b)
