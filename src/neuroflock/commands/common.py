@@ -27,6 +27,7 @@ from neuroflock.core.paths import check_output_dir
 from neuroflock.learning.features import DEFAULT_NEIGHBORS, feature_size
 from neuroflock.learning.modelio import load_model
 from neuroflock.scenarios import scenario_names, scenario_of
+from neuroflock.workflows.dataset import check_request
 
 
 class Parser(argparse.ArgumentParser):
@@ -170,27 +171,19 @@ def check_generate(
     *,
     chunk_runs: int,
     workers: int = 1,
+    encoding: str = "relative",
     neighbors: int = DEFAULT_NEIGHBORS,
 ) -> Path:
     """Every check of ``neuroflock generate`` that must come before the store exists.
 
-    Chunk and worker counts, enough agents for the features' ``neighbors``, the memory
+    Those of :func:`~neuroflock.workflows.dataset.check_request` (chunk and worker
+    counts, encoding, enough agents for the features' ``neighbors``), then the memory
     of a chunk per worker, a warning for a long run, and the output folder (created,
     probed, free space for the whole store unless it is resumed). ``workers``: the
     processes on this machine (1 when the chunks run on a remote Ray cluster).
     Returns the folder.
     """
-    if chunk_runs < 1:
-        raise ConfigError(f"--chunk-runs must be at least 1, got {chunk_runs}")
-    if workers < 1:
-        raise ConfigError(f"--workers must be at least 1, got {workers}")
-    if neighbors < 1:
-        raise ConfigError(f"the features need at least 1 neighbour, got {neighbors}")
-    if cfg.scenario.agents < neighbors + 1:
-        raise ConfigError(
-            f"the features need {neighbors} neighbours: scenario.agents must be at least "
-            f"{neighbors + 1}, got {cfg.scenario.agents}"
-        )
+    check_request(cfg, chunk_runs, workers, encoding, neighbors)
     est = check_budget(
         generate_estimate(cfg, chunk_runs=chunk_runs, workers=workers, neighbors=neighbors)
     )

@@ -97,7 +97,12 @@ def cmd_generate(args: argparse.Namespace) -> int:
     # (created, probed, free space). A remote Ray cluster's memory is not this machine's.
     local = args.workers if args.ray in (None, "local") else 1
     check_generate(
-        cfg, args.out, chunk_runs=args.chunk_runs, workers=local, neighbors=args.neighbors
+        cfg,
+        args.out,
+        chunk_runs=args.chunk_runs,
+        workers=local,
+        encoding=args.encoding,
+        neighbors=args.neighbors,
     )
     t0 = time.perf_counter()
     out = generate(

@@ -819,15 +819,19 @@ def _prepare(
     return _open_group(out, mode="r+")
 
 
-def _check(cfg: RunConfig, chunk_runs: int, workers: int, encoding: str, neighbors: int) -> None:
+def check_request(
+    cfg: RunConfig, chunk_runs: int, workers: int, encoding: str, neighbors: int
+) -> None:
+    """ConfigError (one line) unless :func:`generate` can make the store asked for: the
+    config, encoding, chunk and worker counts, and enough agents for ``neighbors``."""
 
     check_config(cfg)
     if encoding not in ENCODINGS:
         raise ConfigError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
     if chunk_runs < 1:
-        raise ConfigError(f"chunk_runs must be at least 1, got {chunk_runs}")
+        raise ConfigError(f"--chunk-runs must be at least 1, got {chunk_runs}")
     if workers < 1:
-        raise ConfigError(f"workers must be at least 1, got {workers}")
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
     if neighbors < 1:
         raise ConfigError(f"the features need at least 1 neighbour, got {neighbors}")
     if cfg.scenario.agents < neighbors + 1:
@@ -891,7 +895,7 @@ def generate(
       else, or a store made with another config.
     """
     cfg = dataclasses.replace(cfg, controller="cmpc")
-    _check(cfg, chunk_runs, workers, encoding, neighbors)
+    check_request(cfg, chunk_runs, workers, encoding, neighbors)
     if ray_address is not None:
         _import_ray(ray_address)  # fail before any work when Ray is missing
     out = Path(out).absolute()
