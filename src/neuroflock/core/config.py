@@ -422,7 +422,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     if s.vel_high < s.vel_low:
         raise ConfigError("scenario.vel_high must be >= scenario.vel_low")
     steps = cfg.time / p.control_dt
-    if not (math.isfinite(steps) and 1 <= math.ceil(round(steps, 9)) <= MAX_INT):
+    # RunConfig.control_steps rounds up; it overflows on an infinite ratio, so test that first.
+    if not (math.isfinite(steps) and 1 <= cfg.control_steps <= MAX_INT):
         raise ConfigError(
             f"time / (eta * dt) must give 1 to {MAX_INT} control steps, got {steps:.3g} "
             f"(time {cfg.time!r}, eta {p.eta}, dt {p.dt!r})"
