@@ -9,6 +9,6 @@ if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 \
     && [ "$(id -u)" = 0 ]; then
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
 fi
-.venv/bin/ruff check src tests benchmarks studies examples
-.venv/bin/ruff format --check src tests benchmarks studies examples
+.venv/bin/ruff check src tests benchmarks studies examples scripts
+.venv/bin/ruff format --check src tests benchmarks studies examples scripts
 .venv/bin/python -m pytest "$@"

@@ -201,7 +201,9 @@ def scenario_help() -> str:
 def add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="TOML config file; flags override its fields")
     p.add_argument("--controller", help="reynolds | cmpc | dmpc | dnc")
-    p.add_argument("--model", help="trained model folder (controller dnc)")
+    p.add_argument(
+        "--model", help="trained model folder, or a shipped model name (see: neuroflock models)"
+    )
     p.add_argument("--agents", type=int, help="agents per flock (default 30)")
     p.add_argument("--obstacles", type=int, help="obstacles (scenario obstacles, default 5)")
     p.add_argument("--runs", type=int, help="flocks simulated side by side (default 1)")

@@ -445,7 +445,7 @@ def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
                 _as_int_list(data[key], f"data.{key}")
         if "path" in data and not isinstance(data["path"], str):
             raise _SchemaError("data.path", f"must be a string, got {_type_name(data['path'])}")
-    for key in ("training", "metrics"):
+    for key in ("training", "metrics", "provenance", "held_out"):
         if key in doc:
             _as_dict(doc[key], key)
     for key in ("history", "dagger"):
@@ -547,6 +547,51 @@ def _nearby_model(folder: Path) -> str:
     return ""
 
 
+# Trained models that ship with the package: learning/shipped/NAME/{model.json,
+# weights.safetensors}, read through importlib.resources so they travel with a wheel.
+SHIPPED_PACKAGE = "neuroflock.learning"
+SHIPPED_DIR = "shipped"
+
+
+def shipped_root() -> Path:
+    """The folder holding the shipped model folders (inside the installed package)."""
+    from importlib.resources import files
+
+    return Path(str(files(SHIPPED_PACKAGE) / SHIPPED_DIR))
+
+
+def shipped_models() -> dict[str, Path]:
+    """Shipped model name -> its folder, sorted by name (empty if none ship)."""
+    root = shipped_root()
+    if not root.is_dir():
+        return {}
+    return {p.name: p for p in sorted(root.iterdir()) if (p / META_FILE).is_file()}
+
+
+def resolve_model(path: str | Path) -> Path:
+    """The model folder ``path`` names: the path itself when it exists (a path always
+    wins), else the shipped model of that name (``basic-dnn``), else ``path`` unchanged
+    (so that reading it fails with the usual message and its hint)."""
+    folder = Path(path)
+    if folder.exists():
+        return folder
+    text = str(path)
+    if "/" not in text and "\\" not in text:
+        shipped = shipped_models().get(text)
+        if shipped is not None:
+            return shipped
+    return folder
+
+
+def _shipped_hint(folder: Path) -> str:
+    """For a missing bare name: the shipped names, so a typo shows what exists."""
+    text = str(folder)
+    if folder.exists() or "/" in text:
+        return ""
+    names = list(shipped_models())
+    return f" and no shipped model has that name (shipped: {', '.join(names)})" if names else ""
+
+
 def read_meta(path: str | Path) -> dict[str, Any]:
     """The parsed and schema-checked ``model.json`` of the model folder ``path``.
 
@@ -554,11 +599,12 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     (:data:`MAX_JSON_DEPTH`); then :func:`check_meta`. Any problem is a
     FileFormatError naming the file (and the field).
     """
-    folder = Path(path)
+    folder = resolve_model(path)
     meta_path = folder / META_FILE
     if not folder.is_dir() or not meta_path.is_file():
         raise FileFormatError(
-            f"{str(folder)!r} is not a model folder (no {META_FILE}){_nearby_model(folder)}"
+            f"{str(folder)!r} is not a model folder (no {META_FILE})"
+            f"{_shipped_hint(folder) or _nearby_model(folder)}"
         )
     doc = loads_json(_read_capped(meta_path, MAX_META_BYTES), str(meta_path), MAX_JSON_DEPTH)
     check_meta(doc, str(meta_path))
@@ -671,7 +717,7 @@ def load_model(path: str | Path) -> TrainedModel:
     (:func:`_read_weights`) before any tensor is built. Nothing in either file is
     executed or unpickled.
     """
-    folder = Path(path)
+    folder = resolve_model(path)
     doc = read_meta(folder)
     where = str(folder)
     spec, x_norm, y_norm = _check_doc(doc)  # checked by read_meta: cannot raise here

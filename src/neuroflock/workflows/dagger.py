@@ -136,6 +136,9 @@ def dagger(
     val_runs = list(model.meta["data"]["val_runs"])
     next_run = max(run_ids) + 1 if run_ids else base.first_run + base.runs
     tag = _fingerprint(model, cfg, runs)
+    base_wall = (model.meta.get("provenance") or {}).get("training_wall_seconds")
+    if base_wall is None:
+        base_wall = (model.meta.get("metrics") or {}).get("wall_seconds")
     kept = _kept_rounds(Path(out) / ROUNDS_DIR, tag, fresh) if out is not None else []
     history = []
     for r in range(rounds):
@@ -196,7 +199,17 @@ def dagger(
                 f"retrained val MSE {m['val_mse']:.4g}",
                 flush=True,
             )
-    model = dataclasses.replace(model, meta={**model.meta, "dagger": history})
+    meta_out = {**model.meta, "dagger": history}
+    if "provenance" in model.meta:
+        # The whole training's wall time: the first fit's plus every round's (labelling
+        # and retraining), the figure the report and `neuroflock models` quote.
+        first = float(base_wall or 0.0)
+        total = first + sum(float(e["wall_seconds"]) for e in history)
+        meta_out["provenance"] = {
+            **model.meta["provenance"],
+            "training_wall_seconds": round(total, 2),
+        }
+    model = dataclasses.replace(model, meta=meta_out)
     if out is not None:
         save_model(out, model)
     return model

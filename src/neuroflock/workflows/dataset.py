@@ -67,7 +67,6 @@ import json
 import multiprocessing
 import os
 import shutil
-import subprocess
 import sys
 import threading
 import time
@@ -86,7 +85,7 @@ from neuroflock.core.config import RunConfig, from_dict, to_dict
 from neuroflock.core.errors import ConfigError, FileFormatError, NeuroflockError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.progress import progress_bar
-from neuroflock.core.version import __version__
+from neuroflock.core.version import __version__, git_commit
 from neuroflock.learning.features import (
     DEFAULT_NEIGHBORS,
     ENCODINGS,
@@ -205,38 +204,6 @@ def _layout_from_meta(meta: dict[str, Any]) -> Layout:
 
 
 # ----------------------------------------------------------------------------- metadata
-
-
-def git_commit() -> str | None:
-    """``git rev-parse HEAD`` of the source checkout this package runs from, else None.
-
-    Only a source checkout counts (the folder three levels above this file holds
-    ``.git`` and ``pyproject.toml``), so an installed copy never reports the commit
-    of an unrelated repository around it.
-    """
-    here = Path(__file__).resolve()
-    # src/neuroflock/workflows/dataset.py in a checkout; an installed copy may sit fewer
-    # than four folders deep, or in site-packages with no .git/src beside it.
-    root = here.parents[3] if len(here.parents) > 3 else here.parent
-    if not (
-        (root / ".git").exists()
-        and (root / "pyproject.toml").is_file()
-        and (root / "src" / "neuroflock" / here.parent.name / here.name).is_file()
-    ):
-        return None
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=False,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and len(commit) == 40 else None
 
 
 def _plain(data: Any) -> Any:
@@ -1169,6 +1136,8 @@ class Dataset:
         self.target = StoreArray("target", group["target"], self)
         if not self._files.checksums:
             _warn_no_records(self.path)
+        # Recorded by training as the data's identity (model.json provenance).
+        self.meta = {**meta, "fingerprint": self.fingerprint()}
 
     def _check_file(self, name: str, chunk: int) -> None:
         """FileFormatError unless ``name``'s file of ``chunk`` is safe to decode."""
@@ -1181,6 +1150,22 @@ class Dataset:
             raise FileFormatError(damage_message(self.path, [bad]))
         if done and self._files.checksums:
             self._verified.add((name, chunk))  # unfinished chunks may still change
+
+    def fingerprint(self) -> str:
+        """A hex BLAKE2b-256 of the store's identity: its config and every chunk's record.
+
+        Two stores with the same fingerprint hold the same bytes (each chunk record is
+        the size and checksum of every array file of the chunk); reading it costs
+        (chunks, arrays, 40) bytes, not the data. A store from before the records gets a
+        fingerprint of its config and done marks only, prefixed ``config-only:``.
+        """
+        h = hashlib.blake2b(digest_size=32)
+        h.update(json.dumps(_plain(self.meta.get("config")), sort_keys=True).encode())
+        h.update(np.asarray(self._group[MARKER][:], np.uint8).tobytes())
+        if not self._files.checksums:
+            return "config-only:" + h.hexdigest()
+        h.update(np.asarray(self._group[INTEGRITY][:], np.uint8).tobytes())
+        return h.hexdigest()
 
     def verify(self, full: bool = True) -> list[Damage]:
         """Check every done chunk's files: ``full`` sizes and checksums, else sizes.

@@ -48,6 +48,7 @@ import functools
 import hashlib
 import json
 import math
+import shlex
 import sys
 import time
 from collections.abc import Callable
@@ -63,6 +64,7 @@ import optax
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.io import atomic_path
 from neuroflock.core.progress import progress_bar
+from neuroflock.core.version import __version__, git_commit
 from neuroflock.learning import models
 from neuroflock.learning.modelio import ModelSpec, Normalizer, TrainedModel, param_count, save_model
 
@@ -360,11 +362,31 @@ def _fingerprint(
     h = hashlib.sha256()
     h.update(json.dumps([fields, dataclasses.asdict(spec)], sort_keys=True).encode())
     # The data's location is not its identity: a moved dataset still resumes.
-    meta = {k: v for k, v in meta.items() if k != "path"}
+    # Nor is its fingerprint a new fact (it hashes the same bytes): models begun before
+    # it was recorded still resume.
+    meta = {k: v for k, v in meta.items() if k not in ("path", "fingerprint")}
     h.update(json.dumps(_jsonable(meta), sort_keys=True, default=str).encode())
     h.update(str(shape).encode())
     h.update(np.ascontiguousarray(sample).tobytes())
     return h.hexdigest()[:16]
+
+
+def provenance(meta: dict[str, Any], cfg: TrainConfig, wall_seconds: float) -> dict[str, Any]:
+    """Where a model comes from, for its ``model.json``: the command line of the process
+    that trained it, the git commit of the code (None outside a checkout), the dataset's
+    fingerprint (``Dataset.fingerprint``) and seed(s), the training seed, and the
+    training wall time in seconds (this fit; DAgger adds its rounds')."""
+    seeds = meta.get("seeds") or []
+    blocks = [seeds] if isinstance(seeds, dict) else list(seeds)
+    return {
+        "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "git_commit": git_commit(),
+        "package_version": __version__,
+        "dataset_fingerprint": meta.get("fingerprint"),
+        "data_seed": sorted({int(b["seed"]) for b in blocks if isinstance(b, dict)}),
+        "training_seeds": [int(cfg.seed)],
+        "training_wall_seconds": round(wall_seconds, 2),
+    }
 
 
 def _jsonable(x: Any) -> Any:
@@ -649,6 +671,7 @@ def fit(
                 **({"dagger_rounds": meta["dagger_rounds"]} if "dagger_rounds" in meta else {}),
             },
             "training": {**dataclasses.asdict(cfg), "parameters": param_count(spec)},
+            "provenance": provenance(meta, cfg, float(metrics["wall_seconds"])),
             "metrics": metrics,
             "history": history,
         },

@@ -1,0 +1,130 @@
+"""Copy a trained model into the package (src/neuroflock/learning/shipped/NAME) with its
+provenance and held-out figures in model.json.
+
+    python scripts/ship_model.py runs/report-paper/models/collision-dnn-s0/model \
+        collision-dnn --eval runs/report-paper/eval/collision
+
+Only model.json and weights.safetensors are shipped (no checkpoint, no DAgger rounds);
+the per-epoch history is dropped (it stays in the source folder). ``--eval`` names an
+evaluation folder (``neuroflock evaluate`` or a reproduce stage) holding the model's row
+and CMPC's: their final diameter, VC, IC/OC/PC rates and runs become ``held_out``.
+Provenance the training did not record (models trained before it did) comes from the
+flags: ``--command``, ``--git-commit``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from neuroflock.core.io import write_json
+from neuroflock.learning.modelio import META_FILE, WEIGHTS_FILE, load_model, read_meta
+from neuroflock.workflows.dataset import open_dataset
+
+SHIPPED = Path(__file__).resolve().parents[1] / "src" / "neuroflock" / "learning" / "shipped"
+
+
+def _row(rows: dict[str, Any], label: str | None, model: Path) -> tuple[str, dict[str, Any]]:
+    """The evaluation row of the model: ``label`` or the one dnc-* row naming it."""
+    if label:
+        return label, rows[label]
+    names = {model.name, model.parent.name}
+    hits = [k for k in rows if k.startswith("dnc-") and k[4:] in names]
+    if len(hits) != 1:
+        sys.exit(f"cannot tell the model's row among {sorted(rows)}: give --label")
+    return hits[0], rows[hits[0]]
+
+
+def held_out(folder: Path, label: str | None, model: Path, cmpc: Path | None) -> dict[str, Any]:
+    """The ``held_out`` block of model.json from evaluation folder(s)."""
+    doc = json.loads((folder / "evaluation.json").read_text())
+    name, row = _row(doc["rows"], label, model)
+    base = json.loads(((cmpc or folder) / "evaluation.json").read_text())["rows"].get("cmpc")
+    out: dict[str, Any] = {
+        "evaluation": str(folder),
+        "row": name,
+        "scenario": row["scenario"],
+        "agents": row["agents"],
+        "runs": row["runs"],
+        "seed": row["seed"],
+        "time": row["time"],
+        "diameter": row["final_diameter_mean"],
+        "diameter_sd": row["final_diameter_sd"],
+        "vc": row["final_vc_mean"],
+        "ic_rate": row["ic_rate"],
+        "components": row["components_final_mean"],
+    }
+    for key in ("oc_rate", "pc_rate"):
+        if row["scenario"] in ("obstacles", "predator") and row.get(key) is not None:
+            out[key] = row[key]
+    if base is not None:
+        if (base["seed"], base["runs"], base["agents"]) != (
+            row["seed"],
+            row["runs"],
+            row["agents"],
+        ):
+            sys.exit("the CMPC row was not evaluated on the same runs as the model")
+        out["cmpc_diameter"] = base["final_diameter_mean"]
+        out["cmpc_ic_rate"] = base["ic_rate"]
+        for key in ("oc_rate", "pc_rate"):
+            if key in out:
+                out[f"cmpc_{key}"] = base[key]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("model", type=Path, help="trained model folder")
+    ap.add_argument("name", help="shipped name, e.g. basic-dnn")
+    ap.add_argument("--eval", type=Path, required=True, help="evaluation folder of the model")
+    ap.add_argument("--label", help="the model's row in the evaluation (default: found)")
+    ap.add_argument("--cmpc-eval", type=Path, help="evaluation folder of CMPC (default --eval)")
+    ap.add_argument("--command", help="the training command, if model.json lacks it")
+    ap.add_argument("--git-commit", help="the code's commit, if model.json lacks it")
+    args = ap.parse_args()
+
+    load_model(args.model)  # the whole check: schema, weights' checksum and shapes
+    doc = read_meta(args.model)
+    prov = dict(doc.get("provenance") or {})
+    if args.command:
+        prov["command"] = args.command
+    if args.git_commit:
+        prov["git_commit"] = args.git_commit
+    if not prov.get("command"):
+        sys.exit("model.json records no training command: give --command")
+    data = Path(doc["data"]["path"])
+    if not prov.get("dataset_fingerprint") and data.exists():
+        prov["dataset_fingerprint"] = open_dataset(data).fingerprint()
+    prov.setdefault("training_seeds", [int(doc["training"]["seed"])])
+    seeds = doc["data"].get("seeds") or []
+    blocks = [seeds] if isinstance(seeds, dict) else seeds
+    prov.setdefault("data_seed", sorted({int(b["seed"]) for b in blocks}))
+    if "training_wall_seconds" not in prov:
+        first = float(doc["metrics"]["wall_seconds"])
+        rounds = sum(float(r.get("wall_seconds", 0.0)) for r in doc.get("dagger") or [])
+        prov["training_wall_seconds"] = round(first + rounds, 2)
+    prov["shipped_as"] = args.name
+    prov["source_folder"] = str(args.model)
+    doc["provenance"] = prov
+    doc["held_out"] = held_out(args.eval, args.label, args.model, args.cmpc_eval)
+    doc.pop("history", None)
+
+    dest = SHIPPED / args.name
+    tmp = SHIPPED / f".{args.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    shutil.copyfile(args.model / WEIGHTS_FILE, tmp / WEIGHTS_FILE)
+    write_json(tmp / META_FILE, doc)
+    load_model(tmp)  # what ships must load
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+    size = sum(p.stat().st_size for p in dest.iterdir())
+    print(f"shipped {args.name}: {dest} ({size / 1024:.0f} KB)")
+
+
+if __name__ == "__main__":
+    main()
