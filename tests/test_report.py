@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import html as htmllib
+import json
+import math
 import os
+import re
 import shutil
 import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -52,8 +59,6 @@ def test_claims_pass_and_fail():
 
 
 def test_fig5_claim_and_section(tmp_path, report):
-    import json
-
     _, ev = report
     table = {
         "cmpc": {"mean_abs_delta_d": 0.5, "mean_abs_delta_vc": 0.01},
@@ -69,10 +74,429 @@ def test_fig5_claim_and_section(tmp_path, report):
     page = index.read_text()
     assert "Fig. 5" in page and "<td>0.2000</td>" in page and "missing: fig5.png" in page
     assert '<span class="pass">PASS</span> Fig. 5: dnc-basic3d-dnn' in page
+    # An older fig5.json has no intervals: the line says so instead of inventing one.
+    assert "not recorded" in _claim_lines(page)[0]
     table["dnc-basic3d-dnn"]["mean_abs_delta_vc"] = 0.02
+    for t, ci in ((table["cmpc"], (0.4, 0.6)), (table["dnc-basic3d-dnn"], (0.15, 0.25))):
+        t.update(runs=20, mean_abs_delta_d_ci95=list(ci), mean_abs_delta_vc_ci95=[0.001, 0.03])
     (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
     page = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test").read_text()
     assert '<span class="fail">FAIL</span> Fig. 5' in page
+    (line,) = _claim_lines(page)
+    assert "[0.1500, 0.2500] vs CMPC [0.4000, 0.6000]" in line and "n = 20 runs" in line
+    # Overlapping VC intervals: the FAIL could flip with more runs.
+    assert "Not settled" in line
+
+
+# --- a small synthetic evaluation: every feature of the page, no simulation ------------
+
+
+def _row(label: str, scenario: str, d: float, d_sd: float, vc: float, vc_sd: float, **kw):
+    runs, steps = kw.pop("runs", 10), kw.pop("steps", 200)
+    row = {
+        "scenario": scenario,
+        "controller": label,
+        "agents": 30,
+        "runs": runs,
+        "time": 60.0,
+        "control_steps": steps,
+        "seed": 0,
+        "final_diameter_mean": d,
+        "final_diameter_sd": d_sd,
+        "final_vc_mean": vc,
+        "final_vc_sd": vc_sd,
+        "min_distance": 2.3,
+        "min_obstacle_distance": None,
+        "min_predator_distance": None,
+        "components_final_mean": 1.0,
+        "components_final_sd": 0.0,
+        "step_ms": 1.25,
+    }
+    for kind in ("ic", "oc", "pc"):
+        row[f"{kind}_count"] = kw.pop(kind, 0)
+        row[f"{kind}_rate"] = row[f"{kind}_count"] / (runs * steps)
+    row.update(kw)
+    return row
+
+
+def _png(path: Path, color: tuple[int, int, int]) -> None:
+    from PIL import Image
+
+    Image.new("RGB", (320, 120), color).save(path)
+
+
+def _gif(path: Path, color: tuple[int, int, int]) -> None:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = [Image.new("RGB", (60, 60), color), Image.new("RGB", (60, 60), (0, 0, 0))]
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=100, loop=0)
+
+
+def _evaluation(folder: Path, rows: dict, paired: dict, models: dict, gifs: dict) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "evaluation.json").write_text(
+        json.dumps({"rows": rows, "stats": {"means": {}, "paired": paired}})
+    )
+    for label in rows:
+        (folder / label).mkdir()
+        model = f'model = "{models[label]}"\n' if label in models else ""
+        (folder / label / "config.toml").write_text(f'controller = "x"\nfirst_run = 0\n{model}')
+    for label, color in gifs.items():
+        _gif(folder / label / "animation.gif", color)
+    _png(folder / "fig3_curves.png", (200, 220, 240))
+    return folder
+
+
+PAIRED_D = {"mean": -3.0, "sd": 0.9, "runs": 10}
+"""cmpc - dnc-basic-dnn final diameters over the 10 paired runs."""
+
+
+def _synthetic(root: Path, *, animate: bool = True) -> dict[str, Path]:
+    """basic (CMPC, a fragmented DNC, Reynolds), collision (DMPC, a DNC without model
+    folder), obstacles and obstacles_m10 (DMPC, a shipped DNC)."""
+    old = root / "models" / "basic-dnn" / "model"
+    old.mkdir(parents=True)
+    # A model.json of older code: no provenance.
+    (old / "model.json").write_text(
+        json.dumps(
+            {
+                "data": {"path": "runs/data/basic"},
+                "training": {"seed": 3, "epochs": 42},
+                "dagger": [{}, {}, {}],
+            }
+        )
+    )
+    ship = root / "elsewhere" / "obstacles-dnn"
+    ship.mkdir(parents=True)
+    prov = {
+        "command": "neuroflock train --data runs/data/obstacles",
+        "data_seed": 1,
+        "training_seeds": [0, 1],
+        "dataset_fingerprint": "f1ngerpr1nt",
+        "git_commit": "abc1234",
+        "training_wall_seconds": 600.0,
+        "shipped_as": "obstacles-dnn",
+    }
+    (ship / "model.json").write_text(json.dumps({"provenance": prov}))
+    basic = _evaluation(
+        root / "eval" / "basic",
+        {
+            "cmpc": _row("cmpc", "basic", 22.0, 1.0, 0.03, 0.01),
+            "dnc-basic-dnn": _row(
+                "dnc-basic-dnn", "basic", 25.0, 2.0, 0.02, 0.01, components_final_mean=1.3
+            ),
+            "reynolds": _row("reynolds", "basic", 30.0, 3.0, 0.05, 0.02),
+        },
+        {
+            "cmpc - dnc-basic-dnn": {
+                "final_diameter": PAIRED_D,
+                "final_vc": {"mean": 0.01, "sd": 0.005, "runs": 10},
+            }
+        },
+        {"dnc-basic-dnn": old},
+        {"cmpc": (255, 0, 0), "dnc-basic-dnn": (0, 0, 255)} if animate else {},
+    )
+    m10 = _evaluation(
+        root / "eval" / "obstacles_m10",
+        {
+            "dmpc": _row("dmpc", "obstacles", 40.0, 5.0, 0.2, 0.1, ic=5, oc=40),
+            "dnc-obstacles-dnn": _row(
+                "dnc-obstacles-dnn",
+                "obstacles",
+                30.0,
+                4.0,
+                0.1,
+                0.05,
+                ic=3,
+                oc=20,
+                min_distance=1.7,
+                min_obstacle_distance=0.9,
+            ),
+        },
+        {},
+        {"dnc-obstacles-dnn": ship},
+        {},
+    )
+    collision = _evaluation(
+        root / "eval" / "collision",
+        {
+            "dmpc": _row("dmpc", "collision", 60.0, 30.0, 0.25, 0.2, ic=2),
+            "dnc-collision-dnn": _row("dnc-collision-dnn", "collision", 22.0, 2.0, 0.15, 0.02),
+        },
+        {
+            "dmpc - dnc-collision-dnn": {
+                "final_diameter": {"mean": 38.0, "sd": 30.0, "runs": 10},
+                "final_vc": {"mean": 0.1, "sd": 0.2, "runs": 10},
+            }
+        },
+        {},  # no model folder anywhere: the header must say so
+        {},
+    )
+    obstacles = _evaluation(
+        root / "eval" / "obstacles",
+        {
+            "dmpc": _row("dmpc", "obstacles", 40.0, 5.0, 0.2, 0.1, oc=40),
+            "dnc-obstacles-dnn": _row(
+                "dnc-obstacles-dnn", "obstacles", 30.0, 4.0, 0.1, 0.05, oc=20
+            ),
+        },
+        {},
+        {"dnc-obstacles-dnn": ship},
+        {},
+    )
+    return {"basic": basic, "collision": collision, "obstacles": obstacles, "obstacles_m10": m10}
+
+
+@pytest.fixture()
+def synthetic(tmp_path) -> tuple[Path, str]:
+    index = write_report(tmp_path, _synthetic(tmp_path), profile="quick")
+    return index, index.read_text()
+
+
+class _Outline(HTMLParser):
+    """Headings in order, and every section or heading left without content."""
+
+    HEADINGS = ("h1", "h2", "h3", "h4")
+    CONTENT = ("img", "table", "ul", "p", "div", "figure")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.headings: list[str] = []
+        self.empty: list[str] = []
+        self._sections: list[list] = []  # [name, has content]
+        self._open: list[list] = []  # [level, text, has content]
+        self._in_heading: list | None = None
+
+    def _content(self) -> None:
+        for s in self._sections:
+            s[1] = True
+        for h in self._open:
+            h[2] = True
+
+    def _close(self, level: int) -> None:
+        while self._open and self._open[-1][0] >= level:
+            lvl, text, ok = self._open.pop()
+            if not ok:
+                self.empty.append(f"h{lvl} {text}")
+
+    def handle_starttag(self, tag, attrs):
+        if tag in ("section", "header"):
+            self._sections.append([dict(attrs).get("id", tag), False])
+        elif tag in self.HEADINGS:
+            self._close(int(tag[1]))
+            self._in_heading = [int(tag[1]), "", False]
+        elif tag in self.CONTENT and self._in_heading is None:
+            self._content()
+
+    def handle_endtag(self, tag):
+        if tag in self.HEADINGS and self._in_heading is not None:
+            self.headings.append(self._in_heading[1].strip())
+            self._open.append(self._in_heading)
+            self._in_heading = None
+        elif tag in ("section", "header"):
+            self._close(1)
+            name, ok = self._sections.pop()
+            if not ok:
+                self.empty.append(f"section {name}")
+
+    def handle_data(self, data):
+        if self._in_heading is not None:
+            self._in_heading[1] += data
+        elif data.strip() and self._sections:
+            self._content()
+
+
+def _outline(page: str) -> _Outline:
+    o = _Outline()
+    o.feed(page)
+    o.close()
+    return o
+
+
+def _claim_lines(page: str) -> list[str]:
+    return [htmllib.unescape(m) for m in re.findall(r'<li class="claim">(.*?)</li>', page)]
+
+
+NUMBER = re.compile(r"[+-]?\d+(?:\.\d+)?%?")
+
+
+def _cited_numbers(page: str) -> list[str]:
+    """The numbers of every claim line's evidence, interval and sample size."""
+    spans = re.findall(r'<span class="(?:evidence|interval|n)">(.*?)</span>', page)
+    return [tok for s in spans for tok in NUMBER.findall(htmllib.unescape(s))]
+
+
+def _table_numbers(page: str) -> set[str]:
+    text = " ".join(re.sub(r"<[^>]+>", " ", t) for t in re.findall(r"<table.*?</table>", page))
+    return set(NUMBER.findall(htmllib.unescape(text)))
+
+
+def test_header_says_profile_models_origin_runs_and_verdicts(synthetic):
+    _, page = synthetic
+    header = htmllib.unescape(re.search(r"<header.*?</header>", page, re.S).group(0))
+    assert page.index("<header") < page.index('<section id="claims"')
+    assert "quick profile" in header
+    assert "PASS/FAIL lines show that the chain runs" in header  # the quick profile's caveat
+    models = re.findall(r"<tr><td>(dnc-[^<]+)</td>(.*?)</tr>", header)
+    by_label = {label: re.sub(r"<[^>]+>", " ", rest) for label, rest in models}
+    assert set(by_label) == {"dnc-basic-dnn", "dnc-collision-dnn", "dnc-obstacles-dnn"}
+    old, shipped = by_label["dnc-basic-dnn"], by_label["dnc-obstacles-dnn"]
+    assert "model.json not found" in by_label["dnc-collision-dnn"]
+    assert "obstacles, obstacles_m10" in shipped  # evaluated in both
+    assert "trained in this run" in old and "shipped" not in old
+    for text in ("data.path: runs/data/basic", "training.seed: 3", "training.epochs: 42"):
+        assert text in old
+    assert "DAgger rounds: 3" in old and "not recorded" in old
+    assert "shipped with the package as obstacles-dnn" in shipped
+    for text in ("git commit: abc1234", "data seed: 1", "training seeds: 0, 1", "10.0 min"):
+        assert text in shipped
+    assert "neuroflock train --data runs/data/obstacles" in shipped
+    # Runs and seeds per evaluation: 10 runs of seed 0, run indices 0-9.
+    row = re.search(r"<tr><td>basic</td>(.*?)</tr>", header).group(1)
+    cells = re.findall(r"<td>(.*?)</td>", row)
+    assert cells == ["basic", "30", "cmpc, dnc-basic-dnn, reynolds", "10", "0", "0-9", "200"]
+    assert (
+        "PASS</span>: our point estimates meet" in header and "FAIL</span>: they do not" in header
+    )
+    # Table II, zero IC at 30 agents and OC below DMPC pass; Table II's VC interval
+    # reaches across zero and the OC intervals overlap.
+    assert "<strong>3 of 5 claims PASS</strong> (2 not settled at this sample size)" in header
+
+
+def test_shipped_argument_marks_a_model_shipped(tmp_path):
+    page = write_report(
+        tmp_path, _synthetic(tmp_path), profile="paper", shipped={"basic-dnn": "basic-dnn"}
+    ).read_text()
+    row = re.search(r"<tr><td>dnc-basic-dnn</td>(.*?)</tr>", page).group(1)
+    assert "shipped with the package as basic-dnn" in row and "trained in this run" not in row
+
+
+def test_claim_lines_give_n_and_a_95_interval(synthetic):
+    from scipy.stats import t
+
+    _, page = synthetic
+    lines = _claim_lines(page)
+    table_i = next(c for c in lines if "Table I: dnc-basic-dnn" in c)
+    # The paired difference dnc - cmpc = +3.0 with SD 0.9 (ddof 0) over 10 runs, relative
+    # to CMPC's 22.0: an independent t interval.
+    half = t.ppf(0.975, 9) * PAIRED_D["sd"] * math.sqrt(10 / 9) / math.sqrt(10)
+    lo, hi = (3.0 - half) / 22.0, (3.0 + half) / 22.0
+    assert f"difference [{100 * lo:+.1f}%, {100 * hi:+.1f}%] (paired t)" in table_i
+    assert "n = 10 runs per controller, paired" in table_i
+    assert "FAIL" in table_i and "Not settled" not in table_i  # interval wholly above 10%
+    ic = next(c for c in lines if "dnc-obstacles-dnn has zero inter-agent" in c)
+    # Wilson for 3 collisions in 2000 states, computed here from its formula.
+    z, n, p = 1.959963984540054, 2000, 3 / 2000
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    w = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    assert f"IC rate 0.15% [{100 * (centre - w):.2f}%, {100 * (centre + w):.2f}%]" in ic
+    assert "n = 2000 states" in ic and "FAIL" in ic
+    table_ii = next(c for c in lines if "Table II: dnc-collision-dnn" in c)
+    assert "PASS" in table_ii and "VC difference [" in table_ii and "Not settled" in table_ii
+    oc = next(c for c in lines if "OC rate below DMPC" in c)
+    assert "1.00% vs DMPC 2.00%" in oc and "n = 2000 states" in oc
+
+
+def test_a_verdict_whose_interval_crosses_the_threshold_is_not_settled(tmp_path):
+    evals = _synthetic(tmp_path)
+    doc = json.loads((evals["basic"] / "evaluation.json").read_text())
+    # Same +13.6% point estimate, but spread enough to reach below 10%.
+    doc["stats"]["paired"]["cmpc - dnc-basic-dnn"]["final_diameter"]["sd"] = 6.0
+    (evals["basic"] / "evaluation.json").write_text(json.dumps(doc))
+    page = write_report(tmp_path, evals, profile="quick").read_text()
+    (line,) = [c for c in _claim_lines(page) if "Table I: " in c]
+    assert "FAIL" in line and "Not settled" in line
+
+
+def test_every_number_a_claim_cites_is_in_a_table(synthetic):
+    _, page = synthetic
+    cited = _cited_numbers(page)
+    assert len(cited) >= 15  # the claims do cite numbers
+    in_tables = _table_numbers(page)
+    missing = [n for n in cited if n not in in_tables]
+    assert not missing, missing
+    # The 10-obstacle IC rate in particular (it used to appear only in its claim).
+    m10 = re.search(r"<h3>Generalisation: collisions, 10 obstacles</h3>(<table.*?</table>)", page)
+    assert m10 and "0.15% [" in m10.group(1)
+
+
+def test_fragmented_flock_is_flagged_in_its_row(synthetic):
+    _, page = synthetic
+    table_i = re.search(r"<h3>Table I: basic flocking</h3><table>(.*?)</table>", page).group(1)
+    rows = dict(re.findall(r"<tr><td>([\w-]+)</td>(.*?)</tr>", table_i))
+    assert "fragmented" in rows["dnc-basic-dnn"] and "1.3000" in rows["dnc-basic-dnn"]
+    assert "fragmented" not in rows["cmpc"] and "fragmented" not in rows["reynolds"]
+
+
+def test_no_empty_section_no_repeated_heading_no_empty_cells(synthetic):
+    _, page = synthetic
+    outline = _outline(page)
+    assert not outline.empty
+    assert len(outline.headings) == len(set(outline.headings)), outline.headings
+    assert page.count("<h3>Table III: collisions</h3>") == 1
+    assert "PC (agent-predator)" not in page  # no predator evaluation: no empty columns
+    for bad in ("- &plusmn; -", "- ± -", "- +- -", "[-, -]", "<td></td>"):
+        assert bad not in page
+    # The checker itself sees an empty heading and a repeat.
+    broken = _outline("<section id='x'><h2>A</h2><h3>B</h3><h3>B</h3><p>c</p></section>")
+    assert broken.empty == ["h3 B"] and broken.headings == ["A", "B", "B"]
+
+
+def test_one_animation_per_evaluation_and_none_without(tmp_path, synthetic):
+    _, page = synthetic
+    gifs = re.findall(r'src="data:image/gif;base64,([^"]+)"', page)
+    assert len(gifs) == 1  # basic has two GIFs, obstacles_m10 none: one on the page
+    import base64
+
+    dnc = tmp_path / "eval" / "basic" / "dnc-basic-dnn" / "animation.gif"
+    assert base64.b64decode(gifs[0]) == dnc.read_bytes()  # the DNC's, not CMPC's
+    assert "<h3>basic: dnc-basic-dnn, run 0</h3>" in page
+    plain = tmp_path / "plain"
+    page = write_report(plain, _synthetic(plain, animate=False), profile="quick").read_text()
+    assert "Animations" not in page and "data:image/gif" not in page
+    assert not _outline(page).empty
+
+
+def test_fig3_band_never_reaches_zero_on_the_log_axis():
+    from matplotlib.collections import PolyCollection
+
+    from neuroflock.workflows.evaluate import curves_plot
+
+    rng = np.random.default_rng(0)
+    steps = 50
+    vc = np.abs(rng.normal(0.05, 0.2, size=(8, steps)))  # mean - SD < 0 at most steps
+    vc[0, 10:20] = 0.0
+    diam = 20 + rng.normal(0, 1, size=(8, steps))
+    curves = {
+        "time": np.arange(steps) * 0.3,
+        "diameter": diam,
+        "diameter_mean": diam.mean(0),
+        "diameter_sd": diam.std(0),
+        "vc": vc,
+        "vc_mean": vc.mean(0),
+        "vc_sd": vc.std(0),
+    }
+    assert (curves["vc_mean"] - curves["vc_sd"] <= 0).any()
+    fig = curves_plot({"x": SimpleNamespace(metrics=SimpleNamespace(curves=curves))})
+    ax_vc = fig.axes[1]
+    bands = [c for c in ax_vc.collections if isinstance(c, PolyCollection)]
+    assert bands and ax_vc.get_yscale() == "log"
+    ys = np.concatenate([p.vertices[:, 1] for c in bands for p in c.get_paths()])
+    assert np.isfinite(ys).all() and (ys > 0).all()
+
+
+def test_fig5_axes_are_labelled_and_its_interval_covers_the_estimate():
+    from neuroflock.workflows.compare_plants import PlantComparison, fig5_plot, mean_abs_interval
+
+    t = np.arange(5.0)
+    comp = PlantComparison(t, {"cmpc": t * 0.1}, {"cmpc": t * 0.01}, {})
+    fig = fig5_plot(comp)
+    assert all(ax.get_ylabel() for ax in fig.axes) and len(fig.axes) == 2
+    per_run = np.random.default_rng(1).normal(0.5, 0.2, size=(20, 30))
+    lo, hi = mean_abs_interval(per_run)
+    est = np.abs(per_run.mean(axis=0)).mean()
+    assert lo < est < hi and hi - lo < 0.3
 
 
 def _chromium() -> str | None:
@@ -82,27 +506,94 @@ def _chromium() -> str | None:
     return found
 
 
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--window-size=1000,1400",
+]
+
+# Run in the page once it has loaded (images decoded, layout done): what a reader sees.
+PROBE = """<script>window.addEventListener('load', () => {
+  const vis = el => { if (!el) return false; const r = el.getBoundingClientRect();
+    const s = getComputedStyle(el);
+    return r.width > 0 && r.height > 0 && s.visibility !== 'hidden' && s.display !== 'none'; };
+  const isH = el => /^H[1-6]$/.test(el.tagName);
+  const header = document.querySelector('header#report-header');
+  const claim = [...document.querySelectorAll('li.claim')].find(
+    li => /95% interval: .*\\[.+\\]/.test(li.innerText) && /n = \\d+/.test(li.innerText));
+  const fig3 = [...document.images].find(i => i.alt.startsWith('Fig. 3'));
+  const out = {
+    header: vis(header) && header.getBoundingClientRect().top < innerHeight,
+    headerText: header ? header.innerText : '',
+    claim: vis(claim), claimText: claim ? claim.innerText : '',
+    fig3: vis(fig3) && fig3.complete && fig3.naturalWidth > 0,
+    emptySections: [...document.querySelectorAll('section, header')]
+      .filter(s => ![...s.children].some(c => !isH(c) && vis(c))).map(s => s.id),
+    emptyHeadings: [...document.querySelectorAll('h1, h2, h3')].filter(h => {
+      const n = h.nextElementSibling;
+      return !n || !vis(n) || (isH(n) && +n.tagName[1] <= +h.tagName[1]); })
+      .map(h => h.textContent),
+    sections: document.querySelectorAll('section').length,
+  };
+  const pre = document.createElement('pre'); pre.id = 'probe';
+  pre.textContent = JSON.stringify(out); document.body.appendChild(pre);
+});</script>"""
+
+
+def _probe(exe: str, page: Path, tmp_path: Path) -> dict:
+    """Load ``page`` (with :data:`PROBE` added to a copy) in Chromium; the probe's answers."""
+    probed = tmp_path / "probed.html"
+    probed.write_text(page.read_text().replace("</body>", PROBE + "</body>"))
+    dom = subprocess.run(
+        [
+            exe,
+            *CHROMIUM_FLAGS,
+            f"--user-data-dir={tmp_path / 'profile-probe'}",
+            "--virtual-time-budget=10000",
+            "--dump-dom",
+            probed.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    ).stdout
+    found = re.search(r'<pre id="probe">(.*?)</pre>', dom, re.S)
+    assert found, "the probe did not run in Chromium"
+    return json.loads(htmllib.unescape(found.group(1)))
+
+
 def test_chromium_renders_report(report, tmp_path):
     exe = _chromium()
     if exe is None:
         pytest.skip("chromium not installed")
-    index, _ = report
+    # The synthetic page, with a real Fig. 3 from an evaluation in place of the stub.
+    evals = _synthetic(tmp_path / "synthetic")
+    shutil.copy(report[1].out / "fig3_curves.png", evals["basic"] / "fig3_curves.png")
+    index = write_report(tmp_path / "synthetic", evals, profile="quick")
+    seen = _probe(exe, index, tmp_path)
+    assert seen["header"] and "quick profile" in seen["headerText"]
+    assert "trained in this run" in seen["headerText"]
+    assert seen["claim"] and "n = " in seen["claimText"]
+    assert seen["fig3"]
+    assert seen["sections"] >= 4 and seen["emptySections"] == []
+    assert seen["emptyHeadings"] == []
+
+    # And the first screen of the real evaluation's page is not blank.
     shot = tmp_path / "shot.png"
     subprocess.run(
         [
             exe,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-quic",
-            "--no-first-run",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
+            *CHROMIUM_FLAGS,
             f"--user-data-dir={tmp_path / 'profile'}",
             f"--screenshot={shot}",
-            "--window-size=1000,1400",
-            index.as_uri(),
+            report[0].as_uri(),
         ],
         capture_output=True,
         timeout=120,

@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import numpy as np
@@ -34,10 +34,17 @@ from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.viz.animate import animate
 from neuroflock.workflows.stats import bootstrap_mean, paired_difference
 
-ANIMATION_FRAMES = 60
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+ANIMATION_FRAMES = 36
 """Frame budget of each evaluation animation (frames land on control steps)."""
-ANIMATION_DPI = 45
-"""Resolution of evaluation animations (270 x 270 pixels)."""
+ANIMATION_DPI = 40
+"""Resolution of evaluation animations (240 x 240 pixels)."""
+ANIMATION_FPS = 10
+"""Playback rate of evaluation animations: 36 frames loop in about 3.6 s."""
+BAND_PERCENTILES = (10.0, 90.0)
+"""Fig. 3's band: these percentiles over runs at every control step."""
 
 
 @dataclass(frozen=True)
@@ -206,30 +213,8 @@ def csv_text(rows: dict[str, dict[str, Any]]) -> str:
 
 
 def curves_figure(results: dict[str, Result], out_stem: Path) -> list[Path]:
-    """Fig. 3: diameter and VC over time, mean with an SD band, one line per controller."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, 4))
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(1, 2)
-    for label, res in results.items():
-        c = res.metrics.curves
-        t = c["time"]
-        for ax, key in zip(axes, ("diameter", "vc"), strict=True):
-            mean, sd = c[f"{key}_mean"], c[f"{key}_sd"]
-            ok = np.isfinite(mean)
-            (line,) = ax.plot(t[ok], mean[ok], label=label)
-            ax.fill_between(
-                t[ok], (mean - sd)[ok], (mean + sd)[ok], alpha=0.2, color=line.get_color()
-            )
-    axes[0].set(xlabel="time", ylabel="flock diameter", title="Diameter")
-    axes[1].set(xlabel="time", ylabel="velocity convergence", title="Velocity convergence")
-    axes[1].set_yscale("log")
-    axes[0].legend()
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
+    """Fig. 3 (:func:`curves_plot`) as ``out_stem.png`` and ``out_stem.svg``."""
+    fig = curves_plot(results)
     paths = []
     for suffix in (".png", ".svg"):
         path = out_stem.with_suffix(suffix)
@@ -238,6 +223,48 @@ def curves_figure(results: dict[str, Result], out_stem: Path) -> list[Path]:
             fig.savefig(tmp, format=suffix[1:], dpi=110)
         paths.append(path)
     return paths
+
+
+def curves_plot(results: dict[str, Result]) -> Figure:
+    """Fig. 3: diameter and VC over time, one line per controller.
+
+    The line is the mean over runs (what the tables report); the band spans the
+    :data:`BAND_PERCENTILES` of the runs at each control step. A percentile band, not
+    mean +- SD: on the log VC axis mean - SD is often <= 0, which cannot be drawn and
+    left vertical stripes, and a skewed spread of runs is shown as it is.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    lo_q, hi_q = BAND_PERCENTILES
+    fig = Figure(figsize=(10, 4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2)
+    for label, res in results.items():
+        c = res.metrics.curves
+        t = c["time"]
+        for ax, key in zip(axes, ("diameter", "vc"), strict=True):
+            mean, per_run = c[f"{key}_mean"], np.asarray(c[key], dtype=float)
+            # Steps skipped by the metrics' curve stride are NaN for every run: drop them.
+            ok = np.isfinite(mean)
+            (line,) = ax.plot(t[ok], mean[ok], label=label)
+            lo, hi = np.nanpercentile(per_run[:, ok], [lo_q, hi_q], axis=0)
+            # The VC axis is logarithmic: never hand it a non-positive edge (a run with
+            # VC exactly 0 would otherwise draw a stripe down to -inf); such steps get
+            # no band rather than a made-up floor.
+            drawable = lo > 0 if key == "vc" else np.isfinite(lo)
+            ax.fill_between(t[ok], lo, hi, where=drawable, alpha=0.2, color=line.get_color(), lw=0)
+    axes[0].set(xlabel="time", ylabel="flock diameter", title="Diameter")
+    axes[1].set(
+        xlabel="time", ylabel="velocity convergence (log scale)", title="Velocity convergence"
+    )
+    fig.suptitle(f"lines: mean over runs; bands: {lo_q:g}-{hi_q:g}% of runs", fontsize=9)
+    axes[1].set_yscale("log")
+    axes[0].legend()
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
 
 
 @dataclass(frozen=True)
@@ -294,10 +321,12 @@ def evaluate(
                 has_target=scenario_of(c).has_target,
                 title=f"{c.scenario.name} / {label}",
                 progress=False,
-                # Small enough to embed 15 in one self-contained report: 0.65 MB each
-                # (334 frames at dpi 80 with 15-frame trails were 5.5 MB each).
+                # Small enough to embed in one self-contained report: about 0.4 MB for
+                # 30 agents (334 frames at dpi 80 with 15-frame trails were 5.5 MB; 60
+                # frames at dpi 45, 0.65 MB).
                 max_frames=ANIMATION_FRAMES,
                 dpi=ANIMATION_DPI,
+                fps=ANIMATION_FPS,
                 trail=5,
             )
     broken = [
