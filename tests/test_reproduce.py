@@ -142,6 +142,8 @@ def test_micro_chain_writes_every_section(tmp_path):
         fig5_runs=2,
         fig5_time=3.0,
         chunk_runs=2,
+        shipped=False,
+        chain_check=False,
     )
     index = rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=lambda m: None)
     page = index.read_text()
@@ -156,6 +158,35 @@ def test_micro_chain_writes_every_section(tmp_path):
     rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=said.append)
     assert all(not m.startswith("skip") or "same config" in m for m in said)
     assert sum(m.startswith("skip") for m in said) >= 7
+
+
+def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
+    quick, paper = PROFILES["quick"], PROFILES["paper"]
+    assert quick.shipped and quick.chain_check and not paper.shipped
+    assert quick.eval_runs >= 20 and quick.eval_time == paper.eval_time
+    scenarios = list(quick.scenarios)
+    shipped = rep.shipped_for(quick, scenarios)
+    assert rep.shipped_for(paper, scenarios) == {}
+    # DNNs before LSTMs; every folder is a shipped model of its scenario.
+    assert [m.name for m in shipped["basic"]][:2] == ["basic-dnn", "basic-lstm"]
+    keys = list(quick.evaluations)
+    n = rep.planned_stages(quick, scenarios, keys, True, shipped, True)
+    unshipped = [s for s in scenarios if s not in shipped]
+    models = sum(len(rep.model_names(quick, s)) for s in unshipped)
+    fig5 = 1 if "basic3d" in shipped else 3
+    assert n == len(unshipped) + models + len(keys) + 1 + fig5 + 3
+    # The paper profile trains everything: data and models of every scenario.
+    m = rep.planned_stages(paper, scenarios, keys, True, {}, True)
+    assert m == len(scenarios) + sum(len(rep.model_names(paper, s)) for s in scenarios) + 10
+
+
+def test_stage_counter_reports_each_stage(tmp_path):
+    said = []
+    stages = rep.Stages(2, said.append)
+    stages(tmp_path / "a" / "one", {"x": 1}, lambda f: None)
+    stages(tmp_path / "a" / "one", {"x": 1}, lambda f: None)
+    assert said[0] == "[1/2] a/one" and said[-1].startswith("[2/2] a/one: skipped in")
+    assert any(m.startswith("[1/2] a/one: done in") for m in said)
 
 
 def test_only_takes_known_keys(tmp_path):

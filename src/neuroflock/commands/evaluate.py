@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
-import sys
 from collections.abc import Callable
-from typing import Any
 
 from neuroflock.api import check_config
 from neuroflock.commands.common import build_config, check_budget, check_controller, scenario_help
@@ -16,7 +14,7 @@ from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir
-from neuroflock.core.progress import progress_bar
+from neuroflock.core.progress import ControllerBars
 from neuroflock.scenarios import scenario_of
 from neuroflock.workflows.compare_plants import compare_plants, markdown
 from neuroflock.workflows.evaluate import (
@@ -111,7 +109,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     check_output_dir(args.out, est.disk)
     if args.sizes:
         sizes = _parse_sizes(args.sizes)
-        rows = size_sweep(cfg, specs, sizes, args.out, mpc_max_agents=args.mpc_max_agents)
+        bars = ControllerBars(cfg.control_steps, disable=args.quiet)
+        rows = size_sweep(
+            cfg, specs, sizes, args.out, mpc_max_agents=args.mpc_max_agents, progress=bars
+        )
+        bars.close()
         if not args.quiet:
             print(sizes_markdown(rows), end="")
             print(f"wrote {args.out}/sizes.json")
@@ -122,23 +124,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             print(markdown(comp.table), end="")
             print(f"wrote {args.out}/fig5.png")
         return 0
-    bars: list[Any] = []
-
-    def progress(label: str) -> Callable[[int], None]:
-        for bar in bars:
-            bar.close()
-        bar = progress_bar(
-            total=cfg.control_steps, desc=label, unit="step", file=sys.stderr, disable=args.quiet
-        )
-        bars.append(bar)
-        return bar.update
-
+    bars = ControllerBars(cfg.control_steps, disable=args.quiet)
     with folder_lock(args.out, what="evaluate"):
         ev = evaluate(
-            cfg, specs, args.out, animate_run=None if args.no_animation else 0, progress=progress
+            cfg, specs, args.out, animate_run=None if args.no_animation else 0, progress=bars
         )
-    for bar in bars:
-        bar.close()
+    bars.close()
     if not args.quiet:
         print((ev.out / "table.md").read_text(), end="")
         print(f"wrote {ev.out}")

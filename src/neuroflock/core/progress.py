@@ -26,3 +26,35 @@ def progress_bar(**kwargs: Any) -> tqdm:
         kwargs.setdefault("mininterval", LOG_INTERVAL)
         kwargs.setdefault("maxinterval", 10 * LOG_INTERVAL)
     return tqdm(**kwargs)
+
+
+class ControllerBars:
+    """One progress bar per controller of an evaluation, the previous one closed when
+    the next starts: ``bars = ControllerBars(steps)``, then ``simulate(cfg,
+    progress=bars(label))`` per controller and ``bars.close()`` at the end.
+
+    ``steps``: control steps per run (the bar's total); ``disable``: no bars at all.
+    """
+
+    def __init__(self, steps: int, *, disable: bool = False, prefix: str = "") -> None:
+        self.steps = steps
+        self.disable = disable
+        self.prefix = prefix
+        self._bar: tqdm | None = None
+
+    def __call__(self, label: str, steps: int | None = None) -> Any:
+        """The per-step callback (``update(k)``) of a new bar named ``label``."""
+        self.close()
+        self._bar = progress_bar(
+            total=self.steps if steps is None else steps,
+            desc=f"{self.prefix}{label}",
+            unit="step",
+            disable=self.disable,
+        )
+        return self._bar.update
+
+    def close(self) -> None:
+        """Close the open bar, if any."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None

@@ -39,7 +39,9 @@ from typing import Any
 from neuroflock.core.config import TRAIN_SEED, RunConfig, from_dict, load_config, to_dict
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import write_json
+from neuroflock.core.progress import ControllerBars
 from neuroflock.core.version import __version__
+from neuroflock.learning.modelio import read_meta, shipped_models
 from neuroflock.workflows.compare_plants import compare_plants
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset import generate, open_dataset
@@ -55,6 +57,8 @@ CONFIG_DIR: Traversable = CONFIGS / "paper"
 PROFILE_DIR: Traversable = CONFIGS / "profiles"
 """One TOML per profile."""
 ARCHS = ("dnn", "lstm")
+CHAIN_RUNS = 10
+"""Evaluation runs of the chain check's model (it shows the chain runs, nothing more)."""
 
 # Set per model by the profile's per-architecture fields, so [train] may not set them.
 _PER_MODEL = ("arch", "seed", "epochs", "budget_minutes")
@@ -114,6 +118,13 @@ class Profile:
     """New flocks rolled out by the learner and labelled by CMPC per round."""
     train: TrainConfig
     """TrainConfig with the profile's ``[train]`` overrides (shared by every model)."""
+    shipped: bool
+    """Evaluate the models that ship with the package (``neuroflock models``) instead of
+    training them; a scenario with no shipped model trains its own at this profile's
+    budgets."""
+    chain_check: bool
+    """Also train one small basic DNN end to end (data, fit, DAgger) and evaluate it, to
+    show that the chain runs; reported apart from the paper's claims."""
 
     def budget(self, arch: str) -> tuple[float, int, int, int]:
         """``(minutes per fit, first-fit epochs, DAgger rounds, epochs per retraining)``."""
@@ -235,6 +246,41 @@ def run_stage(
     return True
 
 
+class Stages:
+    """:func:`run_stage` with a counter and timings: ``[3/14] eval/basic`` when a stage
+    starts, ``[3/14] eval/basic: done in 42 s (6.1 min so far)`` when it ends.
+
+    ``total`` is the number of stages the run plans (:func:`planned_stages`).
+    """
+
+    def __init__(self, total: int, say: Callable[[str], None]) -> None:
+        self.total = total
+        self.say = say
+        self.done = 0
+        self.t0 = time.perf_counter()
+        self.seconds: dict[str, float] = {}
+
+    def __call__(
+        self,
+        folder: Path,
+        spec: dict[str, Any],
+        work: Callable[[Path], None],
+        resumable: tuple[str, ...] = (),
+    ) -> bool:
+        """Run one stage as :func:`run_stage` does; returns whether it ran."""
+        self.done += 1
+        name = f"{folder.parent.name}/{folder.name}"
+        head = f"[{self.done}/{max(self.total, self.done)}] {name}"
+        self.say(head)
+        t = time.perf_counter()
+        ran = run_stage(folder, spec, work, self.say, resumable)
+        dt = time.perf_counter() - t
+        self.seconds[name] = dt
+        so_far = (time.perf_counter() - self.t0) / 60
+        self.say(f"{head}: {'done' if ran else 'skipped'} in {dt:.0f} s ({so_far:.1f} min so far)")
+        return ran
+
+
 def paper_config(name: str, config_dir: Traversable | Path = CONFIG_DIR) -> RunConfig:
     """The config in ``config_dir/name`` (a ``configs/paper`` file); ConfigError if missing."""
     res = config_dir / name
@@ -309,15 +355,22 @@ def reproduce(
         keys = [k for k in keys if k in only]
         fig5 = "fig5" in only
     scenarios = sorted({evaluations[k][1] for k in keys}, key=profile.scenarios.index)
+    shipped = shipped_for(profile, [*scenarios, *(["basic3d"] if fig5 else [])])
+    sized = profile.sizes_evaluation in keys and bool(profile.sizes)
+    stage = Stages(planned_stages(profile, scenarios, keys, fig5, shipped, sized), say)
     timings: list[dict[str, Any]] = []
 
     models: dict[str, list[Path]] = {}
     for scen in scenarios:
+        if shipped.get(scen):
+            models[scen] = shipped[scen]
+            say(f"== {scen}: shipped models {', '.join(m.name for m in shipped[scen])}")
+            continue
         data_cfg = dataclasses.replace(
             eval_config(scen, profile, config_dir), runs=profile.data_runs, time=profile.data_time
         )
         models[scen] = _data_and_models(
-            root, scen, data_cfg, model_names(profile, scen), profile, workers, say
+            root, scen, data_cfg, model_names(profile, scen), profile, workers, say, stage
         )
 
     evals: dict[str, Path] = {}
@@ -327,7 +380,7 @@ def reproduce(
         specs = [*profile.baselines] + [f"dnc:{m}" for m in models[scen]]
         folder = root / "eval" / key
         labels = [c.label for c in parse_controllers(",".join(specs))]
-        say(f"== evaluate {key}: {', '.join(labels)}")
+        say(f"== evaluate {key}: {', '.join(labels)} ({cfg.runs} runs each)")
         spec = {
             "stage": "eval",
             "config": to_dict(cfg),
@@ -335,14 +388,7 @@ def reproduce(
             "models": [_model_hash(m) for m in models[scen]],
             "animate": profile.animate,
         }
-        run_stage(
-            folder,
-            spec,
-            lambda f, c=cfg, s=specs: evaluate(
-                c, parse_controllers(",".join(s)), f, animate_run=0 if profile.animate else None
-            ),
-            say,
-        )
+        stage(folder, spec, _evaluation_work(cfg, specs, profile.animate, key))
         evals[key] = folder
         if key in profile.timed_evaluations:
             rows = json.loads((folder / "evaluation.json").read_text())["rows"]
@@ -350,50 +396,59 @@ def reproduce(
                 {"label": f"{label} ({key})", "step_ms": r["step_ms"]} for label, r in rows.items()
             ]
     if fig5:
-        evals["fig5"] = _fig5(root, profile, config_dir, workers, say)
+        evals["fig5"] = _fig5(root, profile, config_dir, workers, say, stage, shipped)
     sizes_rows = None
     sizes_key = profile.sizes_evaluation
-    if sizes_key in keys and profile.sizes:
+    if sized:
         cfg = dataclasses.replace(
             eval_config(sizes_key, profile, config_dir), runs=min(profile.eval_runs, 10)
         )
-        sized = models[evaluations[sizes_key][1]]
-        specs = [*profile.baselines] + [f"dnc:{m}" for m in sized]
+        sweep = models[evaluations[sizes_key][1]]
+        specs = [*profile.baselines] + [f"dnc:{m}" for m in sweep]
         folder = root / "eval" / "sizes"
         say(f"== flock sizes {', '.join(map(str, profile.sizes))}: {sizes_key}")
-        run_stage(
+        stage(
             folder,
             {
                 "stage": "sizes",
                 "config": to_dict(cfg),
                 "sizes": list(profile.sizes),
                 "controllers": specs,
-                "models": [_model_hash(m) for m in sized],
+                "models": [_model_hash(m) for m in sweep],
             },
-            lambda f, c=cfg, s=specs: size_sweep(
-                c, parse_controllers(",".join(s)), profile.sizes, f
-            ),
-            say,
+            _sizes_work(cfg, specs, profile.sizes),
         )
         sizes_rows = json.loads((folder / "sizes.json").read_text())["rows"]
+    chain = (
+        _chain_check(root, profile, config_dir, workers, say, stage)
+        if profile.chain_check
+        else None
+    )
     _, dnn_epochs, dnn_rounds, dnn_retrain = profile.budget("dnn")
     _, lstm_epochs, lstm_rounds, lstm_retrain = profile.budget("lstm")
     t = profile.train
     schedule = "with cosine decay" if t.lr_schedule == "cosine" else f"({t.lr_schedule})"
+    trained_here = [s for s in scenarios if not shipped.get(s)]
     notes = [
-        f"profile {profile.name}: training data {profile.data_runs} runs x "
-        f"{profile.data_time:g} time units per scenario (seed {TRAIN_SEED}); evaluation "
-        f"{profile.eval_runs} runs x {profile.eval_time:g} time units per controller (seed 0); "
-        f"DNN budget {profile.dnn_minutes:g} min, LSTM {profile.lstm_minutes:g} min per fit; "
-        f"Adam lr {t.lr:g} {schedule}, {dnn_epochs} epochs, then "
-        f"{dnn_rounds} DAgger rounds of {profile.dagger_runs} learner-flown "
-        f"flocks labelled by CMPC ({dnn_retrain} epochs each; LSTM {lstm_epochs} epochs, "
-        f"{lstm_rounds} rounds, {lstm_retrain} epochs each).",
-        "Step times: median wall-clock ms of one jitted control step for one flock on this "
-        "machine; the paper's are mean CPU ms on theirs.",
+        f"profile {profile.name}: evaluation {profile.eval_runs} runs x "
+        f"{profile.eval_time:g} time units per controller (seed 0)."
     ]
-    if t.epoch_steps:
-        notes.append(f"Every epoch is {t.epoch_steps} optimiser steps (constant-cost rounds).")
+    if trained_here:
+        notes.append(
+            f"Models trained in this run ({', '.join(trained_here)}): training data "
+            f"{profile.data_runs} runs x {profile.data_time:g} time units per scenario (seed "
+            f"{TRAIN_SEED}); DNN budget {profile.dnn_minutes:g} min, LSTM "
+            f"{profile.lstm_minutes:g} min per fit; Adam lr {t.lr:g} {schedule}, {dnn_epochs} "
+            f"epochs, then {dnn_rounds} DAgger rounds of {profile.dagger_runs} learner-flown "
+            f"flocks labelled by CMPC ({dnn_retrain} epochs each; LSTM {lstm_epochs} epochs, "
+            f"{lstm_rounds} rounds, {lstm_retrain} epochs each)."
+        )
+        if t.epoch_steps:
+            notes.append(f"Every epoch is {t.epoch_steps} optimiser steps (constant-cost rounds).")
+    notes.append(
+        "Step times: median wall-clock ms of one jitted control step for one flock on this "
+        "machine; the paper's are mean CPU ms on theirs."
+    )
     trained = _training_times(root / "models")
     if trained:
         notes.append(
@@ -408,7 +463,81 @@ def reproduce(
         notes=notes,
         timing_rows=timings,
         sizes_rows=sizes_rows,
+        **({"chain": chain} if chain is not None else {}),
     )
+
+
+def _evaluation_work(
+    cfg: RunConfig, specs: list[str], animate: bool, name: str
+) -> Callable[[Path], None]:
+    """The work of an evaluation stage: every controller of ``specs`` with a progress
+    bar each (``NAME: LABEL``), closed before the stage reports its end."""
+
+    def work(folder: Path) -> None:
+        bars = ControllerBars(cfg.control_steps, prefix=f"{name}: ")
+        try:
+            evaluate(
+                cfg,
+                parse_controllers(",".join(specs)),
+                folder,
+                animate_run=0 if animate else None,
+                progress=bars,
+            )
+        finally:
+            bars.close()
+
+    return work
+
+
+def _sizes_work(cfg: RunConfig, specs: list[str], sizes: tuple[int, ...]) -> Callable[[Path], None]:
+    """The work of the size-sweep stage, with a progress bar per (size, controller)."""
+
+    def work(folder: Path) -> None:
+        bars = ControllerBars(cfg.control_steps, prefix="sizes: ")
+        try:
+            size_sweep(cfg, parse_controllers(",".join(specs)), sizes, folder, progress=bars)
+        finally:
+            bars.close()
+
+    return work
+
+
+def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]:
+    """Scenario -> the shipped model folders a ``shipped`` profile evaluates for it (DNNs
+    before LSTMs, by name); empty for a profile that trains its own."""
+    if not profile.shipped:
+        return {}
+    out: dict[str, list[Path]] = {}
+    for folder in shipped_models().values():
+        scen = read_meta(folder)["scenario"]["name"]
+        if scen in scenarios:
+            out.setdefault(scen, []).append(folder)
+    for folders in out.values():
+        folders.sort(key=lambda f: (ARCHS.index(read_meta(f)["architecture"]["arch"]), f.name))
+    return out
+
+
+def planned_stages(
+    profile: Profile,
+    scenarios: list[str],
+    keys: list[str],
+    fig5: bool,
+    shipped: dict[str, list[Path]],
+    sized: bool,
+) -> int:
+    """How many stages :func:`reproduce` runs (for its ``[k/N]`` counter)."""
+    n = sum(1 + len(model_names(profile, s)) for s in scenarios if not shipped.get(s))
+    n += len(keys) + int(sized)
+    if fig5:
+        n += 1 if shipped.get("basic3d") else 3
+    if profile.chain_check:
+        n += 3
+    return n
+
+
+def _plain_stages(say: Callable[[str], None]) -> Stages:
+    """A stage runner with no planned total (its counter reads ``[k/k]``)."""
+    return Stages(0, say)
 
 
 def _training_times(models: Path) -> list[tuple[str, float]]:
@@ -431,20 +560,30 @@ def _model_hash(model: Path) -> str:
 
 
 def _fig5(
-    root: Path, profile: Profile, config_dir: Path, workers: int, say: Callable[[str], None]
+    root: Path,
+    profile: Profile,
+    config_dir: Traversable | Path,
+    workers: int,
+    say: Callable[[str], None],
+    stage: Stages,
+    shipped: dict[str, list[Path]],
 ) -> Path:
-    """Section V: 3D data and DNN, then CMPC and the DNC on point masses and quadrotors."""
+    """Section V: 3D data and DNN (or the shipped 3D DNN), then CMPC and the DNC on point
+    masses and quadrotors."""
 
-    base = paper_config("fig5_quadrotor.toml", config_dir)
-    data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
-    (model,) = _data_and_models(
-        root, "basic3d", data_cfg, [("basic3d-dnn", "dnn", 0)], profile, workers, say
-    )
+    base = paper_config(profile.fig5_config, config_dir)
+    if shipped.get("basic3d"):
+        model = shipped["basic3d"][0]
+    else:
+        data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
+        (model,) = _data_and_models(
+            root, "basic3d", data_cfg, [("basic3d-dnn", "dnn", 0)], profile, workers, say, stage
+        )
     cfg = dataclasses.replace(base, runs=profile.fig5_runs, time=profile.fig5_time)
     specs = ["cmpc", f"dnc:{model}"]
     folder = root / "eval" / "fig5"
-    say("== Fig. 5: cmpc and dnc-basic3d-dnn on point masses and quadrotors")
-    run_stage(
+    say(f"== Fig. 5: cmpc and dnc {model.name} on point masses and quadrotors")
+    stage(
         folder,
         {
             "stage": "fig5",
@@ -453,8 +592,38 @@ def _fig5(
             "model": _model_hash(model),
         },
         lambda f: compare_plants(cfg, parse_controllers(",".join(specs)), f),
-        say,
     )
+    return folder
+
+
+def _chain_check(
+    root: Path,
+    profile: Profile,
+    config_dir: Traversable | Path,
+    workers: int,
+    say: Callable[[str], None],
+    stage: Stages,
+) -> Path:
+    """Data, a small DNN (fit and DAgger at the profile's budgets) and its evaluation
+    on the basic scenario: the chain end to end, not a paper claim."""
+    data_cfg = dataclasses.replace(
+        eval_config("basic", profile, config_dir), runs=profile.data_runs, time=profile.data_time
+    )
+    say("== chain check: a small basic DNN trained end to end in this run")
+    (model,) = _data_and_models(
+        root, "basic", data_cfg, [("chain-basic-dnn", "dnn", 0)], profile, workers, say, stage
+    )
+    cfg = dataclasses.replace(eval_config("basic", profile, config_dir), runs=CHAIN_RUNS)
+    specs = [f"dnc:{model}"]
+    folder = root / "eval" / "chain"
+    spec = {
+        "stage": "eval",
+        "config": to_dict(cfg),
+        "controllers": specs,
+        "models": [_model_hash(model)],
+        "animate": False,
+    }
+    stage(folder, spec, _evaluation_work(cfg, specs, False, "chain"))
     return folder
 
 
@@ -466,19 +635,23 @@ def _data_and_models(
     profile: Profile,
     workers: int,
     say: Callable[[str], None],
+    stage: Stages | None = None,
 ) -> list[Path]:
-    """Stages ``data/SCEN`` (CMPC on the training seed) and ``models/NAME``; model paths."""
+    """Stages ``data/SCEN`` (CMPC on the training seed) and ``models/NAME``; model paths.
+
+    ``stage`` runs each stage (counted and timed); None: plain :func:`run_stage`."""
+    if stage is None:
+        stage = _plain_stages(say)
 
     data_cfg = dataclasses.replace(data_cfg, controller="cmpc", seed=TRAIN_SEED, first_run=0)
     data_dir = root / "data" / scen
     say(f"== data {scen}: {data_cfg.runs} CMPC runs x {data_cfg.time:g} time units")
-    run_stage(
+    stage(
         data_dir,
         {"stage": "data", "config": to_dict(data_cfg), "chunk_runs": profile.chunk_runs},
         lambda folder: generate(
             data_cfg, folder / "store", chunk_runs=profile.chunk_runs, workers=workers
         ),
-        say,
     )
     paths = []
     for name, arch, seed in names:
@@ -506,7 +679,7 @@ def _data_and_models(
 
         say(f"== train {name}: {arch}, {minutes:g} min budget per fit")
         mdir = root / "models" / name
-        run_stage(
+        stage(
             mdir,
             {
                 "stage": "train",
@@ -518,7 +691,6 @@ def _data_and_models(
                 "data": _hash({"c": to_dict(data_cfg)}),
             },
             train_work,
-            say,
             # Kept DAgger rounds are reused when only their number changes.
             resumable=("dagger_rounds",),
         )

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,7 @@ def size_sweep(
     large_runs: int = 2,
     large_from: int = 500,
     repeats: int = 5,
+    progress: Callable[..., Callable[[int], None] | None] | None = None,
 ) -> list[dict[str, Any]]:
     """Run every controller at every flock size; write ``sizes.json`` and ``sizes.md``.
 
@@ -55,6 +56,8 @@ def size_sweep(
       mpc_max_agents: CMPC/DMPC are skipped above this size (recorded as skipped).
       large_runs: flocks per controller at sizes of at least ``large_from`` agents.
       repeats: timed control steps per (controller, size).
+      progress: ``progress(label)`` returns a per-step callback for one (size,
+        controller) run, e.g. a :class:`~neuroflock.core.progress.ControllerBars`.
     Returns:
       One row per (size, controller): the metrics of :data:`SIZE_KEYS`, ``step_ms``
       (median ms per control step, one flock), ``runs``, or ``skipped`` with a reason.
@@ -79,7 +82,8 @@ def size_sweep(
                 scenario=dataclasses.replace(cfg.scenario, agents=int(n)),
             )
             c = check_config(c)
-            summary = simulate(c).summary()
+            step = progress(f"{n} agents, {spec.label}") if progress else None
+            summary = simulate(c, progress=step).summary()
             row.update({k: summary.get(k) for k in SIZE_KEYS})
             row["step_ms"] = step_time_ms(c, flocks=1, repeats=repeats)
             rows.append(row)
