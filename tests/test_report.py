@@ -337,7 +337,7 @@ def test_header_says_profile_models_origin_runs_and_verdicts(synthetic):
     header = htmllib.unescape(re.search(r"<header.*?</header>", page, re.S).group(0))
     assert page.index("<header") < page.index('<section id="claims"')
     assert "quick profile" in header
-    assert "PASS/FAIL lines show that the chain runs" in header  # the quick profile's caveat
+    assert "not expected to meet the paper's claims" in header  # the quick profile's caveat
     models = re.findall(r"<tr><td>(dnc-[^<]+)</td>(.*?)</tr>", header)
     by_label = {label: re.sub(r"<[^>]+>", " ", rest) for label, rest in models}
     assert set(by_label) == {"dnc-basic-dnn", "dnc-collision-dnn", "dnc-obstacles-dnn"}

@@ -53,9 +53,12 @@ REFERENCES = {"basic": "CMPC", "collision": "DMPC"}
 """Per evaluation, the controller its claim compares the DNCs with (Tables I and II)."""
 PROFILE_NOTES = {
     "quick": (
-        "The quick profile runs the paper's chain end to end on shrunk data, training "
-        "and evaluation sizes: its PASS/FAIL lines show that the chain runs, not whether "
-        "the paper's claims hold."
+        "The quick profile evaluates the models that ship with neuroflock (trained on "
+        "the paper profile) beside CMPC, DMPC and Reynolds on 20 fresh runs per "
+        "controller of the evaluation seed, at the paper's 100 time units; a model "
+        "marked 'trained in this run' comes from the profile's small budgets (a "
+        "scenario with no shipped model, and the chain check) and is not expected to "
+        "meet the paper's claims."
     ),
     "paper": "The paper profile runs the paper's sizes (Sec. IV and V).",
 }
