@@ -285,6 +285,7 @@ def evaluate(
     *,
     animate_run: int | None = 0,
     progress: Callable[[str], Callable[[int], None] | None] | None = None,
+    time_steps: bool = True,
 ) -> Evaluation:
     """Run every controller in ``specs`` on ``cfg``'s scenario from the same initial states.
 
@@ -294,6 +295,8 @@ def evaluate(
       out: output folder.
       animate_run: which run to animate per controller (None: no animations).
       progress: ``progress(label)`` returns a per-step callback for that controller.
+      time_steps: measure each controller's ms per control step (``step_ms``; it
+        compiles a one-flock step per controller); False records None.
     """
     out = Path(out)
     check_seeds(cfg, specs)
@@ -308,7 +311,7 @@ def evaluate(
         res = simulate(c, progress=progress(label) if progress else None)
         results[label] = res
         summary = res.summary()
-        summary["step_ms"] = step_time_ms(c, flocks=1)
+        summary["step_ms"] = step_time_ms(c, flocks=1) if time_steps else None
         summary["controller"] = label
         rows[label] = summary
         save_result(res, out / label)

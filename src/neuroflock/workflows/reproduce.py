@@ -387,8 +387,14 @@ def reproduce(
             "controllers": specs,
             "models": [_model_hash(m) for m in models[scen]],
             "animate": profile.animate,
+            # Step times only where the timing table reads them (each costs a compile).
+            "timed": key in profile.timed_evaluations,
         }
-        stage(folder, spec, _evaluation_work(cfg, specs, profile.animate, key))
+        stage(
+            folder,
+            spec,
+            _evaluation_work(cfg, specs, profile.animate, key, spec["timed"]),
+        )
         evals[key] = folder
         if key in profile.timed_evaluations:
             rows = json.loads((folder / "evaluation.json").read_text())["rows"]
@@ -468,7 +474,7 @@ def reproduce(
 
 
 def _evaluation_work(
-    cfg: RunConfig, specs: list[str], animate: bool, name: str
+    cfg: RunConfig, specs: list[str], animate: bool, name: str, timed: bool = False
 ) -> Callable[[Path], None]:
     """The work of an evaluation stage: every controller of ``specs`` with a progress
     bar each (``NAME: LABEL``), closed before the stage reports its end."""
@@ -482,6 +488,7 @@ def _evaluation_work(
                 folder,
                 animate_run=0 if animate else None,
                 progress=bars,
+                time_steps=timed,
             )
         finally:
             bars.close()
