@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Set up and run the main job: the paper's chain on the quick profile (CMPC data,
-# DNN and LSTM training with DAgger, every controller evaluated on every scenario,
-# the self-contained report) in about 10 minutes on 2 cores. Output: runs/report.
+# Set up and run the main job: the quick profile of `neuroflock reproduce` (the shipped
+# models beside CMPC, DMPC and Reynolds on every scenario, 20 runs each; a small model
+# trained end to end as a chain check; the self-contained report) within 10 minutes on
+# 2 cores, setup included. Output: runs/report (index.html).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

@@ -85,6 +85,9 @@ def main() -> None:
     ap.add_argument("--cmpc-eval", type=Path, help="evaluation folder of CMPC (default --eval)")
     ap.add_argument("--command", help="the training command, if model.json lacks it")
     ap.add_argument("--git-commit", help="the code's commit, if model.json lacks it")
+    ap.add_argument(
+        "--data", type=Path, help="the training dataset, if model.json does not name it"
+    )
     args = ap.parse_args()
 
     load_model(args.model)  # the whole check: schema, weights' checksum and shapes
@@ -96,8 +99,10 @@ def main() -> None:
         prov["git_commit"] = args.git_commit
     if not prov.get("command"):
         sys.exit("model.json records no training command: give --command")
-    data = Path(doc["data"]["path"])
-    if not prov.get("dataset_fingerprint") and data.exists():
+    data = args.data or (Path(doc["data"]["path"]) if doc["data"].get("path") else None)
+    if not prov.get("dataset_fingerprint"):
+        if data is None or not data.exists():
+            sys.exit("model.json names no dataset to fingerprint: give --data STORE")
         prov["dataset_fingerprint"] = open_dataset(data).fingerprint()
     prov.setdefault("training_seeds", [int(doc["training"]["seed"])])
     seeds = doc["data"].get("seeds") or []
