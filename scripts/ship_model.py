@@ -58,9 +58,10 @@ def held_out(folder: Path, label: str | None, model: Path, cmpc: Path | None) ->
         "ic_rate": row["ic_rate"],
         "components": row["components_final_mean"],
     }
-    for key in ("oc_rate", "pc_rate"):
-        if row["scenario"] in ("obstacles", "predator") and row.get(key) is not None:
-            out[key] = row[key]
+    # The scenario's own hazard: obstacles' OC rate, the predator's PC rate.
+    key = {"obstacles": "oc_rate", "predator": "pc_rate"}.get(row["scenario"])
+    if key is not None and row.get(key) is not None:
+        out[key] = row[key]
     if base is not None:
         if (base["seed"], base["runs"], base["agents"]) != (
             row["seed"],
