@@ -31,7 +31,7 @@ from neuroflock.workflows.reproduce import (
     profile_names,
     reproduce,
 )
-from neuroflock.workflows.sizes import MPC_NAMES, size_sweep, sizes_markdown
+from neuroflock.workflows.sizes import MPC_MAX_AGENTS, MPC_NAMES, size_sweep, sizes_markdown
 
 ANIMATION_BYTES = ANIMATION_FRAMES * 270 * 270
 """Upper estimate of one evaluation animation on disk (270 x 270 pixels a frame)."""
@@ -209,8 +209,8 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
     p.add_argument(
         "--mpc-max-agents",
         type=int,
-        default=100,
-        help="with --sizes: skip CMPC/DMPC above this many agents (default 100)",
+        default=MPC_MAX_AGENTS,
+        help=f"with --sizes: skip CMPC/DMPC above this many agents (default {MPC_MAX_AGENTS})",
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_evaluate)

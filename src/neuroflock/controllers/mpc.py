@@ -21,7 +21,10 @@ Implementation (why it is fast):
 - positions, velocities and accelerations are stored as one plane per spatial
   component (``x`` and ``y`` arrays of shape ``(T, B, n)``, not ``(T, B, n, 2)``
   pairs), so every pairwise quantity is a dense ``(T, B, n, n)`` array vectorised
-  along agents;
+  along agents; in large flocks (:data:`SPARSE_FROM` agents on) CMPC's pair terms run
+  over ``(T, B, n, K)`` neighbour lists instead, built once per control step
+  (:mod:`neuroflock.costs.pairs`: every pair any admissible plan can bring within the
+  terms' cutoff), and a step whose lists overflow runs on the dense arrays;
 - the prediction is a ``lax.scan`` over the T control steps with the eta time steps
   unrolled inside (XLA on CPU compiles an unrolled, stacked horizon several times
   slower);
@@ -49,6 +52,7 @@ field docstrings of :class:`neuroflock.core.config.MPCConfig`, the measurements 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -76,13 +80,27 @@ from neuroflock.costs.base import (
     flock_cost,
     resolve_terms,
 )
-from neuroflock.costs.planar import Vec, planes
+from neuroflock.costs.pairs import drift_bound, pair_list
+from neuroflock.costs.planar import Vec, planes, slot_sum
 from neuroflock.costs.planar import add as _add
 from neuroflock.costs.planar import dot as _dot
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.scenarios import Scenario
 
 GRADIENTS: tuple[str, ...] = ("analytic", "autodiff")
+PAIR_MODES: tuple[str, ...] = ("auto", "dense", "list")
+"""CMPC's pair layout: ``dense`` ``(n, n)`` arrays every iteration, ``list`` neighbour
+lists rebuilt once per control step (:mod:`neuroflock.costs.pairs`), ``auto`` the lists
+from :data:`SPARSE_FROM` agents on."""
+SPARSE_FROM: int = 128
+"""``auto``: flocks of at least this many agents use neighbour lists. Below it the dense
+arrays are as fast (docs/mpc.md, "Large flocks") and keep the 30-agent results and the
+golden closed loops bit for bit."""
+PAIR_SLOTS: int = 32
+"""Neighbour-list slots K per agent: at most 25 candidates per agent were seen over
+closed loops of 300 and 1000 agents (basic, collision, predator; 100 time units,
+docs/mpc.md "Large flocks"). A control step in which some agent has more runs on the
+dense arrays instead, so no pair is ever dropped (``MPCCarry.pair_count`` tells)."""
 
 
 @jax.tree_util.register_dataclass
@@ -92,12 +110,16 @@ class MPCCarry:
 
     ``x``: the acceleration sequences ``(T, d, B, n)`` (length / time^2);
     ``cost``: final objective per problem (CMPC ``(B,)``; DMPC ``(B, n)``);
-    ``iterations``: iterations the solver ran in the last control step.
+    ``iterations``: iterations the solver ran in the last control step;
+    ``pair_count``: CMPC on neighbour lists: the most pair candidates of any agent in
+    the last control step (int32 scalar; above the list's slots that step ran the dense
+    pair path); 0 on the dense path and for DMPC.
     """
 
     x: Array
     cost: Array
     iterations: Array
+    pair_count: Array
 
 
 class Context(NamedTuple):
@@ -107,7 +129,10 @@ class Context(NamedTuple):
     position, velocity and last acceleration, ``(B, P)`` per component (P = 0 or 1);
     ``obstacles``: ``(B, M, 6)``; ``target``: ``(B,)`` per component; ``nbr``: DMPC's
     neighbours predicted at constant velocity, ``(T, B, n, N)`` per component (empty
-    for CMPC).
+    for CMPC); ``nbr_mask``: DMPC's ``(B, n, N)`` neighbour mask. CMPC on neighbour
+    lists: ``pairs`` ``(B, n, K)`` agent indices, ``pair_mask`` ``(B, n, K)`` and
+    ``pair_count``, the most candidates of any agent (int32 scalar); None on the dense
+    path.
     """
 
     p0: Vec
@@ -117,6 +142,9 @@ class Context(NamedTuple):
     target: Vec
     nbr: Vec
     nbr_mask: Array | None = None
+    pairs: Array | None = None
+    pair_mask: Array | None = None
+    pair_count: Array | None = None
 
 
 def warm_start(x: Array) -> Array:
@@ -206,6 +234,16 @@ def _constant_velocity(p: Vec, v: Vec, horizon: int, cdt: float) -> Vec:
     return tuple(pk + steps * vk for pk, vk in zip(p, v, strict=True))
 
 
+def _take_slots(p: Array, idx: Array) -> Array:
+    """``p (T, B, n)`` at every agent's list slots ``idx (B, n, K)``: ``(T, B, n, K)``.
+
+    One flat gather per control step of the horizon (cheaper on CPU than a batched one).
+    """
+    t, b, n = p.shape
+    flat = (idx + n * jnp.arange(b, dtype=idx.dtype)[:, None, None]).reshape(-1)
+    return p.reshape(t, b * n)[:, flat].reshape(t, *idx.shape)
+
+
 def _with_separation(names: tuple[str, ...], separation_all: bool) -> tuple[str, ...]:
     """``names`` with "separation" after "cohesion" when ``separation_all`` asks for it."""
     if not separation_all or "separation" in names:
@@ -251,6 +289,7 @@ class _MPCBase:
             jnp.zeros((self.horizon, d, b, n), state.pos.dtype),
             jnp.zeros(self._cost_shape(b, n), state.pos.dtype),
             jnp.array(0),
+            jnp.array(0, jnp.int32),
         )
 
     def _cost_shape(self, b: int, n: int) -> tuple[int, ...]:
@@ -367,24 +406,100 @@ class _MPCBase:
         """Solve this control step's problems; the first accelerations ``(B, n, d)``."""
         shifted = warm_start(carry.x)
         x0 = shifted if self.warm_start else jnp.zeros_like(carry.x)
+        count = jnp.array(0, jnp.int32)
         if self.gradient == "autodiff":
-            fg = autodiff(lambda x: self.reference_cost(x, state, shifted))
+            sol = solve(autodiff(lambda x: self.reference_cost(x, state, shifted)), x0, self.solver)
         else:
             ctx = self.context(state, shifted)
-            fg = lambda x: self.value_and_grad(x, ctx)  # noqa: E731
-        sol = solve(fg, x0, self.solver)
+
+            def run(c: Context) -> Any:
+                return solve(lambda x: self.value_and_grad(x, c), x0, self.solver)
+
+            if ctx.pairs is None:
+                sol = run(ctx)
+            else:
+                # An overflowing list would miss pairs: that step runs on the dense arrays
+                # (a real branch: the predicate is one scalar for all flocks).
+                dense = ctx._replace(pairs=None, pair_mask=None, pair_count=None)
+                over = ctx.pair_count > ctx.pairs.shape[-1]
+                sol = jax.lax.cond(over, lambda: run(dense), lambda: run(ctx))
+                count = ctx.pair_count
         acc = jnp.transpose(sol.x[0], (1, 2, 0))
-        return acc, MPCCarry(sol.x, sol.cost, sol.iterations)
+        return acc, MPCCarry(sol.x, sol.cost, sol.iterations, count)
 
 
 @dataclass(frozen=True)
 class CMPC(_MPCBase):
-    """Centralized MPC over each whole flock; costs per flock ``(B,)``."""
+    """Centralized MPC over each whole flock; costs per flock ``(B,)``.
+
+    The pair terms (separation, collision) run over dense ``(n, n)`` arrays or, in
+    large flocks, over neighbour lists of ``pair_slots`` slots per agent rebuilt once
+    per control step (``pairs``; :mod:`neuroflock.costs.pairs`). Both give the same
+    objective and gradient up to float summation order; a step whose lists overflow
+    runs dense.
+    """
 
     predator_model: str = "pursuit"
     predator_vmax: float = 2.5
     predator_amax: float = 1.875
     name: str = "cmpc"
+    pairs: str = "auto"
+    """Pair layout, one of :data:`PAIR_MODES`. ``auto`` and ``list`` stay dense when a term
+    needs the dense arrays or a cutoff is infinite (``r = inf``); ``list`` says so."""
+    sparse_from: int = SPARSE_FROM
+    """``auto``: the neighbour lists from this many agents on."""
+    pair_slots: int = PAIR_SLOTS
+    """Slots K per agent (at most n - 1 are used)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.pairs not in PAIR_MODES:
+            raise ConfigError(f"CMPC pairs: one of {', '.join(PAIR_MODES)}, got {self.pairs!r}")
+        if self.pair_slots < 1:
+            raise ConfigError(f"CMPC pair_slots must be at least 1, got {self.pair_slots}")
+
+    def list_cutoff(self, n: int) -> float | None:
+        """The neighbour lists' cutoff (m) for flocks of ``n`` agents, None: dense arrays.
+
+        The largest of the terms' :meth:`~neuroflock.costs.base.CostTerm.pair_cutoff`;
+        dense when ``pairs`` (and ``sparse_from``) ask for it, a term needs the dense
+        arrays, or a cutoff is not a finite Python number (``r = inf``, a traced weight).
+        """
+        if self.pairs == "dense" or n < 2 or (self.pairs == "auto" and n < self.sparse_from):
+            return None
+        w = self.cost_weights
+        cuts = [t.pair_cutoff(w) for t in self.terms]
+        if all(isinstance(c, int | float) and math.isfinite(c) for c in cuts):
+            return float(max(cuts, default=0.0))
+        if self.pairs == "list":
+            raise ConfigError(
+                "CMPC pairs = 'list' needs finite pair cutoffs and terms that take neighbour "
+                f"lists, got {dict(zip((t.name for t in self.terms), cuts, strict=True))}"
+            )
+        return None
+
+    def context(self, state: FlockState, plans: Array | None = None) -> Context:
+        """:class:`Context`, with the neighbour lists when :meth:`list_cutoff` gives one.
+
+        The lists hold every pair whose constant-velocity paths come within the cutoff
+        plus both agents' drift bounds over the horizon (:mod:`neuroflock.costs.pairs`):
+        no admissible plan brings any other pair within the cutoff.
+        """
+        ctx = super().context(state, plans)
+        n = state.pos.shape[1]
+        cut = self.list_cutoff(n)
+        if cut is None:
+            return ctx
+        plant = self.plant
+        substeps = self.horizon * plant.eta
+        # The solver's ball bounds every planned acceleration (the prediction does not clip).
+        drift = drift_bound(
+            state.vel, dt=plant.dt, substeps=substeps, amax=self.solver.amax, vmax=plant.vmax
+        )
+        lists = pair_list(
+            state.pos, state.vel, cut, drift, substeps * plant.dt, min(self.pair_slots, n - 1)
+        )
+        return ctx._replace(pairs=lists.idx, pair_mask=lists.mask, pair_count=jnp.max(lists.count))
 
     def _cost_shape(self, b: int, n: int) -> tuple[int, ...]:
         return (b,)
@@ -457,6 +572,10 @@ class CMPC(_MPCBase):
     def _reduce_pairs(self, flock: Planar, G: Vec, pair_w: Array | None) -> Vec:
         if pair_w is None:
             return G
+        if flock.pairs is not None:
+            # Symmetric lists: the pair (i, j) in i's list carries both halves of i's
+            # gradient (its own and j's copy), as a row of the dense matrix does.
+            return tuple(g + slot_sum(pair_w * dk) for g, dk in zip(G, flock.diff, strict=True))
         # sum_j w_ij (p_i - p_j) = p_i sum_j w_ij - (w p)_i: a matrix-vector product is
         # cheaper for XLA on CPU than reducing w_ij (p_i - p_j) over j.
         wsum = jnp.sum(pair_w, axis=-1)
@@ -471,8 +590,14 @@ class CMPC(_MPCBase):
         # Positions relative to the centroid: the cohesion term's, and better conditioned for
         # the pair terms far from the origin.
         c = tuple(p - jnp.mean(p, axis=-1, keepdims=True) for p in P)
-        # Full (n, n) pair matrices: each unordered pair appears twice.
-        diff = tuple(p[..., :, None] - p[..., None, :] for p in c)  # (T, B, n, n)
+        if ctx.pairs is None:
+            # Full (n, n) pair matrices: each unordered pair appears twice.
+            diff = tuple(p[..., :, None] - p[..., None, :] for p in c)  # (T, B, n, n)
+            mask = ~jnp.eye(n, dtype=bool)
+        else:
+            # Symmetric neighbour lists: each listed pair appears twice too.
+            diff = tuple(p[..., None] - _take_slots(p, ctx.pairs) for p in c)  # (T, B, n, K)
+            mask = ctx.pair_mask[None]
 
         def predator() -> tuple[Vec, Any]:
             Q, tape = self._predator(P, ctx)
@@ -485,12 +610,13 @@ class CMPC(_MPCBase):
             P,
             diff=diff,
             d2=_dot(diff, diff),
-            mask=~jnp.eye(n, dtype=bool),
+            mask=mask,
             centred=c,
             nbr=(),
             obstacles=ctx.obstacles,
             target=ctx.target,
             predator=predator,
+            pairs=ctx.pairs,
         )
         val = jnp.zeros(P[0].shape[1], P[0].dtype)
         G = tuple(jnp.zeros_like(p) for p in P)

@@ -37,6 +37,10 @@ What a term implements (the rest has defaults):
   the planar layout (a :class:`Part`); ``None`` (the default) makes the controllers
   differentiate the reference value with ``jax.vjp`` instead (:func:`fallback_cmpc`,
   :func:`fallback_dmpc`), so a user term needs no calculus at all.
+- ``pair_cutoff(w)``: for CMPC's neighbour lists in large flocks
+  (:mod:`neuroflock.costs.pairs`), the distance beyond which the term's pair part in
+  ``cmpc`` vanishes; the default keeps CMPC on dense pair arrays for a term with its
+  own ``cmpc`` (and allows the lists for one without).
 
 Terms are frozen dataclasses (hashable: they are static ``jit`` arguments inside the
 controllers).
@@ -167,8 +171,9 @@ class Part(NamedTuple):
     ``(T, B, n)``; constraint terms the summed squared violations, CMPC ``(T, B)``, DMPC
     ``(T, B, n)``. ``grad``: d value / d P, ``(T, B, n)`` per component (None: zero).
     ``pair_w``: a pair weight matrix ``w`` with d value / d diff_ij = w_ij diff_ij, CMPC
-    ``(T, B, n, n)`` over the centred positions, DMPC ``(T, B, n, N)`` to the
-    neighbours (None: no pair part); the controller reduces all terms' weights once.
+    ``(T, B, n, n)`` over the centred positions (``(T, B, n, K)`` over the neighbour-list
+    slots when ``Planar.pairs`` is set), DMPC ``(T, B, n, N)`` to the neighbours (None:
+    no pair part); the controller reduces all terms' weights once.
     ``back``: constraint terms only: given the penalty factor ``k`` (``(T, B, 1)``,
     rho times the penalty's slope), the gradient on P through the predicted predator.
     """
@@ -185,10 +190,17 @@ class Planar:
     Attributes:
       layout: ``"cmpc"`` or ``"dmpc"``.
       P: predicted positions ``(T, B, n)`` per component, m.
-      diff, d2: CMPC: centred pair differences ``(T, B, n, n)`` per component; DMPC:
+      diff, d2: CMPC: centred pair differences ``(T, B, n, n)`` per component, or
+        ``(T, B, n, K)`` to the neighbour-list slots when ``pairs`` is set; DMPC:
         differences to the neighbours ``(T, B, n, N)``; and their squared norms.
-      mask: CMPC's off-diagonal ``(n, n)`` mask; DMPC: ``(1, B, n, N)``, which
-        neighbour slots hold neighbours (None: all of them).
+      mask: CMPC's off-diagonal ``(n, n)`` mask, or ``(1, B, n, K)`` (which list slots
+        hold a candidate); DMPC: ``(1, B, n, N)``, which neighbour slots hold neighbours
+        (None: all of them).
+      pairs: CMPC's neighbour lists ``(B, n, K)`` (agent indices; None: the dense
+        ``(n, n)`` layout). The lists are symmetric and hold every pair that can come
+        within :meth:`CostTerm.pair_cutoff` over the horizon
+        (:mod:`neuroflock.costs.pairs`), so a pair term written over the full matrix
+        (each unordered pair twice, masked) reads the same over the slots.
       nearest: DMPC: the first ``nearest`` slots hold the nearest neighbours, the
         ones cohesion averages over (0: all slots).
       centred: CMPC: positions relative to the centroid, per component (DMPC: P).
@@ -211,9 +223,11 @@ class Planar:
         obstacles: Array,
         target: Vec,
         predator: Callable[[], tuple[Vec, Callable[[Vec], Vec] | None]],
+        pairs: Array | None = None,
     ) -> None:
         self.layout = layout
         self.P, self.diff, self.d2, self.mask, self.nearest = P, diff, d2, mask, nearest
+        self.pairs = pairs
         self.centred, self.nbr = centred, nbr
         self.obstacles, self.target = obstacles, target
         self._predict = predator
@@ -262,6 +276,17 @@ class CostTerm:
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         """Hand-derived CMPC contribution, or None to differentiate the reference value."""
         return None
+
+    def pair_cutoff(self, w: CostWeights) -> float | None:
+        """CMPC neighbour lists: the distance (m) at and beyond which the term's pair part
+        in :meth:`cmpc` is zero (0: it has none), or None when :meth:`cmpc` needs the
+        dense ``(n, n)`` pair arrays.
+
+        Default: 0 for a term without a hand CMPC path (its reference value is
+        differentiated, which never reads the pair arrays), None for one with its own
+        :meth:`cmpc` (it may read ``Planar.diff`` in any way), which keeps CMPC dense.
+        """
+        return 0.0 if type(self).cmpc is CostTerm.cmpc else None
 
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         """Hand-derived DMPC contribution, or None to differentiate the reference value."""

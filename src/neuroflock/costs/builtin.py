@@ -78,6 +78,9 @@ class Cohesion(CostTerm):
         k = 2.0 * w.cohesion / (n - 1)
         return Part(k * jnp.sum(planar.dot(c, c), axis=(0, 2)), tuple(2.0 * k * ck for ck in c))
 
+    def pair_cutoff(self, w: CostWeights) -> float | None:
+        return 0.0  # O(n) through the centroid: no pair arrays
+
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
@@ -117,8 +120,13 @@ class Separation(CostTerm):
         if not self.hand:
             return None
         sep, pw = planar.separation(flock.d2, w.omega, w.r, w.smooth_cutoff, flock.mask)
-        # Full (n, n) pair matrices: each unordered pair appears twice (halve the value).
+        # Full (n, n) pair matrices or symmetric neighbour lists: each unordered pair
+        # appears twice (halve the value).
         return Part(0.5 * jnp.sum(sep, axis=(0, 2, 3)), None, pw)
+
+    def pair_cutoff(self, w: CostWeights) -> float | None:
+        # s(d) = 0 for d >= r (both cutoff forms); r = inf keeps CMPC dense.
+        return w.r if self.hand else 0.0
 
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
@@ -147,8 +155,11 @@ class Collision(CostTerm):
         if not self.hand:
             return None
         viol, wv = planar.violation(flock.d2, w.dmin, flock.mask)
-        # Each unordered pair appears twice in the full matrix.
+        # Each unordered pair appears twice in the full matrix (or symmetric lists).
         return Part(0.5 * jnp.sum(viol * viol, axis=(-2, -1)), None, wv)
+
+    def pair_cutoff(self, w: CostWeights) -> float | None:
+        return w.dmin if self.hand else 0.0  # no violation at d >= dmin
 
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
@@ -181,6 +192,9 @@ class Obstacle(CostTerm):
 
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         return self._planar(flock, w, True)
+
+    def pair_cutoff(self, w: CostWeights) -> float | None:
+        return 0.0  # agent-obstacle only
 
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         return self._planar(flock, w, False)
@@ -216,6 +230,9 @@ class Predator(CostTerm):
             back = lambda k: q_back(tuple(k * d for d in dsq))  # noqa: E731
         return Part(jnp.sum(sp, axis=-1), dsp, None, back)
 
+    def pair_cutoff(self, w: CostWeights) -> float | None:
+        return 0.0  # agent-predator only
+
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
@@ -244,6 +261,9 @@ class Target(CostTerm):
         gd = tuple(p - g[:, None] for p, g in zip(flock.P, flock.target, strict=True))
         val = (w.omega_t / n) * jnp.sum(planar.dot(gd, gd), axis=(0, 2))
         return Part(val, tuple((2.0 * w.omega_t / n) * dk for dk in gd))
+
+    def pair_cutoff(self, w: CostWeights) -> float | None:
+        return 0.0  # per agent
 
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:

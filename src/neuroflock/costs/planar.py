@@ -38,6 +38,19 @@ def add(a: Vec, b: Vec) -> Vec:
     return tuple(ak + bk for ak, bk in zip(a, b, strict=True))
 
 
+def slot_sum(x: Array) -> Array:
+    """Sum over the last axis (neighbour-list slots) as a tree of halves: ``(..., K) -> (...)``.
+
+    Elementwise adds of slices, not a reduce: XLA's CPU reduction fusions (YNNPACK, on
+    by default) run the short trailing reduction up to 5x slower.
+    """
+    while x.shape[-1] > 1:
+        half = x.shape[-1] // 2
+        summed = x[..., :half] + x[..., half : 2 * half]
+        x = summed if x.shape[-1] % 2 == 0 else jnp.concatenate([summed, x[..., -1:]], -1)
+    return x[..., 0]
+
+
 def violation(d2: Array, limit: float, mask: Array | None = None) -> tuple[Array, Array]:
     """Violations ``max(limit - |d|, 0)`` from squared distances, and their gradient weight.
 

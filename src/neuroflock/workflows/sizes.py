@@ -1,11 +1,13 @@
 """Metrics and step time against flock size (issue: 30, 35, 100, 1000 agents).
 
 Every controller flies the same seeded initial states at each size (the initial box
-grows with sqrt(n), keeping 30 agents' density). A controller whose one control step
-would be too slow at a size (the MPCs' dense pair arrays grow as n^2 per iteration)
-is skipped above ``mpc_max_agents`` and the table says so, rather than silently
-missing. Step time is the median of jitted control steps on one flock, compile
-excluded (:func:`neuroflock.workflows.evaluate.step_time_ms`).
+grows with sqrt(n), keeping 30 agents' density). CMPC runs its pair terms on
+neighbour lists in large flocks (O(n K) per solver iteration; docs/mpc.md, "Large
+flocks") and DMPC is O(n N) per iteration, so both fly up to ``mpc_max_agents``
+(:data:`MPC_MAX_AGENTS`); above it they are skipped and the table says so, rather than
+silently missing (the lists' build and DMPC's neighbour search are still n^2 once per
+control step). Step time is the median of jitted control steps
+on one flock, compile excluded (:func:`neuroflock.workflows.evaluate.step_time_ms`).
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ SIZE_KEYS = (
     "min_distance",
 )
 MPC_NAMES = ("cmpc", "dmpc")
+MPC_MAX_AGENTS = 1000
+"""Largest flock CMPC and DMPC fly in the sweep: both are O(n) per solver iteration
+(CMPC on neighbour lists), and n^2 once per control step is still cheap at 1000."""
 
 
 def size_sweep(
@@ -40,7 +45,7 @@ def size_sweep(
     sizes: Sequence[int],
     out: str | Path,
     *,
-    mpc_max_agents: int = 100,
+    mpc_max_agents: int = MPC_MAX_AGENTS,
     large_runs: int = 2,
     large_from: int = 500,
     repeats: int = 5,
@@ -71,7 +76,9 @@ def size_sweep(
         for spec in specs:
             row: dict[str, Any] = {"agents": int(n), "controller": spec.label, "runs": runs}
             if spec.name in MPC_NAMES and n > mpc_max_agents:
-                row["skipped"] = f"{spec.name} above {mpc_max_agents} agents (n^2 per iteration)"
+                row["skipped"] = (
+                    f"{spec.name} above {mpc_max_agents} agents (n^2 once per control step)"
+                )
                 rows.append(row)
                 continue
             c = dataclasses.replace(
