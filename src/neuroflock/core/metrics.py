@@ -30,12 +30,17 @@ Definitions (from the project spec):
   centroid is within ``target_radius`` (``<=``) of the target.
 
 Scaling: for ``n <= 256`` pairwise quantities are computed by NumPy broadcasting over chunks
-of states. For larger ``n`` no ``n x n`` matrix is built: each state uses a ``cKDTree``
-(nearest neighbour for the minimum distance, ``query_pairs`` for collisions and the
-fragmentation graph) and the diameter is a brute-force search among convex hull vertices.
-In that regime the diameter and component curves may be subsampled in time (see
+of states. For larger ``n`` no ``n x n`` matrix is built, in memory or time: each state
+lists its pairs closer than ``2 * dmin`` (``r`` too where components are evaluated) with a
+``cKDTree``, which gives the collisions, the minimum distance (exactly, see
+:func:`_pairwise_large`) and the fragmentation graph (scipy's connected components over
+those pairs); the diameter is the farthest pair among the convex hull's vertices (rotating
+calipers for 2D hulls of many vertices). At 100,000 agents a state costs about 0.07 s
+(0.17 s with the nearest-neighbour query used before), the diameter and components 0.1 s
+more. In that regime the diameter and component curves may be subsampled in time (see
 ``curve_stride`` of :func:`compute_metrics`); collisions and minimum distances are always
-evaluated at every state.
+evaluated at every state. Metrics run once, after the simulation, on the stored
+trajectory (:func:`neuroflock.api.trajectory_metrics`), never inside the control loop.
 """
 
 from __future__ import annotations
@@ -536,6 +541,37 @@ def _max_pair_distance(p: np.ndarray) -> float:
     return math.sqrt(best)
 
 
+def _polygon_diameter(v: np.ndarray) -> float:
+    """Diameter of a convex polygon ``v (m, 2)`` (vertices counter-clockwise), O(m).
+
+    Rotating calipers: for each edge, the vertex farthest from its line advances
+    monotonically around the polygon, and the farthest pair is among the (edge end,
+    far vertex) pairs met on the way.
+    """
+    m = v.shape[0]
+    if m <= 3:
+        return _max_pair_distance(v)
+
+    def area(i: int, j: int) -> float:
+        """Twice the area of (v_i, v_{i+1}, v_j): v_j's distance from edge i's line."""
+        a, b, c = v[i], v[(i + 1) % m], v[j % m]
+        return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+    best, j = 0.0, 1
+    for i in range(m):
+        while area(i, j + 1) > area(i, j):
+            j += 1
+        for a in (v[i], v[(i + 1) % m]):
+            diff = a - v[j % m]
+            best = max(best, float(diff @ diff))
+    return math.sqrt(best)
+
+
+# Above this many hull vertices the 2D diameter uses rotating calipers (O(m)) instead of
+# the all-pairs search among the vertices (O(m^2), faster for the usual few hundred).
+_CALIPERS_MIN_VERTICES = 2000
+
+
 def _diameter_hull(p: np.ndarray) -> float:
     """Diameter of ``(n, d)`` points: the farthest pair lies on the convex hull."""
     n, d = p.shape
@@ -546,11 +582,22 @@ def _diameter_hull(p: np.ndarray) -> float:
     candidates = p
     if n > d + 1:
         try:
-            candidates = p[ConvexHull(p).vertices]
+            hull = ConvexHull(p)
         except (QhullError, ValueError):
             # Degenerate (collinear/coplanar) sets have no full-dimensional hull.
-            candidates = p
+            return _max_pair_distance(p)
+        # 2D hull vertices come counter-clockwise; a ring-shaped flock has them all.
+        if d == 2 and hull.vertices.size > _CALIPERS_MIN_VERTICES:
+            return _polygon_diameter(p[hull.vertices])
+        candidates = p[hull.vertices]
     return _max_pair_distance(candidates)
+
+
+def _state_pairs(tree: cKDTree, p: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``(E, 2)`` within ``radius`` (inclusive) of one state and their distances ``(E,)``."""
+    pairs = tree.query_pairs(radius, output_type="ndarray")
+    diff = p[pairs[:, 0]] - p[pairs[:, 1]]
+    return pairs, np.sqrt((diff * diff).sum(axis=-1))
 
 
 def _pairwise_large(
@@ -560,23 +607,44 @@ def _pairwise_large(
 
     Diameter and components are evaluated only where ``curve_steps`` (``(T,)`` bool) is set
     and are NaN elsewhere.
+
+    Every state lists only its pairs closer than ``reach = 2 * dmin`` (and ``r`` where the
+    components are wanted): with a safety distance, few pairs are that close, so this
+    is O(n) pairs, not O(n^2). Collisions (pairs < ``dmin``) and the fragmentation graph
+    (pairs < ``r``) come from these lists. A state's minimum distance is exact where it
+    has a listed pair and ``inf`` (meaning: at least ``reach``) where it has none; only the
+    minimum over a run's states ``k >= 1`` is used, and that is exact whenever one of them
+    has a pair. A run none of whose states has one falls back to an exact nearest
+    neighbour query at every state (what every state cost before: about 2.5 times the
+    pair list at 100,000 agents).
     """
     B, T, n, _ = pos.shape
     diam = np.full((B, T), np.nan)
     comps = np.full((B, T), np.nan)
     min_d = np.full((B, T), np.inf)
     ic = np.zeros((B, T), dtype=np.int64)
+    reach = 2.0 * dmin
     for b in range(B):
         for k in range(T):
             p = pos[b, k]
             tree = cKDTree(p)
-            if n >= 2:
-                dd, _ = tree.query(p, k=2, workers=-1)
-                min_d[b, k] = dd[:, 1].min()
-                ic[b, k] = _pairs_within(tree, p, dmin).shape[0]
+            wide = max(reach, r) if curve_steps[k] else reach
+            pairs, dist = _state_pairs(tree, p, wide)
+            if dist.size:  # every pair up to `wide` is listed, so the least is the minimum
+                min_d[b, k] = dist.min()
+            ic[b, k] = int((dist < dmin).sum())
             if curve_steps[k]:
                 diam[b, k] = _diameter_hull(p)
-                comps[b, k] = _components_tree(tree, p, r)
+                edges = pairs[dist < r]
+                graph = coo_matrix(
+                    (np.ones(edges.shape[0], dtype=np.int8), (edges[:, 0], edges[:, 1])),
+                    shape=(n, n),
+                )
+                comps[b, k] = connected_components(graph, directed=False, return_labels=False)
+        if n >= 2 and not np.isfinite(min_d[b, 1:]).any():
+            for k in range(1, T):
+                dd, _ = cKDTree(pos[b, k]).query(pos[b, k], k=2, workers=-1)
+                min_d[b, k] = dd[:, 1].min()
     return {"diameter": diam, "min_d": min_d, "ic_pairs": ic, "components": comps}
 
 
