@@ -40,9 +40,7 @@ def main() -> None:
         t0 = time.perf_counter()
         if name == "basic3d-dnn":
             base = rp.paper_config(profile.fig5_config)
-            data_cfg = dataclasses.replace(
-                base, runs=profile.data3d_runs, time=profile.data3d_time
-            )
+            data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
             rp._data_and_models(
                 root, "basic3d", data_cfg, [(name, "dnn", 0)], profile, args.workers, say
             )
@@ -56,9 +54,7 @@ def main() -> None:
                 runs=profile.data_runs,
                 time=profile.data_time,
             )
-            rp._data_and_models(
-                root, scen, data_cfg, [known[name]], profile, args.workers, say
-            )
+            rp._data_and_models(root, scen, data_cfg, [known[name]], profile, args.workers, say)
         say(f"{name}: {time.perf_counter() - t0:.0f} s")
 
 

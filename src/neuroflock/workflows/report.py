@@ -1034,6 +1034,7 @@ def write_report(
     models: Mapping[str, str | Path] | None = None,
     shipped: Mapping[str, str] | None = None,
     chain: Path | None = None,
+    sizes_plot: Path | None = None,
 ) -> Path:
     """Write ``root/index.html`` from the evaluation folders ``evals`` (key -> folder).
 
@@ -1058,6 +1059,8 @@ def write_report(
       chain: evaluation folder of the chain check (a small model trained end to end in
         this run, :func:`~neuroflock.workflows.reproduce.reproduce`'s quick profile):
         its own section and header rows, never a claim.
+      sizes_plot: the size sweep's ms-per-step figure (``sizes_ms.png``), shown beside
+        its table.
     """
     root = Path(root)
     folders = dict(evals)
@@ -1092,7 +1095,13 @@ def write_report(
             else "<p>None of these evaluations covers one of the paper's claims.</p>",
         )
     )
-    parts.append(_section("tables", "Tables", _tables(loaded, timing_rows, sizes_rows)))
+    tables = _tables(loaded, timing_rows, sizes_rows)
+    if sizes_plot is not None and sizes_plot.exists():
+        tables += _block(
+            "Flock size: ms per control step against agents (log-log)",
+            _img(sizes_plot, "ms per control step against flock size"),
+        )
+    parts.append(_section("tables", "Tables", tables))
     if chain is not None:
         parts.append(
             _section(

@@ -403,7 +403,7 @@ def reproduce(
             ]
     if fig5:
         evals["fig5"] = _fig5(root, profile, config_dir, workers, say, stage, shipped)
-    sizes_rows = None
+    sizes_rows, sizes_plot = None, None
     sizes_key = profile.sizes_evaluation
     if sized:
         cfg = dataclasses.replace(
@@ -425,6 +425,7 @@ def reproduce(
             _sizes_work(cfg, specs, profile.sizes),
         )
         sizes_rows = json.loads((folder / "sizes.json").read_text())["rows"]
+        sizes_plot = folder / "sizes_ms.png"
     chain = (
         _chain_check(root, profile, config_dir, workers, say, stage)
         if profile.chain_check
@@ -469,7 +470,8 @@ def reproduce(
         notes=notes,
         timing_rows=timings,
         sizes_rows=sizes_rows,
-        **({"chain": chain} if chain is not None else {}),
+        sizes_plot=sizes_plot,
+        chain=chain,
     )
 
 

@@ -97,7 +97,42 @@ def size_sweep(
     out = Path(out)
     write_json(out / "sizes.json", {"config": dataclasses.asdict(cfg), "rows": rows})
     write_text(out / "sizes.md", sizes_markdown(rows))
+    sizes_figure(rows, out / "sizes_ms.png")
     return rows
+
+
+def sizes_figure(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """ms per control step against agents, one line per controller, log-log (the
+    skipped sizes leave gaps); with a dashed O(n) guide through the smallest time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
+    labels = list(dict.fromkeys(r["controller"] for r in rows))
+    timed = [r for r in rows if "skipped" not in r and r.get("step_ms")]
+    for label in labels:
+        pts = sorted((r["agents"], r["step_ms"]) for r in timed if r["controller"] == label)
+        if pts:
+            n, ms = zip(*pts, strict=True)
+            ax.plot(n, ms, marker="o", label=label)
+    if timed:
+        n0 = min(r["agents"] for r in timed)
+        m0 = min(r["step_ms"] for r in timed if r["agents"] == n0)
+        n1 = max(r["agents"] for r in timed)
+        ax.plot([n0, n1], [m0, m0 * n1 / n0], "k--", lw=0.8, label="O(n) guide")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("agents per flock")
+    ax.set_ylabel("ms per control step (one flock)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def sizes_markdown(rows: Sequence[dict[str, Any]]) -> str:
