@@ -312,6 +312,22 @@ def test_trajectory_estimate_counts_the_arrays(scenario):
     assert est == real if scenario == "predator" else real < est <= real + slack
 
 
+def test_cmpc_estimate_follows_the_neighbour_lists():
+    """The budget's copy of CMPC's list threshold and slots is CMPC's own, and above it
+    the estimate grows about linearly (the lists), not as n^2 per iteration."""
+    from neuroflock.controllers import mpc
+
+    assert (budget.CMPC_LIST_FROM, budget.CMPC_LIST_SLOTS) == (mpc.SPARSE_FROM, mpc.PAIR_SLOTS)
+
+    def cmpc(n: int) -> RunConfig:
+        return RunConfig(controller="cmpc", scenario=ScenarioConfig(agents=n), runs=1)
+
+    small, big = budget.step_seconds(cmpc(100)), budget.step_seconds(cmpc(1000))
+    assert 0.02 < budget.step_seconds(cmpc(1000)) < 0.5  # measured 46-99 ms
+    assert big / small < 30  # dense n^2 would be 100x
+    assert budget.controller_bytes(cmpc(1000)) < budget.controller_bytes(cmpc(127)) * 20
+
+
 def test_memory_check_refuses_above_what_is_available():
     assert (budget.available_memory() or 1) > 0
     cfg = RunConfig(scenario=ScenarioConfig(agents=100), runs=10)

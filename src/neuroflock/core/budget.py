@@ -40,7 +40,14 @@ DMPC_SLOT_ARRAYS = 16
 """DMPC's working set in ``(T, B, n, S)`` float32 arrays over its S neighbour slots."""
 DENSE_KNN_MAX = 1024
 """Flocks up to this size find neighbours through a dense ``(B, n, n)`` distance matrix
-(:data:`neuroflock.core.neighbors.DENSE_MAX`); larger ones in blocks of 256 rows."""
+(:data:`neuroflock.core.neighbors.DENSE_MAX`); larger ones through equal-count strips,
+O(n k) (docs/scaling.md)."""
+CMPC_LIST_FROM = 128
+"""CMPC runs its pair terms over neighbour lists from this many agents on
+(:data:`neuroflock.controllers.mpc.SPARSE_FROM`; core may not import controllers, a
+test keeps the two equal)."""
+CMPC_LIST_SLOTS = 32
+"""Slots per agent of those lists (:data:`neuroflock.controllers.mpc.PAIR_SLOTS`)."""
 LONG_SECONDS = 600.0
 """A request estimated to run longer than this (on a CPU) gets a warning."""
 
@@ -50,6 +57,11 @@ LONG_SECONDS = 600.0
 # 12 ms at 1000 and 0.33 s at 20000 agents. The MPCs scale with iterations x horizon
 # (defaults 25 x 6 = 150).
 _CMPC_PAIR_SECONDS = 6.5e-7
+# CMPC on neighbour lists (docs/mpc.md "Large flocks"): 46-99 ms per control step at
+# 1000 agents x 32 slots under load, so about 3e-6 s per agent-slot (the larger figure
+# kept), plus the once-per-step dense list build (about 4 ms at 1000 agents).
+_CMPC_SLOT_SECONDS = 3e-6
+_CMPC_BUILD_PAIR_SECONDS = 4e-9
 _DMPC_AGENT_SECONDS = 7e-5
 _LOCAL_AGENT_SECONDS = 2e-5
 _QUAD_SUBSTEP_SECONDS = 2e-8
@@ -119,6 +131,10 @@ def controller_bytes(cfg: RunConfig, flocks: int | None = None) -> int:
     n = cfg.scenario.agents
     knn = b * n * min(n, DENSE_KNN_MAX) * FLOAT_BYTES * 2
     if cfg.controller == "cmpc":
+        if n >= CMPC_LIST_FROM:
+            # (T, B, n, K) list arrays, plus the list build's (B, n, n) pair test.
+            lists = MPC_PAIR_ARRAYS * cfg.cmpc.horizon * b * n * CMPC_LIST_SLOTS
+            return (lists + 2 * b * n * n) * FLOAT_BYTES
         return MPC_PAIR_ARRAYS * cfg.cmpc.horizon * b * n * n * FLOAT_BYTES
     if cfg.controller == "dmpc":
         m = cfg.dmpc
@@ -143,6 +159,9 @@ def _controller_seconds(cfg: RunConfig, b: int, n: int) -> float:
         m = cfg.cmpc if cfg.controller == "cmpc" else cfg.dmpc
         work = m.iterations * m.horizon / _DEFAULT_ITERATION_HORIZON
         if cfg.controller == "cmpc":
+            if n >= CMPC_LIST_FROM:
+                slots = work * _CMPC_SLOT_SECONDS * n * CMPC_LIST_SLOTS
+                return b * (slots + _CMPC_BUILD_PAIR_SECONDS * n * n)
             return b * work * _CMPC_PAIR_SECONDS * n * n
         slots = max(1, min(max(m.max_neighbors, m.neighbors), n - 1))
         return b * work * _DMPC_AGENT_SECONDS * n * slots / 24.0
