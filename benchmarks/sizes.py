@@ -1,7 +1,7 @@
 """One control step of the DNC and of Reynolds against flock size (issue #18: large flocks).
 
 Usage: python benchmarks/sizes.py [--sizes 1000 10000 100000] [--repeats 7] [--threads 1]
-       [--model runs/models/basic-dnn-C] [--memory 1000 10000 100000]
+       [--model basic-dnn] [--memory 1000 10000 100000]
 
 For each size n (one flock of the ``basic`` scenario, seeded initial state, the
 initial box growing with sqrt(n)) it prints the median (and minimum) wall time of
@@ -9,7 +9,8 @@ initial box growing with sqrt(n)) it prints the median (and minimum) wall time o
 - ``knn``: the 5 nearest neighbours of every agent (``neuroflock.core.neighbors.knn``),
 - ``reynolds``: Reynolds' control step (kNN + rules),
 - ``dnc``: the DNC's control step (kNN, features, the network): the model at
-  ``--model`` when it exists, else an untrained network of the paper's shape (5 x 64,
+  ``--model`` (a folder or a shipped name; default the shipped basic DNN) when it
+  exists, else an untrained network of the paper's shape (5 x 64,
   sigmoid; speed does not depend on the weights),
 - ``metrics``: :func:`neuroflock.core.metrics.compute_metrics` of a 2-state
   trajectory, per state (NumPy/SciPy, after the run, not in the control loop),
@@ -68,14 +69,14 @@ def controllers(agents: int, model: str) -> tuple[Any, dict[str, tuple[Any, Any,
     from neuroflock.core.config import RunConfig, ScenarioConfig
     from neuroflock.learning import models
     from neuroflock.learning.features import feature_size
-    from neuroflock.learning.modelio import Normalizer, TrainedModel, load_model
+    from neuroflock.learning.modelio import Normalizer, TrainedModel, load_model, resolve_model
     from neuroflock.scenarios import get_scenario, initial_state
 
     cfg = RunConfig(scenario=ScenarioConfig(agents=agents))
     scen = get_scenario("basic")
     state = initial_state(cfg)
     reynolds, rparams = make_controller(cfg, scen)
-    if model and Path(model).is_dir():
+    if model and resolve_model(model).is_dir():
         trained = load_model(model)
     else:
         f = feature_size(scen)
@@ -104,7 +105,9 @@ def run(sizes: list[int], repeats: int, model: str, threads: int) -> None:
     from neuroflock.core.neighbors import knn
 
     pinned = f"XLA pinned to {threads} thread(s)" if threads else "XLA on all cores"
-    what = model if model and Path(model).is_dir() else "untrained 5 x 64 sigmoid DNN"
+    from neuroflock.learning.modelio import resolve_model
+
+    what = model if model and resolve_model(model).is_dir() else "untrained 5 x 64 sigmoid DNN"
     print(f"jax {jax.__version__}, {os.cpu_count()} CPUs, {pinned}; dnc: {what}", flush=True)
     nearest = jax.jit(knn, static_argnums=1)
     for n in sizes:
@@ -164,7 +167,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="*", default=[1000, 10_000, 100_000])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=0, help="pin XLA to N threads (0: all)")
-    ap.add_argument("--model", default="runs/models/basic-dnn-C")
+    ap.add_argument("--model", default="basic-dnn", help="model folder or shipped name")
     ap.add_argument("--memory", type=int, nargs="*", default=[1000, 10_000, 100_000])
     ap.add_argument("--memory-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()

@@ -287,11 +287,11 @@ def test_large_cmpc_warns_on_one_line(here, monkeypatch, capsys):
         raise ConfigError("stopped by the test")
 
     monkeypatch.setattr(cli, "simulate", stop)
-    argv = ["simulate", "basic", "--agents", "2000", "--controller", "cmpc", "--quiet"]
+    argv = ["simulate", "basic", "--agents", "20000", "--controller", "cmpc", "--quiet"]
     rc = main([*argv, "--out", "o"])
     lines = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(lines) == 2
-    assert lines[0].startswith("neuroflock: warning: cmpc, 1 run x 2000 agents")
+    assert lines[0].startswith("neuroflock: warning: cmpc, 1 run x 20000 agents")
     assert "minutes" in lines[0] or "hours" in lines[0]
     assert lines[1] == "neuroflock: error: stopped by the test"
 

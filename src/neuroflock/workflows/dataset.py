@@ -1136,8 +1136,14 @@ class Dataset:
         self.target = StoreArray("target", group["target"], self)
         if not self._files.checksums:
             _warn_no_records(self.path)
-        # Recorded by training as the data's identity (model.json provenance).
-        self.meta = {**meta, "fingerprint": self.fingerprint()}
+        # Recorded by training as the data's identity (model.json provenance). It is
+        # provenance, not a check: a damaged marker or record leaves it None, and the
+        # reads that need those bytes name the damage (verify, chunk reads).
+        try:
+            fingerprint: str | None = self.fingerprint()
+        except Exception:
+            fingerprint = None
+        self.meta = {**meta, "fingerprint": fingerprint}
 
     def _check_file(self, name: str, chunk: int) -> None:
         """FileFormatError unless ``name``'s file of ``chunk`` is safe to decode."""
