@@ -170,13 +170,13 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     # DNNs before LSTMs; every folder is a shipped model of its scenario.
     assert [m.name for m in shipped["basic"]][:2] == ["basic-dnn", "basic-lstm"]
     keys = list(quick.evaluations)
-    n = rep.planned_stages(quick, scenarios, keys, True, shipped, True)
+    n = rep.planned_stages(quick, scenarios, keys, True, shipped, True, True)
     unshipped = [s for s in scenarios if s not in shipped]
     models = sum(len(rep.model_names(quick, s)) for s in unshipped)
     fig5 = 1 if "basic3d" in shipped else 3
     assert n == len(unshipped) + models + len(keys) + 1 + fig5 + 3
     # The paper profile trains everything: data and models of every scenario.
-    m = rep.planned_stages(paper, scenarios, keys, True, {}, True)
+    m = rep.planned_stages(paper, scenarios, keys, True, {}, True, False)
     assert m == len(scenarios) + sum(len(rep.model_names(paper, s)) for s in scenarios) + 10
 
 

@@ -357,7 +357,9 @@ def reproduce(
     scenarios = sorted({evaluations[k][1] for k in keys}, key=profile.scenarios.index)
     shipped = shipped_for(profile, [*scenarios, *(["basic3d"] if fig5 else [])])
     sized = profile.sizes_evaluation in keys and bool(profile.sizes)
-    stage = Stages(planned_stages(profile, scenarios, keys, fig5, shipped, sized), say)
+    # The chain check goes with the basic evaluation (``--only fig5`` trains nothing).
+    chained = profile.chain_check and "basic" in keys
+    stage = Stages(planned_stages(profile, scenarios, keys, fig5, shipped, sized, chained), say)
     timings: list[dict[str, Any]] = []
 
     models: dict[str, list[Path]] = {}
@@ -426,11 +428,7 @@ def reproduce(
         )
         sizes_rows = json.loads((folder / "sizes.json").read_text())["rows"]
         sizes_plot = folder / "sizes_ms.png"
-    chain = (
-        _chain_check(root, profile, config_dir, workers, say, stage)
-        if profile.chain_check
-        else None
-    )
+    chain = _chain_check(root, profile, config_dir, workers, say, stage) if chained else None
     _, dnn_epochs, dnn_rounds, dnn_retrain = profile.budget("dnn")
     _, lstm_epochs, lstm_rounds, lstm_retrain = profile.budget("lstm")
     t = profile.train
@@ -533,13 +531,14 @@ def planned_stages(
     fig5: bool,
     shipped: dict[str, list[Path]],
     sized: bool,
+    chained: bool,
 ) -> int:
     """How many stages :func:`reproduce` runs (for its ``[k/N]`` counter)."""
     n = sum(1 + len(model_names(profile, s)) for s in scenarios if not shipped.get(s))
     n += len(keys) + int(sized)
     if fig5:
         n += 1 if shipped.get("basic3d") else 3
-    if profile.chain_check:
+    if chained:
         n += 3
     return n
 
