@@ -89,6 +89,7 @@ def main() -> None:
     ap.add_argument(
         "--data", type=Path, help="the training dataset, if model.json does not name it"
     )
+    ap.add_argument("--note", help="a remark kept in provenance.note (e.g. on its wall time)")
     args = ap.parse_args()
 
     load_model(args.model)  # the whole check: schema, weights' checksum and shapes
@@ -113,6 +114,8 @@ def main() -> None:
         first = float(doc["metrics"]["wall_seconds"])
         rounds = sum(float(r.get("wall_seconds", 0.0)) for r in doc.get("dagger") or [])
         prov["training_wall_seconds"] = round(first + rounds, 2)
+    if args.note:
+        prov["note"] = args.note
     prov["shipped_as"] = args.name
     prov["source_folder"] = str(args.model)
     doc["provenance"] = prov
