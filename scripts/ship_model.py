@@ -22,7 +22,13 @@ from pathlib import Path
 from typing import Any
 
 from neuroflock.core.io import write_json
-from neuroflock.learning.modelio import META_FILE, WEIGHTS_FILE, load_model, read_meta
+from neuroflock.learning.modelio import (
+    META_FILE,
+    WEIGHTS_FILE,
+    load_model,
+    read_meta,
+    seed_blocks,
+)
 from neuroflock.workflows.dataset import open_dataset
 
 SHIPPED = Path(__file__).resolve().parents[1] / "src" / "neuroflock" / "learning" / "shipped"
@@ -107,8 +113,7 @@ def main() -> None:
             sys.exit("model.json names no dataset to fingerprint: give --data STORE")
         prov["dataset_fingerprint"] = open_dataset(data).fingerprint()
     prov.setdefault("training_seeds", [int(doc["training"]["seed"])])
-    seeds = doc["data"].get("seeds") or []
-    blocks = [seeds] if isinstance(seeds, dict) else seeds
+    blocks = seed_blocks(doc["data"].get("seeds"))
     prov.setdefault("data_seed", sorted({int(b["seed"]) for b in blocks}))
     if "training_wall_seconds" not in prov:
         first = float(doc["metrics"]["wall_seconds"])

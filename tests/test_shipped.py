@@ -17,6 +17,7 @@ from neuroflock.learning.modelio import (
     WEIGHTS_FILE,
     load_model,
     resolve_model,
+    seed_blocks,
     shipped_models,
 )
 from neuroflock.workflows.reproduce import paper_config
@@ -50,12 +51,8 @@ def test_shipped_model_loads_and_carries_its_provenance(name):
     assert name.startswith(model.meta["scenario"]["name"] + "-" + model.spec.arch)
     # Held out: evaluated on seed 0, which its training data never used.
     assert held["seed"] == 0 and held["runs"] >= 20
-    assert all(int(b["seed"]) != 0 for b in _blocks(doc["data"]["seeds"]))
+    assert all(int(b["seed"]) != 0 for b in seed_blocks(doc["data"]["seeds"]))
     assert held["diameter"] > 0 and held["cmpc_diameter"] > 0
-
-
-def _blocks(seeds):
-    return [seeds] if isinstance(seeds, dict) else list(seeds)
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))

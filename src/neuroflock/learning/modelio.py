@@ -363,6 +363,15 @@ def _as_vector(value: Any, field: str, size: int, *, positive: bool) -> np.ndarr
     return out
 
 
+def seed_blocks(seeds: Any) -> list[dict[str, Any]]:
+    """A model's (or dataset's) ``data.seeds`` as a list of ``{"seed", "runs"}`` blocks:
+    one dataset gives one block, data aggregated by DAgger a list of them; empty or
+    missing gives none."""
+    if not seeds:
+        return []
+    return [seeds] if isinstance(seeds, dict) else list(seeds)
+
+
 def _check_seed_block(block: Any, field: str) -> None:
     block = _as_dict(block, field)
     _as_int(_get(block, "seed", f"{field}.seed"), f"{field}.seed", 0)

@@ -28,7 +28,7 @@ from neuroflock.controllers import make_controller
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import atomic_path, write_json, write_text
-from neuroflock.learning.modelio import read_meta
+from neuroflock.learning.modelio import read_meta, seed_blocks
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.viz.animate import animate
@@ -87,11 +87,8 @@ def training_runs(model: str) -> set[tuple[int, int]]:
     """The (seed, run) pairs whose initial states a model's training data used."""
     # The schema-checked document: seeds are ints (or lists of them) once read.
     meta = read_meta(model)
-    seeds = (meta.get("data") or {}).get("seeds") or []
-    # One dataset gives {"seed": s, "runs": [...]}; aggregated data (DAgger) a list of them.
-    blocks = [seeds] if isinstance(seeds, dict) else list(seeds)
     used: set[tuple[int, int]] = set()
-    for block in blocks:
+    for block in seed_blocks((meta.get("data") or {}).get("seeds")):
         seed = int(block["seed"])
         used.update((seed, int(r)) for r in block["runs"])
     return used

@@ -514,13 +514,15 @@ def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]
     before LSTMs, by name); empty for a profile that trains its own."""
     if not profile.shipped:
         return {}
-    out: dict[str, list[Path]] = {}
+    found = []
     for folder in shipped_models().values():
-        scen = read_meta(folder)["scenario"]["name"]
-        if scen in scenarios:
-            out.setdefault(scen, []).append(folder)
-    for folders in out.values():
-        folders.sort(key=lambda f: (ARCHS.index(read_meta(f)["architecture"]["arch"]), f.name))
+        doc = read_meta(folder)
+        if doc["scenario"]["name"] in scenarios:
+            arch = ARCHS.index(doc["architecture"]["arch"])
+            found.append((doc["scenario"]["name"], arch, folder.name, folder))
+    out: dict[str, list[Path]] = {}
+    for scen, _, _, folder in sorted(found, key=lambda f: f[1:3]):
+        out.setdefault(scen, []).append(folder)
     return out
 
 

@@ -66,7 +66,14 @@ from neuroflock.core.io import atomic_path
 from neuroflock.core.progress import progress_bar
 from neuroflock.core.version import __version__, git_commit
 from neuroflock.learning import models
-from neuroflock.learning.modelio import ModelSpec, Normalizer, TrainedModel, param_count, save_model
+from neuroflock.learning.modelio import (
+    ModelSpec,
+    Normalizer,
+    TrainedModel,
+    param_count,
+    save_model,
+    seed_blocks,
+)
 
 CHECKPOINT_FILE = "checkpoint.safetensors"
 CHECKPOINT_FORMAT = "neuroflock-train-checkpoint-v1"
@@ -376,8 +383,7 @@ def provenance(meta: dict[str, Any], cfg: TrainConfig, wall_seconds: float) -> d
     that trained it, the git commit of the code (None outside a checkout), the dataset's
     fingerprint (``Dataset.fingerprint``) and seed(s), the training seed, and the
     training wall time in seconds (this fit; DAgger adds its rounds')."""
-    seeds = meta.get("seeds") or []
-    blocks = [seeds] if isinstance(seeds, dict) else list(seeds)
+    blocks = seed_blocks(meta.get("seeds"))
     return {
         "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "git_commit": git_commit(),
