@@ -258,7 +258,6 @@ class Stages:
         self.say = say
         self.done = 0
         self.t0 = time.perf_counter()
-        self.seconds: dict[str, float] = {}
 
     def __call__(
         self,
@@ -275,7 +274,6 @@ class Stages:
         t = time.perf_counter()
         ran = run_stage(folder, spec, work, self.say, resumable)
         dt = time.perf_counter() - t
-        self.seconds[name] = dt
         so_far = (time.perf_counter() - self.t0) / 60
         self.say(f"{head}: {'done' if ran else 'skipped'} in {dt:.0f} s ({so_far:.1f} min so far)")
         return ran
@@ -545,11 +543,6 @@ def planned_stages(
     return n
 
 
-def _plain_stages(say: Callable[[str], None]) -> Stages:
-    """A stage runner with no planned total (its counter reads ``[k/k]``)."""
-    return Stages(0, say)
-
-
 def _training_times(models: Path) -> list[tuple[str, float]]:
     """(model name, seconds of its finished training stage) for every model folder.
 
@@ -651,7 +644,7 @@ def _data_and_models(
 
     ``stage`` runs each stage (counted and timed); None: plain :func:`run_stage`."""
     if stage is None:
-        stage = _plain_stages(say)
+        stage = Stages(0, say)  # no planned total: its counter reads [k/k]
 
     data_cfg = dataclasses.replace(data_cfg, controller="cmpc", seed=TRAIN_SEED, first_run=0)
     data_dir = root / "data" / scen
