@@ -20,6 +20,7 @@ from neuroflock.learning.features import (
     feature_size,
 )
 from neuroflock.scenarios import get_scenario, initial_state
+from neuroflock.scenarios.obstacles import nearest_obstacle
 
 SCENARIOS = ("basic", "collision", "obstacles", "predator", "basic3d")
 
@@ -129,8 +130,6 @@ def test_relative_encoding_is_translation_invariant(name):
 
 
 def test_obstacle_block_is_each_slots_closest_obstacle_point():
-    from neuroflock.scenarios.obstacles import nearest_obstacle
-
     scen = get_scenario("obstacles")
     s = _state("obstacles")
     f = np.asarray(encode(s, scen, "relative"))
@@ -172,3 +171,29 @@ def test_bad_arguments():
         features.encode(_state("basic"), scen, "polar")
     with pytest.raises(ValueError, match="dimension"):
         features.encode(_state("basic3d"), scen)
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_hazard_distance_is_each_agents_distance_to_its_hazard(encoding):
+    # Obstacles: the distance to the agent's closest obstacle boundary point; predator:
+    # to the predator. Both read from the features alone, under either encoding.
+    s = _state("obstacles")
+    _, point = jax.jit(nearest_obstacle)(s.pos, s.obstacles)
+    want = np.linalg.norm(np.asarray(point - s.pos), axis=-1)
+    x = np.asarray(encode(s, get_scenario("obstacles"), encoding))
+    got = features.hazard_distance(x, get_scenario("obstacles"), encoding)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    assert got.shape == s.pos.shape[:2] and np.ptp(got) > 1.0  # not a constant
+    s = _state("predator")
+    want = np.linalg.norm(np.asarray(s.pred_pos[:, :1] - s.pos), axis=-1)
+    x = np.asarray(encode(s, get_scenario("predator"), encoding))
+    np.testing.assert_allclose(
+        features.hazard_distance(x, get_scenario("predator"), encoding), want, rtol=1e-5
+    )
+
+
+def test_hazard_distance_of_a_scenario_without_hazards_and_of_wrong_features():
+    x = np.zeros((3, feature_size(get_scenario("basic"))), np.float32)
+    assert features.hazard_distance(x, get_scenario("basic")) is None
+    with pytest.raises(ValueError, match="has 38"):
+        features.hazard_distance(x, get_scenario("obstacles"))

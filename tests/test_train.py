@@ -249,3 +249,59 @@ def test_dagger_round_cost_does_not_grow(tmp_path, monkeypatch):
         steps[name] = [e["optimizer_steps"] for e in final.meta["dagger"]]
     assert steps["fixed"] == [6] * 5  # 2 epochs x 3 steps, round 1 as round 5
     assert steps["pass"][4] > steps["pass"][0]
+
+
+def test_weighted_loss_is_the_weighted_mean_of_per_sample_errors():
+    from neuroflock.learning import models
+    from neuroflock.workflows.train import _loss
+
+    spec = SMALL.spec(24, 2)
+    params = models.init_params(spec, 0)
+    x, y = (a.reshape(-1, a.shape[-1])[:40] for a in teacher_data())
+    err = ((np.asarray(models.apply(spec, params, x)) - y) ** 2).mean(-1)
+    np.testing.assert_allclose(_loss(spec, params, x, y), err.mean(), rtol=1e-5)
+    np.testing.assert_allclose(_loss(spec, params, x, y, np.ones(40)), err.mean(), rtol=1e-5)
+    w = np.ones(40, np.float32)
+    w[7] = 11.0  # one sample counted 11 times
+    want = (err.sum() + 10 * err[7]) / 50
+    np.testing.assert_allclose(_loss(spec, params, x, y, w), want, rtol=1e-5)
+    assert abs(want - err.mean()) > 1e-3 * err.mean()  # the weight changes the loss
+
+
+def test_hazard_weighting_needs_a_hazard_and_stays_out_of_old_identities():
+    from neuroflock.workflows.train import config_identity
+
+    x, y = teacher_data()
+    cfg = dataclasses.replace(SMALL, epochs=1, hazard_weight=5.0)
+    with pytest.raises(ConfigError, match="'basic' has none"):
+        fit(x, y, META, cfg, progress=False)
+    with pytest.raises(ConfigError, match="hazard weight must be >= 0"):
+        fit(x, y, META, dataclasses.replace(cfg, hazard_weight=-1.0), progress=False)
+    with pytest.raises(ConfigError, match="hazard radius > 0"):
+        fit(x, y, META, dataclasses.replace(cfg, hazard_radius=0.0), progress=False)
+    # Off, the new fields are not part of a run's identity (models trained before they
+    # existed still resume); on, they are.
+    assert "hazard_weight" not in config_identity(SMALL)
+    assert config_identity(cfg)["hazard_weight"] == 5.0
+
+
+def test_hazard_weights_count_near_samples_more():
+    # Predator layout (28 features): the predator's offset from the agent is 24-25.
+    from neuroflock.workflows.train import _hazard_weights
+
+    x = np.random.default_rng(0).normal(size=(2, 3, 4, 28)).astype(np.float32)
+    x[..., 24:26] = 0.0
+    x[..., 25] = 5.0  # every agent 5 from the predator...
+    x[0, :, 0, 25] = 1.0  # ...but agent 0 of run 0 (1 away)
+    x[1, 1, 2, 24:26] = [1.2, -1.2]  # and agent 2 of run 1 at step 1 (1.7 away)
+    near = np.zeros((2, 3, 4), bool)
+    near[0, :, 0] = near[1, 1, 2] = True
+    meta = {**META, "config": {"scenario": {"name": "predator"}, "plant": {}}}
+    cfg = dataclasses.replace(SMALL, hazard_weight=9.0, hazard_radius=2.0)
+    w, frac = _hazard_weights(x, meta, cfg, "dnn")
+    np.testing.assert_array_equal(w, np.where(near, 10.0, 1.0).reshape(-1))
+    assert frac == pytest.approx(near.mean(), abs=1e-6)
+    # The LSTM's layout: one sequence per (run, agent) over the steps.
+    w, _ = _hazard_weights(x, meta, cfg, "lstm")
+    np.testing.assert_array_equal(w, np.where(near, 10.0, 1.0).transpose(0, 2, 1).reshape(8, 3))
+    assert _hazard_weights(x, meta, SMALL, "dnn") == (None, 0.0)

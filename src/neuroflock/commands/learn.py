@@ -77,6 +77,17 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         type=int,
         help="validation samples per epoch at most, a seeded subset (default 0: all)",
     )
+    p.add_argument(
+        "--hazard-weight",
+        type=float,
+        help="extra loss weight of samples nearer than --hazard-radius to an obstacle or "
+        "the predator: they count 1 + W times (default 0: all count once)",
+    )
+    p.add_argument(
+        "--hazard-radius",
+        type=float,
+        help="distance to a hazard under which --hazard-weight applies (default 4)",
+    )
     p.add_argument("--val-fraction", type=float, help="runs held out (0.2)")
     p.add_argument("--seed", type=int, help="split, init and shuffle seed")
     p.add_argument(
@@ -161,6 +172,8 @@ def train_config(args: argparse.Namespace) -> Any:
         "seed",
         "epoch_steps",
         "val_max",
+        "hazard_weight",
+        "hazard_radius",
     )
     given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
     return check_train_config(TrainConfig(**given))

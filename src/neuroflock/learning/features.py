@@ -28,6 +28,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
@@ -152,3 +153,43 @@ def encode_trajectory(
         return encode(state, scenario, encoding, neighbors)
 
     return jax.vmap(at_step, in_axes=1, out_axes=1)(pos, vel, pred_pos, pred_vel)
+
+
+def hazard_distance(
+    features: np.ndarray,
+    scenario: Scenario,
+    encoding: str = "relative",
+    neighbors: int = DEFAULT_NEIGHBORS,
+) -> np.ndarray | None:
+    """Every sample's distance to its nearest hazard, read from its feature vector.
+
+    A world element names the feature block of its hazard (``WorldElement.hazard``:
+    the agent's closest obstacle point ``s0.o``, the predator ``pred.p``); the distance
+    is that point's offset from the agent itself (under ``absolute`` encoding minus the
+    agent's position ``s0.p``), the smallest over the scenario's hazards.
+
+    Args:
+      features: ``(..., F)`` raw (not normalised) features of ``scenario``'s layout.
+    Returns:
+      ``(...)`` distances in length units (float32), or None when the scenario has no
+      hazard.
+    """
+    names = feature_names(scenario, neighbors)
+    if features.shape[-1] != len(names):
+        raise ValueError(
+            f"features have {features.shape[-1]} values; {scenario.name!r} with "
+            f"{neighbors} neighbours has {len(names)}"
+        )
+    blocks = [e.hazard for e in scenario.elements if e.hazard]
+    if not blocks:
+        return None
+    axes = "xyz"[: scenario.dim]
+    own = [names.index(f"s0.p{a}") for a in axes]
+    dist = None
+    for block in blocks:
+        offset = features[..., [names.index(f"{block}{a}") for a in axes]]
+        if encoding == "absolute":
+            offset = offset - features[..., own]
+        d = np.sqrt(np.sum(np.square(offset, dtype=np.float32), axis=-1))
+        dist = d if dist is None else np.minimum(dist, d)
+    return dist

@@ -73,6 +73,9 @@ class WorldElement:
     """Feature blocks common to the flock (``d`` values each), after the slots."""
     table: ClassVar[str] = ""
     """The evaluation table this element's scenarios use (``obstacles``, ``predator``)."""
+    hazard: ClassVar[str] = ""
+    """Feature block (``s0.o``, ``pred.p``) whose offset from the agent is its distance to
+    this element's hazard; training's hazard weighting reads it (empty: no hazard)."""
 
     def check(self, cfg: RunConfig, dim: int) -> None:
         """Raise :class:`ConfigError` when the run config does not fit this element."""

@@ -34,6 +34,7 @@ class Obstacles(WorldElement):
     field: ClassVar[str] = "obstacles"
     slot_blocks: ClassVar[tuple[str, ...]] = ("o",)
     table: ClassVar[str] = "obstacles"
+    hazard: ClassVar[str] = "s0.o"
 
     def check(self, cfg: RunConfig, dim: int) -> None:
         if dim != 2:

@@ -36,6 +36,7 @@ class Predator(WorldElement):
     field: ClassVar[str] = "pred_pos"
     flock_blocks: ClassVar[tuple[str, ...]] = ("pred.p", "pred.v")
     table: ClassVar[str] = "predator"
+    hazard: ClassVar[str] = "pred.p"
 
     def sample(self, layout: Layout) -> np.ndarray:
         centre = layout.pos.mean(axis=0)

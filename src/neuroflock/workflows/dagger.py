@@ -49,7 +49,7 @@ from neuroflock.learning.modelio import TrainedModel, load_model, save_model
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.simulation import make_dynamics, world_step
-from neuroflock.workflows.train import SESSION_FIELDS, fit
+from neuroflock.workflows.train import SESSION_FIELDS, config_identity, fit
 
 ROUNDS_DIR = "dagger"
 ROUND_FORMAT = "neuroflock-dagger-round-v1"
@@ -226,7 +226,7 @@ def _fingerprint(model: TrainedModel, cfg: Any, runs: int) -> str:
         h.update(np.ascontiguousarray(norm.std, np.float32).tobytes())
 
     # Budgets and patience may change between sessions without changing the rounds.
-    fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in SESSION_FIELDS}
+    fields = {k: v for k, v in config_identity(cfg).items() if k not in SESSION_FIELDS}
     h.update(json.dumps([fields, runs], sort_keys=True).encode())
     return h.hexdigest()[:16]
 

@@ -48,7 +48,7 @@ from neuroflock.workflows.dataset import generate, open_dataset
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
 from neuroflock.workflows.report import write_report
 from neuroflock.workflows.sizes import size_sweep
-from neuroflock.workflows.train import TrainConfig, fit
+from neuroflock.workflows.train import TrainConfig, config_identity, fit
 
 CONFIGS: Traversable = resources.files("neuroflock") / "configs"
 """The package's config data (a folder in a checkout and in an installed wheel)."""
@@ -686,7 +686,7 @@ def _data_and_models(
             mdir,
             {
                 "stage": "train",
-                "train": dataclasses.asdict(tcfg),
+                "train": config_identity(tcfg),
                 "dagger": [profile.dagger_runs, retrain_epochs],
                 "dagger_rounds": rounds,
                 # The LSTM's minibatch became batch // window windows (was: batch windows).

@@ -66,6 +66,7 @@ from neuroflock.core.io import atomic_path
 from neuroflock.core.progress import progress_bar
 from neuroflock.core.version import __version__, git_commit
 from neuroflock.learning import models
+from neuroflock.learning.features import hazard_distance
 from neuroflock.learning.modelio import (
     ModelSpec,
     Normalizer,
@@ -74,6 +75,7 @@ from neuroflock.learning.modelio import (
     save_model,
     seed_blocks,
 )
+from neuroflock.scenarios import get_scenario
 
 CHECKPOINT_FILE = "checkpoint.safetensors"
 CHECKPOINT_FORMAT = "neuroflock-train-checkpoint-v1"
@@ -125,6 +127,12 @@ class TrainConfig:
     val_max: int = 0
     """At most this many validation samples (a seeded subset; LSTM: ``val_max // window``
     windows); 0: all of them. Bounds the cost of each epoch's validation pass."""
+    hazard_weight: float = 0.0
+    """Extra loss weight of samples nearer than ``hazard_radius`` to a hazard of the
+    scenario (an obstacle, the predator: ``features.hazard_distance``): such a sample
+    counts ``1 + hazard_weight`` times. 0: every sample counts once (the paper's)."""
+    hazard_radius: float = 4.0
+    """Distance to a hazard [length] under which ``hazard_weight`` applies."""
 
     def budget_seconds(self) -> float:
         minutes = self.budget_minutes or (15.0 if self.arch == "dnn" else 30.0)
@@ -163,6 +171,11 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
     for name in ("batch", "epochs", "patience", "window", "eval_chunk"):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"{name} must be at least 1, got {getattr(cfg, name)}")
+    if cfg.hazard_weight < 0 or not cfg.hazard_radius > 0:
+        raise ConfigError(
+            f"hazard weight must be >= 0 and hazard radius > 0, got {cfg.hazard_weight} "
+            f"and {cfg.hazard_radius}"
+        )
     for name in ("epoch_steps", "val_max"):
         if getattr(cfg, name) < 0:
             raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
@@ -173,6 +186,21 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
     if not 0 < cfg.val_fraction < 1:
         raise ConfigError(f"val_fraction must be in (0, 1), got {cfg.val_fraction}")
     return cfg
+
+
+LATER_FIELDS = ("hazard_weight", "hazard_radius")
+"""TrainConfig fields added after models were trained: left out of a config's identity
+while hazard weighting is off, so those models' checkpoints, DAgger rounds and
+``reproduce`` stages still resume."""
+
+
+def config_identity(cfg: TrainConfig) -> dict[str, Any]:
+    """The fields of ``cfg`` that name a training run (hashed by resumable jobs)."""
+    fields = dataclasses.asdict(cfg)
+    if not cfg.hazard_weight:
+        for k in LATER_FIELDS:
+            fields.pop(k)
+    return fields
 
 
 def split_runs(runs: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -204,8 +232,15 @@ def _windows(k: int, w: int) -> tuple[int, int]:
     return j, min(w, k - j * w + 1)
 
 
-def _loss(spec: ModelSpec, params: Any, x: jax.Array, y: jax.Array) -> jax.Array:
-    return jnp.mean((models.apply(spec, params, x) - y) ** 2)
+def _loss(
+    spec: ModelSpec, params: Any, x: jax.Array, y: jax.Array, w: jax.Array | None = None
+) -> jax.Array:
+    """Mean squared error; with sample weights ``w`` (``y``'s shape less its last axis)
+    the weighted mean over samples (a minibatch of weights 1 gives the plain mean)."""
+    err = (models.apply(spec, params, x) - y) ** 2
+    if w is None:
+        return jnp.mean(err)
+    return jnp.sum(jnp.mean(err, axis=-1) * w) / jnp.sum(w)
 
 
 @dataclass(frozen=True)
@@ -251,30 +286,30 @@ def _minibatches(key: jax.Array, total: int, batch: int, steps: int) -> jax.Arra
 def make_epoch(
     spec: ModelSpec, opt: Adam, batch: int, sequence_len: int = 0, steps: int = 0
 ) -> Callable:
-    """The jitted epoch ``(params, opt_state, key, X, Y) -> (params, opt_state, loss)``.
+    """The jitted epoch ``(params, opt_state, key, X, Y, W) -> (params, opt_state, loss)``.
 
-    DNN: ``X (S, F)``, ``Y (S, d)``. LSTM: ``X (N, K, F)``, ``Y (N, K, d)`` sequences
-    of ``sequence_len`` steps, windows drawn inside. ``steps``: optimiser steps per
-    epoch (0: one pass over the data, see :func:`_minibatches`). ``loss`` is the mean
-    minibatch loss of the epoch. Cached: fits with equal settings reuse the compiled
-    epoch.
+    DNN: ``X (S, F)``, ``Y (S, d)``, sample weights ``W (S,)``. LSTM: ``X (N, K, F)``,
+    ``Y (N, K, d)``, ``W (N, K)`` sequences of ``sequence_len`` steps, windows drawn
+    inside; ``W`` None: unweighted. ``steps``: optimiser steps per epoch (0: one pass
+    over the data, see :func:`_minibatches`). ``loss`` is the mean minibatch loss of the
+    epoch. Cached: fits with equal settings reuse the compiled epoch.
     """
     tx = opt.transform()
-    grad = jax.value_and_grad(lambda p, x, y: _loss(spec, p, x, y))
+    grad = jax.value_and_grad(lambda p, x, y, w: _loss(spec, p, x, y, w))
 
-    def update(carry, xy):
+    def update(carry, xyw):
         p, o = carry
-        loss, g = grad(p, *xy)
+        loss, g = grad(p, *xyw)
         upd, o = tx.update(g, o, p)
         return (optax.apply_updates(p, upd), o), loss
 
     if spec.arch == "dnn":
 
-        def epoch(params, opt_state, key, X, Y):
+        def epoch(params, opt_state, key, X, Y, W=None):
             perm = _minibatches(key, X.shape[0], batch, steps)
 
             def body(c, idx):
-                return update(c, (X[idx], Y[idx]))
+                return update(c, (X[idx], Y[idx], None if W is None else W[idx]))
 
             (params, opt_state), losses = jax.lax.scan(body, (params, opt_state), perm)
             return params, opt_state, jnp.mean(losses)
@@ -283,7 +318,7 @@ def make_epoch(
         w = spec.window
         j, offsets = _windows(sequence_len, w)
 
-        def epoch(params, opt_state, key, X, Y):
+        def epoch(params, opt_state, key, X, Y, W=None):
             k_off, k_perm = jax.random.split(key)
             offset = jax.random.randint(k_off, (), 0, offsets)
             perm = _minibatches(k_perm, X.shape[0] * j, batch, steps)
@@ -291,7 +326,8 @@ def make_epoch(
             def body(c, ids):
                 seq = ids // j
                 t = (offset + (ids % j) * w)[:, None] + jnp.arange(w)[None, :]
-                return update(c, (X[seq[:, None], t], Y[seq[:, None], t]))
+                at = (seq[:, None], t)
+                return update(c, (X[at], Y[at], None if W is None else W[at]))
 
             (params, opt_state), losses = jax.lax.scan(body, (params, opt_state), perm)
             return params, opt_state, jnp.mean(losses)
@@ -361,7 +397,7 @@ def _fingerprint(
     cfg: TrainConfig, spec: ModelSpec, shape: tuple, sample: np.ndarray, meta: dict
 ) -> str:
     # Budgets and patience may change on resume; the cosine schedule depends on epochs.
-    fields = dataclasses.asdict(cfg)
+    fields = config_identity(cfg)
     for k in SESSION_FIELDS:
         fields.pop(k)
     if cfg.lr_schedule != "cosine":
@@ -449,6 +485,32 @@ def _load_checkpoint(path: Path, spec: ModelSpec, opt_template: Any) -> dict[str
     return out
 
 
+def _hazard_weights(
+    x: np.ndarray, meta: dict[str, Any], cfg: TrainConfig, arch: str
+) -> tuple[np.ndarray | None, float]:
+    """Sample weights of raw training features ``x (R, K, n, F)`` and the fraction of
+    samples near a hazard; ``(None, 0)`` while hazard weighting is off.
+
+    Weights are laid out like the prepared labels less their last axis: DNN ``(R K n,)``,
+    LSTM ``(R n, K)``. ConfigError when the scenario has no hazard to weight.
+    """
+    if not cfg.hazard_weight:
+        return None, 0.0
+    info = data_info(meta)
+    scen = ((meta.get("config") or {}).get("scenario")) or {}
+    scenario = get_scenario(info["scenario"], str(scen.get("module", "")))
+    dist = hazard_distance(x, scenario, info["encoding"], info["neighbors"])
+    if dist is None:
+        raise ConfigError(
+            f"hazard weighting needs a scenario with a hazard (obstacles, predator); "
+            f"{scenario.name!r} has none"
+        )
+    near = dist < cfg.hazard_radius
+    w = (1.0 + cfg.hazard_weight * near).astype(np.float32)
+    w = w.reshape(-1) if arch == "dnn" else w.transpose(0, 2, 1).reshape(-1, w.shape[1])
+    return w, round(float(near.mean()), 6)
+
+
 def data_info(meta: dict[str, Any]) -> dict[str, Any]:
     """Scenario, plant and feature facts of a dataset's ``meta`` (with defaults)."""
     config = meta.get("config") or {}
@@ -531,6 +593,7 @@ def fit(
 
     Xt, Yt = prepare(xt, yt)
     Xv, Yv = prepare(xv, yv)
+    weights, hazard_fraction = _hazard_weights(xt, meta, cfg, spec.arch)
     if spec.arch == "lstm":
         j, _ = _windows(k_steps, spec.window)
         w = spec.window
@@ -586,6 +649,7 @@ def fit(
         spec, opt, per_step, k_steps if spec.arch == "lstm" else 0, cfg.epoch_steps
     )
     X, Y = jnp.asarray(Xt), jnp.asarray(Yt)
+    W = None if weights is None else jnp.asarray(weights)
     key = jax.random.key(cfg.seed)
     budget = cfg.budget_seconds()
     stopped = "epochs"
@@ -612,7 +676,7 @@ def fit(
                 stopped = "budget"
                 break
             p, o, train_loss = epoch_fn(
-                state["params"], state["opt_state"], jax.random.fold_in(key, e), X, Y
+                state["params"], state["opt_state"], jax.random.fold_in(key, e), X, Y, W
             )
             val = float(np.mean(evaluate(p)))
             train_loss = float(train_loss)
@@ -647,6 +711,7 @@ def fit(
         "optimizer_steps": steps_per_epoch * len(history),
         "train_samples": int(xt.shape[0] * k_steps * agents),
         "val_samples": int(xv.shape[0] * k_steps * agents),
+        **({"hazard_fraction": hazard_fraction} if weights is not None else {}),
         "device": str(jax.devices()[0].platform),
         "jax": jax.__version__,
     }
