@@ -112,6 +112,28 @@ def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):
         load_profile("typo")
     with pytest.raises(ConfigError, match=r"unknown profile 'nope'.*known: .*paper"):
         load_profile("nope")
+    # Per-scenario tables: TrainConfig fields and teacher config keys, checked on load.
+    (tmp_path / "haz.toml").write_text(
+        'extends = "paper"\n[scenario_train.obstacles]\nhazard_weight = 10.0\n'
+        '[teacher.obstacles]\n"scenario.dmin" = 2.5\n'
+    )
+    haz = load_profile("haz")
+    assert haz.train_for("obstacles").hazard_weight == 10.0
+    assert haz.train_for("basic") == haz.train
+    cfg = haz.teacher_config("obstacles", eval_config("obstacles", haz))
+    assert cfg.scenario.dmin == 2.5 and eval_config("obstacles", haz).scenario.dmin == 2.0
+    for body, match in (
+        (
+            "[scenario_train.obstacles]\nseed = 2\n",
+            r"\[scenario_train.obstacles\] may not set seed",
+        ),
+        ("[scenario_train.obstacles]\nhazard_weight = -1.0\n", "hazard weight must be >= 0"),
+        ("[scenario_train]\nobstacles = 3\n", r"\[scenario_train\] holds one table"),
+        ('[teacher.obstacles]\n"scenario.dmn" = 2.5\n', "unknown config key 'scenario.dmn'"),
+    ):
+        (tmp_path / "bad.toml").write_text('extends = "paper"\n' + body)
+        with pytest.raises(ConfigError, match=match):
+            load_profile("bad")
 
 
 def test_missing_config_dir_is_a_clear_error(tmp_path):

@@ -36,7 +36,14 @@ from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
-from neuroflock.core.config import TRAIN_SEED, RunConfig, from_dict, load_config, to_dict
+from neuroflock.core.config import (
+    TRAIN_SEED,
+    RunConfig,
+    from_dict,
+    load_config,
+    override,
+    to_dict,
+)
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import write_json
 from neuroflock.core.progress import ControllerBars
@@ -48,7 +55,7 @@ from neuroflock.workflows.dataset import generate, open_dataset
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
 from neuroflock.workflows.report import write_report
 from neuroflock.workflows.sizes import size_sweep
-from neuroflock.workflows.train import TrainConfig, config_identity, fit
+from neuroflock.workflows.train import TrainConfig, check_train_config, config_identity, fit
 
 CONFIGS: Traversable = resources.files("neuroflock") / "configs"
 """The package's config data (a folder in a checkout and in an installed wheel)."""
@@ -118,6 +125,13 @@ class Profile:
     """New flocks rolled out by the learner and labelled by CMPC per round."""
     train: TrainConfig
     """TrainConfig with the profile's ``[train]`` overrides (shared by every model)."""
+    scenario_train: dict[str, dict[str, Any]]
+    """Per scenario, TrainConfig fields that differ for its models from ``train``
+    (``[scenario_train]``: hazard weighting for obstacles and predator)."""
+    teacher: dict[str, dict[str, Any]]
+    """Per scenario, dotted RunConfig fields of the CMPC that labels its training data
+    and DAgger rounds (``[teacher]``, e.g. a safety margin ``scenario.dmin``); the
+    evaluation keeps its own config, so its metrics are the paper's."""
     shipped: bool
     """Evaluate the models that ship with the package (``neuroflock models``) instead of
     training them; a scenario with no shipped model trains its own at this profile's
@@ -125,6 +139,14 @@ class Profile:
     chain_check: bool
     """Also train one small basic DNN end to end (data, fit, DAgger) and evaluate it, to
     show that the chain runs; reported apart from the paper's claims."""
+
+    def train_for(self, scenario: str) -> TrainConfig:
+        """``train`` with ``scenario``'s ``[scenario_train]`` fields."""
+        return dataclasses.replace(self.train, **self.scenario_train.get(scenario, {}))
+
+    def teacher_config(self, scenario: str, cfg: RunConfig) -> RunConfig:
+        """``cfg`` (a training-data config) with ``scenario``'s ``[teacher]`` fields."""
+        return override(cfg, self.teacher.get(scenario, {}))
 
     def budget(self, arch: str) -> tuple[float, int, int, int]:
         """``(minutes per fit, first-fit epochs, DAgger rounds, epochs per retraining)``."""
@@ -185,7 +207,21 @@ def load_profile(name: str) -> Profile:
     ):
         raise ConfigError(f"profile {name!r}: each evaluation is [config file, scenario]")
     data["evaluations"] = {k: (v[0], v[1]) for k, v in evals.items()}
+    for table in ("scenario_train", "teacher"):
+        data.setdefault(table, {})
+        if not all(isinstance(v, dict) for v in data[table].values()):
+            raise ConfigError(f"profile {name!r}: [{table}] holds one table per scenario")
     profile = from_dict(Profile, data, f"profile {name}")
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)} - set(_PER_MODEL)
+    for scen, fields in profile.scenario_train.items():
+        unknown = sorted(set(fields) - train_fields)
+        if unknown:
+            raise ConfigError(
+                f"profile {name!r}: [scenario_train.{scen}] may not set {', '.join(unknown)}"
+            )
+        check_train_config(profile.train_for(scen))
+    for scen in profile.teacher:
+        profile.teacher_config(scen, RunConfig())  # unknown keys and bad values: errors
     for scen in profile.scenarios:
         # A scenario's training data use its own evaluation config.
         if profile.evaluations.get(scen, ("", ""))[1] != scen:
@@ -448,6 +484,13 @@ def reproduce(
         )
         if t.epoch_steps:
             notes.append(f"Every epoch is {t.epoch_steps} optimiser steps (constant-cost rounds).")
+        for scen in trained_here:
+            extra = [
+                *(f"{k} {v}" for k, v in profile.scenario_train.get(scen, {}).items()),
+                *(f"teacher {k} {v}" for k, v in profile.teacher.get(scen, {}).items()),
+            ]
+            if extra:
+                notes.append(f"{scen} models: {', '.join(extra)}.")
     notes.append(
         "Step times: median wall-clock ms of one jitted control step for one flock on this "
         "machine; the paper's are mean CPU ms on theirs."
@@ -647,6 +690,8 @@ def _data_and_models(
         stage = Stages(0, say)  # no planned total: its counter reads [k/k]
 
     data_cfg = dataclasses.replace(data_cfg, controller="cmpc", seed=TRAIN_SEED, first_run=0)
+    # The teacher's own settings (DAgger labels with the dataset's config, so they too).
+    data_cfg = profile.teacher_config(scen, data_cfg)
     data_dir = root / "data" / scen
     say(f"== data {scen}: {data_cfg.runs} CMPC runs x {data_cfg.time:g} time units")
     stage(
@@ -661,7 +706,7 @@ def _data_and_models(
         minutes, epochs, rounds, retrain_epochs = profile.budget(arch)
         # The profile's [train] overrides, completed per model: the spec hashes all of it.
         tcfg = dataclasses.replace(
-            profile.train, arch=arch, seed=seed, budget_minutes=minutes, epochs=epochs
+            profile.train_for(scen), arch=arch, seed=seed, budget_minutes=minutes, epochs=epochs
         )
 
         def train_work(
