@@ -3,6 +3,7 @@ stateful LSTM equal to its windowed training pass, clear errors for bad models, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from conftest import require
 from neuroflock.commands.cli import main
 from neuroflock.controllers.dnc import compile_step, make_dnc
 from neuroflock.core.config import RunConfig, ScenarioConfig
-from neuroflock.core.errors import FileFormatError
+from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.learning import models
 from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import (
@@ -196,6 +197,58 @@ def test_controller_is_hashable_static_config():
     b, _ = make_dnc(model, get_scenario("basic"), AMAX)
     assert hash(a) == hash(b) and a == b
     assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(pa))
+
+
+@pytest.mark.parametrize("arch", ["dnn", "lstm"])
+def test_ensemble_applies_the_bounded_mean_of_its_members(arch, tmp_path):
+    # Two members of one architecture (different weights, y_std 0.3 so the bound is off):
+    # the ensemble's step is the mean of the members' own steps, carries per member.
+    from neuroflock.controllers import make_controller
+
+    a, b = make_model(arch, seed=1, y_std=0.3), make_model(arch, seed=2, y_std=0.3)
+    folders = [str(save_model(tmp_path / n, m)) for n, m in (("a", a), ("b", b))]
+    cfg = RunConfig(
+        scenario=ScenarioConfig(agents=10),
+        runs=2,
+        seed=1,
+        controller="dnc",
+        model="+".join(folders),
+    )
+    ctrl, params = make_controller(cfg, get_scenario("basic"))
+    assert ctrl.members == 2
+    state = initial_state(cfg)
+    carry = ctrl.init(params, state)
+    parts = [make_dnc(m, get_scenario("basic"), AMAX) for m in (a, b)]
+    carries = [c.init(p, state) for c, p in parts]
+    step = jax.jit(ctrl.step)
+    for _ in range(3):  # the LSTM's carries move on per member
+        acc, carry = step(params, state, carry)
+        outs = [c.step(p, state, k) for (c, p), k in zip(parts, carries, strict=True)]
+        carries = [o[1] for o in outs]
+        want = (np.asarray(outs[0][0]) + np.asarray(outs[1][0])) / 2
+        np.testing.assert_allclose(np.asarray(acc), want, atol=1e-5)
+        assert np.max(np.abs(np.asarray(outs[0][0]) - want)) > 1e-3  # members differ
+    # A member of another architecture, and an empty member: one-line errors.
+    other = "lstm" if arch == "dnn" else "dnn"
+    odd = str(save_model(tmp_path / "odd", make_model(other)))
+    with pytest.raises(ConfigError, match="ensemble members differ"):
+        make_controller(
+            dataclasses.replace(cfg, model=f"{folders[0]}+{odd}"), get_scenario("basic")
+        )
+    with pytest.raises(ConfigError, match="empty member"):
+        make_controller(dataclasses.replace(cfg, model=f"{folders[0]}+"), get_scenario("basic"))
+
+
+def test_ensemble_label_and_training_runs_cover_every_member(tmp_path):
+    from neuroflock.workflows.evaluate import ControllerSpec, training_runs
+
+    a = make_model("dnn", seed=1)
+    b = make_model("dnn", seed=2)
+    b.meta["data"]["seeds"] = {"seed": 98, "runs": [5]}
+    pa, pb = save_model(tmp_path / "s0" / "model", a), save_model(tmp_path / "s1", b)
+    spec = ControllerSpec("dnc", f"{pa}+{pb}")
+    assert spec.label == "dnc-s0+s1"
+    assert training_runs(spec.model) == {(99, 0), (99, 1), (98, 5)}
 
 
 def _one_line_error(capsys) -> str:

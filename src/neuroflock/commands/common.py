@@ -15,6 +15,7 @@ import jax
 
 from neuroflock.api import check_config
 from neuroflock.controllers import make_controller
+from neuroflock.controllers.dnc import member_models
 from neuroflock.core.budget import (
     Estimate,
     check_memory,
@@ -105,7 +106,8 @@ def check_controller(cfg: RunConfig) -> RunConfig:
     if cfg.controller == "dnc":
         if not cfg.model:
             raise ConfigError("controller dnc needs a trained model: --model MODEL")
-        k = load_model(cfg.model).neighbors
+        # An ensemble's members share their neighbourhood (checked when it is built).
+        k = load_model(member_models(cfg.model)[0]).neighbors
         if cfg.scenario.agents <= k:
             # The network reads exactly its k nearest neighbours: smaller flocks have none
             # to give it (unlike Reynolds and DMPC, which use the n - 1 others).

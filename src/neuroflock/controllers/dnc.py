@@ -17,12 +17,20 @@ zeros at the start (as its training windows start).
 The controller object holds only static configuration (it is hashable, a jit static
 argument); the network weights and normalisers are its ``params`` pytree, built from
 the model folder ``cfg.model`` by the registered factory.
+
+An ensemble (``cfg.model = "A+B+C"``, e.g. one model per training seed) runs every
+member on the same features and applies the mean of their accelerations (bounded once,
+after the mean); the members must share architecture, features and scenario. Its
+params are the members' pytrees stacked on a leading axis, an LSTM's carry gains that
+axis too.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -49,11 +57,15 @@ class DNC:
     neighbors: int
     amax: float
     name: str = "dnc"
+    members: int = 1
+    """Models averaged (1: one model; more: params stacked on a leading axis)."""
 
     def init(self, params: dict[str, Any], state: FlockState) -> tuple:
         if self.spec.arch == "dnn":
             return ()
         shape = (state.batch, state.agents, self.spec.layers, self.spec.hidden)
+        if self.members > 1:
+            shape = (self.members, *shape)
         return (jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.float32))
 
     def features(self, state: FlockState) -> Array:
@@ -63,14 +75,23 @@ class DNC:
     def step(self, params: dict[str, Any], state: FlockState, carry: tuple) -> tuple[Array, tuple]:
         # Imported here (at trace time): flax stays unimported for the other controllers.
 
-        x = (self.features(state) - params["x_mean"]) / params["x_std"]
+        feats = self.features(state)
+        if self.members == 1:
+            acc, carry = self._network(params, feats, carry)
+        else:
+            acc, carry = jax.vmap(self._network, in_axes=(0, None, 0))(params, feats, carry)
+            acc = jnp.mean(acc, axis=0)
+        return bound_norm(acc, self.amax), carry
+
+    def _network(self, params: dict[str, Any], feats: Array, carry: tuple) -> tuple:
+        """One model's unbounded accelerations ``(B, n, d)`` from raw features."""
+        x = (feats - params["x_mean"]) / params["x_std"]
         if self.spec.arch == "dnn":
             y = models.apply_dnn(self.spec, params["net"], x)
         else:
             y, h, c = models.lstm_step(self.spec, params["net"], x, *carry)
             carry = (h, c)
-        acc = y * params["y_std"] + params["y_mean"]
-        return bound_norm(acc, self.amax), carry
+        return y * params["y_std"] + params["y_mean"], carry
 
 
 def dnc_params(model: TrainedModel) -> dict[str, Any]:
@@ -126,10 +147,47 @@ def make_dnc(model: TrainedModel, scenario: Scenario, amax: float) -> tuple[DNC,
     return ctrl, dnc_params(model)
 
 
+ENSEMBLE_SEP = "+"
+"""Joins an ensemble's model folders (or shipped names) in ``cfg.model``."""
+
+
+def member_models(model: str) -> list[str]:
+    """The model folders (or shipped names) of ``model``: ``"A+B+C"`` -> ``[A, B, C]``,
+    a single model (or an existing folder whose name holds ``+``) -> ``[model]``."""
+    if ENSEMBLE_SEP not in model or Path(model).exists():
+        return [model]
+    parts = [p.strip() for p in model.split(ENSEMBLE_SEP)]
+    if not all(parts):
+        raise ConfigError(f"ensemble {model!r} has an empty member (A+B+C)")
+    return parts
+
+
+def make_ensemble(
+    members: list[TrainedModel], scenario: Scenario, amax: float, names: list[str]
+) -> tuple[DNC, dict[str, Any]]:
+    """The controller averaging ``members`` (same spec, encoding and neighbourhood)."""
+    first = members[0]
+    for name, m in zip(names[1:], members[1:], strict=True):
+        if (m.spec, m.encoding, m.neighbors) != (first.spec, first.encoding, first.neighbors):
+            raise ConfigError(
+                f"ensemble members differ: {names[0]!r} is {first.spec.arch} with "
+                f"{first.spec.inputs} features ({first.encoding}, {first.neighbors} "
+                f"neighbours), {name!r} is {m.spec.arch} with {m.spec.inputs} "
+                f"({m.encoding}, {m.neighbors})"
+            )
+    ctrl, params = make_dnc(first, scenario, amax)
+    if len(members) == 1:
+        return ctrl, params
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *[dnc_params(m) for m in members])
+    return dataclasses.replace(ctrl, members=len(members)), stacked
+
+
 @register_controller("dnc")
 def _make_dnc(cfg: RunConfig, scenario: Scenario) -> tuple[DNC, dict[str, Any]]:
     if not cfg.model:
         raise ConfigError("controller dnc needs a trained model: --model MODEL")
-    model = load_model(cfg.model)
-    check_compatible(model, scenario, cfg.scenario.agents, cfg.model)
-    return make_dnc(model, scenario, cfg.plant.amax)
+    names = member_models(cfg.model)
+    members = [load_model(name) for name in names]
+    for name, model in zip(names, members, strict=True):
+        check_compatible(model, scenario, cfg.scenario.agents, name)
+    return make_ensemble(members, scenario, cfg.plant.amax, names)

@@ -25,6 +25,7 @@ import numpy as np
 
 from neuroflock.api import Result, check_config, save_result, simulate
 from neuroflock.controllers import make_controller
+from neuroflock.controllers.dnc import ENSEMBLE_SEP, member_models
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import atomic_path, write_json, write_text
@@ -58,9 +59,12 @@ class ControllerSpec:
     def label(self) -> str:
         if self.name != "dnc":
             return self.name
-        path = Path(self.model)
         # reproduce keeps each model in NAME/model beside its stage marker
-        return f"dnc-{path.parent.name if path.name == 'model' else path.name}"
+        names = [
+            path.parent.name if path.name == "model" else path.name
+            for path in map(Path, member_models(self.model))
+        ]
+        return f"dnc-{ENSEMBLE_SEP.join(names)}"
 
 
 def parse_controllers(text: str) -> list[ControllerSpec]:
@@ -84,13 +88,15 @@ def parse_controllers(text: str) -> list[ControllerSpec]:
 
 
 def training_runs(model: str) -> set[tuple[int, int]]:
-    """The (seed, run) pairs whose initial states a model's training data used."""
+    """The (seed, run) pairs whose initial states a model's training data used (of
+    every member of an ensemble ``A+B+C``)."""
     # The schema-checked document: seeds are ints (or lists of them) once read.
-    meta = read_meta(model)
     used: set[tuple[int, int]] = set()
-    for block in seed_blocks((meta.get("data") or {}).get("seeds")):
-        seed = int(block["seed"])
-        used.update((seed, int(r)) for r in block["runs"])
+    for member in member_models(model):  # an ensemble: every member's data
+        meta = read_meta(member)
+        for block in seed_blocks((meta.get("data") or {}).get("seeds")):
+            seed = int(block["seed"])
+            used.update((seed, int(r)) for r in block["runs"])
     return used
 
 
