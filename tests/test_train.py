@@ -305,3 +305,15 @@ def test_hazard_weights_count_near_samples_more():
     w, _ = _hazard_weights(x, meta, cfg, "lstm")
     np.testing.assert_array_equal(w, np.where(near, 10.0, 1.0).transpose(0, 2, 1).reshape(8, 3))
     assert _hazard_weights(x, meta, SMALL, "dnn") == (None, 0.0)
+
+
+@pytest.mark.parametrize("arch", ["dnn", "lstm"])
+def test_hazard_weighted_fit_runs_and_records_its_share(arch):
+    x, y = teacher_data(f=28)
+    meta = {**META, "config": {"scenario": {"name": "predator"}, "plant": {"amax": 1.5}}}
+    cfg = dataclasses.replace(SMALL, arch=arch, epochs=2, hazard_weight=5.0, hazard_radius=1.0)
+    m = fit(x, y, meta, cfg, progress=False).meta
+    share = float(np.mean(np.linalg.norm(x[m["data"]["train_runs"]][..., 24:26], axis=-1) < 1))
+    assert m["metrics"]["hazard_fraction"] == pytest.approx(share, abs=1e-6)
+    assert 0.2 < share < 0.6 and np.isfinite(m["metrics"]["val_loss"])
+    assert m["training"]["hazard_weight"] == 5.0
