@@ -1,14 +1,18 @@
-"""Shared test setup: JAX's persistent compilation cache and optional dependencies."""
+"""Shared test setup: JAX's persistent compilation cache, optional dependencies and
+the jitted value-and-gradient pair of the MPC tests."""
 
 from __future__ import annotations
 
 import importlib
 import os
+from functools import partial
 from pathlib import Path
 from types import ModuleType
 
 import jax
 import pytest
+
+from neuroflock.controllers.solver import autodiff
 
 # Compiles are the slow part of this suite; a persistent cache makes reruns fast.
 _CACHE = os.environ.get("NEUROFLOCK_JAX_CACHE") or str(
@@ -23,3 +27,16 @@ def require(module: str) -> ModuleType:
     if os.environ.get("CI", "").lower() == "true":
         return importlib.import_module(module)
     return pytest.importorskip(module)
+
+
+# One jitted pair for every MPC test module: the compiled programs are shared.
+@partial(jax.jit, static_argnums=0)
+def vg(ctrl, x, state):
+    """The controller's hand-derived value and gradient (its own pair layout)."""
+    return ctrl.value_and_grad(x, ctrl.context(state))
+
+
+@partial(jax.jit, static_argnums=0)
+def ref_vg(ctrl, x, state):
+    """The reference objective (dense over all pairs) and its jax.grad."""
+    return autodiff(lambda y: ctrl.reference_cost(y, state))(x)

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import ref_vg, vg
 from neuroflock.controllers import make_controller
 from neuroflock.controllers import mpc as mpc_mod
 from neuroflock.controllers.solver import RULES, autodiff, project, solve
@@ -90,18 +91,6 @@ def random_x(d: int, seed: int = 1, scale: float = 0.9) -> jax.Array:
         / np.linalg.norm(x, axis=1, keepdims=True)
     )
     return jnp.asarray(x)
-
-
-@partial(jax.jit, static_argnums=0)
-def vg(ctrl, x, state):
-    """The controller's hand-derived value and gradient."""
-    return ctrl.value_and_grad(x, ctrl.context(state))
-
-
-@partial(jax.jit, static_argnums=0)
-def ref_vg(ctrl, x, state):
-    """The reference objective and its jax.grad."""
-    return autodiff(lambda y: ctrl.reference_cost(y, state))(x)
 
 
 @partial(jax.jit, static_argnums=0)

@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import ref_vg, vg
 from neuroflock.controllers import make_controller
 from neuroflock.controllers import mpc as mpc_mod
-from neuroflock.controllers.solver import autodiff
 from neuroflock.core.config import MPCConfig, RunConfig, ScenarioConfig, override
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import FlockState
@@ -130,18 +130,6 @@ def random_x(n: int, seed: int = 3) -> jax.Array:
     x = rng.normal(size=(T, 2, B, n))
     scale = rng.uniform(0.1, 0.95, (T, 1, B, n)) * 1.5
     return jnp.asarray(x * scale / np.linalg.norm(x, axis=1, keepdims=True))
-
-
-@partial(jax.jit, static_argnums=0)
-def vg(ctrl, x, state):
-    """The controller's hand-derived value and gradient (its own pair layout)."""
-    return ctrl.value_and_grad(x, ctrl.context(state))
-
-
-@partial(jax.jit, static_argnums=0)
-def ref_vg(ctrl, x, state):
-    """The reference objective (dense over all pairs) and its jax.grad."""
-    return autodiff(lambda y: ctrl.reference_cost(y, state))(x)
 
 
 @partial(jax.jit, static_argnums=0)
