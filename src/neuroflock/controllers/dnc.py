@@ -178,7 +178,8 @@ def make_ensemble(
     ctrl, params = make_dnc(first, scenario, amax)
     if len(members) == 1:
         return ctrl, params
-    stacked = jax.tree.map(lambda *a: jnp.stack(a), *[dnc_params(m) for m in members])
+    rest = [dnc_params(m) for m in members[1:]]
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), params, *rest)
     return dataclasses.replace(ctrl, members=len(members)), stacked
 
 
