@@ -41,7 +41,7 @@ def main() -> None:
         if name == "basic3d-dnn":
             base = rp.paper_config(profile.fig5_config)
             data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
-            rp._data_and_models(
+            _, jobs = rp._data_and_models(
                 root, "basic3d", data_cfg, [(name, "dnn", 0)], profile, args.workers, say
             )
         else:
@@ -54,7 +54,11 @@ def main() -> None:
                 runs=profile.data_runs,
                 time=profile.data_time,
             )
-            rp._data_and_models(root, scen, data_cfg, [known[name]], profile, args.workers, say)
+            _, jobs = rp._data_and_models(
+                root, scen, data_cfg, [known[name]], profile, args.workers, say
+            )
+        for job in jobs:
+            job()
         say(f"{name}: {time.perf_counter() - t0:.0f} s")
 
 

@@ -83,8 +83,10 @@ def test_quick_extends_paper_and_train_overrides_only_what_differs():
     # ... and inherited from paper.toml.
     assert quick.evaluations == paper.evaluations and len(paper.evaluations) == 6
     assert quick.sizes == paper.sizes == (30, 35, 100, 1000)
-    assert quick.dnn_epochs == 30 and paper.dnn_epochs == 60
-    assert quick.lstm_dagger_epochs == 10 and paper.lstm_dagger_epochs == 6
+    assert quick.dnn_dagger_epochs == 10 and paper.dnn_dagger_rounds == 45
+    assert quick.lstm_dagger_epochs == 10 and paper.lstm_dagger_epochs == 5
+    assert (quick.dagger_runs, paper.dagger_runs) == (4, 10)
+    assert (quick.workers, paper.workers) == (1, 2)
     assert paper.seeded_scenarios == ("basic", "collision")
     # [train] changes lr, schedule and (paper) the constant-cost epochs; every other
     # field is TrainConfig's default. quick's [train] merges into paper's key by key.
@@ -167,7 +169,8 @@ def test_micro_chain_writes_every_section(tmp_path):
         shipped=False,
         chain_check=False,
     )
-    index = rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=lambda m: None)
+    # Two workers: the models and untimed evaluations in spawned processes.
+    index = rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=lambda m: None, workers=2)
     page = index.read_text()
     for text in ("Table I", "Fig. 3", "Fig. 5", "Flock size", "dnc-basic-dnn", "dnc-basic-lstm"):
         assert text in page
@@ -180,6 +183,9 @@ def test_micro_chain_writes_every_section(tmp_path):
     rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=said.append)
     assert all(not m.startswith("skip") or "same config" in m for m in said)
     assert sum(m.startswith("skip") for m in said) >= 7
+    wall = json.loads((tmp_path / rep.WALL_FILE).read_text())["invocations"]
+    assert [(e["workers"], e["finished"]) for e in wall] == [(2, True), (1, True)]
+    assert "of all 2 invocations" in index.read_text()
 
 
 def test_quick_evaluates_the_shipped_models_and_counts_its_stages():

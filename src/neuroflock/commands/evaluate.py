@@ -174,7 +174,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             )
     if args.train_seeds is not None and args.train_seeds < 1:
         raise ConfigError(f"--train-seeds must be at least 1, got {args.train_seeds}")
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")
     check_output_dir(args.out, reproduce_estimate(args.profile, only).disk)
     with folder_lock(args.out, what="reproduce"):
@@ -237,6 +237,11 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         "(default: the profile's; paper 3, quick 1)",
     )
     p.add_argument(
-        "--workers", type=int, default=1, help="local processes generating data (default 1)"
+        "--workers",
+        type=int,
+        default=None,
+        help="local processes generating data, then training the models and running the "
+        "untimed evaluations side by side, one XLA thread each (default: the profile's; "
+        "paper 2, quick 1)",
     )
     p.set_defaults(func=_cmd_reproduce)

@@ -68,8 +68,6 @@ import multiprocessing
 import os
 import shutil
 import sys
-import threading
-import time
 import uuid
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -101,6 +99,7 @@ from neuroflock.scenarios import (
     scenario_of,
 )
 from neuroflock.simulation import make_dynamics, run_closed_loop
+from neuroflock.workflows.pool import worker_init
 
 FORMAT = "neuroflock-dataset-v1"
 ARRAYS: tuple[str, ...] = (
@@ -731,21 +730,6 @@ def _chunk_job(path: str, chunk: int, cache_dir: str | None = None) -> int:
     return chunk
 
 
-def _worker_init(parent: int) -> None:
-    """Local worker set-up: exit as soon as the coordinating process is gone.
-
-    A SIGKILLed coordinator leaves its pool's workers blocked on (or still working
-    through) its task queue; without this they would outlive it and keep writing.
-    """
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="neuroflock-parent-watch", daemon=True).start()
-
-
 def _compilation_cache_dir() -> str | None:
     """The persistent compilation cache of this process, for workers to share."""
     import jax
@@ -939,7 +923,7 @@ def _run_processes(
     with ProcessPoolExecutor(
         max_workers=min(workers, len(pending)),
         mp_context=ctx,
-        initializer=_worker_init,
+        initializer=worker_init,
         initargs=(os.getpid(),),
     ) as pool:
         futures = {pool.submit(_chunk_job, str(out), c, cache): c for c in pending}

@@ -23,10 +23,12 @@ are read through :mod:`importlib.resources`, so they work from an installed whee
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import shutil
 import sys
+import threading
 import time
 import tomllib
 from collections.abc import Callable
@@ -53,6 +55,7 @@ from neuroflock.workflows.compare_plants import compare_plants
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset import generate, open_dataset
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
+from neuroflock.workflows.pool import run_jobs
 from neuroflock.workflows.report import write_report
 from neuroflock.workflows.sizes import size_sweep
 from neuroflock.workflows.train import TrainConfig, check_train_config, config_identity, fit
@@ -65,6 +68,8 @@ PROFILE_DIR: Traversable = CONFIGS / "profiles"
 """One TOML per profile."""
 ARCHS = ("dnn", "lstm")
 CHAIN_RUNS = 10
+WALL_FILE = "wall.json"
+"""In a reproduce folder: the wall time of every invocation that wrote into it."""
 """Evaluation runs of the chain check's model (it shows the chain runs, nothing more)."""
 
 # Set per model by the profile's per-architecture fields, so [train] may not set them.
@@ -139,6 +144,9 @@ class Profile:
     chain_check: bool
     """Also train one small basic DNN end to end (data, fit, DAgger) and evaluate it, to
     show that the chain runs; reported apart from the paper's claims."""
+    workers: int
+    """Local processes by default (``--workers``): data generation, and the models and
+    untimed evaluations side by side, one XLA thread each."""
 
     def train_for(self, scenario: str) -> TrainConfig:
         """``train`` with ``scenario``'s ``[scenario_train]`` fields."""
@@ -314,6 +322,134 @@ class Stages:
         self.say(f"{head}: {'done' if ran else 'skipped'} in {dt:.0f} s ({so_far:.1f} min so far)")
         return ran
 
+    def run_all(self, jobs: list[StageJob], workers: int) -> None:
+        """Run ``jobs``, ``workers`` at a time in spawned processes (one: here, in
+        order). Stages already done are skipped here, without a process."""
+        todo = []
+        for job in jobs:
+            if stage_done(job.folder, job.spec):
+                self(job.folder, job.spec, job.work, job.resumable)  # says skipped
+            else:
+                todo.append(job)
+        if workers == 1 or len(todo) <= 1:
+            for job in todo:
+                self(job.folder, job.spec, job.work, job.resumable)
+            return
+        names = [job.name for job in todo]
+        self.say(f"{len(todo)} stages, {min(workers, len(todo))} at a time: {', '.join(names)}")
+
+        def done(name: str, result: tuple[bool, float]) -> None:
+            self.done += 1
+            so_far = (time.perf_counter() - self.t0) / 60
+            head = f"[{self.done}/{max(self.total, self.done)}] {name}"
+            self.say(f"{head}: done in {result[1]:.0f} s ({so_far:.1f} min so far)")
+
+        run_jobs([(job.name, job) for job in todo], workers, done)
+
+
+@dataclass(frozen=True)
+class StageJob:
+    """A stage that can run in another process: :func:`run_stage` of ``folder``, ``spec``
+    and ``work`` (picklable: a module-level function or a partial of one)."""
+
+    folder: Path
+    spec: dict[str, Any]
+    work: Callable[[Path], None]
+    resumable: tuple[str, ...] = ()
+
+    @property
+    def name(self) -> str:
+        """``PARENT/FOLDER``, e.g. ``models/basic-dnn-s0``."""
+        return f"{self.folder.parent.name}/{self.folder.name}"
+
+    def __call__(self) -> tuple[bool, float]:
+        """Run the stage; (whether it ran, its seconds)."""
+        t = time.perf_counter()
+        ran = run_stage(self.folder, self.spec, self.work, _say, self.resumable)
+        return ran, time.perf_counter() - t
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def stage_done(folder: Path, spec: dict[str, Any]) -> bool:
+    """Whether ``folder/stage.json`` records ``spec`` as done (:func:`run_stage` would
+    skip it)."""
+    try:
+        return json.loads((folder / "stage.json").read_text()).get("hash") == _hash(spec)
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+class WallClock:
+    """The wall time of a reproduce invocation, kept in ``path`` (``wall.json``) beside
+    every earlier invocation's: rewritten every ``every`` seconds while it runs, so a
+    killed invocation counts up to its last write, and once more when it ends.
+    """
+
+    def __init__(self, path: Path, workers: int, every: float = 30.0) -> None:
+        self.path = path
+        self.workers = workers
+        self.every = every
+        self.t0 = time.perf_counter()
+        self.started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+
+    def earlier(self) -> list[dict[str, Any]]:
+        """The invocations recorded before this one (none if the file is unreadable)."""
+        try:
+            entries = json.loads(self.path.read_text())["invocations"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return []
+        return [e for e in entries if isinstance(e, dict) and e.get("started") != self.started]
+
+    def write(self, finished: bool = False) -> None:
+        """Record this invocation's seconds so far."""
+        entry = {
+            "started": self.started,
+            "seconds": round(time.perf_counter() - self.t0, 1),
+            "finished": finished,
+            "workers": self.workers,
+            "version": __version__,
+        }
+        with self._lock:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            write_json(self.path, {"invocations": [*self.earlier(), entry]})
+
+    def start(self) -> None:
+        """Write now and then every ``every`` seconds, from a daemon thread."""
+        self.write()
+
+        def beat() -> None:
+            while not self._stop.wait(self.every):
+                self.write()
+
+        self._thread = threading.Thread(target=beat, name="neuroflock-wall", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the heartbeat and write the final figure."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.write(finished=True)
+
+    def summary(self) -> str:
+        """One sentence for the report: this invocation's wall time and the folder's."""
+        now = time.perf_counter() - self.t0
+        before = self.earlier()
+        total = now + sum(float(e.get("seconds", 0.0)) for e in before)
+        text = f"Wall time of this invocation {now / 60:.1f} min ({self.workers} workers)"
+        if before:
+            text += (
+                f"; of all {len(before) + 1} invocations that wrote this folder "
+                f"{total / 60:.1f} min (a resumed invocation counts only its own time)"
+            )
+        return text + "."
+
 
 def paper_config(name: str, config_dir: Traversable | Path = CONFIG_DIR) -> RunConfig:
     """The config in ``config_dir/name`` (a ``configs/paper`` file); ConfigError if missing."""
@@ -354,15 +490,19 @@ def reproduce(
     log: Callable[[str], None] | None = None,
     only: tuple[str, ...] = (),
     train_seeds: int | None = None,
-    workers: int = 1,
+    workers: int | None = None,
 ) -> Path:
     """Run the chain of ``profile_name`` (a name in :data:`PROFILES` or a Profile) into
     ``out``; return the report's path.
 
     ``only`` restricts the evaluations (keys of the profile's ``evaluations``, and
     ``fig5`` for Section V), e.g. ``("basic", "collision")``; ``train_seeds`` overrides the
-    profile's models per (scenario, architecture); ``workers`` local processes
-    generate the data (the stores are identical for any number).
+    profile's models per (scenario, architecture); ``workers`` (default: the profile's)
+    local processes generate the data (the stores are identical for any number), and
+    as many train the models and run the untimed evaluations side by side, one XLA
+    thread each (:func:`neuroflock.workflows.pool.run_jobs`). Stages run in this order:
+    every scenario's data, every model (LSTMs first), the untimed evaluations, then
+    alone the timed ones (step times) and the flock-size sweep.
     """
 
     if isinstance(profile_name, Profile):
@@ -375,6 +515,7 @@ def reproduce(
         if train_seeds < 1:
             raise ConfigError(f"train seeds must be at least 1, got {train_seeds}")
         profile = dataclasses.replace(profile, train_seeds=train_seeds)
+    workers = profile.workers if workers is None else workers
     if workers < 1:
         raise ConfigError(f"workers must be at least 1, got {workers}")
     root = Path(out)
@@ -394,9 +535,47 @@ def reproduce(
     # The chain check goes with the basic evaluation (``--only fig5`` trains nothing).
     chained = profile.chain_check and "basic" in keys
     stage = Stages(planned_stages(profile, scenarios, keys, fig5, shipped, sized, chained), say)
-    timings: list[dict[str, Any]] = []
+    clock = WallClock(root / WALL_FILE, workers)
+    clock.start()
+    try:
+        return _reproduce(
+            profile,
+            root,
+            config_dir,
+            say,
+            keys,
+            fig5,
+            scenarios,
+            shipped,
+            sized,
+            chained,
+            stage,
+            workers,
+            clock,
+        )
+    finally:
+        clock.stop()
 
+
+def _reproduce(
+    profile: Profile,
+    root: Path,
+    config_dir: Traversable | Path,
+    say: Callable[[str], None],
+    keys: list[str],
+    fig5: bool,
+    scenarios: list[str],
+    shipped: dict[str, list[Path]],
+    sized: bool,
+    chained: bool,
+    stage: Stages,
+    workers: int,
+    clock: WallClock,
+) -> Path:
+    """The body of :func:`reproduce`, its arguments checked."""
+    evaluations = profile.evaluations
     models: dict[str, list[Path]] = {}
+    train_jobs: list[StageJob] = []
     for scen in scenarios:
         if shipped.get(scen):
             models[scen] = shipped[scen]
@@ -405,16 +584,59 @@ def reproduce(
         data_cfg = dataclasses.replace(
             eval_config(scen, profile, config_dir), runs=profile.data_runs, time=profile.data_time
         )
-        models[scen] = _data_and_models(
+        models[scen], jobs = _data_and_models(
             root, scen, data_cfg, model_names(profile, scen), profile, workers, say, stage
         )
+        train_jobs += jobs
+    model3d: Path | None = None
+    if fig5:
+        if shipped.get("basic3d"):
+            model3d = shipped["basic3d"][0]
+        else:
+            base = paper_config(profile.fig5_config, config_dir)
+            data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
+            (model3d,), jobs = _data_and_models(
+                root,
+                "basic3d",
+                data_cfg,
+                [("basic3d-dnn", "dnn", 0)],
+                profile,
+                workers,
+                say,
+                stage,
+            )
+            train_jobs += jobs
+    chain_model: Path | None = None
+    if chained:
+        # Data, a small DNN (fit and DAgger at the profile's budgets) and its evaluation
+        # on the basic scenario: the chain end to end, not a paper claim.
+        say("== chain check: a small basic DNN trained end to end in this run")
+        data_cfg = dataclasses.replace(
+            eval_config("basic", profile, config_dir),
+            runs=profile.data_runs,
+            time=profile.data_time,
+        )
+        (chain_model,), jobs = _data_and_models(
+            root,
+            "basic",
+            data_cfg,
+            [("chain-basic-dnn", "dnn", 0)],
+            profile,
+            workers,
+            say,
+            stage,
+        )
+        train_jobs += jobs
+    # Longest first, so that the last job to start is a short one (LSTMs cost more).
+    train_jobs.sort(key=lambda j: j.spec["train"]["arch"] != "lstm")
+    stage.run_all(train_jobs, workers)
 
     evals: dict[str, Path] = {}
+    eval_jobs: list[StageJob] = []
     for key in keys:
         cfg = eval_config(key, profile, config_dir)
         scen = evaluations[key][1]
         specs = [*profile.baselines] + [f"dnc:{m}" for m in models[scen]]
-        folder = root / "eval" / key
         labels = [c.label for c in parse_controllers(",".join(specs))]
         say(f"== evaluate {key}: {', '.join(labels)} ({cfg.runs} runs each)")
         spec = {
@@ -426,19 +648,52 @@ def reproduce(
             # Step times only where the timing table reads them (each costs a compile).
             "timed": key in profile.timed_evaluations,
         }
-        stage(
-            folder,
-            spec,
-            _evaluation_work(cfg, specs, profile.animate, key, spec["timed"]),
-        )
+        folder = root / "eval" / key
+        work = _evaluation_work(cfg, specs, profile.animate, key, spec["timed"])
+        eval_jobs.append(StageJob(folder, spec, work))
         evals[key] = folder
+    if fig5 and model3d is not None:
+        cfg = dataclasses.replace(
+            paper_config(profile.fig5_config, config_dir),
+            runs=profile.fig5_runs,
+            time=profile.fig5_time,
+        )
+        specs = ["cmpc", f"dnc:{model3d}"]
+        say(f"== Fig. 5: cmpc and dnc {model3d.name} on point masses and quadrotors")
+        folder = root / "eval" / "fig5"
+        spec = {
+            "stage": "fig5",
+            "config": to_dict(cfg),
+            "controllers": specs,
+            "model": _model_hash(model3d),
+        }
+        eval_jobs.append(
+            StageJob(folder, spec, functools.partial(_fig5_work, cfg=cfg, specs=specs))
+        )
+        evals["fig5"] = folder
+    if chain_model is not None:
+        cfg = dataclasses.replace(eval_config("basic", profile, config_dir), runs=CHAIN_RUNS)
+        specs = [f"dnc:{chain_model}"]
+        spec = {
+            "stage": "eval",
+            "config": to_dict(cfg),
+            "controllers": specs,
+            "models": [_model_hash(chain_model)],
+            "animate": False,
+        }
+        chain_folder = root / "eval" / "chain"
+        eval_jobs.append(StageJob(chain_folder, spec, _evaluation_work(cfg, specs, False, "chain")))
+    # Step times are measured with the machine to this process: timed stages run alone.
+    timed = [j for j in eval_jobs if j.spec.get("timed")]
+    stage.run_all([j for j in eval_jobs if not j.spec.get("timed")], workers)
+    stage.run_all(timed, 1)
+    timings: list[dict[str, Any]] = []
+    for key in keys:
         if key in profile.timed_evaluations:
-            rows = json.loads((folder / "evaluation.json").read_text())["rows"]
+            rows = json.loads((evals[key] / "evaluation.json").read_text())["rows"]
             timings += [
                 {"label": f"{label} ({key})", "step_ms": r["step_ms"]} for label, r in rows.items()
             ]
-    if fig5:
-        evals["fig5"] = _fig5(root, profile, config_dir, workers, say, stage, shipped)
     sizes_rows, sizes_plot = None, None
     sizes_key = profile.sizes_evaluation
     if sized:
@@ -462,7 +717,7 @@ def reproduce(
         )
         sizes_rows = json.loads((folder / "sizes.json").read_text())["rows"]
         sizes_plot = folder / "sizes_ms.png"
-    chain = _chain_check(root, profile, config_dir, workers, say, stage) if chained else None
+    chain = (root / "eval" / "chain") if chain_model is not None else None
     _, dnn_epochs, dnn_rounds, dnn_retrain = profile.budget("dnn")
     _, lstm_epochs, lstm_rounds, lstm_retrain = profile.budget("lstm")
     t = profile.train
@@ -498,10 +753,12 @@ def reproduce(
     trained = _training_times(root / "models")
     if trained:
         notes.append(
-            "Training wall time per model (data labelling and DAgger included): "
+            f"Training wall time per model (data labelling and DAgger included; {workers} "
+            "trained side by side, one XLA thread each): "
             + ", ".join(f"{name} {sec / 60:.1f} min" for name, sec in trained)
             + "."
         )
+    notes.append(clock.summary())
     return write_report(
         root,
         evals,
@@ -514,27 +771,37 @@ def reproduce(
     )
 
 
+def _evaluate_stage(
+    folder: Path, *, cfg: RunConfig, specs: list[str], animate: bool, name: str, timed: bool
+) -> None:
+    """An evaluation stage's work: every controller of ``specs`` with a progress bar
+    each (``NAME: LABEL``), closed before the stage reports its end."""
+    bars = ControllerBars(cfg.control_steps, prefix=f"{name}: ")
+    try:
+        evaluate(
+            cfg,
+            parse_controllers(",".join(specs)),
+            folder,
+            animate_run=0 if animate else None,
+            progress=bars,
+            time_steps=timed,
+        )
+    finally:
+        bars.close()
+
+
 def _evaluation_work(
     cfg: RunConfig, specs: list[str], animate: bool, name: str, timed: bool = False
 ) -> Callable[[Path], None]:
-    """The work of an evaluation stage: every controller of ``specs`` with a progress
-    bar each (``NAME: LABEL``), closed before the stage reports its end."""
+    """The (picklable) work of an evaluation stage, see :func:`_evaluate_stage`."""
+    return functools.partial(
+        _evaluate_stage, cfg=cfg, specs=list(specs), animate=animate, name=name, timed=timed
+    )
 
-    def work(folder: Path) -> None:
-        bars = ControllerBars(cfg.control_steps, prefix=f"{name}: ")
-        try:
-            evaluate(
-                cfg,
-                parse_controllers(",".join(specs)),
-                folder,
-                animate_run=0 if animate else None,
-                progress=bars,
-                time_steps=timed,
-            )
-        finally:
-            bars.close()
 
-    return work
+def _fig5_work(folder: Path, *, cfg: RunConfig, specs: list[str]) -> None:
+    """Fig. 5's stage: the controllers on point masses and quadrotors."""
+    compare_plants(cfg, parse_controllers(",".join(specs)), folder)
 
 
 def _sizes_work(cfg: RunConfig, specs: list[str], sizes: tuple[int, ...]) -> Callable[[Path], None]:
@@ -587,16 +854,23 @@ def planned_stages(
 
 
 def _training_times(models: Path) -> list[tuple[str, float]]:
-    """(model name, seconds of its finished training stage) for every model folder.
+    """(model name, training wall seconds) for every finished model stage.
 
-    The seconds of the session that finished the stage (a resumed stage counts from its
-    resumption)."""
+    The seconds recorded in the model's provenance (its first fit plus every DAgger
+    round, also the rounds a resumed stage kept from an earlier session); the stage's
+    own seconds where the model has none."""
     out = []
     for marker in sorted(models.glob("*/stage.json")):
         try:
-            out.append((marker.parent.name, float(json.loads(marker.read_text())["seconds"])))
+            seconds = float(json.loads(marker.read_text())["seconds"])
         except (OSError, ValueError, KeyError, TypeError):
             continue
+        try:
+            meta = json.loads((marker.parent / "model" / "model.json").read_text())
+            seconds = float(meta["provenance"]["training_wall_seconds"])
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        out.append((marker.parent.name, seconds))
     return out
 
 
@@ -605,72 +879,21 @@ def _model_hash(model: Path) -> str:
     return hashlib.sha256(meta.read_bytes()).hexdigest() if meta.exists() else ""
 
 
-def _fig5(
-    root: Path,
-    profile: Profile,
-    config_dir: Traversable | Path,
-    workers: int,
-    say: Callable[[str], None],
-    stage: Stages,
-    shipped: dict[str, list[Path]],
-) -> Path:
-    """Section V: 3D data and DNN (or the shipped 3D DNN), then CMPC and the DNC on point
-    masses and quadrotors."""
-
-    base = paper_config(profile.fig5_config, config_dir)
-    if shipped.get("basic3d"):
-        model = shipped["basic3d"][0]
-    else:
-        data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
-        (model,) = _data_and_models(
-            root, "basic3d", data_cfg, [("basic3d-dnn", "dnn", 0)], profile, workers, say, stage
-        )
-    cfg = dataclasses.replace(base, runs=profile.fig5_runs, time=profile.fig5_time)
-    specs = ["cmpc", f"dnc:{model}"]
-    folder = root / "eval" / "fig5"
-    say(f"== Fig. 5: cmpc and dnc {model.name} on point masses and quadrotors")
-    stage(
-        folder,
-        {
-            "stage": "fig5",
-            "config": to_dict(cfg),
-            "controllers": specs,
-            "model": _model_hash(model),
-        },
-        lambda f: compare_plants(cfg, parse_controllers(",".join(specs)), f),
-    )
-    return folder
-
-
-def _chain_check(
-    root: Path,
-    profile: Profile,
-    config_dir: Traversable | Path,
-    workers: int,
-    say: Callable[[str], None],
-    stage: Stages,
-) -> Path:
-    """Data, a small DNN (fit and DAgger at the profile's budgets) and its evaluation
-    on the basic scenario: the chain end to end, not a paper claim."""
-    data_cfg = dataclasses.replace(
-        eval_config("basic", profile, config_dir), runs=profile.data_runs, time=profile.data_time
-    )
-    say("== chain check: a small basic DNN trained end to end in this run")
-    (model,) = _data_and_models(
-        root, "basic", data_cfg, [("chain-basic-dnn", "dnn", 0)], profile, workers, say, stage
-    )
-    cfg = dataclasses.replace(eval_config("basic", profile, config_dir), runs=CHAIN_RUNS)
-    specs = [f"dnc:{model}"]
-    folder = root / "eval" / "chain"
-    spec = {
-        "stage": "eval",
-        "config": to_dict(cfg),
-        "controllers": specs,
-        "models": [_model_hash(model)],
-        "animate": False,
-    }
-    stage(folder, spec, _evaluation_work(cfg, specs, False, "chain"))
-    return folder
+def _train_work(
+    folder: Path,
+    *,
+    data_dir: Path,
+    cfg: TrainConfig,
+    rounds: int,
+    runs: int,
+    epochs: int,
+) -> None:
+    """A model stage's work: the first fit on ``data_dir/store``, then ``rounds``
+    DAgger rounds of ``runs`` flocks and ``epochs`` epochs each."""
+    ds = open_dataset(data_dir / "store")
+    model = fit(ds.features, ds.labels, ds.meta, cfg, folder / "model")
+    if rounds:
+        dagger(model, ds, cfg, folder / "model", rounds=rounds, runs=runs, epochs=epochs)
 
 
 def _data_and_models(
@@ -682,10 +905,11 @@ def _data_and_models(
     workers: int,
     say: Callable[[str], None],
     stage: Stages | None = None,
-) -> list[Path]:
-    """Stages ``data/SCEN`` (CMPC on the training seed) and ``models/NAME``; model paths.
+) -> tuple[list[Path], list[StageJob]]:
+    """Run stage ``data/SCEN`` (CMPC on the training seed); return the model paths and
+    the stages ``models/NAME`` that train them (for :meth:`Stages.run_all`).
 
-    ``stage`` runs each stage (counted and timed); None: plain :func:`run_stage`."""
+    ``stage`` runs the data stage (counted and timed); None: plain :func:`run_stage`."""
     if stage is None:
         stage = Stages(0, say)  # no planned total: its counter reads [k/k]
 
@@ -701,46 +925,33 @@ def _data_and_models(
             data_cfg, folder / "store", chunk_runs=profile.chunk_runs, workers=workers
         ),
     )
-    paths = []
+    paths, jobs = [], []
     for name, arch, seed in names:
         minutes, epochs, rounds, retrain_epochs = profile.budget(arch)
         # The profile's [train] overrides, completed per model: the spec hashes all of it.
         tcfg = dataclasses.replace(
             profile.train_for(scen), arch=arch, seed=seed, budget_minutes=minutes, epochs=epochs
         )
-
-        def train_work(
-            folder: Path, t: TrainConfig = tcfg, re: int = retrain_epochs, k: int = rounds
-        ) -> None:
-            ds = open_dataset(data_dir / "store")
-            model = fit(ds.features, ds.labels, ds.meta, t, folder / "model")
-            if k:
-                dagger(
-                    model,
-                    ds,
-                    t,
-                    folder / "model",
-                    rounds=k,
-                    runs=profile.dagger_runs,
-                    epochs=re,
-                )
-
         say(f"== train {name}: {arch}, {minutes:g} min budget per fit")
         mdir = root / "models" / name
-        stage(
-            mdir,
-            {
-                "stage": "train",
-                "train": config_identity(tcfg),
-                "dagger": [profile.dagger_runs, retrain_epochs],
-                "dagger_rounds": rounds,
-                # The LSTM's minibatch became batch // window windows (was: batch windows).
-                **({"minibatch": "samples"} if arch == "lstm" else {}),
-                "data": _hash({"c": to_dict(data_cfg)}),
-            },
-            train_work,
-            # Kept DAgger rounds are reused when only their number changes.
-            resumable=("dagger_rounds",),
+        spec = {
+            "stage": "train",
+            "train": config_identity(tcfg),
+            "dagger": [profile.dagger_runs, retrain_epochs],
+            "dagger_rounds": rounds,
+            # The LSTM's minibatch became batch // window windows (was: batch windows).
+            **({"minibatch": "samples"} if arch == "lstm" else {}),
+            "data": _hash({"c": to_dict(data_cfg)}),
+        }
+        work = functools.partial(
+            _train_work,
+            data_dir=data_dir,
+            cfg=tcfg,
+            rounds=rounds,
+            runs=profile.dagger_runs,
+            epochs=retrain_epochs,
         )
+        # Kept DAgger rounds are reused when only their number changes.
+        jobs.append(StageJob(mdir, spec, work, resumable=("dagger_rounds",)))
         paths.append(mdir / "model")
-    return paths
+    return paths, jobs

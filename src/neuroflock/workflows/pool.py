@@ -1,0 +1,158 @@
+"""Independent jobs side by side in spawned local processes, one XLA thread each.
+
+On this project's 2-core machines a small network's training step or a CMPC label
+gains little from XLA's second thread (1.55 ms against 1.45 ms per DNN step), so two
+single-threaded processes do about 1.5 times the work of one two-threaded process
+(docs/learning.md, 2e). :func:`run_jobs` runs picklable callables that way, each
+process's output prefixed with its job's name so that a log stays readable.
+
+This module imports no JAX: the XLA flags must be in a worker's environment before its
+first JAX computation, and the pool sets them before it spawns the workers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import multiprocessing
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Any, TextIO
+
+SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+"""XLA_FLAGS of a pool worker: one compute thread, so that W workers use W cores."""
+
+
+def worker_init(parent: int) -> None:
+    """Local worker set-up: exit as soon as the coordinating process is gone.
+
+    A SIGKILLed coordinator leaves its pool's workers blocked on (or still working
+    through) its task queue; without this they would outlive it and keep writing.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="neuroflock-parent-watch", daemon=True).start()
+
+
+class _Prefixed(io.TextIOBase):
+    """A text stream that starts every line (and every carriage-return redraw of a
+    progress bar) with ``prefix``."""
+
+    def __init__(self, stream: TextIO, prefix: str) -> None:
+        self.stream = stream
+        self.prefix = prefix
+        self.at_start = True
+
+    def write(self, s: str) -> int:
+        out = []
+        for ch in s:
+            if self.at_start and ch not in "\r\n":
+                out.append(self.prefix)
+                self.at_start = False
+            out.append(ch)
+            if ch in "\r\n":
+                self.at_start = True
+        self.stream.write("".join(out))
+        return len(s)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+
+def _run_named(name: str, fn: Callable[[], Any]) -> Any:
+    """``fn()`` in a worker, its stdout and stderr lines prefixed ``[name]``."""
+    out, err = sys.stdout, sys.stderr
+    sys.stdout = _Prefixed(out, f"[{name}] ")  # type: ignore[assignment]
+    sys.stderr = _Prefixed(err, f"[{name}] ")  # type: ignore[assignment]
+    try:
+        return fn()
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        sys.stdout, sys.stderr = out, err
+
+
+@contextlib.contextmanager
+def _environment(**values: str) -> Iterator[None]:
+    """``os.environ`` with ``values`` set for the block (spawned children inherit it)."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def run_jobs(
+    jobs: Sequence[tuple[str, Callable[[], Any]]],
+    workers: int,
+    on_done: Callable[[str, Any], None] | None = None,
+) -> list[Any]:
+    """Run ``(name, fn)`` jobs, ``workers`` at a time; their results in job order.
+
+    ``fn`` must pickle (a module-level function or a ``functools.partial`` of one).
+    ``workers`` 1 runs them here, one after another, with this process's threads;
+    more spawn that many processes with one XLA thread each, started in job order (put
+    the longest first). ``on_done(name, result)`` is called here as each job ends. A
+    job's exception is raised once the jobs already running have ended (each of them
+    keeps what it finished: the stages resume); jobs not started are dropped.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    results: dict[int, Any] = {}
+    if workers == 1 or len(jobs) <= 1:
+        for i, (name, fn) in enumerate(jobs):
+            results[i] = fn()
+            if on_done is not None:
+                on_done(name, results[i])
+        return [results[i] for i in range(len(jobs))]
+    ctx = multiprocessing.get_context("spawn")  # fork would copy JAX's threads
+    failure: BaseException | None = None
+    with (
+        _environment(XLA_FLAGS=SINGLE_THREAD_XLA),
+        ProcessPoolExecutor(
+            max_workers=min(workers, len(jobs)),
+            mp_context=ctx,
+            initializer=worker_init,
+            initargs=(os.getpid(),),
+        ) as pool,
+    ):
+        futures = {pool.submit(_run_named, name, fn): i for i, (name, fn) in enumerate(jobs)}
+        try:
+            while futures:
+                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    i = futures.pop(f)
+                    if f.cancelled():
+                        continue
+                    exc = f.exception()
+                    if exc is not None:
+                        if failure is None:
+                            failure = exc
+                            for g in futures:
+                                g.cancel()
+                        continue
+                    results[i] = f.result()
+                    if on_done is not None:
+                        on_done(jobs[i][0], results[i])
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+    if failure is not None:
+        raise failure
+    return [results[i] for i in range(len(jobs))]
