@@ -68,9 +68,9 @@ PROFILE_DIR: Traversable = CONFIGS / "profiles"
 """One TOML per profile."""
 ARCHS = ("dnn", "lstm")
 CHAIN_RUNS = 10
+"""Evaluation runs of the chain check's model (it shows the chain runs, nothing more)."""
 WALL_FILE = "wall.json"
 """In a reproduce folder: the wall time of every invocation that wrote into it."""
-"""Evaluation runs of the chain check's model (it shows the chain runs, nothing more)."""
 
 # Set per model by the profile's per-architecture fields, so [train] may not set them.
 _PER_MODEL = ("arch", "seed", "epochs", "budget_minutes")
@@ -311,16 +311,23 @@ class Stages:
         resumable: tuple[str, ...] = (),
     ) -> bool:
         """Run one stage as :func:`run_stage` does; returns whether it ran."""
-        self.done += 1
-        name = f"{folder.parent.name}/{folder.name}"
-        head = f"[{self.done}/{max(self.total, self.done)}] {name}"
+        head = self._count(f"{folder.parent.name}/{folder.name}")
         self.say(head)
         t = time.perf_counter()
         ran = run_stage(folder, spec, work, self.say, resumable)
-        dt = time.perf_counter() - t
-        so_far = (time.perf_counter() - self.t0) / 60
-        self.say(f"{head}: {'done' if ran else 'skipped'} in {dt:.0f} s ({so_far:.1f} min so far)")
+        self._ended(head, ran, time.perf_counter() - t)
         return ran
+
+    def _count(self, name: str) -> str:
+        """Count one more stage; its head, ``[k/n] NAME``."""
+        self.done += 1
+        return f"[{self.done}/{max(self.total, self.done)}] {name}"
+
+    def _ended(self, head: str, ran: bool, seconds: float) -> None:
+        so_far = (time.perf_counter() - self.t0) / 60
+        self.say(
+            f"{head}: {'done' if ran else 'skipped'} in {seconds:.0f} s ({so_far:.1f} min so far)"
+        )
 
     def run_all(self, jobs: list[StageJob], workers: int) -> None:
         """Run ``jobs``, ``workers`` at a time in spawned processes (one: here, in
@@ -339,10 +346,7 @@ class Stages:
         self.say(f"{len(todo)} stages, {min(workers, len(todo))} at a time: {', '.join(names)}")
 
         def done(name: str, result: tuple[bool, float]) -> None:
-            self.done += 1
-            so_far = (time.perf_counter() - self.t0) / 60
-            head = f"[{self.done}/{max(self.total, self.done)}] {name}"
-            self.say(f"{head}: done in {result[1]:.0f} s ({so_far:.1f} min so far)")
+            self._ended(self._count(name), *result)
 
         run_jobs([(job.name, job) for job in todo], workers, done)
 
@@ -576,18 +580,27 @@ def _reproduce(
     evaluations = profile.evaluations
     models: dict[str, list[Path]] = {}
     train_jobs: list[StageJob] = []
+
+    def data_and_models(
+        scen: str, data_cfg: RunConfig, names: list[tuple[str, str, int]]
+    ) -> list[Path]:
+        """Run ``data/SCEN`` now; queue its model stages in ``train_jobs``."""
+        paths, jobs = _data_and_models(root, scen, data_cfg, names, profile, workers, say, stage)
+        train_jobs.extend(jobs)
+        return paths
+
+    def data_config(scen: str) -> RunConfig:
+        """The 2D training data's config: ``scen``'s evaluation at the data sizes."""
+        return dataclasses.replace(
+            eval_config(scen, profile, config_dir), runs=profile.data_runs, time=profile.data_time
+        )
+
     for scen in scenarios:
         if shipped.get(scen):
             models[scen] = shipped[scen]
             say(f"== {scen}: shipped models {', '.join(m.name for m in shipped[scen])}")
             continue
-        data_cfg = dataclasses.replace(
-            eval_config(scen, profile, config_dir), runs=profile.data_runs, time=profile.data_time
-        )
-        models[scen], jobs = _data_and_models(
-            root, scen, data_cfg, model_names(profile, scen), profile, workers, say, stage
-        )
-        train_jobs += jobs
+        models[scen] = data_and_models(scen, data_config(scen), model_names(profile, scen))
     model3d: Path | None = None
     if fig5:
         if shipped.get("basic3d"):
@@ -595,38 +608,15 @@ def _reproduce(
         else:
             base = paper_config(profile.fig5_config, config_dir)
             data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
-            (model3d,), jobs = _data_and_models(
-                root,
-                "basic3d",
-                data_cfg,
-                [("basic3d-dnn", "dnn", 0)],
-                profile,
-                workers,
-                say,
-                stage,
-            )
-            train_jobs += jobs
+            (model3d,) = data_and_models("basic3d", data_cfg, [("basic3d-dnn", "dnn", 0)])
     chain_model: Path | None = None
     if chained:
         # Data, a small DNN (fit and DAgger at the profile's budgets) and its evaluation
         # on the basic scenario: the chain end to end, not a paper claim.
         say("== chain check: a small basic DNN trained end to end in this run")
-        data_cfg = dataclasses.replace(
-            eval_config("basic", profile, config_dir),
-            runs=profile.data_runs,
-            time=profile.data_time,
+        (chain_model,) = data_and_models(
+            "basic", data_config("basic"), [("chain-basic-dnn", "dnn", 0)]
         )
-        (chain_model,), jobs = _data_and_models(
-            root,
-            "basic",
-            data_cfg,
-            [("chain-basic-dnn", "dnn", 0)],
-            profile,
-            workers,
-            say,
-            stage,
-        )
-        train_jobs += jobs
     # Longest first, so that the last job to start is a short one (LSTMs cost more).
     train_jobs.sort(key=lambda j: j.spec["train"]["arch"] != "lstm")
     stage.run_all(train_jobs, workers)
