@@ -11,7 +11,14 @@ import pytest
 
 from neuroflock.core.errors import ConfigError
 from neuroflock.workflows import reproduce as rep
-from neuroflock.workflows.reproduce import PROFILES, eval_config, load_profile, run_stage
+from neuroflock.workflows.evaluate import parse_controllers
+from neuroflock.workflows.reproduce import (
+    PROFILES,
+    eval_config,
+    load_profile,
+    run_stage,
+    seed_ensembles,
+)
 from neuroflock.workflows.train import TrainConfig
 
 
@@ -122,6 +129,16 @@ def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):
     haz = load_profile("haz")
     assert haz.train_for("obstacles").hazard_weight == 10.0
     assert haz.train_for("basic") == haz.train
+    # [scenario_budget]: one scenario's rounds differ, the others keep the profile's.
+    (tmp_path / "rounds.toml").write_text(
+        'extends = "paper"\n[scenario_budget.obstacles]\ndnn_dagger_rounds = 7\n'
+    )
+    rounds = load_profile("rounds")
+    paper = PROFILES["paper"]
+    want = (*paper.budget("dnn")[:2], 7, paper.dnn_dagger_epochs)
+    assert rounds.budget("dnn", "obstacles") == want
+    assert rounds.budget("dnn", "basic") == paper.budget("dnn")
+    assert rounds.budget("lstm", "obstacles") == paper.budget("lstm")
     cfg = haz.teacher_config("obstacles", eval_config("obstacles", haz))
     assert cfg.scenario.dmin == 2.5 and eval_config("obstacles", haz).scenario.dmin == 2.0
     for body, match in (
@@ -132,6 +149,13 @@ def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):
         ("[scenario_train.obstacles]\nhazard_weight = -1.0\n", "hazard weight must be >= 0"),
         ("[scenario_train]\nobstacles = 3\n", r"\[scenario_train\] holds one table"),
         ('[teacher.obstacles]\n"scenario.dmn" = 2.5\n', "unknown config key 'scenario.dmn'"),
+        (
+            "[scenario_budget.obstacles]\ndnn_rounds = 3\n",
+            r"\[scenario_budget.obstacles\] may not set dnn_rounds \(budget fields: dnn_minutes",
+        ),
+        ("[scenario_budget.obstacles]\ndnn_dagger_rounds = 2.5\n", "must be a whole number"),
+        ("[scenario_budget.obstacles]\ndnn_minutes = -1\n", "must be a number >= 0"),
+        ('[scenario_budget.obstacles]\ndnn_epochs = "9"\n', "must be a number >= 0"),
     ):
         (tmp_path / "bad.toml").write_text('extends = "paper"\n' + body)
         with pytest.raises(ConfigError, match=match):
@@ -235,3 +259,20 @@ def test_wheel_installs_and_reproduces_outside_the_checkout():
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "check_wheel: OK" in done.stdout
+
+
+def test_seed_ensembles_join_each_models_seeds():
+    paths = [
+        Path("r/models/basic-dnn-s0/model"),
+        Path("r/models/basic-dnn-s1/model"),
+        Path("r/models/basic-lstm-s0/model"),
+        Path("r/models/basic-dnn-s2/model"),
+        Path("r/models/obstacles-dnn/model"),
+    ]
+    dnn = "+".join(str(p) for p in (paths[0], paths[1], paths[3]))
+    # One seed of the LSTM, one model of obstacles: no ensemble of either.
+    assert seed_ensembles(paths) == [dnn]
+    assert seed_ensembles(paths[4:]) == []
+    assert parse_controllers(f"dnc:{dnn}")[0].label == (
+        "dnc-basic-dnn-s0+basic-dnn-s1+basic-dnn-s2"
+    )

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from neuroflock.controllers.dnc import ENSEMBLE_SEP
 from neuroflock.core.io import write_text
 from neuroflock.core.version import __version__
 from neuroflock.learning.modelio import resolve_model, shipped_root
@@ -638,7 +639,8 @@ def model_infos(
     where: dict[str, list[str]] = {}
     for key, ls in labels.items():
         for label in ls:
-            if label.startswith("dnc"):
+            # An ensemble (dnc-A+B+C) is no model of its own: its members are listed.
+            if label.startswith("dnc") and ENSEMBLE_SEP not in label:
                 where.setdefault(label, []).append(key)
     out = []
     for label, keys in where.items():

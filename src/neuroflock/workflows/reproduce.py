@@ -38,6 +38,7 @@ from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
+from neuroflock.controllers.dnc import ENSEMBLE_SEP
 from neuroflock.core.config import (
     TRAIN_SEED,
     RunConfig,
@@ -74,6 +75,12 @@ WALL_FILE = "wall.json"
 
 # Set per model by the profile's per-architecture fields, so [train] may not set them.
 _PER_MODEL = ("arch", "seed", "epochs", "budget_minutes")
+BUDGET_FIELDS = tuple(
+    f"{arch}_{key}"
+    for arch in ("dnn", "lstm")
+    for key in ("minutes", "epochs", "dagger_rounds", "dagger_epochs")
+)
+"""The Profile fields that ``[scenario_budget]`` may set per scenario."""
 
 
 @dataclass(frozen=True)
@@ -133,6 +140,10 @@ class Profile:
     scenario_train: dict[str, dict[str, Any]]
     """Per scenario, TrainConfig fields that differ for its models from ``train``
     (``[scenario_train]``: hazard weighting for obstacles and predator)."""
+    scenario_budget: dict[str, dict[str, Any]]
+    """Per scenario (``basic3d`` for the 3D model), budget fields of this profile
+    (:data:`BUDGET_FIELDS`, e.g. ``dnn_dagger_rounds``) that differ for its models
+    (``[scenario_budget]``: fewer rounds where CMPC's labels cost more)."""
     teacher: dict[str, dict[str, Any]]
     """Per scenario, dotted RunConfig fields of the CMPC that labels its training data
     and DAgger rounds (``[teacher]``, e.g. a safety margin ``scenario.dmin``); the
@@ -156,13 +167,13 @@ class Profile:
         """``cfg`` (a training-data config) with ``scenario``'s ``[teacher]`` fields."""
         return override(cfg, self.teacher.get(scenario, {}))
 
-    def budget(self, arch: str) -> tuple[float, int, int, int]:
-        """``(minutes per fit, first-fit epochs, DAgger rounds, epochs per retraining)``."""
-        return (
-            getattr(self, f"{arch}_minutes"),
-            getattr(self, f"{arch}_epochs"),
-            getattr(self, f"{arch}_dagger_rounds"),
-            getattr(self, f"{arch}_dagger_epochs"),
+    def budget(self, arch: str, scenario: str = "") -> tuple[float, int, int, int]:
+        """``(minutes per fit, first-fit epochs, DAgger rounds, epochs per retraining)``
+        of ``arch``, with ``scenario``'s ``[scenario_budget]`` fields where it sets them."""
+        own = self.scenario_budget.get(scenario, {})
+        return tuple(  # type: ignore[return-value]
+            own.get(f"{arch}_{key}", getattr(self, f"{arch}_{key}"))
+            for key in ("minutes", "epochs", "dagger_rounds", "dagger_epochs")
         )
 
 
@@ -215,7 +226,7 @@ def load_profile(name: str) -> Profile:
     ):
         raise ConfigError(f"profile {name!r}: each evaluation is [config file, scenario]")
     data["evaluations"] = {k: (v[0], v[1]) for k, v in evals.items()}
-    for table in ("scenario_train", "teacher"):
+    for table in ("scenario_train", "scenario_budget", "teacher"):
         data.setdefault(table, {})
         if not all(isinstance(v, dict) for v in data[table].values()):
             raise ConfigError(f"profile {name!r}: [{table}] holds one table per scenario")
@@ -228,6 +239,26 @@ def load_profile(name: str) -> Profile:
                 f"profile {name!r}: [scenario_train.{scen}] may not set {', '.join(unknown)}"
             )
         check_train_config(profile.train_for(scen))
+    for scen, fields in profile.scenario_budget.items():
+        unknown = sorted(set(fields) - set(BUDGET_FIELDS))
+        if unknown:
+            raise ConfigError(
+                f"profile {name!r}: [scenario_budget.{scen}] may not set {', '.join(unknown)} "
+                f"(budget fields: {', '.join(BUDGET_FIELDS)})"
+            )
+        for key, value in fields.items():
+            kind = float if key.endswith("minutes") else int
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                raise ConfigError(
+                    f"profile {name!r}: [scenario_budget.{scen}] {key} must be a number >= 0, "
+                    f"got {value!r}"
+                )
+            if kind is int and value != int(value):
+                raise ConfigError(
+                    f"profile {name!r}: [scenario_budget.{scen}] {key} must be a whole "
+                    f"number, got {value!r}"
+                )
+            fields[key] = kind(value)
     for scen in profile.teacher:
         profile.teacher_config(scen, RunConfig())  # unknown keys and bad values: errors
     for scen in profile.scenarios:
@@ -486,6 +517,19 @@ def model_names(profile: Profile, scenario: str) -> list[tuple[str, str, int]]:
     return out
 
 
+def seed_ensembles(paths: list[Path]) -> list[str]:
+    """``A+B+C`` of every model trained with several seeds among ``paths``
+    (``models/NAME-sK/model``), one per (scenario, architecture), in order: its row
+    flies the mean of the seeds' accelerations (docs/learning.md, 2d)."""
+    groups: dict[str, list[Path]] = {}
+    for p in paths:
+        name = p.parent.name if p.name == "model" else p.name
+        base, sep, seed = name.rpartition("-s")
+        if sep and seed.isdigit():
+            groups.setdefault(base, []).append(p)
+    return [ENSEMBLE_SEP.join(map(str, g)) for g in groups.values() if len(g) > 1]
+
+
 def reproduce(
     profile_name: str | Profile,
     out: str | Path,
@@ -626,7 +670,8 @@ def _reproduce(
     for key in keys:
         cfg = eval_config(key, profile, config_dir)
         scen = evaluations[key][1]
-        specs = [*profile.baselines] + [f"dnc:{m}" for m in models[scen]]
+        dncs = [*map(str, models[scen]), *seed_ensembles(models[scen])]
+        specs = [*profile.baselines] + [f"dnc:{m}" for m in dncs]
         labels = [c.label for c in parse_controllers(",".join(specs))]
         say(f"== evaluate {key}: {', '.join(labels)} ({cfg.runs} runs each)")
         spec = {
@@ -732,6 +777,7 @@ def _reproduce(
         for scen in trained_here:
             extra = [
                 *(f"{k} {v}" for k, v in profile.scenario_train.get(scen, {}).items()),
+                *(f"{k} {v}" for k, v in profile.scenario_budget.get(scen, {}).items()),
                 *(f"teacher {k} {v}" for k, v in profile.teacher.get(scen, {}).items()),
             ]
             if extra:
@@ -917,7 +963,7 @@ def _data_and_models(
     )
     paths, jobs = [], []
     for name, arch, seed in names:
-        minutes, epochs, rounds, retrain_epochs = profile.budget(arch)
+        minutes, epochs, rounds, retrain_epochs = profile.budget(arch, scen)
         # The profile's [train] overrides, completed per model: the spec hashes all of it.
         tcfg = dataclasses.replace(
             profile.train_for(scen), arch=arch, seed=seed, budget_minutes=minutes, epochs=epochs
