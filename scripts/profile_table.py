@@ -6,7 +6,8 @@ Three tables, every number read from the folder: the wall time of each invocatio
 (``wall.json``), each model's training wall time against its budget (the model's
 ``provenance``; SPEC section 4: DNN 15 min, LSTM 30 min), and per evaluation every
 controller's final diameter, its gap to CMPC's, VC and the IC / OC / PC rates, a model
-trained with several seeds as the mean (SD) over its seeds (the worst seed's rates).
+trained with several seeds as the mean (SD) over its seeds (the worst seed's rates), and
+the seeds' ensemble (``dnc-A+B+C``) as a row of its own.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuroflock.workflows.report import seed_groups
+from neuroflock.workflows.report import SEED_SUFFIX, seed_groups
 
 BUDGET_MIN = {"dnn": 15.0, "lstm": 30.0}
 
@@ -65,7 +66,12 @@ def _evaluations(root: Path) -> None:
             "|---|---|---|---|---|---|---|"
         )
         groups = seed_groups(rows)
-        seeded = {label for label in rows if any(label.startswith(g + "-s") for g in groups)}
+        # A seed's row joins its group; an ensemble of the seeds (dnc-A+B+C) stays a row.
+        seeded = {
+            label
+            for label in rows
+            if (m := SEED_SUFFIX.match(label)) and m.group("model") in groups
+        }
         entries = [(label, [row]) for label, row in rows.items() if label not in seeded]
         entries += list(groups.items())
         for label, group in entries:

@@ -5,7 +5,14 @@ nor validation); from each, the DNC flies H control steps and the loss is the me
 over those steps of the CMPC stage cost J(p) + lambda |a|^2 of the scenario (the same
 terms and weights CMPC optimises), differentiated through plant, features and network.
 
-    python studies/closed_loop_tune.py MODEL --steps 300 --horizon 20 --lr 1e-4
+    python studies/closed_loop_tune.py MODEL --steps 300 --horizon 30 --lr 3e-5 --kmin 30 \
+        --eval-every 100 --eval-runs 20
+    python studies/closed_loop_tune.py MODEL --compare --eval-runs 20
+
+``--compare`` only prints the mean stage cost J(p) of CMPC's and the DNC's flights at a
+few control steps (the evaluation seed): the DNC's looser flock costs more, so the
+objective does point towards CMPC's flock. docs/learning.md, section 2f, has what the
+fine-tuning did.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ def main() -> None:
     ap.add_argument("--eval-runs", type=int, default=100)
     ap.add_argument("--eval-every", type=int, default=0)
     ap.add_argument("--kmin", type=int, default=0, help="earliest start control step")
-    ap.add_argument("--out", default="")
+    ap.add_argument("--compare", action="store_true", help="J along CMPC's and the DNC's flights")
     args = ap.parse_args()
 
     from neuroflock.api import trajectory_metrics
@@ -51,7 +58,7 @@ def main() -> None:
     ctrl, params = make_dnc(model, scen, cfg.plant.amax)
     plant = make_plant(cfg.plant, scen.dim)
     dyn = make_dynamics(plant, scen, cfg.scenario.predator_factor)
-    cm, _ = make_cmpc(dataclasses.replace(cfg, controller="cmpc"), scen)
+    cm, cm_params = make_cmpc(dataclasses.replace(cfg, controller="cmpc"), scen)
     terms, w = cm.terms, cm.cost_weights
     print(f"terms {[t.name for t in terms]}, lam {w.lam}, rho {w.rho}")
 
@@ -60,6 +67,19 @@ def main() -> None:
             return flock_cost(terms, p, World(o, q, g), w)
 
         return jax.vmap(one)(s.pos, s.pred_pos, s.obstacles, s.target)
+
+    if args.compare:
+        c = dataclasses.replace(cfg, runs=args.eval_runs)
+        for name, (ct, pr) in (("cmpc", (cm, cm_params)), ("dnc", (ctrl, params))):
+            traj = run_closed_loop(ct, pr, initial_state(c), dyn, c.control_steps)
+            pos = jnp.asarray(traj.control_pos())  # (B, K, n, d)
+            st = initial_state(c)
+            js = jax.vmap(lambda p, st=st: stage(st.replace(pos=p)), in_axes=1, out_axes=1)(pos)
+            js = np.asarray(js)
+            at = ", ".join(f"k={k} {js[:, k].mean():.1f}" for k in (10, 50, 100, 200, -1))
+            d = trajectory_metrics(traj, c).summary()["final_diameter_mean"]
+            print(f"{name}: D {d:.3f}, mean J {at}")
+        return
 
     def loss_fn(net, state):
         p = {**params, "net": net}
@@ -89,30 +109,41 @@ def main() -> None:
         traj = run_closed_loop(ctrl, {**params, "net": net}, initial_state(c), dyn, c.control_steps)
         return c, traj
 
+    rng = np.random.default_rng(0)
+
+    def starts(pool, size):
+        """``size`` start states drawn from flights ``pool`` at control steps >= kmin."""
+        b = rng.integers(0, pool[0].shape[0], size)
+        k = rng.integers(args.kmin, pool[0].shape[1], size)
+        s0 = initial_state(dataclasses.replace(cfg, runs=size))
+        return s0.replace(pos=jnp.asarray(pool[0][b, k]), vel=jnp.asarray(pool[1][b, k]))
+
+    def pool_of(traj):
+        return np.asarray(traj.control_pos()), np.asarray(traj.control_vel())  # (B, K, n, d)
+
+    # Fixed start states (the first model's flights of seed 4): the loss on them shows
+    # whether the optimisation makes progress at all, apart from the batches' spread.
+    val_states = starts(pool_of(flights(net, 4, 16)[1]), args.batch)
+    val_loss = jax.jit(loss_fn)
+
     def evaluate(net, label):
         c, traj = flights(net, 0, args.eval_runs)
         m = trajectory_metrics(traj, c).summary()
         print(
             f"{label}: D {m['final_diameter_mean']:.3f} (SD {m['final_diameter_sd']:.2f}) "
-            f"VC {m['final_vc_mean']:.4f} IC {m.get('ic_rate', float('nan'))}",
+            f"VC {m['final_vc_mean']:.4f} IC {m.get('ic_rate', float('nan'))}, "
+            f"loss on fixed starts {float(val_loss(net, val_states)):.3f}",
             flush=True,
         )
         return m
 
     evaluate(net, "before")
-    rng = np.random.default_rng(0)
     pool = None
     t0 = time.perf_counter()
     for step in range(args.steps):
-        if step % args.refresh == 0:
-            _, traj = flights(net, 3, args.pool, first=step)
-            pos, vel = traj.control_pos(), traj.control_vel()  # (B, K, n, d)
-            pool = (np.asarray(pos), np.asarray(vel))
-        b = rng.integers(0, pool[0].shape[0], args.batch)
-        k = rng.integers(args.kmin, pool[0].shape[1], args.batch)
-        s0 = initial_state(dataclasses.replace(cfg, runs=args.batch))
-        s0 = s0.replace(pos=jnp.asarray(pool[0][b, k]), vel=jnp.asarray(pool[1][b, k]))
-        net, opt_state, loss = update(net, opt_state, s0)
+        if step % args.refresh == 0:  # new flocks of the current model
+            pool = pool_of(flights(net, 3, args.pool, first=step)[1])
+        net, opt_state, loss = update(net, opt_state, starts(pool, args.batch))
         if step % 20 == 0:
             took = time.perf_counter() - t0
             print(f"step {step} loss {float(loss):.3f} ({took:.0f} s)", flush=True)

@@ -627,6 +627,10 @@ def test_seeded_models_get_their_across_seed_mean_and_sd():
         "dnc-basic-dnn-s1": row(24.0, 0.02),
         "dnc-basic-dnn-s2": row(25.0, 0.03),
         "dnc-basic-lstm-s0": row(26.0, 0.02),
+        # Ensembles end like seeds (these two like seeds 1 and 2 of one model) but are none.
+        "dnc-basic-dnn-s0+basic-dnn-s1+basic-dnn-s2": row(21.0, 0.01),
+        "dnc-basic-lstm-s0+basic-lstm-s1": row(30.0, 0.01),
+        "dnc-basic-lstm-s0+basic-lstm-s2": row(31.0, 0.01),
     }
     groups = seed_groups(rows)
     assert list(groups) == ["dnc-basic-dnn"] and len(groups["dnc-basic-dnn"]) == 3

@@ -895,7 +895,8 @@ def seed_groups(rows: dict[str, dict[str, Any]]) -> dict[str, list[dict[str, Any
     groups: dict[str, list[dict[str, Any]]] = {}
     for label, row in rows.items():
         m = SEED_SUFFIX.match(label)
-        if m:
+        # The seeds' ensemble (dnc-A-s0+A-s1+A-s2) ends like a seed but is none.
+        if m and ENSEMBLE_SEP not in label:
             groups.setdefault(m.group("model"), []).append(row)
     return {k: v for k, v in groups.items() if len(v) > 1}
 
