@@ -39,6 +39,9 @@ def main() -> None:
     ap.add_argument("--eval-runs", type=int, default=100)
     ap.add_argument("--eval-every", type=int, default=0)
     ap.add_argument("--kmin", type=int, default=0, help="earliest start control step")
+    ap.add_argument(
+        "--terminal", action="store_true", help="J at the horizon's end only (+ lambda |a|^2)"
+    )
     ap.add_argument("--compare", action="store_true", help="J along CMPC's and the DNC's flights")
     args = ap.parse_args()
 
@@ -88,11 +91,12 @@ def main() -> None:
             s, carry = c
             acc, carry = ctrl.step(p, s, carry)
             s2, _ = world_step(dyn, s, acc)
-            j = stage(s2) + w.lam * jnp.sum(acc * acc, axis=(1, 2))
-            return (s2, carry), j
+            effort = w.lam * jnp.sum(acc * acc, axis=(1, 2))
+            return (s2, carry), (effort if args.terminal else stage(s2) + effort)
 
-        _, js = jax.lax.scan(body, (state, ctrl.init(p, state)), None, length=args.horizon)
-        return jnp.mean(js)
+        (end, _), js = jax.lax.scan(body, (state, ctrl.init(p, state)), None, length=args.horizon)
+        # --terminal: the configuration the flock reaches counts, not the way there.
+        return jnp.mean(js) + (jnp.mean(stage(end)) if args.terminal else 0.0)
 
     opt = optax.adam(args.lr)
     net = params["net"]

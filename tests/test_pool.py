@@ -12,12 +12,13 @@ import sys
 import pytest
 
 from neuroflock.workflows import reproduce as rep
-from neuroflock.workflows.pool import SINGLE_THREAD_XLA, _Prefixed, run_jobs
+from neuroflock.workflows.pool import MALLOC_ENV, SINGLE_THREAD_XLA, _Prefixed, run_jobs
 
 
-def _env_and_pid(tag: str) -> tuple[str, str | None, int]:
+def _env_and_pid(tag: str) -> tuple[str, str | None, int, dict[str, str | None]]:
     print(f"hello from {tag}")
-    return tag, os.environ.get("XLA_FLAGS"), os.getpid()
+    malloc = {k: os.environ.get(k) for k in MALLOC_ENV}
+    return tag, os.environ.get("XLA_FLAGS"), os.getpid(), malloc
 
 
 def _fail(msg: str) -> None:
@@ -31,13 +32,16 @@ def _touch(folder, *, text: str) -> None:
 def test_two_workers_keep_order_and_run_single_threaded_elsewhere():
     jobs = [(f"job{i}", functools.partial(_env_and_pid, f"t{i}")) for i in range(3)]
     before = os.environ.get("XLA_FLAGS")
+    malloc_before = {k: os.environ.get(k) for k in MALLOC_ENV}
     seen = []
     out = run_jobs(jobs, 2, on_done=lambda name, r: seen.append(name))
     assert [r[0] for r in out] == ["t0", "t1", "t2"]
     assert all(r[1] == SINGLE_THREAD_XLA for r in out)
+    assert all(r[3] == MALLOC_ENV for r in out)  # glibc keeps freed memory in workers
     assert all(r[2] != os.getpid() for r in out)
     assert sorted(seen) == ["job0", "job1", "job2"]
     assert os.environ.get("XLA_FLAGS") == before  # this process's setting is restored
+    assert {k: os.environ.get(k) for k in MALLOC_ENV} == malloc_before
     # One worker: here, in order, this process's environment.
     here = run_jobs(jobs[:2], 1)
     assert [r[2] for r in here] == [os.getpid()] * 2

@@ -127,8 +127,16 @@ def dagger(
     base = ds.config
     if model.encoding != (meta or ds.meta).get("encoding", model.encoding):
         raise ValueError("model and dataset encodings differ")
-    feats = np.asarray((ds.features if features is None else features)[:], np.float32)
-    labels = np.asarray(ds.labels[:], np.float32)
+    # The aggregate lives in buffers sized for every round, filled round by round: a
+    # concatenation per round copied the whole aggregate (0.7 GB by round 40, seconds of
+    # page faults each) and made a resumed run's kept rounds cost O(rounds^2).
+    base_f = np.asarray((ds.features if features is None else features)[:], np.float32)
+    base_l = np.asarray(ds.labels[:], np.float32)
+    filled = base_f.shape[0]
+    feat_buf = np.empty((filled + rounds * runs, *base_f.shape[1:]), np.float32)
+    label_buf = np.empty((filled + rounds * runs, *base_l.shape[1:]), np.float32)
+    feat_buf[:filled], label_buf[:filled] = base_f, base_l
+    del base_f, base_l
     meta = dict(meta or ds.meta)
     seeds = dict(meta.get("seeds", {}))
     run_ids = list(seeds.get("runs", range(base.first_run, base.first_run + base.runs)))
@@ -152,9 +160,10 @@ def dagger(
             on_policy = kept[r]["on_policy_mse"]
         else:
             f_new, l_new, on_policy = rollout_and_label(model, rc)
-        first = feats.shape[0]
-        feats = np.concatenate([feats, f_new])
-        labels = np.concatenate([labels, l_new])
+        first = filled
+        feat_buf[first : first + runs], label_buf[first : first + runs] = f_new, l_new
+        filled += runs
+        feats, labels = feat_buf[:filled], label_buf[:filled]  # views, no copy
         new = np.random.default_rng([cfg.seed, 2, r]).permutation(runs) + first
         n_val = max(1, round(cfg.val_fraction * runs)) if runs > 1 else 0
         val_runs += sorted(int(i) for i in new[:n_val])

@@ -26,6 +26,19 @@ from typing import Any, TextIO
 SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 """XLA_FLAGS of a pool worker: one compute thread, so that W workers use W cores."""
 
+MALLOC_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(1 << 36)}
+"""glibc settings of a pool worker: every allocation from the heap, freed memory kept.
+
+glibc serves an allocation above its mmap threshold (32 MB at most) with new pages
+from the kernel and returns them on free, so a DAgger round, which builds arrays of
+hundreds of MB anew (the aggregate's train and validation copies, their normalised
+versions, the device copy), paid the kernel's page faults for all of them, more as the
+aggregate grew. The obstacle DNN's rounds 42-44 took 29.1 s (median) against 15 s at round 3,
+with these settings 14.7 s (``benchmarks/dagger_round_cost.py``, docs/learning.md 2e).
+A worker keeps its peak heap until it exits, which a training process can afford.
+glibc reads them at process start; other C libraries ignore them. The same variables
+help ``neuroflock train`` run by hand."""
+
 
 def worker_init(parent: int) -> None:
     """Local worker set-up: exit as soon as the coordinating process is gone.
@@ -107,7 +120,8 @@ def run_jobs(
 
     ``fn`` must pickle (a module-level function or a ``functools.partial`` of one).
     ``workers`` 1 runs them here, one after another, with this process's threads;
-    more spawn that many processes with one XLA thread each, started in job order (put
+    more spawn that many processes with one XLA thread each (and :data:`MALLOC_ENV`),
+    started in job order (put
     the longest first). ``on_done(name, result)`` is called here as each job ends. A
     job's exception is raised once the jobs already running have ended (each of them
     keeps what it finished: the stages resume); jobs not started are dropped.
@@ -124,7 +138,7 @@ def run_jobs(
     ctx = multiprocessing.get_context("spawn")  # fork would copy JAX's threads
     failure: BaseException | None = None
     with (
-        _environment(XLA_FLAGS=SINGLE_THREAD_XLA),
+        _environment(XLA_FLAGS=SINGLE_THREAD_XLA, **MALLOC_ENV),
         ProcessPoolExecutor(
             max_workers=min(workers, len(jobs)),
             mp_context=ctx,

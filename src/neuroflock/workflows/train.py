@@ -581,8 +581,13 @@ def fit(
         y_norm = Normalizer.fit(yt, cfg.std_floor)
 
     def prepare(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        xn = ((x - x_norm.mean) / x_norm.std).astype(np.float32)
-        yn = ((y - y_norm.mean) / y_norm.std).astype(np.float32)
+        # One float32 buffer per array, divided in place: a DAgger aggregate is 0.7 GB, and
+        # each extra temporary cost seconds of page faults per round (a round of the
+        # obstacle DNN grew from 15 s to 40 s over 36 rounds with three of them).
+        xn = np.subtract(x, x_norm.mean, dtype=np.float32)
+        xn /= x_norm.std
+        yn = np.subtract(y, y_norm.mean, dtype=np.float32)
+        yn /= y_norm.std
         if spec.arch == "dnn":
             return xn.reshape(-1, f), yn.reshape(-1, d)
         # (R, K, n, .) -> one sequence per (run, agent): (R n, K, .)
