@@ -73,11 +73,11 @@ def main() -> None:
 
     if args.compare:
         c = dataclasses.replace(cfg, runs=args.eval_runs)
+        st = initial_state(c)
         for name, (ct, pr) in (("cmpc", (cm, cm_params)), ("dnc", (ctrl, params))):
-            traj = run_closed_loop(ct, pr, initial_state(c), dyn, c.control_steps)
+            traj = run_closed_loop(ct, pr, st, dyn, c.control_steps)
             pos = jnp.asarray(traj.control_pos())  # (B, K, n, d)
-            st = initial_state(c)
-            js = jax.vmap(lambda p, st=st: stage(st.replace(pos=p)), in_axes=1, out_axes=1)(pos)
+            js = jax.vmap(lambda p: stage(st.replace(pos=p)), in_axes=1, out_axes=1)(pos)
             js = np.asarray(js)
             at = ", ".join(f"k={k} {js[:, k].mean():.1f}" for k in (10, 50, 100, 200, -1))
             d = trajectory_metrics(traj, c).summary()["final_diameter_mean"]
@@ -153,7 +153,8 @@ def main() -> None:
             print(f"step {step} loss {float(loss):.3f} ({took:.0f} s)", flush=True)
         if args.eval_every and (step + 1) % args.eval_every == 0:
             evaluate(net, f"step {step + 1}")
-    evaluate(net, "after")
+    if not (args.eval_every and args.steps % args.eval_every == 0):  # else just flown
+        evaluate(net, "after")
 
 
 if __name__ == "__main__":

@@ -121,10 +121,10 @@ def run_jobs(
     ``fn`` must pickle (a module-level function or a ``functools.partial`` of one).
     ``workers`` 1 runs them here, one after another, with this process's threads;
     more spawn that many processes with one XLA thread each (and :data:`MALLOC_ENV`),
-    started in job order (put
-    the longest first). ``on_done(name, result)`` is called here as each job ends. A
-    job's exception is raised once the jobs already running have ended (each of them
-    keeps what it finished: the stages resume); jobs not started are dropped.
+    started in job order (put the longest first). ``on_done(name, result)`` is called
+    here as each job ends. A job's exception is raised once the jobs already running
+    have ended (each of them keeps what it finished: the stages resume); jobs not
+    started are dropped.
     """
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")

@@ -57,7 +57,7 @@ from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset import generate, open_dataset
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
 from neuroflock.workflows.pool import run_jobs
-from neuroflock.workflows.report import write_report
+from neuroflock.workflows.report import SEED_SUFFIX, write_report
 from neuroflock.workflows.sizes import size_sweep
 from neuroflock.workflows.train import TrainConfig, check_train_config, config_identity, fit
 
@@ -75,11 +75,9 @@ WALL_FILE = "wall.json"
 
 # Set per model by the profile's per-architecture fields, so [train] may not set them.
 _PER_MODEL = ("arch", "seed", "epochs", "budget_minutes")
-BUDGET_FIELDS = tuple(
-    f"{arch}_{key}"
-    for arch in ("dnn", "lstm")
-    for key in ("minutes", "epochs", "dagger_rounds", "dagger_epochs")
-)
+_BUDGET_KEYS = ("minutes", "epochs", "dagger_rounds", "dagger_epochs")
+"""Per architecture ``ARCH_KEY``: the Profile fields of :meth:`Profile.budget`, in order."""
+BUDGET_FIELDS = tuple(f"{arch}_{key}" for arch in ARCHS for key in _BUDGET_KEYS)
 """The Profile fields that ``[scenario_budget]`` may set per scenario."""
 
 
@@ -172,8 +170,7 @@ class Profile:
         of ``arch``, with ``scenario``'s ``[scenario_budget]`` fields where it sets them."""
         own = self.scenario_budget.get(scenario, {})
         return tuple(  # type: ignore[return-value]
-            own.get(f"{arch}_{key}", getattr(self, f"{arch}_{key}"))
-            for key in ("minutes", "epochs", "dagger_rounds", "dagger_epochs")
+            own.get(f"{arch}_{key}", getattr(self, f"{arch}_{key}")) for key in _BUDGET_KEYS
         )
 
 
@@ -523,10 +520,9 @@ def seed_ensembles(paths: list[Path]) -> list[str]:
     flies the mean of the seeds' accelerations (docs/learning.md, 2d)."""
     groups: dict[str, list[Path]] = {}
     for p in paths:
-        name = p.parent.name if p.name == "model" else p.name
-        base, sep, seed = name.rpartition("-s")
-        if sep and seed.isdigit():
-            groups.setdefault(base, []).append(p)
+        m = SEED_SUFFIX.match(p.parent.name if p.name == "model" else p.name)
+        if m:
+            groups.setdefault(m.group("model"), []).append(p)
     return [ENSEMBLE_SEP.join(map(str, g)) for g in groups.values() if len(g) > 1]
 
 
