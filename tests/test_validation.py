@@ -24,7 +24,14 @@ import neuroflock.core.paths as paths
 from neuroflock.api import check_config, simulate
 from neuroflock.commands.cli import main
 from neuroflock.core import budget
-from neuroflock.core.config import MAX_WEIGHT, RunConfig, ScenarioConfig, override, validate
+from neuroflock.core.config import (
+    MAX_WEIGHT,
+    RecordConfig,
+    RunConfig,
+    ScenarioConfig,
+    override,
+    validate,
+)
 from neuroflock.core.errors import ConfigError
 from neuroflock.learning import models
 from neuroflock.learning.features import feature_size
@@ -312,6 +319,23 @@ def test_trajectory_estimate_counts_the_arrays(scenario):
     assert est == real if scenario == "predator" else real < est <= real + slack
 
 
+@pytest.mark.parametrize(
+    "record", [{"every": 3}, {"every": 2}, {"every": 7}, {"final_only": True}], ids=str
+)
+def test_trajectory_estimate_follows_the_record(record):
+    cfg = RunConfig(
+        scenario=ScenarioConfig(name="predator", agents=6),
+        runs=2,
+        time=1.0,
+        record=RecordConfig(**record),
+    )
+    traj = simulate(cfg).trajectory
+    real = sum(getattr(traj, k).nbytes for k in ("pos", "vel", "acc", "pred_pos", "pred_vel"))
+    assert budget.trajectory_bytes(cfg, 2, written=True) == real
+    # In memory the runner also holds every control step (the metrics read them).
+    assert budget.trajectory_bytes(cfg, 2) >= real
+
+
 def test_cmpc_estimate_follows_the_neighbour_lists():
     """The budget's copy of CMPC's list threshold and slots is CMPC's own, and above it
     the estimate grows about linearly (the lists), not as n^2 per iteration."""
@@ -386,10 +410,44 @@ def test_dnc_refuses_flocks_smaller_than_its_neighbourhood(here, model, capsys):
         (["--set", "runs=2.5"], "runs expects an integer, got '2.5'"),
         (["--set", "cmpc.warm_start=maybe"], "cmpc.warm_start expects true or false"),
         (["--model", "garbage/path"], "--model is only for controller dnc, not 'reynolds'"),
+        (["--set", "record.every=0"], "record.every must be at least 1, got 0"),
+        (["--set", "record.final_only=2"], "record.final_only expects true or false"),
+        (["--obstacles", "1000000"], "scenario.obstacles must be at most 1,000, got 1,000,000"),
     ],
 )
 def test_bad_values_are_refused_by_name(here, no_work, extra, needle, capsys):
     fails(capsys, ["simulate", "basic", *TINY, *extra, "--out", "o"], needle)
+    assert not Path("o").exists()
+
+
+@pytest.mark.parametrize(
+    ("out", "needle"),
+    [
+        ("a" * 300, "has a name of 300 characters: this file system takes 255"),
+        ("a" * 250, "needs 6 more for its temporary or lock name"),
+        ("/".join(["d" * 200] * 21), "is a path of"),
+    ],
+    ids=["300-char-name", "no-room-for-the-lock", "path-too-long"],
+)
+def test_too_long_out_names_are_refused_in_one_line(here, no_work, out, needle, capsys):
+    fails(capsys, ["simulate", "basic", *TINY, "--out", out], needle)
+    assert not any(here.iterdir())
+
+
+def test_too_long_file_names_are_refused_in_one_line(here, no_work, trajectory, capsys):
+    fails(
+        capsys,
+        ["animate", str(trajectory), "--out", "b" * 240 + ".gif"],
+        "needs",
+    )
+
+
+def test_a_huge_obstacle_count_is_refused_before_any_work(here, no_work, capsys):
+    fails(
+        capsys,
+        ["simulate", "obstacles", *TINY, "--obstacles", "1000000", "--out", "o"],
+        "scenario.obstacles must be at most 1,000",
+    )
     assert not Path("o").exists()
 
 

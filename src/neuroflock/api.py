@@ -127,7 +127,8 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
       cfg: the run's config (validated here).
       progress: called with the number of control steps completed, chunk by chunk.
     Returns:
-      A :class:`Result` with the trajectory at every time step and its metrics. A run
+      A :class:`Result` with the trajectory that ``cfg.record`` keeps (every time step
+      by default) and the metrics of every control step. A run
       whose state goes non-finite stops at that control step and is returned, with
       :attr:`Result.nonfinite` set and metrics of its finite part (callers decide
       whether that is an error: the CLI saves it, then exits with status 2).
@@ -141,14 +142,20 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
     plant = make_plant(cfg.plant, scen.dim)
     dyn = make_dynamics(plant, scen, cfg.scenario.predator_factor)
     state = initial_state(cfg)
-    traj = run_closed_loop(controller, params, state, dyn, cfg.control_steps, progress=progress)
+    rec = cfg.record
+    # The runner keeps every control step for the metrics; the record thins after them.
+    keep = plant.eta if rec.final_only else rec.every
+    traj = run_closed_loop(
+        controller, params, state, dyn, cfg.control_steps, progress=progress, keep=keep
+    )
     if traj.control_steps == 0:  # nonfinite at step 0: no finite step to measure or keep
         flocks = ", ".join(map(str, traj.nonfinite["flocks"])) if traj.nonfinite else "?"
         raise ConfigError(
             f"the state of flock(s) {flocks} went non-finite (NaN or inf) in the first "
             "control step: check the config's gains, limits and time step"
         )
-    return Result(cfg, traj, trajectory_metrics(traj, cfg))
+    metrics = trajectory_metrics(traj, cfg)
+    return Result(cfg, traj.thinned(rec.every, rec.final_only), metrics)
 
 
 def save_result(result: Result, out: str | Path) -> Path:

@@ -4,7 +4,14 @@ One control step: the controller maps (state, carry) to accelerations ``(B, n, d
 the runner bounds them by amax, the predator (if any) picks its pursuit
 acceleration, and both are held for eta time steps of their plants. The loop is a
 ``lax.scan`` inside ``jax.jit``; long runs are cut into chunks of control steps so a
-progress bar can advance between them (the chunk function compiles once).
+progress bar can advance between them. Every chunk, the last (partial) one included, is
+the same scan of ``chunk`` steps with a traced count of live steps (the others skip
+through ``lax.cond``), so a run compiles its loop once whatever its length: a run of
+334 control steps in chunks of 64 used to compile a second, 14-step loop, which at
+10,000 agents cost more than the run's steps.
+
+The runner keeps every time step by default (the paper's record); ``keep`` thins it on
+the host chunk by chunk, never below the control steps, which the metrics read.
 
 Each control step also reports, per flock, whether its accelerations and states
 stayed finite; after each chunk the runner looks for the first control step that
@@ -75,14 +82,30 @@ def _run_chunk(
     params: Params,
     state: FlockState,
     carry: Carry,
+    active: Array | None = None,
 ) -> tuple[FlockState, Carry, tuple]:
-    def body(c, _):
+    """``steps`` control steps in one scan; with ``active`` (a traced int), only the
+    first ``active`` are flown and the rest return zeros (finite flag False) and leave
+    the state and carry as they are."""
+
+    def live(c):
         s, cc = c
         acc, cc = controller.step(params, s, cc)
         s, out = world_step(dyn, s, acc)
         return (s, cc), (*out, _all_finite_per_flock(out))
 
-    (state, carry), outs = jax.lax.scan(body, (state, carry), None, length=steps)
+    if active is None:
+        (state, carry), outs = jax.lax.scan(lambda c, _: live(c), (state, carry), None, steps)
+        return state, carry, outs
+    out_shapes = jax.eval_shape(live, (state, carry))[1]
+
+    def idle(c):
+        return c, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), out_shapes)
+
+    def body(c, i):
+        return jax.lax.cond(i < active, live, idle, c)
+
+    (state, carry), outs = jax.lax.scan(body, (state, carry), jnp.arange(steps))
     return state, carry, outs
 
 
@@ -107,6 +130,15 @@ def _init_carry(controller: Controller, params: Params, state: FlockState) -> Ca
     return controller.init(params, state)
 
 
+def kept_time_steps(control_steps: int, eta: int, keep: int) -> np.ndarray:
+    """The time steps a run of ``control_steps`` keeps: ``0..K*eta`` that are multiples
+    of ``keep`` or of ``eta`` (every control step, for the metrics), and the last."""
+    t = np.arange(control_steps * eta + 1)
+    mask = (t % keep == 0) | (t % eta == 0)
+    mask[-1] = True
+    return t[mask]
+
+
 def run_closed_loop(
     controller: Controller,
     params: Params,
@@ -116,6 +148,7 @@ def run_closed_loop(
     *,
     chunk: int = 64,
     progress: Callable[[int], None] | None = None,
+    keep: int = 1,
 ) -> Trajectory:
     """Simulate ``steps`` control steps of every flock in ``state``.
 
@@ -124,10 +157,15 @@ def run_closed_loop(
       state: initial :class:`FlockState` with batch B.
       dyn: the run's static dynamics.
       steps: number of control steps K.
-      chunk: control steps per jitted call (progress granularity).
+      chunk: control steps per jitted call (progress granularity); one loop of this
+        length is compiled and serves every chunk, the last partial one included.
       progress: called with the number of control steps just completed.
+      keep: keep the time steps that are multiples of ``keep`` or of eta (so every
+        control step, which the metrics need); 1 keeps every time step. Thinned chunk
+        by chunk on the host: the run never holds more than that.
     Returns:
-      The :class:`Trajectory` at every time step. A run whose state goes non-finite
+      The :class:`Trajectory` at every time step (or those ``keep`` keeps, listed in
+      its ``time_steps``). A run whose state goes non-finite
       (NaN or inf: a diverging controller, an overflowing plant) stops there: the
       trajectory keeps the control steps before the first bad one, k, and carries
       ``nonfinite = {"step": k, "flocks": [...]}`` (the flocks bad at step k). k can
@@ -136,51 +174,73 @@ def run_closed_loop(
     """
     if steps < 1:
         raise ValueError(f"need at least one control step, got {steps}")
+    if keep < 1:
+        raise ValueError(f"keep must be at least 1, got {keep}")
     if isinstance(state.plant, tuple) and not state.plant:
         # Richer plants (the quadrotor) keep attitude etc. in state.plant.
         state = state.replace(plant=dyn.plant.init(state.pos, state.vel))
     carry = _init_carry(controller, params, state)
     init = state
+    eta = dyn.plant.eta
+    length = max(1, chunk)
     pieces = []
     done = 0
     nonfinite = None
     while done < steps:
-        n = min(chunk, steps - done)
-        state, carry, outs = _run_chunk(controller, dyn, n, params, state, carry)
+        n = min(length, steps - done)
+        state, carry, outs = _run_chunk(
+            controller, dyn, length, params, state, carry, jnp.asarray(n, jnp.int32)
+        )
         # The outputs come to the host anyway; the finite flags (n, B) ride along.
-        *outs, ok = jax.device_get(outs)
+        *outs, ok = (o[:n] for o in jax.device_get(outs))
         bad_steps = np.flatnonzero(~ok.all(axis=1))
         if bad_steps.size:
             j = int(bad_steps[0])
             nonfinite = {"step": done + j, "flocks": np.flatnonzero(~ok[j]).tolist()}
-            pieces.append([o[:j] for o in outs])
+            pieces.append(_thin([o[:j] for o in outs], done, eta, keep))
             if progress is not None and j:
                 progress(j)
             break
-        pieces.append(outs)
+        pieces.append(_thin(outs, done, eta, keep))
         done += n
         if progress is not None:
             progress(n)
     ps, vs, acc, pps, pvs = (np.concatenate([p[i] for p in pieces]) for i in range(5))
+    kept = done if nonfinite is None else nonfinite["step"]
 
-    def every_step(seq: np.ndarray, first: Array) -> np.ndarray:
-        # seq: (K, eta, B, m, d) -> (B, K*eta + 1, m, d) with the initial state first
-        k, e, b = seq.shape[:3]
-        flat = np.moveaxis(seq.reshape(k * e, b, *seq.shape[3:]), 0, 1)
-        return np.concatenate([np.asarray(first)[:, None], flat], axis=1)
+    def with_first(seq: np.ndarray, first: Array) -> np.ndarray:
+        # seq: (T, B, m, d) -> (B, T+1, m, d) with the initial state first
+        return np.concatenate([np.asarray(first)[:, None], np.moveaxis(seq, 0, 1)], axis=1)
 
     return Trajectory(
-        pos=every_step(ps, init.pos),
-        vel=every_step(vs, init.vel),
+        pos=with_first(ps, init.pos),
+        vel=with_first(vs, init.vel),
         acc=np.moveaxis(acc, 0, 1),
-        pred_pos=every_step(pps, init.pred_pos),
-        pred_vel=every_step(pvs, init.pred_vel),
+        pred_pos=with_first(pps, init.pred_pos),
+        pred_vel=with_first(pvs, init.pred_vel),
         obstacles=np.asarray(init.obstacles),
         target=np.asarray(init.target),
         dt=dyn.plant.dt,
-        eta=dyn.plant.eta,
+        eta=eta,
         nonfinite=nonfinite,
+        time_steps=None if keep == 1 else kept_time_steps(kept, eta, keep),
     )
+
+
+def _thin(outs: list[np.ndarray], done: int, eta: int, keep: int) -> list[np.ndarray]:
+    """One chunk's ``(pos, vel, acc, pred_pos, pred_vel)``: the per-time-step ones
+    ``(k, eta, B, m, d)`` flattened to ``(k*eta, B, m, d)`` and cut to the time steps
+    that ``keep`` keeps (time step ``done*eta + 1`` first); acc ``(k, B, n, d)`` as is."""
+    ps, vs, acc, pps, pvs = outs
+    k = acc.shape[0]
+    t = done * eta + 1 + np.arange(k * eta)
+    mask = None if keep == 1 else (t % keep == 0) | (t % eta == 0)
+
+    def flat(seq: np.ndarray) -> np.ndarray:
+        seq = seq.reshape(k * eta, *seq.shape[2:])
+        return seq if mask is None else seq[mask]
+
+    return [flat(ps), flat(vs), acc, flat(pps), flat(pvs)]
 
 
 def make_dynamics(plant: Any, scenario: Scenario, predator_factor: float) -> Dynamics:

@@ -18,6 +18,7 @@ orders of magnitude.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -110,18 +111,38 @@ def fmt_seconds(s: float) -> str:
     return f"{s / (365 * 86400):.3g} years"
 
 
-def trajectory_bytes(cfg: RunConfig, dim: int, runs: int | None = None) -> int:
+def _held_states(cfg: RunConfig, written: bool) -> tuple[int, int]:
+    """States and acceleration steps per run that a run holds (``written`` False: the
+    runner's, which keeps every control step for the metrics) or writes (its record)."""
+    k, eta = cfg.control_steps, cfg.plant.eta
+    s = k * eta
+    rec = cfg.record
+    if written and rec.final_only:
+        return 2, 1
+    every = rec.every if not rec.final_only else eta
+    if every == 1:
+        return s + 1, k
+    if written:
+        lcm = math.lcm(every, eta) // eta  # control steps between kept accelerations
+        return s // every + 1 + (s % every != 0), -(-k // lcm)
+    return s // every + k - s // math.lcm(every, eta) + 1, k
+
+
+def trajectory_bytes(
+    cfg: RunConfig, dim: int, runs: int | None = None, *, written: bool = False
+) -> int:
     """Bytes of one run's :class:`~neuroflock.core.trajectory.Trajectory` arrays.
 
     ``pos`` and ``vel`` at every time step ``(B, S+1, n, d)``, ``acc`` at every control
-    step ``(B, K, n, d)`` and the predator's ``(B, S+1, 1, d)`` twice; ``runs`` replaces
-    ``cfg.runs`` (a chunk of a dataset).
+    step ``(B, K, n, d)`` and the predator's ``(B, S+1, 1, d)`` twice, thinned as
+    ``cfg.record`` says: in memory the runner keeps every control step as well
+    (``written`` False), the file only the record; ``runs`` replaces ``cfg.runs`` (a
+    chunk of a dataset).
     """
     b = cfg.runs if runs is None else runs
-    k = cfg.control_steps
-    s1 = k * cfg.plant.eta + 1
+    states, accs = _held_states(cfg, written)
     n = cfg.scenario.agents
-    per_run = (2 * s1 * n + k * n + 2 * s1) * dim
+    per_run = (2 * states * n + accs * n + 2 * states) * dim
     return b * per_run * FLOAT_BYTES
 
 
@@ -181,7 +202,7 @@ def run_estimate(
     step = step_seconds(cfg, b)
     return Estimate(
         memory=RUNTIME_BYTES + COPIES * traj + controller_bytes(cfg, b),
-        disk=traj + 64 * 1024 + extra_disk,
+        disk=trajectory_bytes(cfg, dim, b, written=True) + 64 * 1024 + extra_disk,
         seconds=step * cfg.control_steps,
         step_seconds=step,
         what=(

@@ -260,6 +260,19 @@ def _dmpc_default() -> MPCConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    """What a run's trajectory file keeps (``trajectories.npz``). The metrics always
+    read every control step, whatever is kept; recording changes no result."""
+
+    every: int = 1
+    """Keep every k-th time step, >= 1 (1: every time step, the paper's record; 3 =
+    eta: every control step). The last state is always kept."""
+    final_only: bool = False
+    """Keep only the initial and the final state (and the first control step's
+    accelerations): for large flocks whose metrics are all that is wanted."""
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """One closed-loop run of B flocks under one controller."""
 
@@ -281,6 +294,8 @@ class RunConfig:
     states)."""
     model: str = ""
     """Path of a trained model (controller ``dnc`` only; empty for the others)."""
+    record: RecordConfig = field(default_factory=RecordConfig)
+    """What the trajectory file keeps (output only: not part of a run's identity)."""
 
     @property
     def control_steps(self) -> int:
@@ -290,6 +305,9 @@ class RunConfig:
 
 MAX_INT = 2**31 - 1
 """Largest integer config value (JAX's int32 loop counters and sizes)."""
+MAX_OBSTACLES = 1000
+"""Most obstacles a scenario may have: the layout sampler is O(M^2) in Python (1000
+take about 2 s) and the paper flies 5 and 10."""
 MIN_RADIUS = 1e-3
 """Smallest MPC separation radius r: 1 / r^2 overflows float32 below about 1e-19, and
 nothing physical in the flock is smaller than a millimetre."""
@@ -432,6 +450,14 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_mpc("dmpc", cfg.dmpc)
     if cfg.reynolds.neighbors < 1:
         raise ConfigError("reynolds.neighbors must be at least 1")
+    if cfg.record.every < 1:
+        raise ConfigError(f"record.every must be at least 1, got {cfg.record.every}")
+    if s.obstacles > MAX_OBSTACLES:
+        raise ConfigError(
+            f"scenario.obstacles must be at most {MAX_OBSTACLES:,}, got {s.obstacles:,} (the "
+            "layout sampler tests each obstacle against every placed one, and every agent "
+            "senses every obstacle at each control step)"
+        )
     if cfg.model and cfg.controller != "dnc":
         raise ConfigError(
             f"model is only used by controller dnc, not {cfg.controller!r} "
@@ -443,6 +469,17 @@ def validate(cfg: RunConfig) -> RunConfig:
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A nested plain dict of a config dataclass (TOML/JSON-ready)."""
     return dataclasses.asdict(cfg)
+
+
+OUTPUT_ONLY: tuple[str, ...] = ("record",)
+"""RunConfig sections that choose what is written, never what is computed."""
+
+
+def run_identity(cfg: RunConfig) -> dict[str, Any]:
+    """:func:`to_dict` of ``cfg`` without its :data:`OUTPUT_ONLY` sections: what a
+    dataset, a reproduce stage or a cache compares to tell two runs apart (a run kept
+    every 10th time step computed what a run that kept all did)."""
+    return {k: v for k, v in to_dict(cfg).items() if k not in OUTPUT_ONLY}
 
 
 def _field_types(cls: type) -> dict[str, Any]:

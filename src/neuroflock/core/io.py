@@ -231,12 +231,13 @@ def save_trajectory(path: str | Path, traj: Trajectory, config: dict[str, Any]) 
         "config": config,
         "nonfinite": traj.nonfinite,
     }
+    arrays = {k: getattr(traj, k) for k in _ARRAYS}
+    if traj.time_steps is not None:
+        arrays["time_steps"] = np.asarray(traj.time_steps, np.int64)
+    # Stored, not deflated: float32 states barely compress (9% smaller at 15x the
+    # write time, 10,000 agents; benchmarks/trajectory_io.py). The reader takes both.
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(
-            fh,
-            meta=np.array(json.dumps(meta)),
-            **{k: getattr(traj, k) for k in _ARRAYS},
-        )
+        np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
 
 
 def _member_header(zf: zipfile.ZipFile, name: str) -> tuple[tuple[int, ...], np.dtype]:
@@ -251,7 +252,7 @@ def _member_header(zf: zipfile.ZipFile, name: str) -> tuple[tuple[int, ...], np.
         else:
             raise ValueError(f"npy version {version}")
         header_bytes = fh.tell()
-    if dtype.hasobject or dtype.kind not in "fU":
+    if dtype.hasobject or dtype.kind not in ("i" if name == "time_steps" else "fU"):
         raise ValueError(f"{name} has dtype {dtype}")
     # The declared data must fit in the member's stated size: a lying header cannot
     # make the reader allocate more than the archive says it holds.
@@ -260,8 +261,22 @@ def _member_header(zf: zipfile.ZipFile, name: str) -> tuple[tuple[int, ...], np.
     return tuple(shape), dtype
 
 
+def _check_time_steps(steps: np.ndarray, states: int, acc: int, eta: int) -> str | None:
+    """The first problem of a thinned record's ``time_steps``, or None (see Trajectory)."""
+    if steps.ndim != 1 or len(steps) != states:
+        return f"time_steps has shape {steps.shape}, expected ({states},), one per state"
+    if steps[0] != 0 or np.any(np.diff(steps) <= 0) or steps[-1] % eta:
+        return "time_steps must increase from 0 to a multiple of eta"
+    if steps[-1] > 10**12:
+        return f"time_steps reach {steps[-1]}, beyond any run"
+    want = int(np.count_nonzero((steps % eta == 0) & (steps < steps[-1])))
+    if acc != want:
+        return f"acc has {acc} control steps, but time_steps keeps {want}"
+    return None
+
+
 def _check_shapes(
-    shapes: dict[str, tuple[int, ...]], dtypes: dict[str, np.dtype], eta: int
+    shapes: dict[str, tuple[int, ...]], dtypes: dict[str, np.dtype], eta: int, thinned: bool
 ) -> str | None:
     """The first inconsistency of the arrays' headers, or None (see Trajectory)."""
     for k in _ARRAYS:
@@ -283,7 +298,7 @@ def _check_shapes(
     for key, shape in want.items():
         if shapes[key] != shape or -1 in shape:
             return f"array {key} has shape {shapes[key]}, inconsistent with pos {pos}"
-    if k * eta + 1 != s1:
+    if not thinned and k * eta + 1 != s1:
         return f"pos has {s1} time steps, but acc has {k} control steps of eta = {eta}"
     obst = shapes["obstacles"]
     if len(obst) != 3 or obst[0] != b or obst[2] != 6:
@@ -353,7 +368,9 @@ def load_trajectory(path: str | Path) -> tuple[Trajectory, dict[str, Any]]:
             missing = [k for k in ("meta", *_ARRAYS) if f"{k}.npy" not in names]
             if missing:
                 raise FileFormatError(f"{unreadable}: no {', '.join(missing)}")
-            headers = {k: _member_header(zf, k) for k in ("meta", *_ARRAYS)}
+            thinned = "time_steps.npy" in names
+            members = ("meta", *_ARRAYS, *(("time_steps",) if thinned else ()))
+            headers = {k: _member_header(zf, k) for k in members}
             total = sum(zf.getinfo(f"{k}.npy").file_size for k in headers)
             if total > MAX_TRAJECTORY_BYTES:
                 raise FileFormatError(
@@ -375,9 +392,16 @@ def load_trajectory(path: str | Path) -> tuple[Trajectory, dict[str, Any]]:
                 )
             problem = _check_meta(meta, 0, None)
             if problem is None:
-                problem = _check_shapes(shapes, dtypes, meta["eta"])
+                problem = _check_shapes(shapes, dtypes, meta["eta"], thinned)
+            steps = None
+            control_steps = shapes["acc"][1] if problem is None else 0
+            if problem is None and thinned:
+                with zf.open("time_steps.npy") as fh:
+                    steps = np.lib.format.read_array(fh, allow_pickle=False).astype(np.int64)
+                problem = _check_time_steps(steps, shapes["pos"][1], shapes["acc"][1], meta["eta"])
+                control_steps = int(steps[-1]) // meta["eta"] if problem is None else 0
             if problem is None:
-                problem = _check_meta(meta, shapes["pos"][0], shapes["acc"][1])
+                problem = _check_meta(meta, shapes["pos"][0], control_steps)
             if problem is not None:
                 raise FileFormatError(f"{invalid}: {problem}")
             arrays = {}
@@ -393,6 +417,10 @@ def load_trajectory(path: str | Path) -> tuple[Trajectory, dict[str, Any]]:
         if a.shape != shapes[k] or not np.all(np.isfinite(a)):
             raise FileFormatError(f"{invalid}: array {k} has non-finite values")
     traj = Trajectory(
-        **arrays, dt=float(meta["dt"]), eta=int(meta["eta"]), nonfinite=meta.get("nonfinite")
+        **arrays,
+        dt=float(meta["dt"]),
+        eta=int(meta["eta"]),
+        nonfinite=meta.get("nonfinite"),
+        time_steps=steps,
     )
     return traj, meta["config"]

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import socket
 import tempfile
 from pathlib import Path
 
@@ -22,6 +23,51 @@ from neuroflock.core.errors import ConfigError
 
 PROBE_BYTES = 4096
 """Size of the probe file: one block, so a full disk fails the probe itself."""
+FILE_ROOM = 40
+"""Characters a written file's name gains while it is written: it is written as
+``.NAME.partial-HOST-PID-RANDOM.tmp`` and renamed (HOST counted apart)."""
+FOLDER_ROOM = 6
+"""Characters an output folder's name gains in its lock file ``.NAME.lock`` beside it."""
+PATH_ROOM = 128
+"""Characters kept free below the path-length limit for the files written inside."""
+
+
+def _limits(p: Path) -> tuple[int, int]:
+    """NAME_MAX and PATH_MAX of the file system of ``p``'s nearest existing folder."""
+    probe = p
+    while probe.parent != probe:
+        try:
+            if probe.is_dir():
+                break
+        except OSError:
+            pass
+        probe = probe.parent
+    try:
+        return os.pathconf(probe, "PC_NAME_MAX"), os.pathconf(probe, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        return 255, 4096
+
+
+def _check_lengths(p: Path, what: str, room: int) -> None:
+    """A path whose names (or whole) exceed what the file system takes fails here, in
+    one line, rather than as ``OSError: File name too long`` after the work. The last
+    name needs ``room`` characters more (its temporary or lock name)."""
+    full = p.absolute()
+    name_max, path_max = _limits(full)
+    parts = full.parts[1:]
+    for i, part in enumerate(parts):
+        need = room if i == len(parts) - 1 else 0
+        if len(os.fsencode(part)) + need > name_max:
+            extra = f", and neuroflock needs {need} more for its temporary or lock name"
+            raise ConfigError(
+                f"{what} {str(p)[:60]!r}... has a name of {len(part)} characters: this file "
+                f"system takes {name_max}{extra if need else ''}"
+            )
+    if len(os.fsencode(str(full))) + PATH_ROOM > path_max:
+        raise ConfigError(
+            f"{what} is a path of {len(str(full))} characters: this file system takes "
+            f"{path_max}, less {PATH_ROOM} for the files written inside"
+        )
 
 
 def _reason(exc: OSError) -> str:
@@ -84,6 +130,7 @@ def check_output_dir(path: str | Path, estimate_bytes: int = 0, *, what: str = "
       ``path`` as a :class:`~pathlib.Path`.
     """
     p = Path(path).expanduser()
+    _check_lengths(p, what, FOLDER_ROOM)
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{what} {str(p)!r} exists and is not a folder")
     _check_folder(p, estimate_bytes, f"{what} folder")
@@ -99,6 +146,7 @@ def check_output_file(path: str | Path, estimate_bytes: int = 0, *, what: str = 
     (:func:`neuroflock.core.io.atomic_path`), so only the folder's permissions count.
     """
     p = Path(path).expanduser()
+    _check_lengths(p, what, FILE_ROOM + len(socket.gethostname()))
     if p.is_dir():
         raise ConfigError(f"{what} {str(p)!r} is a folder, not a file")
     if not p.name or p.name in (".", ".."):

@@ -225,11 +225,27 @@ def _view(
     return centre, half
 
 
-def _scene(traj: Trajectory, run: int, steps: np.ndarray, has_target: bool, smooth: int) -> _Scene:
+def _frame_states(traj: Trajectory, stride: int | None, max_frames: int) -> np.ndarray:
+    """Indices of the held states shown as frames: :func:`frame_steps` for a full
+    record; for a thinned one (``time_steps``), its states whose time step is a
+    multiple of ``stride``, or (None) up to ``max_frames`` of them evenly."""
+    if traj.time_steps is None:
+        return frame_steps(traj.pos.shape[1] - 1, int(traj.eta), stride, max_frames)
+    held = traj.steps()
+    if stride is None:
+        return frame_steps(len(held) - 1, 1, None, max_frames)
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1 time step, got {stride}")
+    return np.flatnonzero(held % stride == 0)
+
+
+def _scene(traj: Trajectory, run: int, idx: np.ndarray, has_target: bool, smooth: int) -> _Scene:
+    """The scene of run ``run`` at the held states ``idx`` (time steps ``steps()[idx]``)."""
     d = _check_dim(traj)
-    pos = np.asarray(traj.pos[run][steps][..., :2], dtype=float)
-    vel = np.asarray(traj.vel[run][steps][..., :2], dtype=float)
-    pred = np.asarray(traj.pred_pos[run][steps][..., :2], dtype=float)
+    steps = traj.steps()[idx]
+    pos = np.asarray(traj.pos[run][idx][..., :2], dtype=float)
+    vel = np.asarray(traj.vel[run][idx][..., :2], dtype=float)
+    pred = np.asarray(traj.pred_pos[run][idx][..., :2], dtype=float)
     obs = np.asarray(traj.obstacles[run], dtype=float).reshape(-1, 6)
     obs = obs[np.isin(np.rint(obs[:, 0]), (0, 1)) & np.isfinite(obs).all(axis=-1)]
     target = np.asarray(traj.target[run][:2], dtype=float) if has_target else None
@@ -447,8 +463,8 @@ def animate(
         raise ValueError(f"trail must be >= 0 frames, got {trail}")
     if dpi < 1:
         raise ValueError(f"dpi must be >= 1, got {dpi}")
-    steps = frame_steps(traj.pos.shape[1] - 1, int(traj.eta), stride, max_frames)
-    scene = _scene(traj, run, steps, has_target, max(1, round(_SMOOTH_SECONDS * fps)))
+    idx = _frame_states(traj, stride, max_frames)
+    scene = _scene(traj, run, idx, has_target, max(1, round(_SMOOTH_SECONDS * fps)))
     renderer = _Renderer(scene, trail=trail, title=title, dpi=dpi)
 
     def write(tmp: Path) -> None:
@@ -468,13 +484,13 @@ def animate(
             writer.setup(renderer.fig, str(tmp), dpi)
             try:
                 with progress_bar(
-                    total=len(steps),
+                    total=len(idx),
                     desc=f"animate {out.name}",
                     unit="frame",
                     file=sys.stderr,
                     disable=not progress,
                 ) as bar:
-                    for i in range(len(steps)):
+                    for i in range(len(idx)):
                         renderer.draw(i)
                         writer.grab_frame()
                         bar.update(1)
@@ -509,7 +525,8 @@ def snapshot(
       run: index of the run in the batch, ``0 <= run < B``.
       out_png: output path ending in ``.png`` (written atomically, parents created).
       has_target: draw the target as a star.
-      step: time-step index in ``0..S``; negative values count from the end (-1 = last).
+      step: index of a held state in ``0..S`` (the time step of a full record); negative
+        values count from the end (-1 = last).
       trail: trail length in control steps.
       title: text shown before ``t = step * dt``.
       dpi: resolution of the 6 x 6 inch figure.
@@ -535,9 +552,12 @@ def snapshot(
         raise ValueError(f"dpi must be >= 1, got {dpi}")
     step = step % (n_steps + 1)
     eta = int(traj.eta)
-    # Frames at control-step spacing ending exactly on ``step``, as animate would show them.
-    steps = np.arange(step % eta, step + 1, eta, dtype=np.int64)
-    scene = _scene(traj, run, steps, has_target, max(1, round(_SMOOTH_SECONDS * 20)))
+    if traj.time_steps is None:
+        # Frames at control-step spacing ending exactly on ``step``, as animate shows them.
+        idx = np.arange(step % eta, step + 1, eta, dtype=np.int64)
+    else:
+        idx = np.arange(step + 1)  # a thinned record: its held states up to ``step``
+    scene = _scene(traj, run, idx, has_target, max(1, round(_SMOOTH_SECONDS * 20)))
     renderer = _Renderer(scene, trail=trail, title=title, dpi=dpi)
-    renderer.draw(len(steps) - 1)
+    renderer.draw(len(idx) - 1)
     return _atomic_write(out, lambda tmp: renderer.fig.savefig(tmp, format="png", dpi=dpi))

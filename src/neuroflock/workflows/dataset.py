@@ -79,7 +79,7 @@ import numpy as np
 
 from neuroflock.api import check_config
 from neuroflock.controllers import make_controller
-from neuroflock.core.config import RunConfig, from_dict, to_dict
+from neuroflock.core.config import RunConfig, from_dict, run_identity
 from neuroflock.core.errors import ConfigError, FileFormatError, NeuroflockError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.progress import progress_bar
@@ -219,7 +219,7 @@ def _metadata(
             "format": FORMAT,
             "version": __version__,
             "git_commit": git_commit(),
-            "config": to_dict(cfg),
+            "config": run_identity(cfg),
             "scenario": scenario.name,
             "dim": scenario.dim,
             "controller": cfg.controller,
@@ -618,16 +618,6 @@ def _machinery(cfg: RunConfig) -> tuple[Any, Any, Any, Scenario]:
     return controller, params, make_dynamics(plant, scen, cfg.scenario.predator_factor), scen
 
 
-def _steps_per_call(k: int) -> int:
-    """Control steps per jitted call of the runner: a divisor of K near 64 if one exists.
-
-    Equal pieces compile once (K = 334 = 2 x 167 runs as two calls of 167 steps);
-    otherwise 64, at the price of a second compile for the remainder.
-    """
-    divisors = [c for c in range(8, 257) if k % c == 0]
-    return min(divisors, key=lambda c: abs(c - 64)) if divisors else min(k, 64)
-
-
 def compute_chunk(
     cfg: RunConfig,
     chunk: int,
@@ -664,9 +654,7 @@ def compute_chunk(
         )
     k = cfg.control_steps
     step_progress = None if progress is None else (lambda steps: progress(count * steps / k))
-    traj = run_closed_loop(
-        controller, params, state, dyn, k, chunk=_steps_per_call(k), progress=step_progress
-    )
+    traj = run_closed_loop(controller, params, state, dyn, k, progress=step_progress)
     if traj.nonfinite is not None:
         # A diverging CMPC run would store NaN labels (or a short chunk): refuse it.
         runs = [cfg.first_run + start + b for b in traj.nonfinite["flocks"] if b < count]

@@ -45,7 +45,7 @@ from neuroflock.core.config import (
     from_dict,
     load_config,
     override,
-    to_dict,
+    run_identity,
 )
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import write_json
@@ -672,7 +672,7 @@ def _reproduce(
         say(f"== evaluate {key}: {', '.join(labels)} ({cfg.runs} runs each)")
         spec = {
             "stage": "eval",
-            "config": to_dict(cfg),
+            "config": run_identity(cfg),
             "controllers": specs,
             "models": [_model_hash(m) for m in models[scen]],
             "animate": profile.animate,
@@ -694,7 +694,7 @@ def _reproduce(
         folder = root / "eval" / "fig5"
         spec = {
             "stage": "fig5",
-            "config": to_dict(cfg),
+            "config": run_identity(cfg),
             "controllers": specs,
             "model": _model_hash(model3d),
         }
@@ -707,7 +707,7 @@ def _reproduce(
         specs = [f"dnc:{chain_model}"]
         spec = {
             "stage": "eval",
-            "config": to_dict(cfg),
+            "config": run_identity(cfg),
             "controllers": specs,
             "models": [_model_hash(chain_model)],
             "animate": False,
@@ -739,7 +739,7 @@ def _reproduce(
             folder,
             {
                 "stage": "sizes",
-                "config": to_dict(cfg),
+                "config": run_identity(cfg),
                 "sizes": list(profile.sizes),
                 "controllers": specs,
                 "models": [_model_hash(m) for m in sweep],
@@ -952,7 +952,7 @@ def _data_and_models(
     say(f"== data {scen}: {data_cfg.runs} CMPC runs x {data_cfg.time:g} time units")
     stage(
         data_dir,
-        {"stage": "data", "config": to_dict(data_cfg), "chunk_runs": profile.chunk_runs},
+        {"stage": "data", "config": run_identity(data_cfg), "chunk_runs": profile.chunk_runs},
         lambda folder: generate(
             data_cfg, folder / "store", chunk_runs=profile.chunk_runs, workers=workers
         ),
@@ -973,7 +973,7 @@ def _data_and_models(
             "dagger_rounds": rounds,
             # The LSTM's minibatch became batch // window windows (was: batch windows).
             **({"minibatch": "samples"} if arch == "lstm" else {}),
-            "data": _hash({"c": to_dict(data_cfg)}),
+            "data": _hash({"c": run_identity(data_cfg)}),
         }
         work = functools.partial(
             _train_work,
