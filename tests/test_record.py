@@ -11,12 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from neuroflock.api import save_result, simulate
+from neuroflock.api import save_result, simulate, trajectory_metrics
 from neuroflock.commands.cli import main
 from neuroflock.controllers import make_controller
 from neuroflock.core.config import RecordConfig, RunConfig, ScenarioConfig, run_identity, to_dict
 from neuroflock.core.errors import FileFormatError
 from neuroflock.core.io import load_trajectory
+from neuroflock.core.metrics import PairwiseStream
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import get_scenario, initial_state
 from neuroflock.simulation import _run_chunk, kept_time_steps, make_dynamics, run_closed_loop
@@ -142,3 +143,27 @@ def test_the_record_is_no_part_of_a_runs_identity():
     a, b = RunConfig(), RunConfig(record=RecordConfig(every=10, final_only=True))
     assert run_identity(a) == run_identity(b) and to_dict(a) != to_dict(b)
     assert "record" not in json.dumps(run_identity(a))
+
+
+@pytest.mark.parametrize("agents", [6, 300], ids=["dense", "tree"])
+def test_pairs_counted_beside_the_loop_equal_those_counted_after_it(agents):
+    """simulate counts pairs chunk by chunk in a thread (PairwiseStream); the summary
+    and the per-state curves equal compute_metrics of the whole trajectory, to the bit
+    (300 agents: the cKDTree path with its subsampled curves and exact-minimum rule)."""
+    cfg = RunConfig(scenario=ScenarioConfig(agents=agents), runs=2, time=21.0, seed=5)
+    res = simulate(cfg)  # 70 control steps: two chunks, the second partial
+    again = trajectory_metrics(res.trajectory, cfg)
+    assert res.metrics.summary() == again.summary()
+    for k in ("diameter", "components", "vc"):
+        np.testing.assert_array_equal(res.metrics.curves[k], again.curves[k])
+    np.testing.assert_array_equal(
+        res.metrics.per_run["min_distance"], again.per_run["min_distance"]
+    )
+
+
+def test_a_stream_that_misses_states_gives_no_stats():
+    stream = PairwiseStream(5, 4, 2.0, 6.0)
+    stream.add(0, np.zeros((1, 2, 4, 2)))
+    with pytest.raises(ValueError, match="states must come in order: expected 2, got 3"):
+        stream.add(3, np.zeros((1, 1, 4, 2)))
+    assert stream.result() is None

@@ -412,7 +412,7 @@ def test_dnc_refuses_flocks_smaller_than_its_neighbourhood(here, model, capsys):
         (["--model", "garbage/path"], "--model is only for controller dnc, not 'reynolds'"),
         (["--set", "record.every=0"], "record.every must be at least 1, got 0"),
         (["--set", "record.final_only=2"], "record.final_only expects true or false"),
-        (["--obstacles", "1000000"], "scenario.obstacles must be at most 1,000, got 1,000,000"),
+        (["--obstacles", "1000000"], "scenario.obstacles must be at most 100, got 1,000,000"),
     ],
 )
 def test_bad_values_are_refused_by_name(here, no_work, extra, needle, capsys):
@@ -446,7 +446,7 @@ def test_a_huge_obstacle_count_is_refused_before_any_work(here, no_work, capsys)
     fails(
         capsys,
         ["simulate", "obstacles", *TINY, "--obstacles", "1000000", "--out", "o"],
-        "scenario.obstacles must be at most 1,000",
+        "scenario.obstacles must be at most 100",
     )
     assert not Path("o").exists()
 

@@ -17,7 +17,7 @@ from neuroflock.controllers import controller_names, make_controller
 from neuroflock.core.config import RunConfig, dumps_toml, to_dict, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import save_trajectory, write_json, write_text
-from neuroflock.core.metrics import Metrics, compute_metrics
+from neuroflock.core.metrics import Metrics, PairwiseStream, compute_metrics
 from neuroflock.core.trajectory import Trajectory
 from neuroflock.core.version import __version__
 from neuroflock.plants import make_plant
@@ -87,13 +87,18 @@ class Result:
         )
 
 
-def trajectory_metrics(traj: Trajectory, cfg: RunConfig) -> Metrics:
-    """Metrics of ``traj`` at control steps, with the thresholds of ``cfg``'s scenario."""
+def trajectory_metrics(
+    traj: Trajectory, cfg: RunConfig, pairwise: dict[str, Any] | None = None
+) -> Metrics:
+    """Metrics of ``traj`` at control steps, with the thresholds of ``cfg``'s scenario;
+    ``pairwise``: its pair statistics if already counted (a
+    :class:`~neuroflock.core.metrics.PairwiseStream` of the run, None if incomplete)."""
     s = cfg.scenario
     scen = scenario_of(cfg)
     metrics = compute_metrics(
         traj.control_pos(),
         traj.control_vel(),
+        pairwise=pairwise,
         **world_metric_inputs(scen, traj),
         dmin=s.dmin,
         dpred_min=s.dpred_min,
@@ -145,16 +150,29 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
     rec = cfg.record
     # The runner keeps every control step for the metrics; the record thins after them.
     keep = plant.eta if rec.final_only else rec.every
-    traj = run_closed_loop(
-        controller, params, state, dyn, cfg.control_steps, progress=progress, keep=keep
-    )
+    s = cfg.scenario
+    # Pairs are counted in a thread while the loop runs (the costly part of the metrics).
+    pairs = PairwiseStream(cfg.control_steps + 1, s.agents, s.dmin, s.r)
+    try:
+        traj = run_closed_loop(
+            controller,
+            params,
+            state,
+            dyn,
+            cfg.control_steps,
+            progress=progress,
+            keep=keep,
+            on_states=pairs.add,
+        )
+    finally:
+        pairwise = pairs.result()
     if traj.control_steps == 0:  # nonfinite at step 0: no finite step to measure or keep
         flocks = ", ".join(map(str, traj.nonfinite["flocks"])) if traj.nonfinite else "?"
         raise ConfigError(
             f"the state of flock(s) {flocks} went non-finite (NaN or inf) in the first "
             "control step: check the config's gains, limits and time step"
         )
-    metrics = trajectory_metrics(traj, cfg)
+    metrics = trajectory_metrics(traj, cfg, pairwise=pairwise)
     return Result(cfg, traj.thinned(rec.every, rec.final_only), metrics)
 
 

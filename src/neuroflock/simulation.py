@@ -149,6 +149,7 @@ def run_closed_loop(
     chunk: int = 64,
     progress: Callable[[int], None] | None = None,
     keep: int = 1,
+    on_states: Callable[[int, np.ndarray], None] | None = None,
 ) -> Trajectory:
     """Simulate ``steps`` control steps of every flock in ``state``.
 
@@ -163,6 +164,10 @@ def run_closed_loop(
       keep: keep the time steps that are multiples of ``keep`` or of eta (so every
         control step, which the metrics need); 1 keeps every time step. Thinned chunk
         by chunk on the host: the run never holds more than that.
+      on_states: called with ``(k, pos)`` for the agents' positions ``(B, m, n, d)``
+        at control states ``k..k+m-1`` as they arrive (the initial state first, then
+        each chunk), e.g. to count pairs beside the loop
+        (:class:`~neuroflock.core.metrics.PairwiseStream`).
     Returns:
       The :class:`Trajectory` at every time step (or those ``keep`` keeps, listed in
       its ``time_steps``). A run whose state goes non-finite
@@ -182,6 +187,8 @@ def run_closed_loop(
     carry = _init_carry(controller, params, state)
     init = state
     eta = dyn.plant.eta
+    if on_states is not None:
+        on_states(0, np.asarray(init.pos)[:, None])
     length = max(1, chunk)
     pieces = []
     done = 0
@@ -194,8 +201,11 @@ def run_closed_loop(
         # The outputs come to the host anyway; the finite flags (n, B) ride along.
         *outs, ok = (o[:n] for o in jax.device_get(outs))
         bad_steps = np.flatnonzero(~ok.all(axis=1))
+        good = int(bad_steps[0]) if bad_steps.size else n
+        if on_states is not None and good:
+            on_states(done + 1, np.swapaxes(outs[0][:good, -1], 0, 1))
         if bad_steps.size:
-            j = int(bad_steps[0])
+            j = good
             nonfinite = {"step": done + j, "flocks": np.flatnonzero(~ok[j]).tolist()}
             pieces.append(_thin([o[:j] for o in outs], done, eta, keep))
             if progress is not None and j:

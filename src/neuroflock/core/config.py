@@ -305,9 +305,11 @@ class RunConfig:
 
 MAX_INT = 2**31 - 1
 """Largest integer config value (JAX's int32 loop counters and sizes)."""
-MAX_OBSTACLES = 1000
-"""Most obstacles a scenario may have: the layout sampler is O(M^2) in Python (1000
-take about 2 s) and the paper flies 5 and 10."""
+MAX_OBSTACLES = 100
+"""Most obstacles a scenario may have. The paper flies 5 and 10; the seeded layout
+sampler fills a band across the flock's path and widens it once that is full, one
+rejected candidate at a time: 100 obstacles took 14 s per flock here and 1000 took
+116 s with no progress shown (2 cores, under load)."""
 MIN_RADIUS = 1e-3
 """Smallest MPC separation radius r: 1 / r^2 overflows float32 below about 1e-19, and
 nothing physical in the flock is smaller than a millimetre."""
@@ -455,8 +457,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     if s.obstacles > MAX_OBSTACLES:
         raise ConfigError(
             f"scenario.obstacles must be at most {MAX_OBSTACLES:,}, got {s.obstacles:,} (the "
-            "layout sampler tests each obstacle against every placed one, and every agent "
-            "senses every obstacle at each control step)"
+            "seeded layout sampler needs about 14 s per flock for 100, minutes for more)"
         )
     if cfg.model and cfg.controller != "dnc":
         raise ConfigError(

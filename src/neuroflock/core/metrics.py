@@ -39,8 +39,10 @@ calipers for 2D hulls of many vertices). At 100,000 agents a state costs about 0
 (0.17 s with the nearest-neighbour query used before), the diameter and components 0.1 s
 more. In that regime the diameter and component curves may be subsampled in time (see
 ``curve_stride`` of :func:`compute_metrics`); collisions and minimum distances are always
-evaluated at every state. Metrics run once, after the simulation, on the stored
-trajectory (:func:`neuroflock.api.trajectory_metrics`), never inside the control loop.
+evaluated at every state. Metrics run on the host, never inside the jitted control
+loop: the pair statistics chunk by chunk in a thread beside the loop
+(:class:`PairwiseStream`, as :func:`neuroflock.api.simulate` does), the rest once the
+run is done (:func:`neuroflock.api.trajectory_metrics`).
 """
 
 from __future__ import annotations
@@ -59,10 +61,12 @@ from neuroflock.core import geometry
 
 __all__ = [
     "Metrics",
+    "PairwiseStream",
     "components",
     "compute_metrics",
     "diameter",
     "final_stats",
+    "pairwise_stats",
     "velocity_convergence",
 ]
 
@@ -230,6 +234,7 @@ def compute_metrics(
     target_radius: float = 5.0,
     control_dt: float = 0.3,
     curve_stride: int | None = None,
+    pairwise: dict[str, np.ndarray] | None = None,
 ) -> Metrics:
     """Compute all flocking metrics of a batch of trajectories.
 
@@ -248,6 +253,9 @@ def compute_metrics(
             steps (the final state is always evaluated). None: 1 for ``n <= 256``, else
             ``ceil((K+1) / 100)`` so a large flock costs about 100 hull/graph evaluations per
             run. Collisions and min distances are always evaluated at every state.
+        pairwise: the per-state pair statistics of ``pos`` already computed by
+            :func:`pairwise_stats` (with this ``curve_stride``, e.g. chunk by chunk while
+            the run went on: :class:`PairwiseStream`); None computes them here.
 
     Returns:
         :class:`Metrics`.
@@ -260,24 +268,17 @@ def compute_metrics(
     )
     B, T, n, d = pos.shape
     K = T - 1
-    large = n > _BRUTE_FORCE_MAX_AGENTS
-    if curve_stride is None:
-        curve_stride = max(1, math.ceil(T / _LARGE_N_CURVE_POINTS)) if large else 1
-    elif int(curve_stride) != curve_stride or curve_stride < 1:
-        raise ValueError(f"curve_stride must be a positive integer, got {curve_stride!r}")
-    curve_stride = int(curve_stride)
-    curve_steps = np.zeros(T, dtype=bool)
-    curve_steps[::curve_stride] = True
-    curve_steps[-1] = True
+    curve_stride, curve_steps = curve_plan(T, n, curve_stride)
 
     # Pairwise agent quantities, one value per (run, step).
-    if large:
-        pw = _pairwise_large(pos, dmin, r, curve_steps)
+    if pairwise is None:
+        pw = pairwise_stats(pos, dmin, r, curve_steps)
     else:
-        pw = _pairwise_small(pos, dmin, r)
-        if curve_stride > 1:
-            pw["diameter"][:, ~curve_steps] = np.nan
-            pw["components"][:, ~curve_steps] = np.nan
+        pw = {k: np.array(v) for k, v in pairwise.items()}
+        if any(v.shape != (B, T) for v in pw.values()):
+            raise ValueError(f"pairwise stats must be ({B}, {T}) per key")
+    if n > _BRUTE_FORCE_MAX_AGENTS:
+        _exact_min_fallback(pos, pw["min_d"])
     diam, comps = pw["diameter"], pw["components"]
     after = slice(1, None)  # collisions exclude the initial state k = 0
 
@@ -372,6 +373,79 @@ def compute_metrics(
         curves=curves,
         per_run=per_run,
     )
+
+
+def curve_plan(states: int, agents: int, curve_stride: int | None) -> tuple[int, np.ndarray]:
+    """The curve stride (see :func:`compute_metrics`) and the ``(states,)`` bool mask of
+    the states whose diameter and components are evaluated (the last always)."""
+    large = agents > _BRUTE_FORCE_MAX_AGENTS
+    if curve_stride is None:
+        curve_stride = max(1, math.ceil(states / _LARGE_N_CURVE_POINTS)) if large else 1
+    elif int(curve_stride) != curve_stride or curve_stride < 1:
+        raise ValueError(f"curve_stride must be a positive integer, got {curve_stride!r}")
+    curve_stride = int(curve_stride)
+    curve_steps = np.zeros(states, dtype=bool)
+    curve_steps[::curve_stride] = True
+    curve_steps[-1] = True
+    return curve_stride, curve_steps
+
+
+def pairwise_stats(
+    pos: np.ndarray, dmin: float, r: float, curve_steps: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Per-state pair statistics of ``pos`` ``(B, T, n, d)``: ``diameter``, ``min_d``,
+    ``ic_pairs``, ``components``, each ``(B, T)``; diameter and components NaN where
+    ``curve_steps`` ``(T,)`` is False. Each state's values depend on that state alone,
+    so states may be taken in any chunks (for large ``n``, ``min_d`` is ``inf`` where a
+    state has no pair within ``2 dmin``; :func:`compute_metrics` completes it)."""
+    pos = np.asarray(pos, dtype=np.float64)
+    if pos.shape[2] > _BRUTE_FORCE_MAX_AGENTS:
+        return _pairwise_large(pos, dmin, r, curve_steps)
+    pw = _pairwise_small(pos, dmin, r)
+    if not curve_steps.all():
+        pw["diameter"][:, ~curve_steps] = np.nan
+        pw["components"][:, ~curve_steps] = np.nan
+    return pw
+
+
+class PairwiseStream:
+    """:func:`pairwise_stats` of a run's control states as the run produces them, in a
+    worker thread (NumPy and SciPy release the GIL for the heavy parts): while the
+    controller computes the next chunk, the last one's pairs are counted, so a large
+    flock's metrics cost little wall time beyond its simulation.
+
+    ``add(k, pos)`` takes the states ``k..k+m-1`` ``(B, m, n, d)`` in order;
+    :meth:`result` waits and returns the ``(B, T)`` arrays for ``T`` states.
+    """
+
+    def __init__(self, states: int, agents: int, dmin: float, r: float) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.states = states
+        self.curve_stride, self.curve_steps = curve_plan(states, agents, None)
+        self.dmin, self.r = dmin, r
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="metrics")
+        self._parts: list = []
+        self._next = 0
+
+    def add(self, first: int, pos: np.ndarray) -> None:
+        if first != self._next:
+            raise ValueError(f"states must come in order: expected {self._next}, got {first}")
+        m = pos.shape[1]
+        self._next += m
+        mask = self.curve_steps[first : first + m]
+        pos = np.array(pos)  # the caller's buffer may be reused
+        self._parts.append(self._pool.submit(pairwise_stats, pos, self.dmin, self.r, mask))
+
+    def result(self) -> dict[str, np.ndarray] | None:
+        """The stats of every state, or None if the run did not give all ``states``."""
+        try:
+            parts = [f.result() for f in self._parts]
+        finally:
+            self._pool.shutdown(wait=True)
+        if self._next != self.states:
+            return None
+        return {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
 
 
 def _validate(
@@ -616,7 +690,8 @@ def _pairwise_large(
     minimum over a run's states ``k >= 1`` is used, and that is exact whenever one of them
     has a pair. A run none of whose states has one falls back to an exact nearest
     neighbour query at every state (what every state cost before: about 2.5 times the
-    pair list at 100,000 agents).
+    pair list at 100,000 agents): :func:`_exact_min_fallback`, called by
+    :func:`compute_metrics` once every state is in.
     """
     B, T, n, _ = pos.shape
     diam = np.full((B, T), np.nan)
@@ -641,11 +716,19 @@ def _pairwise_large(
                     shape=(n, n),
                 )
                 comps[b, k] = connected_components(graph, directed=False, return_labels=False)
+    return {"diameter": diam, "min_d": min_d, "ic_pairs": ic, "components": comps}
+
+
+def _exact_min_fallback(pos: np.ndarray, min_d: np.ndarray) -> None:
+    """For a run none of whose states ``k >= 1`` has a pair within ``2 dmin`` (its
+    :func:`_pairwise_large` minimum is ``inf`` throughout), fill ``min_d`` ``(B, T)`` in
+    place with the exact nearest-neighbour distance of every state."""
+    B, T, n, _ = pos.shape
+    for b in range(B):
         if n >= 2 and not np.isfinite(min_d[b, 1:]).any():
             for k in range(1, T):
                 dd, _ = cKDTree(pos[b, k]).query(pos[b, k], k=2, workers=-1)
                 min_d[b, k] = dd[:, 1].min()
-    return {"diameter": diam, "min_d": min_d, "ic_pairs": ic, "components": comps}
 
 
 def _obstacle_distances(pos: np.ndarray, obstacles: np.ndarray) -> np.ndarray:

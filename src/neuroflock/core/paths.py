@@ -16,6 +16,7 @@ import os
 import shutil
 import socket
 import tempfile
+from os import fsencode, pathconf
 from pathlib import Path
 
 from neuroflock.core.budget import fmt_bytes
@@ -43,7 +44,7 @@ def _limits(p: Path) -> tuple[int, int]:
             pass
         probe = probe.parent
     try:
-        return os.pathconf(probe, "PC_NAME_MAX"), os.pathconf(probe, "PC_PATH_MAX")
+        return pathconf(probe, "PC_NAME_MAX"), pathconf(probe, "PC_PATH_MAX")
     except (OSError, ValueError):
         return 255, 4096
 
@@ -57,13 +58,13 @@ def _check_lengths(p: Path, what: str, room: int) -> None:
     parts = full.parts[1:]
     for i, part in enumerate(parts):
         need = room if i == len(parts) - 1 else 0
-        if len(os.fsencode(part)) + need > name_max:
+        if len(fsencode(part)) + need > name_max:
             extra = f", and neuroflock needs {need} more for its temporary or lock name"
             raise ConfigError(
                 f"{what} {str(p)[:60]!r}... has a name of {len(part)} characters: this file "
                 f"system takes {name_max}{extra if need else ''}"
             )
-    if len(os.fsencode(str(full))) + PATH_ROOM > path_max:
+    if len(fsencode(str(full))) + PATH_ROOM > path_max:
         raise ConfigError(
             f"{what} is a path of {len(str(full))} characters: this file system takes "
             f"{path_max}, less {PATH_ROOM} for the files written inside"
