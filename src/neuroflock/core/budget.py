@@ -291,7 +291,8 @@ def check_memory(est: Estimate, available: int | None = None) -> None:
         return
     raise ConfigError(
         f"{est.what} needs about {fmt_bytes(est.memory)} of memory, more than the "
-        f"{fmt_bytes(avail)} available: use fewer agents or runs, or a shorter --time"
+        f"{fmt_bytes(avail)} available: use fewer agents or runs, or a shorter --time "
+        "(or keep less of the trajectory: --set record.every=3 or record.final_only=true)"
     )
 
 
