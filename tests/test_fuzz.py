@@ -563,11 +563,13 @@ def test_damaged_model_files_load_or_fail_in_one_line(models, data, arch):
 # --- 3. trajectory files ------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def trajectory(tmp_path_factory) -> Path:
-    """The ``trajectories.npz`` of a tiny simulate."""
+@pytest.fixture(scope="module", params=["full", "every2"])
+def trajectory(tmp_path_factory, request) -> Path:
+    """The ``trajectories.npz`` of a tiny simulate: every time step, or every second
+    one (a thinned record, with its ``time_steps`` member)."""
     out = tmp_path_factory.mktemp("fuzz-traj") / "run"
-    status, _, err = run_cli([*SIM, "--seed", "3", "--out", str(out), "--quiet"])
+    record = ["--set", "record.every=2"] if request.param == "every2" else []
+    status, _, err = run_cli([*SIM, "--seed", "3", "--out", str(out), "--quiet", *record])
     assert status == 0, err
     return out / "trajectories.npz"
 
