@@ -15,6 +15,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from neuroflock.api import trajectory_metrics
 from neuroflock.core.config import RunConfig, ScenarioConfig, from_dict
@@ -79,6 +81,16 @@ def test_fig5_claim_and_section(tmp_path, report):
     table["dnc-basic3d-dnn"]["mean_abs_delta_vc"] = 0.02
     for t, ci in ((table["cmpc"], (0.4, 0.6)), (table["dnc-basic3d-dnn"], (0.15, 0.25))):
         t.update(runs=20, mean_abs_delta_d_ci95=list(ci), mean_abs_delta_vc_ci95=[0.001, 0.03])
+    # Intervals without a corrected estimate are the old percentile intervals of the
+    # biased plug-in: not shown.
+    (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
+    page = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test").read_text()
+    assert "not recorded" in _claim_lines(page)[0] and "[0.1500, 0.2500]" not in page
+    for t in table.values():
+        t.update(
+            mean_abs_delta_d_corrected=t["mean_abs_delta_d"],
+            mean_abs_delta_vc_corrected=t["mean_abs_delta_vc"],
+        )
     (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
     page = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test").read_text()
     assert '<span class="fail">FAIL</span> Fig. 5' in page
@@ -487,16 +499,67 @@ def test_fig3_band_never_reaches_zero_on_the_log_axis():
 
 
 def test_fig5_axes_are_labelled_and_its_interval_covers_the_estimate():
-    from neuroflock.workflows.compare_plants import PlantComparison, fig5_plot, mean_abs_interval
+    from neuroflock.workflows.compare_plants import PlantComparison, fig5_plot, mean_abs_estimate
 
     t = np.arange(5.0)
     comp = PlantComparison(t, {"cmpc": t * 0.1}, {"cmpc": t * 0.01}, {})
     fig = fig5_plot(comp)
     assert all(ax.get_ylabel() for ax in fig.axes) and len(fig.axes) == 2
     per_run = np.random.default_rng(1).normal(0.5, 0.2, size=(20, 30))
-    lo, hi = mean_abs_interval(per_run)
-    est = np.abs(per_run.mean(axis=0)).mean()
-    assert lo < est < hi and hi - lo < 0.3
+    est, lo, hi = mean_abs_estimate(per_run)
+    plug_in = np.abs(per_run.mean(axis=0)).mean()
+    # Far from zero the absolute value adds no bias: the estimate is the plug-in's.
+    assert lo < est < hi and hi - lo < 0.3 and est == pytest.approx(plug_in, abs=0.01)
+
+
+def test_fig5_estimate_near_zero_is_bias_corrected_and_inside_its_interval(tmp_path, report):
+    """Noise around a zero difference: the plug-in mean |Delta| is biased upward and
+    the percentile interval of its replicates (the old one) lay wholly above it."""
+    from neuroflock.workflows.compare_plants import _corrected
+
+    rng = np.random.default_rng(3)
+    per_run = rng.normal(0.0, 1.0, size=(20, 40))
+    plug_in = float(np.abs(per_run.mean(axis=0)).mean())
+    entry = _corrected("mean_abs_delta_d", per_run)
+    est, (lo, hi) = entry["mean_abs_delta_d_corrected"], entry["mean_abs_delta_d_ci95"]
+    assert lo <= est <= hi and est < plug_in
+    # The page shows the corrected estimate beside its interval, and the plug-in too.
+    _, ev = report
+    table = {}
+    for label in ("cmpc", "dnc-basic3d-dnn"):
+        table[label] = {
+            "mean_abs_delta_d": plug_in,
+            "mean_abs_delta_vc": 0.01,
+            "runs": 20,
+            **entry,
+            **_corrected("mean_abs_delta_vc", per_run * 0.01),
+            "final_diameter_point": 14.0,
+            "final_diameter_quad": 14.1,
+            "ic_count_point": 0,
+            "ic_count_quad": 0,
+        }
+    fig5 = tmp_path / "fig5"
+    fig5.mkdir()
+    (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
+    page = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test").read_text()
+    assert f"<td>{plug_in:.4f}</td><td>{est:.4f}</td><td>[{lo:.4f}, {hi:.4f}]</td>" in page
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    runs=st.integers(2, 12),
+    steps=st.integers(1, 8),
+    shift=st.floats(-3.0, 3.0),
+    scale=st.floats(1e-3, 10.0),
+    seed=st.integers(0, 2**16),
+)
+def test_fig5_interval_contains_its_estimate(runs, steps, shift, scale, seed):
+    """Property: for any per-run differences the interval holds the estimate, both >= 0."""
+    from neuroflock.workflows.compare_plants import mean_abs_estimate
+
+    x = np.random.default_rng(seed).normal(shift, scale, size=(runs, steps))
+    est, lo, hi = mean_abs_estimate(x, samples=200)
+    assert 0.0 <= lo <= est <= hi
 
 
 def _chromium() -> str | None:

@@ -9,8 +9,9 @@ signed differences of the run-averaged curves
    \\Delta VC(t) = \\overline{VC}_{point}(t) - \\overline{VC}_{quad}(t)
 
 are plotted (Fig. 5), and their mean absolute values tabulated with the number of
-runs and a 95% bootstrap interval over runs. The paper claims the DNC's differences
-stay closer to zero than CMPC's.
+runs, and bias-corrected with a 95% bootstrap interval over runs
+(:func:`mean_abs_estimate`). The paper claims the DNC's differences stay closer to
+zero than CMPC's.
 """
 
 from __future__ import annotations
@@ -49,32 +50,47 @@ def deltas(point: Result, quad: Result) -> tuple[np.ndarray, np.ndarray]:
     return cp["diameter_mean"] - cq["diameter_mean"], cp["vc_mean"] - cq["vc_mean"]
 
 
-def mean_abs_interval(
+def mean_abs_estimate(
     per_run: np.ndarray, *, seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
-) -> list[float]:
-    """95% percentile bootstrap interval ``[lo, hi]`` of ``mean_t |mean_runs delta(t)|``.
+) -> tuple[float, float, float]:
+    """``(estimate, lo, hi)`` of ``mean_t |E delta(t)|``, bias-corrected, with its 95%
+    basic bootstrap interval over runs.
 
     ``per_run``: signed per-run differences ``(runs, steps)`` (NaN at steps the metrics
     skipped). Runs are resampled as wholes because run i on point masses and run i on
-    quadrotors start from the same state; the statistic is not a mean of per-run
-    values (the absolute value is taken after averaging over runs), so no t interval
-    applies.
+    quadrotors start from the same state.
+
+    Why not the plug-in ``mean_t |mean_runs delta(t)|`` with a percentile interval: the
+    absolute value of a noisy mean is biased upward (where the true curve is near zero,
+    noise alone makes it positive), and every bootstrap replicate adds that bias once
+    more, so the replicates sit above the plug-in value and their percentile interval
+    can miss it altogether (CMPC in Fig. 5: 0.1430 with [0.1431, 0.2469]). The bootstrap
+    measures the bias, ``b = median(replicates) - plug-in``; the estimate is ``plug-in -
+    b`` and the interval the basic one, ``[2 plug-in - q97.5, 2 plug-in - q2.5]``, both
+    clipped at 0 (a mean of absolute values is never negative). The median lies between
+    the quantiles, so the interval always contains the estimate. The plug-in value
+    itself is what the figure shows (``mean_abs_delta_*`` in ``fig5.json``).
     """
     x = np.asarray(per_run, dtype=np.float64)
     # Steps the metrics skipped are NaN in every run: drop them (no empty-slice means).
     x = x[:, np.isfinite(x).all(axis=0)]
     if x.size == 0:
-        return [float("nan"), float("nan")]
+        nan = float("nan")
+        return nan, nan, nan
+    plug_in = float(np.abs(x.mean(axis=0)).mean())
     rng = np.random.default_rng(seed)
     stats = np.empty(samples)
     # Chunks keep the resampled (chunk, runs, steps) array small for long runs.
     chunk = 100
     for start in range(0, samples, chunk):
         idx = rng.integers(0, x.shape[0], size=(min(chunk, samples - start), x.shape[0]))
-        means = np.nanmean(x[idx], axis=1)
-        stats[start : start + len(idx)] = np.nanmean(np.abs(means), axis=1)
-    lo, hi = np.percentile(stats, [2.5, 97.5])
-    return [float(lo), float(hi)]
+        stats[start : start + len(idx)] = np.abs(x[idx].mean(axis=1)).mean(axis=1)
+    q_lo, median, q_hi = np.percentile(stats, [2.5, 50.0, 97.5])
+    return (
+        max(0.0, 2 * plug_in - float(median)),
+        max(0.0, 2 * plug_in - float(q_hi)),
+        max(0.0, 2 * plug_in - float(q_lo)),
+    )
 
 
 def compare_plants(
@@ -118,8 +134,8 @@ def compare_plants(
             # Added keys (older fig5.json files lack them): the runs behind each mean
             # and 95% intervals over them, so the report can say how sure each is.
             "runs": int(cp["diameter"].shape[0]),
-            "mean_abs_delta_d_ci95": mean_abs_interval(cp["diameter"] - cq["diameter"]),
-            "mean_abs_delta_vc_ci95": mean_abs_interval(cp["vc"] - cq["vc"]),
+            **_corrected("mean_abs_delta_d", cp["diameter"] - cq["diameter"]),
+            **_corrected("mean_abs_delta_vc", cp["vc"] - cq["vc"]),
             "final_diameter_point": results["point"].metrics.final_diameter_mean,
             "final_diameter_quad": results["quadrotor"].metrics.final_diameter_mean,
             "ic_count_point": results["point"].metrics.ic_count,
@@ -139,6 +155,15 @@ def compare_plants(
     )
     write_text(out / "fig5.md", markdown(table))
     return comp
+
+
+def _corrected(key: str, per_run: np.ndarray) -> dict[str, Any]:
+    """``KEY_corrected`` (the bias-corrected estimate) and ``KEY_ci95`` (its interval):
+    :func:`mean_abs_estimate`. Files written before it have a ``KEY_ci95`` of the
+    plug-in's percentile interval and no ``KEY_corrected``; the report shows none of
+    those intervals."""
+    est, lo, hi = mean_abs_estimate(per_run)
+    return {f"{key}_corrected": est, f"{key}_ci95": [lo, hi]}
 
 
 def markdown(table: dict[str, dict[str, Any]]) -> str:

@@ -20,7 +20,7 @@ What makes it a page a reader can check:
 Intervals are computed from what the evaluation folders store: Student t intervals
 from the per-run mean, SD and number of runs (paired over runs where the
 evaluation stored the paired differences), Wilson intervals for collision rates over
-states, and the bootstrap intervals ``compare_plants`` stores for Fig. 5.
+states, and the bias-corrected bootstrap intervals ``compare_plants`` stores for Fig. 5.
 """
 
 from __future__ import annotations
@@ -470,12 +470,20 @@ def claims(evals: dict[str, dict[str, Any]]) -> list[Claim]:
 
 
 def _fig5_interval(entry: Mapping[str, Any], key: str) -> Interval:
-    """The stored bootstrap interval of a Fig. 5 mean (unknown in older fig5.json)."""
+    """The bias-corrected Fig. 5 mean with its stored bootstrap interval.
+
+    ``KEY_corrected`` and ``KEY_ci95`` come from
+    :func:`~neuroflock.workflows.compare_plants.mean_abs_estimate`. Older fig5.json
+    files have no ``KEY_corrected`` (or no interval at all): their ``KEY_ci95`` was a
+    percentile interval of the upward-biased plug-in, which could miss its own estimate,
+    so it is not shown; the estimate is then the plug-in value and the bounds unknown.
+    """
     ci = entry.get(f"{key}_ci95")
     runs = entry.get("runs") if isinstance(entry.get("runs"), int) else None
+    corrected = entry.get(f"{key}_corrected")
+    if _finite(corrected) and isinstance(ci, list) and len(ci) == 2 and all(_finite(c) for c in ci):
+        return Interval(float(corrected), float(ci[0]), float(ci[1]), runs, "bootstrap over runs")
     value = float(entry[key]) if _finite(entry.get(key)) else NAN
-    if isinstance(ci, list) and len(ci) == 2 and all(_finite(c) for c in ci):
-        return Interval(value, float(ci[0]), float(ci[1]), runs, "bootstrap over runs")
     return Interval(value, NAN, NAN, runs, "bootstrap over runs")
 
 
@@ -497,17 +505,19 @@ def fig5_claim(table: dict[str, dict[str, Any]], runs: int | None = None) -> Cla
     if cmpc is None or not dncs:
         return None
     label, d = dncs[0]
-    ok = (
-        d["mean_abs_delta_d"] < cmpc["mean_abs_delta_d"]
-        and d["mean_abs_delta_vc"] < cmpc["mean_abs_delta_vc"]
-    )
     ivs = {
         (who, key): _fig5_interval(entry, key)
         for who, entry in (("dnc", d), ("cmpc", cmpc))
         for key in ("mean_abs_delta_d", "mean_abs_delta_vc")
     }
+    # The bias-corrected estimates where fig5.json has them (else the plug-in values).
+    ok = all(
+        ivs["dnc", k].value < ivs["cmpc", k].value
+        for k in ("mean_abs_delta_d", "mean_abs_delta_vc")
+    )
     settled = None
-    if all(iv.known for iv in ivs.values()):
+    known = all(iv.known for iv in ivs.values())
+    if known:
         below = [
             ivs["dnc", k].hi < ivs["cmpc", k].lo for k in ("mean_abs_delta_d", "mean_abs_delta_vc")
         ]
@@ -515,22 +525,24 @@ def fig5_claim(table: dict[str, dict[str, Any]], runs: int | None = None) -> Cla
             ivs["dnc", k].lo > ivs["cmpc", k].hi for k in ("mean_abs_delta_d", "mean_abs_delta_vc")
         ]
         settled = all(below) if ok else any(above)
-    if all(iv.known for iv in ivs.values()):
         interval = (
             f"mean |Delta D| {_bounds(ivs['dnc', 'mean_abs_delta_d'], _d4)} vs CMPC "
             f"{_bounds(ivs['cmpc', 'mean_abs_delta_d'], _d4)}, mean |Delta VC| "
             f"{_bounds(ivs['dnc', 'mean_abs_delta_vc'], _d5)} vs CMPC "
-            f"{_bounds(ivs['cmpc', 'mean_abs_delta_vc'], _d5)} (bootstrap over runs)"
+            f"{_bounds(ivs['cmpc', 'mean_abs_delta_vc'], _d5)} (bias-corrected, basic "
+            "bootstrap over runs)"
         )
     else:
-        interval = "not recorded (this fig5.json predates per-run intervals: rerun Fig. 5)"
+        interval = "not recorded (this fig5.json predates bias-corrected intervals: rerun Fig. 5)"
+    which = "bias-corrected " if known else ""
     n = ivs["dnc", "mean_abs_delta_d"].n or runs
     return Claim(
         f"Fig. 5: {label} on quadrotors stays closer to its point-mass flock than CMPC",
         ok,
-        f"mean |Delta D| {_d4(d['mean_abs_delta_d'])} vs CMPC {_d4(cmpc['mean_abs_delta_d'])}, "
-        f"mean |Delta VC| {_d5(d['mean_abs_delta_vc'])} vs CMPC "
-        f"{_d5(cmpc['mean_abs_delta_vc'])}",
+        f"{which}mean |Delta D| {_d4(ivs['dnc', 'mean_abs_delta_d'].value)} vs CMPC "
+        f"{_d4(ivs['cmpc', 'mean_abs_delta_d'].value)}, mean |Delta VC| "
+        f"{_d5(ivs['dnc', 'mean_abs_delta_vc'].value)} vs CMPC "
+        f"{_d5(ivs['cmpc', 'mean_abs_delta_vc'].value)}",
         interval,
         n,
         "runs per controller and plant, paired",
@@ -801,7 +813,7 @@ def _legend(cl: list[Claim]) -> str:
         "<li>Intervals: Student t from the per-run mean, SD and number of runs (paired over "
         "the shared initial states for differences between controllers); Wilson for "
         "collision rates per state (states of one run are correlated, so these are too "
-        "narrow); bootstrap over runs for Fig. 5.</li>"
+        "narrow); bias-corrected basic bootstrap over runs for Fig. 5.</li>"
         "</ul>"
     )
 
@@ -980,10 +992,13 @@ def _fig5_section(folder: Path, table: dict[str, dict[str, Any]]) -> str:
     rows = []
     for k, v in table.items():
         d, vc = _fig5_interval(v, "mean_abs_delta_d"), _fig5_interval(v, "mean_abs_delta_vc")
+        # The corrected estimate beside its interval (none for an older fig5.json).
+        cd = _d4(d.value) if d.known else "-"
+        cvc = _d5(vc.value) if vc.known else "-"
         rows.append(
             f"<tr><td>{_e(k)}</td><td>{_num(v.get('runs'))}</td>"
-            f"<td>{_d4(v['mean_abs_delta_d'])}</td><td>{_bounds(d, _d4)}</td>"
-            f"<td>{_d5(v['mean_abs_delta_vc'])}</td><td>{_bounds(vc, _d5)}</td>"
+            f"<td>{_d4(v['mean_abs_delta_d'])}</td><td>{cd}</td><td>{_bounds(d, _d4)}</td>"
+            f"<td>{_d5(v['mean_abs_delta_vc'])}</td><td>{cvc}</td><td>{_bounds(vc, _d5)}</td>"
             f"<td>{_digits(v['final_diameter_point'], 3)}</td>"
             f"<td>{_digits(v['final_diameter_quad'], 3)}</td><td>{v['ic_count_point']}</td>"
             f"<td>{v['ic_count_quad']}</td></tr>"
@@ -991,9 +1006,15 @@ def _fig5_section(folder: Path, table: dict[str, dict[str, Any]]) -> str:
     return _block(
         "Fig. 5: 3D point masses vs quadrotors (signed Delta D(t), Delta VC(t))",
         _img(folder / "fig5.png", "Fig. 5")
-        + "<table><tr><th>Controller</th><th>runs per plant</th><th>mean |Delta D|</th>"
-        "<th>95% CI</th><th>mean |Delta VC|</th><th>95% CI</th><th>D point</th>"
-        "<th>D quad</th><th>IC point</th><th>IC quad</th></tr>" + "".join(rows) + "</table>",
+        + "<table><tr><th>Controller</th><th>runs per plant</th><th>mean |Delta D| of the "
+        "curves</th><th>bias-corrected</th><th>95% CI</th><th>mean |Delta VC| of the "
+        "curves</th><th>bias-corrected</th><th>95% CI</th><th>D point</th>"
+        "<th>D quad</th><th>IC point</th><th>IC quad</th></tr>" + "".join(rows) + "</table>"
+        "<p>The mean over time of |Delta(t)| of the plotted curves is biased upward: where "
+        "the true difference is near zero, the noise of a mean over the runs alone makes "
+        "it positive. The bias-corrected value subtracts the bias the bootstrap over runs "
+        "measures; its 95% interval is the basic bootstrap interval, and the claim above "
+        "compares the corrected values.</p>",
     )
 
 
