@@ -384,6 +384,63 @@ def test_shipped_argument_marks_a_model_shipped(tmp_path):
     assert "shipped with the package as basic-dnn" in row and "trained in this run" not in row
 
 
+def _model_rows(page: str) -> dict[str, str]:
+    header = htmllib.unescape(re.search(r"<header.*?</header>", page, re.S).group(0))
+    rows = re.findall(r"<tr><td>(dnc-[^<]+)</td>(.*?)</tr>", header)
+    return {label: re.sub(r"<[^>]+>", " ", rest) for label, rest in rows}
+
+
+def test_header_origin_is_checked_not_assumed(tmp_path):
+    """The 3D model of Fig. 5 is found from what the folder records and shows as
+    shipped; a model outside the report's folder is not 'trained in this run'; a
+    damaged model.json is 'unreadable', not 'not found', and its origin unknown."""
+    folders = _synthetic(tmp_path)
+    # Fig. 5 of a shipped 3D model kept outside the report's folder (no config.toml per
+    # controller there): reproduce's stage.json names it.
+    ship3d = tmp_path.parent / f"{tmp_path.name}-pkg" / "basic3d-dnn"
+    ship3d.mkdir(parents=True)
+    (ship3d / "model.json").write_text(json.dumps({"provenance": {"shipped_as": "basic3d-dnn"}}))
+    fig5 = tmp_path / "eval" / "fig5"
+    fig5.mkdir()
+    entry = {
+        "mean_abs_delta_d": 0.1,
+        "mean_abs_delta_vc": 0.01,
+        "final_diameter_point": 14.0,
+        "final_diameter_quad": 14.1,
+        "ic_count_point": 0,
+        "ic_count_quad": 0,
+    }
+    table = {"cmpc": entry, "dnc-basic3d-dnn": entry}
+    (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
+    spec = {"spec": {"controllers": ["cmpc", f"dnc:{ship3d}"], "config": {}}}
+    (fig5 / "stage.json").write_text(json.dumps(spec))
+    # The collision DNN: a readable model.json outside the report's folder, not shipped.
+    other = tmp_path.parent / f"{tmp_path.name}-other" / "collision-dnn"
+    other.mkdir(parents=True)
+    (other / "model.json").write_text(json.dumps({"provenance": {"command": "x"}}))
+    rows = _model_rows(
+        write_report(
+            tmp_path, {**folders, "fig5": fig5}, profile="t", models={"collision-dnn": other}
+        ).read_text()
+    )
+    assert "shipped with the package as basic3d-dnn" in rows["dnc-basic3d-dnn"]
+    assert "not found" not in rows["dnc-basic3d-dnn"]
+    col = rows["dnc-collision-dnn"]
+    assert "neither shipped nor trained in this run" in col and str(other) in col
+    # The same model in the report's folder, its model.json damaged.
+    mine = tmp_path / "models" / "collision-dnn" / "model"
+    mine.mkdir(parents=True)
+    (mine / "model.json").write_text('{"provenance": ')
+    rows = _model_rows(write_report(tmp_path, folders, profile="t").read_text())
+    col = rows["dnc-collision-dnn"]
+    assert "model.json unreadable (JSONDecodeError" in col and "not found" not in col
+    assert "origin unknown" in col and "trained in this run" not in col
+    # Not found at all (the synthetic collision DNN without a folder): origin unknown.
+    shutil.rmtree(tmp_path / "models" / "collision-dnn")
+    col = _model_rows(write_report(tmp_path, folders, profile="t").read_text())["dnc-collision-dnn"]
+    assert "model.json not found" in col and "origin unknown" in col
+
+
 def test_claim_lines_give_n_and_a_95_interval(synthetic):
     from scipy.stats import t
 

@@ -41,7 +41,7 @@ class PlantComparison:
     time: np.ndarray
     delta_d: dict[str, np.ndarray]
     delta_vc: dict[str, np.ndarray]
-    table: dict[str, dict[str, float]]
+    table: dict[str, dict[str, Any]]
 
 
 def deltas(point: Result, quad: Result) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +110,7 @@ def compare_plants(
     time = None
     delta_d: dict[str, np.ndarray] = {}
     delta_vc: dict[str, np.ndarray] = {}
-    table: dict[str, dict[str, float]] = {}
+    table: dict[str, dict[str, Any]] = {}
     for spec in specs:
         results = {}
         for kind in ("point", "quadrotor"):
@@ -129,6 +129,8 @@ def compare_plants(
         delta_d[spec.label], delta_vc[spec.label] = dd, dvc
         cp, cq = results["point"].metrics.curves, results["quadrotor"].metrics.curves
         table[spec.label] = {
+            # The model folder as given (the report's header reads its provenance).
+            **({"model": spec.model} if spec.model else {}),
             "mean_abs_delta_d": float(np.nanmean(np.abs(dd))),
             "mean_abs_delta_vc": float(np.nanmean(np.abs(dvc))),
             # Added keys (older fig5.json files lack them): the runs behind each mean

@@ -581,6 +581,11 @@ class ModelInfo:
     meta: dict[str, Any] | None
     shipped_as: str | None
     evaluations: tuple[str, ...]
+    meta_error: str = ""
+    """Why ``meta`` is None: ``not found`` or ``unreadable (...)``."""
+    in_root: bool = False
+    """Whether the model folder lies inside the report's folder (trained by this
+    reproduce run, e.g. ``ROOT/models/NAME/model``)."""
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -603,14 +608,19 @@ def _norm_label(key: str) -> str:
 
 
 def _model_folder(
-    label: str, root: Path, folders: list[Path], given: Mapping[str, str | Path]
+    label: str,
+    root: Path,
+    folders: list[Path],
+    given: Mapping[str, str | Path],
+    recorded: list[str] = (),  # type: ignore[assignment]
 ) -> Path | None:
-    """The model folder of DNC ``label``: given, else from the evaluations' configs."""
+    """The model folder of DNC ``label``: given, else from the evaluations' configs or
+    ``recorded`` model strings (Fig. 5's ``fig5.json``), else ``root/models/NAME``."""
     if label in given:
         return Path(given[label])
+    strings = [_read_toml(folder / label / "config.toml").get("model") for folder in folders]
     candidates: list[Path] = []
-    for folder in folders:
-        model = _read_toml(folder / label / "config.toml").get("model")
+    for model in [*strings, *recorded]:
         if isinstance(model, str) and model:
             p = Path(model)
             candidates += [p] if p.is_absolute() else [p, root / p]
@@ -621,6 +631,33 @@ def _model_folder(
         if (c / "model.json").is_file():
             return c
     return candidates[0] if candidates else None
+
+
+def _read_model_json(folder: Path | None) -> tuple[dict[str, Any] | None, str]:
+    """``(model.json as a dict, '')`` or ``(None, why)``: not found, or unreadable with
+    the parser's reason (a damaged file is not a missing one)."""
+    if folder is None:
+        return None, "not found"
+    path = folder / "model.json"
+    if not path.is_file():
+        return None, "not found"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        return None, f"unreadable ({type(exc).__name__}: {exc})"
+    if not isinstance(doc, dict):
+        return None, f"unreadable (a JSON {type(doc).__name__}, not an object)"
+    return doc, ""
+
+
+def _inside(folder: Path | None, root: Path) -> bool:
+    if folder is None:
+        return False
+    try:
+        folder.resolve().relative_to(root.resolve())
+    except (ValueError, OSError):
+        return False
+    return True
 
 
 def _shipped_name(folder: Path | None) -> str | None:
@@ -640,11 +677,14 @@ def model_infos(
     labels: Mapping[str, list[str]],
     models: Mapping[str, str | Path],
     shipped: Mapping[str, str],
+    recorded: Mapping[str, list[str]] | None = None,
 ) -> list[ModelInfo]:
     """Every DNC of ``labels`` (evaluation key -> controller labels) with its model.json.
 
     Shipped, in this order of precedence: named in ``shipped``, ``provenance.shipped_as``
-    in model.json, or a folder inside the package's shipped models.
+    in model.json, or a folder inside the package's shipped models. ``recorded``: DNC
+    label -> model strings an evaluation without per-controller configs recorded
+    (Fig. 5).
     """
     given = {_norm_label(k): v for k, v in models.items()}
     ship = {_norm_label(k): v for k, v in shipped.items()}
@@ -657,12 +697,22 @@ def model_infos(
     out = []
     for label, keys in where.items():
         evals = [folders[k] for k in keys if k in folders]
-        folder = _model_folder(label, root, evals, given)
-        meta = _read_json(folder / "model.json") if folder is not None else None
+        folder = _model_folder(label, root, evals, given, (recorded or {}).get(label, []))
+        meta, error = _read_model_json(folder)
         prov = (meta or {}).get("provenance")
         prov = prov if isinstance(prov, dict) else {}
         name = ship.get(label) or prov.get("shipped_as") or _shipped_name(folder)
-        out.append(ModelInfo(label, folder, meta, str(name) if name else None, tuple(keys)))
+        out.append(
+            ModelInfo(
+                label,
+                folder,
+                meta,
+                str(name) if name else None,
+                tuple(keys),
+                error,
+                _inside(folder, root),
+            )
+        )
     return out
 
 
@@ -670,7 +720,8 @@ def _provenance_html(info: ModelInfo) -> str:
     """What model.json says about where a model came from, field by field."""
     if info.meta is None:
         where = f" at {info.folder}" if info.folder is not None else ""
-        return f"<em>model.json not found{_e(where)}: provenance unknown</em>"
+        why = info.meta_error or "not found"
+        return f"<em>model.json {_e(why)}{_e(where)}: provenance unknown</em>"
     prov = info.meta.get("provenance")
     items: list[tuple[str, str]] = []
     if isinstance(prov, dict):
@@ -706,9 +757,16 @@ def _provenance_html(info: ModelInfo) -> str:
 
 
 def _origin(info: ModelInfo) -> str:
+    """Where a model came from, as far as its folder and model.json show it."""
     if info.shipped_as:
         return f"shipped with the package as {_e(info.shipped_as)}"
-    return "trained in this run"
+    if info.meta is None:
+        # No readable model.json: neither shipped nor trained here can be told.
+        return "origin unknown"
+    if info.in_root:
+        return "trained in this run"
+    where = f" ({info.folder})" if info.folder is not None else ""
+    return f"neither shipped nor trained in this run: a model from elsewhere{_e(where)}"
 
 
 def _models_table(infos: list[ModelInfo]) -> str:
@@ -781,6 +839,27 @@ def _evaluations_table(
         "seed s is drawn from <code>default_rng([s, i])</code>. Training data use another "
         "seed (see each model's provenance), so no evaluation state was seen in training.</p>"
     )
+
+
+def _fig5_models(folder: Path | None, table: Mapping[str, Any]) -> dict[str, list[str]]:
+    """DNC label -> the model strings a Fig. 5 folder records: ``model`` in each
+    fig5.json row, else reproduce's ``stage.json`` controllers (``dnc:PATH``)."""
+    if folder is None:
+        return {}
+    out: dict[str, list[str]] = {}
+    for label, entry in table.items():
+        model = entry.get("model") if isinstance(entry, Mapping) else None
+        if isinstance(model, str) and model:
+            out.setdefault(label, []).append(model)
+    spec = (_read_json(folder / "stage.json") or {}).get("spec")
+    specs = spec.get("controllers") if isinstance(spec, dict) else None
+    for c in specs if isinstance(specs, list) else []:
+        if isinstance(c, str) and c.startswith("dnc:") and ENSEMBLE_SEP not in c:
+            model = Path(c[len("dnc:") :])
+            # The label rule of evaluate.ControllerSpec: reproduce keeps NAME/model.
+            name = model.parent.name if model.name == "model" else model.name
+            out.setdefault(f"dnc-{name}", []).append(str(model))
+    return out
 
 
 def _fig5_config(folder: Path) -> dict[str, Any]:
@@ -1106,7 +1185,9 @@ def write_report(
         head_folders["chain"] = chain
         head_loaded["chain"] = load_evaluation(chain)
         labels["chain"] = list(head_loaded["chain"]["rows"])
-    infos = model_infos(root, head_folders, labels, models or {}, shipped or {})
+    infos = model_infos(
+        root, head_folders, labels, models or {}, shipped or {}, _fig5_models(fig5, fig5_table)
+    )
     parts = [_header(profile, infos, head_folders, head_loaded, fig5, cl)]
 
     claim_list = "".join(_claim_item(c) for c in cl)

@@ -791,6 +791,11 @@ def _reproduce(
             + "."
         )
     notes.append(clock.summary())
+    # Every model's folder and, for the shipped ones, their name: the header states
+    # each model's origin from these, not from where it guesses a folder to be.
+    every = [*(m for ms in models.values() for m in ms), model3d, chain_model]
+    given = {_model_name(m): m for m in every if m is not None}
+    ships = {m.name: m.name for ms in shipped.values() for m in ms}
     return write_report(
         root,
         evals,
@@ -799,8 +804,16 @@ def _reproduce(
         timing_rows=timings,
         sizes_rows=sizes_rows,
         sizes_plot=sizes_plot,
+        models=given,
+        shipped=ships,
         chain=chain,
     )
+
+
+def _model_name(model: Path) -> str:
+    """The name of a model folder as its DNC label has it (``models/NAME/model`` or
+    ``NAME``), see :class:`~neuroflock.workflows.evaluate.ControllerSpec`."""
+    return model.parent.name if model.name == "model" else model.name
 
 
 def _evaluate_stage(
