@@ -326,3 +326,22 @@ def test_bad_settings_are_config_errors(tmp_path):
         generate(few, tmp_path / "d", progress=False)
     assert main([*ARGV, "--controller", "dmpc", "--out", str(tmp_path / "d")]) == 2
     assert not (tmp_path / "d").exists()
+
+
+def test_a_failed_fingerprint_is_said_and_recorded(reference, monkeypatch, capsys):
+    """A store whose fingerprint cannot be computed: a warning names the store and the
+    reason, which the dataset's meta and a model's provenance keep (was: None, unsaid)."""
+    from neuroflock.workflows.train import TrainConfig, provenance
+
+    def broken(self):
+        raise OSError("marker unreadable")
+
+    monkeypatch.setattr(ds_mod.Dataset, "fingerprint", broken)
+    ds = open_dataset(reference)
+    err = capsys.readouterr().err
+    assert f"cannot fingerprint {reference}" in err and "marker unreadable" in err
+    assert ds.meta["fingerprint"] is None
+    assert ds.meta["fingerprint_error"] == "OSError: marker unreadable"
+    prov = provenance(ds.meta, TrainConfig(), 1.0)
+    assert prov["dataset_fingerprint"] is None
+    assert prov["dataset_fingerprint_error"] == "OSError: marker unreadable"

@@ -260,9 +260,13 @@ def _synthetic(root: Path, *, animate: bool = True) -> dict[str, Path]:
     return {"basic": basic, "collision": collision, "obstacles": obstacles, "obstacles_m10": m10}
 
 
+QUICK_NOTE = "A model trained in this run is not expected to meet the paper's claims."
+"""A stand-in for the quick profile's description (reproduce reads the real one)."""
+
+
 @pytest.fixture()
 def synthetic(tmp_path) -> tuple[Path, str]:
-    index = write_report(tmp_path, _synthetic(tmp_path), profile="quick")
+    index = write_report(tmp_path, _synthetic(tmp_path), profile="quick", description=QUICK_NOTE)
     return index, index.read_text()
 
 
@@ -349,7 +353,7 @@ def test_header_says_profile_models_origin_runs_and_verdicts(synthetic):
     header = htmllib.unescape(re.search(r"<header.*?</header>", page, re.S).group(0))
     assert page.index("<header") < page.index('<section id="claims"')
     assert "quick profile" in header
-    assert "not expected to meet the paper's claims" in header  # the quick profile's caveat
+    assert QUICK_NOTE in header  # the profile's own description, as given
     models = re.findall(r"<tr><td>(dnc-[^<]+)</td>(.*?)</tr>", header)
     by_label = {label: re.sub(r"<[^>]+>", " ", rest) for label, rest in models}
     assert set(by_label) == {"dnc-basic-dnn", "dnc-collision-dnn", "dnc-obstacles-dnn"}
@@ -439,6 +443,60 @@ def test_header_origin_is_checked_not_assumed(tmp_path):
     shutil.rmtree(tmp_path / "models" / "collision-dnn")
     col = _model_rows(write_report(tmp_path, folders, profile="t").read_text())["dnc-collision-dnn"]
     assert "model.json not found" in col and "origin unknown" in col
+
+
+def test_header_says_why_a_model_has_no_dataset_fingerprint(tmp_path):
+    folders = _synthetic(tmp_path)
+    meta = tmp_path / "elsewhere" / "obstacles-dnn" / "model.json"
+    doc = json.loads(meta.read_text())
+    doc["provenance"].update(dataset_fingerprint=None, dataset_fingerprint_error="OSError: x")
+    meta.write_text(json.dumps(doc))
+    row = _model_rows(write_report(tmp_path, folders, profile="t").read_text())
+    assert (
+        "dataset fingerprint: none (the dataset could not be fingerprinted: OSError: x)"
+        in (row["dnc-obstacles-dnn"])
+    )
+
+
+def _chain(root: Path, **row) -> Path:
+    """A chain-check evaluation of ``root/models/chain-basic-dnn`` (model.json with a
+    first fit's history and two DAgger rounds)."""
+    model = root / "models" / "chain-basic-dnn" / "model"
+    model.mkdir(parents=True)
+    meta = {
+        "history": [[1, 9.9, 12.6, 1.0], [2, 9.6, 12.4, 1.0], [3, 9.7, 12.5, 1.0]],
+        "dagger": [{"round": 1, "on_policy_mse": 0.87}, {"round": 2, "on_policy_mse": 0.35}],
+    }
+    (model / "model.json").write_text(json.dumps(meta))
+    label = "dnc-chain-basic-dnn"
+    return _evaluation(
+        root / "eval" / "chain",
+        {label: _row(label, "basic", 0.0, 1.0, 0.02, 0.01, **row)},
+        {},
+        {label: model},
+        {},
+    )
+
+
+def test_chain_check_states_what_it_proves(tmp_path):
+    """A broken chain flock is said to be one (no flight figure reads as a product
+    claim); one that flocks is said to; the loss drop is read from model.json."""
+    folders = _synthetic(tmp_path)
+    broken = _chain(tmp_path, final_diameter_mean=60.7, ic=3101, components_final_mean=4.7)
+    page = write_report(tmp_path, folders, profile="quick", chain=broken).read_text()
+    section = htmllib.unescape(re.search(r'<section id="chain">.*?</section>', page).group(0))
+    assert "not a quality claim" in section
+    assert "NO</span> It does not flock on 10 runs" in section and "3101 colliding" in section
+    assert "YES</span> The chain ran end to end" in section
+    assert "YES</span> Its training loss fell" in section and "0.87 in round 1 -> 0.35" in section
+    # The chain's verdicts are no claims of the paper: the count is unchanged.
+    assert "<strong>3 of 5 claims PASS</strong>" in page
+    shutil.rmtree(tmp_path / "eval" / "chain")
+    shutil.rmtree(tmp_path / "models" / "chain-basic-dnn")
+    good = _chain(tmp_path, final_diameter_mean=25.4, ic=0, components_final_mean=1.0)
+    page = write_report(tmp_path, folders, profile="quick", chain=good).read_text()
+    section = htmllib.unescape(re.search(r'<section id="chain">.*?</section>', page).group(0))
+    assert "YES</span> It flocks on 10 runs" in section and "0 colliding states" in section
 
 
 def test_claim_lines_give_n_and_a_95_interval(synthetic):

@@ -276,3 +276,50 @@ def test_seed_ensembles_join_each_models_seeds():
     assert parse_controllers(f"dnc:{dnn}")[0].label == (
         "dnc-basic-dnn-s0+basic-dnn-s1+basic-dnn-s2"
     )
+
+
+def test_a_damaged_stage_marker_is_said_and_the_stage_reruns(tmp_path):
+    stage, said = tmp_path / "stage", []
+    run_stage(stage, {"a": 1}, lambda f: (f / "out.txt").write_text("1"), said.append)
+    (stage / "stage.json").write_text('{"hash": ')
+    ran = run_stage(stage, {"a": 1}, lambda f: (f / "again.txt").write_text("2"), said.append)
+    assert ran and (stage / "again.txt").exists() and not (stage / "out.txt").exists()
+    assert any("stage.json unreadable (JSONDecodeError" in m for m in said)
+
+
+def test_training_time_note_names_unreadable_files(tmp_path):
+    models = tmp_path / "models"
+    for name, marker, meta in (
+        ("a-dnn", {"seconds": 60.0}, {"provenance": {"training_wall_seconds": 120.0}}),
+        ("b-dnn", "{broken", {}),
+        ("c-dnn", {"seconds": 30.0}, "{broken"),
+    ):
+        (models / name / "model").mkdir(parents=True)
+        text = marker if isinstance(marker, str) else json.dumps(marker)
+        (models / name / "stage.json").write_text(text)
+        (models / name / "model" / "model.json").write_text(
+            meta if isinstance(meta, str) else json.dumps(meta)
+        )
+    times, unread = rep._training_times(models)
+    assert times == [("a-dnn", 120.0), ("c-dnn", 30.0)]
+    (b, c) = unread
+    assert b.startswith("b-dnn: training time unknown") and "stage.json unreadable" in b
+    assert c.startswith("c-dnn: the stage's 0.5 min shown") and "model.json unreadable" in c
+
+
+def test_profile_notes_come_from_the_profile():
+    """The header's sentence on a profile is read from it: its own description and
+    its numbers (was: constants in report.py, and a docstring's '10 runs')."""
+    import re
+
+    quick = PROFILES["quick"]
+    assert all(p.description for p in PROFILES.values())
+    moved = dataclasses.replace(quick, eval_runs=37, dnn_dagger_rounds=9, description="Hello.")
+    text = rep.profile_summary(moved)
+    assert text.startswith("Hello.") and "37 runs x 100 time units" in text
+    assert "9 DAgger rounds of" in text
+    assert f"{quick.eval_runs} runs x" in rep.profile_summary(quick)
+    # The module's own account of the quick profile quotes no stale count.
+    for n in re.findall(r"(\d+) runs per controller", rep.__doc__ or ""):
+        assert int(n) == quick.eval_runs
+    assert "about 10 minutes" not in (rep.__doc__ or "")

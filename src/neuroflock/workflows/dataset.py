@@ -1122,12 +1122,22 @@ class Dataset:
             _warn_no_records(self.path)
         # Recorded by training as the data's identity (model.json provenance). It is
         # provenance, not a check: a damaged marker or record leaves it None, and the
-        # reads that need those bytes name the damage (verify, chunk reads).
+        # reads that need those bytes name the damage (verify, chunk reads). Why it is
+        # None is said (a warning) and kept (``fingerprint_error``, which training
+        # records beside it): a missing fingerprint is never a silent one.
+        extra: dict[str, Any] = {}
         try:
             fingerprint: str | None = self.fingerprint()
-        except Exception:
+        except Exception as exc:  # any damage: the reads that need the bytes raise
             fingerprint = None
-        self.meta = {**meta, "fingerprint": fingerprint}
+            extra["fingerprint_error"] = f"{type(exc).__name__}: {exc}"
+            print(
+                f"neuroflock: warning: cannot fingerprint {path} "
+                f"({extra['fingerprint_error']}): a model trained on it records no "
+                "dataset fingerprint; `neuroflock dataset info STORE --verify` names the damage",
+                file=sys.stderr,
+            )
+        self.meta = {**meta, "fingerprint": fingerprint, **extra}
 
     def _check_file(self, name: str, chunk: int) -> None:
         """FileFormatError unless ``name``'s file of ``chunk`` is safe to decode."""

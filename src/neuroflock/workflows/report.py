@@ -52,17 +52,6 @@ Z95 = 1.959963984540054
 """The standard normal quantile of 97.5% (two-sided 95% intervals)."""
 REFERENCES = {"basic": "CMPC", "collision": "DMPC"}
 """Per evaluation, the controller its claim compares the DNCs with (Tables I and II)."""
-PROFILE_NOTES = {
-    "quick": (
-        "The quick profile evaluates the models that ship with neuroflock (trained on "
-        "the paper profile) beside CMPC, DMPC and Reynolds on 20 fresh runs per "
-        "controller of the evaluation seed, at the paper's 100 time units; a model "
-        "marked 'trained in this run' comes from the profile's small budgets (a "
-        "scenario with no shipped model, and the chain check) and is not expected to "
-        "meet the paper's claims."
-    ),
-    "paper": "The paper profile runs the paper's sizes (Sec. IV and V).",
-}
 
 
 def paper_name(label: str) -> str:
@@ -734,7 +723,7 @@ def _provenance_html(info: ModelInfo) -> str:
                 "training seeds",
                 _e(", ".join(map(str, seeds)) if isinstance(seeds, list) else seeds or ""),
             ),
-            ("dataset fingerprint", _e(prov.get("dataset_fingerprint", ""))),
+            ("dataset fingerprint", _e(_fingerprint_text(prov))),
             ("git commit", _e(prov.get("git_commit", ""))),
             ("training wall time", f"{wall / 60:.1f} min" if _finite(wall) else ""),
         ]
@@ -754,6 +743,17 @@ def _provenance_html(info: ModelInfo) -> str:
             ("DAgger rounds", _e(len(dagger) if isinstance(dagger, list) else 0)),
         ]
     return "<br>".join(f"{_e(k)}: {v}" for k, v in items)
+
+
+def _fingerprint_text(prov: Mapping[str, Any]) -> str:
+    """The dataset fingerprint of a provenance, or why there is none ('' if the
+    provenance has no such field)."""
+    fp, why = prov.get("dataset_fingerprint"), prov.get("dataset_fingerprint_error")
+    if fp:
+        return str(fp)
+    if why:
+        return f"none (the dataset could not be fingerprinted: {why})"
+    return "none recorded" if "dataset_fingerprint" in prov else ""
 
 
 def _origin(info: ModelInfo) -> str:
@@ -899,6 +899,7 @@ def _legend(cl: list[Claim]) -> str:
 
 def _header(
     profile: str,
+    description: str,
     infos: list[ModelInfo],
     folders: Mapping[str, Path],
     loaded: Mapping[str, dict[str, Any]],
@@ -906,7 +907,7 @@ def _header(
     cl: list[Claim],
 ) -> str:
     intro = (
-        f"<p>Profile <strong>{_e(profile)}</strong>. {_e(PROFILE_NOTES.get(profile, ''))} "
+        f"<p>Profile <strong>{_e(profile)}</strong>. {_e(description)} "
         f"neuroflock {_e(__version__)}. Every number below is recomputed from this run's "
         "stored trajectories; the paper's numbers are from its Tables I-III.</p>"
     )
@@ -1131,6 +1132,7 @@ def write_report(
     evals: Mapping[str, Path],
     *,
     profile: str,
+    description: str = "",
     notes: list[str] | None = None,
     timing_rows: list[dict[str, Any]] | None = None,
     sizes_rows: list[dict[str, Any]] | None = None,
@@ -1149,6 +1151,8 @@ def write_report(
         :func:`~neuroflock.workflows.evaluate.evaluate`; ``fig5`` -> a folder of
         :func:`~neuroflock.workflows.compare_plants.compare_plants`.
       profile: the profile's name, shown in the header.
+      description: what the profile runs, from the profile itself
+        (:func:`~neuroflock.workflows.reproduce.profile_summary`), shown after its name.
       notes: lines of the Notes section.
       timing_rows: ``{"label", "step_ms"}`` rows of the timing table.
       sizes_rows: rows of the flock-size sweep.
@@ -1188,7 +1192,7 @@ def write_report(
     infos = model_infos(
         root, head_folders, labels, models or {}, shipped or {}, _fig5_models(fig5, fig5_table)
     )
-    parts = [_header(profile, infos, head_folders, head_loaded, fig5, cl)]
+    parts = [_header(profile, description, infos, head_folders, head_loaded, fig5, cl)]
 
     claim_list = "".join(_claim_item(c) for c in cl)
     parts.append(
@@ -1208,13 +1212,12 @@ def write_report(
         )
     parts.append(_section("tables", "Tables", tables))
     if chain is not None:
+        chain_info = next((i for i in infos if "chain" in i.evaluations), None)
         parts.append(
             _section(
                 "chain",
                 "Chain check: a model trained in this run",
-                "<p>A small basic DNN trained end to end here (CMPC data, fit, DAgger) on the "
-                "profile's small budgets, to show that the chain runs on this machine. It "
-                "is not one of the models the paper's claims above are judged on.</p>"
+                chain_summary(head_loaded["chain"], chain_info)
                 + _flocking_table("chain", head_loaded["chain"], "Chain check, basic flocking"),
             )
         )
@@ -1250,6 +1253,100 @@ def write_report(
     )
     write_text(root / "index.html", page)
     return root / "index.html"
+
+
+def _loss_fell(meta: Mapping[str, Any] | None) -> tuple[bool | None, str]:
+    """Whether a model's training loss fell, from its model.json: the first fit's
+    validation loss (first epoch vs best) and DAgger's on-policy MSE (first round vs
+    last). ``(None, why)`` when model.json records neither."""
+    if not meta:
+        return None, "model.json unreadable or not found"
+    said, fell = [], []
+    hist = meta.get("history")
+    # history rows: [epoch, train loss, validation loss, seconds]
+    vals = (
+        [h[2] for h in hist if isinstance(h, list) and len(h) > 2 and _finite(h[2])]
+        if (isinstance(hist, list))
+        else []
+    )
+    if len(vals) >= 2:
+        fell.append(min(vals) < vals[0])
+        said.append(f"first fit: validation loss {vals[0]:.4g} -> best {min(vals):.4g}")
+    rounds = meta.get("dagger")
+    mses = (
+        [r.get("on_policy_mse") for r in rounds if isinstance(r, dict)]
+        if (isinstance(rounds, list))
+        else []
+    )
+    mses = [m for m in mses if _finite(m)]
+    if len(mses) >= 2:
+        fell.append(mses[-1] < mses[0])
+        said.append(
+            f"DAgger: on-policy MSE {mses[0]:.4g} in round 1 -> {mses[-1]:.4g} in round {len(mses)}"
+        )
+    if not fell:
+        return None, "model.json records no loss history"
+    return all(fell), "; ".join(said)
+
+
+def chain_summary(ev: Mapping[str, Any], info: ModelInfo | None) -> str:
+    """What the chain check shows, each part checked: the chain ran and gave a model
+    (its model.json readable), its losses fell, and whether it flocks (every run ended
+    in one connected group without a colliding state). The flight figures below are
+    no quality claim: the claims above are judged on the other models."""
+    rows = ev.get("rows") or {}
+    label, row = next(iter(rows.items()), ("-", {}))
+    loaded = info is not None and info.meta is not None
+    fell, how = _loss_fell(info.meta if info is not None else None)
+    comps, ic = row.get("components_final_mean"), row.get("ic_count")
+    flocks = _finite(comps) and not fragmented(row) and ic == 0
+    runs = row.get("runs")
+    items = [
+        (
+            "The chain ran end to end on this machine: CMPC data, a fit and DAgger rounds "
+            f"gave {label}, "
+            + (
+                "whose model.json was read back and which flew the evaluation runs."
+                if loaded
+                else f"but its model.json is {info.meta_error if info else 'not found'}."
+            ),
+            loaded,
+        ),
+        (
+            (
+                "Its training loss fell"
+                if fell
+                else ("Its training loss did not fall" if fell is False else "Loss history")
+            )
+            + f": {how}.",
+            fell,
+        ),
+        (
+            f"{'It flocks' if flocks else 'It does not flock'} on {_num(runs)} runs of the "
+            f"evaluation seed: {_num(comps)} connected groups at the end on average, "
+            f"{_num(ic)} colliding states, final diameter "
+            f"{_num(row.get('final_diameter_mean'))}"
+            + (
+                "."
+                if flocks
+                else " (the chain runs; this small model is no evidence of "
+                "what the trained models above do)."
+            ),
+            flocks,
+        ),
+    ]
+    lis = "".join(
+        f'<li class="chain-check"><span class="{"pass" if ok else "fail"}">'
+        f"{'YES' if ok else ('NO' if ok is False else 'UNKNOWN')}</span> {_e(text)}</li>"
+        for text, ok in items
+    )
+    return (
+        "<p>A small basic DNN trained end to end here on the profile's small budgets. "
+        "This check shows that the chain runs, nothing more: its flight figures are "
+        "<strong>not a quality claim</strong>, and it is not one of the models the "
+        "paper's claims above are judged on.</p>"
+        f"<ul>{lis}</ul>"
+    )
 
 
 def _paper_ms(label: str) -> str:

@@ -15,9 +15,11 @@ stage after a kill):
 
 The evaluation configs are package data, ``neuroflock/configs/paper/*.toml`` (one per
 table/figure); a profile, ``neuroflock/configs/profiles/NAME.toml``, chooses the
-evaluations and scales them: ``quick`` (10 runs per controller, shorter data and
-training budgets; about 10 minutes on 2 cores) or ``paper`` (the paper's sizes). Both
-are read through :mod:`importlib.resources`, so they work from an installed wheel.
+evaluations and scales them: ``quick`` (the shipped models on fewer evaluation runs,
+and a chain check trained at small budgets) or ``paper`` (the paper's sizes, every
+model trained); each file states its numbers, and the report's header repeats them
+from the loaded profile (:func:`profile_summary`). Both are read through
+:mod:`importlib.resources`, so they work from an installed wheel.
 """
 
 from __future__ import annotations
@@ -90,6 +92,9 @@ class Profile:
     """
 
     name: str
+    description: str
+    """What the profile runs and what its results mean, in words (the report's header
+    adds the numbers, :func:`profile_summary`)."""
     scenarios: tuple[str, ...]
     """Scenarios trained and evaluated, in order (generalisation follows its scenario)."""
     evaluations: dict[str, tuple[str, str]]
@@ -292,14 +297,14 @@ def run_stage(
     h = _hash(spec)
     base = _hash({k: v for k, v in spec.items() if k not in resumable})
     if marker.exists():
-        done = json.loads(marker.read_text())
+        done = _read_marker(marker, log)
         if done.get("hash") == h:
             log(f"skip {folder.name}: done with the same config")
             return False
         if done.get("base") != base:
             shutil.rmtree(folder)
     started = folder / "stage-started.json"
-    if started.exists() and json.loads(started.read_text()).get("base") != base:
+    if started.exists() and _read_marker(started, log).get("base") != base:
         shutil.rmtree(folder)
     folder.mkdir(parents=True, exist_ok=True)
     write_json(started, {"hash": h, "base": base})
@@ -316,6 +321,20 @@ def run_stage(
         },
     )
     return True
+
+
+def _read_marker(path: Path, log: Callable[[str], None]) -> dict[str, Any]:
+    """A stage marker's content; {} (the stage reruns from scratch) when it cannot be
+    read, and ``log`` says so: a damaged marker is never taken as done in silence."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        log(f"{path} unreadable ({type(exc).__name__}: {exc}): the stage runs again")
+        return {}
+    if not isinstance(doc, dict):
+        log(f"{path} unreadable (a JSON {type(doc).__name__}): the stage runs again")
+        return {}
+    return doc
 
 
 class Stages:
@@ -782,7 +801,7 @@ def _reproduce(
         "Step times: median wall-clock ms of one jitted control step for one flock on this "
         "machine; the paper's are mean CPU ms on theirs."
     )
-    trained = _training_times(root / "models")
+    trained, unread = _training_times(root / "models")
     if trained:
         notes.append(
             f"Training wall time per model (data labelling and DAgger included; {workers} "
@@ -790,6 +809,7 @@ def _reproduce(
             + ", ".join(f"{name} {sec / 60:.1f} min" for name, sec in trained)
             + "."
         )
+    notes += [f"Training time: {line}." for line in unread]
     notes.append(clock.summary())
     # Every model's folder and, for the shipped ones, their name: the header states
     # each model's origin from these, not from where it guesses a folder to be.
@@ -800,6 +820,7 @@ def _reproduce(
         root,
         evals,
         profile=profile.name,
+        description=profile_summary(profile),
         notes=notes,
         timing_rows=timings,
         sizes_rows=sizes_rows,
@@ -808,6 +829,31 @@ def _reproduce(
         shipped=ships,
         chain=chain,
     )
+
+
+def profile_summary(profile: Profile) -> str:
+    """The report header's sentence on ``profile``: its own description, then the
+    numbers it runs, read from its fields (never a copy that can fall behind)."""
+    trained = (
+        "shipped (a scenario with no shipped model trains its own at the profile's budgets)"
+        if profile.shipped
+        else "models trained in this run"
+    )
+    parts = [
+        profile.description.strip(),
+        f"Learned controllers: {trained}; evaluation {profile.eval_runs} runs x "
+        f"{profile.eval_time:g} time units per controller (seed 0), Fig. 5 "
+        f"{profile.fig5_runs} runs per plant.",
+    ]
+    if profile.chain_check:
+        _, epochs, rounds, retrain = profile.budget("dnn", "basic")
+        parts.append(
+            f"Chain check: a basic DNN trained here on {profile.data_runs} CMPC runs x "
+            f"{profile.data_time:g} time units ({epochs} epochs, then {rounds} DAgger rounds "
+            f"of {profile.dagger_runs} flocks, {retrain} epochs each), flown on {CHAIN_RUNS} "
+            "runs."
+        )
+    return " ".join(p for p in parts if p)
 
 
 def _model_name(model: Path) -> str:
@@ -898,25 +944,41 @@ def planned_stages(
     return n
 
 
-def _training_times(models: Path) -> list[tuple[str, float]]:
-    """(model name, training wall seconds) for every finished model stage.
+def _training_times(models: Path) -> tuple[list[tuple[str, float]], list[str]]:
+    """(model name, training wall seconds) for every finished model stage, and a line
+    per file that could not be read (for the report's notes: none is skipped unsaid).
 
     The seconds recorded in the model's provenance (its first fit plus every DAgger
     round, also the rounds a resumed stage kept from an earlier session); the stage's
-    own seconds where the model has none."""
-    out = []
+    own seconds where the model records none (older code). An unreadable stage.json
+    leaves the model's time unknown; an unreadable model.json leaves the stage's."""
+    out, problems = [], []
     for marker in sorted(models.glob("*/stage.json")):
+        name = marker.parent.name
         try:
             seconds = float(json.loads(marker.read_text())["seconds"])
-        except (OSError, ValueError, KeyError, TypeError):
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            problems.append(f"{name}: training time unknown, {_unreadable(marker, exc)}")
             continue
+        meta_path = marker.parent / "model" / "model.json"
         try:
-            meta = json.loads((marker.parent / "model" / "model.json").read_text())
-            seconds = float(meta["provenance"]["training_wall_seconds"])
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
-        out.append((marker.parent.name, seconds))
-    return out
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as exc:
+            problems.append(
+                f"{name}: the stage's {seconds / 60:.1f} min shown, {_unreadable(meta_path, exc)}"
+            )
+        else:
+            prov = meta.get("provenance") if isinstance(meta, dict) else None
+            wall = prov.get("training_wall_seconds") if isinstance(prov, dict) else None
+            if isinstance(wall, int | float) and not isinstance(wall, bool):
+                seconds = float(wall)
+        out.append((name, seconds))
+    return out, problems
+
+
+def _unreadable(path: Path, exc: BaseException) -> str:
+    """``PATH unreadable (Error: why)`` for a note."""
+    return f"{path} unreadable ({type(exc).__name__}: {exc})"
 
 
 def _model_hash(model: Path) -> str:

@@ -407,7 +407,7 @@ def _fingerprint(
     # The data's location is not its identity: a moved dataset still resumes.
     # Nor is its fingerprint a new fact (it hashes the same bytes): models begun before
     # it was recorded still resume.
-    meta = {k: v for k, v in meta.items() if k not in ("path", "fingerprint")}
+    meta = {k: v for k, v in meta.items() if k not in ("path", "fingerprint", "fingerprint_error")}
     h.update(json.dumps(_jsonable(meta), sort_keys=True, default=str).encode())
     h.update(str(shape).encode())
     h.update(np.ascontiguousarray(sample).tobytes())
@@ -425,6 +425,12 @@ def provenance(meta: dict[str, Any], cfg: TrainConfig, wall_seconds: float) -> d
         "git_commit": git_commit(),
         "package_version": __version__,
         "dataset_fingerprint": meta.get("fingerprint"),
+        # Why there is none (Dataset's fingerprint failed), else absent.
+        **(
+            {"dataset_fingerprint_error": str(meta["fingerprint_error"])}
+            if meta.get("fingerprint_error")
+            else {}
+        ),
         "data_seed": sorted({int(b["seed"]) for b in blocks if isinstance(b, dict)}),
         "training_seeds": [int(cfg.seed)],
         "training_wall_seconds": round(wall_seconds, 2),
