@@ -377,7 +377,8 @@ def test_header_says_profile_models_origin_runs_and_verdicts(synthetic):
     )
     # Table II, zero IC at 30 agents and OC below DMPC pass; Table II's VC interval
     # reaches across zero and the OC intervals overlap.
-    assert "<strong>3 of 5 claims PASS</strong> (2 not settled at this sample size)" in header
+    # (and the same DNC against the paper's DMPC figures, a settled PASS).
+    assert "<strong>4 of 6 claims PASS</strong> (2 not settled at this sample size)" in header
 
 
 def test_shipped_argument_marks_a_model_shipped(tmp_path):
@@ -490,13 +491,45 @@ def test_chain_check_states_what_it_proves(tmp_path):
     assert "YES</span> The chain ran end to end" in section
     assert "YES</span> Its training loss fell" in section and "0.87 in round 1 -> 0.35" in section
     # The chain's verdicts are no claims of the paper: the count is unchanged.
-    assert "<strong>3 of 5 claims PASS</strong>" in page
+    assert "<strong>4 of 6 claims PASS</strong>" in page
     shutil.rmtree(tmp_path / "eval" / "chain")
     shutil.rmtree(tmp_path / "models" / "chain-basic-dnn")
     good = _chain(tmp_path, final_diameter_mean=25.4, ic=0, components_final_mean=1.0)
     page = write_report(tmp_path, folders, profile="quick", chain=good).read_text()
     section = htmllib.unescape(re.search(r'<section id="chain">.*?</section>', page).group(0))
     assert "YES</span> It flocks on 10 runs" in section and "0 colliding states" in section
+
+
+def test_dmpc_claims_say_which_dmpc_and_give_the_papers_beside(tmp_path):
+    """Our DMPC holds the flock (D 22.6, no collision) where the paper's fragmented
+    (D 61.74): a DNC's FAIL against ours is labelled as such, and a claim against the
+    paper's printed DMPC figures stands beside it."""
+    folders = _synthetic(tmp_path)
+    col = folders["collision"]
+    ev = json.loads((col / "evaluation.json").read_text())
+    ev["rows"]["dmpc"] = _row("dmpc", "collision", 22.6, 0.4, 0.025, 0.01)
+    ev["rows"]["dnc-collision-dnn"] = _row("dnc-collision-dnn", "collision", 23.65, 1.0, 0.03, 0.01)
+    ev["stats"]["paired"] = {}
+    (col / "evaluation.json").write_text(json.dumps(ev))
+    (col / "dmpc" / "config.toml").write_text(
+        'controller = "dmpc"\nfirst_run = 0\n[dmpc]\nneighbors = 5\nsensing_radius = 10.0\n'
+        "omega = 150.0\n"
+    )
+    page = write_report(tmp_path, folders, profile="t").read_text()
+    lines = _claim_lines(page)
+    ours = next(c for c in lines if "beats our DMPC" in c)
+    assert "FAIL" in ours and "every agent within 10, the 5 nearest always" in ours
+    assert "the paper's DMPC fragmented" in ours
+    theirs = next(c for c in lines if "beats the paper's DMPC figures" in c)
+    assert "PASS" in theirs and "vs the paper's DMPC 61.7392" in theirs and "n = 10" in theirs
+    # Every line that names DMPC says whose.
+    for c in lines:
+        for m in re.finditer(r"DMPC", c):
+            before = c[max(0, m.start() - 8) : m.start()]
+            assert before.endswith(("our ", "paper's ")), c
+    block = htmllib.unescape(re.search(r"<h3>Which DMPC.*?</table>", page, re.S).group(0))
+    assert "ours (dmpc, this run)" in block and "61.7392" in block and "34.8767" in block
+    assert "fragmented (the paper's text)" in block and "150.0000" in block
 
 
 def test_claim_lines_give_n_and_a_95_interval(synthetic):
@@ -519,10 +552,10 @@ def test_claim_lines_give_n_and_a_95_interval(synthetic):
     w = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     assert f"IC rate 0.15% [{100 * (centre - w):.2f}%, {100 * (centre + w):.2f}%]" in ic
     assert "n = 2000 states" in ic and "FAIL" in ic
-    table_ii = next(c for c in lines if "Table II: dnc-collision-dnn" in c)
+    table_ii = next(c for c in lines if "Table II: dnc-collision-dnn beats our" in c)
     assert "PASS" in table_ii and "VC difference [" in table_ii and "Not settled" in table_ii
-    oc = next(c for c in lines if "OC rate below DMPC" in c)
-    assert "1.00% vs DMPC 2.00%" in oc and "n = 2000 states" in oc
+    oc = next(c for c in lines if "OC rate below our DMPC" in c)
+    assert "1.00% vs our DMPC 2.00% (the paper's DMPC: 1.70%)" in oc and "n = 2000 states" in oc
 
 
 def test_a_verdict_whose_interval_crosses_the_threshold_is_not_settled(tmp_path):

@@ -360,7 +360,25 @@ def _table_i_claim(ev: dict[str, Any], label: str, ref_label: str) -> Claim:
     )
 
 
-def _table_ii_claim(ev: dict[str, Any], label: str, ref_label: str) -> Claim:
+def our_dmpc(config: Mapping[str, Any]) -> str:
+    """Our DMPC's neighbourhood in words, from the ``[dmpc]`` table of its evaluation
+    ``config.toml`` ('' when not recorded): the difference from the paper's DMPC that
+    matters for Table II (docs/mpc.md: with the 5 nearest alone agents collide)."""
+    n, radius = config.get("neighbors"), config.get("sensing_radius")
+    if not isinstance(n, int):
+        return ""
+    if _finite(radius) and radius > 0:
+        return f"every agent within {radius:g}, the {n} nearest always"
+    return f"the {n} nearest only"
+
+
+PAPER_DMPC_NOTE = "the paper's DMPC fragmented in collision avoidance (its Fig. 3b and Table II)"
+"""What the paper says of its DMPC where ours differs (no fragmentation here)."""
+
+
+def _table_ii_claim(ev: dict[str, Any], label: str, ref_label: str, which: str = "") -> Claim:
+    """DNC ``label`` against our DMPC ``ref_label`` flown from the same initial states;
+    ``which``: our DMPC's neighbourhood (:func:`our_dmpc`)."""
     r, dm = ev["rows"][label], ev["rows"][ref_label]
     ok = (
         r["final_diameter_mean"] < dm["final_diameter_mean"]
@@ -373,15 +391,45 @@ def _table_ii_claim(ev: dict[str, Any], label: str, ref_label: str) -> Claim:
         settled = (d.hi < 0 and v.hi < 0) if ok else (d.lo > 0 or v.lo > 0)
     # The percentages the table shows.
     rel_d, rel_v = d.value, v.value
+    ours = f"our DMPC ({which})" if which else "our DMPC"
     return Claim(
-        f"Table II: {label} beats DMPC (smaller diameter and VC)",
+        f"Table II: {label} beats our DMPC (smaller diameter and VC, same initial states)",
         ok,
         f"diameter {_num(r['final_diameter_mean'])} vs {_num(dm['final_diameter_mean'])} "
         f"({_pct(rel_d)}), VC {_num(r['final_vc_mean'])} vs {_num(dm['final_vc_mean'])} "
-        f"({_pct(rel_v)})",
+        f"({_pct(rel_v)}); {ours} ends in {_num(dm.get('components_final_mean'))} "
+        f"connected groups with {_num(dm.get('ic_count'))} colliding states, where "
+        f"{PAPER_DMPC_NOTE}",
         f"diameter difference {_bounds(d, _pct)}, VC difference {_bounds(v, _pct)} ({d.method})",
         d.n if d.n is not None else r.get("runs"),
         "runs per controller" + (", paired" if d.method == "paired t" else ""),
+        settled,
+    )
+
+
+def _table_ii_paper_claim(ev: dict[str, Any], label: str) -> Claim | None:
+    """DNC ``label`` against the paper's DMPC figures of Table II (the comparison the
+    paper made; its DMPC flew other initial states, so only our side has an interval)."""
+    p = paper.FLOCKING.get("collision", {}).get("DMPC")
+    if not p:
+        return None
+    r = ev["rows"][label]
+    d_ours, v_ours = mean_interval(r, "final_diameter"), mean_interval(r, "final_vc")
+    ok = r["final_diameter_mean"] < p[0] and r["final_vc_mean"] < p[2]
+    settled = None
+    if d_ours.known and v_ours.known:
+        below = d_ours.hi < p[0] and v_ours.hi < p[2]
+        settled = below if ok else (d_ours.lo > p[0] or v_ours.lo > p[2])
+    return Claim(
+        f"Table II: {label} beats the paper's DMPC figures (smaller diameter and VC than "
+        "its Table II)",
+        ok,
+        f"diameter {_num(r['final_diameter_mean'])} vs the paper's DMPC {_num(p[0])}, VC "
+        f"{_num(r['final_vc_mean'])} vs {_num(p[2])}",
+        f"ours: diameter {_bounds(d_ours)}, VC {_bounds(v_ours)} (t); the paper's figures "
+        "as printed",
+        r.get("runs"),
+        "runs (ours; the paper's DMPC flew its own initial states)",
         settled,
     )
 
@@ -410,19 +458,26 @@ def _rate_claim(key_rate: str, label: str, r: dict[str, Any], dm: dict[str, Any]
     if ours.known and theirs.known:
         # Non-overlapping intervals: a conservative reading of "below".
         settled = ours.hi < theirs.lo if ok else ours.lo > theirs.hi
+    p = paper.COLLISIONS.get("DMPC", {}).get(kind)
+    beside = f" (the paper's DMPC: {p[1]:.2f}%)" if p else ""
     return Claim(
-        f"Table III: {label} {kind.upper()} rate below DMPC's",
+        f"Table III: {label} {kind.upper()} rate below our DMPC's",
         ok,
-        f"{_rate(r[key_rate])} vs DMPC {_rate(dm[key_rate])}",
-        f"{_bounds(ours, _rate)} vs DMPC {_bounds(theirs, _rate)} (Wilson, per state)",
+        f"{_rate(r[key_rate])} vs our DMPC {_rate(dm[key_rate])}{beside}",
+        f"{_bounds(ours, _rate)} vs our DMPC {_bounds(theirs, _rate)} (Wilson, per state)",
         states(r),
         "states (runs x control steps)",
         settled,
     )
 
 
-def claims(evals: dict[str, dict[str, Any]]) -> list[Claim]:
-    """PASS/FAIL for each of the paper's claims that the evaluations cover."""
+def claims(evals: dict[str, dict[str, Any]], dmpc: Mapping[str, str] | None = None) -> list[Claim]:
+    """PASS/FAIL for each of the paper's claims that the evaluations cover.
+
+    ``dmpc``: evaluation key -> our DMPC's neighbourhood in words (:func:`our_dmpc`),
+    named in the claims against it. Every DNC of Table II is compared with our DMPC
+    (same initial states) and with the paper's DMPC figures: the two DMPCs differ.
+    """
     result: list[Claim] = []
 
     def rows(key: str) -> dict[str, list[tuple[str, dict[str, Any]]]]:
@@ -438,7 +493,12 @@ def claims(evals: dict[str, dict[str, Any]]) -> list[Claim]:
         ref_label = col["DMPC"][0][0]
         for name in DNC_NAMES:
             for label, _ in col.get(name, []):
-                result.append(_table_ii_claim(evals["collision"], label, ref_label))
+                which = (dmpc or {}).get("collision", "")
+                result.append(_table_ii_claim(evals["collision"], label, ref_label, which))
+    for name in DNC_NAMES:
+        for label, _ in col.get(name, []):
+            paper_claim = _table_ii_paper_claim(evals["collision"], label)
+            result += [paper_claim] if paper_claim is not None else []
     for key, title in (
         ("collision", "30 agents"),
         ("collision_n35", "35 agents (generalisation)"),
@@ -935,11 +995,8 @@ def _flocking_table(key: str, ev: dict[str, Any], title: str) -> str:
     ref = paper.FLOCKING.get(key.split("_")[0], {})
     ref_name = REFERENCES.get(key)
     ref_label = next((k for k in ev["rows"] if paper_name(k) == ref_name), None)
-    vs = (
-        f"<th>diameter vs {ref_name} (95% CI)</th><th>VC vs {ref_name} (95% CI)</th>"
-        if ref_label
-        else ""
-    )
+    who = "our DMPC" if ref_name == "DMPC" else ref_name
+    vs = f"<th>diameter vs {who} (95% CI)</th><th>VC vs {who} (95% CI)</th>" if ref_label else ""
     head = (
         "<tr><th>Model</th><th>runs</th><th>diameter</th><th>SD</th><th>95% CI diameter</th>"
         f"<th>VC</th><th>SD</th><th>95% CI VC</th>{vs}<th>IC</th><th>components</th>"
@@ -1176,7 +1233,13 @@ def write_report(
     fig5_doc = (_read_json(fig5 / "fig5.json") or {}) if fig5 else {}
     fig5_table: dict[str, dict[str, Any]] = fig5_doc.get("table") or {}
 
-    cl = claims(loaded)
+    dmpc_cfgs = {
+        key: _read_toml(folders[key] / label / "config.toml").get("dmpc") or {}
+        for key, ev in loaded.items()
+        for label in ev["rows"]
+        if paper_name(label) == "DMPC"
+    }
+    cl = claims(loaded, {k: our_dmpc(c) for k, c in dmpc_cfgs.items()})
     c5 = fig5_claim(fig5_table, _fig5_config(fig5).get("runs") if fig5 else None)
     cl += [c5] if c5 is not None else []
 
@@ -1199,7 +1262,7 @@ def write_report(
         _section(
             "claims",
             "The paper's claims",
-            f"<ul>{claim_list}</ul>"
+            (f"<ul>{claim_list}</ul>" + _which_dmpc(loaded, dmpc_cfgs))
             if cl
             else "<p>None of these evaluations covers one of the paper's claims.</p>",
         )
@@ -1346,6 +1409,44 @@ def chain_summary(ev: Mapping[str, Any], info: ModelInfo | None) -> str:
         "<strong>not a quality claim</strong>, and it is not one of the models the "
         "paper's claims above are judged on.</p>"
         f"<ul>{lis}</ul>"
+    )
+
+
+def _which_dmpc(
+    loaded: Mapping[str, dict[str, Any]], configs: Mapping[str, Mapping[str, Any]]
+) -> str:
+    """Our DMPC of the collision evaluation beside the paper's DMPC figures ('' without
+    one): the claims against DMPC name which one they compare with."""
+    ev = loaded.get("collision")
+    label = next((k for k in (ev or {}).get("rows", {}) if paper_name(k) == "DMPC"), None)
+    p = paper.FLOCKING.get("collision", {}).get("DMPC")
+    if ev is None or label is None or not p:
+        return ""
+    r = ev["rows"][label]
+    cfg = configs.get("collision", {})
+    hood = our_dmpc(cfg) or "not recorded"
+    omega = cfg.get("omega")
+    ic = paper.COLLISIONS.get("DMPC", {}).get("ic")
+    rows = (
+        f"<tr><td>ours ({_e(label)}, this run)</td><td>{_e(hood)}</td>"
+        f"<td>{_e(_num(omega) if _finite(omega) else '-')}</td>"
+        f"<td>{_num(r['final_diameter_mean'])}</td><td>{_num(r.get('final_diameter_sd'))}</td>"
+        f"<td>{_num(r['final_vc_mean'])}</td><td>{_num(r.get('final_vc_sd'))}</td>"
+        f"<td>{_num(r.get('ic_count'))}</td>{_components_cell(r)}</tr>"
+        "<tr><td>the paper's (Tables II, III)</td><td>not stated</td><td>30</td>"
+        f"<td>{_num(p[0])}</td><td>{_num(p[1])}</td><td>{_num(p[2])}</td><td>{_num(p[3])}</td>"
+        f"<td>{_num(ic[0]) if ic else '-'}</td><td>fragmented (the paper's text)</td></tr>"
+    )
+    return _block(
+        "Which DMPC: ours beside the paper's (collision avoidance, 30 agents)",
+        "<p>The claims against DMPC say which DMPC they compare with. Ours senses its "
+        "neighbourhood as below and holds the flock together without collisions; "
+        f"{PAPER_DMPC_NOTE}, so a DNC that loses to our DMPC has not lost to the "
+        "paper's. The lines 'beats the paper's DMPC figures' compare our DNCs with the "
+        "paper's printed numbers (other initial states: only our side has an interval)."
+        "</p><table><tr><th>DMPC</th><th>neighbourhood</th><th>separation weight "
+        "omega</th><th>diameter</th><th>SD</th><th>VC</th><th>SD</th><th>IC states</th>"
+        f"<th>components</th></tr>{rows}</table>",
     )
 
 
