@@ -102,4 +102,8 @@ def test_compare_plants_fig5(tmp_path):
     assert np.all(np.isfinite(dd)) and np.abs(dd).max() < 1.0  # the PID tracks closely
     t = comp.table["reynolds"]
     assert t["mean_abs_delta_d"] == pytest.approx(np.mean(np.abs(dd)))
+    for key in ("mean_abs_delta_d", "mean_abs_delta_vc"):
+        lo, hi = t[f"{key}_ci95"]
+        assert 0.0 <= lo <= t[f"{key}_corrected"] <= hi
+    assert "bias-corrected" in (tmp_path / "fig5.md").read_text()
     assert (tmp_path / "fig5.png").stat().st_size > 0 and (tmp_path / "fig5.md").exists()

@@ -323,3 +323,26 @@ def test_profile_notes_come_from_the_profile():
     for n in re.findall(r"(\d+) runs per controller", rep.__doc__ or ""):
         assert int(n) == quick.eval_runs
     assert "about 10 minutes" not in (rep.__doc__ or "")
+
+
+@pytest.mark.slow
+def test_quick_chain_check_model_flocks(tmp_path):
+    """The chain check's model at the quick profile's budgets flies one component with
+    no collision on its runs (2 DAgger rounds of 4 flocks flew D 60.7, 3101 colliding
+    states, 4.7 components)."""
+    from neuroflock.workflows.evaluate import evaluate
+
+    quick = PROFILES["quick"]
+    data_cfg = dataclasses.replace(
+        eval_config("basic", quick), runs=quick.data_runs, time=quick.data_time
+    )
+    (model,), jobs = rep._data_and_models(
+        tmp_path, "basic", data_cfg, [("chain-basic-dnn", "dnn", 0)], quick, 1, lambda m: None
+    )
+    for job in jobs:
+        job()
+    cfg = dataclasses.replace(eval_config("basic", quick), runs=rep.CHAIN_RUNS)
+    evaluate(cfg, parse_controllers(f"dnc:{model}"), tmp_path / "eval")
+    (row,) = json.loads((tmp_path / "eval" / "evaluation.json").read_text())["rows"].values()
+    assert row["ic_count"] == 0 and row["components_final_mean"] == 1.0
+    assert row["final_diameter_mean"] < 35.0

@@ -169,13 +169,24 @@ def _corrected(key: str, per_run: np.ndarray) -> dict[str, Any]:
 
 
 def markdown(table: dict[str, dict[str, Any]]) -> str:
+    """fig5.md: per controller the curves' mean |Delta|, bias-corrected with its 95%
+    interval (:func:`mean_abs_estimate`; '-' where a table predates it)."""
+
+    def corrected(t: dict[str, Any], key: str, digits: int) -> str:
+        est, ci = t.get(f"{key}_corrected"), t.get(f"{key}_ci95")
+        if est is None or not isinstance(ci, list) or len(ci) != 2:
+            return "-"
+        return f"{est:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
+
     rows = [
-        "| Controller | mean abs Delta D | mean abs Delta VC | D point | D quad |",
-        "|---|---|---|---|---|",
+        "| Controller | mean abs Delta D | bias-corrected [95% CI] | mean abs Delta VC | "
+        "bias-corrected [95% CI] | D point | D quad |",
+        "|---|---|---|---|---|---|---|",
     ]
     for label, t in table.items():
         rows.append(
-            f"| {label} | {t['mean_abs_delta_d']:.4f} | {t['mean_abs_delta_vc']:.5f} | "
+            f"| {label} | {t['mean_abs_delta_d']:.4f} | {corrected(t, 'mean_abs_delta_d', 4)} | "
+            f"{t['mean_abs_delta_vc']:.5f} | {corrected(t, 'mean_abs_delta_vc', 5)} | "
             f"{t['final_diameter_point']:.3f} | {t['final_diameter_quad']:.3f} |"
         )
     return "\n".join(rows) + "\n"
