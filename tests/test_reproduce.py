@@ -92,7 +92,7 @@ def test_quick_extends_paper_and_train_overrides_only_what_differs():
     assert quick.sizes == paper.sizes == (30, 35, 100, 1000)
     assert quick.dnn_dagger_epochs == 10 and paper.dnn_dagger_rounds == 45
     assert quick.lstm_dagger_epochs == 10 and paper.lstm_dagger_epochs == 5
-    assert (quick.dagger_runs, paper.dagger_runs) == (4, 10)
+    assert (quick.dagger_runs, paper.dagger_runs) == (6, 10)
     assert (quick.workers, paper.workers) == (1, 2)
     assert paper.seeded_scenarios == ("basic", "collision")
     # [train] changes lr, schedule and (paper) the constant-cost epochs; every other
