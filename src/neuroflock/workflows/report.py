@@ -31,7 +31,7 @@ import json
 import math
 import re
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -661,7 +661,7 @@ def _model_folder(
     root: Path,
     folders: list[Path],
     given: Mapping[str, str | Path],
-    recorded: list[str] = (),  # type: ignore[assignment]
+    recorded: Sequence[str] = (),
 ) -> Path | None:
     """The model folder of DNC ``label``: given, else from the evaluations' configs or
     ``recorded`` model strings (Fig. 5's ``fig5.json``), else ``root/models/NAME``."""
