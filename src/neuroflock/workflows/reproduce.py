@@ -716,6 +716,10 @@ def _reproduce(
             "config": to_dict(cfg),
             "controllers": specs,
             "model": _model_hash(model3d),
+            # fig5.json's bias-corrected means and intervals (#31): a folder written
+            # before them reruns this stage instead of keeping intervals the report
+            # does not show.
+            "estimate": "bias-corrected",
         }
         eval_jobs.append(
             StageJob(folder, spec, functools.partial(_fig5_work, cfg=cfg, specs=specs))
