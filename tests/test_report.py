@@ -15,6 +15,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from neuroflock.api import trajectory_metrics
 from neuroflock.core.config import RunConfig, ScenarioConfig, from_dict
@@ -79,6 +81,16 @@ def test_fig5_claim_and_section(tmp_path, report):
     table["dnc-basic3d-dnn"]["mean_abs_delta_vc"] = 0.02
     for t, ci in ((table["cmpc"], (0.4, 0.6)), (table["dnc-basic3d-dnn"], (0.15, 0.25))):
         t.update(runs=20, mean_abs_delta_d_ci95=list(ci), mean_abs_delta_vc_ci95=[0.001, 0.03])
+    # Intervals without a corrected estimate are the old percentile intervals of the
+    # biased plug-in: not shown.
+    (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
+    page = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test").read_text()
+    assert "not recorded" in _claim_lines(page)[0] and "[0.1500, 0.2500]" not in page
+    for t in table.values():
+        t.update(
+            mean_abs_delta_d_corrected=t["mean_abs_delta_d"],
+            mean_abs_delta_vc_corrected=t["mean_abs_delta_vc"],
+        )
     (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
     page = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test").read_text()
     assert '<span class="fail">FAIL</span> Fig. 5' in page
@@ -248,9 +260,13 @@ def _synthetic(root: Path, *, animate: bool = True) -> dict[str, Path]:
     return {"basic": basic, "collision": collision, "obstacles": obstacles, "obstacles_m10": m10}
 
 
+QUICK_NOTE = "A model trained in this run is not expected to meet the paper's claims."
+"""A stand-in for the quick profile's description (reproduce reads the real one)."""
+
+
 @pytest.fixture()
 def synthetic(tmp_path) -> tuple[Path, str]:
-    index = write_report(tmp_path, _synthetic(tmp_path), profile="quick")
+    index = write_report(tmp_path, _synthetic(tmp_path), profile="quick", description=QUICK_NOTE)
     return index, index.read_text()
 
 
@@ -337,7 +353,7 @@ def test_header_says_profile_models_origin_runs_and_verdicts(synthetic):
     header = htmllib.unescape(re.search(r"<header.*?</header>", page, re.S).group(0))
     assert page.index("<header") < page.index('<section id="claims"')
     assert "quick profile" in header
-    assert "not expected to meet the paper's claims" in header  # the quick profile's caveat
+    assert QUICK_NOTE in header  # the profile's own description, as given
     models = re.findall(r"<tr><td>(dnc-[^<]+)</td>(.*?)</tr>", header)
     by_label = {label: re.sub(r"<[^>]+>", " ", rest) for label, rest in models}
     assert set(by_label) == {"dnc-basic-dnn", "dnc-collision-dnn", "dnc-obstacles-dnn"}
@@ -361,7 +377,8 @@ def test_header_says_profile_models_origin_runs_and_verdicts(synthetic):
     )
     # Table II, zero IC at 30 agents and OC below DMPC pass; Table II's VC interval
     # reaches across zero and the OC intervals overlap.
-    assert "<strong>3 of 5 claims PASS</strong> (2 not settled at this sample size)" in header
+    # (and the same DNC against the paper's DMPC figures, a settled PASS).
+    assert "<strong>4 of 6 claims PASS</strong> (2 not settled at this sample size)" in header
 
 
 def test_shipped_argument_marks_a_model_shipped(tmp_path):
@@ -370,6 +387,149 @@ def test_shipped_argument_marks_a_model_shipped(tmp_path):
     ).read_text()
     row = re.search(r"<tr><td>dnc-basic-dnn</td>(.*?)</tr>", page).group(1)
     assert "shipped with the package as basic-dnn" in row and "trained in this run" not in row
+
+
+def _model_rows(page: str) -> dict[str, str]:
+    header = htmllib.unescape(re.search(r"<header.*?</header>", page, re.S).group(0))
+    rows = re.findall(r"<tr><td>(dnc-[^<]+)</td>(.*?)</tr>", header)
+    return {label: re.sub(r"<[^>]+>", " ", rest) for label, rest in rows}
+
+
+def test_header_origin_is_checked_not_assumed(tmp_path):
+    """The 3D model of Fig. 5 is found from what the folder records and shows as
+    shipped; a model outside the report's folder is not 'trained in this run'; a
+    damaged model.json is 'unreadable', not 'not found', and its origin unknown."""
+    folders = _synthetic(tmp_path)
+    # Fig. 5 of a shipped 3D model kept outside the report's folder (no config.toml per
+    # controller there): reproduce's stage.json names it.
+    ship3d = tmp_path.parent / f"{tmp_path.name}-pkg" / "basic3d-dnn"
+    ship3d.mkdir(parents=True)
+    (ship3d / "model.json").write_text(json.dumps({"provenance": {"shipped_as": "basic3d-dnn"}}))
+    fig5 = tmp_path / "eval" / "fig5"
+    fig5.mkdir()
+    entry = {
+        "mean_abs_delta_d": 0.1,
+        "mean_abs_delta_vc": 0.01,
+        "final_diameter_point": 14.0,
+        "final_diameter_quad": 14.1,
+        "ic_count_point": 0,
+        "ic_count_quad": 0,
+    }
+    table = {"cmpc": entry, "dnc-basic3d-dnn": entry}
+    (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
+    spec = {"spec": {"controllers": ["cmpc", f"dnc:{ship3d}"], "config": {}}}
+    (fig5 / "stage.json").write_text(json.dumps(spec))
+    # The collision DNN: a readable model.json outside the report's folder, not shipped.
+    other = tmp_path.parent / f"{tmp_path.name}-other" / "collision-dnn"
+    other.mkdir(parents=True)
+    (other / "model.json").write_text(json.dumps({"provenance": {"command": "x"}}))
+    rows = _model_rows(
+        write_report(
+            tmp_path, {**folders, "fig5": fig5}, profile="t", models={"collision-dnn": other}
+        ).read_text()
+    )
+    assert "shipped with the package as basic3d-dnn" in rows["dnc-basic3d-dnn"]
+    assert "not found" not in rows["dnc-basic3d-dnn"]
+    col = rows["dnc-collision-dnn"]
+    assert "neither shipped nor trained in this run" in col and str(other) in col
+    # The same model in the report's folder, its model.json damaged.
+    mine = tmp_path / "models" / "collision-dnn" / "model"
+    mine.mkdir(parents=True)
+    (mine / "model.json").write_text('{"provenance": ')
+    rows = _model_rows(write_report(tmp_path, folders, profile="t").read_text())
+    col = rows["dnc-collision-dnn"]
+    assert "model.json unreadable (JSONDecodeError" in col and "not found" not in col
+    assert "origin unknown" in col and "trained in this run" not in col
+    # Not found at all (the synthetic collision DNN without a folder): origin unknown.
+    shutil.rmtree(tmp_path / "models" / "collision-dnn")
+    col = _model_rows(write_report(tmp_path, folders, profile="t").read_text())["dnc-collision-dnn"]
+    assert "model.json not found" in col and "origin unknown" in col
+
+
+def test_header_says_why_a_model_has_no_dataset_fingerprint(tmp_path):
+    folders = _synthetic(tmp_path)
+    meta = tmp_path / "elsewhere" / "obstacles-dnn" / "model.json"
+    doc = json.loads(meta.read_text())
+    doc["provenance"].update(dataset_fingerprint=None, dataset_fingerprint_error="OSError: x")
+    meta.write_text(json.dumps(doc))
+    row = _model_rows(write_report(tmp_path, folders, profile="t").read_text())
+    assert (
+        "dataset fingerprint: none (the dataset could not be fingerprinted: OSError: x)"
+        in (row["dnc-obstacles-dnn"])
+    )
+
+
+def _chain(root: Path, **row) -> Path:
+    """A chain-check evaluation of ``root/models/chain-basic-dnn`` (model.json with a
+    first fit's history and two DAgger rounds)."""
+    model = root / "models" / "chain-basic-dnn" / "model"
+    model.mkdir(parents=True)
+    meta = {
+        "history": [[1, 9.9, 12.6, 1.0], [2, 9.6, 12.4, 1.0], [3, 9.7, 12.5, 1.0]],
+        "dagger": [{"round": 1, "on_policy_mse": 0.87}, {"round": 2, "on_policy_mse": 0.35}],
+    }
+    (model / "model.json").write_text(json.dumps(meta))
+    label = "dnc-chain-basic-dnn"
+    return _evaluation(
+        root / "eval" / "chain",
+        {label: _row(label, "basic", 0.0, 1.0, 0.02, 0.01, **row)},
+        {},
+        {label: model},
+        {},
+    )
+
+
+def test_chain_check_states_what_it_proves(tmp_path):
+    """A broken chain flock is said to be one (no flight figure reads as a product
+    claim); one that flocks is said to; the loss drop is read from model.json."""
+    folders = _synthetic(tmp_path)
+    broken = _chain(tmp_path, final_diameter_mean=60.7, ic=3101, components_final_mean=4.7)
+    page = write_report(tmp_path, folders, profile="quick", chain=broken).read_text()
+    section = htmllib.unescape(re.search(r'<section id="chain">.*?</section>', page).group(0))
+    assert "not a quality claim" in section
+    assert "NO</span> It does not flock on 10 runs" in section and "3101 colliding" in section
+    assert "YES</span> The chain ran end to end" in section
+    assert "YES</span> Its training loss fell" in section and "0.87 in round 1 -> 0.35" in section
+    # The chain's verdicts are no claims of the paper: the count is unchanged.
+    assert "<strong>4 of 6 claims PASS</strong>" in page
+    shutil.rmtree(tmp_path / "eval" / "chain")
+    shutil.rmtree(tmp_path / "models" / "chain-basic-dnn")
+    good = _chain(tmp_path, final_diameter_mean=25.4, ic=0, components_final_mean=1.0)
+    page = write_report(tmp_path, folders, profile="quick", chain=good).read_text()
+    section = htmllib.unescape(re.search(r'<section id="chain">.*?</section>', page).group(0))
+    assert "YES</span> It flocks on 10 runs" in section and "0 colliding states" in section
+
+
+def test_dmpc_claims_say_which_dmpc_and_give_the_papers_beside(tmp_path):
+    """Our DMPC holds the flock (D 22.6, no collision) where the paper's fragmented
+    (D 61.74): a DNC's FAIL against ours is labelled as such, and a claim against the
+    paper's printed DMPC figures stands beside it."""
+    folders = _synthetic(tmp_path)
+    col = folders["collision"]
+    ev = json.loads((col / "evaluation.json").read_text())
+    ev["rows"]["dmpc"] = _row("dmpc", "collision", 22.6, 0.4, 0.025, 0.01)
+    ev["rows"]["dnc-collision-dnn"] = _row("dnc-collision-dnn", "collision", 23.65, 1.0, 0.03, 0.01)
+    ev["stats"]["paired"] = {}
+    (col / "evaluation.json").write_text(json.dumps(ev))
+    (col / "dmpc" / "config.toml").write_text(
+        'controller = "dmpc"\nfirst_run = 0\n[dmpc]\nneighbors = 5\nsensing_radius = 10.0\n'
+        "omega = 150.0\n"
+    )
+    page = write_report(tmp_path, folders, profile="t").read_text()
+    lines = _claim_lines(page)
+    ours = next(c for c in lines if "beats our DMPC" in c)
+    assert "FAIL" in ours and "every agent within 10, the 5 nearest always" in ours
+    assert "the paper's DMPC fragmented" in ours
+    theirs = next(c for c in lines if "beats the paper's DMPC figures" in c)
+    assert "PASS" in theirs and "vs the paper's DMPC 61.7392" in theirs and "n = 10" in theirs
+    # Every line that names DMPC says whose.
+    for c in lines:
+        for m in re.finditer(r"DMPC", c):
+            before = c[max(0, m.start() - 8) : m.start()]
+            assert before.endswith(("our ", "paper's ")), c
+    block = htmllib.unescape(re.search(r"<h3>Which DMPC.*?</table>", page, re.S).group(0))
+    assert "ours (dmpc, this run)" in block and "61.7392" in block and "34.8767" in block
+    assert "fragmented (the paper's text)" in block and "150.0000" in block
 
 
 def test_claim_lines_give_n_and_a_95_interval(synthetic):
@@ -392,10 +552,10 @@ def test_claim_lines_give_n_and_a_95_interval(synthetic):
     w = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     assert f"IC rate 0.15% [{100 * (centre - w):.2f}%, {100 * (centre + w):.2f}%]" in ic
     assert "n = 2000 states" in ic and "FAIL" in ic
-    table_ii = next(c for c in lines if "Table II: dnc-collision-dnn" in c)
+    table_ii = next(c for c in lines if "Table II: dnc-collision-dnn beats our" in c)
     assert "PASS" in table_ii and "VC difference [" in table_ii and "Not settled" in table_ii
-    oc = next(c for c in lines if "OC rate below DMPC" in c)
-    assert "1.00% vs DMPC 2.00%" in oc and "n = 2000 states" in oc
+    oc = next(c for c in lines if "OC rate below our DMPC" in c)
+    assert "1.00% vs our DMPC 2.00% (the paper's DMPC: 1.70%)" in oc and "n = 2000 states" in oc
 
 
 def test_a_verdict_whose_interval_crosses_the_threshold_is_not_settled(tmp_path):
@@ -487,16 +647,67 @@ def test_fig3_band_never_reaches_zero_on_the_log_axis():
 
 
 def test_fig5_axes_are_labelled_and_its_interval_covers_the_estimate():
-    from neuroflock.workflows.compare_plants import PlantComparison, fig5_plot, mean_abs_interval
+    from neuroflock.workflows.compare_plants import PlantComparison, fig5_plot, mean_abs_estimate
 
     t = np.arange(5.0)
     comp = PlantComparison(t, {"cmpc": t * 0.1}, {"cmpc": t * 0.01}, {})
     fig = fig5_plot(comp)
     assert all(ax.get_ylabel() for ax in fig.axes) and len(fig.axes) == 2
     per_run = np.random.default_rng(1).normal(0.5, 0.2, size=(20, 30))
-    lo, hi = mean_abs_interval(per_run)
-    est = np.abs(per_run.mean(axis=0)).mean()
-    assert lo < est < hi and hi - lo < 0.3
+    est, lo, hi = mean_abs_estimate(per_run)
+    plug_in = np.abs(per_run.mean(axis=0)).mean()
+    # Far from zero the absolute value adds no bias: the estimate is the plug-in's.
+    assert lo < est < hi and hi - lo < 0.3 and est == pytest.approx(plug_in, abs=0.01)
+
+
+def test_fig5_estimate_near_zero_is_bias_corrected_and_inside_its_interval(tmp_path, report):
+    """Noise around a zero difference: the plug-in mean |Delta| is biased upward and
+    the percentile interval of its replicates (the old one) lay wholly above it."""
+    from neuroflock.workflows.compare_plants import _corrected
+
+    rng = np.random.default_rng(3)
+    per_run = rng.normal(0.0, 1.0, size=(20, 40))
+    plug_in = float(np.abs(per_run.mean(axis=0)).mean())
+    entry = _corrected("mean_abs_delta_d", per_run)
+    est, (lo, hi) = entry["mean_abs_delta_d_corrected"], entry["mean_abs_delta_d_ci95"]
+    assert lo <= est <= hi and est < plug_in
+    # The page shows the corrected estimate beside its interval, and the plug-in too.
+    _, ev = report
+    table = {}
+    for label in ("cmpc", "dnc-basic3d-dnn"):
+        table[label] = {
+            "mean_abs_delta_d": plug_in,
+            "mean_abs_delta_vc": 0.01,
+            "runs": 20,
+            **entry,
+            **_corrected("mean_abs_delta_vc", per_run * 0.01),
+            "final_diameter_point": 14.0,
+            "final_diameter_quad": 14.1,
+            "ic_count_point": 0,
+            "ic_count_quad": 0,
+        }
+    fig5 = tmp_path / "fig5"
+    fig5.mkdir()
+    (fig5 / "fig5.json").write_text(json.dumps({"table": table}))
+    page = write_report(tmp_path, {"basic": ev.out, "fig5": fig5}, profile="test").read_text()
+    assert f"<td>{plug_in:.4f}</td><td>{est:.4f}</td><td>[{lo:.4f}, {hi:.4f}]</td>" in page
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    runs=st.integers(2, 12),
+    steps=st.integers(1, 8),
+    shift=st.floats(-3.0, 3.0),
+    scale=st.floats(1e-3, 10.0),
+    seed=st.integers(0, 2**16),
+)
+def test_fig5_interval_contains_its_estimate(runs, steps, shift, scale, seed):
+    """Property: for any per-run differences the interval holds the estimate, both >= 0."""
+    from neuroflock.workflows.compare_plants import mean_abs_estimate
+
+    x = np.random.default_rng(seed).normal(shift, scale, size=(runs, steps))
+    est, lo, hi = mean_abs_estimate(x, samples=200)
+    assert 0.0 <= lo <= est <= hi
 
 
 def _chromium() -> str | None:

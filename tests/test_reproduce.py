@@ -92,7 +92,7 @@ def test_quick_extends_paper_and_train_overrides_only_what_differs():
     assert quick.sizes == paper.sizes == (30, 35, 100, 1000)
     assert quick.dnn_dagger_epochs == 10 and paper.dnn_dagger_rounds == 45
     assert quick.lstm_dagger_epochs == 10 and paper.lstm_dagger_epochs == 5
-    assert (quick.dagger_runs, paper.dagger_runs) == (4, 10)
+    assert (quick.dagger_runs, paper.dagger_runs) == (6, 10)
     assert (quick.workers, paper.workers) == (1, 2)
     assert paper.seeded_scenarios == ("basic", "collision")
     # [train] changes lr, schedule and (paper) the constant-cost epochs; every other
@@ -276,3 +276,73 @@ def test_seed_ensembles_join_each_models_seeds():
     assert parse_controllers(f"dnc:{dnn}")[0].label == (
         "dnc-basic-dnn-s0+basic-dnn-s1+basic-dnn-s2"
     )
+
+
+def test_a_damaged_stage_marker_is_said_and_the_stage_reruns(tmp_path):
+    stage, said = tmp_path / "stage", []
+    run_stage(stage, {"a": 1}, lambda f: (f / "out.txt").write_text("1"), said.append)
+    (stage / "stage.json").write_text('{"hash": ')
+    ran = run_stage(stage, {"a": 1}, lambda f: (f / "again.txt").write_text("2"), said.append)
+    assert ran and (stage / "again.txt").exists() and not (stage / "out.txt").exists()
+    assert any("stage.json unreadable (JSONDecodeError" in m for m in said)
+
+
+def test_training_time_note_names_unreadable_files(tmp_path):
+    models = tmp_path / "models"
+    for name, marker, meta in (
+        ("a-dnn", {"seconds": 60.0}, {"provenance": {"training_wall_seconds": 120.0}}),
+        ("b-dnn", "{broken", {}),
+        ("c-dnn", {"seconds": 30.0}, "{broken"),
+    ):
+        (models / name / "model").mkdir(parents=True)
+        text = marker if isinstance(marker, str) else json.dumps(marker)
+        (models / name / "stage.json").write_text(text)
+        (models / name / "model" / "model.json").write_text(
+            meta if isinstance(meta, str) else json.dumps(meta)
+        )
+    times, unread = rep._training_times(models)
+    assert times == [("a-dnn", 120.0), ("c-dnn", 30.0)]
+    (b, c) = unread
+    assert b.startswith("b-dnn: training time unknown") and "stage.json unreadable" in b
+    assert c.startswith("c-dnn: the stage's 0.5 min shown") and "model.json unreadable" in c
+
+
+def test_profile_notes_come_from_the_profile():
+    """The header's sentence on a profile is read from it: its own description and
+    its numbers (was: constants in report.py, and a docstring's '10 runs')."""
+    import re
+
+    quick = PROFILES["quick"]
+    assert all(p.description for p in PROFILES.values())
+    moved = dataclasses.replace(quick, eval_runs=37, dnn_dagger_rounds=9, description="Hello.")
+    text = rep.profile_summary(moved)
+    assert text.startswith("Hello.") and "37 runs x 100 time units" in text
+    assert "9 DAgger rounds of" in text
+    assert f"{quick.eval_runs} runs x" in rep.profile_summary(quick)
+    # The module's own account of the quick profile quotes no stale count.
+    for n in re.findall(r"(\d+) runs per controller", rep.__doc__ or ""):
+        assert int(n) == quick.eval_runs
+    assert "about 10 minutes" not in (rep.__doc__ or "")
+
+
+@pytest.mark.slow
+def test_quick_chain_check_model_flocks(tmp_path):
+    """The chain check's model at the quick profile's budgets flies one component with
+    no collision on its runs (2 DAgger rounds of 4 flocks flew D 60.7, 3101 colliding
+    states, 4.7 components)."""
+    from neuroflock.workflows.evaluate import evaluate
+
+    quick = PROFILES["quick"]
+    data_cfg = dataclasses.replace(
+        eval_config("basic", quick), runs=quick.data_runs, time=quick.data_time
+    )
+    (model,), jobs = rep._data_and_models(
+        tmp_path, "basic", data_cfg, [("chain-basic-dnn", "dnn", 0)], quick, 1, lambda m: None
+    )
+    for job in jobs:
+        job()
+    cfg = dataclasses.replace(eval_config("basic", quick), runs=rep.CHAIN_RUNS)
+    evaluate(cfg, parse_controllers(f"dnc:{model}"), tmp_path / "eval")
+    (row,) = json.loads((tmp_path / "eval" / "evaluation.json").read_text())["rows"].values()
+    assert row["ic_count"] == 0 and row["components_final_mean"] == 1.0
+    assert row["final_diameter_mean"] < 35.0

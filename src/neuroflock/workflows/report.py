@@ -20,7 +20,7 @@ What makes it a page a reader can check:
 Intervals are computed from what the evaluation folders store: Student t intervals
 from the per-run mean, SD and number of runs (paired over runs where the
 evaluation stored the paired differences), Wilson intervals for collision rates over
-states, and the bootstrap intervals ``compare_plants`` stores for Fig. 5.
+states, and the bias-corrected bootstrap intervals ``compare_plants`` stores for Fig. 5.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import json
 import math
 import re
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,17 +52,6 @@ Z95 = 1.959963984540054
 """The standard normal quantile of 97.5% (two-sided 95% intervals)."""
 REFERENCES = {"basic": "CMPC", "collision": "DMPC"}
 """Per evaluation, the controller its claim compares the DNCs with (Tables I and II)."""
-PROFILE_NOTES = {
-    "quick": (
-        "The quick profile evaluates the models that ship with neuroflock (trained on "
-        "the paper profile) beside CMPC, DMPC and Reynolds on 20 fresh runs per "
-        "controller of the evaluation seed, at the paper's 100 time units; a model "
-        "marked 'trained in this run' comes from the profile's small budgets (a "
-        "scenario with no shipped model, and the chain check) and is not expected to "
-        "meet the paper's claims."
-    ),
-    "paper": "The paper profile runs the paper's sizes (Sec. IV and V).",
-}
 
 
 def paper_name(label: str) -> str:
@@ -371,7 +360,25 @@ def _table_i_claim(ev: dict[str, Any], label: str, ref_label: str) -> Claim:
     )
 
 
-def _table_ii_claim(ev: dict[str, Any], label: str, ref_label: str) -> Claim:
+def our_dmpc(config: Mapping[str, Any]) -> str:
+    """Our DMPC's neighbourhood in words, from the ``[dmpc]`` table of its evaluation
+    ``config.toml`` ('' when not recorded): the difference from the paper's DMPC that
+    matters for Table II (docs/mpc.md: with the 5 nearest alone agents collide)."""
+    n, radius = config.get("neighbors"), config.get("sensing_radius")
+    if not isinstance(n, int):
+        return ""
+    if _finite(radius) and radius > 0:
+        return f"every agent within {radius:g}, the {n} nearest always"
+    return f"the {n} nearest only"
+
+
+PAPER_DMPC_NOTE = "the paper's DMPC fragmented in collision avoidance (its Fig. 3b and Table II)"
+"""What the paper says of its DMPC where ours differs (no fragmentation here)."""
+
+
+def _table_ii_claim(ev: dict[str, Any], label: str, ref_label: str, which: str = "") -> Claim:
+    """DNC ``label`` against our DMPC ``ref_label`` flown from the same initial states;
+    ``which``: our DMPC's neighbourhood (:func:`our_dmpc`)."""
     r, dm = ev["rows"][label], ev["rows"][ref_label]
     ok = (
         r["final_diameter_mean"] < dm["final_diameter_mean"]
@@ -384,15 +391,45 @@ def _table_ii_claim(ev: dict[str, Any], label: str, ref_label: str) -> Claim:
         settled = (d.hi < 0 and v.hi < 0) if ok else (d.lo > 0 or v.lo > 0)
     # The percentages the table shows.
     rel_d, rel_v = d.value, v.value
+    ours = f"our DMPC ({which})" if which else "our DMPC"
     return Claim(
-        f"Table II: {label} beats DMPC (smaller diameter and VC)",
+        f"Table II: {label} beats our DMPC (smaller diameter and VC, same initial states)",
         ok,
         f"diameter {_num(r['final_diameter_mean'])} vs {_num(dm['final_diameter_mean'])} "
         f"({_pct(rel_d)}), VC {_num(r['final_vc_mean'])} vs {_num(dm['final_vc_mean'])} "
-        f"({_pct(rel_v)})",
+        f"({_pct(rel_v)}); {ours} ends in {_num(dm.get('components_final_mean'))} "
+        f"connected groups with {_num(dm.get('ic_count'))} colliding states, where "
+        f"{PAPER_DMPC_NOTE}",
         f"diameter difference {_bounds(d, _pct)}, VC difference {_bounds(v, _pct)} ({d.method})",
         d.n if d.n is not None else r.get("runs"),
         "runs per controller" + (", paired" if d.method == "paired t" else ""),
+        settled,
+    )
+
+
+def _table_ii_paper_claim(ev: dict[str, Any], label: str) -> Claim | None:
+    """DNC ``label`` against the paper's DMPC figures of Table II (the comparison the
+    paper made; its DMPC flew other initial states, so only our side has an interval)."""
+    p = paper.FLOCKING.get("collision", {}).get("DMPC")
+    if not p:
+        return None
+    r = ev["rows"][label]
+    d_ours, v_ours = mean_interval(r, "final_diameter"), mean_interval(r, "final_vc")
+    ok = r["final_diameter_mean"] < p[0] and r["final_vc_mean"] < p[2]
+    settled = None
+    if d_ours.known and v_ours.known:
+        below = d_ours.hi < p[0] and v_ours.hi < p[2]
+        settled = below if ok else (d_ours.lo > p[0] or v_ours.lo > p[2])
+    return Claim(
+        f"Table II: {label} beats the paper's DMPC figures (smaller diameter and VC than "
+        "its Table II)",
+        ok,
+        f"diameter {_num(r['final_diameter_mean'])} vs the paper's DMPC {_num(p[0])}, VC "
+        f"{_num(r['final_vc_mean'])} vs {_num(p[2])}",
+        f"ours: diameter {_bounds(d_ours)}, VC {_bounds(v_ours)} (t); the paper's figures "
+        "as printed",
+        r.get("runs"),
+        "runs (ours; the paper's DMPC flew its own initial states)",
         settled,
     )
 
@@ -421,19 +458,26 @@ def _rate_claim(key_rate: str, label: str, r: dict[str, Any], dm: dict[str, Any]
     if ours.known and theirs.known:
         # Non-overlapping intervals: a conservative reading of "below".
         settled = ours.hi < theirs.lo if ok else ours.lo > theirs.hi
+    p = paper.COLLISIONS.get("DMPC", {}).get(kind)
+    beside = f" (the paper's DMPC: {p[1]:.2f}%)" if p else ""
     return Claim(
-        f"Table III: {label} {kind.upper()} rate below DMPC's",
+        f"Table III: {label} {kind.upper()} rate below our DMPC's",
         ok,
-        f"{_rate(r[key_rate])} vs DMPC {_rate(dm[key_rate])}",
-        f"{_bounds(ours, _rate)} vs DMPC {_bounds(theirs, _rate)} (Wilson, per state)",
+        f"{_rate(r[key_rate])} vs our DMPC {_rate(dm[key_rate])}{beside}",
+        f"{_bounds(ours, _rate)} vs our DMPC {_bounds(theirs, _rate)} (Wilson, per state)",
         states(r),
         "states (runs x control steps)",
         settled,
     )
 
 
-def claims(evals: dict[str, dict[str, Any]]) -> list[Claim]:
-    """PASS/FAIL for each of the paper's claims that the evaluations cover."""
+def claims(evals: dict[str, dict[str, Any]], dmpc: Mapping[str, str] | None = None) -> list[Claim]:
+    """PASS/FAIL for each of the paper's claims that the evaluations cover.
+
+    ``dmpc``: evaluation key -> our DMPC's neighbourhood in words (:func:`our_dmpc`),
+    named in the claims against it. Every DNC of Table II is compared with our DMPC
+    (same initial states) and with the paper's DMPC figures: the two DMPCs differ.
+    """
     result: list[Claim] = []
 
     def rows(key: str) -> dict[str, list[tuple[str, dict[str, Any]]]]:
@@ -449,7 +493,12 @@ def claims(evals: dict[str, dict[str, Any]]) -> list[Claim]:
         ref_label = col["DMPC"][0][0]
         for name in DNC_NAMES:
             for label, _ in col.get(name, []):
-                result.append(_table_ii_claim(evals["collision"], label, ref_label))
+                which = (dmpc or {}).get("collision", "")
+                result.append(_table_ii_claim(evals["collision"], label, ref_label, which))
+    for name in DNC_NAMES:
+        for label, _ in col.get(name, []):
+            paper_claim = _table_ii_paper_claim(evals["collision"], label)
+            result += [paper_claim] if paper_claim is not None else []
     for key, title in (
         ("collision", "30 agents"),
         ("collision_n35", "35 agents (generalisation)"),
@@ -470,12 +519,20 @@ def claims(evals: dict[str, dict[str, Any]]) -> list[Claim]:
 
 
 def _fig5_interval(entry: Mapping[str, Any], key: str) -> Interval:
-    """The stored bootstrap interval of a Fig. 5 mean (unknown in older fig5.json)."""
+    """The bias-corrected Fig. 5 mean with its stored bootstrap interval.
+
+    ``KEY_corrected`` and ``KEY_ci95`` come from
+    :func:`~neuroflock.workflows.compare_plants.mean_abs_estimate`. Older fig5.json
+    files have no ``KEY_corrected`` (or no interval at all): their ``KEY_ci95`` was a
+    percentile interval of the upward-biased plug-in, which could miss its own estimate,
+    so it is not shown; the estimate is then the plug-in value and the bounds unknown.
+    """
     ci = entry.get(f"{key}_ci95")
     runs = entry.get("runs") if isinstance(entry.get("runs"), int) else None
+    corrected = entry.get(f"{key}_corrected")
+    if _finite(corrected) and isinstance(ci, list) and len(ci) == 2 and all(_finite(c) for c in ci):
+        return Interval(float(corrected), float(ci[0]), float(ci[1]), runs, "bootstrap over runs")
     value = float(entry[key]) if _finite(entry.get(key)) else NAN
-    if isinstance(ci, list) and len(ci) == 2 and all(_finite(c) for c in ci):
-        return Interval(value, float(ci[0]), float(ci[1]), runs, "bootstrap over runs")
     return Interval(value, NAN, NAN, runs, "bootstrap over runs")
 
 
@@ -497,17 +554,19 @@ def fig5_claim(table: dict[str, dict[str, Any]], runs: int | None = None) -> Cla
     if cmpc is None or not dncs:
         return None
     label, d = dncs[0]
-    ok = (
-        d["mean_abs_delta_d"] < cmpc["mean_abs_delta_d"]
-        and d["mean_abs_delta_vc"] < cmpc["mean_abs_delta_vc"]
-    )
     ivs = {
         (who, key): _fig5_interval(entry, key)
         for who, entry in (("dnc", d), ("cmpc", cmpc))
         for key in ("mean_abs_delta_d", "mean_abs_delta_vc")
     }
+    # The bias-corrected estimates where fig5.json has them (else the plug-in values).
+    ok = all(
+        ivs["dnc", k].value < ivs["cmpc", k].value
+        for k in ("mean_abs_delta_d", "mean_abs_delta_vc")
+    )
     settled = None
-    if all(iv.known for iv in ivs.values()):
+    known = all(iv.known for iv in ivs.values())
+    if known:
         below = [
             ivs["dnc", k].hi < ivs["cmpc", k].lo for k in ("mean_abs_delta_d", "mean_abs_delta_vc")
         ]
@@ -515,22 +574,24 @@ def fig5_claim(table: dict[str, dict[str, Any]], runs: int | None = None) -> Cla
             ivs["dnc", k].lo > ivs["cmpc", k].hi for k in ("mean_abs_delta_d", "mean_abs_delta_vc")
         ]
         settled = all(below) if ok else any(above)
-    if all(iv.known for iv in ivs.values()):
         interval = (
             f"mean |Delta D| {_bounds(ivs['dnc', 'mean_abs_delta_d'], _d4)} vs CMPC "
             f"{_bounds(ivs['cmpc', 'mean_abs_delta_d'], _d4)}, mean |Delta VC| "
             f"{_bounds(ivs['dnc', 'mean_abs_delta_vc'], _d5)} vs CMPC "
-            f"{_bounds(ivs['cmpc', 'mean_abs_delta_vc'], _d5)} (bootstrap over runs)"
+            f"{_bounds(ivs['cmpc', 'mean_abs_delta_vc'], _d5)} (bias-corrected, basic "
+            "bootstrap over runs)"
         )
     else:
-        interval = "not recorded (this fig5.json predates per-run intervals: rerun Fig. 5)"
+        interval = "not recorded (this fig5.json predates bias-corrected intervals: rerun Fig. 5)"
+    which = "bias-corrected " if known else ""
     n = ivs["dnc", "mean_abs_delta_d"].n or runs
     return Claim(
         f"Fig. 5: {label} on quadrotors stays closer to its point-mass flock than CMPC",
         ok,
-        f"mean |Delta D| {_d4(d['mean_abs_delta_d'])} vs CMPC {_d4(cmpc['mean_abs_delta_d'])}, "
-        f"mean |Delta VC| {_d5(d['mean_abs_delta_vc'])} vs CMPC "
-        f"{_d5(cmpc['mean_abs_delta_vc'])}",
+        f"{which}mean |Delta D| {_d4(ivs['dnc', 'mean_abs_delta_d'].value)} vs CMPC "
+        f"{_d4(ivs['cmpc', 'mean_abs_delta_d'].value)}, mean |Delta VC| "
+        f"{_d5(ivs['dnc', 'mean_abs_delta_vc'].value)} vs CMPC "
+        f"{_d5(ivs['cmpc', 'mean_abs_delta_vc'].value)}",
         interval,
         n,
         "runs per controller and plant, paired",
@@ -569,6 +630,11 @@ class ModelInfo:
     meta: dict[str, Any] | None
     shipped_as: str | None
     evaluations: tuple[str, ...]
+    meta_error: str = ""
+    """Why ``meta`` is None: ``not found`` or ``unreadable (...)``."""
+    in_root: bool = False
+    """Whether the model folder lies inside the report's folder (trained by this
+    reproduce run, e.g. ``ROOT/models/NAME/model``)."""
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -591,14 +657,19 @@ def _norm_label(key: str) -> str:
 
 
 def _model_folder(
-    label: str, root: Path, folders: list[Path], given: Mapping[str, str | Path]
+    label: str,
+    root: Path,
+    folders: list[Path],
+    given: Mapping[str, str | Path],
+    recorded: Sequence[str] = (),
 ) -> Path | None:
-    """The model folder of DNC ``label``: given, else from the evaluations' configs."""
+    """The model folder of DNC ``label``: given, else from the evaluations' configs or
+    ``recorded`` model strings (Fig. 5's ``fig5.json``), else ``root/models/NAME``."""
     if label in given:
         return Path(given[label])
+    strings = [_read_toml(folder / label / "config.toml").get("model") for folder in folders]
     candidates: list[Path] = []
-    for folder in folders:
-        model = _read_toml(folder / label / "config.toml").get("model")
+    for model in [*strings, *recorded]:
         if isinstance(model, str) and model:
             p = Path(model)
             candidates += [p] if p.is_absolute() else [p, root / p]
@@ -609,6 +680,33 @@ def _model_folder(
         if (c / "model.json").is_file():
             return c
     return candidates[0] if candidates else None
+
+
+def _read_model_json(folder: Path | None) -> tuple[dict[str, Any] | None, str]:
+    """``(model.json as a dict, '')`` or ``(None, why)``: not found, or unreadable with
+    the parser's reason (a damaged file is not a missing one)."""
+    if folder is None:
+        return None, "not found"
+    path = folder / "model.json"
+    if not path.is_file():
+        return None, "not found"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        return None, f"unreadable ({type(exc).__name__}: {exc})"
+    if not isinstance(doc, dict):
+        return None, f"unreadable (a JSON {type(doc).__name__}, not an object)"
+    return doc, ""
+
+
+def _inside(folder: Path | None, root: Path) -> bool:
+    if folder is None:
+        return False
+    try:
+        folder.resolve().relative_to(root.resolve())
+    except (ValueError, OSError):
+        return False
+    return True
 
 
 def _shipped_name(folder: Path | None) -> str | None:
@@ -628,11 +726,14 @@ def model_infos(
     labels: Mapping[str, list[str]],
     models: Mapping[str, str | Path],
     shipped: Mapping[str, str],
+    recorded: Mapping[str, list[str]] | None = None,
 ) -> list[ModelInfo]:
     """Every DNC of ``labels`` (evaluation key -> controller labels) with its model.json.
 
     Shipped, in this order of precedence: named in ``shipped``, ``provenance.shipped_as``
-    in model.json, or a folder inside the package's shipped models.
+    in model.json, or a folder inside the package's shipped models. ``recorded``: DNC
+    label -> model strings an evaluation without per-controller configs recorded
+    (Fig. 5).
     """
     given = {_norm_label(k): v for k, v in models.items()}
     ship = {_norm_label(k): v for k, v in shipped.items()}
@@ -645,12 +746,22 @@ def model_infos(
     out = []
     for label, keys in where.items():
         evals = [folders[k] for k in keys if k in folders]
-        folder = _model_folder(label, root, evals, given)
-        meta = _read_json(folder / "model.json") if folder is not None else None
+        folder = _model_folder(label, root, evals, given, (recorded or {}).get(label, []))
+        meta, error = _read_model_json(folder)
         prov = (meta or {}).get("provenance")
         prov = prov if isinstance(prov, dict) else {}
         name = ship.get(label) or prov.get("shipped_as") or _shipped_name(folder)
-        out.append(ModelInfo(label, folder, meta, str(name) if name else None, tuple(keys)))
+        out.append(
+            ModelInfo(
+                label,
+                folder,
+                meta,
+                str(name) if name else None,
+                tuple(keys),
+                error,
+                _inside(folder, root),
+            )
+        )
     return out
 
 
@@ -658,7 +769,8 @@ def _provenance_html(info: ModelInfo) -> str:
     """What model.json says about where a model came from, field by field."""
     if info.meta is None:
         where = f" at {info.folder}" if info.folder is not None else ""
-        return f"<em>model.json not found{_e(where)}: provenance unknown</em>"
+        why = info.meta_error or "not found"
+        return f"<em>model.json {_e(why)}{_e(where)}: provenance unknown</em>"
     prov = info.meta.get("provenance")
     items: list[tuple[str, str]] = []
     if isinstance(prov, dict):
@@ -671,7 +783,7 @@ def _provenance_html(info: ModelInfo) -> str:
                 "training seeds",
                 _e(", ".join(map(str, seeds)) if isinstance(seeds, list) else seeds or ""),
             ),
-            ("dataset fingerprint", _e(prov.get("dataset_fingerprint", ""))),
+            ("dataset fingerprint", _e(_fingerprint_text(prov))),
             ("git commit", _e(prov.get("git_commit", ""))),
             ("training wall time", f"{wall / 60:.1f} min" if _finite(wall) else ""),
         ]
@@ -693,10 +805,28 @@ def _provenance_html(info: ModelInfo) -> str:
     return "<br>".join(f"{_e(k)}: {v}" for k, v in items)
 
 
+def _fingerprint_text(prov: Mapping[str, Any]) -> str:
+    """The dataset fingerprint of a provenance, or why there is none ('' if the
+    provenance has no such field)."""
+    fp, why = prov.get("dataset_fingerprint"), prov.get("dataset_fingerprint_error")
+    if fp:
+        return str(fp)
+    if why:
+        return f"none (the dataset could not be fingerprinted: {why})"
+    return "none recorded" if "dataset_fingerprint" in prov else ""
+
+
 def _origin(info: ModelInfo) -> str:
+    """Where a model came from, as far as its folder and model.json show it."""
     if info.shipped_as:
         return f"shipped with the package as {_e(info.shipped_as)}"
-    return "trained in this run"
+    if info.meta is None:
+        # No readable model.json: neither shipped nor trained here can be told.
+        return "origin unknown"
+    if info.in_root:
+        return "trained in this run"
+    where = f" ({info.folder})" if info.folder is not None else ""
+    return f"neither shipped nor trained in this run: a model from elsewhere{_e(where)}"
 
 
 def _models_table(infos: list[ModelInfo]) -> str:
@@ -771,6 +901,27 @@ def _evaluations_table(
     )
 
 
+def _fig5_models(folder: Path | None, table: Mapping[str, Any]) -> dict[str, list[str]]:
+    """DNC label -> the model strings a Fig. 5 folder records: ``model`` in each
+    fig5.json row, else reproduce's ``stage.json`` controllers (``dnc:PATH``)."""
+    if folder is None:
+        return {}
+    out: dict[str, list[str]] = {}
+    for label, entry in table.items():
+        model = entry.get("model") if isinstance(entry, Mapping) else None
+        if isinstance(model, str) and model:
+            out.setdefault(label, []).append(model)
+    spec = (_read_json(folder / "stage.json") or {}).get("spec")
+    specs = spec.get("controllers") if isinstance(spec, dict) else None
+    for c in specs if isinstance(specs, list) else []:
+        if isinstance(c, str) and c.startswith("dnc:") and ENSEMBLE_SEP not in c:
+            model = Path(c[len("dnc:") :])
+            # The label rule of evaluate.ControllerSpec: reproduce keeps NAME/model.
+            name = model.parent.name if model.name == "model" else model.name
+            out.setdefault(f"dnc-{name}", []).append(str(model))
+    return out
+
+
 def _fig5_config(folder: Path) -> dict[str, Any]:
     """The run config of a Fig. 5 folder, from reproduce's ``stage.json`` ({} if none):
     fig5.json itself does not record runs and seed."""
@@ -801,13 +952,14 @@ def _legend(cl: list[Claim]) -> str:
         "<li>Intervals: Student t from the per-run mean, SD and number of runs (paired over "
         "the shared initial states for differences between controllers); Wilson for "
         "collision rates per state (states of one run are correlated, so these are too "
-        "narrow); bootstrap over runs for Fig. 5.</li>"
+        "narrow); bias-corrected basic bootstrap over runs for Fig. 5.</li>"
         "</ul>"
     )
 
 
 def _header(
     profile: str,
+    description: str,
     infos: list[ModelInfo],
     folders: Mapping[str, Path],
     loaded: Mapping[str, dict[str, Any]],
@@ -815,7 +967,7 @@ def _header(
     cl: list[Claim],
 ) -> str:
     intro = (
-        f"<p>Profile <strong>{_e(profile)}</strong>. {_e(PROFILE_NOTES.get(profile, ''))} "
+        f"<p>Profile <strong>{_e(profile)}</strong>. {_e(description)} "
         f"neuroflock {_e(__version__)}. Every number below is recomputed from this run's "
         "stored trajectories; the paper's numbers are from its Tables I-III.</p>"
     )
@@ -843,11 +995,8 @@ def _flocking_table(key: str, ev: dict[str, Any], title: str) -> str:
     ref = paper.FLOCKING.get(key.split("_")[0], {})
     ref_name = REFERENCES.get(key)
     ref_label = next((k for k in ev["rows"] if paper_name(k) == ref_name), None)
-    vs = (
-        f"<th>diameter vs {ref_name} (95% CI)</th><th>VC vs {ref_name} (95% CI)</th>"
-        if ref_label
-        else ""
-    )
+    who = "our DMPC" if ref_name == "DMPC" else ref_name
+    vs = f"<th>diameter vs {who} (95% CI)</th><th>VC vs {who} (95% CI)</th>" if ref_label else ""
     head = (
         "<tr><th>Model</th><th>runs</th><th>diameter</th><th>SD</th><th>95% CI diameter</th>"
         f"<th>VC</th><th>SD</th><th>95% CI VC</th>{vs}<th>IC</th><th>components</th>"
@@ -980,10 +1129,13 @@ def _fig5_section(folder: Path, table: dict[str, dict[str, Any]]) -> str:
     rows = []
     for k, v in table.items():
         d, vc = _fig5_interval(v, "mean_abs_delta_d"), _fig5_interval(v, "mean_abs_delta_vc")
+        # The corrected estimate beside its interval (none for an older fig5.json).
+        cd = _d4(d.value) if d.known else "-"
+        cvc = _d5(vc.value) if vc.known else "-"
         rows.append(
             f"<tr><td>{_e(k)}</td><td>{_num(v.get('runs'))}</td>"
-            f"<td>{_d4(v['mean_abs_delta_d'])}</td><td>{_bounds(d, _d4)}</td>"
-            f"<td>{_d5(v['mean_abs_delta_vc'])}</td><td>{_bounds(vc, _d5)}</td>"
+            f"<td>{_d4(v['mean_abs_delta_d'])}</td><td>{cd}</td><td>{_bounds(d, _d4)}</td>"
+            f"<td>{_d5(v['mean_abs_delta_vc'])}</td><td>{cvc}</td><td>{_bounds(vc, _d5)}</td>"
             f"<td>{_digits(v['final_diameter_point'], 3)}</td>"
             f"<td>{_digits(v['final_diameter_quad'], 3)}</td><td>{v['ic_count_point']}</td>"
             f"<td>{v['ic_count_quad']}</td></tr>"
@@ -991,9 +1143,15 @@ def _fig5_section(folder: Path, table: dict[str, dict[str, Any]]) -> str:
     return _block(
         "Fig. 5: 3D point masses vs quadrotors (signed Delta D(t), Delta VC(t))",
         _img(folder / "fig5.png", "Fig. 5")
-        + "<table><tr><th>Controller</th><th>runs per plant</th><th>mean |Delta D|</th>"
-        "<th>95% CI</th><th>mean |Delta VC|</th><th>95% CI</th><th>D point</th>"
-        "<th>D quad</th><th>IC point</th><th>IC quad</th></tr>" + "".join(rows) + "</table>",
+        + "<table><tr><th>Controller</th><th>runs per plant</th><th>mean |Delta D| of the "
+        "curves</th><th>bias-corrected</th><th>95% CI</th><th>mean |Delta VC| of the "
+        "curves</th><th>bias-corrected</th><th>95% CI</th><th>D point</th>"
+        "<th>D quad</th><th>IC point</th><th>IC quad</th></tr>" + "".join(rows) + "</table>"
+        "<p>The mean over time of |Delta(t)| of the plotted curves is biased upward: where "
+        "the true difference is near zero, the noise of a mean over the runs alone makes "
+        "it positive. The bias-corrected value subtracts the bias the bootstrap over runs "
+        "measures; its 95% interval is the basic bootstrap interval, and the claim above "
+        "compares the corrected values.</p>",
     )
 
 
@@ -1031,6 +1189,7 @@ def write_report(
     evals: Mapping[str, Path],
     *,
     profile: str,
+    description: str = "",
     notes: list[str] | None = None,
     timing_rows: list[dict[str, Any]] | None = None,
     sizes_rows: list[dict[str, Any]] | None = None,
@@ -1049,6 +1208,8 @@ def write_report(
         :func:`~neuroflock.workflows.evaluate.evaluate`; ``fig5`` -> a folder of
         :func:`~neuroflock.workflows.compare_plants.compare_plants`.
       profile: the profile's name, shown in the header.
+      description: what the profile runs, from the profile itself
+        (:func:`~neuroflock.workflows.reproduce.profile_summary`), shown after its name.
       notes: lines of the Notes section.
       timing_rows: ``{"label", "step_ms"}`` rows of the timing table.
       sizes_rows: rows of the flock-size sweep.
@@ -1072,7 +1233,13 @@ def write_report(
     fig5_doc = (_read_json(fig5 / "fig5.json") or {}) if fig5 else {}
     fig5_table: dict[str, dict[str, Any]] = fig5_doc.get("table") or {}
 
-    cl = claims(loaded)
+    dmpc_cfgs = {
+        key: _read_toml(folders[key] / label / "config.toml").get("dmpc") or {}
+        for key, ev in loaded.items()
+        for label in ev["rows"]
+        if paper_name(label) == "DMPC"
+    }
+    cl = claims(loaded, {k: our_dmpc(c) for k, c in dmpc_cfgs.items()})
     c5 = fig5_claim(fig5_table, _fig5_config(fig5).get("runs") if fig5 else None)
     cl += [c5] if c5 is not None else []
 
@@ -1085,15 +1252,17 @@ def write_report(
         head_folders["chain"] = chain
         head_loaded["chain"] = load_evaluation(chain)
         labels["chain"] = list(head_loaded["chain"]["rows"])
-    infos = model_infos(root, head_folders, labels, models or {}, shipped or {})
-    parts = [_header(profile, infos, head_folders, head_loaded, fig5, cl)]
+    infos = model_infos(
+        root, head_folders, labels, models or {}, shipped or {}, _fig5_models(fig5, fig5_table)
+    )
+    parts = [_header(profile, description, infos, head_folders, head_loaded, fig5, cl)]
 
     claim_list = "".join(_claim_item(c) for c in cl)
     parts.append(
         _section(
             "claims",
             "The paper's claims",
-            f"<ul>{claim_list}</ul>"
+            (f"<ul>{claim_list}</ul>" + _which_dmpc(loaded, dmpc_cfgs))
             if cl
             else "<p>None of these evaluations covers one of the paper's claims.</p>",
         )
@@ -1106,13 +1275,12 @@ def write_report(
         )
     parts.append(_section("tables", "Tables", tables))
     if chain is not None:
+        chain_info = next((i for i in infos if "chain" in i.evaluations), None)
         parts.append(
             _section(
                 "chain",
                 "Chain check: a model trained in this run",
-                "<p>A small basic DNN trained end to end here (CMPC data, fit, DAgger) on the "
-                "profile's small budgets, to show that the chain runs on this machine. It "
-                "is not one of the models the paper's claims above are judged on.</p>"
+                chain_summary(head_loaded["chain"], chain_info)
                 + _flocking_table("chain", head_loaded["chain"], "Chain check, basic flocking"),
             )
         )
@@ -1148,6 +1316,138 @@ def write_report(
     )
     write_text(root / "index.html", page)
     return root / "index.html"
+
+
+def _loss_fell(meta: Mapping[str, Any] | None) -> tuple[bool | None, str]:
+    """Whether a model's training loss fell, from its model.json: the first fit's
+    validation loss (first epoch vs best) and DAgger's on-policy MSE (first round vs
+    last). ``(None, why)`` when model.json records neither."""
+    if not meta:
+        return None, "model.json unreadable or not found"
+    said, fell = [], []
+    hist = meta.get("history")
+    # history rows: [epoch, train loss, validation loss, seconds]
+    vals = (
+        [h[2] for h in hist if isinstance(h, list) and len(h) > 2 and _finite(h[2])]
+        if (isinstance(hist, list))
+        else []
+    )
+    if len(vals) >= 2:
+        fell.append(min(vals) < vals[0])
+        said.append(f"first fit: validation loss {vals[0]:.4g} -> best {min(vals):.4g}")
+    rounds = meta.get("dagger")
+    mses = (
+        [r.get("on_policy_mse") for r in rounds if isinstance(r, dict)]
+        if (isinstance(rounds, list))
+        else []
+    )
+    mses = [m for m in mses if _finite(m)]
+    if len(mses) >= 2:
+        fell.append(mses[-1] < mses[0])
+        said.append(
+            f"DAgger: on-policy MSE {mses[0]:.4g} in round 1 -> {mses[-1]:.4g} in round {len(mses)}"
+        )
+    if not fell:
+        return None, "model.json records no loss history"
+    return all(fell), "; ".join(said)
+
+
+def chain_summary(ev: Mapping[str, Any], info: ModelInfo | None) -> str:
+    """What the chain check shows, each part checked: the chain ran and gave a model
+    (its model.json readable), its losses fell, and whether it flocks (every run ended
+    in one connected group without a colliding state). The flight figures below are
+    no quality claim: the claims above are judged on the other models."""
+    rows = ev.get("rows") or {}
+    label, row = next(iter(rows.items()), ("-", {}))
+    loaded = info is not None and info.meta is not None
+    fell, how = _loss_fell(info.meta if info is not None else None)
+    comps, ic = row.get("components_final_mean"), row.get("ic_count")
+    flocks = _finite(comps) and not fragmented(row) and ic == 0
+    runs = row.get("runs")
+    items = [
+        (
+            "The chain ran end to end on this machine: CMPC data, a fit and DAgger rounds "
+            f"gave {label}, "
+            + (
+                "whose model.json was read back and which flew the evaluation runs."
+                if loaded
+                else f"but its model.json is {info.meta_error if info else 'not found'}."
+            ),
+            loaded,
+        ),
+        (
+            (
+                "Its training loss fell"
+                if fell
+                else ("Its training loss did not fall" if fell is False else "Loss history")
+            )
+            + f": {how}.",
+            fell,
+        ),
+        (
+            f"{'It flocks' if flocks else 'It does not flock'} on {_num(runs)} runs of the "
+            f"evaluation seed: {_num(comps)} connected groups at the end on average, "
+            f"{_num(ic)} colliding states, final diameter "
+            f"{_num(row.get('final_diameter_mean'))}"
+            + (
+                "."
+                if flocks
+                else " (the chain runs; this small model is no evidence of "
+                "what the trained models above do)."
+            ),
+            flocks,
+        ),
+    ]
+    lis = "".join(
+        f'<li class="chain-check"><span class="{"pass" if ok else "fail"}">'
+        f"{'YES' if ok else ('NO' if ok is False else 'UNKNOWN')}</span> {_e(text)}</li>"
+        for text, ok in items
+    )
+    return (
+        "<p>A small basic DNN trained end to end here on the profile's small budgets. "
+        "This check shows that the chain runs, nothing more: its flight figures are "
+        "<strong>not a quality claim</strong>, and it is not one of the models the "
+        "paper's claims above are judged on.</p>"
+        f"<ul>{lis}</ul>"
+    )
+
+
+def _which_dmpc(
+    loaded: Mapping[str, dict[str, Any]], configs: Mapping[str, Mapping[str, Any]]
+) -> str:
+    """Our DMPC of the collision evaluation beside the paper's DMPC figures ('' without
+    one): the claims against DMPC name which one they compare with."""
+    ev = loaded.get("collision")
+    label = next((k for k in (ev or {}).get("rows", {}) if paper_name(k) == "DMPC"), None)
+    p = paper.FLOCKING.get("collision", {}).get("DMPC")
+    if ev is None or label is None or not p:
+        return ""
+    r = ev["rows"][label]
+    cfg = configs.get("collision", {})
+    hood = our_dmpc(cfg) or "not recorded"
+    omega = cfg.get("omega")
+    ic = paper.COLLISIONS.get("DMPC", {}).get("ic")
+    rows = (
+        f"<tr><td>ours ({_e(label)}, this run)</td><td>{_e(hood)}</td>"
+        f"<td>{_e(_num(omega) if _finite(omega) else '-')}</td>"
+        f"<td>{_num(r['final_diameter_mean'])}</td><td>{_num(r.get('final_diameter_sd'))}</td>"
+        f"<td>{_num(r['final_vc_mean'])}</td><td>{_num(r.get('final_vc_sd'))}</td>"
+        f"<td>{_num(r.get('ic_count'))}</td>{_components_cell(r)}</tr>"
+        "<tr><td>the paper's (Tables II, III)</td><td>not stated</td><td>30</td>"
+        f"<td>{_num(p[0])}</td><td>{_num(p[1])}</td><td>{_num(p[2])}</td><td>{_num(p[3])}</td>"
+        f"<td>{_num(ic[0]) if ic else '-'}</td><td>fragmented (the paper's text)</td></tr>"
+    )
+    return _block(
+        "Which DMPC: ours beside the paper's (collision avoidance, 30 agents)",
+        "<p>The claims against DMPC say which DMPC they compare with. Ours senses its "
+        "neighbourhood as below and holds the flock together without collisions; "
+        f"{PAPER_DMPC_NOTE}, so a DNC that loses to our DMPC has not lost to the "
+        "paper's. The lines 'beats the paper's DMPC figures' compare our DNCs with the "
+        "paper's printed numbers (other initial states: only our side has an interval)."
+        "</p><table><tr><th>DMPC</th><th>neighbourhood</th><th>separation weight "
+        "omega</th><th>diameter</th><th>SD</th><th>VC</th><th>SD</th><th>IC states</th>"
+        f"<th>components</th></tr>{rows}</table>",
+    )
 
 
 def _paper_ms(label: str) -> str:
