@@ -15,6 +15,7 @@ from neuroflock.core.state import FlockState
 from neuroflock.learning import features
 from neuroflock.learning.features import (
     ENCODINGS,
+    SLOT_ENCODINGS,
     encode_trajectory,
     feature_names,
     feature_size,
@@ -48,7 +49,7 @@ def test_feature_sizes(name, size):
     scen = get_scenario(name)
     assert feature_size(scen) == size
     assert len(feature_names(scen)) == size
-    for encoding in ENCODINGS:
+    for encoding in SLOT_ENCODINGS:
         assert encode(_state(name), scen, encoding).shape == (2, 12, size)
 
 

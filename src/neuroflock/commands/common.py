@@ -107,7 +107,9 @@ def check_controller(cfg: RunConfig) -> RunConfig:
         if not cfg.model:
             raise ConfigError("controller dnc needs a trained model: --model MODEL")
         # An ensemble's members share their neighbourhood (checked when it is built).
-        k = load_model(member_models(cfg.model)[0]).neighbors
+        first = load_model(member_models(cfg.model)[0])
+        # A set model pads what a small flock lacks; make_controller checks it below.
+        k = first.neighbors if first.encoding != "tokens" else 0
         if cfg.scenario.agents <= k:
             # The network reads exactly its k nearest neighbours: smaller flocks have none
             # to give it (unlike Reynolds and DMPC, which use the n - 1 others).

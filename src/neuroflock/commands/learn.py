@@ -42,7 +42,16 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         metavar="FILE.py|MODULE",
         help="the file or module that registers the data's scenario, if it is your own",
     )
-    p.add_argument("--arch", choices=("dnn", "lstm"), help="default dnn")
+    p.add_argument(
+        "--arch",
+        choices=("dnn", "lstm", "set"),
+        help="default dnn; set: neighbourhood tokens within --radius, at most --tokens, "
+        "pooled permutation-invariantly (not the paper's; the data are re-encoded)",
+    )
+    p.add_argument("--tokens", type=int, help="set: the most neighbour tokens K (default 16)")
+    p.add_argument(
+        "--radius", type=float, help="set: sensing radius (default 10; the 5 nearest always)"
+    )
     p.add_argument("--out", required=True, metavar="MODEL", help="model folder to write")
     p.add_argument("--hidden", type=int, help="units per layer (0: the paper's)")
     p.add_argument("--layers", type=int, help="hidden layers (0: the paper's)")
@@ -174,6 +183,8 @@ def train_config(args: argparse.Namespace) -> Any:
         "val_max",
         "hazard_weight",
         "hazard_radius",
+        "tokens",
+        "radius",
     )
     given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
     return check_train_config(TrainConfig(**given))
@@ -216,7 +227,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"dataset {args.data!r} is incomplete: finish it with the same generate command"
         )
-    if args.dagger or args.encoding:
+    if cfg.arch == "set" and args.encoding not in (None, "tokens"):
+        raise ConfigError(f"--arch set takes token features, not --encoding {args.encoding}")
+    if cfg.arch != "set" and args.encoding == "tokens":
+        raise ConfigError("--encoding tokens is the set arch's: add --arch set")
+    if args.dagger or args.encoding or cfg.arch == "set":
         # DAgger flies the data's scenario, re-encoding needs it: check it before any work.
         _ = ds.scenario
     meta = dict(ds.meta, path=str(args.data))
@@ -226,7 +241,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_output_dir(args.out, est.disk)
     # One writer per model folder: a second train on it gets a one-line error.
     with folder_lock(args.out, what="train"):
-        if args.encoding and args.encoding != ds.encoding:
+        if cfg.arch == "set":
+            features = ds.encode("tokens", neighbors=cfg.tokens, radius=cfg.radius)
+            meta.update(encoding="tokens", neighbors=cfg.tokens, radius=cfg.radius)
+        elif args.encoding and args.encoding != ds.encoding:
             features = ds.encode(args.encoding)
             meta["encoding"] = args.encoding
         model = fit(

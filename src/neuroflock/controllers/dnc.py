@@ -59,9 +59,11 @@ class DNC:
     name: str = "dnc"
     members: int = 1
     """Models averaged (1: one model; more: params stacked on a leading axis)."""
+    radius: float = 0.0
+    """Sensing radius of a ``set`` model's tokens (unused by the slot encodings)."""
 
     def init(self, params: dict[str, Any], state: FlockState) -> tuple:
-        if self.spec.arch == "dnn":
+        if self.spec.arch != "lstm":
             return ()
         shape = (state.batch, state.agents, self.spec.layers, self.spec.hidden)
         if self.members > 1:
@@ -70,7 +72,7 @@ class DNC:
 
     def features(self, state: FlockState) -> Array:
         """Raw (unnormalised) features ``(B, n, F)``."""
-        return encode(state, self.scenario, self.encoding, self.neighbors)
+        return encode(state, self.scenario, self.encoding, self.neighbors, self.radius)
 
     def step(self, params: dict[str, Any], state: FlockState, carry: tuple) -> tuple[Array, tuple]:
         # Imported here (at trace time): flax stays unimported for the other controllers.
@@ -86,7 +88,7 @@ class DNC:
     def _network(self, params: dict[str, Any], feats: Array, carry: tuple) -> tuple:
         """One model's unbounded accelerations ``(B, n, d)`` from raw features."""
         x = (feats - params["x_mean"]) / params["x_std"]
-        if self.spec.arch == "dnn":
+        if self.spec.arch != "lstm":
             y = models.apply_dnn(self.spec, params["net"], x)
         else:
             y, h, c = models.lstm_step(self.spec, params["net"], x, *carry)
@@ -131,19 +133,25 @@ def check_compatible(model: TrainedModel, scenario: Scenario, agents: int, where
         raise ConfigError(
             f"model {where!r} was trained on scenario {model.scenario!r}, not {scenario.name!r}"
         )
-    want = feature_size(scenario, model.neighbors)
+    want = feature_size(scenario, model.neighbors, model.encoding)
     if model.spec.inputs != want or model.spec.outputs != scenario.dim:
         raise ConfigError(
             f"model {where!r} takes {model.spec.inputs} features / {model.spec.outputs}D, "
             f"scenario {scenario.name!r} gives {want} / {scenario.dim}D"
         )
-    if agents <= model.neighbors:
+    if model.encoding == "tokens":
+        # A set model takes any flock of two or more (fewer neighbours: padding tokens).
+        if agents < 2:
+            raise ConfigError(f"model {where!r} needs at least 2 agents per flock")
+    elif agents <= model.neighbors:
         raise ConfigError(f"model {where!r} needs more than {model.neighbors} agents per flock")
 
 
 def make_dnc(model: TrainedModel, scenario: Scenario, amax: float) -> tuple[DNC, dict[str, Any]]:
     """The controller and its params for an in-memory ``model`` (no compatibility check)."""
-    ctrl = DNC(model.spec, scenario, model.encoding, model.neighbors, float(amax))
+    ctrl = DNC(
+        model.spec, scenario, model.encoding, model.neighbors, float(amax), radius=model.radius
+    )
     return ctrl, dnc_params(model)
 
 
@@ -168,7 +176,12 @@ def make_ensemble(
     """The controller averaging ``members`` (same spec, encoding and neighbourhood)."""
     first = members[0]
     for name, m in zip(names[1:], members[1:], strict=True):
-        if (m.spec, m.encoding, m.neighbors) != (first.spec, first.encoding, first.neighbors):
+        if (m.spec, m.encoding, m.neighbors, m.radius) != (
+            first.spec,
+            first.encoding,
+            first.neighbors,
+            first.radius,
+        ):
             raise ConfigError(
                 f"ensemble members differ: {names[0]!r} is {first.spec.arch} with "
                 f"{first.spec.inputs} features ({first.encoding}, {first.neighbors} "

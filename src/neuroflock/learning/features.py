@@ -17,6 +17,10 @@ Two encodings share this layout:
   target, predator) minus the agent's own position, so slot 0's position is 0.
   Velocities stay absolute.
 
+A third encoding, ``tokens``, is not a slot layout: it is the neighbourhood set of the
+``set`` controller (:mod:`neuroflock.learning.tokens`; ``neighbors`` is then its token
+cap K and ``radius`` its sensing radius). It goes through the same functions.
+
 The same :func:`encode` builds the training data (through :func:`encode_trajectory`,
 which maps it over control steps) and runs inside the neural controller at execution
 time. Units are the state's: positions in length, velocities in length / time.
@@ -32,25 +36,34 @@ import numpy as np
 
 from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
+from neuroflock.learning import tokens as _tokens
 from neuroflock.scenarios import Scenario
 
-ENCODINGS = ("absolute", "relative")
+ENCODINGS = ("absolute", "relative", "tokens")
+SLOT_ENCODINGS = ("absolute", "relative")
+"""The paper's slot layouts (``tokens`` is the set controller's)."""
 DEFAULT_NEIGHBORS = 5
 """Neighbourhood size N of the paper (SPEC section 4)."""
 
 
-def feature_size(scenario: Scenario, neighbors: int = DEFAULT_NEIGHBORS) -> int:
+def feature_size(
+    scenario: Scenario, neighbors: int = DEFAULT_NEIGHBORS, encoding: str = "relative"
+) -> int:
     """Length F of one agent's feature vector in ``scenario``."""
-    return len(feature_names(scenario, neighbors))
+    return len(feature_names(scenario, neighbors, encoding))
 
 
-def feature_names(scenario: Scenario, neighbors: int = DEFAULT_NEIGHBORS) -> list[str]:
+def feature_names(
+    scenario: Scenario, neighbors: int = DEFAULT_NEIGHBORS, encoding: str = "relative"
+) -> list[str]:
     """A name per feature, in layout order: ``s0.px``, ``s0.vx``, ..., ``g.x``, ``pred.vx``.
 
     Slot ``s0`` is the agent itself, ``s1`` its nearest neighbour; the scenario's world
     elements add their blocks (``o`` the closest obstacle point per slot, ``g`` the
-    target, ``pred`` the predator).
+    target, ``pred`` the predator). ``tokens``: :func:`neuroflock.learning.tokens.token_names`.
     """
+    if encoding == "tokens":
+        return _tokens.token_names(scenario, neighbors)
     axes = "xyz"[: scenario.dim]
     blocks = ["p", "v"] + [b for e in scenario.elements for b in e.slot_blocks]
     names = [f"s{s}.{b}{a}" for s in range(neighbors + 1) for b in blocks for a in axes]
@@ -75,6 +88,7 @@ def encode(
     scenario: Scenario,
     encoding: str = "relative",
     neighbors: int = DEFAULT_NEIGHBORS,
+    radius: float = _tokens.DEFAULT_RADIUS,
 ) -> Array:
     """Feature vectors of every agent of every flock.
 
@@ -83,13 +97,16 @@ def encode(
         P = 1), obstacles ``(B, M, 6)`` and target ``(B, d)`` are read when the
         scenario has them (``pred_acc`` is never read).
       scenario: its world elements add their blocks (obstacles, target, predator).
-      encoding: ``absolute`` or ``relative``.
-      neighbors: N, the neighbourhood size (``1 <= N <= n - 1``).
+      encoding: ``absolute``, ``relative`` or ``tokens``.
+      neighbors: N, the neighbourhood size (``1 <= N <= n - 1``); ``tokens``: the cap K.
+      radius: the sensing radius of ``tokens`` (unused by the slot encodings).
     Returns:
       ``(B, n, F)`` with F = :func:`feature_size`, in the dtype of ``state.pos``.
     """
     if encoding not in ENCODINGS:
         raise ValueError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
+    if encoding == "tokens":
+        return _tokens.encode_tokens(state, scenario, neighbors, radius)
     pos, vel = state.pos, state.vel
     b, n, d = pos.shape
     if d != scenario.dim:
@@ -113,7 +130,7 @@ def encode(
     return jnp.concatenate([per_slot, *extra], axis=-1)
 
 
-@partial(jax.jit, static_argnames=("scenario", "encoding", "neighbors"))
+@partial(jax.jit, static_argnames=("scenario", "encoding", "neighbors", "radius"))
 def encode_trajectory(
     pos: Array,
     vel: Array,
@@ -125,6 +142,7 @@ def encode_trajectory(
     scenario: Scenario,
     encoding: str = "relative",
     neighbors: int = DEFAULT_NEIGHBORS,
+    radius: float = _tokens.DEFAULT_RADIUS,
 ) -> Array:
     """Features of every agent at every stored control step, in one jitted call.
 
@@ -150,7 +168,7 @@ def encode_trajectory(
             obstacles=obstacles,
             target=target,
         )
-        return encode(state, scenario, encoding, neighbors)
+        return encode(state, scenario, encoding, neighbors, radius)
 
     return jax.vmap(at_step, in_axes=1, out_axes=1)(pos, vel, pred_pos, pred_vel)
 
@@ -174,7 +192,7 @@ def hazard_distance(
       ``(...)`` distances in length units (float32), or None when the scenario has no
       hazard.
     """
-    names = feature_names(scenario, neighbors)
+    names = feature_names(scenario, neighbors, encoding)
     if features.shape[-1] != len(names):
         raise ValueError(
             f"features have {features.shape[-1]} values; {scenario.name!r} with "
@@ -184,12 +202,11 @@ def hazard_distance(
     if not blocks:
         return None
     axes = "xyz"[: scenario.dim]
-    own = [names.index(f"s0.p{a}") for a in axes]
     dist = None
     for block in blocks:
         offset = features[..., [names.index(f"{block}{a}") for a in axes]]
         if encoding == "absolute":
-            offset = offset - features[..., own]
+            offset = offset - features[..., [names.index(f"s0.p{a}") for a in axes]]
         d = np.sqrt(np.sum(np.square(offset, dtype=np.float32), axis=-1))
         dist = d if dist is None else np.minimum(dist, d)
     return dist

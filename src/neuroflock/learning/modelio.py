@@ -53,9 +53,9 @@ MODEL_FORMAT = "neuroflock-model"
 MODEL_VERSION = 1
 WEIGHTS_FILE = "weights.safetensors"
 META_FILE = "model.json"
-ARCHS = ("dnn", "lstm")
+ARCHS = ("dnn", "lstm", "set")
 ACTIVATIONS = ("sigmoid", "relu", "tanh")
-ENCODINGS = ("absolute", "relative")
+ENCODINGS = ("absolute", "relative", "tokens")
 """Feature encodings (as :data:`neuroflock.learning.features.ENCODINGS`; repeated here so
 the loader needs no JAX; a test keeps the two equal)."""
 DIMS = (2, 3)
@@ -94,6 +94,11 @@ class ModelSpec:
     candidate and the output squashing; the gates stay sigmoid).
     ``inputs``/``outputs``: feature size F and acceleration dimension d.
     ``window``: LSTM training window W in control steps (0 for the DNN).
+    ``set`` (beyond the paper, :class:`neuroflock.learning.models.SetNet`): the input is
+    ``tokens`` neighbour tokens of ``1 + 2 d`` values (mask, relative position, relative
+    velocity) then a context vector; ``phi`` (one layer of ``hidden``) maps every token,
+    a masked mean and max pool them, ``rho`` (``layers`` x ``hidden``) and a linear head
+    map the pools and the context to the acceleration.
     """
 
     arch: str
@@ -103,6 +108,18 @@ class ModelSpec:
     layers: int
     activation: str
     window: int = 0
+    tokens: int = 0
+    """Neighbour tokens K of a ``set`` model (0 for the DNN and LSTM)."""
+
+    @property
+    def token_size(self) -> int:
+        """Values per neighbour token of a ``set`` model: mask, position, velocity."""
+        return 1 + 2 * self.outputs
+
+    @property
+    def context(self) -> int:
+        """Context values after the tokens of a ``set`` model (own velocity, count, ...)."""
+        return self.inputs - self.tokens * self.token_size
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
@@ -115,11 +132,26 @@ class ModelSpec:
             raise ValueError(f"sizes must be positive: {self}")
         if self.arch == "lstm" and self.window < 1:
             raise ValueError("an LSTM needs a training window >= 1")
+        if (self.arch == "set") != (self.tokens > 0) or self.tokens < 0:
+            raise ValueError("a set model needs tokens >= 1, the DNN and LSTM tokens = 0")
+        if self.arch == "set" and self.context < 1:
+            raise ValueError(
+                f"a set model of {self.tokens} tokens of {self.token_size} needs more than "
+                f"{self.tokens * self.token_size} inputs, got {self.inputs}"
+            )
 
     def tensor_shapes(self) -> dict[str, tuple[int, ...]]:
         """Name -> shape of every trainable tensor (the safetensors contents)."""
         h, shapes = self.hidden, {}
-        if self.arch == "dnn":
+        if self.arch == "set":
+            # phi (one layer) sees a token's position and velocity; its mask only gates
+            # the pools. rho has ``layers`` layers.
+            shapes["phi.0.kernel"] = (2 * self.outputs, h)
+            shapes["phi.0.bias"] = (h,)
+            for i in range(self.layers):
+                shapes[f"rho.{i}.kernel"] = (2 * h + self.context if i == 0 else h, h)
+                shapes[f"rho.{i}.bias"] = (h,)
+        elif self.arch == "dnn":
             sizes = [self.inputs] + [h] * self.layers
             for i in range(self.layers):
                 shapes[f"hidden.{i}.kernel"] = (sizes[i], h)
@@ -208,6 +240,11 @@ class TrainedModel:
         return int(self.meta["features"]["neighbors"])
 
     @property
+    def radius(self) -> float:
+        """Sensing radius of token features (0: the slot encodings have none)."""
+        return float(self.meta["features"].get("radius", 0.0))
+
+    @property
     def scenario(self) -> str:
         return str(self.meta["scenario"]["name"])
 
@@ -238,6 +275,8 @@ def save_model(path: str | Path, model: TrainedModel) -> Path:
     with atomic_path(out / WEIGHTS_FILE) as tmp:
         tmp.write_bytes(save(tensors, metadata={"format": MODEL_FORMAT}))
     arch = asdict(model.spec)
+    if not arch["tokens"]:
+        del arch["tokens"]  # DNN and LSTM files stay as they were
     arch["parameters"] = param_count(model.spec)
     doc = {
         "format": MODEL_FORMAT,
@@ -400,9 +439,19 @@ def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
     window = _as_int(a.get("window", 0), "architecture.window", 1 if arch == "lstm" else 0)
     if window > MAX_WINDOW:
         raise _SchemaError("architecture.window", f"must be at most {MAX_WINDOW}, got {window}")
+    tokens = _as_int(a.get("tokens", 0), "architecture.tokens", 0, MAX_NEIGHBORS)
+    if (arch == "set") != (tokens > 0):
+        raise _SchemaError(
+            "architecture.tokens", f"must be >= 1 for a set model and 0 otherwise, got {tokens}"
+        )
+    if arch == "set" and sizes["inputs"] <= tokens * (1 + 2 * sizes["outputs"]):
+        raise _SchemaError(
+            "architecture.inputs",
+            f"is {sizes['inputs']}: {tokens} tokens of {1 + 2 * sizes['outputs']} leave no context",
+        )
     if "parameters" in a:  # informational (the weights file is checked against the shapes)
         _as_int(a["parameters"], "architecture.parameters", 0)
-    spec = ModelSpec(arch=arch, activation=activation, window=window, **sizes)
+    spec = ModelSpec(arch=arch, activation=activation, window=window, tokens=tokens, **sizes)
     count = param_count(spec)
     if count > MAX_PARAMETERS:
         raise _SchemaError(
@@ -421,8 +470,22 @@ def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
         norms.append(Normalizer(mean, std, floor))
 
     feats = _as_dict(_get(doc, "features", "features"), "features")
-    _as_choice(_get(feats, "encoding", "features.encoding"), "features.encoding", ENCODINGS)
-    _as_int(_get(feats, "neighbors", "features.neighbors"), "features.neighbors", 0, MAX_NEIGHBORS)
+    encoding = _as_choice(
+        _get(feats, "encoding", "features.encoding"), "features.encoding", ENCODINGS
+    )
+    neighbors = _as_int(
+        _get(feats, "neighbors", "features.neighbors"), "features.neighbors", 0, MAX_NEIGHBORS
+    )
+    if (encoding == "tokens") != (arch == "set"):
+        raise _SchemaError(
+            "features.encoding", f"is {encoding!r}, which a {arch} model cannot take"
+        )
+    if arch == "set":
+        if neighbors != tokens:
+            raise _SchemaError(
+                "features.neighbors", f"is {neighbors}, but the network takes {tokens} tokens"
+            )
+        _as_number(_get(feats, "radius", "features.radius"), "features.radius", positive=True)
     size = _as_int(_get(feats, "size", "features.size"), "features.size", 1, MAX_INPUTS)
     if size != spec.inputs:
         raise _SchemaError(

@@ -19,6 +19,13 @@ LSTM with a 2-unit head gives its 18,644 (a Keras one with 24 inputs has 17,478;
 paper's LSTM counts 20,324 and 20,604 fit no input size of a 2 x 34 Keras LSTM with a
 2-unit head either, since those counts step by 136 per input feature from 17,478).
 
+Beyond the paper, **set** (:class:`SetNet`, issue #27): DeepSets over the agent's
+neighbourhood tokens (:mod:`neuroflock.learning.tokens`): ``phi`` (one layer of 64
+ReLU) maps every token, a masked mean and a masked max pool them, and ``rho`` (2 x 64 ReLU) plus a
+linear head map the two pools and the context (own velocity, token count, world
+features) to the acceleration. Permutation invariant in the tokens; padding tokens
+(mask 0) take no part. 13,058 parameters in 2D basic (K = 16).
+
 Initialisation follows Keras (the authors' framework): Glorot-uniform kernels, zero
 biases, orthogonal recurrent kernels and a forget-gate bias of 1.
 
@@ -47,6 +54,7 @@ __all__ = [
     "LSTM",
     "ModelSpec",
     "Params",
+    "SetNet",
     "apply_dnn",
     "apply_lstm",
     "build",
@@ -73,20 +81,32 @@ def paper_spec(
     layers: int | None = None,
     activation: str | None = None,
     window: int = 16,
+    tokens: int = 0,
 ) -> ModelSpec:
     """The paper's architecture for ``arch`` (``dnn`` or ``lstm``), fields overridable.
 
     ``dnn`` picks 5 x 64 sigmoid in 2D (``outputs == 2``) and 5 x 84 ReLU in 3D
     (``outputs == 3``, paper Sec. V-A). ``lstm`` is 2 x 34 with a sigmoid cell
-    activation, trained on windows of ``window`` control steps.
+    activation, trained on windows of ``window`` control steps. ``set`` (not the
+    paper's) is phi (1 x 64) and rho (2 x 64) ReLU over ``tokens`` neighbour tokens.
     """
+    if arch == "set":
+        return ModelSpec(
+            arch=arch,
+            inputs=inputs,
+            outputs=outputs,
+            hidden=hidden or 64,
+            layers=layers or 2,
+            activation=activation or "relu",
+            tokens=tokens,
+        )
     if arch == "dnn":
         h, n, act = (84, 5, "relu") if outputs == 3 else (64, 5, "sigmoid")
         window = 0
     elif arch == "lstm":
         h, n, act = 34, 2, "sigmoid"
     else:
-        raise ValueError(f"unknown arch {arch!r} (known: dnn, lstm)")
+        raise ValueError(f"unknown arch {arch!r} (known: dnn, lstm, set)")
     return ModelSpec(
         arch=arch,
         inputs=inputs,
@@ -122,6 +142,49 @@ class DNN(nnx.Module):
         for layer in self.hidden:
             x = act(layer(x))
         return self.head(x)
+
+
+class SetNet(nnx.Module):
+    """DeepSets over neighbourhood tokens ``(..., K (1 + 2 d) + C) -> (..., d)``.
+
+    The flat input is unflattened into ``K`` tokens ``[mask, p, v]`` and the context;
+    ``phi`` acts on every token's ``[p, v]``, the pools are the mean and the max of
+    ``phi`` over the tokens whose mask is 1 (both 0 when none is), and ``rho`` maps
+    ``[mean, max, context]``. The mask enters only as a gate, so a padding token's
+    values take no part in any arithmetic that reaches the output.
+    """
+
+    def __init__(self, spec: ModelSpec, *, rngs: nnx.Rngs):
+        h = spec.hidden
+        rho_in = [2 * h + spec.context] + [h] * spec.layers
+        # One layer: phi runs on every token (K per agent), so its cost is K times rho's;
+        # a second 64 x 64 layer made a training step 3x dearer (benchmarks/set.py).
+        self.phi = nnx.List([_dense(2 * spec.outputs, h, rngs)])
+        self.rho = nnx.List([_dense(a, b, rngs) for a, b in itertools.pairwise(rho_in)])
+        self.head = _dense(h, spec.outputs, rngs)
+        self.activation = spec.activation
+        self.tokens = spec.tokens
+        self.token_size = spec.token_size
+
+    def __call__(self, x: Array) -> Array:
+        act = _ACT[self.activation]
+        k, t = self.tokens, self.token_size
+        tok = x[..., : k * t].reshape(*x.shape[:-1], k, t)
+        ctx = x[..., k * t :]
+        seen = tok[..., :1] > 0.5  # (..., K, 1)
+        z = tok[..., 1:]
+        for layer in self.phi:
+            z = act(layer(z))
+        count = jnp.sum(seen, axis=-2).astype(z.dtype)  # (..., 1)
+        # where, not a product: a padding token's phi must not reach the sum even as 0 * x.
+        total = jnp.sum(jnp.where(seen, z, 0.0), axis=-2)
+        mean = total / jnp.maximum(count, 1.0)
+        top = jnp.max(jnp.where(seen, z, -jnp.inf), axis=-2)
+        top = jnp.where(count > 0, top, 0.0)
+        y = jnp.concatenate([mean, top, ctx], axis=-1)
+        for layer in self.rho:
+            y = act(layer(y))
+        return self.head(y)
 
 
 class KerasLSTMCell(nnx.Module):
@@ -189,10 +252,10 @@ class LSTM(nnx.Module):
         return jnp.moveaxis(ys, 0, -2)
 
 
-def build(spec: ModelSpec, seed: int = 0) -> DNN | LSTM:
+def build(spec: ModelSpec, seed: int = 0) -> DNN | LSTM | SetNet:
     """A freshly initialised module for ``spec`` (seeded)."""
     rngs = nnx.Rngs(params=seed)
-    return DNN(spec, rngs=rngs) if spec.arch == "dnn" else LSTM(spec, rngs=rngs)
+    return {"dnn": DNN, "lstm": LSTM, "set": SetNet}[spec.arch](spec, rngs=rngs)
 
 
 @functools.lru_cache(maxsize=64)
@@ -212,7 +275,7 @@ def _module(spec: ModelSpec, params: Params) -> Any:
 
 
 def apply_dnn(spec: ModelSpec, params: Params, x: Array) -> Array:
-    """DNN forward pass on normalised features ``x (..., F)`` -> ``(..., d)``."""
+    """Feed-forward pass (DNN or set) on normalised features ``x (..., F)`` -> ``(..., d)``."""
     return _module(spec, params)(x)
 
 
@@ -230,7 +293,7 @@ def apply_lstm(spec: ModelSpec, params: Params, xs: Array) -> Array:
 
 def apply(spec: ModelSpec, params: Params, x: Array) -> Array:
     """The training forward pass: :func:`apply_dnn` or :func:`apply_lstm` by ``spec``."""
-    return apply_dnn(spec, params, x) if spec.arch == "dnn" else apply_lstm(spec, params, x)
+    return apply_lstm(spec, params, x) if spec.arch == "lstm" else apply_dnn(spec, params, x)
 
 
 def to_tensors(params: Params) -> dict[str, np.ndarray]:

@@ -40,7 +40,7 @@ def _check_policy(p: NumpyPolicy) -> None:
     """ValueError unless the loaded policy's numbers can drive an agent."""
     if not (np.isfinite(p.amax) and p.amax > 0):
         raise ValueError(f"plant.amax must be a finite number > 0, got {p.amax}")
-    if p.encoding not in ("relative", "absolute") or p.neighbors < 1:
+    if p.encoding not in ("relative", "absolute", "tokens") or p.neighbors < 1:
         raise ValueError(f"unknown features {p.encoding!r} with {p.neighbors} neighbours")
     for name, v, size in (
         ("inputs mean", p.x_mean, p.inputs),
@@ -100,6 +100,13 @@ def _tensor_shapes(a: dict[str, Any]) -> dict[str, tuple[int, ...]]:
     """Expected tensor shapes of an ``architecture`` entry (as ``ModelSpec.tensor_shapes``)."""
     f, h, n, d = int(a["inputs"]), int(a["hidden"]), int(a["layers"]), int(a["outputs"])
     shapes: dict[str, tuple[int, ...]] = {}
+    if a["arch"] == "set":
+        context = f - int(a["tokens"]) * (1 + 2 * d)
+        shapes |= {"phi.0.kernel": (2 * d, h), "phi.0.bias": (h,)}
+        for i in range(n):
+            shapes[f"rho.{i}.kernel"] = (2 * h + context if i == 0 else h, h)
+            shapes[f"rho.{i}.bias"] = (h,)
+        return shapes | {"head.kernel": (h, d), "head.bias": (d,)}
     for i in range(n):
         fan_in = f if i == 0 else h
         if a["arch"] == "dnn":
@@ -145,8 +152,10 @@ class NumpyPolicy:
         self.activation = _ACT[a["activation"]]
         self.inputs: int = int(a["inputs"])
         self.outputs: int = int(a["outputs"])
+        self.tokens: int = int(a.get("tokens", 0))
         self.encoding: str = meta["features"]["encoding"]
         self.neighbors: int = int(meta["features"]["neighbors"])
+        self.radius: float = float(meta["features"].get("radius", 0.0))
         self.amax: float = float(meta["plant"]["amax"])
         norm = meta["normalizer"]
         self.x_mean = np.asarray(norm["inputs"]["mean"], np.float32)
@@ -193,7 +202,7 @@ class NumpyPolicy:
 
     def init_carry(self, n: int) -> tuple:
         """The zero carry for ``n`` agents."""
-        if self.arch == "dnn":
+        if self.arch != "lstm":
             return ()
         z = np.zeros((n, self.layers, self.hidden), np.float32)
         return (z, z.copy())
@@ -201,12 +210,30 @@ class NumpyPolicy:
     def _dense(self, name: str, x: np.ndarray) -> np.ndarray:
         return x @ self.t[f"{name}.kernel"] + self.t[f"{name}.bias"]
 
+    def _set(self, x: np.ndarray) -> np.ndarray:
+        """DeepSets over tokens (``models.SetNet``): masked mean and max of phi, then rho."""
+        k, t = self.tokens, 1 + 2 * self.outputs
+        tok = x[:, : k * t].reshape(x.shape[0], k, t)
+        seen = tok[..., :1] > 0.5
+        z = tok[..., 1:]
+        z = self.activation(self._dense("phi.0", z))
+        count = np.sum(seen, axis=1).astype(np.float32)
+        mean = np.sum(np.where(seen, z, np.float32(0)), axis=1) / np.maximum(count, 1)
+        top = np.max(np.where(seen, z, -np.inf), axis=1).astype(np.float32)
+        top = np.where(count > 0, top, np.float32(0))
+        y = np.concatenate([mean, top, x[:, k * t :]], axis=-1)
+        for i in range(self.layers):
+            y = self.activation(self._dense(f"rho.{i}", y))
+        return y
+
     def step(self, features: np.ndarray, carry: tuple) -> tuple[np.ndarray, tuple]:
         """One control step of every agent: ``features (n, F)`` -> ``(acc (n, d), carry)``."""
         x = (np.asarray(features, np.float32) - self.x_mean) / self.x_std
         if self.arch == "dnn":
             for i in range(self.layers):
                 x = self.activation(self._dense(f"hidden.{i}", x))
+        elif self.arch == "set":
+            x = self._set(x)
         else:
             h, c = carry
             hs, cs = [], []
@@ -264,4 +291,47 @@ def encode(
     if pred_pos is not None:
         feats.append(np.asarray(pred_pos, np.float32)[None, :] - origin[:, 0])
         feats.append(np.broadcast_to(np.asarray(pred_vel, np.float32), (n, pos.shape[1])))
+    return np.concatenate(feats, axis=-1).astype(np.float32)
+
+
+def encode_tokens(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    *,
+    tokens: int,
+    radius: float,
+    floor: int = 5,
+    obstacle_points: np.ndarray | None = None,
+    target: np.ndarray | None = None,
+    pred_pos: np.ndarray | None = None,
+    pred_vel: np.ndarray | None = None,
+) -> np.ndarray:
+    """Token features ``(n, F)`` of one flock, the layout of ``neuroflock.learning.tokens``.
+
+    Every agent's ``tokens`` nearest others (ties to the lower index), those beyond
+    ``radius`` past the ``floor`` nearest masked out, as ``[mask, p_j - p_i, v_j - v_i]``;
+    then ``[v_i, count / tokens]`` and the world blocks (as :func:`encode`).
+    """
+    pos = np.asarray(pos, np.float32)
+    vel = np.asarray(vel, np.float32)
+    n, d = pos.shape
+    k = min(tokens, n - 1)
+    diff = pos[:, None, :] - pos[None, :, :]
+    d2 = np.sum(diff * diff, axis=-1)
+    np.fill_diagonal(d2, np.inf)
+    idx = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    rel_p = pos[idx] - pos[:, None, :]
+    rel_v = vel[idx] - vel[:, None, :]
+    dist2 = np.sum(rel_p * rel_p, axis=-1)
+    mask = ((np.arange(k)[None, :] < floor) | (dist2 <= np.float32(radius) ** 2)).astype(np.float32)
+    tok = np.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
+    tok = np.concatenate([tok, np.zeros((n, tokens - k, 1 + 2 * d), np.float32)], axis=1)
+    feats = [tok.reshape(n, -1), vel, mask.sum(axis=1, keepdims=True) / np.float32(tokens)]
+    if obstacle_points is not None:
+        feats.append(np.asarray(obstacle_points, np.float32) - pos)
+    if target is not None:
+        feats.append(np.asarray(target, np.float32)[None, :] - pos)
+    if pred_pos is not None:
+        feats.append(np.asarray(pred_pos, np.float32)[None, :] - pos)
+        feats.append(np.broadcast_to(np.asarray(pred_vel, np.float32), (n, d)))
     return np.concatenate(feats, axis=-1).astype(np.float32)

@@ -779,6 +779,9 @@ def check_request(
     check_config(cfg)
     if encoding not in ENCODINGS:
         raise ConfigError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
+    if encoding == "tokens":
+        # The store keeps the trajectories; `train --arch set` builds tokens from them.
+        raise ConfigError("generate stores slot features; train --arch set makes the tokens")
     if chunk_runs < 1:
         raise ConfigError(f"--chunk-runs must be at least 1, got {chunk_runs}")
     if workers < 1:
@@ -1240,8 +1243,19 @@ class Dataset:
             )
         return np.concatenate(xs), np.concatenate(ys)
 
-    def encode(self, encoding: str, runs: slice | None = None) -> np.ndarray:
-        """Recompute the features of ``runs`` with another ``encoding``: ``(r, K, n, F)``."""
+    def encode(
+        self,
+        encoding: str,
+        runs: slice | None = None,
+        *,
+        neighbors: int = 0,
+        radius: float = 10.0,
+    ) -> np.ndarray:
+        """Recompute the features of ``runs`` with another ``encoding``: ``(r, K, n, F)``.
+
+        ``neighbors``: the slots N (or the token cap K of ``tokens``; 0: the store's N);
+        ``radius``: the sensing radius of ``tokens``.
+        """
         if encoding not in ENCODINGS:
             raise ConfigError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
         rows = runs if runs is not None else slice(None)
@@ -1255,7 +1269,8 @@ class Dataset:
             np.asarray(self.target[rows]),
             scenario=self.scenario,
             encoding=encoding,
-            neighbors=int(self.meta["neighbors"]),
+            neighbors=int(neighbors or self.meta["neighbors"]),
+            radius=float(radius),
         )
         return np.asarray(feats)
 

@@ -11,7 +11,8 @@ The graph is the controller of one flock's agents for one control step:
 N (agents) is a symbolic dimension. Every operation mirrors the JAX controller one to
 one (same matmul order, same bound: rows with ``|y|^2 > amax^2`` are rescaled), so
 onnxruntime reproduces it to float32 round-off; :func:`check_onnx` measures that.
-The graph's ``metadata_props`` carry the encoding, neighbours, scenario and amax.
+The graph's ``metadata_props`` carry the encoding, neighbours (a set model's token
+cap; its radius too), scenario and amax.
 """
 
 from __future__ import annotations
@@ -66,6 +67,51 @@ def checked_amax(model: TrainedModel, amax: float | None = None) -> float:
     return float(value)
 
 
+def _set_graph(spec: Any, x: str, op: Any, const: Any, dense: Any, act: str) -> str:
+    """The set network's nodes (``models.SetNet``) on normalised features ``x (N, F)``."""
+    k, t, f32 = spec.tokens, spec.token_size, np.float32
+    made: dict[str, str] = {}
+    new_const = const
+
+    def const(name: str, value: np.ndarray) -> str:  # one initializer per name
+        if name not in made:
+            made[name] = new_const(name, value)
+        return made[name]
+
+    def cut(v: str, lo: int, hi: int, axis: int) -> str:
+        return op(
+            "Slice",
+            v,
+            const(f"lo_{axis}_{lo}", np.array([lo], np.int64)),
+            const(f"hi_{axis}_{hi}", np.array([hi], np.int64)),
+            const(f"axis_{axis}", np.array([axis], np.int64)),
+        )
+
+    tok = op("Reshape", cut(x, 0, k * t, 1), const("token_shape", np.array([-1, k, t], np.int64)))
+    ctx = cut(x, k * t, spec.inputs, 1)
+    seen = op("Greater", cut(tok, 0, 1, 2), const("half", np.array(0.5, f32)))
+    z = op(act, dense("phi.0", cut(tok, 1, t, 2)))
+    zero = const("zero", np.array(0.0, f32))
+    axis = const("token_axis", np.array([1], np.int64))
+    count = op("ReduceSum", op("Cast", seen, to=1), axis, keepdims=0)  # (N, 1); to=FLOAT
+    mean = op(
+        "Div",
+        op("ReduceSum", op("Where", seen, z, zero), axis, keepdims=0),
+        op("Max", count, const("one_count", np.array(1.0, f32))),
+    )
+    top = op(
+        "ReduceMax",
+        op("Where", seen, z, const("minus_inf", np.array(-np.inf, f32))),
+        axes=[1],
+        keepdims=0,
+    )
+    top = op("Where", op("Greater", count, zero), top, zero)
+    y = op("Concat", mean, top, ctx, axis=-1)
+    for i in range(spec.layers):
+        y = op(act, dense(f"rho.{i}", y))
+    return y
+
+
 def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
     """The ONNX ``ModelProto`` of one control step of ``model`` (see the module doc).
 
@@ -108,6 +154,8 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
     if spec.arch == "dnn":
         for i in range(spec.layers):
             x = op(act, dense(f"hidden.{i}", x))
+    elif spec.arch == "set":
+        x = _set_graph(spec, x, op, const, dense, act)
     else:
         carry = ["N", spec.layers, spec.hidden]
         inputs += [helper.make_tensor_value_info(s, TensorProto.FLOAT, carry) for s in ("h", "c")]
@@ -173,6 +221,7 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
         "arch": spec.arch,
         "encoding": model.encoding,
         "neighbors": str(model.neighbors),
+        **({"radius": repr(model.radius)} if spec.arch == "set" else {}),
         "scenario": model.scenario,
         "amax": repr(amax),
         "inputs": "raw features (normalised inside the graph)",

@@ -75,6 +75,7 @@ from neuroflock.learning.modelio import (
     save_model,
     seed_blocks,
 )
+from neuroflock.learning.tokens import fit_token_normalizer
 from neuroflock.scenarios import get_scenario
 
 CHECKPOINT_FILE = "checkpoint.safetensors"
@@ -87,7 +88,7 @@ class TrainConfig:
     """Everything that decides a training run (saved in ``model.json``)."""
 
     arch: str = "dnn"
-    """``dnn`` or ``lstm``."""
+    """``dnn``, ``lstm`` (the paper's) or ``set`` (neighbourhood tokens, issue #27)."""
     hidden: int = 0
     """Units per hidden layer; 0: the paper's (DNN 64, 3D DNN 84, LSTM 34)."""
     layers: int = 0
@@ -133,12 +134,26 @@ class TrainConfig:
     counts ``1 + hazard_weight`` times. 0: every sample counts once (the paper's)."""
     hazard_radius: float = 4.0
     """Distance to a hazard [length] under which ``hazard_weight`` applies."""
+    tokens: int = 16
+    """``set``: the most neighbour tokens K an agent sees (the data are re-encoded)."""
+    radius: float = 10.0
+    """``set``: sensing radius [length]; the 5 nearest are in view beyond it."""
 
     def budget_seconds(self) -> float:
-        minutes = self.budget_minutes or (15.0 if self.arch == "dnn" else 30.0)
+        minutes = self.budget_minutes or (30.0 if self.arch == "lstm" else 15.0)
         return 60.0 * minutes
 
     def spec(self, inputs: int, outputs: int) -> ModelSpec:
+        if self.arch == "set":
+            return models.paper_spec(
+                "set",
+                inputs,
+                outputs,
+                hidden=self.hidden or None,
+                layers=self.layers or None,
+                activation=self.activation or None,
+                tokens=self.tokens,
+            )
         return models.paper_spec(
             self.arch,
             inputs,
@@ -162,8 +177,12 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
             raise ConfigError(f"{f.name} must be a number or a name, got {value!r}")
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"{f.name} must be a finite number, got {value!r}")
-    if cfg.arch not in ("dnn", "lstm"):
-        raise ConfigError(f"arch must be dnn or lstm, got {cfg.arch!r}")
+    if cfg.arch not in ("dnn", "lstm", "set"):
+        raise ConfigError(f"arch must be dnn, lstm or set, got {cfg.arch!r}")
+    if not 1 <= cfg.tokens <= 1024 or isinstance(cfg.tokens, float):
+        raise ConfigError(f"tokens must be an integer in 1..1024, got {cfg.tokens}")
+    if not 0 < cfg.radius <= 1e6:
+        raise ConfigError(f"radius must be a number in (0, 1e6], got {cfg.radius}")
     if cfg.lr_schedule not in SCHEDULES:
         raise ConfigError(f"lr schedule must be one of {', '.join(SCHEDULES)}")
     if cfg.activation and cfg.activation not in ("sigmoid", "relu", "tanh"):
@@ -189,6 +208,8 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
 
 
 LATER_FIELDS = ("hazard_weight", "hazard_radius")
+SET_FIELDS = ("tokens", "radius")
+"""TrainConfig fields of the set arch only: left out of the DNN's and LSTM's identity."""
 """TrainConfig fields added after models were trained: left out of a config's identity
 while hazard weighting is off, so those models' checkpoints, DAgger rounds and
 ``reproduce`` stages still resume."""
@@ -199,6 +220,9 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     fields = dataclasses.asdict(cfg)
     if not cfg.hazard_weight:
         for k in LATER_FIELDS:
+            fields.pop(k)
+    if cfg.arch != "set":
+        for k in SET_FIELDS:
             fields.pop(k)
     return fields
 
@@ -303,7 +327,7 @@ def make_epoch(
         upd, o = tx.update(g, o, p)
         return (optax.apply_updates(p, upd), o), loss
 
-    if spec.arch == "dnn":
+    if spec.arch != "lstm":
 
         def epoch(params, opt_state, key, X, Y, W=None):
             perm = _minibatches(key, X.shape[0], batch, steps)
@@ -507,7 +531,7 @@ def _hazard_weights(
         )
     near = dist < cfg.hazard_radius
     w = (1.0 + cfg.hazard_weight * near).astype(np.float32)
-    w = w.reshape(-1) if arch == "dnn" else w.transpose(0, 2, 1).reshape(-1, w.shape[1])
+    w = w.reshape(-1) if arch != "lstm" else w.transpose(0, 2, 1).reshape(-1, w.shape[1])
     return w, round(float(near.mean()), 6)
 
 
@@ -524,6 +548,7 @@ def data_info(meta: dict[str, Any]) -> dict[str, Any]:
         "amax": float(plant.get("amax", 1.5)),
         "encoding": str(meta.get("encoding", "relative")),
         "neighbors": int(meta.get("neighbors", 5)),
+        "radius": float(meta.get("radius", 0.0)),
     }
 
 
@@ -566,6 +591,13 @@ def fit(
     d = lshape[-1]
     info = data_info(meta)
     spec = init.spec if init is not None else cfg.spec(f, d)
+    if (spec.arch == "set") != (info["encoding"] == "tokens") or (
+        spec.arch == "set" and (info["neighbors"], info["radius"]) != (cfg.tokens, cfg.radius)
+    ):
+        raise ConfigError(
+            f"a {spec.arch} model cannot train on {info['encoding']} features with "
+            f"{info['neighbors']} neighbours (set: tokens encoding of --tokens, --radius)"
+        )
     if split is None:
         train_idx, val_idx = split_runs(runs, cfg.val_fraction, cfg.seed)
     else:
@@ -576,6 +608,10 @@ def fit(
     xv, yv = _take_runs(features, val_idx), _take_runs(labels, val_idx)
     if init is not None:
         x_norm, y_norm = init.x_norm, init.y_norm
+    elif spec.arch == "set":
+        # One mean and std per token value, shared by every slot: the set stays a set.
+        x_norm = fit_token_normalizer(xt, spec.tokens, d, cfg.std_floor)
+        y_norm = Normalizer.fit(yt, cfg.std_floor)
     else:
         x_norm = Normalizer.fit(xt, cfg.std_floor)
         y_norm = Normalizer.fit(yt, cfg.std_floor)
@@ -588,7 +624,7 @@ def fit(
         xn /= x_norm.std
         yn = np.subtract(y, y_norm.mean, dtype=np.float32)
         yn /= y_norm.std
-        if spec.arch == "dnn":
+        if spec.arch != "lstm":
             return xn.reshape(-1, f), yn.reshape(-1, d)
         # (R, K, n, .) -> one sequence per (run, agent): (R n, K, .)
         return (
@@ -733,7 +769,12 @@ def fit(
         x_norm,
         y_norm,
         {
-            "features": {"encoding": info["encoding"], "neighbors": info["neighbors"], "size": f},
+            "features": {
+                "encoding": info["encoding"],
+                "neighbors": info["neighbors"],
+                "size": f,
+                **({"radius": info["radius"]} if info["encoding"] == "tokens" else {}),
+            },
             "scenario": {"name": info["scenario"], "dim": d},
             "plant": {k: info[k] for k in ("dt", "eta", "vmax", "amax")},
             "data": {

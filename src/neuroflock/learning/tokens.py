@@ -1,0 +1,131 @@
+"""Neighbourhood token features of the ``set`` controller (beyond the paper, issue #27).
+
+Every agent i sees the set of its neighbours within the sensing radius ``radius``, with
+its :data:`TOKEN_FLOOR` nearest always in (an isolated agent still sees someone, as
+the DMPC's neighbourhood of SPEC), capped at its ``K`` nearest. Each neighbour j is a
+token of ``1 + 2 d`` values::
+
+    [mask, p_j - p_i, v_j - v_i]
+
+(mask 1 for a neighbour in view; padding tokens, beyond the view or beyond the flock's
+``n - 1`` others, are all zeros). The tokens are ordered nearest first only because the
+kNN returns them so: the network pools them permutation-invariantly and never reads
+their order. After the ``K`` tokens comes the agent's context::
+
+    [v_i, count / K, own world features..., flock world features...]
+
+where ``count`` is the number of tokens in view (a mean pool cannot count), the own
+world features are the scenario's per-agent blocks of agent i alone (the obstacles
+scenario's closest obstacle point, relative to p_i) and the flock features its
+flock-wide blocks (the target, the predator's position relative to p_i and its
+velocity). Positions are relative throughout (translation invariance); the own
+velocity stays absolute (the speed bound vmax acts on it).
+
+The flat layout ``(..., K (1 + 2 d) + C)`` lets tokens travel through the data, DAgger
+and the controller as the slot features do; :class:`neuroflock.learning.models.SetNet`
+unflattens them. Units are the state's.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.state import Array, FlockState
+from neuroflock.learning.modelio import Normalizer
+from neuroflock.scenarios import Scenario
+
+TOKEN_FLOOR = 5
+"""Nearest neighbours always in view, whatever their distance (the paper's N)."""
+DEFAULT_TOKENS = 16
+"""Default cap K on the neighbour tokens."""
+DEFAULT_RADIUS = 10.0
+"""Default sensing radius [length]."""
+
+
+def token_size(dim: int) -> int:
+    """Values per neighbour token in ``dim`` dimensions: mask, position, velocity."""
+    return 1 + 2 * dim
+
+
+def token_names(scenario: Scenario, tokens: int) -> list[str]:
+    """A name per value of the flat layout: ``t0.m``, ``t0.px``, ..., ``s0.vx``, ``count``,
+    then the world blocks (``s0.ox``: the agent's closest obstacle point; ``g.x``,
+    ``pred.px``, ``pred.vx``), named as in the slot features so hazard weighting reads them.
+    """
+    axes = "xyz"[: scenario.dim]
+    names = [
+        f"t{t}.{b}" for t in range(tokens) for b in ["m", *(f"{q}{a}" for q in "pv" for a in axes)]
+    ]
+    names += [f"s0.v{a}" for a in axes] + ["count"]
+    for e in scenario.elements:
+        names += [f"s0.{b}{a}" for b in e.slot_blocks for a in axes]
+    for e in scenario.elements:
+        for b in e.flock_blocks:
+            names += [f"{b}{a}" if "." in b else f"{b}.{a}" for a in axes]
+    return names
+
+
+def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: float) -> Array:
+    """Token features of every agent of every flock (see the module docstring).
+
+    Args:
+      state: positions and velocities ``(B, n, d)`` (n >= 2), world elements as read
+        by :func:`neuroflock.learning.features.encode`.
+      tokens: K, the most neighbour tokens (``n - 1`` fewer: the rest is padding).
+      radius: sensing radius [length]; the :data:`TOKEN_FLOOR` nearest are in view
+        beyond it.
+    Returns:
+      ``(B, n, K (1 + 2 d) + C)`` in the dtype of ``state.pos``.
+    """
+    pos, vel = state.pos, state.vel
+    b, n, d = pos.shape
+    if d != scenario.dim:
+        raise ValueError(f"state has dimension {d}, scenario {scenario.name!r} has {scenario.dim}")
+    if n < 2 or tokens < 1:
+        raise ValueError(f"token features need 2 agents and 1 token, got {n} and {tokens}")
+    k = min(tokens, n - 1)
+    idx = knn(pos, k).astype(jnp.int32)  # (B, n, k), nearest first
+    rel_p = gather(pos, idx) - pos[:, :, None, :]
+    rel_v = gather(vel, idx) - vel[:, :, None, :]
+    dist2 = jnp.sum(rel_p * rel_p, axis=-1)
+    rank = jnp.arange(k)[None, None, :]
+    mask = ((rank < TOKEN_FLOOR) | (dist2 <= radius * radius)).astype(pos.dtype)
+    tok = jnp.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
+    if k < tokens:
+        tok = jnp.pad(tok, ((0, 0), (0, 0), (0, tokens - k), (0, 0)))
+    parts = [tok.reshape(b, n, -1), vel, jnp.sum(mask, axis=-1, keepdims=True) / tokens]
+    for e in scenario.elements:
+        for value, is_position in e.slot_features(state):
+            parts.append(value - pos if is_position else value)
+    for e in scenario.elements:
+        for value, is_position in e.flock_features(state):
+            v = value - pos if is_position else jnp.broadcast_to(value, (b, n, d))
+            parts.append(v)
+    return jnp.concatenate([p.astype(pos.dtype) for p in parts], axis=-1)
+
+
+def fit_token_normalizer(x: np.ndarray, tokens: int, dim: int, floor: float) -> Normalizer:
+    """Input normaliser of token features ``x (..., F)`` that keeps the set symmetric.
+
+    Every token slot gets the same mean and std per value (fitted over the tokens in
+    view only, so padding does not pull them), and the mask is left as it is (mean 0,
+    std 1: it stays exactly 0 or 1 for the pools). The context is normalised per value.
+    """
+    t = token_size(dim)
+    flat = np.asarray(x, np.float32).reshape(-1, x.shape[-1])
+    tok = flat[:, : tokens * t].reshape(-1, t)
+    seen = tok[tok[:, 0] > 0.5]
+    ctx = Normalizer.fit(flat[:, tokens * t :], floor)
+    if seen.shape[0]:
+        t_mean = seen.mean(axis=0, dtype=np.float64)
+        t_std = np.sqrt(np.maximum(seen.var(axis=0, dtype=np.float64), 0.0))
+    else:
+        t_mean, t_std = np.zeros(t), np.ones(t)
+    t_mean[0], t_std[0] = 0.0, 1.0
+    t_std = np.maximum(t_std, floor)
+    t_std[0] = 1.0
+    mean = np.concatenate([np.tile(t_mean, tokens), ctx.mean]).astype(np.float32)
+    std = np.concatenate([np.tile(t_std, tokens), ctx.std]).astype(np.float32)
+    return Normalizer(mean, std, float(floor))
