@@ -1,0 +1,102 @@
+"""Speed of the set controller's step (issue #27): features (kNN + tokens) + network.
+
+Usage: python benchmarks/set.py [--repeats 300] [--tokens 16] [--threads 1]
+
+Cases: 30 agents in one flock (microseconds per control step), 10,000 and 100,000
+agents in one flock (control steps per second; neighbours by the strip search of
+``neuroflock.core.neighbors`` beyond 1,024 agents). A freshly initialised basic set
+model (speed does not depend on the weights). Large flocks are uniform in a square of
+side ``30 sqrt(n / 30)`` (SPEC's initial density; the sampler's agent-by-agent redraws
+take minutes at 100,000). Each figure is the median (and minimum) wall time of one
+call of the step compiled ahead of time with the weights built in
+(:func:`neuroflock.controllers.dnc.compile_step`), with synchronous dispatch, after a
+warm-up call. ``--threads N`` pins XLA to N threads (the script re-executes itself).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+
+def _median(fn, args, repeats: int) -> tuple[float, float]:
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), min(times)
+
+
+def run(repeats: int, tokens: int, threads: int) -> None:
+    import jax
+
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from neuroflock.controllers.dnc import compile_step, make_dnc
+    from neuroflock.core.config import RunConfig, ScenarioConfig
+    from neuroflock.learning import models
+    from neuroflock.learning.features import feature_size
+    from neuroflock.learning.modelio import Normalizer, TrainedModel
+    from neuroflock.scenarios import get_scenario, initial_state
+
+    scen = get_scenario("basic")
+    f = feature_size(scen, tokens, "tokens")
+    spec = models.paper_spec("set", f, 2, tokens=tokens)
+    ones = Normalizer(np.zeros(f, np.float32), np.ones(f, np.float32), 1e-3)
+    out = Normalizer(np.zeros(2, np.float32), np.ones(2, np.float32), 1e-3)
+    meta = {
+        "features": {"encoding": "tokens", "neighbors": tokens, "size": f, "radius": 10.0},
+        "scenario": {"name": "basic", "dim": 2},
+        "plant": {"amax": 1.5},
+    }
+    tensors = models.to_tensors(models.init_params(spec))
+    ctrl, params = make_dnc(TrainedModel(spec, tensors, ones, out, meta), scen, 1.5)
+    pinned = f"XLA threads pinned to {threads}" if threads else "XLA on all cores"
+    print(f"jax {jax.__version__}, {os.cpu_count()} CPUs, {pinned}, sync dispatch, K={tokens}")
+    small = initial_state(RunConfig(scenario=ScenarioConfig(agents=30), runs=1))
+    for agents in (30, 10_000, 100_000):
+        if agents == 30:
+            state = small
+        else:
+            rng = np.random.default_rng(0)
+            side = 30.0 * np.sqrt(agents / 30)
+            pos = rng.uniform(-side / 2, side / 2, (1, agents, 2)).astype(np.float32)
+            vel = rng.uniform(-1, 1, (1, agents, 2)).astype(np.float32)
+            state = small.replace(pos=jnp.asarray(pos), vel=jnp.asarray(vel))
+        step = compile_step(ctrl, params, state)
+        reps = repeats if agents <= 30 else max(5, repeats // (30 if agents <= 10_000 else 100))
+        sec, best = _median(step, (state, ()), reps)
+        print(
+            f"set {agents:7d} agents: median {1e6 * sec:12.1f} us per control step "
+            f"({1 / sec:8.1f} steps/s; min {1e6 * best:.1f} us, {reps} calls)",
+            flush=True,
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=300)
+    ap.add_argument("--tokens", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=0, help="pin XLA to N threads (0: all)")
+    args = ap.parse_args()
+    if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
+        env = dict(os.environ, NEUROFLOCK_BENCH_PINNED="1")
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
+            f"intra_op_parallelism_threads={args.threads}"
+        ).strip()
+        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+    run(args.repeats, args.tokens, args.threads)
+
+
+if __name__ == "__main__":
+    main()
