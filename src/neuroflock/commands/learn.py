@@ -314,6 +314,8 @@ def model_summary(name: str, doc: dict[str, Any]) -> dict[str, Any]:
     prov = doc.get("provenance") or {}
     held = doc.get("held_out") or {}
     shape = f"{arch['layers']} x {arch['hidden']} {arch['activation']}"
+    if arch["arch"] == "set":  # phi is one layer; rho has `layers`
+        shape = f"K {arch['tokens']}, rho {shape}"
     return {
         "name": name,
         "scenario": doc["scenario"]["name"],
