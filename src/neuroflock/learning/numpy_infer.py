@@ -10,6 +10,9 @@ next to a model folder and run on a robot. It reproduces the JAX controller
 >>> feats = encode(pos, vel, neighbors=policy.neighbors,        # (n, F) per agent
 ...                encoding=policy.encoding)
 >>> acc, carry = policy.step(feats, carry)                      # (n, d), |acc| <= amax
+
+A ``set`` model (``policy.arch == "set"``) takes :func:`encode_tokens` instead
+(``tokens=policy.tokens, radius=policy.radius``).
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ The graph is the controller of one flock's agents for one control step:
 
 - inputs: ``features`` ``(N, F)`` float32, the raw per-agent features in the layout
   and encoding of the model (``model.json`` ``features``; the graph normalises them
-  with the stored input normaliser); LSTM also ``h``, ``c`` ``(N, layers, hidden)``;
+  with the stored input normaliser; a set model's are its flat tokens and context);
+  LSTM also ``h``, ``c`` ``(N, layers, hidden)``;
 - outputs: ``acceleration`` ``(N, d)``, denormalised and bounded in norm by amax;
   LSTM also ``h_out``, ``c_out``.
 
