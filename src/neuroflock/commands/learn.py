@@ -194,12 +194,16 @@ MODEL_BYTES = 16 * 2**20
 """Upper estimate of a model folder without DAgger rounds (weights, checkpoint, JSON)."""
 
 
-def train_estimate(ds: Any, features: Any, dagger_rounds: int, dagger_runs: int) -> Estimate:
+def train_estimate(
+    ds: Any, features: Any, dagger_rounds: int, dagger_runs: int, size: int = 0
+) -> Estimate:
     """Memory and disk of ``train`` on the dataset ``ds``: its features and labels are
     read whole (with a float32 copy of each split), every DAgger round writes its
-    ``dagger_runs`` flocks' features and labels and keeps them for the next fit."""
+    ``dagger_runs`` flocks' features and labels and keeps them for the next fit.
+    ``size``: the feature size F trained on when the data are re-encoded (0: the store's)."""
     shape = features.shape  # (R, K, n, F)
     runs, k, n, f = (int(x) for x in shape)
+    f = size or f
     d = int(ds.labels.shape[-1])
     per_run = k * n * (f + d) * 4
     data = runs * per_run
@@ -236,7 +240,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         _ = ds.scenario
     meta = dict(ds.meta, path=str(args.data))
     features: Any = ds.features
-    est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs))
+    size = 0
+    if cfg.arch == "set":  # the tokens are wider than the stored slot features
+        from neuroflock.learning.features import feature_size
+
+        size = feature_size(ds.scenario, cfg.tokens, "tokens")
+    est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs, size))
     # Before re-encoding or fitting: a bad MODEL folder must not cost the training.
     check_output_dir(args.out, est.disk)
     # One writer per model folder: a second train on it gets a one-line error.
