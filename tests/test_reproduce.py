@@ -221,6 +221,8 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     assert rep.shipped_for(paper, scenarios) == {}
     # DNNs before LSTMs; every folder is a shipped model of its scenario.
     assert [m.name for m in shipped["basic"]][:2] == ["basic-dnn", "basic-lstm"]
+    # The set models (#27) are not the paper's DNC rows: left out of them.
+    assert not any(m.name.endswith("-set") for ms in shipped.values() for m in ms)
     keys = list(quick.evaluations)
     n = rep.planned_stages(quick, scenarios, keys, True, shipped, True, True)
     unshipped = [s for s in scenarios if s not in shipped]

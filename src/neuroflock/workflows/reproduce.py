@@ -857,7 +857,9 @@ def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]
     found = []
     for folder in shipped_models().values():
         doc = read_meta(folder)
-        if doc["scenario"]["name"] in scenarios:
+        # The paper's rows only: a set model (#27) is not the paper's DNC, and its rows of
+        # their own in the report are not built yet.
+        if doc["scenario"]["name"] in scenarios and doc["architecture"]["arch"] in ARCHS:
             arch = ARCHS.index(doc["architecture"]["arch"])
             found.append((doc["scenario"]["name"], arch, folder.name, folder))
     out: dict[str, list[Path]] = {}
