@@ -42,7 +42,16 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         metavar="FILE.py|MODULE",
         help="the file or module that registers the data's scenario, if it is your own",
     )
-    p.add_argument("--arch", choices=("dnn", "lstm"), help="default dnn")
+    p.add_argument(
+        "--arch",
+        choices=("dnn", "lstm", "set"),
+        help="default dnn; set: neighbourhood tokens within --radius, at most --tokens, "
+        "pooled permutation-invariantly (not the paper's; the data are re-encoded)",
+    )
+    p.add_argument("--tokens", type=int, help="set: the most neighbour tokens K (default 16)")
+    p.add_argument(
+        "--radius", type=float, help="set: sensing radius (default 10; the 5 nearest always)"
+    )
     p.add_argument("--out", required=True, metavar="MODEL", help="model folder to write")
     p.add_argument("--hidden", type=int, help="units per layer (0: the paper's)")
     p.add_argument("--layers", type=int, help="hidden layers (0: the paper's)")
@@ -174,6 +183,8 @@ def train_config(args: argparse.Namespace) -> Any:
         "val_max",
         "hazard_weight",
         "hazard_radius",
+        "tokens",
+        "radius",
     )
     given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
     return check_train_config(TrainConfig(**given))
@@ -183,12 +194,16 @@ MODEL_BYTES = 16 * 2**20
 """Upper estimate of a model folder without DAgger rounds (weights, checkpoint, JSON)."""
 
 
-def train_estimate(ds: Any, features: Any, dagger_rounds: int, dagger_runs: int) -> Estimate:
+def train_estimate(
+    ds: Any, features: Any, dagger_rounds: int, dagger_runs: int, size: int = 0
+) -> Estimate:
     """Memory and disk of ``train`` on the dataset ``ds``: its features and labels are
     read whole (with a float32 copy of each split), every DAgger round writes its
-    ``dagger_runs`` flocks' features and labels and keeps them for the next fit."""
+    ``dagger_runs`` flocks' features and labels and keeps them for the next fit.
+    ``size``: the feature size F trained on when the data are re-encoded (0: the store's)."""
     shape = features.shape  # (R, K, n, F)
     runs, k, n, f = (int(x) for x in shape)
+    f = size or f
     d = int(ds.labels.shape[-1])
     per_run = k * n * (f + d) * 4
     data = runs * per_run
@@ -216,17 +231,29 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"dataset {args.data!r} is incomplete: finish it with the same generate command"
         )
-    if args.dagger or args.encoding:
+    if cfg.arch == "set" and args.encoding not in (None, "tokens"):
+        raise ConfigError(f"--arch set takes token features, not --encoding {args.encoding}")
+    if cfg.arch != "set" and args.encoding == "tokens":
+        raise ConfigError("--encoding tokens is the set arch's: add --arch set")
+    if args.dagger or args.encoding or cfg.arch == "set":
         # DAgger flies the data's scenario, re-encoding needs it: check it before any work.
         _ = ds.scenario
     meta = dict(ds.meta, path=str(args.data))
     features: Any = ds.features
-    est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs))
+    size = 0
+    if cfg.arch == "set":  # the tokens are wider than the stored slot features
+        from neuroflock.learning.features import feature_size
+
+        size = feature_size(ds.scenario, cfg.tokens, "tokens")
+    est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs, size))
     # Before re-encoding or fitting: a bad MODEL folder must not cost the training.
     check_output_dir(args.out, est.disk)
     # One writer per model folder: a second train on it gets a one-line error.
     with folder_lock(args.out, what="train"):
-        if args.encoding and args.encoding != ds.encoding:
+        if cfg.arch == "set":
+            features = ds.encode("tokens", neighbors=cfg.tokens, radius=cfg.radius)
+            meta.update(encoding="tokens", neighbors=cfg.tokens, radius=cfg.radius)
+        elif args.encoding and args.encoding != ds.encoding:
             features = ds.encode(args.encoding)
             meta["encoding"] = args.encoding
         model = fit(
@@ -296,6 +323,8 @@ def model_summary(name: str, doc: dict[str, Any]) -> dict[str, Any]:
     prov = doc.get("provenance") or {}
     held = doc.get("held_out") or {}
     shape = f"{arch['layers']} x {arch['hidden']} {arch['activation']}"
+    if arch["arch"] == "set":  # phi is one layer; rho has `layers`
+        shape = f"K {arch['tokens']}, rho {shape}"
     return {
         "name": name,
         "scenario": doc["scenario"]["name"],
