@@ -18,6 +18,7 @@ from neuroflock.core.budget import RUNTIME_BYTES, Estimate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir, check_output_file
+from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import load_model, read_meta, shipped_models
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.dagger import dagger
@@ -242,8 +243,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     features: Any = ds.features
     size = 0
     if cfg.arch == "set":  # the tokens are wider than the stored slot features
-        from neuroflock.learning.features import feature_size
-
         size = feature_size(ds.scenario, cfg.tokens, "tokens")
     est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs, size))
     # Before re-encoding or fitting: a bad MODEL folder must not cost the training.
