@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from neuroflock.controllers import controller_names, make_controller
+from neuroflock.controllers.safety import SafetyFiltered, safety_summary
 from neuroflock.core.config import RunConfig, dumps_toml, to_dict, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import save_trajectory, write_json, write_text
@@ -141,14 +142,21 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
     plant = make_plant(cfg.plant, scen.dim)
     dyn = make_dynamics(plant, scen, cfg.scenario.predator_factor)
     state = initial_state(cfg)
-    traj = run_closed_loop(controller, params, state, dyn, cfg.control_steps, progress=progress)
+    traj, carry = run_closed_loop(
+        controller, params, state, dyn, cfg.control_steps, progress=progress, return_carry=True
+    )
     if traj.control_steps == 0:  # nonfinite at step 0: no finite step to measure or keep
         flocks = ", ".join(map(str, traj.nonfinite["flocks"])) if traj.nonfinite else "?"
         raise ConfigError(
             f"the state of flock(s) {flocks} went non-finite (NaN or inf) in the first "
             "control step: check the config's gains, limits and time step"
         )
-    return Result(cfg, traj, trajectory_metrics(traj, cfg))
+    metrics = trajectory_metrics(traj, cfg)
+    if isinstance(controller, SafetyFiltered):
+        # The filter's counts (steps modified, change of acceleration, fallbacks).
+        extra = {**metrics.extra, **safety_summary(carry[1])}
+        metrics = dataclasses.replace(metrics, extra=extra)
+    return Result(cfg, traj, metrics)
 
 
 def save_result(result: Result, out: str | Path) -> Path:

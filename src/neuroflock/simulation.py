@@ -116,7 +116,8 @@ def run_closed_loop(
     *,
     chunk: int = 64,
     progress: Callable[[int], None] | None = None,
-) -> Trajectory:
+    return_carry: bool = False,
+) -> Trajectory | tuple[Trajectory, Carry]:
     """Simulate ``steps`` control steps of every flock in ``state``.
 
     Args:
@@ -126,6 +127,8 @@ def run_closed_loop(
       steps: number of control steps K.
       chunk: control steps per jitted call (progress granularity).
       progress: called with the number of control steps just completed.
+      return_carry: also return the controller's carry after the last finite chunk
+        (a safety filter keeps its counts there).
     Returns:
       The :class:`Trajectory` at every time step. A run whose state goes non-finite
       (NaN or inf: a diverging controller, an overflowing plant) stops there: the
@@ -169,7 +172,7 @@ def run_closed_loop(
         flat = np.moveaxis(seq.reshape(k * e, b, *seq.shape[3:]), 0, 1)
         return np.concatenate([np.asarray(first)[:, None], flat], axis=1)
 
-    return Trajectory(
+    traj = Trajectory(
         pos=every_step(ps, init.pos),
         vel=every_step(vs, init.vel),
         acc=np.moveaxis(acc, 0, 1),
@@ -181,6 +184,7 @@ def run_closed_loop(
         eta=dyn.plant.eta,
         nonfinite=nonfinite,
     )
+    return (traj, carry) if return_carry else traj
 
 
 def make_dynamics(plant: Any, scenario: Scenario, predator_factor: float) -> Dynamics:

@@ -63,6 +63,7 @@ def _run_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "plant": "plant.kind",
         "model": "model",
         "scenario_module": "scenario.module",
+        "safety": "safety.filter",
     }
     out: dict[str, Any] = {}
     for attr, key in flags.items():
@@ -215,6 +216,11 @@ def add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vmax", type=float, help="speed bound (default 2.0)")
     p.add_argument("--amax", type=float, help="acceleration bound (default 1.5)")
     p.add_argument("--plant", help="plant model: point (default) or quadrotor")
+    p.add_argument(
+        "--safety",
+        metavar="FILTER",
+        help="safety filter around the controller: none (default) or cbf (docs/safety.md)",
+    )
     p.add_argument(
         "--scenario-module",
         metavar="FILE.py|MODULE",

@@ -58,11 +58,21 @@ def controller_names() -> list[str]:
 
 
 def make_controller(cfg: RunConfig, scenario: Scenario) -> tuple[Controller, Params]:
-    """Build the controller ``cfg.controller`` for ``scenario``; ConfigError if unknown."""
+    """Build the controller ``cfg.controller`` for ``scenario``; ConfigError if unknown.
+
+    With ``cfg.safety.filter`` other than ``none`` it comes wrapped in the safety
+    filter (:class:`neuroflock.controllers.safety.SafetyFiltered`), same protocol.
+    """
     try:
         factory = _REGISTRY[cfg.controller]
     except KeyError:
         raise ConfigError(
             f"unknown controller {cfg.controller!r} (known: {', '.join(controller_names())})"
         ) from None
-    return factory(cfg, scenario)
+    controller, params = factory(cfg, scenario)
+    if cfg.safety.filter != "none":
+        # Imported here: safety builds on this module's protocol.
+        from neuroflock.controllers.safety import wrap
+
+        controller = wrap(controller, cfg, scenario)
+    return controller, params

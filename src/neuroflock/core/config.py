@@ -259,6 +259,34 @@ def _dmpc_default() -> MPCConfig:
     )
 
 
+SAFETY_FILTERS: tuple[str, ...] = ("none", "cbf")
+"""Safety filters around the controller (:mod:`neuroflock.controllers.safety`)."""
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The safety filter that wraps any controller (docs/safety.md)."""
+
+    filter: str = "none"
+    """none, or cbf: each agent takes the closest acceleration that keeps its braking
+    barrier of every pair and obstacle (and, best effort, the predator) non-negative."""
+    margin: float = 0.05
+    """delta, > 0: the barrier keeps dmin + delta (length); it must exceed the largest
+    dip between control steps and float round-off (docs/safety.md)."""
+    gamma: float = 1.0
+    """Largest fraction of a non-negative barrier given up per control step, in (0, 1]
+    (1: only h >= 0 at the next step, the least invasive)."""
+    neighbors: int = 12
+    """Neighbour slots per agent, nearest first, within the sensing radius (>= 1); steps
+    where one more agent was in range count as uncertified."""
+    iterations: int = 30
+    """Dual gradient iterations of the per-agent QP (>= 1); the answer is checked exactly."""
+    predator_headway: float = 1.0
+    """Time headway of the predator barrier d - dpred_min - headway * closing speed (>= 0)."""
+    predator_gamma: float = 0.3
+    """Fraction of the predator barrier given up per control step, in (0, 1]."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """One closed-loop run of B flocks under one controller."""
@@ -281,6 +309,8 @@ class RunConfig:
     states)."""
     model: str = ""
     """Path of a trained model (controller ``dnc`` only; empty for the others)."""
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    """The safety filter around the controller (off by default)."""
 
     @property
     def control_steps(self) -> int:
@@ -377,6 +407,26 @@ def _check_mpc(name: str, m: MPCConfig) -> None:
         raise ConfigError(f"{name}.sensing_radius must be >= 0, got {m.sensing_radius!r}")
 
 
+def _check_safety(s: SafetyConfig) -> None:
+    if s.filter not in SAFETY_FILTERS:
+        raise ConfigError(
+            f"safety.filter must be one of {', '.join(SAFETY_FILTERS)}, got {s.filter!r}"
+        )
+    if not s.margin > 0:
+        raise ConfigError(f"safety.margin must be positive, got {s.margin!r}")
+    for name in ("gamma", "predator_gamma"):
+        value = getattr(s, name)
+        if not 0 < value <= 1:
+            raise ConfigError(f"safety.{name} must be in (0, 1], got {value!r}")
+    if s.neighbors < 1 or s.iterations < 1:
+        raise ConfigError(
+            f"safety.neighbors and safety.iterations must be at least 1, "
+            f"got {s.neighbors} and {s.iterations}"
+        )
+    if not s.predator_headway >= 0:
+        raise ConfigError(f"safety.predator_headway must be >= 0, got {s.predator_headway!r}")
+
+
 def validate(cfg: RunConfig) -> RunConfig:
     """Check types and ranges; raise :class:`ConfigError` with a one-line message.
 
@@ -432,6 +482,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     _check_mpc("dmpc", cfg.dmpc)
     if cfg.reynolds.neighbors < 1:
         raise ConfigError("reynolds.neighbors must be at least 1")
+    _check_safety(cfg.safety)
     if cfg.model and cfg.controller != "dnc":
         raise ConfigError(
             f"model is only used by controller dnc, not {cfg.controller!r} "

@@ -1,0 +1,508 @@
+"""A minimally invasive safety filter around any controller (issue #28, docs/safety.md).
+
+Each agent replaces its nominal acceleration by (nearly) the closest one in the
+2-norm that keeps a discrete-time barrier of every pair, obstacle and (best effort)
+predator constraint non-negative, using only what it senses: the positions and
+velocities of the agents within its sensing radius, the obstacles, the predator.
+
+The barrier is built on each agent's **braking segment**: the straight path its
+position sweeps when it brakes with the law :func:`braking_acc` (full ``amax``
+against its velocity, and a last control step that stops it exactly), held for
+``eta`` steps of the semi-implicit Euler plant. Its length :func:`braking_distance`
+is exact for that plant. For a pair,
+
+.. math:: h_{ij} = \\operatorname{dist}(\\mathrm{Seg}_i, \\mathrm{Seg}_j) - D_s,
+   \\qquad D_s = d_{min} + \\delta,
+
+and for an obstacle O, :math:`h_{iO} = \\operatorname{dist}(\\mathrm{Seg}_i, O) - D_s`.
+Braking keeps every segment inside the previous one, so it keeps every barrier from
+decreasing, for all constraints at once: that is the fallback, always feasible.
+Each control step the pair's gap is split at its middle along the separating axis
+``e`` of the two segments; agent i asks that its positions after each substep and
+its next braking segment stay on its side, ``D_s / 2`` (plus half the allowed
+decrease) from the middle. If both agents keep their halves, the pair's distance at
+every substep is at least ``D_s`` and its next barrier at least ``(1 - gamma) h``.
+The argument, its assumptions (sensing radius, slots) and the predator's weaker,
+best-effort constraint are in ``docs/safety.md``.
+
+The per-agent problem is solved with a fixed number of accelerated dual projected
+gradient iterations on constraints linearised at the nominal acceleration (exact
+for the positions, first order for the braking term), then **checked exactly**: the
+candidates (the nominal, the QP's answer, points on the way from it to braking, and
+braking itself; fleeing from the predator when there is one) are evaluated with the
+true nonlinear constraints through the plant, and the closest candidate that
+satisfies them all wins. So the guarantee never rests on the solver's accuracy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from neuroflock.controllers.base import Carry, Controller, Params
+from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.state import Array, FlockState, bound_norm
+from neuroflock.plants.point_mass import point_mass_substeps
+
+COUNT_KEYS: tuple[str, ...] = (
+    "agent_steps",
+    "modified_steps",
+    "delta_acc_sum",
+    "braking_steps",
+    "infeasible_steps",
+    "uncertified_steps",
+)
+"""Per-flock sums the filter keeps in its carry (see :func:`safety_summary`)."""
+
+_BIG = 1e6
+"""Value of a constraint slot that holds nothing (masked): far on the safe side."""
+_TINY = 1e-12
+
+
+@dataclass(frozen=True)
+class CBFFilter:
+    """Static parameters of the filter (hashable: a jit static argument).
+
+    Lengths in the positions' units, times in time units.
+    """
+
+    dim: int
+    dt: float
+    eta: int
+    vmax: float
+    amax: float
+    dmin: float
+    dpred_min: float
+    margin: float
+    gamma: float
+    neighbors: int
+    iterations: int
+    obstacles: bool
+    predator: bool
+    pred_vmax: float
+    pred_amax: float
+    pred_headway: float
+    pred_gamma: float
+
+    @property
+    def hold(self) -> float:
+        """Duration of one control step, ``eta * dt``."""
+        return self.eta * self.dt
+
+    @property
+    def reach_max(self) -> float:
+        """Farthest any point of an agent's next braking segment lies from where it is now."""
+        return self.hold * self.vmax + float(braking_distance(self.vmax, self, np))
+
+    @property
+    def sensing_radius(self) -> float:
+        """Pairs farther apart than this cannot violate the barrier within one step."""
+        return self.dmin + self.margin + 2.0 * self.reach_max
+
+
+def braking_acc(vel: Array, f: CBFFilter) -> Array:
+    """The braking law ``(..., d)``: ``amax`` against ``vel``, or exactly what stops it."""
+    return -bound_norm(vel / f.hold, f.amax)
+
+
+def braking_distance(speed: Any, f: CBFFilter, xp: Any = jnp) -> Any:
+    """Length of the braking segment from ``speed`` (exact for the discrete plant).
+
+    While the speed s at a control step exceeds ``T amax`` (T = eta dt) the law brakes
+    at ``amax``: the step moves ``dt (eta s - u eta (eta + 1) / 2)`` with ``u = dt amax``
+    and leaves ``s - T amax``; the last step (``r <= T amax``) brakes at ``r / T`` and
+    moves ``dt r (eta - 1) / 2``. The sum is continuous in s, and from any state on the
+    way the remaining distance is the same formula (the segment shrinks into itself).
+    """
+    s = xp.maximum(xp.asarray(speed, xp.float32 if xp is jnp else xp.float64), 0.0)
+    ta = f.hold * f.amax
+    u = f.dt * f.amax
+    e = f.eta
+    full = xp.maximum(xp.ceil(s / ta) - 1.0, 0.0)
+    r = s - full * ta
+    dist = e * full * s - e * ta * full * (full - 1.0) / 2.0 - full * u * e * (e + 1) / 2.0
+    return f.dt * (dist + r * (e - 1) / 2.0)
+
+
+def _unit(x: Array, fallback: Array) -> tuple[Array, Array]:
+    """``x / |x|`` over the last axis (``fallback`` where ``|x|`` is ~0) and ``|x|``."""
+    sq = jnp.sum(x * x, axis=-1, keepdims=True)
+    ok = sq > _TINY
+    norm = jnp.sqrt(jnp.where(ok, sq, 1.0))
+    return jnp.where(ok, x / norm, fallback), jnp.where(ok, norm, 0.0)[..., 0]
+
+
+def _segment_points(p1: Array, d1: Array, p2: Array, d2: Array) -> tuple[Array, Array]:
+    """Closest points of segments ``p1 + s d1`` and ``p2 + t d2`` (s, t in [0, 1]).
+
+    Shapes broadcast over leading axes, vectors on the last. Degenerate segments
+    (points) are handled; every branch is computed with safe denominators.
+    """
+    r = p1 - p2
+    a = jnp.sum(d1 * d1, -1)
+    e = jnp.sum(d2 * d2, -1)
+    f = jnp.sum(d2 * r, -1)
+    c = jnp.sum(d1 * r, -1)
+    b = jnp.sum(d1 * d2, -1)
+    eps = 1e-10
+    a_ok, e_ok = a > eps, e > eps
+    sa = jnp.where(a_ok, a, 1.0)
+    se = jnp.where(e_ok, e, 1.0)
+    denom = a * e - b * b
+    s_gen = jnp.where(denom > eps * a * e + _TINY, (b * f - c * e) / jnp.where(denom > 0, denom, 1.0), 0.0)
+    s_gen = jnp.clip(s_gen, 0.0, 1.0)
+    t_gen = (b * s_gen + f) / se
+    s_gen = jnp.where(t_gen < 0.0, jnp.clip(-c / sa, 0.0, 1.0), s_gen)
+    s_gen = jnp.where(t_gen > 1.0, jnp.clip((b - c) / sa, 0.0, 1.0), s_gen)
+    t_gen = jnp.clip(t_gen, 0.0, 1.0)
+    s = jnp.where(a_ok, jnp.where(e_ok, s_gen, jnp.clip(-c / sa, 0.0, 1.0)), 0.0)
+    t = jnp.where(e_ok, jnp.where(a_ok, t_gen, jnp.clip(f / se, 0.0, 1.0)), 0.0)
+    return p1 + s[..., None] * d1, p2 + t[..., None] * d2
+
+
+def _seg_low(e: Array, p: Array, d: Array) -> Array:
+    """``min`` of ``e . q`` over the segment ``p + s d``: its extent along ``-e``."""
+    return jnp.sum(e * p, -1) + jnp.minimum(jnp.sum(e * d, -1), 0.0)
+
+
+def _seg_high(e: Array, p: Array, d: Array) -> Array:
+    return jnp.sum(e * p, -1) + jnp.maximum(jnp.sum(e * d, -1), 0.0)
+
+
+def _segment_vec(vel: Array, f: CBFFilter) -> Array:
+    """Braking segment as a vector ``(..., d)``: ``S(|v|) v / |v|`` (0 at rest)."""
+    sq = jnp.sum(vel * vel, -1, keepdims=True)
+    ok = sq > _TINY
+    speed = jnp.sqrt(jnp.where(ok, sq, 1.0))
+    return jnp.where(ok, vel * (braking_distance(speed, f) / speed), 0.0)
+
+
+def _rect_axes(obs: Array) -> tuple[Array, Array]:
+    th = obs[..., 5]
+    u1 = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
+    u2 = jnp.stack([-jnp.sin(th), jnp.cos(th)], -1)
+    return u1, u2
+
+
+def _obstacle_witness(p: Array, seg: Array, obs: Array) -> tuple[Array, Array]:
+    """Separating axis ``e (M, 2)`` and support ``max_{o in O} e . o`` ``(M,)`` per obstacle.
+
+    ``e`` points from the obstacle's closest point to the segment's: for a segment
+    outside the obstacle, the gap along ``e`` equals their distance.
+    """
+    kind, c = obs[:, 0], obs[:, 1:3]
+    p1, p2 = obs[:, 3], obs[:, 4]
+    # Circle: the closest point of the segment to the centre.
+    q_c, _ = _segment_points(p[None], seg[None], c, jnp.zeros_like(c))
+    e_c, _ = _unit(q_c - c, jnp.array([1.0, 0.0]))
+    supp_c = jnp.sum(e_c * c, -1) + p1
+    # Rectangle: the closest pair between the segment and one of its four edges.
+    u1, u2 = _rect_axes(obs)
+    h1, h2 = p1[:, None] * u1, p2[:, None] * u2
+    corners = jnp.stack([c + h1 + h2, c - h1 + h2, c - h1 - h2, c + h1 - h2], 1)  # (M, 4, 2)
+    edges = jnp.roll(corners, -1, axis=1) - corners
+    qs, qo = _segment_points(p[None, None], seg[None, None], corners, edges)
+    d2 = jnp.sum((qs - qo) ** 2, -1)
+    k = jnp.argmin(d2, axis=1)
+    qs = jnp.take_along_axis(qs, k[:, None, None], 1)[:, 0]
+    qo = jnp.take_along_axis(qo, k[:, None, None], 1)[:, 0]
+    e_r, _ = _unit(qs - qo, u1)
+    supp_r = (
+        jnp.sum(e_r * c, -1)
+        + p1 * jnp.abs(jnp.sum(e_r * u1, -1))
+        + p2 * jnp.abs(jnp.sum(e_r * u2, -1))
+    )
+    rect = (kind > 0.5)[:, None]
+    return jnp.where(rect, e_r, e_c), jnp.where(rect[:, 0], supp_r, supp_c)
+
+
+def _agent_filter(
+    f: CBFFilter,
+    p: Array,
+    v: Array,
+    a_nom: Array,
+    npos: Array,
+    nvel: Array,
+    nmask: Array,
+    obstacles: Array,
+    ppos: Array,
+    pvel: Array,
+) -> tuple[Array, Array]:
+    """One agent's filtered acceleration ``(d,)`` and its flags ``(4,)``.
+
+    Args:
+      p, v, a_nom: the agent's position, velocity and nominal acceleration ``(d,)``.
+      npos, nvel, nmask: its sensed neighbours ``(K, d)``, ``(K, d)``, ``(K,)``.
+      obstacles: ``(M, 6)`` (M may be 0).
+      ppos, pvel: the predator ``(P, d)`` (P = 0 or 1).
+    Returns:
+      ``(acc, flags)``, flags = (modified, |acc - a_nom|, braking chosen, infeasible).
+    """
+    D = f.dmin + f.margin
+    seg = _segment_vec(v, f)
+
+    # --- pairs: separating axis of the two braking segments, split at the middle.
+    nseg = _segment_vec(nvel, f)
+    qi, qj = _segment_points(p[None], seg[None], npos, nseg)
+    e_fb, _ = _unit(p[None] - npos, jnp.eye(f.dim)[0])
+    e_pair, _ = _unit(qi - qj, e_fb)
+    lo_i = _seg_low(e_pair, p[None], seg[None])
+    hi_j = _seg_high(e_pair, npos, nseg)
+    h_pair = lo_i - hi_j - D
+    rhs_pair = jnp.where(h_pair >= 0, (1.0 - f.gamma) * h_pair, h_pair)
+    # Agent i's bound along e: the middle, plus its half of D and of the allowed h.
+    bound_pair = (lo_i + hi_j) / 2.0 + D / 2.0 + rhs_pair / 2.0
+
+    # --- obstacles (2D only): the agent takes the whole constraint.
+    if f.obstacles and obstacles.shape[0]:
+        e_obs, supp = _obstacle_witness(p, seg, obstacles)
+        h_obs = _seg_low(e_obs, p[None], seg[None]) - supp - D
+        rhs_obs = jnp.where(h_obs >= 0, (1.0 - f.gamma) * h_obs, h_obs)
+        bound_obs = supp + D + rhs_obs
+        obs_mask = obstacles[:, 0] > -0.5
+    else:
+        e_obs = jnp.zeros((0, f.dim))
+        bound_obs = jnp.zeros((0,))
+        obs_mask = jnp.zeros((0,), bool)
+    axes = jnp.concatenate([e_pair, e_obs])
+    bounds = jnp.concatenate([bound_pair, bound_obs])
+    mask = jnp.concatenate([nmask, obs_mask])
+
+    # --- predator (best effort): worst-case ball about its constant-velocity path.
+    has_pred = f.predator and ppos.shape[0] > 0
+    if has_pred:
+        pp, pv = ppos[0], pvel[0]
+        dp = f.dpred_min + f.margin
+        steps = jnp.arange(1, f.eta + 1, dtype=jnp.float32)
+        p_hat = pp + (steps * f.dt)[:, None] * pv  # (eta, d)
+        r_hat = f.dt**2 * f.pred_amax * steps * (steps + 1) / 2.0
+        n0, d0 = _unit(p - pp, jnp.eye(f.dim)[0])
+        c0 = -jnp.dot(n0, v - pv)
+        h_pred = d0 - dp - f.pred_headway * jnp.maximum(c0, 0.0)
+        rhs_pred = (1.0 - f.pred_gamma) * h_pred
+
+    def constraints(a: Array) -> tuple[Array, Array]:
+        """Hard constraint values ``(K + M,)`` (>= 0 holds) and the predator's (scalar)."""
+        _, v3, ps, vs = point_mass_substeps(
+            p, v, a, dt=f.dt, eta=f.eta, vmax=f.vmax, amax=f.amax
+        )
+        end = ps[-1]
+        seg3 = _segment_vec(v3, f)
+        # Lowest point along each axis: every substep position and the next segment.
+        low = jnp.minimum(
+            jnp.min(axes @ ps[:-1].T, axis=1) if f.eta > 1 else jnp.inf,
+            _seg_low(axes, end[None], seg3[None]),
+        )
+        hard = jnp.where(mask, low - bounds, _BIG)
+        if not has_pred:
+            return hard, jnp.asarray(_BIG)
+        dist = jnp.sqrt(jnp.sum((ps - p_hat) ** 2, -1) + _TINY) - r_hat
+        n3, _ = _unit(end - p_hat[-1], n0)
+        c3 = -jnp.dot(n3, v3 - pv) + f.hold * f.pred_amax
+        h3 = dist[-1] - dp - f.pred_headway * jnp.maximum(c3, 0.0)
+        pred = jnp.minimum(jnp.min(dist) - dp, h3 - rhs_pred)
+        return hard, pred
+
+    def all_values(a: Array) -> Array:
+        hard, pred = constraints(a)
+        return jnp.concatenate([hard, pred[None]])
+
+    a0 = bound_norm(a_nom, f.amax)
+    a_brake = braking_acc(v, f)
+    # Linearise at the nominal; exact in the positions while the speed is not clipped.
+    g0 = all_values(a0)
+    jac = jax.jacfwd(all_values)(a0)  # (m, d)
+    active = g0 < _BIG / 2
+    G = jnp.where(active[:, None], -jac, 0.0)
+    # A small tightening so the approximate answer tends to land inside.
+    b = jnp.where(active, g0 - jac @ a0 - 1e-3, _BIG)
+    a_qp = _dual_qp(a0, G, b, f.amax, f.iterations)
+
+    cands = [a0, a_qp]
+    cands += [a_brake + t * (a_qp - a_brake) for t in (0.75, 0.5, 0.25)]
+    cands.append(a_brake)
+    if has_pred:
+        cands.append(f.amax * n0)
+        cands.append(bound_norm(a_brake + f.amax * n0, f.amax))
+    cands = jnp.stack(cands)
+    values = jax.vmap(constraints)(cands)
+    hard_ok = jnp.all(values[0] >= 0.0, axis=1)
+    pred_ok = values[1] >= 0.0
+    dist2 = jnp.sum((cands - a0) ** 2, -1)
+    # Every hard constraint first, then the predator's, then closeness; braking
+    # (index 5) is the last resort that keeps the hard ones.
+    score = dist2 + jnp.where(hard_ok, 0.0, 1e8) + jnp.where(pred_ok, 0.0, 1e4)
+    score = score.at[5].set(jnp.where(hard_ok[5], score[5], 1e8 - 1.0))
+    k = jnp.argmin(score)
+    acc = cands[k]
+    delta = jnp.sqrt(dist2[k])
+    infeasible = ~(hard_ok[k] & pred_ok[k])
+    modified = delta > 1e-6 * f.amax
+    flags = jnp.stack(
+        [
+            modified.astype(jnp.float32),
+            delta,
+            ((k == 5) & modified).astype(jnp.float32),
+            infeasible.astype(jnp.float32),
+        ]
+    )
+    return acc, flags
+
+
+def _dual_qp(a0: Array, G: Array, b: Array, amax: float, iterations: int) -> Array:
+    """Approximately ``argmin |a - a0|^2`` s.t. ``G a <= b``, ``|a| <= amax``.
+
+    Accelerated projected gradient ascent on the dual: for multipliers ``lam >= 0`` the
+    inner minimiser over the ball is ``proj(a0 - G^T lam)`` (a projection, since the
+    Lagrangian is a shifted square), and the dual gradient ``G a - b`` is Lipschitz
+    with constant at most ``|G|_F^2``. ``iterations`` steps, no early exit.
+    """
+    step = 1.0 / (jnp.sum(G * G) + 1e-9)
+
+    def primal(lam: Array) -> Array:
+        return bound_norm(a0 - G.T @ lam, amax)
+
+    def body(i: int, carry: tuple[Array, Array]) -> tuple[Array, Array]:
+        lam, y = carry
+        new = jnp.maximum(y + step * (G @ primal(y) - b), 0.0)
+        y = new + (i / (i + 3.0)) * (new - lam)
+        return new, y
+
+    lam0 = jnp.zeros_like(b)
+    lam, _ = jax.lax.fori_loop(0, iterations, body, (lam0, lam0))
+    return primal(lam)
+
+
+def filter_accelerations(f: CBFFilter, state: FlockState, acc: Array) -> tuple[Array, Array]:
+    """Filter nominal accelerations ``acc (B, n, d)`` for ``state``.
+
+    Returns the safe accelerations ``(B, n, d)`` (norm at most amax) and per-flock
+    counts ``(B, len(COUNT_KEYS))`` of this control step.
+    """
+    n = state.agents
+    acc = jnp.where(jnp.isfinite(acc), acc, 0.0)
+    k = min(f.neighbors, n - 1)
+    extra = k + 1 <= n - 1  # one more slot tells whether the K slots held everyone
+    idx = knn(state.pos, k + 1 if extra else k)
+    npos = gather(state.pos, idx)
+    nvel = gather(state.vel, idx)
+    dist = jnp.sqrt(jnp.sum((state.pos[:, :, None] - npos) ** 2, -1))
+    reach = _reach(jnp.linalg.norm(state.vel, axis=-1), f)  # (B, n)
+    if extra:
+        # The first agent left out must be too far to matter within this step.
+        need = f.dmin + f.margin + reach + f.reach_max
+        uncertified = dist[..., k] <= need
+        npos, nvel, dist = npos[:, :, :k], nvel[:, :, :k], dist[..., :k]
+    else:
+        uncertified = jnp.zeros(state.pos.shape[:2], bool)
+    nmask = dist <= f.sensing_radius
+    one = jax.vmap(
+        jax.vmap(
+            lambda *a: _agent_filter(f, *a), in_axes=(0, 0, 0, 0, 0, 0, None, None, None)
+        ),
+        in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0),
+    )
+    obstacles = state.obstacles if f.obstacles else jnp.zeros((state.batch, 0, 6))
+    out, flags = one(
+        state.pos, state.vel, acc, npos, nvel, nmask, obstacles, state.pred_pos, state.pred_vel
+    )
+    per_flock = jnp.concatenate(
+        [
+            jnp.full((state.batch, 1), n, jnp.float32),
+            flags.sum(axis=1),
+            uncertified.sum(axis=1, keepdims=True).astype(jnp.float32),
+        ],
+        axis=1,
+    )
+    return out, per_flock
+
+
+def _reach(speed: Array, f: CBFFilter) -> Array:
+    """Bound on how far an agent's next braking segment reaches from where it is now."""
+    s1 = jnp.minimum(speed + f.hold * f.amax, f.vmax)
+    return f.hold * s1 + braking_distance(s1, f)
+
+
+@dataclass(frozen=True)
+class SafetyFiltered:
+    """``inner`` with every acceleration passed through the CBF filter ``filt``.
+
+    Same protocol as any controller: the carry is ``(inner carry, counts)`` with the
+    per-flock counts ``(B, len(COUNT_KEYS))`` summed over the control steps so far.
+    """
+
+    inner: Controller
+    filt: CBFFilter
+
+    @property
+    def name(self) -> str:
+        return f"{self.inner.name}+cbf"
+
+    def init(self, params: Params, state: FlockState) -> Carry:
+        counts = jnp.zeros((state.batch, len(COUNT_KEYS)), jnp.float32)
+        return (self.inner.init(params, state), counts)
+
+    def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
+        inner_carry, counts = carry
+        acc, inner_carry = self.inner.step(params, state, inner_carry)
+        safe, step_counts = filter_accelerations(self.filt, state, acc)
+        return safe, (inner_carry, counts + step_counts)
+
+
+def make_filter(cfg: Any, scenario: Any) -> CBFFilter:
+    """The :class:`CBFFilter` of a run config's ``safety`` section for ``scenario``."""
+    s, p, sc = cfg.safety, cfg.plant, cfg.scenario
+    return CBFFilter(
+        dim=scenario.dim,
+        dt=float(p.dt),
+        eta=int(p.eta),
+        vmax=float(p.vmax),
+        amax=float(p.amax),
+        dmin=float(sc.dmin),
+        dpred_min=float(sc.dpred_min),
+        margin=float(s.margin),
+        gamma=float(s.gamma),
+        neighbors=int(s.neighbors),
+        iterations=int(s.iterations),
+        obstacles=any(el.field == "obstacles" for el in scenario.elements),
+        predator=bool(scenario.has_predator),
+        pred_vmax=float(sc.predator_factor * p.vmax),
+        pred_amax=float(sc.predator_factor * p.amax),
+        pred_headway=float(s.predator_headway),
+        pred_gamma=float(s.predator_gamma),
+    )
+
+
+def wrap(controller: Controller, cfg: Any, scenario: Any) -> Controller:
+    """``controller`` behind the filter when ``cfg.safety.filter`` asks for one."""
+    if cfg.safety.filter == "none":
+        return controller
+    return SafetyFiltered(controller, make_filter(cfg, scenario))
+
+
+def safety_summary(counts: Any) -> dict[str, float]:
+    """``metrics.json`` entries from the summed counts ``(B, len(COUNT_KEYS))``.
+
+    ``modified_steps``: agent-control-steps whose acceleration the filter changed;
+    ``mean_delta_acc``: mean ``|a - a_nom|`` over all agent-steps (acceleration units);
+    ``braking_steps``: agent-steps that fell back to braking; ``infeasible_steps``:
+    agent-steps where no candidate met every constraint (the hard ones still hold);
+    ``uncertified_steps``: agent-steps with more agents in range than slots.
+    """
+    tot = np.asarray(counts, dtype=np.float64).sum(axis=0)
+    c = dict(zip(COUNT_KEYS, tot, strict=True))
+    steps = max(c["agent_steps"], 1.0)
+    return {
+        "safety_agent_steps": int(c["agent_steps"]),
+        "modified_steps": int(c["modified_steps"]),
+        "modified_fraction": float(c["modified_steps"] / steps),
+        "mean_delta_acc": float(c["delta_acc_sum"] / steps),
+        "braking_steps": int(c["braking_steps"]),
+        "infeasible_steps": int(c["infeasible_steps"]),
+        "uncertified_steps": int(c["uncertified_steps"]),
+    }
+
