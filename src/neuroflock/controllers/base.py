@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from neuroflock.controllers.safety import wrap
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import Array, FlockState
@@ -70,9 +71,4 @@ def make_controller(cfg: RunConfig, scenario: Scenario) -> tuple[Controller, Par
             f"unknown controller {cfg.controller!r} (known: {', '.join(controller_names())})"
         ) from None
     controller, params = factory(cfg, scenario)
-    if cfg.safety.filter != "none":
-        # Imported here: safety builds on this module's protocol.
-        from neuroflock.controllers.safety import wrap
-
-        controller = wrap(controller, cfg, scenario)
-    return controller, params
+    return wrap(controller, cfg, scenario), params

@@ -43,7 +43,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.controllers.base import Carry, Controller, Params
 from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState, bound_norm
 from neuroflock.plants.point_mass import point_mass_substeps
@@ -57,6 +56,11 @@ COUNT_KEYS: tuple[str, ...] = (
     "uncertified_steps",
 )
 """Per-flock sums the filter keeps in its carry (see :func:`safety_summary`)."""
+
+Controller = Any
+"""Any controller of the protocol (``controllers.base``, which imports this module)."""
+Params = Any
+Carry = Any
 
 _BIG = 1e6
 """Value of a constraint slot that holds nothing (masked): far on the safe side."""
@@ -153,7 +157,9 @@ def _segment_points(p1: Array, d1: Array, p2: Array, d2: Array) -> tuple[Array, 
     sa = jnp.where(a_ok, a, 1.0)
     se = jnp.where(e_ok, e, 1.0)
     denom = a * e - b * b
-    s_gen = jnp.where(denom > eps * a * e + _TINY, (b * f - c * e) / jnp.where(denom > 0, denom, 1.0), 0.0)
+    s_gen = jnp.where(
+        denom > eps * a * e + _TINY, (b * f - c * e) / jnp.where(denom > 0, denom, 1.0), 0.0
+    )
     s_gen = jnp.clip(s_gen, 0.0, 1.0)
     t_gen = (b * s_gen + f) / se
     s_gen = jnp.where(t_gen < 0.0, jnp.clip(-c / sa, 0.0, 1.0), s_gen)
@@ -287,9 +293,7 @@ def _agent_filter(
 
     def constraints(a: Array) -> tuple[Array, Array]:
         """Hard constraint values ``(K + M,)`` (>= 0 holds) and the predator's (scalar)."""
-        _, v3, ps, vs = point_mass_substeps(
-            p, v, a, dt=f.dt, eta=f.eta, vmax=f.vmax, amax=f.amax
-        )
+        _, v3, ps, _ = point_mass_substeps(p, v, a, dt=f.dt, eta=f.eta, vmax=f.vmax, amax=f.amax)
         end = ps[-1]
         seg3 = _segment_vec(v3, f)
         # Lowest point along each axis: every substep position and the next segment.
@@ -359,9 +363,16 @@ def _dual_qp(a0: Array, G: Array, b: Array, amax: float, iterations: int) -> Arr
     Accelerated projected gradient ascent on the dual: for multipliers ``lam >= 0`` the
     inner minimiser over the ball is ``proj(a0 - G^T lam)`` (a projection, since the
     Lagrangian is a shifted square), and the dual gradient ``G a - b`` is Lipschitz
-    with constant at most ``|G|_F^2``. ``iterations`` steps, no early exit.
+    with constant at most the largest eigenvalue of ``G G^T``. ``iterations`` steps, no
+    early exit.
     """
-    step = 1.0 / (jnp.sum(G * G) + 1e-9)
+    # Unit rows (the same set) make the dual far better conditioned.
+    norm = jnp.sqrt(jnp.sum(G * G, -1))
+    ok = norm > 1e-9
+    G = jnp.where(ok[:, None], G / jnp.where(ok, norm, 1.0)[:, None], 0.0)
+    b = jnp.where(ok, b / jnp.where(ok, norm, 1.0), jnp.abs(b))
+    # Gershgorin: the largest eigenvalue of G G^T is at most its largest absolute row sum.
+    step = 1.0 / (jnp.max(jnp.sum(jnp.abs(G @ G.T), -1)) + 1e-9)
 
     def primal(lam: Array) -> Array:
         return bound_norm(a0 - G.T @ lam, amax)
@@ -401,9 +412,7 @@ def filter_accelerations(f: CBFFilter, state: FlockState, acc: Array) -> tuple[A
         uncertified = jnp.zeros(state.pos.shape[:2], bool)
     nmask = dist <= f.sensing_radius
     one = jax.vmap(
-        jax.vmap(
-            lambda *a: _agent_filter(f, *a), in_axes=(0, 0, 0, 0, 0, 0, None, None, None)
-        ),
+        jax.vmap(lambda *a: _agent_filter(f, *a), in_axes=(0, 0, 0, 0, 0, 0, None, None, None)),
         in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0),
     )
     obstacles = state.obstacles if f.obstacles else jnp.zeros((state.batch, 0, 6))
@@ -506,3 +515,27 @@ def safety_summary(counts: Any) -> dict[str, float]:
         "uncertified_steps": int(c["uncertified_steps"]),
     }
 
+
+def barrier_values(f: CBFFilter, state: FlockState) -> tuple[Array, Array]:
+    """The barriers of every pair and agent-obstacle pair, dense (small flocks, tests).
+
+    Returns ``h_pair (B, n, n)`` (``dist(Seg_i, Seg_j) - D_s``, ``+inf`` on the
+    diagonal) and ``h_obs (B, n, M)`` (``+inf`` for padding; ``M = 0`` without
+    obstacles). A state is *filter-safe* when every entry is ``>= 0``.
+    """
+    D = f.dmin + f.margin
+    seg = _segment_vec(state.vel, f)
+    p, s = state.pos, seg
+    qi, qj = _segment_points(p[:, :, None], s[:, :, None], p[:, None], s[:, None])
+    h_pair = jnp.sqrt(jnp.sum((qi - qj) ** 2, -1)) - D
+    n = state.agents
+    h_pair = jnp.where(jnp.eye(n, dtype=bool)[None], jnp.inf, h_pair)
+    if not (f.obstacles and state.obstacles.shape[1]):
+        return h_pair, jnp.zeros((*p.shape[:2], 0))
+
+    def one(pi: Array, si: Array, obs: Array) -> Array:
+        e, supp = _obstacle_witness(pi, si, obs)
+        return jnp.where(obs[:, 0] > -0.5, _seg_low(e, pi[None], si[None]) - supp - D, jnp.inf)
+
+    h_obs = jax.vmap(jax.vmap(one, in_axes=(0, 0, None)))(p, s, state.obstacles)
+    return h_pair, h_obs

@@ -1,0 +1,334 @@
+"""The safety filter (controllers/safety.py, docs/safety.md): its braking law, its
+barrier's invariance under braking, its QP against an exact solver, its config
+checks, its counts in the metrics, and the property test: from random filter-safe
+states, random, adversarial and junk nominal accelerations never bring a pair
+closer than dmin nor an agent within dmin of an obstacle, in 2D and 3D, with and
+without obstacles and the predator, over 300 control steps of the point-mass plant."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from neuroflock import RunConfig, ScenarioConfig, simulate
+from neuroflock.controllers.safety import (
+    CBFFilter,
+    _dual_qp,
+    barrier_values,
+    braking_acc,
+    braking_distance,
+    filter_accelerations,
+)
+from neuroflock.core.config import SafetyConfig, override, validate
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.geometry import signed_distance
+from neuroflock.core.state import FlockState
+from neuroflock.plants.point_mass import PointMass, point_mass_substeps
+from neuroflock.simulation import Dynamics, world_step
+
+N_AGENTS = 6
+STEPS = 300
+DMIN = 2.0
+
+
+def make_filter(dim: int, obstacles: bool = False, predator: bool = False) -> CBFFilter:
+    return CBFFilter(
+        dim=dim,
+        dt=0.1,
+        eta=3,
+        vmax=2.0,
+        amax=1.5,
+        dmin=DMIN,
+        dpred_min=4.0,
+        margin=0.05,
+        gamma=1.0,
+        neighbors=12,
+        iterations=30,
+        obstacles=obstacles,
+        predator=predator,
+        pred_vmax=2.5,
+        pred_amax=1.875,
+        pred_headway=1.0,
+        pred_gamma=0.3,
+    )
+
+
+def flock(pos, vel, obstacles=None, pred=None) -> FlockState:
+    pos = jnp.asarray(pos, jnp.float32)
+    b, _, d = pos.shape
+    pp = jnp.zeros((b, 0, d)) if pred is None else jnp.asarray(pred, jnp.float32)
+    obs = jnp.zeros((b, 0, 6)) if obstacles is None else jnp.asarray(obstacles, jnp.float32)
+    return FlockState(
+        pos,
+        jnp.asarray(vel, jnp.float32),
+        pp,
+        jnp.zeros_like(pp),
+        jnp.zeros_like(pp),
+        obs,
+        jnp.zeros((b, d)),
+    )
+
+
+# --- the braking law and its segment -------------------------------------------------
+
+
+def test_braking_distance_is_exact_for_the_discrete_plant():
+    f = make_filter(2)
+    speeds = np.linspace(0.0, 2.0, 23)
+    vel = jnp.asarray(np.stack([speeds, np.zeros_like(speeds)], -1)[None], jnp.float32)
+    pos = jnp.zeros_like(vel)
+    for _ in range(12):  # 12 control steps stop any speed up to vmax
+        pos, vel, _, _ = point_mass_substeps(
+            pos, vel, braking_acc(vel, f), dt=f.dt, eta=f.eta, vmax=f.vmax, amax=f.amax
+        )
+    assert np.allclose(np.asarray(vel), 0.0, atol=1e-6)
+    travelled = np.asarray(pos[0, :, 0])
+    assert np.allclose(travelled, braking_distance(speeds, f, np), atol=1e-5)
+    assert np.allclose(np.asarray(pos[0, :, 1]), 0.0)  # a straight segment
+    # Continuous at the step boundaries (multiples of T amax) and increasing.
+    fine = braking_distance(np.linspace(0, 2, 2001), f, np)
+    assert np.all(np.diff(fine) >= 0) and np.max(np.diff(fine)) < 2e-3
+
+
+@pytest.fixture(scope="module")
+def brake_and_barrier():
+    f = make_filter(2, obstacles=True)
+    dyn = Dynamics(PointMass(), 2.5, 1.875, False)
+
+    @jax.jit
+    def run(state):
+        h0 = barrier_values(f, state)
+        new, _ = world_step(dyn, state, braking_acc(state.vel, f))
+        return h0, barrier_values(f, new)
+
+    return run
+
+
+def test_braking_never_decreases_any_barrier(brake_and_barrier):
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        pos = rng.uniform(-6, 6, (2, 10, 2))
+        vel = rng.uniform(-1.4, 1.4, (2, 10, 2))
+        obs = np.array([[[0, 1.0, 2.0, 1.5, 0, 0], [1, -3.0, 0.0, 1.0, 2.0, 0.4]]] * 2)
+        (hp0, ho0), (hp1, ho1) = brake_and_barrier(flock(pos, vel, obs))
+        off = ~np.eye(10, dtype=bool)
+        assert np.all(np.asarray(hp1)[:, off] >= np.asarray(hp0)[:, off] - 1e-4)
+        assert np.all(np.asarray(ho1) >= np.asarray(ho0) - 1e-4)
+
+
+# --- the per-agent solve --------------------------------------------------------------
+
+
+def _exact_qp_2d(a0, G, b, amax):
+    """argmin |a - a0| over {G a <= b, |a| <= amax} in 2D by enumerating the faces:
+    the optimum is a0's projection onto the disc, onto one line, or a vertex (two
+    lines, or a line and the circle)."""
+    cands = [a0 * min(1.0, amax / max(np.linalg.norm(a0), 1e-12))]
+    for i, (g, bi) in enumerate(zip(G, b, strict=True)):
+        gg = g @ g
+        cands.append(a0 - (g @ a0 - bi) / gg * g)
+        foot = bi / gg * g  # the line's point nearest the origin
+        r2 = amax**2 - foot @ foot
+        if r2 >= 0:
+            t = np.array([-g[1], g[0]]) / np.sqrt(gg)
+            cands += [foot + np.sqrt(r2) * t, foot - np.sqrt(r2) * t]
+        for g2, b2 in zip(G[i + 1 :], b[i + 1 :], strict=True):
+            m = np.stack([g, g2])
+            if abs(np.linalg.det(m)) > 1e-12:
+                cands.append(np.linalg.solve(m, [bi, b2]))
+    ok = [c for c in cands if np.all(G @ c <= b + 1e-9) and c @ c <= amax**2 + 1e-9]
+    return min(ok, key=lambda c: np.sum((c - a0) ** 2))
+
+
+def test_dual_qp_close_to_an_exact_solver():
+    rng = np.random.default_rng(0)
+    qp = jax.jit(partial(_dual_qp, amax=1.5), static_argnames="iterations")
+    errs = {30: [], 300: []}
+    for _ in range(60):
+        m = int(rng.integers(1, 8))
+        G = rng.normal(size=(m, 2)) * rng.uniform(0.05, 1.0, (m, 1))
+        feasible = rng.uniform(-1, 1, 2)
+        b = G @ feasible + rng.uniform(0.0, 0.3, m)  # the set holds a point
+        a0 = rng.uniform(-3, 3, 2)
+        exact = _exact_qp_2d(a0, G, b, 1.5)
+        for it in errs:
+            a = np.asarray(qp(jnp.asarray(a0), jnp.asarray(G), jnp.asarray(b), iterations=it))
+            errs[it].append(np.linalg.norm(a - exact))
+    # Many iterations converge; 30 (the default) come close, and the exact check after
+    # the solve (not this accuracy) carries the guarantee.
+    assert np.median(errs[300]) < 1e-3
+    assert np.median(errs[30]) < 0.05
+
+
+def test_a_safe_nominal_passes_unchanged():
+    f = make_filter(2)
+    state = flock([[[0.0, 0.0], [20.0, 0.0], [0.0, 20.0]]], [[[0.5, 0.0], [0.0, 0.5], [0, 0]]])
+    acc = jnp.asarray([[[1.0, 0.2], [-0.3, 0.4], [0.0, -1.5]]])
+    out, counts = jax.jit(partial(filter_accelerations, f))(state, acc)
+    assert np.array_equal(np.asarray(out), np.asarray(acc))
+    assert float(counts[0, 1]) == 0  # no agent modified
+
+
+# --- config and wiring ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("safety.filter", "shield", "safety.filter must be one of none, cbf"),
+        ("safety.margin", "0", "safety.margin must be positive"),
+        ("safety.gamma", "0", "safety.gamma must be in (0, 1]"),
+        ("safety.gamma", "1.5", "safety.gamma must be in (0, 1]"),
+        ("safety.predator_gamma", "-1", "safety.predator_gamma must be in (0, 1]"),
+        ("safety.neighbors", "0", "safety.neighbors and safety.iterations must be at least 1"),
+        ("safety.iterations", "0", "safety.neighbors and safety.iterations must be at least 1"),
+        ("safety.predator_headway", "-0.5", "safety.predator_headway must be >= 0"),
+        ("safety.margin", "nan", "safety.margin must be a finite number"),
+    ],
+)
+def test_bad_safety_config_is_one_line_error(key, value, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        validate(override(RunConfig(), {key: value}))
+
+
+def test_filtered_run_reports_its_counts():
+    cfg = RunConfig(
+        scenario=ScenarioConfig(name="collision", agents=8),
+        controller="reynolds",
+        runs=2,
+        time=6.0,
+        seed=0,
+        safety=SafetyConfig(filter="cbf"),
+    )
+    s = simulate(cfg).summary()
+    assert s["safety_agent_steps"] == 2 * 8 * cfg.control_steps
+    for key in ("modified_steps", "mean_delta_acc", "braking_steps", "infeasible_steps"):
+        assert key in s
+    assert s["ic_count"] == 0 and s["infeasible_steps"] == 0
+    assert (
+        "modified_steps"
+        not in simulate(validate(override(cfg, {"safety.filter": "none"}))).summary()
+    )
+
+
+# --- the property test ----------------------------------------------------------------
+
+MODES = ("random", "centroid", "nearest", "junk")
+WORLDS = {
+    "2d": (2, 0, False),
+    "3d": (3, 0, False),
+    "obstacles": (2, 3, False),
+    "predator": (2, 0, True),
+}
+
+
+def _sample(rng, f, dim, n_obs, predator, barrier):
+    """A random filter-safe state (every barrier >= 0), redrawing one agent at a time."""
+    side = 10.0
+    pos = rng.uniform(-side / 2, side / 2, (1, N_AGENTS, dim))
+    dirs = rng.normal(size=(1, N_AGENTS, dim))
+    vel = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True) * rng.uniform(0, 2, (1, N_AGENTS, 1))
+    rows = []
+    for _ in range(n_obs):
+        if rng.random() < 0.5:
+            rows.append([0, *rng.uniform(-side, side, 2), rng.uniform(0.5, 3.0), 0, 0])
+        else:
+            rows.append(
+                [1, *rng.uniform(-side, side, 2), *rng.uniform(0.5, 3.0, 2), rng.uniform(0, 3)]
+            )
+    obs = np.array([rows]) if rows else None
+    pred = None
+    if predator:
+        u = rng.normal(size=dim)
+        pred = (15.0 * u / np.linalg.norm(u))[None, None]
+    for _ in range(20000):
+        state = flock(pos, vel, obs, pred)
+        hp, ho = (np.asarray(h[0]) for h in barrier(state))
+        bad = [i for i in range(N_AGENTS) if (hp[i, :i] < 0).any() or (ho[i] < 0).any()]
+        if not bad:
+            return state
+        i = bad[0]
+        pos[0, i] = rng.uniform(-side / 2, side / 2, dim)
+        vel[0, i] = rng.normal(size=dim)
+        vel[0, i] *= rng.uniform(0, 2) / np.linalg.norm(vel[0, i])
+    raise AssertionError("no filter-safe state found")
+
+
+@pytest.fixture(scope="module")
+def worlds():
+    """Per world: its filter, a jitted barrier and a jitted 300-step closed loop."""
+    out = {}
+    for name, (dim, n_obs, predator) in WORLDS.items():
+        f = make_filter(dim, n_obs > 0, predator)
+        dyn = Dynamics(PointMass(dim=dim), 2.5, 1.875, predator)
+
+        def nominal(s, key, mode):
+            def toward(t):
+                d = t - s.pos
+                return 1.5 * d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-6)
+
+            d2 = jnp.sum((s.pos[:, :, None] - s.pos[:, None]) ** 2, -1) + 1e9 * jnp.eye(N_AGENTS)
+            nearest = jnp.take_along_axis(s.pos, jnp.argmin(d2, -1)[..., None], axis=1)
+            rnd = jax.random.uniform(key, s.pos.shape, minval=-1.0, maxval=1.0)
+            return jax.lax.switch(
+                mode,
+                [
+                    lambda: 1.5 * rnd,
+                    lambda: toward(jnp.mean(s.pos, axis=1, keepdims=True)),
+                    lambda: toward(nearest),
+                    lambda: 1e6 * rnd,
+                ],
+            )
+
+        @partial(jax.jit, static_argnums=(0, 1, 2))
+        def loop(f, dyn, n_obs, state, key, mode):
+            def body(carry, _):
+                s, k = carry
+                k, k1 = jax.random.split(k)
+                acc, counts = filter_accelerations(f, s, nominal(s, k1, mode))
+                s, (ps, _, _, pps, _) = world_step(dyn, s, acc)
+                gap = jnp.sqrt(jnp.sum((ps[:, :, :, None] - ps[:, :, None]) ** 2, -1))
+                pair = jnp.min(gap + 1e9 * jnp.eye(N_AGENTS))
+                obs = (
+                    jnp.min(
+                        signed_distance(
+                            ps, jnp.broadcast_to(s.obstacles, (3, *s.obstacles.shape)), xp=jnp
+                        )
+                    )
+                    if n_obs
+                    else jnp.inf
+                )
+                pred = (
+                    jnp.min(jnp.sqrt(jnp.sum((ps - pps) ** 2, -1))) if dyn.has_predator else jnp.inf
+                )
+                return (s, k), (pair, obs, pred, counts[0])
+
+            _, out = jax.lax.scan(body, (state, key), None, length=STEPS)
+            return out
+
+        out[name] = (f, jax.jit(partial(barrier_values, f)), partial(loop, f, dyn, n_obs))
+    return out
+
+
+@pytest.mark.parametrize("world", list(WORLDS))
+@settings(max_examples=6, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(range(len(MODES))))
+def test_property_no_constraint_violated(worlds, world, seed, mode):
+    dim, n_obs, predator = WORLDS[world]
+    f, barrier, loop = worlds[world]
+    state = _sample(np.random.default_rng(seed), f, dim, n_obs, predator, barrier)
+    pair, obs, _pred, counts = (
+        np.asarray(x) for x in loop(state, jax.random.PRNGKey(seed % 2**31), mode)
+    )
+    assert pair.min() >= DMIN, f"{world} {MODES[mode]}: pair distance {pair.min():.4f}"
+    assert obs.min() >= DMIN, f"{world} {MODES[mode]}: obstacle distance {obs.min():.4f}"
+    # Braking is always available for the pairs and obstacles: nothing infeasible
+    # there. (The predator's constraint is best effort: docs/safety.md.)
+    if not predator:
+        assert counts[:, 4].sum() == 0
