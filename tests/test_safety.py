@@ -54,7 +54,7 @@ def make_filter(dim: int, obstacles: bool = False, predator: bool = False) -> CB
         predator=predator,
         pred_vmax=2.5,
         pred_amax=1.875,
-        pred_headway=1.0,
+        pred_headway=3.0,
         pred_gamma=0.3,
     )
 

@@ -65,6 +65,8 @@ Carry = Any
 _BIG = 1e6
 """Value of a constraint slot that holds nothing (masked): far on the safe side."""
 _TINY = 1e-12
+_ROUND = 1e-4
+"""Tolerance of the exact check (float32 round-off; the margin delta absorbs it)."""
 
 
 @dataclass(frozen=True)
@@ -330,11 +332,17 @@ def _agent_filter(
     cands += [a_brake + t * (a_qp - a_brake) for t in (0.75, 0.5, 0.25)]
     cands.append(a_brake)
     if has_pred:
-        cands.append(f.amax * n0)
-        cands.append(bound_norm(a_brake + f.amax * n0, f.amax))
+        # Out of the predator's way: away from it, and sideways off its line of travel
+        # (a faster pursuer cannot be outrun straight ahead).
+        rel = p - pp
+        u_p, _ = _unit(pv, n0)
+        side, _ = _unit(rel - jnp.dot(rel, u_p) * u_p, n0)
+        lateral, _ = _unit(side + n0, n0)
+        cands += [f.amax * n0, f.amax * side, f.amax * lateral]
     cands = jnp.stack(cands)
     values = jax.vmap(constraints)(cands)
-    hard_ok = jnp.all(values[0] >= 0.0, axis=1)
+    # Float32 round-off at positions ~100 is ~1e-5: far below the margin delta.
+    hard_ok = jnp.all(values[0] >= -_ROUND, axis=1)
     pred_ok = values[1] >= 0.0
     dist2 = jnp.sum((cands - a0) ** 2, -1)
     # Every hard constraint first, then the predator's, then closeness; braking

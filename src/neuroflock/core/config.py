@@ -281,8 +281,9 @@ class SafetyConfig:
     where one more agent was in range count as uncertified."""
     iterations: int = 30
     """Dual gradient iterations of the per-agent QP (>= 1); the answer is checked exactly."""
-    predator_headway: float = 1.0
-    """Time headway of the predator barrier d - dpred_min - headway * closing speed (>= 0)."""
+    predator_headway: float = 3.0
+    """Time headway of the predator barrier d - dpred_min - headway * closing speed (>= 0);
+    best effort, no guarantee: 3 gave the fewest PC on predator-dnn (docs/safety.md)."""
     predator_gamma: float = 0.3
     """Fraction of the predator barrier given up per control step, in (0, 1]."""
 
