@@ -45,7 +45,6 @@ import numpy as np
 
 from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState, bound_norm
-from neuroflock.plants.point_mass import point_mass_substeps
 
 COUNT_KEYS: tuple[str, ...] = (
     "agent_steps",
@@ -132,6 +131,22 @@ def braking_distance(speed: Any, f: CBFFilter, xp: Any = jnp) -> Any:
     r = s - full * ta
     dist = e * full * s - e * ta * full * (full - 1.0) / 2.0 - full * u * e * (e + 1) / 2.0
     return f.dt * (dist + r * (e - 1) / 2.0)
+
+
+def _substeps(f: CBFFilter, p: Array, v: Array, a: Array) -> tuple[Array, Array]:
+    """The plant's ``eta`` substeps from ``(p, v)`` under ``a`` (``(d,)`` each).
+
+    The operations of :func:`neuroflock.plants.point_mass.point_mass_substeps`
+    unrolled (a loop of 3 tiny steps costs more as a loop than its body on CPU).
+    Returns the positions after each substep ``(eta, d)`` and the final velocity.
+    """
+    a = bound_norm(a, f.amax)
+    ps = []
+    for _ in range(f.eta):
+        v = bound_norm(v + f.dt * a, f.vmax)
+        p = p + f.dt * v
+        ps.append(p)
+    return jnp.stack(ps), v
 
 
 def _unit(x: Array, fallback: Array) -> tuple[Array, Array]:
@@ -239,6 +254,7 @@ def _agent_filter(
     obstacles: Array,
     ppos: Array,
     pvel: Array,
+    check_only: bool = False,
 ) -> tuple[Array, Array]:
     """One agent's filtered acceleration ``(d,)`` and its flags ``(4,)``.
 
@@ -247,6 +263,7 @@ def _agent_filter(
       npos, nvel, nmask: its sensed neighbours ``(K, d)``, ``(K, d)``, ``(K,)``.
       obstacles: ``(M, 6)`` (M may be 0).
       ppos, pvel: the predator ``(P, d)`` (P = 0 or 1).
+      check_only: only check the nominal: return ``(a_nom bounded, ok)``.
     Returns:
       ``(acc, flags)``, flags = (modified, |acc - a_nom|, braking chosen, infeasible).
     """
@@ -295,7 +312,7 @@ def _agent_filter(
 
     def constraints(a: Array) -> tuple[Array, Array]:
         """Hard constraint values ``(K + M,)`` (>= 0 holds) and the predator's (scalar)."""
-        _, v3, ps, _ = point_mass_substeps(p, v, a, dt=f.dt, eta=f.eta, vmax=f.vmax, amax=f.amax)
+        ps, v3 = _substeps(f, p, v, a)
         end = ps[-1]
         seg3 = _segment_vec(v3, f)
         # Lowest point along each axis: every substep position and the next segment.
@@ -318,6 +335,9 @@ def _agent_filter(
         return jnp.concatenate([hard, pred[None]])
 
     a0 = bound_norm(a_nom, f.amax)
+    if check_only:
+        hard, pred = constraints(a0)
+        return a0, jnp.all(hard >= -_ROUND) & (pred >= 0.0)
     a_brake = braking_acc(v, f)
     # Linearise at the nominal; exact in the positions while the speed is not clipped.
     g0 = all_values(a0)
@@ -419,13 +439,44 @@ def filter_accelerations(f: CBFFilter, state: FlockState, acc: Array) -> tuple[A
     else:
         uncertified = jnp.zeros(state.pos.shape[:2], bool)
     nmask = dist <= f.sensing_radius
-    one = jax.vmap(
-        jax.vmap(lambda *a: _agent_filter(f, *a), in_axes=(0, 0, 0, 0, 0, 0, None, None, None)),
-        in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0),
-    )
+
+    def per_agent(check_only: bool):
+        return jax.vmap(
+            jax.vmap(
+                lambda *a: _agent_filter(f, *a, check_only=check_only),
+                in_axes=(0, 0, 0, 0, 0, 0, None, None, None),
+            ),
+            in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0),
+        )
+
     obstacles = state.obstacles if f.obstacles else jnp.zeros((state.batch, 0, 6))
-    out, flags = one(
-        state.pos, state.vel, acc, npos, nvel, nmask, obstacles, state.pred_pos, state.pred_vel
+    args = (state.pos, state.vel, acc, npos, nvel, nmask, obstacles, state.pred_pos, state.pred_vel)
+    nominal, ok = per_agent(True)(*args)
+    # Most agents of a flock that flies well need no change: the exact check of the
+    # nominal is all they cost. The few that fail (at most `cap` per flock) are
+    # gathered and solved alone; more than that, and every agent is solved (real
+    # branches: this runs outside vmap).
+    cap = min(n, max(32, n // 32))
+    zeros = jnp.zeros((*acc.shape[:2], 4), jnp.float32)
+
+    def few() -> tuple[Array, Array]:
+        rows = jax.vmap(lambda o: jnp.nonzero(~o, size=cap, fill_value=0)[0])(ok)  # (B, cap)
+        pick = jax.vmap(lambda x, r: x[r])
+        sub = [pick(x, rows) for x in args[:6]] + list(args[6:])
+        solved, sub_flags = per_agent(False)(*sub)
+        valid = jnp.take_along_axis(~ok, rows, axis=1)[..., None]
+        b = jnp.arange(state.batch)[:, None]
+        # Fill slots (agent 0 again, or an agent that passed) keep their nominal.
+        out = nominal.at[b, rows].set(jnp.where(valid, solved, nominal[b, rows]))
+        flags = zeros.at[b, rows].set(jnp.where(valid, sub_flags, 0.0))
+        return out, flags
+
+    def branch(count: Array) -> int:
+        return jnp.where(count == 0, 0, jnp.where(count <= cap, 1, 2))
+
+    out, flags = jax.lax.switch(
+        branch(jnp.max(jnp.sum(~ok, axis=1))),
+        [lambda: (nominal, zeros), few, lambda: per_agent(False)(*args)],
     )
     per_flock = jnp.concatenate(
         [
