@@ -65,7 +65,9 @@ def run(sizes: list[int], repeats: int, scenario: str, model: str, neighbors: in
         for label, state in (("formed", formed), ("initial", start)):
             row = {}
             for filt in ("none", "cbf"):
-                cfg = dataclasses.replace(base, safety=SafetyConfig(filter=filt, neighbors=neighbors))
+                cfg = dataclasses.replace(
+                    base, safety=SafetyConfig(filter=filt, neighbors=neighbors)
+                )
                 ctrl, params = make_controller(cfg, scen)
                 carry = jax.jit(ctrl.init)(params, state)
                 reps = repeats if n <= 1000 else max(5, repeats // 10)

@@ -23,6 +23,7 @@ from neuroflock.controllers.safety import (
     barrier_values,
     braking_acc,
     braking_distance,
+    exact_qp_2d,
     filter_accelerations,
 )
 from neuroflock.core.config import SafetyConfig, override, validate
@@ -125,27 +126,6 @@ def test_braking_never_decreases_any_barrier(brake_and_barrier):
 # --- the per-agent solve --------------------------------------------------------------
 
 
-def _exact_qp_2d(a0, G, b, amax):
-    """argmin |a - a0| over {G a <= b, |a| <= amax} in 2D by enumerating the faces:
-    the optimum is a0's projection onto the disc, onto one line, or a vertex (two
-    lines, or a line and the circle)."""
-    cands = [a0 * min(1.0, amax / max(np.linalg.norm(a0), 1e-12))]
-    for i, (g, bi) in enumerate(zip(G, b, strict=True)):
-        gg = g @ g
-        cands.append(a0 - (g @ a0 - bi) / gg * g)
-        foot = bi / gg * g  # the line's point nearest the origin
-        r2 = amax**2 - foot @ foot
-        if r2 >= 0:
-            t = np.array([-g[1], g[0]]) / np.sqrt(gg)
-            cands += [foot + np.sqrt(r2) * t, foot - np.sqrt(r2) * t]
-        for g2, b2 in zip(G[i + 1 :], b[i + 1 :], strict=True):
-            m = np.stack([g, g2])
-            if abs(np.linalg.det(m)) > 1e-12:
-                cands.append(np.linalg.solve(m, [bi, b2]))
-    ok = [c for c in cands if np.all(G @ c <= b + 1e-9) and c @ c <= amax**2 + 1e-9]
-    return min(ok, key=lambda c: np.sum((c - a0) ** 2))
-
-
 def test_dual_qp_close_to_an_exact_solver():
     rng = np.random.default_rng(0)
     qp = jax.jit(partial(_dual_qp, amax=1.5), static_argnames="iterations")
@@ -156,7 +136,7 @@ def test_dual_qp_close_to_an_exact_solver():
         feasible = rng.uniform(-1, 1, 2)
         b = G @ feasible + rng.uniform(0.0, 0.3, m)  # the set holds a point
         a0 = rng.uniform(-3, 3, 2)
-        exact = _exact_qp_2d(a0, G, b, 1.5)
+        exact = exact_qp_2d(a0, G, b, 1.5)
         for it in errs:
             a = np.asarray(qp(jnp.asarray(a0), jnp.asarray(G), jnp.asarray(b), iterations=it))
             errs[it].append(np.linalg.norm(a - exact))
@@ -332,3 +312,14 @@ def test_property_no_constraint_violated(worlds, world, seed, mode):
     # there. (The predator's constraint is best effort: docs/safety.md.)
     if not predator:
         assert counts[:, 4].sum() == 0
+
+
+def test_evaluate_takes_a_filter_suffix():
+    from neuroflock.workflows.evaluate import parse_controllers
+
+    specs = parse_controllers("reynolds,reynolds@cbf,dmpc@none")
+    assert [s.label for s in specs] == ["reynolds", "reynolds@cbf", "dmpc"]
+    cfg = RunConfig()
+    assert [s.config(cfg).safety.filter for s in specs] == ["none", "cbf", "none"]
+    with pytest.raises(ConfigError, match="unknown safety filter 'shield'"):
+        parse_controllers("reynolds@shield")

@@ -55,7 +55,7 @@ def _parse_sizes(text: str) -> list[int]:
 
 def _variant(cfg: RunConfig, spec: ControllerSpec, **changes: object) -> RunConfig:
     """``cfg`` under ``spec``'s controller, checked whole (a dnc model must load)."""
-    c = dataclasses.replace(cfg, controller=spec.name, model=spec.model, **changes)
+    c = spec.config(cfg, **changes)
     return check_controller(check_config(c))
 
 

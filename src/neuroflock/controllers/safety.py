@@ -598,3 +598,25 @@ def barrier_values(f: CBFFilter, state: FlockState) -> tuple[Array, Array]:
 
     h_obs = jax.vmap(jax.vmap(one, in_axes=(0, 0, None)))(p, s, state.obstacles)
     return h_pair, h_obs
+
+
+def exact_qp_2d(a0: np.ndarray, G: np.ndarray, b: np.ndarray, amax: float) -> np.ndarray:
+    """Reference (NumPy, outside jit): ``argmin |a - a0|`` over ``{G a <= b, |a| <= amax}``
+    in 2D, exactly, by enumerating the faces: the optimum is ``a0``'s projection onto
+    the disc or onto one line, or a vertex (two lines, or a line and the circle).
+    ``G (m, 2)``, ``b (m,)``, ``a0 (2,)``; the set must not be empty."""
+    cands = [a0 * min(1.0, amax / max(np.linalg.norm(a0), 1e-12))]
+    for i, (g, bi) in enumerate(zip(G, b, strict=True)):
+        gg = g @ g
+        cands.append(a0 - (g @ a0 - bi) / gg * g)
+        foot = bi / gg * g  # the line's point nearest the origin
+        r2 = amax**2 - foot @ foot
+        if r2 >= 0:
+            t = np.array([-g[1], g[0]]) / np.sqrt(gg)
+            cands += [foot + np.sqrt(r2) * t, foot - np.sqrt(r2) * t]
+        for g2, b2 in zip(G[i + 1 :], b[i + 1 :], strict=True):
+            m = np.stack([g, g2])
+            if abs(np.linalg.det(m)) > 1e-12:
+                cands.append(np.linalg.solve(m, [bi, b2]))
+    ok = [c for c in cands if np.all(G @ c <= b + 1e-9) and c @ c <= amax**2 + 1e-9]
+    return min(ok, key=lambda c: np.sum((c - a0) ** 2))

@@ -26,7 +26,7 @@ import numpy as np
 from neuroflock.api import Result, check_config, save_result, simulate
 from neuroflock.controllers import make_controller
 from neuroflock.controllers.dnc import ENSEMBLE_SEP, member_models
-from neuroflock.core.config import RunConfig
+from neuroflock.core.config import SAFETY_FILTERS, RunConfig
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import atomic_path, write_json, write_text
 from neuroflock.learning.modelio import read_meta, seed_blocks
@@ -50,13 +50,25 @@ BAND_PERCENTILES = (10.0, 90.0)
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """A controller to evaluate: a registered name and, for ``dnc``, a model folder."""
+    """A controller to evaluate: a registered name and, for ``dnc``, a model folder;
+    ``safety``: a safety filter around it (``NAME@cbf``), empty for the run's own."""
 
     name: str
     model: str = ""
+    safety: str = ""
+
+    def config(self, cfg: RunConfig, **changes: Any) -> RunConfig:
+        """``cfg`` flying this controller (its filter too, when it names one)."""
+        if self.safety:
+            changes["safety"] = dataclasses.replace(cfg.safety, filter=self.safety)
+        return dataclasses.replace(cfg, controller=self.name, model=self.model, **changes)
 
     @property
     def label(self) -> str:
+        return self._base_label + (f"{SAFETY_SEP}{self.safety}" if self.safety else "")
+
+    @property
+    def _base_label(self) -> str:
         if self.name != "dnc":
             return self.name
         # reproduce keeps each model in NAME/model beside its stage marker
@@ -67,18 +79,29 @@ class ControllerSpec:
         return f"dnc-{ENSEMBLE_SEP.join(names)}"
 
 
+SAFETY_SEP = "@"
+"""``NAME@FILTER`` flies a controller behind a safety filter (``reynolds@cbf``,
+``dnc:MODEL@cbf``); ``+`` stays the ensemble's."""
+
+
 def parse_controllers(text: str) -> list[ControllerSpec]:
-    """Parse ``cmpc,dmpc,reynolds,dnc:MODEL[,dnc:MODEL2]``."""
+    """Parse ``cmpc,dmpc,reynolds,dnc:MODEL[,dnc:MODEL2]``, each with ``@cbf`` optional."""
     specs = []
     for item in (t.strip() for t in text.split(",")):
         if not item:
             continue
+        item, sep, safety = item.rpartition(SAFETY_SEP) if SAFETY_SEP in item else (item, "", "")
+        if sep and safety not in SAFETY_FILTERS:
+            raise ConfigError(
+                f"unknown safety filter {safety!r} in {item + sep + safety!r} "
+                f"(known: {', '.join(SAFETY_FILTERS)})"
+            )
         name, _, model = item.partition(":")
         if name == "dnc" and not model:
             raise ConfigError("controller dnc needs a model: dnc:PATH")
         if name != "dnc" and model:
             raise ConfigError(f"only dnc takes a model, got {item!r}")
-        specs.append(ControllerSpec(name, model))
+        specs.append(ControllerSpec(name, model, "" if safety == "none" else safety))
     if not specs:
         raise ConfigError("no controllers given")
     labels = [s.label for s in specs]
@@ -305,9 +328,7 @@ def evaluate(
     check_seeds(cfg, specs)
     cfgs = {}
     for spec in specs:
-        cfgs[spec.label] = check_config(
-            dataclasses.replace(cfg, controller=spec.name, model=spec.model)
-        )
+        cfgs[spec.label] = check_config(spec.config(cfg))
     results: dict[str, Result] = {}
     rows: dict[str, dict[str, Any]] = {}
     for label, c in cfgs.items():

@@ -81,10 +81,8 @@ def size_sweep(
                 )
                 rows.append(row)
                 continue
-            c = dataclasses.replace(
+            c = spec.config(
                 cfg,
-                controller=spec.name,
-                model=spec.model,
                 runs=runs,
                 scenario=dataclasses.replace(cfg.scenario, agents=int(n)),
             )
