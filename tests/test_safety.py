@@ -7,6 +7,7 @@ without obstacles and the predator, over 300 control steps of the point-mass pla
 
 from __future__ import annotations
 
+import re
 from functools import partial
 
 import jax
@@ -166,14 +167,17 @@ def test_a_safe_nominal_passes_unchanged():
         ("safety.gamma", "0", "safety.gamma must be in (0, 1]"),
         ("safety.gamma", "1.5", "safety.gamma must be in (0, 1]"),
         ("safety.predator_gamma", "-1", "safety.predator_gamma must be in (0, 1]"),
-        ("safety.neighbors", "0", "safety.neighbors and safety.iterations must be at least 1"),
-        ("safety.iterations", "0", "safety.neighbors and safety.iterations must be at least 1"),
-        ("safety.predator_headway", "-0.5", "safety.predator_headway must be >= 0"),
+        ("safety.neighbors", "0", "safety.neighbors must be in [1, 64]"),
+        ("safety.neighbors", "65", "safety.neighbors must be in [1, 64]"),
+        ("safety.iterations", "0", "safety.iterations in [1, 10000]"),
+        ("safety.iterations", "100000", "safety.iterations in [1, 10000]"),
+        ("safety.predator_headway", "-0.5", "safety.predator_headway must be in [0, 1e+06]"),
+        ("safety.margin", "1e7", "safety.margin must be positive and at most 1e+06"),
         ("safety.margin", "nan", "safety.margin must be a finite number"),
     ],
 )
 def test_bad_safety_config_is_one_line_error(key, value, message):
-    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         validate(override(RunConfig(), {key: value}))
 
 

@@ -408,24 +408,37 @@ def _check_mpc(name: str, m: MPCConfig) -> None:
         raise ConfigError(f"{name}.sensing_radius must be >= 0, got {m.sensing_radius!r}")
 
 
+SAFETY_MAX_SLOTS = 64
+"""Most neighbour slots of the safety filter (each agent holds a constraint per slot)."""
+SAFETY_MAX_ITERATIONS = 10_000
+"""Most dual iterations per control step (a loop count: beyond, a step takes seconds)."""
+SAFETY_MAX_LENGTH = 1e6
+"""Largest safety margin (length) and predator headway (time): float32 positions."""
+
+
 def _check_safety(s: SafetyConfig) -> None:
     if s.filter not in SAFETY_FILTERS:
         raise ConfigError(
             f"safety.filter must be one of {', '.join(SAFETY_FILTERS)}, got {s.filter!r}"
         )
-    if not s.margin > 0:
-        raise ConfigError(f"safety.margin must be positive, got {s.margin!r}")
+    if not 0 < s.margin <= SAFETY_MAX_LENGTH:
+        raise ConfigError(
+            f"safety.margin must be positive and at most {SAFETY_MAX_LENGTH:g}, got {s.margin!r}"
+        )
     for name in ("gamma", "predator_gamma"):
         value = getattr(s, name)
         if not 0 < value <= 1:
             raise ConfigError(f"safety.{name} must be in (0, 1], got {value!r}")
-    if s.neighbors < 1 or s.iterations < 1:
+    if not (1 <= s.neighbors <= SAFETY_MAX_SLOTS and 1 <= s.iterations <= SAFETY_MAX_ITERATIONS):
         raise ConfigError(
-            f"safety.neighbors and safety.iterations must be at least 1, "
-            f"got {s.neighbors} and {s.iterations}"
+            f"safety.neighbors must be in [1, {SAFETY_MAX_SLOTS}] and safety.iterations in "
+            f"[1, {SAFETY_MAX_ITERATIONS}], got {s.neighbors} and {s.iterations}"
         )
-    if not s.predator_headway >= 0:
-        raise ConfigError(f"safety.predator_headway must be >= 0, got {s.predator_headway!r}")
+    if not 0 <= s.predator_headway <= SAFETY_MAX_LENGTH:
+        raise ConfigError(
+            f"safety.predator_headway must be in [0, {SAFETY_MAX_LENGTH:g}], "
+            f"got {s.predator_headway!r}"
+        )
 
 
 def validate(cfg: RunConfig) -> RunConfig:
