@@ -127,8 +127,9 @@ def run_closed_loop(
       steps: number of control steps K.
       chunk: control steps per jitted call (progress granularity).
       progress: called with the number of control steps just completed.
-      return_carry: also return the controller's carry after the last finite chunk
-        (a safety filter keeps its counts there).
+      return_carry: also return the controller's carry after the last chunk run (a
+        safety filter keeps its counts there; for a stopped run that chunk includes
+        the control steps from the non-finite one to its end).
     Returns:
       The :class:`Trajectory` at every time step. A run whose state goes non-finite
       (NaN or inf: a diverging controller, an overflowing plant) stops there: the
