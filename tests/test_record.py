@@ -14,7 +14,14 @@ import pytest
 from neuroflock.api import save_result, simulate, trajectory_metrics
 from neuroflock.commands.cli import main
 from neuroflock.controllers import make_controller
-from neuroflock.core.config import RecordConfig, RunConfig, ScenarioConfig, run_identity, to_dict
+from neuroflock.core.config import (
+    RecordConfig,
+    RunConfig,
+    ScenarioConfig,
+    override,
+    run_identity,
+    to_dict,
+)
 from neuroflock.core.errors import FileFormatError
 from neuroflock.core.io import load_trajectory
 from neuroflock.core.metrics import PairwiseStream
@@ -143,6 +150,9 @@ def test_the_record_is_no_part_of_a_runs_identity():
     a, b = RunConfig(), RunConfig(record=RecordConfig(every=10, final_only=True))
     assert run_identity(a) == run_identity(b) and to_dict(a) != to_dict(b)
     assert "record" not in json.dumps(run_identity(a))
+    # A section added later counts only once it leaves its defaults (older folders match).
+    assert "safety" not in run_identity(a)
+    assert run_identity(override(a, {"safety.filter": "cbf"}))["safety"]["filter"] == "cbf"
 
 
 @pytest.mark.parametrize("agents", [6, 300], ids=["dense", "tree"])

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from neuroflock.controllers import controller_names, make_controller
+from neuroflock.controllers.safety import SafetyFiltered, safety_summary
 from neuroflock.core.config import RunConfig, dumps_toml, to_dict, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import save_trajectory, write_json, write_text
@@ -154,7 +155,7 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
     # Pairs are counted in a thread while the loop runs (the costly part of the metrics).
     pairs = PairwiseStream(cfg.control_steps + 1, s.agents, s.dmin, s.r)
     try:
-        traj = run_closed_loop(
+        traj, carry = run_closed_loop(
             controller,
             params,
             state,
@@ -163,6 +164,7 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
             progress=progress,
             keep=keep,
             on_states=pairs.add,
+            return_carry=True,
         )
     finally:
         pairwise = pairs.result()
@@ -173,6 +175,10 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
             "control step: check the config's gains, limits and time step"
         )
     metrics = trajectory_metrics(traj, cfg, pairwise=pairwise)
+    if isinstance(controller, SafetyFiltered):
+        # The filter's counts (steps modified, change of acceleration, fallbacks).
+        extra = {**metrics.extra, **safety_summary(carry[1])}
+        metrics = dataclasses.replace(metrics, extra=extra)
     return Result(cfg, traj.thinned(rec.every, rec.final_only), metrics)
 
 

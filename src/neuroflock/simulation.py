@@ -150,7 +150,8 @@ def run_closed_loop(
     progress: Callable[[int], None] | None = None,
     keep: int = 1,
     on_states: Callable[[int, np.ndarray], None] | None = None,
-) -> Trajectory:
+    return_carry: bool = False,
+) -> Trajectory | tuple[Trajectory, Carry]:
     """Simulate ``steps`` control steps of every flock in ``state``.
 
     Args:
@@ -168,6 +169,9 @@ def run_closed_loop(
         at control states ``k..k+m-1`` as they arrive (the initial state first, then
         each chunk), e.g. to count pairs beside the loop
         (:class:`~neuroflock.core.metrics.PairwiseStream`).
+      return_carry: also return the controller's carry after the last chunk run (a
+        safety filter keeps its counts there; for a stopped run that chunk includes
+        the control steps from the non-finite one to its end).
     Returns:
       The :class:`Trajectory` at every time step (or those ``keep`` keeps, listed in
       its ``time_steps``). A run whose state goes non-finite
@@ -222,7 +226,7 @@ def run_closed_loop(
         # seq: (T, B, m, d) -> (B, T+1, m, d) with the initial state first
         return np.concatenate([np.asarray(first)[:, None], np.moveaxis(seq, 0, 1)], axis=1)
 
-    return Trajectory(
+    traj = Trajectory(
         pos=with_first(ps, init.pos),
         vel=with_first(vs, init.vel),
         acc=np.moveaxis(acc, 0, 1),
@@ -235,6 +239,7 @@ def run_closed_loop(
         nonfinite=nonfinite,
         time_steps=None if keep == 1 else kept_time_steps(kept, eta, keep),
     )
+    return (traj, carry) if return_carry else traj
 
 
 def _thin(outs: list[np.ndarray], done: int, eta: int, keep: int) -> list[np.ndarray]:

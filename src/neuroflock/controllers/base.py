@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from neuroflock.controllers.safety import wrap
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import Array, FlockState
@@ -58,11 +59,16 @@ def controller_names() -> list[str]:
 
 
 def make_controller(cfg: RunConfig, scenario: Scenario) -> tuple[Controller, Params]:
-    """Build the controller ``cfg.controller`` for ``scenario``; ConfigError if unknown."""
+    """Build the controller ``cfg.controller`` for ``scenario``; ConfigError if unknown.
+
+    With ``cfg.safety.filter`` other than ``none`` it comes wrapped in the safety
+    filter (:class:`neuroflock.controllers.safety.SafetyFiltered`), same protocol.
+    """
     try:
         factory = _REGISTRY[cfg.controller]
     except KeyError:
         raise ConfigError(
             f"unknown controller {cfg.controller!r} (known: {', '.join(controller_names())})"
         ) from None
-    return factory(cfg, scenario)
+    controller, params = factory(cfg, scenario)
+    return wrap(controller, cfg, scenario), params

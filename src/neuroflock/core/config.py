@@ -259,6 +259,35 @@ def _dmpc_default() -> MPCConfig:
     )
 
 
+SAFETY_FILTERS: tuple[str, ...] = ("none", "cbf")
+"""Safety filters around the controller (:mod:`neuroflock.controllers.safety`)."""
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The safety filter that wraps any controller (docs/safety.md)."""
+
+    filter: str = "none"
+    """none, or cbf: each agent takes the closest acceleration that keeps its braking
+    barrier of every pair and obstacle (and, best effort, the predator) non-negative."""
+    margin: float = 0.05
+    """delta, > 0: the barrier keeps dmin + delta (length); it must exceed the largest
+    dip between control steps and float round-off (docs/safety.md)."""
+    gamma: float = 1.0
+    """Largest fraction of a non-negative barrier given up per control step, in (0, 1]
+    (1: only h >= 0 at the next step, the least invasive)."""
+    neighbors: int = 12
+    """Neighbour slots per agent, nearest first, within the sensing radius (>= 1); steps
+    where one more agent was in range count as uncertified."""
+    iterations: int = 30
+    """Dual gradient iterations of the per-agent QP (>= 1); the answer is checked exactly."""
+    predator_headway: float = 3.0
+    """Time headway of the predator barrier d - dpred_min - headway * closing speed (>= 0);
+    best effort, no guarantee: 3 gave the fewest PC on predator-dnn (docs/safety.md)."""
+    predator_gamma: float = 0.3
+    """Fraction of the predator barrier given up per control step, in (0, 1]."""
+
+
 @dataclass(frozen=True)
 class RecordConfig:
     """What a run's trajectory file keeps (``trajectories.npz``). The metrics always
@@ -296,6 +325,8 @@ class RunConfig:
     """Path of a trained model (controller ``dnc`` only; empty for the others)."""
     record: RecordConfig = field(default_factory=RecordConfig)
     """What the trajectory file keeps (output only: not part of a run's identity)."""
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    """The safety filter around the controller (off by default)."""
 
     @property
     def control_steps(self) -> int:
@@ -397,6 +428,39 @@ def _check_mpc(name: str, m: MPCConfig) -> None:
         raise ConfigError(f"{name}.sensing_radius must be >= 0, got {m.sensing_radius!r}")
 
 
+SAFETY_MAX_SLOTS = 64
+"""Most neighbour slots of the safety filter (each agent holds a constraint per slot)."""
+SAFETY_MAX_ITERATIONS = 10_000
+"""Most dual iterations per control step (a loop count: beyond, a step takes seconds)."""
+SAFETY_MAX_LENGTH = 1e6
+"""Largest safety margin (length) and predator headway (time): float32 positions."""
+
+
+def _check_safety(s: SafetyConfig) -> None:
+    if s.filter not in SAFETY_FILTERS:
+        raise ConfigError(
+            f"safety.filter must be one of {', '.join(SAFETY_FILTERS)}, got {s.filter!r}"
+        )
+    if not 0 < s.margin <= SAFETY_MAX_LENGTH:
+        raise ConfigError(
+            f"safety.margin must be positive and at most {SAFETY_MAX_LENGTH:g}, got {s.margin!r}"
+        )
+    for name in ("gamma", "predator_gamma"):
+        value = getattr(s, name)
+        if not 0 < value <= 1:
+            raise ConfigError(f"safety.{name} must be in (0, 1], got {value!r}")
+    if not (1 <= s.neighbors <= SAFETY_MAX_SLOTS and 1 <= s.iterations <= SAFETY_MAX_ITERATIONS):
+        raise ConfigError(
+            f"safety.neighbors must be in [1, {SAFETY_MAX_SLOTS}] and safety.iterations in "
+            f"[1, {SAFETY_MAX_ITERATIONS}], got {s.neighbors} and {s.iterations}"
+        )
+    if not 0 <= s.predator_headway <= SAFETY_MAX_LENGTH:
+        raise ConfigError(
+            f"safety.predator_headway must be in [0, {SAFETY_MAX_LENGTH:g}], "
+            f"got {s.predator_headway!r}"
+        )
+
+
 def validate(cfg: RunConfig) -> RunConfig:
     """Check types and ranges; raise :class:`ConfigError` with a one-line message.
 
@@ -459,6 +523,7 @@ def validate(cfg: RunConfig) -> RunConfig:
             f"scenario.obstacles must be at most {MAX_OBSTACLES:,}, got {s.obstacles:,} (the "
             "seeded layout sampler needs about 14 s per flock for 100, minutes for more)"
         )
+    _check_safety(cfg.safety)
     if cfg.model and cfg.controller != "dnc":
         raise ConfigError(
             f"model is only used by controller dnc, not {cfg.controller!r} "
@@ -476,11 +541,22 @@ OUTPUT_ONLY: tuple[str, ...] = ("record",)
 """RunConfig sections that choose what is written, never what is computed."""
 
 
+LATER_SECTIONS: tuple[str, ...] = ("safety",)
+"""RunConfig sections added after datasets and reproduce folders were first written:
+left out of :func:`run_identity` while at their defaults, so those still match."""
+
+
 def run_identity(cfg: RunConfig) -> dict[str, Any]:
-    """:func:`to_dict` of ``cfg`` without its :data:`OUTPUT_ONLY` sections: what a
-    dataset, a reproduce stage or a cache compares to tell two runs apart (a run kept
-    every 10th time step computed what a run that kept all did)."""
-    return {k: v for k, v in to_dict(cfg).items() if k not in OUTPUT_ONLY}
+    """:func:`to_dict` of ``cfg`` without its :data:`OUTPUT_ONLY` sections and without
+    the :data:`LATER_SECTIONS` at their defaults: what a dataset, a reproduce stage or a
+    cache compares to tell two runs apart (a run that kept every 10th time step
+    computed what a run that kept all did)."""
+    default = to_dict(RunConfig())
+    return {
+        k: v
+        for k, v in to_dict(cfg).items()
+        if k not in OUTPUT_ONLY and not (k in LATER_SECTIONS and v == default[k])
+    }
 
 
 def _field_types(cls: type) -> dict[str, Any]:
