@@ -9,8 +9,8 @@ For each size n and each recording (``every=K`` keeps every K-th time step,
     neuroflock simulate basic --controller dnc --model MODEL --agents n --runs 1
         --seed 8080 --time T --out TMP --quiet --set record.every=K
 
-for a short and a long run (10 and 110 control steps) and prints the difference of
-their wall times over the 100 control steps between them: the cost per control step
+for a short and a long run (10 and 210 control steps) and prints the difference of
+their wall times over the 200 control steps between them: the cost per control step
 of everything the command does (the loop, progress, metrics, the trajectory file),
 with its start, imports and compile cancelled out. Beside it, in a process of its
 own, the DNC's control step alone as ``benchmarks/sizes.py`` times it (jitted,
@@ -32,8 +32,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SHORT, LONG = 10, 110
-"""Control steps of the two runs (3 and 33 time units at eta * dt = 0.3)."""
+SHORT, LONG = 10, 210
+"""Control steps of the two runs (3 and 63 time units at eta * dt = 0.3)."""
 
 
 def _env(threads: int) -> dict[str, str]:
@@ -95,15 +95,25 @@ def main() -> None:
     pinned = f"XLA pinned to {args.threads} thread(s)" if args.threads else "XLA on all cores"
     print(f"{os.cpu_count()} CPUs, {pinned}; dnc: {args.model}", flush=True)
     for n in args.sizes:
-        step = dnc_step_ms(n, args.model, 20 if n <= 10_000 else 7, env)
-        print(f"{n:7d} agents: DNC step alone {step:8.2f} ms (median)", flush=True)
+        calls = 20 if n <= 10_000 else 7
+        # Timed before and after the commands, so both see the same machine.
+        alone = [dnc_step_ms(n, args.model, calls, env)]
+        results = []
         for record in args.record:
             per = []
             for _ in range(args.repeats):
                 short = cli_seconds(n, SHORT, record, args.model, env)
                 long = cli_seconds(n, LONG, record, args.model, env)
                 per.append(1e3 * (long - short) / (LONG - SHORT))
-            ms = statistics.median(per)
+            results.append((record, statistics.median(per)))
+        alone.append(dnc_step_ms(n, args.model, calls, env))
+        step = statistics.mean(alone)
+        print(
+            f"{n:7d} agents: DNC step alone {alone[0]:.2f} ms before, {alone[1]:.2f} ms after"
+            f" (medians of {calls} calls)",
+            flush=True,
+        )
+        for record, ms in results:
             print(
                 f"{n:7d} agents, record {record:8s}: simulate {ms:8.2f} ms per control step"
                 f" (median of {args.repeats}), {ms / step:5.2f} x the DNC step",
