@@ -29,7 +29,7 @@ wheel=$(ls "$tmp"/dist/neuroflock-*.whl)
 import sys, zipfile
 names = set(zipfile.ZipFile(sys.argv[1]).namelist())
 need = ["neuroflock/configs/profiles/quick.toml", "neuroflock/configs/profiles/paper.toml",
-        "neuroflock/configs/paper/table1_basic.toml"]
+        "neuroflock/configs/paper/table1_basic.toml", "neuroflock/workflows/player.js"]
 missing = [n for n in need if n not in names]
 if missing:
     sys.exit(f"check_wheel: the wheel lacks {missing}")

@@ -3,8 +3,9 @@
 The report is built only from files on disk (each evaluation folder's
 ``evaluation.json`` and ``config.toml`` files, each model's ``model.json``, figures
 and animations), so it can be rebuilt at any time (``neuroflock reproduce`` does it
-as its last stage). Images and animations are embedded as base64 data URIs:
-``index.html`` is one file that opens anywhere.
+as its last stage). Images and animations are embedded as base64 data URIs, and a
+trajectory player (:mod:`neuroflock.workflows.player`) carries a few runs of every
+controller in the page: ``index.html`` is one file that opens anywhere.
 
 What makes it a page a reader can check:
 
@@ -43,6 +44,7 @@ from neuroflock.core.io import write_text
 from neuroflock.core.version import __version__
 from neuroflock.learning.modelio import resolve_model, shipped_root
 from neuroflock.workflows import paper
+from neuroflock.workflows.player import PLAYER_CSS, player_data, player_html
 
 DNC_NAMES = ("DNC-DNN", "DNC-LSTM")
 """The paper's names of the learned controllers, in its table order."""
@@ -1292,6 +1294,9 @@ def write_report(
             _img(folder / "fig3_curves.png", f"Fig. 3 {key}"),
         )
     parts.append(_section("figures", "Figures", figures))
+    player = player_html(player_data(head_folders, labels))
+    if player:
+        parts.append(_section("player", "Trajectory player", player))
 
     anims = ""
     for key, folder in folders.items():
@@ -1312,7 +1317,7 @@ def write_report(
         )
     page = (
         f"<!doctype html><html><head><meta charset='utf-8'><title>neuroflock report "
-        f"({_e(profile)})</title><style>{CSS}</style></head><body>{''.join(parts)}</body></html>"
+        f"({_e(profile)})</title><style>{CSS}{PLAYER_CSS}</style></head><body>{''.join(parts)}</body></html>"
     )
     write_text(root / "index.html", page)
     return root / "index.html"
