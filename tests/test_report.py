@@ -848,3 +848,269 @@ def test_seeded_models_get_their_across_seed_mean_and_sd():
     html_ = _seed_table("Table I", {"rows": rows})
     assert "dnc-basic-dnn" in html_ and "24.0000" in html_ and "1.0000" in html_  # mean, SD
     assert "lstm" not in html_ and _seed_table("T", {"rows": {"cmpc": rows["cmpc"]}}) == ""
+
+
+# --- the trajectory player -------------------------------------------------------------
+
+
+def _player_runs(data: dict, key: str, label: str) -> list[dict]:
+    ev = next(e for e in data["evaluations"] if e["key"] == key)
+    return next(c for c in ev["controllers"] if c["label"] == label)["runs"]
+
+
+def test_player_data_decode_to_the_trajectory_within_the_step(report):
+    """What the page stores gives back the control-step states within half a
+    quantisation step, and the D and VC curves of the stored float states."""
+    from neuroflock.core.metrics import diameter, velocity_convergence
+    from neuroflock.workflows.player import QUANTUM, decode_series, player_data
+
+    _, ev = report
+    traj, _ = load_trajectory(ev.out / "reynolds" / "trajectories.npz")
+    data = player_data({"basic": ev.out}, {"basic": ["reynolds", "absent"]})
+    runs = _player_runs(data, "basic", "reynolds")
+    assert [r["run"] for r in runs] == [0, 1] and data["skipped"] == []
+    ctrl = slice(None, None, traj.eta)
+    for r in runs:
+        assert r["frames"] == traj.control_steps + 1
+        assert r["steps"] == {"stride": traj.eta, "last": traj.control_steps * traj.eta}
+        pos = decode_series(r["pos"], r["frames"], r["n"] + r["P"])
+        want = traj.pos[r["run"], ctrl]
+        assert r["pos"]["step"] == QUANTUM
+        err = np.abs(pos[:, : r["n"]] - want).max()
+        assert err <= QUANTUM / 2 + 1e-5
+        assert err > 0  # quantised, not the float states themselves
+        d = decode_series(r["D"], r["frames"], 1)[:, 0, 0]
+        vc = decode_series(r["VC"], r["frames"], 1)[:, 0, 0]
+        assert np.abs(d - diameter(want)).max() <= r["D"]["step"] / 2 + 1e-9
+        vc_want = velocity_convergence(traj.vel[r["run"], ctrl])
+        assert np.abs(vc - vc_want).max() <= r["VC"]["step"] / 2 + 1e-12
+
+
+def _flight(folder: Path, label: str, runs: int, steps: int, wobble: float, close_at: int):
+    """A hand-made obstacles-scenario file: 6 agents in a row moving along x (one pair
+    closer than dmin = 2 at control step ``close_at`` only), a circle, a rotated
+    rectangle, a target and a predator circling the flock."""
+    from neuroflock.core.io import save_trajectory
+    from neuroflock.core.trajectory import Trajectory
+
+    eta, dt, n = 2, 0.1, 6
+    s = np.arange(steps * eta + 1)[None, :, None]  # time-step index
+    run = np.arange(runs)[:, None, None]
+    a = np.arange(n)[None, None, :]
+    x = 3.0 * a + 0.05 * s + run
+    y = wobble * np.sin(0.2 * s + a)
+    pos = np.stack(np.broadcast_arrays(x, y), -1)
+    # At close_at, agents 0 and 1 are 1.9 apart (closer than dmin), 4 and 5 2.1 (not).
+    pos[:, close_at * eta, 1, :] = pos[:, close_at * eta, 0, :] + [1.9, 0.0]
+    pos[:, close_at * eta, 5, :] = pos[:, close_at * eta, 4, :] + [2.1, 0.0]
+    vel = np.gradient(pos, dt, axis=1)
+    ang = 0.1 * s[..., 0]
+    pred = np.stack([8 + 12 * np.cos(ang), 12 * np.sin(ang)], -1)[:, :, None]
+    pred = np.broadcast_to(pred, (runs, *pred.shape[1:])).copy()
+    obstacles = np.tile(
+        np.array([[0, 5.0, 8.0, 2.0, 0, 0], [1, 10.0, -8.0, 3.0, 1.0, 0.5]]), (runs, 1, 1)
+    )
+    traj = Trajectory(
+        pos=pos.astype(np.float32),
+        vel=vel.astype(np.float32),
+        acc=np.zeros((runs, steps, n, 2), np.float32),
+        pred_pos=pred.astype(np.float32),
+        pred_vel=np.gradient(pred, dt, axis=1).astype(np.float32),
+        obstacles=obstacles,
+        target=np.tile([30.0, 5.0], (runs, 1)),
+        dt=dt,
+        eta=eta,
+    )
+    scen = {"name": "obstacles", "dmin": 2.0, "dpred_min": 4.0, "target_radius": 5.0}
+    save_trajectory(folder / label / "trajectories.npz", traj, {"scenario": scen})
+    return traj
+
+
+PLAYER_PROBE_HEAD = """<script>window.__errors = [];
+addEventListener('error', e => __errors.push(String(e.message)));
+addEventListener('unhandledrejection', e => __errors.push(String(e.reason)));
+const __err = console.error;
+console.error = (...a) => { __errors.push(a.join(' ')); __err(...a); };</script>"""
+
+# Drives the player as a reader would: pick an evaluation, a controller and a run, step,
+# scrub, play and pause; then reports the player's state after each and the inflate
+# test vectors (VECTORS) decoded by the page's own inflate.
+PLAYER_PROBE = """<script>addEventListener('load', () => {
+  const root = document.getElementById('trajectory-player'), $ = id => document.getElementById(id);
+  const state = () => Object.assign({}, root.dataset);
+  const pick = (id, text) => { const s = $(id);
+    s.value = [...s.options].find(o => o.textContent === text).value;
+    s.dispatchEvent(new Event('change')); };
+  const out = {first: state()};
+  pick('pl-eval', 'obstacles'); pick('pl-ctrl', 'dmpc'); pick('pl-run', 'run 1');
+  out.selected = state();
+  for (let i = 0; i < 3; i++) $('pl-step').click();
+  out.stepped = state();
+  $('pl-back').click();
+  out.back = state();
+  const s = $('pl-scrub'); s.value = CLOSE; s.dispatchEvent(new Event('input'));
+  out.close = state();
+  $('pl-play').click();
+  setTimeout(() => {
+    $('pl-play').click();
+    out.played = state();
+    out.inflated = VECTORS.map(([b64, size]) => Array.from(root.player.inflate(
+      Uint8Array.from(atob(b64), c => c.charCodeAt(0)), size)).join(','));
+    out.errors = window.__errors;
+    const pre = document.createElement('pre'); pre.id = 'probe';
+    pre.textContent = JSON.stringify(out); document.body.appendChild(pre);
+  }, 1500);
+});</script>"""
+
+
+def _run_probe(exe: str, page: str, tmp_path: Path, name: str) -> tuple[dict | None, list[str]]:
+    """Open ``page`` (HTML text) in Chromium; the probe's JSON and the console lines
+    that report an uncaught error."""
+    path = tmp_path / f"{name}.html"
+    path.write_text(page)
+    done = subprocess.run(
+        [
+            exe,
+            *CHROMIUM_FLAGS,
+            f"--user-data-dir={tmp_path / ('profile-' + name)}",
+            "--enable-logging=stderr",
+            "--v=0",
+            "--virtual-time-budget=10000",
+            "--dump-dom",
+            path.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    console = [line for line in done.stderr.splitlines() if ":CONSOLE" in line]
+    uncaught = [line for line in console if "Uncaught" in line or "Error" in line]
+    found = re.search(r'<pre id="probe">(.*?)</pre>', done.stdout, re.S)
+    return (json.loads(htmllib.unescape(found.group(1))) if found else None), uncaught
+
+
+def test_chromium_player_selects_a_run_steps_and_logs_no_error(report, tmp_path):
+    import base64
+    import zlib
+
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("chromium not installed")
+    _, ev = report
+    close_at, steps = 20, 40
+    rows = {
+        label: _row(label, "obstacles", 30.0, 1.0, 0.1, 0.01, runs=2, steps=steps)
+        for label in ("cmpc", "dmpc")
+    }
+    folder = _evaluation(tmp_path / "obstacles", rows, {}, {}, {})
+    _flight(folder, "cmpc", 2, steps, 0.5, close_at)
+    traj = _flight(folder, "dmpc", 2, steps, 1.5, close_at)
+    index = write_report(tmp_path / "site", {"basic": ev.out, "obstacles": folder}, profile="test")
+    page = index.read_text()
+    assert page.count("id='player-data'") == 1
+    # Nothing from the network: no script, style or image but inline ones.
+    assert not re.search(r"""<script[^>]*\ssrc=|(src|href)=["']?(https?:)?//""", page)
+
+    # The page's inflate against zlib's three kinds of block: stored, fixed, dynamic.
+    raw = bytes(np.random.default_rng(3).integers(0, 8, 600, dtype=np.uint8))
+    streams = [zlib.compress(raw, 0)]
+    fixed = zlib.compressobj(9, zlib.DEFLATED, 15, 9, zlib.Z_FIXED)
+    streams.append(fixed.compress(raw) + fixed.flush())
+    streams.append(zlib.compress(raw, 9))
+    vectors = json.dumps([[base64.b64encode(s).decode(), len(raw)] for s in streams])
+    probe = PLAYER_PROBE.replace("CLOSE", str(close_at)).replace("VECTORS", vectors)
+    probed = page.replace("<head>", "<head>" + PLAYER_PROBE_HEAD, 1).replace(
+        "</body>", probe + "</body>"
+    )
+    seen, uncaught = _run_probe(exe, probed, tmp_path, "player")
+    assert seen is not None, "the probe did not run in Chromium"
+    assert seen["errors"] == [] and uncaught == []
+    assert seen["first"]["ready"] == "1" and seen["first"]["eval"] == "basic"
+    sel, stepped = seen["selected"], seen["stepped"]
+    assert (sel["eval"], sel["controller"], sel["run"], sel["frame"]) == (
+        "obstacles",
+        "dmpc",
+        "1",
+        "0",
+    )
+    assert int(sel["frames"]) == steps + 1
+    # Stepping moves the frame and redraws both the flock and the curves' cursor.
+    assert stepped["frame"] == "3" and seen["back"]["frame"] == "2"
+    assert stepped["sceneHash"] != sel["sceneHash"]
+    assert stepped["curvesHash"] != sel["curvesHash"]
+    assert float(stepped["time"]) == pytest.approx(3 * traj.eta * traj.dt)
+    # The close pair is marked at the frame where it is, and only there.
+    pos = traj.pos[1, :: traj.eta]
+    i, j = np.triu_indices(pos.shape[1], 1)
+    close = (np.linalg.norm(pos[:, i] - pos[:, j], axis=-1) < 2.0).sum(axis=1)
+    assert close[close_at] == 1 and close[3] == 0
+    assert seen["close"]["frame"] == str(close_at) and seen["close"]["closePairs"] == "1"
+    assert stepped["closePairs"] == "0"
+    assert int(seen["played"]["frame"]) > close_at  # play advanced, pause stopped it
+    assert seen["inflated"] == [",".join(map(str, raw))] * 3
+
+    # The checks above would see an error: a page that throws is caught.
+    broken = "<html><head></head><body><script>null.x</script></body></html>"
+    broken = broken.replace("<head>", "<head>" + PLAYER_PROBE_HEAD)
+    _, uncaught = _run_probe(exe, broken, tmp_path, "broken")
+    assert uncaught
+
+
+def _quick_sized(folder: Path, labels: list[str], steps: int = 334) -> None:
+    """Trajectory files of the quick profile's size (30 agents, 334 control steps, the
+    3 runs the player keeps) whose accelerations are white noise: harder to compress
+    than the flocks of a quick run (14 kB a run against at most 12.7 kB measured)."""
+    from neuroflock.core.io import save_trajectory
+    from neuroflock.core.trajectory import Trajectory
+
+    rng = np.random.default_rng(0)
+    runs, n, dt = 3, 30, 0.3
+    acc = rng.normal(0.0, 0.5, (runs, steps + 1, n, 2))
+    vel = np.cumsum(acc * dt, axis=1) * 0.5 + [1.0, 0.0]
+    pos = np.cumsum(vel * dt, axis=1) + rng.uniform(-15, 15, (runs, 1, n, 2))
+    none = np.zeros((runs, steps + 1, 0, 2), np.float32)
+    for label in labels:
+        traj = Trajectory(
+            pos=pos.astype(np.float32),
+            vel=vel.astype(np.float32),
+            acc=acc[:, :steps].astype(np.float32),
+            pred_pos=none,
+            pred_vel=none,
+            obstacles=np.zeros((runs, 0, 6)),
+            target=np.zeros((runs, 2)),
+            dt=dt,
+            eta=1,
+        )
+        save_trajectory(folder / label / "trajectories.npz", traj, {"scenario": {}})
+
+
+def _data_size(data: dict) -> int:
+    """The player data's size as its budget counts it (compact JSON)."""
+    return len(json.dumps(data["evaluations"], separators=(",", ":")))
+
+
+def test_player_data_stays_within_its_budget(tmp_path):
+    """At the quick profile's sizes 8 evaluations of 5 controllers (more than its 7
+    evaluations and chain check hold) fit the budget with 3 runs each; a smaller budget
+    keeps fewer runs, then fewer frames, and the data still decode."""
+    from neuroflock.workflows.player import PLAYER_BYTES, decode_series, player_data
+
+    labels = ["cmpc", "dmpc", "reynolds", "dnc-a", "dnc-b"]
+    _quick_sized(tmp_path, labels)
+    full = player_data({"basic": tmp_path}, {"basic": labels})
+    assert full["runs"] == 3 and full["max_frames"] == 400
+    assert 8 * _data_size(full) <= PLAYER_BYTES
+    fewer = player_data({"basic": tmp_path}, {"basic": labels}, budget=_data_size(full) // 2)
+    assert fewer["runs"] == 1 and fewer["max_frames"] == 400
+    assert _data_size(fewer) <= _data_size(full) // 2
+    budget = _data_size(full) // 8
+    thin = player_data({"basic": tmp_path}, {"basic": labels}, budget=budget)
+    assert thin["runs"] == 1 and thin["max_frames"] < 400 and _data_size(thin) <= budget
+    (run,) = _player_runs(thin, "basic", "cmpc")
+    traj, _ = load_trajectory(tmp_path / "cmpc" / "trajectories.npz")
+    stride = run["steps"]["stride"]
+    assert stride > 1 and run["steps"]["last"] == 334
+    want = traj.pos[0, [*range(0, 334, stride), 334]]
+    got = decode_series(run["pos"], run["frames"], run["n"])
+    assert np.abs(got - want).max() <= run["pos"]["step"] / 2 + 1e-4
