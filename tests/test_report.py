@@ -933,8 +933,9 @@ const __err = console.error;
 console.error = (...a) => { __errors.push(a.join(' ')); __err(...a); };</script>"""
 
 # Drives the player as a reader would: pick an evaluation, a controller and a run, step,
-# scrub, play and pause; then reports the player's state after each and the inflate
-# test vectors (VECTORS) decoded by the page's own inflate.
+# scrub, pick another controller (the run stays), play and pause; then reports the
+# player's state after each and the inflate test vectors (VECTORS) decoded by the page's
+# own inflate.
 PLAYER_PROBE = """<script>addEventListener('load', () => {
   const root = document.getElementById('trajectory-player'), $ = id => document.getElementById(id);
   const state = () => Object.assign({}, root.dataset);
@@ -950,16 +951,18 @@ PLAYER_PROBE = """<script>addEventListener('load', () => {
   out.back = state();
   const s = $('pl-scrub'); s.value = CLOSE; s.dispatchEvent(new Event('input'));
   out.close = state();
+  pick('pl-ctrl', 'cmpc');
+  out.cmpc = state(); out.cmpcScene = $('pl-scene').toDataURL();
   $('pl-play').click();
+  setTimeout(() => { $('pl-play').click(); out.played = state(); }, 1500);
   setTimeout(() => {
-    $('pl-play').click();
-    out.played = state();
+    out.paused = state();
     out.inflated = VECTORS.map(([b64, size]) => Array.from(root.player.inflate(
       Uint8Array.from(atob(b64), c => c.charCodeAt(0)), size)).join(','));
     out.errors = window.__errors;
     const pre = document.createElement('pre'); pre.id = 'probe';
     pre.textContent = JSON.stringify(out); document.body.appendChild(pre);
-  }, 1500);
+  }, 2500);
 });</script>"""
 
 
@@ -988,6 +991,37 @@ def _run_probe(exe: str, page: str, tmp_path: Path, name: str) -> tuple[dict | N
     uncaught = [line for line in console if "Uncaught" in line or "Error" in line]
     found = re.search(r'<pre id="probe">(.*?)</pre>', done.stdout, re.S)
     return (json.loads(htmllib.unescape(found.group(1))) if found else None), uncaught
+
+
+def _assert_drawn_to_scale(seen: dict, path: Path) -> None:
+    """The cmpc scene of run 1 at frame 0: one scale for the whole run (its largest
+    reach from the centroid, as the player frames it), and each agent a disk of
+    diameter dmin = 2 at its position about the centroid."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    state = seen["cmpc"]
+    assert (state["controller"], state["run"], state["frame"]) == ("cmpc", "1", "0")
+    traj, _ = load_trajectory(path)
+    pos = traj.pos[1, :: traj.eta].astype(float)
+    centre = pos.mean(axis=1, keepdims=True)
+    half = max(5.0, float(np.abs(pos - centre).max()))
+    png = base64.b64decode(seen["cmpcScene"].split(",", 1)[1])
+    with Image.open(io.BytesIO(png)) as im:
+        px = np.asarray(im.convert("RGB"), dtype=int)
+    width = px.shape[1]
+    scale = width / (2 * (1.25 * half + 2.0))
+    assert float(state["scale"]) == pytest.approx(scale, rel=1e-3)
+    for x, y in pos[0, :4] - centre[0, 0]:
+        col, row = width / 2 + x * scale, width / 2 - y * scale
+        for dx, dy, inside in ((0, 0, True), (0.8, 0, True), (0, 1.2, False), (0, -1.2, False)):
+            r, g, b = px[round(row - dy * scale), round(col + dx * scale)]
+            if inside:  # the agent's blue disk
+                assert b > r + 60, (x, y, dx, dy)
+            else:  # white beyond its radius of dmin / 2
+                assert min(r, g, b) > 235, (x, y, dx, dy)
 
 
 def test_chromium_player_selects_a_run_steps_and_logs_no_error(report, tmp_path):
@@ -1047,7 +1081,9 @@ def test_chromium_player_selects_a_run_steps_and_logs_no_error(report, tmp_path)
     assert close[close_at] == 1 and close[3] == 0
     assert seen["close"]["frame"] == str(close_at) and seen["close"]["closePairs"] == "1"
     assert stepped["closePairs"] == "0"
-    assert int(seen["played"]["frame"]) > close_at  # play advanced, pause stopped it
+    # Play advanced from frame 0 (a new controller starts there), pause stopped it.
+    assert int(seen["played"]["frame"]) > 0 and seen["paused"] == seen["played"]
+    _assert_drawn_to_scale(seen, tmp_path / "obstacles" / "cmpc" / "trajectories.npz")
     assert seen["inflated"] == [",".join(map(str, raw))] * 3
 
     # The checks above would see an error: a page that throws is caught.

@@ -218,6 +218,7 @@ function drawScene(pairs) {
   g.moveTo(10, W - 12); g.lineTo(10 + bar * sc, W - 12); g.stroke(); g.lineWidth = 1;
   g.font = '12px sans-serif'; g.fillText(bar + ' length units', 10, W - 18);
   if (r.d === 3) g.fillText('x-y projection of a 3D run', 10, 16);
+  return sc;
 }
 
 function panel(g, x0, y0, w, h, t, v, log, name) {
@@ -251,7 +252,7 @@ function drawCurves() {
 function draw() {
   if (!cur) return;
   const pairs = closePairs(cur, frame);
-  drawScene(pairs); drawCurves();
+  const scale = drawScene(pairs); drawCurves();
   $('pl-scrub').value = frame;
   $('pl-readout').textContent = 't = ' + cur.t[frame].toFixed(2) + ' of ' + cur.t[cur.frames - 1].toFixed(2) +
     ', frame ' + (frame + 1) + '/' + cur.frames + ', D = ' + cur.D[frame].toFixed(3) +
@@ -259,7 +260,7 @@ function draw() {
   const ds = root.dataset, [ei, ci] = cur.id.split('/').map(Number);
   Object.assign(ds, {eval: DATA.evaluations[ei].key, controller: DATA.evaluations[ei].controllers[ci].label,
     run: cur.run, frame, frames: cur.frames, closePairs: pairs.length, time: cur.t[frame],
-    sceneHash: hash(scene), curvesHash: hash(curves), ready: '1'});
+    scale, sceneHash: hash(scene), curvesHash: hash(curves), ready: '1'});
 }
 
 function fill(select, items) {
@@ -290,7 +291,7 @@ function onCtrl() {
 
 function tick(now) {
   if (!playing || !cur) return;
-  const fps = (1 / Math.max(cur.t[1] - cur.t[0], 1e-9)) * +sel.speed.value;
+  const fps = (1 / Math.max((cur.t[1] - cur.t[0]) || 1, 1e-9)) * +sel.speed.value;
   const adv = Math.floor((now - last) / 1000 * fps);
   if (adv > 0) { last = now; frame = Math.min(frame + adv, cur.frames - 1); draw(); }
   if (frame >= cur.frames - 1) setPlaying(false);
