@@ -1150,3 +1150,32 @@ def test_player_data_stays_within_its_budget(tmp_path):
     want = traj.pos[0, [*range(0, 334, stride), 334]]
     got = decode_series(run["pos"], run["frames"], run["n"])
     assert np.abs(got - want).max() <= run["pos"]["step"] / 2 + 1e-4
+
+
+def test_player_names_what_it_leaves_out(report, tmp_path, monkeypatch):
+    """A file that does not read and a flock too large to draw are named, not dropped in
+    silence; with no trajectory file at all the page has no player section."""
+    from neuroflock.workflows import player
+
+    _, ev = report
+    broken = tmp_path / "broken"
+    (broken / "cmpc").mkdir(parents=True)
+    (broken / "cmpc" / "trajectories.npz").write_bytes(b"not a zip")
+    data = player.player_data(
+        {"basic": ev.out, "x": broken}, {"basic": ["reynolds"], "x": ["cmpc"]}
+    )
+    assert [e["key"] for e in data["evaluations"]] == ["basic"]
+    (why,) = data["skipped"]
+    assert "trajectories.npz" in why and why in player.player_html(data)
+    monkeypatch.setattr(player, "MAX_AGENTS", 4)
+    data = player.player_data({"basic": ev.out}, {"basic": ["reynolds"]})
+    assert data["evaluations"] == [] and data["skipped"] == [
+        "reynolds: 8 agents, more than the player draws (4)"
+    ]
+    assert "player-data" not in player.player_html(data)
+    page = write_report(tmp_path / "site", {"basic": ev.out}, profile="test").read_text()
+    assert "Trajectory player" in page and "8 agents, more than the player draws" in page
+    assert player.player_html(player.player_data({}, {})) == ""
+    plain = tmp_path / "plain"
+    page = write_report(plain, _synthetic(plain), profile="quick").read_text()
+    assert "Trajectory player" not in page and "player-data" not in page

@@ -18,20 +18,22 @@ when there are more than :data:`MAX_FRAMES`, and the last state), as:
 - its obstacles, target and the scenario's ``dmin``, ``dpred_min`` and target radius
   as plain numbers.
 
-When the data would exceed :data:`PLAYER_BYTES`, fewer runs per controller are kept,
+Runs of more than :data:`MAX_AGENTS` agents are left out. When the data would exceed
+:data:`PLAYER_BYTES`, fewer runs per controller are kept,
 then fewer frames (every second, fourth, ... control step). :func:`decode_series`
 inverts the coding (what the page's script does), for tests and for anyone reading
 the page's data back.
 
-The script draws the flock to scale (agents as disks of diameter ``dmin``, so two
-disks overlap exactly when the pair is closer than ``dmin``; those pairs are joined
-by a red segment), the obstacles, the target and the predator (with its ``dpred_min``
-circle), in a view that follows the flock at a fixed scale for the whole run; 3D runs
-are drawn as their x-y projection (their close pairs use the 3D distance). Beside it,
-the run's diameter and VC curves carry a cursor at the current time. The player's
-root element publishes its state after each draw (``data-eval``, ``data-controller``,
-``data-run``, ``data-frame``, ``data-close-pairs``, and hashes of both canvases'
-pixels), and a fragment ``#player=EVAL/CONTROLLER/RUN/FRAME`` opens a run at a frame.
+The script (``player.js`` beside this module) draws the flock to scale (agents as disks
+of diameter ``dmin``, so two disks overlap exactly when the pair is closer than
+``dmin``; those pairs are joined by a red segment), the obstacles, the target and the
+predator (with its ``dpred_min`` circle), in a view that follows the flock at a fixed
+scale for the whole run; 3D runs are drawn as their x-y projection (their close pairs
+use the 3D distance). Beside it, the run's diameter and VC curves carry a cursor at the
+current time. The player's root element publishes its state after each draw
+(``data-eval``, ``data-controller``, ``data-run``, ``data-frame``, ``data-close-pairs``,
+``data-scale`` in pixels per length unit, and hashes of both canvases' pixels), and a
+fragment ``#player=EVAL/CONTROLLER/RUN/FRAME`` opens a run at a frame.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ from neuroflock.core.trajectory import Trajectory
 from neuroflock.scenarios import get_scenario, scenario_names
 
 __all__ = [
+    "MAX_AGENTS",
     "MAX_FRAMES",
     "PLAYER_BYTES",
     "PLAYER_CSS",
@@ -73,6 +76,8 @@ PLAYER_RUNS = 3
 """Runs per controller the player offers (runs 0, 1, ...), budget permitting."""
 MAX_FRAMES = 400
 """Most frames stored per run: longer runs keep every m-th control step."""
+MAX_AGENTS = 1000
+"""Most agents per run the player draws (it tests every pair for ``dmin`` per frame)."""
 QUANTUM = 0.01
 """Quantisation step of positions, in length units (agents are about 2 apart)."""
 PLAYER_BYTES = 2_000_000
@@ -196,6 +201,9 @@ def _controller_runs(
         traj, config = load_trajectory(path)
     except FileFormatError as exc:
         return [], str(exc)
+    agents = traj.pos.shape[2]
+    if agents > MAX_AGENTS:
+        return [], f"{path.parent.name}: {agents} agents, more than the player draws ({MAX_AGENTS})"
     count = min(runs, traj.pos.shape[0])
     return [run_entry(traj, config, r, max_frames) for r in range(count)], None
 
@@ -214,8 +222,9 @@ def player_data(
 ) -> dict[str, Any]:
     """The player's data: ``{"evaluations": [{"key", "controllers": [{"label",
     "runs": [run_entry, ...]}]}], "skipped": [why, ...]}`` from each evaluation folder's
-    ``LABEL/trajectories.npz`` (controllers without one are left out, a file that
-    cannot be read is listed in ``skipped``).
+    ``LABEL/trajectories.npz`` (controllers without one are left out; a file that
+    cannot be read, or of more than :data:`MAX_AGENTS` agents, is listed in
+    ``skipped``).
 
     Keeps ``runs`` runs per controller when they fit in ``budget`` bytes, else fewer,
     then (one run each) fewer frames; ``budget`` is a bound on the returned data's
@@ -250,7 +259,7 @@ def player_data(
 PLAYER_CSS = """.player .pl-controls{margin:.4em 0;display:flex;flex-wrap:wrap;gap:.4em 1em;
 align-items:center}.player canvas{border:1px solid #bbb;margin:2px;vertical-align:top;
 max-width:100%}.player .pl-readout{font-family:monospace;font-size:90%;margin:.3em 0}
-.player input[type=range]{width:320px}.player button{min-width:3em}"""
+.player input[type=range]{width:260px}.player button{min-width:3em}"""
 
 
 def _script() -> str:
@@ -263,17 +272,19 @@ def _select(ident: str, label: str, options: str = "") -> str:
 
 
 def player_html(data: Mapping[str, Any]) -> str:
-    """The player's markup, its data (as JSON in a script element) and its script; ""
-    when ``data`` (:func:`player_data`) holds no run."""
+    """The player's markup, its data (as JSON in a script element) and its script.
+
+    When ``data`` (:func:`player_data`) holds no run: the files it left out and why, or
+    "" when there were none."""
+    skipped = "".join(f"<li>{html.escape(s)}</li>" for s in data.get("skipped", ()))
     if not data.get("evaluations"):
-        return ""
+        return f"<p>No run to play; left out:</p><ul>{skipped}</ul>" if skipped else ""
     speeds = "".join(
         f"<option value='{s}'{' selected' if s == 1 else ''}>{s}x</option>"
         for s in (0.25, 0.5, 1, 2, 4, 8)
     )
     blob = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     runs = data.get("runs", PLAYER_RUNS)
-    skipped = "".join(f"<li>{html.escape(s)}</li>" for s in data.get("skipped", ()))
     return (
         "<div id='trajectory-player' class='player' tabindex='0' data-ready='0'>"
         "<div class='pl-controls'>"
