@@ -1127,8 +1127,8 @@ def _data_size(data: dict) -> int:
 
 
 def test_player_data_stays_within_its_budget(tmp_path):
-    """At the quick profile's sizes 8 evaluations of 5 controllers (more than its 7
-    evaluations and chain check hold) fit the budget with 3 runs each; a smaller budget
+    """At the quick profile's sizes 30 controllers (the quick page plays 28: 6
+    evaluations and the chain check) fit the budget with 3 runs each; a smaller budget
     keeps fewer runs, then fewer frames, and the data still decode."""
     from neuroflock.workflows.player import PLAYER_BYTES, decode_series, player_data
 
@@ -1136,7 +1136,7 @@ def test_player_data_stays_within_its_budget(tmp_path):
     _quick_sized(tmp_path, labels)
     full = player_data({"basic": tmp_path}, {"basic": labels})
     assert full["runs"] == 3 and full["max_frames"] == 400
-    assert 8 * _data_size(full) <= PLAYER_BYTES
+    assert 6 * _data_size(full) <= PLAYER_BYTES
     fewer = player_data({"basic": tmp_path}, {"basic": labels}, budget=_data_size(full) // 2)
     assert fewer["runs"] == 1 and fewer["max_frames"] == 400
     assert _data_size(fewer) <= _data_size(full) // 2
