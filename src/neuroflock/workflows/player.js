@@ -273,7 +273,11 @@ function controllers() { return DATA.evaluations[+sel.ev.value].controllers; }
 function show(keepFrame) {
   const want = keepFrame ? frame : 0;
   root.dataset.ready = '0';
-  const r = load(+sel.ev.value, +sel.ctrl.value, +sel.run.value);
+  let r;
+  try { r = load(+sel.ev.value, +sel.ctrl.value, +sel.run.value); } catch (e) {
+    $('pl-readout').textContent = 'this run could not be decoded: ' + e.message;
+    throw e;
+  }
   cur = r; frame = Math.min(want, r.frames - 1);
   $('pl-scrub').max = r.frames - 1;
   draw();

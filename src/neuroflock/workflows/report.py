@@ -1294,9 +1294,9 @@ def write_report(
             _img(folder / "fig3_curves.png", f"Fig. 3 {key}"),
         )
     parts.append(_section("figures", "Figures", figures))
+    # A few runs of every controller, chain check included (empty without trajectories).
     player = player_html(player_data(head_folders, labels))
-    if player:
-        parts.append(_section("player", "Trajectory player", player))
+    parts.append(_section("player", "Trajectory player", player))
 
     anims = ""
     for key, folder in folders.items():
