@@ -966,9 +966,11 @@ PLAYER_PROBE = """<script>addEventListener('load', () => {
 });</script>"""
 
 
-def _run_probe(exe: str, page: str, tmp_path: Path, name: str) -> tuple[dict | None, list[str]]:
-    """Open ``page`` (HTML text) in Chromium; the probe's JSON and the console lines
-    that report an uncaught error."""
+def _run_probe(
+    exe: str, page: str, tmp_path: Path, name: str, fragment: str = ""
+) -> tuple[dict | None, list[str]]:
+    """Open ``page`` (HTML text) at ``fragment`` in Chromium; the probe's JSON and the
+    console lines that report an uncaught error."""
     path = tmp_path / f"{name}.html"
     path.write_text(page)
     done = subprocess.run(
@@ -980,7 +982,7 @@ def _run_probe(exe: str, page: str, tmp_path: Path, name: str) -> tuple[dict | N
             "--v=0",
             "--virtual-time-budget=10000",
             "--dump-dom",
-            path.as_uri(),
+            path.as_uri() + fragment,
         ],
         capture_output=True,
         text=True,
@@ -1085,6 +1087,12 @@ def test_chromium_player_selects_a_run_steps_and_logs_no_error(report, tmp_path)
     assert int(seen["played"]["frame"]) > 0 and seen["paused"] == seen["played"]
     _assert_drawn_to_scale(seen, tmp_path / "obstacles" / "cmpc" / "trajectories.npz")
     assert seen["inflated"] == [",".join(map(str, raw))] * 3
+
+    # A fragment opens a run at a frame (what scripts/player_screenshot.py uses).
+    seen, uncaught = _run_probe(exe, probed, tmp_path, "fragment", "#player=obstacles/dmpc/1/7")
+    assert seen is not None and uncaught == [] and seen["errors"] == []
+    opened = [seen["first"][k] for k in ("eval", "controller", "run", "frame")]
+    assert opened == ["obstacles", "dmpc", "1", "7"]
 
     # The checks above would see an error: a page that throws is caught.
     broken = "<html><head></head><body><script>null.x</script></body></html>"
