@@ -45,7 +45,7 @@ def make_cfg(scenario: str, name: str, **mpc: object) -> RunConfig:
         scenario=ScenarioConfig(name=scenario, agents=N),
         controller=name,
         cmpc=MPCConfig(horizon=T, iterations=10),
-        dmpc=MPCConfig(horizon=T, iterations=10, omega=30.0, predator_model="constant_velocity"),
+        dmpc=MPCConfig(horizon=T, iterations=10, omega=30.0),
     )
     return override(cfg, {f"{name}.{k}": v for k, v in mpc.items()})
 
@@ -99,7 +99,8 @@ def step(ctrl, state, carry):
 
 
 # (controller, scenario, penalty form, separation in J2-J4): every objective, every
-# penalty form, both predator models (CMPC pursuit, DMPC constant velocity), 2D and 3D.
+# penalty form, the pursuit predator (CMPC through the plans, DMPC of its sensed
+# centroid; constant velocity below), 2D and 3D.
 GRAD_CASES = [
     ("cmpc", "basic", "smooth", False),
     ("cmpc", "collision", "exact", False),
@@ -290,7 +291,15 @@ def test_dmpc_with_all_neighbours_has_cmpc_gradient(scenario: str) -> None:
     penalty is one, the exact penalty's norm is not)."""
     with jax.enable_x64(True):
         omega, rho, lam, s = 30.0, 1e3, 1.0, 2.0 / N
-        dcfg = make_cfg(scenario, "dmpc", omega=omega, rho=rho, lam=lam, penalty_form="smooth")
+        dcfg = make_cfg(
+            scenario,
+            "dmpc",
+            omega=omega,
+            rho=rho,
+            lam=lam,
+            penalty_form="smooth",
+            predator_model="constant_velocity",
+        )
         dm = controller(override(dcfg, {"dmpc.neighbors": N - 1}))
         cm = controller(
             make_cfg(
@@ -529,3 +538,59 @@ def test_dmpc_sensing_radius_keeps_a_head_on_pair_apart() -> None:
     dmin = ScenarioConfig().dmin
     assert _head_on(10.0) >= dmin
     assert _head_on(0.0) < dmin
+
+
+def _pursuit_of(agents: np.ndarray, state: FlockState, ctrl, b: slice) -> np.ndarray:
+    """The world's rule rolled over the horizon: flock ``b``'s predator chasing the
+    centroid of ``agents`` ``(T, B, k, d)`` (their positions at the start of each
+    control step); its positions after each step ``(T, B, P, d)``."""
+    p, v, a = state.pred_pos[b], state.pred_vel[b], state.pred_acc[b]
+    plant, out = ctrl.plant, []
+    for now in agents:
+        a = pursuit_acceleration(jnp.asarray(now), p, a, ctrl.predator_amax)
+        p, v, _, _ = point_mass_substeps(
+            p, v, a, dt=plant.dt, eta=plant.eta, vmax=ctrl.predator_vmax, amax=ctrl.predator_amax
+        )
+        out.append(np.asarray(p))
+    return np.stack(out)
+
+
+@partial(jax.jit, static_argnums=0)
+def predator_paths(ctrl, state):
+    """DMPC's predicted predator, each agent's own: ``(T, B, n, P, d)``."""
+    return jnp.stack(ctrl.context(state).pred_path, axis=-1)
+
+
+def test_dmpc_predicts_the_pursuit_of_its_sensed_centroid() -> None:
+    """DMPC's predicted predator is the world's pursuit rule chasing the centroid of what
+    the agent senses: itself and its masked neighbourhood at constant velocity. With
+    every agent a neighbour that is the simulated rule's own rollout; the constant-
+    velocity prediction (the old one) misses it by metres."""
+    with jax.enable_x64(True):
+        state = make_state("predator", seed=4)
+        state = state.replace(vel=0.5 * state.vel)  # under vmax: zero acceleration is CV
+        cdt = 3 * 0.1
+        steps = cdt * np.arange(T)[:, None, None, None]
+        cv = np.asarray(state.pos)[None] + steps * np.asarray(state.vel)[None]  # (T, B, n, d)
+        full = controller(make_cfg("predator", "dmpc", neighbors=N - 1))
+        assert full.predator_model == "pursuit"  # the default
+        got = np.asarray(predator_paths(full, state))
+        want = _pursuit_of(cv, state, full, slice(None))  # (T, B, 1, d)
+        np.testing.assert_allclose(got, np.broadcast_to(want[:, :, None], got.shape), atol=1e-9)
+        old = controller(
+            make_cfg("predator", "dmpc", neighbors=N - 1, predator_model="constant_velocity")
+        )
+        straight = np.asarray(predator_paths(old, state))
+        assert np.max(np.abs(straight - got)) > 0.5
+        # A sensed neighbourhood: agent i's predator chases its own neighbourhood's centroid.
+        sensed = controller(make_cfg("predator", "dmpc", **SENSED))
+        idx, mask = (np.asarray(a) for a in sensed.neighbourhood(state.pos))
+        got = np.asarray(predator_paths(sensed, state))
+        sizes = set()
+        for b in range(B):
+            for i in range(N):
+                members = [i, *idx[b, i][mask[b, i]]]
+                sizes.add(len(members))
+                want = _pursuit_of(cv[:, b : b + 1, members], state, sensed, slice(b, b + 1))
+                np.testing.assert_allclose(got[:, b, i], want[:, 0], atol=1e-9)
+        assert len(sizes) > 1  # the neighbourhoods differ in size

@@ -5,8 +5,9 @@ flock-wide objective (the sum of the scenario's cost terms, :mod:`neuroflock.cos
 predicting the agents with the
 point-mass model and the predator with its known pursuit rule (or constant velocity).
 **DMPC** gives every agent its own problem over its own sequence and its N nearest
-neighbours, predicted at zero acceleration (constant velocity); all agents' problems
-of all flocks are solved at once.
+neighbours, predicted at zero acceleration (constant velocity), and the predator by
+the same pursuit rule chasing the centroid the agent senses; all agents' problems of
+all flocks are solved at once.
 
 .. math::
     \min_{|a(k+t|k)| \le \bar a} \sum_{t=1}^{T} J(p(k+t \mid k))
@@ -129,10 +130,11 @@ class Context(NamedTuple):
     position, velocity and last acceleration, ``(B, P)`` per component (P = 0 or 1);
     ``obstacles``: ``(B, M, 6)``; ``target``: ``(B,)`` per component; ``nbr``: DMPC's
     neighbours predicted at constant velocity, ``(T, B, n, N)`` per component (empty
-    for CMPC); ``nbr_mask``: DMPC's ``(B, n, N)`` neighbour mask. CMPC on neighbour
-    lists: ``pairs`` ``(B, n, K)`` agent indices, ``pair_mask`` ``(B, n, K)`` and
-    ``pair_count``, the most candidates of any agent (int32 scalar); None on the dense
-    path.
+    for CMPC); ``nbr_mask``: DMPC's ``(B, n, N)`` neighbour mask; ``pred_path``: DMPC's
+    predicted predator, each agent's own, ``(T, B, n, P)`` per component (empty for
+    CMPC, which predicts it from the plans). CMPC on neighbour lists: ``pairs``
+    ``(B, n, K)`` agent indices, ``pair_mask`` ``(B, n, K)`` and ``pair_count``, the
+    most candidates of any agent (int32 scalar); None on the dense path.
     """
 
     p0: Vec
@@ -142,6 +144,7 @@ class Context(NamedTuple):
     target: Vec
     nbr: Vec
     nbr_mask: Array | None = None
+    pred_path: Vec = ()
     pairs: Array | None = None
     pair_mask: Array | None = None
     pair_count: Array | None = None
@@ -234,6 +237,44 @@ def _constant_velocity(p: Vec, v: Vec, horizon: int, cdt: float) -> Vec:
     return tuple(pk + steps * vk for pk, vk in zip(p, v, strict=True))
 
 
+def pursuit(
+    pred: tuple[Vec, Vec, Vec], cent: Vec, plant: PointMass, vmax: float, amax: float
+) -> tuple[Vec, Any]:
+    """The predator's pursuit rule rolled over the horizon, in the planar layout.
+
+    At the start of each control step the predator accelerates at ``amax`` toward the
+    centroid it chases (keeping its previous acceleration where the direction has zero
+    length), then holds it for the eta substeps of the point mass under its speed
+    bound ``vmax``: :func:`neuroflock.scenarios.predator.pursuit_acceleration` and the
+    world's step, written per component so CMPC's reverse sweep can run through it
+    (``tests/test_mpc.py`` checks the two agree step by step).
+
+    Args:
+      pred: the predator's position (m), velocity (m / time) and last acceleration
+        (m / time^2), ``(..., P)`` per component (P = 0 or 1).
+      cent: the centroid it chases at the start of each control step, ``(T, ..., 1)``
+        per component, m.
+      plant: the prediction's point mass (``dt``, ``eta``).
+      vmax, amax: the predator's speed and acceleration bounds.
+    Returns:
+      ``(Q, tape)``: positions after each control step ``(T, ..., P)`` per component,
+      and the tape :meth:`CMPC._predator_back` pulls back through.
+    """
+
+    def body(c: tuple, cen: Vec) -> tuple:
+        pp, pv, pa = c
+        delta = tuple(ck - q for ck, q in zip(cen, pp, strict=True))
+        dsq = _dot(delta, delta)
+        nz = dsq > 1e-12
+        inv = jax.lax.rsqrt(jnp.where(nz, dsq, 1.0))
+        a = tuple(jnp.where(nz, amax * dk * inv, ak) for dk, ak in zip(delta, pa, strict=True))
+        pp, pv, sub = _substeps(pp, pv, a, plant.dt, plant.eta, vmax)
+        return (pp, pv, a), (pp, (delta, nz, inv, sub))
+
+    _, (Q, tape) = jax.lax.scan(body, pred, cent)
+    return Q, tape
+
+
 def _take_slots(p: Array, idx: Array) -> Array:
     """``p (T, B, n)`` at every agent's list slots ``idx (B, n, K)``: ``(T, B, n, K)``.
 
@@ -272,6 +313,13 @@ class _MPCBase:
     terms: tuple[CostTerm, ...] = ()
     """The objective's terms; empty: resolved at construction from ``scenario.terms``
     (plus "separation" when ``separation_all``)."""
+    predator_model: str = "pursuit"
+    """The predator inside the prediction: ``pursuit`` (its rule, chasing the centroid:
+    CMPC the flock's, DMPC the one each agent senses) or ``constant_velocity``."""
+    predator_vmax: float = 2.5
+    """The predator's speed bound (m / time): fp times the agents'."""
+    predator_amax: float = 1.875
+    """The predator's acceleration bound (m / time^2): fp times the agents'."""
 
     def __post_init__(self) -> None:
         if not self.terms:
@@ -439,9 +487,6 @@ class CMPC(_MPCBase):
     runs dense.
     """
 
-    predator_model: str = "pursuit"
-    predator_vmax: float = 2.5
-    predator_amax: float = 1.875
     name: str = "cmpc"
     pairs: str = "auto"
     """Pair layout, one of :data:`PAIR_MODES`. ``auto`` and ``list`` stay dense when a term
@@ -509,7 +554,7 @@ class CMPC(_MPCBase):
 
     def _predator(self, P: Vec, ctx: Context) -> tuple[Vec, Any]:
         """Predicted predator positions ``(T, B, P)`` and the pursuit rule's tape."""
-        pp, pv, pa = ctx.pred
+        pp, pv, _ = ctx.pred
         plant = self.plant
         if self.predator_model == "constant_velocity":
             return _constant_velocity(pp, pv, self.horizon, plant.eta * plant.dt), None
@@ -520,20 +565,7 @@ class CMPC(_MPCBase):
             )
             for q, p in zip(ctx.p0, P, strict=True)
         )  # (T, B, 1)
-
-        def body(c: tuple, cen: Vec) -> tuple:
-            pp, pv, pa = c
-            delta = tuple(ck - q for ck, q in zip(cen, pp, strict=True))
-            dsq = _dot(delta, delta)
-            nz = dsq > 1e-12
-            inv = jax.lax.rsqrt(jnp.where(nz, dsq, 1.0))
-            amax = self.predator_amax
-            a = tuple(jnp.where(nz, amax * dk * inv, ak) for dk, ak in zip(delta, pa, strict=True))
-            pp, pv, sub = _substeps(pp, pv, a, plant.dt, plant.eta, self.predator_vmax)
-            return (pp, pv, a), (pp, (delta, nz, inv, sub))
-
-        _, (Q, tape) = jax.lax.scan(body, (pp, pv, pa), cent)
-        return Q, tape
+        return pursuit(ctx.pred, cent, plant, self.predator_vmax, self.predator_amax)
 
     def _predator_back(self, GQ: Vec, tape: Any, n: int) -> Vec:
         """Pull ``dC/dQ`` back through the pursuit rule onto the agents: ``(T, B, 1)``."""
@@ -650,9 +682,22 @@ class DMPC(_MPCBase):
     ``neighbors`` nearest now, and every other agent closer than ``sensing_radius``,
     in ``slots`` slots ordered nearest first (a slot beyond both holds no neighbour:
     masked, and parked :data:`~neuroflock.costs.base.FAR` away). They are predicted at
-    zero acceleration (constant velocity), as is the predator, or with
-    ``plan_sharing`` by their own previous plan shifted one control step (the usual
-    fix in distributed MPC: agents broadcast their plans).
+    zero acceleration (constant velocity), or with ``plan_sharing`` by their own
+    previous plan shifted one control step (the usual fix in distributed MPC: agents
+    broadcast their plans).
+
+    The predator (``predator_model = "pursuit"``) is predicted by its own rule, the
+    same :func:`pursuit` rollout CMPC uses, chasing the centroid each agent can
+    estimate: the mean of its own constant-velocity path and its sensed neighbours'
+    predicted paths. Each agent has its own predator path ``(T, B, n, P)``. Why that
+    centroid: an agent senses only its neighbourhood, not the flock the predator
+    chases; the estimate is exact where the neighbourhood is the flock, and elsewhere
+    it lies between the agent and the true centroid, so it errs toward the predator
+    heading at the agent (the safe side of dpred_min). The agent's own part in the
+    estimate is its constant-velocity path, not its plan, so the prediction stays
+    independent of the decision variable (no gradient through the rule) and an agent
+    cannot plan to steer the predator. ``constant_velocity``: the predator flies
+    straight on (the old default: PC 69.9% on seed 0, docs/results.md).
     """
 
     neighbors: int = 5
@@ -707,20 +752,52 @@ class DMPC(_MPCBase):
             nbr = _constant_velocity(
                 planes(gather(state.pos, idx)), planes(gather(state.vel, idx)), self.horizon, cdt
             )
+        mine = _constant_velocity(planes(state.pos), planes(state.vel), self.horizon, cdt)
         if mask is not None:
             # A slot without a neighbour follows the agent's own constant-velocity path
             # FAR away, out of reach of any short-range term that ignores the mask.
-            mine = _constant_velocity(planes(state.pos), planes(state.vel), self.horizon, cdt)
             far = (FAR,) + (0.0,) * (len(nbr) - 1)
             nbr = tuple(
                 jnp.where(mask[None], q, m[..., None] + f)
                 for q, m, f in zip(nbr, mine, far, strict=True)
             )
-        return super().context(state)._replace(nbr=nbr, nbr_mask=mask)
+        ctx = super().context(state)._replace(nbr=nbr, nbr_mask=mask)
+        now = (planes(state.pos), planes(gather(state.pos, idx)))
+        return ctx._replace(pred_path=self._predator_paths(ctx, now, mine))
 
-    def _predator_cv(self, ctx: Context) -> Vec:
-        pp, pv, _ = ctx.pred
-        return _constant_velocity(pp, pv, self.horizon, self.plant.eta * self.plant.dt)
+    def sensed_centroid(self, ctx: Context, now: tuple[Vec, Vec], mine: Vec) -> Vec:
+        """Each agent's estimate of the flock's centroid at the start of every control
+        step, ``(T, B, n, 1)`` per component (m).
+
+        The mean of the agent's own constant-velocity path ``mine`` ``(T, B, n)`` and its
+        sensed neighbours' predicted paths ``ctx.nbr`` ``(T, B, n, S)`` (masked slots left
+        out), step 0 from the positions ``now``: the agents' ``(B, n)`` and the
+        neighbours' ``(B, n, S)`` per component.
+        """
+        own, nbrs = now
+        m = 1.0 if ctx.nbr_mask is None else ctx.nbr_mask.astype(own[0].dtype)
+        count = 1.0 + jnp.sum(jnp.broadcast_to(m, nbrs[0].shape), axis=-1)  # (B, n)
+        out = []
+        for o0, q0, o, q in zip(own, nbrs, mine, ctx.nbr, strict=True):
+            o = jnp.concatenate([o0[None], o[:-1]])  # (T, B, n): start of each step
+            q = jnp.concatenate([q0[None], q[:-1]])  # (T, B, n, S)
+            out.append(((o + jnp.sum(m * q, axis=-1)) / count)[..., None])
+        return tuple(out)
+
+    def _predator_paths(self, ctx: Context, now: tuple[Vec, Vec], mine: Vec) -> Vec:
+        """Each agent's predicted predator positions ``(T, B, n, P)`` per component."""
+        pp, pv, pa = ctx.pred
+        n = ctx.p0[0].shape[-1]
+
+        def per_agent(q: Array) -> Array:  # (..., B, P) -> (..., B, n, P)
+            return jnp.broadcast_to(q[..., None, :], (*q.shape[:-1], n, q.shape[-1]))
+
+        if self.predator_model == "constant_velocity" or pp[0].shape[-1] == 0:
+            cv = _constant_velocity(pp, pv, self.horizon, self.plant.eta * self.plant.dt)
+            return tuple(per_agent(q) for q in cv)
+        pred = tuple(tuple(per_agent(q) for q in part) for part in (pp, pv, pa))
+        cent = self.sensed_centroid(ctx, now, mine)
+        return pursuit(pred, cent, self.plant, self.predator_vmax, self.predator_amax)[0]
 
     def _hand(self, term: CostTerm, flock: Planar, w: CostWeights) -> Part | None:
         return term.dmpc(flock, w)
@@ -747,7 +824,7 @@ class DMPC(_MPCBase):
             nbr=ctx.nbr,
             obstacles=ctx.obstacles,
             target=ctx.target,
-            predator=lambda: (self._predator_cv(ctx), None),
+            predator=lambda: (ctx.pred_path, None),
         )
         G = tuple(jnp.zeros_like(p) for p in P)
         stage, G = self._combine(flock, 0.0, G)
@@ -763,7 +840,7 @@ class DMPC(_MPCBase):
         acc = jnp.transpose(x, (0, 2, 3, 1))  # (T, B, n, d)
         ps, _ = self.plant.predict(state.pos, state.vel, acc)  # (T, B, n, d)
         nbr = jnp.stack(ctx.nbr, axis=-1)  # (T, B, n, N, d)
-        q = jnp.stack(self._predator_cv(ctx), axis=-1)  # (T, B, P, d)
+        q = jnp.stack(ctx.pred_path, axis=-1)  # (T, B, n, P, d)
         per_step = agent_map(
             lambda p, nb, world: agent_cost(self.terms, p, nb, world, w),
             self.neighbors if self.cohesion_nearest else 0,
@@ -803,6 +880,7 @@ def _common(m: MPCConfig, cfg: RunConfig, scenario: Scenario, problem_axes: tupl
         vector_axis=1,
         problem_axes=problem_axes,
     )
+    f = cfg.scenario.predator_factor
     return dict(
         plant=plant,
         scenario=scenario,
@@ -812,20 +890,16 @@ def _common(m: MPCConfig, cfg: RunConfig, scenario: Scenario, problem_axes: tupl
         warm_start=m.warm_start,
         gradient=m.gradient,
         separation_all=m.separation_all,
+        predator_model=m.predator_model,
+        predator_vmax=f * p.vmax,
+        predator_amax=f * p.amax,
     )
 
 
 @register_controller("cmpc")
 def make_cmpc(cfg: RunConfig, scenario: Scenario) -> tuple[CMPC, tuple]:
     """CMPC from ``cfg.cmpc`` for ``scenario``."""
-    m = cfg.cmpc
-    f = cfg.scenario.predator_factor
-    ctrl = CMPC(
-        **_common(m, cfg, scenario, (2,)),
-        predator_model=m.predator_model,
-        predator_vmax=f * cfg.plant.vmax,
-        predator_amax=f * cfg.plant.amax,
-    )
+    ctrl = CMPC(**_common(cfg.cmpc, cfg, scenario, (2,)))
     return ctrl, ()
 
 

@@ -238,7 +238,9 @@ class MPCConfig:
     """DMPC: predict a neighbour by its last plan shifted one control step, not at constant
     velocity (beyond the paper: neighbours share their plans)."""
     predator_model: str = "pursuit"
-    """Predator inside the prediction: pursuit (its known rule) or constant_velocity."""
+    """Predator inside the prediction: pursuit (its known rule; CMPC chases the flock's
+    centroid, DMPC the one each agent estimates from its neighbourhood) or
+    constant_velocity."""
     gradient: str = "analytic"
     """Gradient of the objective: analytic (hand-derived, fast) or autodiff (jax.vjp, oracle)."""
 
@@ -247,16 +249,11 @@ def _dmpc_default() -> MPCConfig:
     # Paper Eq. 8 (no cutoff) over the agents within a sensing radius of 10, the 5 nearest
     # as a floor: with the 5 nearest alone agents collide with agents just outside them
     # (IC 5%). Averaged over that wider neighbourhood, the paper's omega 30 packs the flock
-    # below dmin (D 13); 150 gives Table I's diameter (docs/mpc.md). DMPC agents know only
-    # their neighbourhood, not the centroid the predator chases. The target weight is the
+    # below dmin (D 13); 150 gives Table I's diameter (docs/mpc.md). The predator is
+    # predicted by its rule chasing the centroid each agent estimates from its
+    # neighbourhood (constant velocity: PC 70%, docs/results.md). The target weight is the
     # authors' DMPC value (their dmpc.conf wt): 10 per agent piles every agent onto g.
-    return MPCConfig(
-        omega=150.0,
-        r=math.inf,
-        omega_t=0.1,
-        predator_model="constant_velocity",
-        sensing_radius=10.0,
-    )
+    return MPCConfig(omega=150.0, r=math.inf, omega_t=0.1, sensing_radius=10.0)
 
 
 SAFETY_FILTERS: tuple[str, ...] = ("none", "cbf")
@@ -402,8 +399,6 @@ def _check_mpc(name: str, m: MPCConfig) -> None:
         raise ConfigError(
             f"{name}.predator_model must be pursuit or constant_velocity, got {m.predator_model!r}"
         )
-    if name == "dmpc" and m.predator_model != "constant_velocity":
-        raise ConfigError("dmpc.predator_model must be constant_velocity (local information)")
     for weight in ("omega", "rho", "omega_t", "lam"):
         value = getattr(m, weight)
         if not 0 <= value <= MAX_WEIGHT:

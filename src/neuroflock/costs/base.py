@@ -234,7 +234,10 @@ class Planar:
         self._predator: tuple | None = None
 
     def predator(self) -> tuple[Vec, Callable[[Vec], Vec] | None]:
-        """Predicted predator positions ``(T, B, P)`` per component and their pullback.
+        """Predicted predator positions per component and their pullback.
+
+        CMPC: ``(T, B, P)``, one prediction per flock; DMPC: ``(T, B, n, P)``, each
+        agent's own (from what it senses), with no pullback.
 
         The pullback maps d cost / d Q onto d cost / d P (None when the prediction does
         not depend on the agents). Computed on first use, once per objective evaluation.
@@ -381,7 +384,8 @@ def agent_map(fn: Callable[[Array, Array, World], Array], nearest: int = 0) -> C
     """``fn(pos_i, nbr, world)`` over every control step, flock and agent.
 
     The result takes positions ``(T, B, n, d)``, neighbours ``(T, B, n, N, d)``, the
-    predator ``(T, B, P, d)``, obstacles ``(B, M, 6)``, target ``(B, d)`` and the
+    predator as each agent predicts it ``(T, B, n, P, d)``, obstacles ``(B, M, 6)``,
+    target ``(B, d)`` and the
     neighbour mask ``(B, n, N)`` (or None) and returns ``(T, B, n)``; ``nearest`` as
     in :class:`World`.
     """
@@ -389,7 +393,7 @@ def agent_map(fn: Callable[[Array, Array, World], Array], nearest: int = 0) -> C
     def one(p: Array, nb: Array, qq: Array, o: Array, g: Array, m: Array | None) -> Array:
         return fn(p, nb, World(o, qq, g, m, nearest))
 
-    per_agent = jax.vmap(one, in_axes=(0, 0, None, None, None, 0))
+    per_agent = jax.vmap(one, in_axes=(0, 0, 0, None, None, 0))
     per_flock = jax.vmap(per_agent)
     return jax.vmap(per_flock, in_axes=(0, 0, 0, None, None, None))
 
@@ -432,12 +436,12 @@ def fallback_dmpc(term: CostTerm, flock: Planar, w: CostWeights) -> Part:
     """DMPC contribution of ``term`` from ``jax.vjp`` of its agent restriction.
 
     Each agent ``(t, b, i)`` is evaluated with :meth:`CostTerm.agent_scalar`; only the
-    agent's own position is differentiated (neighbours and predator are predicted at
-    constant velocity, independent of its plan).
+    agent's own position is differentiated (neighbours and predator are predicted
+    independently of its plan).
     """
     pos = _stack(flock.P)  # (T, B, n, d)
     nbr = _stack(flock.nbr)  # (T, B, n, N, d)
-    q = _stack(flock.predator()[0])  # (T, B, P, d)
+    q = _stack(flock.predator()[0])  # (T, B, n, P, d)
     obstacles, target = flock.obstacles, _stack(flock.target)
     per_step = agent_map(lambda p, nb, world: term.agent_scalar(p, nb, world, w), flock.nearest)
     mask = None if flock.mask is None else flock.mask[0]

@@ -206,7 +206,8 @@ class Predator(CostTerm):
     r"""Agent-predator distances below ``w.dpred_min``: :math:`c_p^+` (Sec. III-A d), m.
 
     CMPC's hand gradient goes back through the predator's predicted pursuit of the
-    centroid (the flock's pullback); DMPC predicts it at constant velocity.
+    centroid (the flock's pullback); DMPC's agents each predict it from what they sense
+    (independent of their plans: no pullback).
     """
 
     name = "predator"

@@ -100,13 +100,18 @@ def obstacle_terms(P: Vec, obstacles: Array, dmin: float) -> tuple[Array, Vec]:
 def predator_terms(P: Vec, Q: Vec, dpred: float) -> tuple[Array, Vec, Vec]:
     """Agent-predator violations ``s (T, B, n)`` summed over predators, ``ds/dP``, ``ds/dQ``.
 
-    ``P``: agents ``(T, B, n)``; ``Q``: predators ``(T, B, P)`` per component.
+    ``P``: agents ``(T, B, n)``; ``Q``: predators ``(T, B, P)`` per component, or each
+    agent's own ``(T, B, n, P)`` (DMPC), and ``ds/dQ`` in the same shape as ``Q``.
     """
-    diff = tuple(p[..., :, None] - q[..., None, :] for p, q in zip(P, Q, strict=True))
+    own = Q[0].ndim == P[0].ndim + 1
+    diff = tuple(
+        p[..., None] - q if own else p[..., :, None] - q[..., None, :]
+        for p, q in zip(P, Q, strict=True)
+    )
     viol, w = violation(dot(diff, diff), dpred)
     wd = tuple(w * dk for dk in diff)
     return (
         jnp.sum(viol * viol, axis=-1),
         tuple(jnp.sum(x, axis=-1) for x in wd),
-        tuple(-jnp.sum(x, axis=-2) for x in wd),
+        tuple(-x if own else -jnp.sum(x, axis=-2) for x in wd),
     )
