@@ -260,6 +260,7 @@ WORDS = {
     "rule": list(RULES),
     "penalty_form": list(PENALTY_FORMS),
     "predator_model": ["pursuit", "constant_velocity"],
+    "predator_centroid": ["sensed", "flock"],
     "gradient": ["analytic", "autodiff"],
 }
 """Words a string field knows (the rest of its values are random text)."""

@@ -24,7 +24,8 @@ from neuroflock.controllers import make_controller
 from neuroflock.controllers import mpc as mpc_mod
 from neuroflock.controllers.solver import RULES, autodiff, project, solve
 from neuroflock.core import geometry
-from neuroflock.core.config import MPCConfig, RunConfig, ScenarioConfig, override
+from neuroflock.core.config import MPCConfig, RunConfig, ScenarioConfig, override, validate
+from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import FlockState
 from neuroflock.plants import make_plant
 from neuroflock.plants.point_mass import point_mass_substeps
@@ -594,3 +595,10 @@ def test_dmpc_predicts_the_pursuit_of_its_sensed_centroid() -> None:
                 want = _pursuit_of(cv[:, b : b + 1, members], state, sensed, slice(b, b + 1))
                 np.testing.assert_allclose(got[:, b, i], want[:, 0], atol=1e-9)
         assert len(sizes) > 1  # the neighbourhoods differ in size
+        # predator_centroid = "flock": every agent's predator chases the whole flock's.
+        shared = controller(make_cfg("predator", "dmpc", predator_centroid="flock", **SENSED))
+        got = np.asarray(predator_paths(shared, state))
+        want = _pursuit_of(cv, state, shared, slice(None))
+        np.testing.assert_allclose(got, np.broadcast_to(want[:, :, None], got.shape), atol=1e-9)
+    with pytest.raises(ConfigError, match="predator_centroid"):
+        validate(make_cfg("predator", "dmpc", predator_centroid="nearest"))

@@ -696,7 +696,9 @@ class DMPC(_MPCBase):
     heading at the agent (the safe side of dpred_min). The agent's own part in the
     estimate is its constant-velocity path, not its plan, so the prediction stays
     independent of the decision variable (no gradient through the rule) and an agent
-    cannot plan to steer the predator. ``constant_velocity``: the predator flies
+    cannot plan to steer the predator. ``predator_centroid = "flock"`` chases every
+    agent's constant-velocity centroid instead (beyond local information: as if the
+    flock shared it). ``constant_velocity``: the predator flies
     straight on (the old default: PC 69.9% on seed 0, docs/results.md).
     """
 
@@ -706,6 +708,8 @@ class DMPC(_MPCBase):
     """Neighbour slots per agent (0: ``neighbors``); more than ``neighbors`` only with a
     sensing radius."""
     plan_sharing: bool = False
+    predator_centroid: str = "sensed"
+    """``sensed`` or ``flock``: the centroid the predicted predator chases (above)."""
     cohesion_nearest: bool = False
     """Cohesion over the ``neighbors`` nearest only (separation and collision over the
     whole sensed neighbourhood)."""
@@ -796,7 +800,15 @@ class DMPC(_MPCBase):
             cv = _constant_velocity(pp, pv, self.horizon, self.plant.eta * self.plant.dt)
             return tuple(per_agent(q) for q in cv)
         pred = tuple(tuple(per_agent(q) for q in part) for part in (pp, pv, pa))
-        cent = self.sensed_centroid(ctx, now, mine)
+        if self.predator_centroid == "flock":
+            cent = tuple(
+                jnp.broadcast_to(jnp.mean(o, axis=-1, keepdims=True)[..., None], (*o.shape, 1))
+                for o in (
+                    jnp.concatenate([o0[None], o[:-1]]) for o0, o in zip(now[0], mine, strict=True)
+                )
+            )
+        else:
+            cent = self.sensed_centroid(ctx, now, mine)
         return pursuit(pred, cent, self.plant, self.predator_vmax, self.predator_amax)[0]
 
     def _hand(self, term: CostTerm, flock: Planar, w: CostWeights) -> Part | None:
@@ -919,6 +931,7 @@ def make_dmpc(cfg: RunConfig, scenario: Scenario) -> tuple[DMPC, tuple]:
         sensing_radius=m.sensing_radius,
         slots=min(m.max_neighbors, n - 1),
         plan_sharing=m.plan_sharing,
+        predator_centroid=m.predator_centroid,
         cohesion_nearest=m.cohesion_nearest,
     )
     return ctrl, ()

@@ -176,6 +176,9 @@ RULES: tuple[str, ...] = ("fixed", "adaptive", "adam")
 PENALTY_FORMS: tuple[str, ...] = ("exact", "smooth", "eps")
 """Penalty forms of the constraint terms (:func:`neuroflock.costs.terms.penalty`)."""
 
+PREDATOR_CENTROIDS: tuple[str, ...] = ("sensed", "flock")
+"""The centroid DMPC's predicted predator chases (:class:`MPCConfig.predator_centroid`)."""
+
 
 @dataclass(frozen=True)
 class MPCConfig:
@@ -241,6 +244,10 @@ class MPCConfig:
     """Predator inside the prediction: pursuit (its known rule; CMPC chases the flock's
     centroid, DMPC the one each agent estimates from its neighbourhood) or
     constant_velocity."""
+    predator_centroid: str = "sensed"
+    """DMPC, pursuit: the centroid each agent's predicted predator chases: sensed (itself
+    and its sensed neighbours, local information) or flock (every agent of the flock at
+    constant velocity: beyond local information, as if the flock shared its centroid)."""
     gradient: str = "analytic"
     """Gradient of the objective: analytic (hand-derived, fast) or autodiff (jax.vjp, oracle)."""
 
@@ -398,6 +405,11 @@ def _check_mpc(name: str, m: MPCConfig) -> None:
     if m.predator_model not in ("pursuit", "constant_velocity"):
         raise ConfigError(
             f"{name}.predator_model must be pursuit or constant_velocity, got {m.predator_model!r}"
+        )
+    if m.predator_centroid not in PREDATOR_CENTROIDS:
+        raise ConfigError(
+            f"{name}.predator_centroid must be one of {', '.join(PREDATOR_CENTROIDS)}, "
+            f"got {m.predator_centroid!r}"
         )
     for weight in ("omega", "rho", "omega_t", "lam"):
         value = getattr(m, weight)
