@@ -692,14 +692,16 @@ class DMPC(_MPCBase):
     predicted paths. Each agent has its own predator path ``(T, B, n, P)``. Why that
     centroid: an agent senses only its neighbourhood, not the flock the predator
     chases; the estimate is exact where the neighbourhood is the flock, and elsewhere
-    it lies between the agent and the true centroid, so it errs toward the predator
-    heading at the agent (the safe side of dpred_min). The agent's own part in the
+    it lies between the agent and the true centroid, so it errs toward a predator
+    heading at the agent (the safe side of dpred_min). The price, measured: agents near
+    the predator give way early and the flock spreads around it and splits
+    (docs/results.md, "DMPC in the predator scenario"). The agent's own part in the
     estimate is its constant-velocity path, not its plan, so the prediction stays
     independent of the decision variable (no gradient through the rule) and an agent
     cannot plan to steer the predator. ``predator_centroid = "flock"`` chases every
     agent's constant-velocity centroid instead (beyond local information: as if the
-    flock shared it). ``constant_velocity``: the predator flies
-    straight on (the old default: PC 69.9% on seed 0, docs/results.md).
+    flock shared it; it keeps the flock whole at a higher PC). ``constant_velocity``:
+    the predator flies straight on (the old default; PC 70%).
     """
 
     neighbors: int = 5
