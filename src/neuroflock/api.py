@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from neuroflock.controllers import controller_names, make_controller
+from neuroflock.controllers.perturb import unwrap
 from neuroflock.controllers.safety import SafetyFiltered, safety_summary
 from neuroflock.core.config import RunConfig, dumps_toml, to_dict, validate
 from neuroflock.core.errors import ConfigError
@@ -175,7 +176,8 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
             "control step: check the config's gains, limits and time step"
         )
     metrics = trajectory_metrics(traj, cfg, pairwise=pairwise)
-    if isinstance(controller, SafetyFiltered):
+    filtered, carry = unwrap(controller, carry)
+    if isinstance(filtered, SafetyFiltered):
         # The filter's counts (steps modified, change of acceleration, fallbacks).
         extra = {**metrics.extra, **safety_summary(carry[1])}
         metrics = dataclasses.replace(metrics, extra=extra)

@@ -48,14 +48,23 @@ class Dynamics:
     has_predator: bool
 
 
-def world_step(dyn: Dynamics, state: FlockState, acc: Array) -> tuple[FlockState, tuple]:
+def world_step(
+    dyn: Dynamics, state: FlockState, acc: Array, extra: Array | None = None
+) -> tuple[FlockState, tuple]:
     """Advance the agents by one control step under ``acc`` and the predator by its rule.
 
-    Returns the new state and the per-time-step ``(pos, vel, pred_pos, pred_vel)``
-    sequences, each ``(eta, B, ., d)``.
+    ``extra`` ``(B, n, d)``: an acceleration the world adds to the bounded command
+    (actuation noise, wind: :class:`~neuroflock.controllers.perturb.Disturbed`); the
+    applied (and recorded) acceleration is their sum. Returns the new state and the
+    per-time-step ``(pos, vel, acc, pred_pos, pred_vel)`` sequences (acc once per
+    control step), each ``(eta, B, ., d)``.
     """
     acc = bound_norm(acc, dyn.plant.amax)
-    new, ps, vs = dyn.plant.advance(state, acc)
+    if extra is None:
+        new, ps, vs = dyn.plant.advance(state, acc)
+    else:
+        new, ps, vs = dyn.plant.advance(state, acc, extra=extra)
+        acc = acc + extra
     if dyn.has_predator:
         pacc = pursuit_acceleration(state.pos, state.pred_pos, state.pred_acc, dyn.predator_amax)
         pp, pv, pps, pvs = point_mass_substeps(
@@ -91,7 +100,8 @@ def _run_chunk(
     def live(c):
         s, cc = c
         acc, cc = controller.step(params, s, cc)
-        s, out = world_step(dyn, s, acc)
+        extra = controller.disturbance(cc) if hasattr(controller, "disturbance") else None
+        s, out = world_step(dyn, s, acc, extra)
         return (s, cc), (*out, _all_finite_per_flock(out))
 
     if active is None:

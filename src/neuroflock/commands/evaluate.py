@@ -31,6 +31,12 @@ from neuroflock.workflows.reproduce import (
     profile_names,
     reproduce,
 )
+from neuroflock.workflows.robustness import (
+    parse_sweep,
+    perturb_sweep,
+    perturbed,
+    robustness_markdown,
+)
 from neuroflock.workflows.sizes import MPC_MAX_AGENTS, MPC_NAMES, size_sweep, sizes_markdown
 
 ANIMATION_BYTES = ANIMATION_FRAMES * 270 * 270
@@ -78,6 +84,10 @@ def _plan(
                 b = _LARGE_RUNS if n >= _LARGE_FROM else cfg.runs
                 runs.append(_variant(cfg, spec, runs=b, scenario=scen))
         return runs, False, 0
+    if args.sweep:
+        kind, levels = parse_sweep(args.sweep)
+        runs = [_variant(perturbed(cfg, kind, lv), spec) for lv in levels for spec in specs]
+        return runs, False, FIGURE_BYTES
     if args.compare_plants:
         runs = [
             _variant(cfg, spec, plant=dataclasses.replace(cfg.plant, kind=kind))
@@ -117,6 +127,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(sizes_markdown(rows), end="")
             print(f"wrote {args.out}/sizes.json")
+        return 0
+    if args.sweep:
+        kind, levels = parse_sweep(args.sweep)
+        bars = ControllerBars(cfg.control_steps, disable=args.quiet)
+        with folder_lock(args.out, what="evaluate"):
+            rows = perturb_sweep(cfg, specs, kind, levels, args.out, progress=bars)
+        bars.close()
+        if not args.quiet:
+            print(robustness_markdown(rows, kind), end="")
+            print(f"wrote {args.out}/robustness.json")
         return 0
     if args.compare_plants:
         comp = compare_plants(cfg, specs, args.out)
@@ -205,6 +225,13 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         "--sizes",
         help="flock-size sweep instead of one table, e.g. 30,35,100,1000: metrics and "
         "step time per controller and size (2 runs at 500 agents and more)",
+    )
+    p.add_argument(
+        "--sweep",
+        metavar="KIND=LEVELS",
+        help="robustness sweep instead of one table, e.g. noise=0,0.1,0.2,0.5 (KIND: "
+        "noise, delay, dropout, wind, actuation; docs/robustness.md): metrics per "
+        "controller and level, resumable",
     )
     p.add_argument(
         "--mpc-max-agents",

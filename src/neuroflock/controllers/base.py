@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from neuroflock.controllers.perturb import wrap_command, wrap_observation
 from neuroflock.controllers.safety import wrap
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
@@ -62,7 +63,9 @@ def make_controller(cfg: RunConfig, scenario: Scenario) -> tuple[Controller, Par
     """Build the controller ``cfg.controller`` for ``scenario``; ConfigError if unknown.
 
     With ``cfg.safety.filter`` other than ``none`` it comes wrapped in the safety
-    filter (:class:`neuroflock.controllers.safety.SafetyFiltered`), same protocol.
+    filter (:class:`neuroflock.controllers.safety.SafetyFiltered`), and with a
+    ``cfg.perturb`` level above 0 in the perturbation wrappers
+    (:mod:`neuroflock.controllers.perturb`); every wrapper has the same protocol.
     """
     try:
         factory = _REGISTRY[cfg.controller]
@@ -71,4 +74,7 @@ def make_controller(cfg: RunConfig, scenario: Scenario) -> tuple[Controller, Par
             f"unknown controller {cfg.controller!r} (known: {', '.join(controller_names())})"
         ) from None
     controller, params = factory(cfg, scenario)
-    return wrap(controller, cfg, scenario), params
+    # Perturbed observations feed the controller; the filter (which senses the true
+    # state: docs/robustness.md) checks its command; the plant adds the disturbance.
+    controller, params = wrap_observation(controller, params, cfg)
+    return wrap_command(wrap(controller, cfg, scenario), params, cfg)

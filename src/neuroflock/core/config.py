@@ -302,6 +302,64 @@ class RecordConfig:
 
 
 @dataclass(frozen=True)
+class PerturbConfig:
+    """Sensing and actuation perturbations (:mod:`neuroflock.controllers.perturb`,
+    docs/robustness.md). Applied between the world and the controller, never to the
+    true state the metrics read; every level 0 (the default) leaves runs bit-identical."""
+
+    pos_noise: float = 0.0
+    """SD of each sensed neighbour's (and hazard's) position, per observer and control
+    step [length], >= 0."""
+    vel_noise: float = 0.0
+    """SD of each sensed neighbour's velocity [length / time], >= 0."""
+    delay: int = 0
+    """Observations this many control steps old (the initial state until then), >= 0."""
+    dropout: float = 0.0
+    """Probability that a sensed neighbour (obstacle, predator) is lost for a control
+    step, in [0, 1); the agent itself is never lost."""
+    actuation: float = 0.0
+    """SD of the actuation noise per component, as a fraction of amax, >= 0."""
+    wind: float = 0.0
+    """Magnitude of a uniform wind acceleration per flock, as a fraction of amax, >= 0."""
+    wind_tau: float = 0.0
+    """Correlation time of the wind's direction [time]; 0: constant direction."""
+    hazards: bool = True
+    """Obstacles and the predator are sensed with the same noise, delay and dropout."""
+    view: int = 16
+    """Neighbours in each agent's local view (the candidates it senses), >= 1."""
+    seed: int = 0
+    """Seed of the perturbations, mixed with the run's seed and index, >= 0."""
+
+
+PERTURB_MAX_DELAY = 1000
+"""Most control steps of sensing delay (the buffer holds delay + 1 states)."""
+PERTURB_MAX_LEVEL = 1e3
+"""Largest noise SD and actuation/wind fraction: beyond, a float32 position is noise."""
+
+
+def _check_perturb(q: PerturbConfig, plant_kind: str) -> None:
+    for name in ("pos_noise", "vel_noise", "actuation", "wind", "wind_tau"):
+        value = getattr(q, name)
+        if not 0 <= value <= PERTURB_MAX_LEVEL:
+            raise ConfigError(
+                f"perturb.{name} must be in [0, {PERTURB_MAX_LEVEL:g}], got {value!r}"
+            )
+    if not 0 <= q.dropout < 1:
+        raise ConfigError(f"perturb.dropout must be in [0, 1), got {q.dropout!r}")
+    if not 0 <= q.delay <= PERTURB_MAX_DELAY:
+        raise ConfigError(f"perturb.delay must be in [0, {PERTURB_MAX_DELAY}], got {q.delay!r}")
+    if not 1 <= q.view <= SAFETY_MAX_SLOTS:
+        raise ConfigError(f"perturb.view must be in [1, {SAFETY_MAX_SLOTS}], got {q.view!r}")
+    if q.seed < 0:
+        raise ConfigError(f"perturb.seed must be a non-negative integer, got {q.seed}")
+    if plant_kind != "point" and (q.actuation > 0 or q.wind > 0):
+        raise ConfigError(
+            "perturb.actuation and perturb.wind act on the point-mass plant only "
+            f"(plant.kind is {plant_kind!r}); sensing noise, delay and dropout work with any"
+        )
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """One closed-loop run of B flocks under one controller."""
 
@@ -327,6 +385,8 @@ class RunConfig:
     """What the trajectory file keeps (output only: not part of a run's identity)."""
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     """The safety filter around the controller (off by default)."""
+    perturb: PerturbConfig = field(default_factory=PerturbConfig)
+    """Sensing and actuation perturbations (none by default)."""
 
     @property
     def control_steps(self) -> int:
@@ -524,6 +584,7 @@ def validate(cfg: RunConfig) -> RunConfig:
             "seeded layout sampler needs about 14 s per flock for 100, minutes for more)"
         )
     _check_safety(cfg.safety)
+    _check_perturb(cfg.perturb, cfg.plant.kind)
     if cfg.model and cfg.controller != "dnc":
         raise ConfigError(
             f"model is only used by controller dnc, not {cfg.controller!r} "
@@ -541,7 +602,7 @@ OUTPUT_ONLY: tuple[str, ...] = ("record",)
 """RunConfig sections that choose what is written, never what is computed."""
 
 
-LATER_SECTIONS: tuple[str, ...] = ("safety",)
+LATER_SECTIONS: tuple[str, ...] = ("safety", "perturb")
 """RunConfig sections added after datasets and reproduce folders were first written:
 left out of :func:`run_identity` while at their defaults, so those still match."""
 

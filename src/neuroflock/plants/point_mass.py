@@ -15,18 +15,29 @@ from neuroflock.core.state import Array, FlockState, bound_norm
 
 
 def point_mass_substeps(
-    pos: Array, vel: Array, acc: Array, *, dt: float, eta: int, vmax: float, amax: float
+    pos: Array,
+    vel: Array,
+    acc: Array,
+    *,
+    dt: float,
+    eta: int,
+    vmax: float,
+    amax: float,
+    extra: Array | None = None,
 ) -> tuple[Array, Array, Array, Array]:
     """Hold ``acc`` for ``eta`` steps of a bounded double integrator.
 
     Args:
       pos, vel: ``(..., d)`` positions (length) and velocities (length / time).
       acc: ``(..., d)`` commanded acceleration; rescaled to norm ``amax`` if over.
+      extra: ``(..., d)`` or None: added to the bounded ``acc`` (wind, actuation noise).
     Returns:
       ``(pos, vel, pos_seq, vel_seq)``: the state after ``eta`` steps and the states
       after each step, ``(eta, ..., d)``.
     """
     acc = bound_norm(acc, amax)
+    if extra is not None:  # an external acceleration: not capped by the bound
+        acc = acc + extra
 
     def one(carry, _):
         p, v = carry
@@ -54,14 +65,25 @@ class PointMass:
         """Extra plant state for agents at ``pos``/``vel`` ``(B, n, d)``: none."""
         return ()
 
-    def advance(self, state: FlockState, acc: Array) -> tuple[FlockState, Array, Array]:
+    def advance(
+        self, state: FlockState, acc: Array, extra: Array | None = None
+    ) -> tuple[FlockState, Array, Array]:
         """Apply ``acc`` ``(B, n, d)`` for one control step.
 
+        ``extra`` ``(B, n, d)``: an external acceleration (wind, actuation noise) added
+        after ``acc`` is bounded, so the bound does not cap it.
         Returns the new state and the agents' positions and velocities after each
         time step, each ``(eta, B, n, d)``.
         """
         pos, vel, ps, vs = point_mass_substeps(
-            state.pos, state.vel, acc, dt=self.dt, eta=self.eta, vmax=self.vmax, amax=self.amax
+            state.pos,
+            state.vel,
+            acc,
+            dt=self.dt,
+            eta=self.eta,
+            vmax=self.vmax,
+            amax=self.amax,
+            extra=extra,
         )
         return state.replace(pos=pos, vel=vel), ps, vs
 

@@ -1,0 +1,373 @@
+"""Perturbations between the world and a controller (issue #29, docs/robustness.md).
+
+Two wrappers of the controller protocol, built by :func:`wrap_observation` and
+:func:`wrap_command` from a run's ``[perturb]`` section
+(:class:`~neuroflock.core.config.PerturbConfig`). Neither touches the true state that
+the runner advances and the metrics read: they change only what the controller sees
+and what its command does.
+
+:class:`Perturbed` (observation side). Each control step it pushes the true state into
+a buffer of the last ``delay + 1`` states and builds the controller's observation from
+the state ``delay`` control steps old (the initial state while fewer have passed):
+
+- distributed controllers (DNC of any architecture, Reynolds; ``mode = "views"``):
+  every agent i gets a **local view**, a flock of its own ``V + 1`` agents: itself
+  (exact: an agent knows its own state), then its ``V = view`` nearest neighbours by
+  the true (delayed) positions, each sensed with its own Gaussian noise (SD
+  ``pos_noise``, ``vel_noise``; independent per observer, neighbour and control step)
+  and each dropped with probability ``dropout`` (moved out of range, never the agent
+  itself). The inner controller runs on all ``B * n`` views and agent i takes the
+  command of its own row (row 0 of its view). The predator and the obstacle centres
+  are sensed with the same noise and dropout per observer when ``hazards``; the
+  target is known exactly. Choosing the V candidates by the true positions is the
+  one thing an agent gets for free: the controller picks its own neighbours among
+  them by the noisy ones, and V (16) is well above every shipped model's 5-12.
+- centralized controllers and the MPCs (CMPC, DMPC; ``mode = "broadcast"``): every
+  agent's state reaches the controller as one broadcast, with one noise draw per agent
+  and step shared by every reader; a lost broadcast (probability ``dropout``) leaves
+  the reader with that agent's last received state.
+
+:class:`Disturbed` (command side): actuation noise (Gaussian, SD ``actuation * amax``
+per agent, component and control step) and wind (a uniform field of magnitude
+``wind * amax`` per flock, constant, or with its direction drifting with correlation
+time ``wind_tau``) are added to the bounded command; the plant applies the sum
+(:meth:`disturbance`, read by the runner).
+
+Randomness is seeded like the initial states: run i of seed s draws from
+``fold_in(fold_in(key(perturb.seed), s), i)``, then one key per control step, so a
+run's perturbations are the same alone or in a batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.state import Array, FlockState
+
+Params = Any
+Carry = Any
+
+FAR = 1.0e4
+"""Distance [length] at which a dropped neighbour or predator is placed (per slot, so
+no two tie): beyond every sensing radius and every kNN of the real agents."""
+CENTRALIZED = ("cmpc", "dmpc")
+"""Controllers observed through broadcasts rather than local views (see module doc)."""
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """Static settings of :class:`Perturbed` (hashable: a jit static argument)."""
+
+    pos_noise: float = 0.0
+    vel_noise: float = 0.0
+    delay: int = 0
+    dropout: float = 0.0
+    hazards: bool = True
+    view: int = 16
+    mode: str = "views"
+
+    @property
+    def sensing(self) -> bool:
+        """Whether observations differ between observers (noise or dropout)."""
+        return self.pos_noise > 0 or self.vel_noise > 0 or self.dropout > 0
+
+
+def run_keys(base: Array, first_run: Array, batch: int) -> Array:
+    """``(B, 2)`` uint32: flock b's key, ``fold_in(base, first_run + b)``."""
+    runs = first_run + jnp.arange(batch, dtype=jnp.uint32)
+    return jax.vmap(lambda r: jax.random.fold_in(base, r))(runs)
+
+
+def base_key(seed: int, run_seed: int, salt: int) -> np.ndarray:
+    """The raw key of a run config: ``perturb.seed``, the run's ``seed`` and a salt
+    that keeps the observation and command streams apart."""
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), run_seed), salt)
+    return np.asarray(key)
+
+
+def _far(origin: Array, count: int) -> Array:
+    """``(..., count, d)`` points FAR, 2 FAR, ... from ``origin (..., d)`` along axis 0."""
+    d = origin.shape[-1]
+    step = jnp.zeros((d,), origin.dtype).at[0].set(FAR)
+    ranks = jnp.arange(1, count + 1, dtype=origin.dtype)[:, None]
+    return origin[..., None, :] + ranks * step
+
+
+@dataclass(frozen=True)
+class Perturbed:
+    """The controller ``inner`` fed perturbed observations; see the module docstring.
+
+    Params: ``(inner params, base key (2,) uint32, first run (uint32 scalar))``.
+    Carry: ``(inner carry, flock keys (B, 2), step (int32), buffer, held)``; the
+    buffer holds the last ``delay + 1`` true ``(pos, vel, pred_pos, pred_vel)``, newest
+    first; ``held`` the broadcast mode's last received ``(pos, vel)``.
+    """
+
+    inner: Any
+    p: Perturbation
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    def _sensed(self, state: FlockState) -> tuple[Array, ...]:
+        return (state.pos, state.vel, state.pred_pos, state.pred_vel)
+
+    def init(self, params: Params, state: FlockState) -> Carry:
+        inner_params, base, first = params
+        keys = run_keys(base, first, state.batch)
+        now = self._sensed(state)
+        buf = tuple(jnp.broadcast_to(x, (self.p.delay + 1, *x.shape)) for x in now)
+        held = (state.pos, state.vel)
+        step = jnp.zeros((), jnp.int32)
+        obs, _ = self._observe(state, keys, step, buf, held)
+        return (self.inner.init(inner_params, obs), keys, step, buf, held)
+
+    def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
+        inner_params = params[0]
+        inner_carry, keys, k, buf, held = carry
+        now = self._sensed(state)
+        # Newest first: after the push, entry `delay` is the state `delay` steps old
+        # (the initial state, repeated, until that many steps have passed).
+        buf = tuple(jnp.concatenate([x[None], b[:-1]]) for x, b in zip(now, buf, strict=True))
+        obs, held = self._observe(state, keys, k, buf, held)
+        acc, inner_carry = self.inner.step(inner_params, obs, inner_carry)
+        if self.p.mode == "views" and self.p.sensing:
+            b, n, d = state.pos.shape
+            acc = acc[:, 0].reshape(b, n, d)
+        return acc, (inner_carry, keys, k + 1, buf, held)
+
+    def _observe(
+        self, state: FlockState, keys: Array, k: Array, buf: tuple, held: tuple
+    ) -> tuple[FlockState, tuple]:
+        pos, vel, pp, pv = (b[self.p.delay] for b in buf)
+        old = state.replace(pos=pos, vel=vel, pred_pos=pp, pred_vel=pv)
+        if not self.p.sensing:
+            return old, held
+        step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
+        if self.p.mode == "broadcast":
+            return _broadcast(self.p, old, step_keys, held)
+        return _views(self.p, old, step_keys), held
+
+
+def _broadcast(
+    p: Perturbation, state: FlockState, keys: Array, held: tuple
+) -> tuple[FlockState, tuple]:
+    """One noisy broadcast per agent; a lost one leaves the last received state."""
+    _, n, d = state.pos.shape
+
+    def draws(key: Array) -> tuple[Array, Array, Array, Array, Array]:
+        kp, kv, kd, kpp, kpv = jax.random.split(key, 5)
+        return (
+            jax.random.normal(kp, (n, d), state.pos.dtype),
+            jax.random.normal(kv, (n, d), state.pos.dtype),
+            jax.random.uniform(kd, (n,)),
+            jax.random.normal(kpp, state.pred_pos.shape[1:], state.pos.dtype),
+            jax.random.normal(kpv, state.pred_pos.shape[1:], state.pos.dtype),
+        )
+
+    zp, zv, u, zpp, zpv = jax.vmap(draws)(keys)
+    pos = state.pos + p.pos_noise * zp
+    vel = state.vel + p.vel_noise * zv
+    lost = (u < p.dropout)[..., None]
+    pos = jnp.where(lost, held[0], pos)
+    vel = jnp.where(lost, held[1], vel)
+    out = state.replace(pos=pos, vel=vel)
+    if p.hazards:
+        out = out.replace(
+            pred_pos=state.pred_pos + p.pos_noise * zpp,
+            pred_vel=state.pred_vel + p.vel_noise * zpv,
+            obstacles=_noisy_obstacles(state.obstacles, p.pos_noise * _obstacle_draw(keys, state)),
+        )
+    return out, (pos, vel)
+
+
+def _obstacle_draw(keys: Array, state: FlockState, observers: int = 0) -> Array:
+    """Standard normal offsets of the obstacle centres ``(B, [observers,] M, 2)``."""
+    m = state.obstacles.shape[1]
+    shape = (observers, m, 2) if observers else (m, 2)
+    return jax.vmap(lambda key: jax.random.normal(jax.random.fold_in(key, 7), shape))(keys)
+
+
+def _noisy_obstacles(obs: Array, offset: Array) -> Array:
+    """Obstacle rows ``(..., M, 6)`` with their centres moved by ``offset (..., M, 2)``
+    (padding rows, kind -1, stay as they are)."""
+    real = (obs[..., 0] > -0.5)[..., None]
+    centre = obs[..., 1:3] + jnp.where(real, offset, 0.0).astype(obs.dtype)
+    return jnp.concatenate([obs[..., :1], centre, obs[..., 3:]], axis=-1)
+
+
+def _views(p: Perturbation, state: FlockState, keys: Array) -> FlockState:
+    """Every agent's local view: ``B * n`` flocks of ``V + 1`` agents, the observer first."""
+    b, n, d = state.pos.shape
+    v = min(p.view, n - 1)
+    own = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :, None], (b, n, 1))
+    slots = jnp.concatenate([own, knn(state.pos, v).astype(jnp.int32)], axis=-1)
+    vp = gather(state.pos, slots)  # (B, n, V+1, d)
+    vv = gather(state.vel, slots)
+    npred = state.pred_pos.shape[1]
+    m = state.obstacles.shape[1]
+    dt = state.pos.dtype
+
+    def draws(key: Array) -> tuple[Array, ...]:
+        ks = jax.random.split(key, 6)
+        return (
+            jax.random.normal(ks[0], (n, v, d), dt),
+            jax.random.normal(ks[1], (n, v, d), dt),
+            jax.random.uniform(ks[2], (n, v)),
+            jax.random.normal(ks[3], (n, npred, d), dt),
+            jax.random.normal(ks[4], (n, npred, d), dt),
+            jax.random.uniform(ks[5], (n, npred + m)),
+        )
+
+    zp, zv, u, zpp, zpv, uh = jax.vmap(draws)(keys)
+    # The observer's own slot (0) stays exact; its neighbours are sensed.
+    me_p, me_v = vp[:, :, :1], vv[:, :, :1]
+    nb_p = vp[:, :, 1:] + p.pos_noise * zp
+    nb_v = vv[:, :, 1:] + p.vel_noise * zv
+    drop = (u < p.dropout)[..., None]
+    nb_p = jnp.where(drop, _far(me_p[:, :, 0], v), nb_p)
+    nb_v = jnp.where(drop, me_v, nb_v)
+    view_pos = jnp.concatenate([me_p, nb_p], axis=2).reshape(b * n, v + 1, d)
+    view_vel = jnp.concatenate([me_v, nb_v], axis=2).reshape(b * n, v + 1, d)
+    pred_p = jnp.broadcast_to(state.pred_pos[:, None], (b, n, npred, d))
+    pred_v = jnp.broadcast_to(state.pred_vel[:, None], (b, n, npred, d))
+    obs = jnp.broadcast_to(state.obstacles[:, None], (b, n, *state.obstacles.shape[1:]))
+    if p.hazards:
+        pred_p = pred_p + p.pos_noise * zpp
+        pred_v = pred_v + p.vel_noise * zpv
+        lost = uh < p.dropout
+        # A predator out of sight is placed behind the observer (-x), FAR per slot.
+        behind = 2 * me_p - _far(me_p[:, :, 0], npred)
+        pred_p = jnp.where(lost[..., :npred, None], behind, pred_p)
+        obs = _noisy_obstacles(obs, p.pos_noise * _obstacle_draw(keys, state, n))
+        gone = lost[..., npred:]
+        obs = obs.at[..., 0].set(jnp.where(gone, -1.0, obs[..., 0]))
+    return FlockState(
+        pos=view_pos,
+        vel=view_vel,
+        pred_pos=pred_p.reshape(b * n, npred, d),
+        pred_vel=pred_v.reshape(b * n, npred, d),
+        pred_acc=jnp.zeros((b * n, npred, d), dt),
+        obstacles=obs.reshape(b * n, *state.obstacles.shape[1:]),
+        target=jnp.repeat(state.target, n, axis=0),
+    )
+
+
+@dataclass(frozen=True)
+class Disturbed:
+    """``inner``'s command plus actuation noise and wind (see the module docstring).
+
+    Params: ``(inner params, base key, first run)``. Carry: ``(inner carry, flock
+    keys (B, 2), step, wind direction (B, d), disturbance (B, n, d))``; the runner adds
+    :meth:`disturbance` of the new carry to the bounded command.
+    """
+
+    inner: Any
+    actuation: float
+    wind: float
+    wind_tau: float
+    amax: float
+    control_dt: float
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    def init(self, params: Params, state: FlockState) -> Carry:
+        inner_params, base, first = params
+        keys = run_keys(base, first, state.batch)
+        d = state.dim
+
+        def direction(key: Array) -> Array:
+            z = jax.random.normal(jax.random.fold_in(key, 2**31 - 1), (d,), state.pos.dtype)
+            return z / jnp.maximum(jnp.linalg.norm(z), 1e-12)
+
+        wind_dir = jax.vmap(direction)(keys)
+        step = jnp.zeros((), jnp.int32)
+        return (
+            self.inner.init(inner_params, state),
+            keys,
+            step,
+            wind_dir,
+            jnp.zeros_like(state.pos),
+        )
+
+    def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
+        inner_carry, keys, k, wind_dir, _ = carry
+        acc, inner_carry = self.inner.step(params[0], state, inner_carry)
+        _, n, d = state.pos.shape
+
+        def draws(key: Array) -> tuple[Array, Array]:
+            ka, kw = jax.random.split(jax.random.fold_in(key, k))
+            return (
+                jax.random.normal(ka, (n, d), state.pos.dtype),
+                jax.random.normal(kw, (d,), state.pos.dtype),
+            )
+
+        za, zw = jax.vmap(draws)(keys)
+        if self.wind_tau > 0:
+            # A direction on the sphere drifting by a random walk: after wind_tau time
+            # units it has moved by about one radian.
+            drift = wind_dir + jnp.sqrt(self.control_dt / self.wind_tau) * zw
+            wind_dir = drift / jnp.maximum(jnp.linalg.norm(drift, axis=-1, keepdims=True), 1e-12)
+        extra = self.actuation * self.amax * za + (self.wind * self.amax) * wind_dir[:, None]
+        return acc, (inner_carry, keys, k + 1, wind_dir, extra)
+
+    def disturbance(self, carry: Carry) -> Array:
+        """``(B, n, d)`` acceleration the plant adds to the bounded command this step."""
+        return carry[4]
+
+
+def _params(inner_params: Params, cfg: Any, salt: int) -> Params:
+    base = base_key(cfg.perturb.seed, cfg.seed, salt)
+    return (inner_params, jnp.asarray(base), jnp.asarray(cfg.first_run, jnp.uint32))
+
+
+def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params]:
+    """``controller`` behind :class:`Perturbed` when ``cfg.perturb`` perturbs what it
+    senses (noise, delay, dropout); otherwise unchanged (bit-identical runs)."""
+    q = cfg.perturb
+    p = Perturbation(
+        pos_noise=float(q.pos_noise),
+        vel_noise=float(q.vel_noise),
+        delay=int(q.delay),
+        dropout=float(q.dropout),
+        hazards=bool(q.hazards),
+        view=int(q.view),
+        mode="broadcast" if cfg.controller in CENTRALIZED else "views",
+    )
+    if not (p.sensing or p.delay):
+        return controller, params
+    return Perturbed(controller, p), _params(params, cfg, 1)
+
+
+def wrap_command(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params]:
+    """``controller`` behind :class:`Disturbed` when ``cfg.perturb`` has actuation noise
+    or wind; otherwise unchanged."""
+    q = cfg.perturb
+    if not (q.actuation > 0 or q.wind > 0):
+        return controller, params
+    wrapped = Disturbed(
+        controller,
+        actuation=float(q.actuation),
+        wind=float(q.wind),
+        wind_tau=float(q.wind_tau),
+        amax=float(cfg.plant.amax),
+        control_dt=float(cfg.plant.control_dt),
+    )
+    return wrapped, _params(params, cfg, 2)
+
+
+def unwrap(controller: Any, carry: Carry) -> tuple[Any, Carry]:
+    """The controller inside any :class:`Disturbed` and its carry (to read, e.g., a
+    safety filter's counts)."""
+    while isinstance(controller, Disturbed):
+        controller, carry = controller.inner, carry[0]
+    return controller, carry
