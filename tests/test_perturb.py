@@ -84,7 +84,7 @@ def test_level_zero_is_bit_identical_to_no_perturbation(clean):
     wrapped = Disturbed(
         Perturbed(inner, Perturbation()), 0.0, 0.0, 0.0, CFG.plant.amax, CFG.plant.control_dt
     )
-    traj, _ = _run(wrapped, (_params(params),) + _params()[1:])
+    traj, _ = _run(wrapped, (_params(params), *_params()[1:]))
     np.testing.assert_array_equal(traj.pos, clean.trajectory.pos)
     np.testing.assert_array_equal(traj.acc, clean.trajectory.acc)
 
