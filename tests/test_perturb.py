@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from dataclasses import dataclass
 
 import jax
@@ -239,7 +240,7 @@ def test_wind_on_the_quadrotor_is_refused():
     ],
 )
 def test_bad_sweeps_are_refused(text, needle):
-    with pytest.raises(ConfigError, match=needle):
+    with pytest.raises(ConfigError, match=re.escape(needle)):
         parse_sweep(text)
 
 
@@ -262,3 +263,47 @@ def test_sweep_writes_rows_and_resumes(tmp_path, monkeypatch):
     assert calls == []
     perturb_sweep(dataclasses.replace(cfg, seed=6), specs, "dropout", [0.5], tmp_path)
     assert len(calls) == 1
+
+
+def test_dagger_learner_is_trained_on_what_it_sensed():
+    from neuroflock.controllers.dnc import make_dnc
+    from neuroflock.controllers.perturb import observed_features
+    from neuroflock.learning.modelio import load_model, shipped_models
+
+    model = load_model(shipped_models()["basic-dnn"])
+    cfg = dataclasses.replace(CFG, scenario=ScenarioConfig(name="basic", agents=10))
+    dnc, params = make_dnc(model, get_scenario("basic"), cfg.plant.amax)
+    state = initial_state(cfg)
+    clean = np.asarray(dnc.features(state))
+    # No noise: the learner's features are the true state's (delay 0 at step 0).
+    quiet = Perturbed(dnc, Perturbation(delay=2))
+    qp = (params, *_params()[1:])
+    got = observed_features(quiet, qp, state, quiet.init(qp, state))
+    np.testing.assert_array_equal(np.asarray(got), clean)
+    # Noisy views: the agent's own slot is exact, its neighbours' slots are not.
+    noisy = Perturbed(dnc, Perturbation(pos_noise=0.3, vel_noise=0.3))
+    got = np.asarray(observed_features(noisy, qp, state, noisy.init(qp, state)))
+    assert got.shape == clean.shape
+    own = slice(0, 4)  # s0: relative position (0) and velocity
+    np.testing.assert_allclose(got[..., own], clean[..., own], atol=1e-6)
+    assert np.abs(got[..., 4:] - clean[..., 4:]).max() > 0.1
+    # ... and they are what its step acts on: the same observation, step by step.
+    acc, _ = noisy.step(qp, state, noisy.init(qp, state))
+    want = dnc._network(params, jnp.asarray(got), ())[0]
+    np.testing.assert_allclose(np.asarray(acc), np.asarray(jnp.clip(want, -9, 9)), atol=2e-5)
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("pos_noise", "FIELD=V,FIELD=V"),
+        ("gust=1", "unknown config key 'perturb.gust'"),
+        ("dropout=2", "perturb.dropout must be in [0, 1)"),
+    ],
+)
+def test_bad_dagger_perturb_is_refused(text, needle):
+    from neuroflock.commands.learn import parse_perturb
+
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        parse_perturb(text)
+    assert parse_perturb("pos_noise=0.2,delay=1") == PerturbConfig(pos_noise=0.2, delay=1)

@@ -7,6 +7,7 @@ imported inside the command functions so that ``neuroflock --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from collections.abc import Callable
@@ -15,6 +16,7 @@ from typing import Any
 from neuroflock.commands.common import check_budget
 from neuroflock.commands.data import ENCODING_CHOICES
 from neuroflock.core.budget import RUNTIME_BYTES, Estimate
+from neuroflock.core.config import PerturbConfig, check_perturb, override
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir, check_output_file
@@ -131,6 +133,13 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         default=0,
         help="epoch budget of each DAgger retraining (default 0: --epochs)",
     )
+    p.add_argument(
+        "--dagger-perturb",
+        metavar="FIELD=V,...",
+        help="the DAgger rollouts fly perturbed, e.g. pos_noise=0.2,vel_noise=0.2,delay=1,"
+        "dropout=0.1 (fields of [perturb], docs/robustness.md); the learner is trained on "
+        "what it sensed, CMPC labels the true state",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=cmd_train)
 
@@ -218,6 +227,24 @@ def train_estimate(
     )
 
 
+def parse_perturb(text: str) -> PerturbConfig:
+    """``FIELD=V,FIELD=V`` -> a checked :class:`PerturbConfig` (ConfigError, one line)."""
+    pairs = {}
+    for item in (t.strip() for t in text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--dagger-perturb takes FIELD=V,FIELD=V, got {text!r}")
+        pairs[f"perturb.{key.strip()}"] = value.strip()
+    return check_perturb(override(_PerturbOnly(), pairs).perturb)
+
+
+@dataclasses.dataclass(frozen=True)
+class _PerturbOnly:
+    """A one-section config, so override's messages name the key as ``perturb.X``."""
+
+    perturb: PerturbConfig = dataclasses.field(default_factory=PerturbConfig)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     """``neuroflock train DATA --arch A --out MODEL``."""
 
@@ -226,6 +253,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError("--resume and --fresh exclude each other")
     if args.dagger < 0 or args.dagger_runs < 1 or args.dagger_epochs < 0:
         raise ConfigError("--dagger and --dagger-epochs must be >= 0, --dagger-runs >= 1")
+    perturb = parse_perturb(args.dagger_perturb) if args.dagger_perturb else None
+    if perturb is not None and not args.dagger:
+        raise ConfigError("--dagger-perturb perturbs the DAgger rollouts: give --dagger K too")
     load_scenario_module(args.scenario_module or "")
     ds = open_dataset(args.data)
     if not ds.complete:
@@ -278,6 +308,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 features=features,
                 meta=meta,
                 fresh=args.fresh,
+                perturb=perturb,
             )
     if not args.quiet:
         m = model.meta["metrics"]

@@ -130,18 +130,29 @@ class Perturbed:
         return (self.inner.init(inner_params, obs), keys, step, buf, held)
 
     def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
-        inner_params = params[0]
-        inner_carry, keys, k, buf, held = carry
+        inner_carry, keys, k, _, _ = carry
+        obs, buf, held = self.observation(state, carry)
+        acc, inner_carry = self.inner.step(params[0], obs, inner_carry)
+        return self.own_rows(acc, state), (inner_carry, keys, k + 1, buf, held)
+
+    def observation(self, state: FlockState, carry: Carry) -> tuple[FlockState, tuple, tuple]:
+        """What the controller sees this step (a state of ``B`` flocks, or ``B * n``
+        local views), with the carry's new buffer and held broadcasts."""
+        _, keys, k, buf, held = carry
         now = self._sensed(state)
         # Newest first: after the push, entry `delay` is the state `delay` steps old
         # (the initial state, repeated, until that many steps have passed).
         buf = tuple(jnp.concatenate([x[None], b[:-1]]) for x, b in zip(now, buf, strict=True))
         obs, held = self._observe(state, keys, k, buf, held)
-        acc, inner_carry = self.inner.step(inner_params, obs, inner_carry)
+        return obs, buf, held
+
+    def own_rows(self, per_view: Array, state: FlockState) -> Array:
+        """``(B, n, ...)`` from a per-agent output of the observation: each agent's own
+        row of its local view (views mode), or the output as it is."""
         if self.p.mode == "views" and self.p.sensing:
-            b, n, d = state.pos.shape
-            acc = acc[:, 0].reshape(b, n, d)
-        return acc, (inner_carry, keys, k + 1, buf, held)
+            b, n = state.pos.shape[:2]
+            return per_view[:, 0].reshape(b, n, *per_view.shape[2:])
+        return per_view
 
     def _observe(
         self, state: FlockState, keys: Array, k: Array, buf: tuple, held: tuple
@@ -323,6 +334,18 @@ class Disturbed:
     def disturbance(self, carry: Carry) -> Array:
         """``(B, n, d)`` acceleration the plant adds to the bounded command this step."""
         return carry[4]
+
+
+def observed_features(controller: Any, params: Params, state: FlockState, carry: Carry) -> Array:
+    """The raw features ``(B, n, F)`` a DNC computes this step from what it observes,
+    through any :class:`Perturbed` and :class:`Disturbed` around it (DAgger trains on
+    them: the learner flies perturbed, the teacher labels the true state)."""
+    if isinstance(controller, Disturbed):
+        return observed_features(controller.inner, params[0], state, carry[0])
+    if isinstance(controller, Perturbed):
+        obs, _, _ = controller.observation(state, carry)
+        return controller.own_rows(controller.inner.features(obs), state)
+    return controller.features(state)
 
 
 def _params(inner_params: Params, cfg: Any, salt: int) -> Params:

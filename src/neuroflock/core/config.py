@@ -337,7 +337,8 @@ PERTURB_MAX_LEVEL = 1e3
 """Largest noise SD and actuation/wind fraction: beyond, a float32 position is noise."""
 
 
-def _check_perturb(q: PerturbConfig, plant_kind: str) -> None:
+def check_perturb(q: PerturbConfig, plant_kind: str = "point") -> PerturbConfig:
+    """Ranges of a ``[perturb]`` section (ConfigError with one line); returns ``q``."""
     for name in ("pos_noise", "vel_noise", "actuation", "wind", "wind_tau"):
         value = getattr(q, name)
         if not 0 <= value <= PERTURB_MAX_LEVEL:
@@ -357,6 +358,7 @@ def _check_perturb(q: PerturbConfig, plant_kind: str) -> None:
             "perturb.actuation and perturb.wind act on the point-mass plant only "
             f"(plant.kind is {plant_kind!r}); sensing noise, delay and dropout work with any"
         )
+    return q
 
 
 @dataclass(frozen=True)
@@ -584,7 +586,7 @@ def validate(cfg: RunConfig) -> RunConfig:
             "seeded layout sampler needs about 14 s per flock for 100, minutes for more)"
         )
     _check_safety(cfg.safety)
-    _check_perturb(cfg.perturb, cfg.plant.kind)
+    check_perturb(cfg.perturb, cfg.plant.kind)
     if cfg.model and cfg.controller != "dnc":
         raise ConfigError(
             f"model is only used by controller dnc, not {cfg.controller!r} "

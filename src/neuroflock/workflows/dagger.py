@@ -42,6 +42,8 @@ import numpy as np
 
 from neuroflock.controllers import make_controller
 from neuroflock.controllers.dnc import make_dnc
+from neuroflock.controllers.perturb import observed_features, wrap_command, wrap_observation
+from neuroflock.core.config import PerturbConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import atomic_path, write_json
 from neuroflock.core.state import bound_norm
@@ -60,11 +62,14 @@ def _rollout(learner, teacher, dyn, steps, l_params, t_params, state):
 
     def body(c, _):
         s, lc, tc = c
-        feats = learner.features(s)
+        # What the learner sees (perturbed, when it flies perturbed); the teacher
+        # labels the true state.
+        feats = observed_features(learner, l_params, s, lc)
         acc, lc = learner.step(l_params, s, lc)
         label, tc = teacher.step(t_params, s, tc)
         label = bound_norm(label, dyn.plant.amax)
-        s, _ = world_step(dyn, s, acc)
+        extra = learner.disturbance(lc) if hasattr(learner, "disturbance") else None
+        s, _ = world_step(dyn, s, acc, extra)
         return (s, lc, tc), (feats, label, bound_norm(acc, dyn.plant.amax))
 
     carry = (state, learner.init(l_params, state), teacher.init(t_params, state))
@@ -81,8 +86,13 @@ def rollout_and_label(model: TrainedModel, cfg: Any) -> tuple[np.ndarray, np.nda
     """
 
     scen = scenario_of(cfg)
-    teacher, t_params = make_controller(dataclasses.replace(cfg, controller="cmpc"), scen)
+    clean = dataclasses.replace(cfg, controller="cmpc", perturb=PerturbConfig())
+    teacher, t_params = make_controller(clean, scen)
     learner, l_params = make_dnc(model, scen, cfg.plant.amax)
+    # cfg.perturb (if any) perturbs the learner's flight, never the teacher's view.
+    as_dnc = dataclasses.replace(cfg, controller="dnc")
+    learner, l_params = wrap_observation(learner, l_params, as_dnc)
+    learner, l_params = wrap_command(learner, l_params, cfg)
     dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)
     feats, labels, acts = _rollout(
         learner, teacher, dyn, cfg.control_steps, l_params, t_params, initial_state(cfg)
@@ -105,6 +115,7 @@ def dagger(
     features: Any = None,
     meta: dict[str, Any] | None = None,
     fresh: bool = False,
+    perturb: PerturbConfig | None = None,
 ) -> TrainedModel:
     """``rounds`` DAgger rounds from ``model`` trained on dataset ``ds``.
 
@@ -118,6 +129,9 @@ def dagger(
       features: the dataset's features if re-encoded (default ``ds.features``).
       meta: the dataset metadata as given to :func:`~neuroflock.workflows.train.fit`.
       fresh: discard the finished rounds kept in ``out`` instead of resuming them.
+      perturb: the learner flies its rollouts under these perturbations (sensing
+        noise, delay, dropout, actuation noise, wind) and is trained on what it
+        sensed; CMPC labels the true state (issue #29, docs/robustness.md).
     Returns:
       The retrained model after the last round.
     """
@@ -143,14 +157,17 @@ def dagger(
     train_runs = list(model.meta["data"]["train_runs"])
     val_runs = list(model.meta["data"]["val_runs"])
     next_run = max(run_ids) + 1 if run_ids else base.first_run + base.runs
-    tag = _fingerprint(model, cfg, runs)
+    perturb = perturb or PerturbConfig()
+    tag = _fingerprint(model, cfg, runs, perturb)
     base_wall = (model.meta.get("provenance") or {}).get("training_wall_seconds")
     if base_wall is None:
         base_wall = (model.meta.get("metrics") or {}).get("wall_seconds")
     kept = _kept_rounds(Path(out) / ROUNDS_DIR, tag, fresh) if out is not None else []
     history = []
     for r in range(rounds):
-        rc = dataclasses.replace(base, runs=runs, first_run=next_run, controller="cmpc")
+        rc = dataclasses.replace(
+            base, runs=runs, first_run=next_run, controller="cmpc", perturb=perturb
+        )
         rdir = Path(out) / ROUNDS_DIR / f"round-{r + 1:03d}" if out is not None else None
         resumed = r < len(kept)
         t0 = time.perf_counter()
@@ -209,6 +226,8 @@ def dagger(
                 flush=True,
             )
     meta_out = {**model.meta, "dagger": history}
+    if perturb != PerturbConfig():
+        meta_out["dagger_perturb"] = dataclasses.asdict(perturb)
     if "provenance" in model.meta:
         # The whole training's wall time: the first fit's plus every round's (labelling
         # and retraining), the figure the report and `neuroflock models` quote.
@@ -224,8 +243,9 @@ def dagger(
     return model
 
 
-def _fingerprint(model: TrainedModel, cfg: Any, runs: int) -> str:
-    """Identity of a DAgger run: the base model's weights, the retraining config, runs."""
+def _fingerprint(model: TrainedModel, cfg: Any, runs: int, perturb: Any = None) -> str:
+    """Identity of a DAgger run: the base model's weights, the retraining config, runs,
+    and the rollouts' perturbations when there are any (so earlier tags still match)."""
     h = hashlib.sha256()
     for name in sorted(model.tensors):
         h.update(name.encode())
@@ -237,6 +257,8 @@ def _fingerprint(model: TrainedModel, cfg: Any, runs: int) -> str:
     # Budgets and patience may change between sessions without changing the rounds.
     fields = {k: v for k, v in config_identity(cfg).items() if k not in SESSION_FIELDS}
     h.update(json.dumps([fields, runs], sort_keys=True).encode())
+    if perturb is not None and perturb != PerturbConfig():
+        h.update(json.dumps(dataclasses.asdict(perturb), sort_keys=True).encode())
     return h.hexdigest()[:16]
 
 
