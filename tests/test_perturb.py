@@ -22,6 +22,7 @@ from neuroflock.controllers.perturb import (
     Perturbation,
     Perturbed,
     base_key,
+    sensing_levels,
 )
 from neuroflock.core.config import PerturbConfig, RunConfig, ScenarioConfig, run_identity
 from neuroflock.core.errors import ConfigError
@@ -62,8 +63,10 @@ def _run(controller, params, cfg=CFG, steps=STEPS):
     )
 
 
-def _params(inner=(), first=0):
-    return (inner, jnp.asarray(base_key(0, CFG.seed, 1)), jnp.asarray(first, jnp.uint32))
+def _params(inner=(), first=0, levels=None):
+    levels = sensing_levels() if levels is None else jnp.asarray(levels, jnp.float32)
+    key = jnp.asarray(base_key(0, CFG.seed, 1))
+    return (inner, key, jnp.asarray(first, jnp.uint32), levels)
 
 
 @pytest.fixture(scope="module")
@@ -82,10 +85,8 @@ def test_level_zero_is_bit_identical_to_no_perturbation(clean):
     assert got.summary() == clean.summary()
     # The wrappers themselves at level 0 change nothing either, to the bit.
     inner, params = make_controller(CFG, get_scenario("basic"))
-    wrapped = Disturbed(
-        Perturbed(inner, Perturbation()), 0.0, 0.0, 0.0, CFG.plant.amax, CFG.plant.control_dt
-    )
-    traj, _ = _run(wrapped, (_params(params), *_params()[1:]))
+    wrapped = Disturbed(Perturbed(inner, Perturbation()), 0.0, CFG.plant.amax, CFG.plant.control_dt)
+    traj, _ = _run(wrapped, _params(_params(params), levels=[0.0, 0.0]))
     np.testing.assert_array_equal(traj.pos, clean.trajectory.pos)
     np.testing.assert_array_equal(traj.acc, clean.trajectory.acc)
 
@@ -140,12 +141,13 @@ def test_delay_k_at_step_t_sees_the_state_of_step_t_minus_k(mode):
     np.testing.assert_array_equal(np.asarray(carry[0]), traj.pos[:, 0])
 
 
-def _views(**kw):
+def _views(pos_noise=0.0, dropout=0.0, **kw):
     """One control step's local views of CFG's initial state: ``(B, n, V+1, d)``."""
-    controller = Perturbed(Probe(), Perturbation(**kw))
+    controller = Perturbed(Probe(), Perturbation(sensing=True, **kw))
+    params = _params(levels=[pos_noise, 0.0, dropout])
     state = initial_state(CFG)
-    carry = controller.init(_params(), state)
-    _, carry = jax.jit(controller.step)(_params(), state, carry)
+    carry = controller.init(params, state)
+    _, carry = jax.jit(controller.step)(params, state, carry)
     b, n, _ = state.pos.shape
     return np.asarray(carry[0]).reshape(b, n, -1, 2), np.asarray(state.pos)
 
@@ -180,8 +182,8 @@ def test_noise_is_per_observer_and_neighbour():
 
 def test_wind_is_not_capped_by_the_acceleration_bound():
     amax = CFG.plant.amax
-    controller = Disturbed(Probe(), 0.0, 2.0, 0.0, amax, CFG.plant.control_dt)
-    traj, _ = _run(controller, _params(), steps=2)
+    controller = Disturbed(Probe(), 0.0, amax, CFG.plant.control_dt)
+    traj, _ = _run(controller, _params(levels=[0.0, 2.0]), steps=2)
     a = np.linalg.norm(traj.acc, axis=-1)
     np.testing.assert_allclose(a, 2.0 * amax, rtol=1e-5)
     # One uniform field per flock: every agent of a flock gets the same push.
@@ -191,8 +193,8 @@ def test_wind_is_not_capped_by_the_acceleration_bound():
 
 def test_actuation_noise_has_its_sd():
     amax = CFG.plant.amax
-    controller = Disturbed(Probe(), 0.2, 0.0, 0.0, amax, CFG.plant.control_dt)
-    traj, _ = _run(controller, _params())
+    controller = Disturbed(Probe(), 0.0, amax, CFG.plant.control_dt)
+    traj, _ = _run(controller, _params(levels=[0.2, 0.0]))
     assert traj.acc.std() == pytest.approx(0.2 * amax, rel=0.15)
 
 
@@ -252,9 +254,9 @@ def test_sweep_writes_rows_and_resumes(tmp_path, monkeypatch):
     rows = perturb_sweep(cfg, specs, "dropout", [0.0, 0.5], tmp_path)
     assert [r["level"] for r in rows] == [0.0, 0.5]
     assert (tmp_path / "robustness_dropout.png").stat().st_size > 0
-    table = json.loads((tmp_path / "robustness.json").read_text())
+    table = json.loads((tmp_path / "robustness_dropout.json").read_text())
     assert table["fields"] == ["dropout"] and len(table["rows"]) == 2
-    assert "| 0.5 | reynolds | 1 |" in (tmp_path / "robustness.md").read_text()
+    assert "| 0.5 | reynolds | 1 |" in (tmp_path / "robustness_dropout.md").read_text()
     # Rerun: nothing is simulated again; a changed config is.
     calls = []
     real = robustness.simulate
@@ -263,6 +265,9 @@ def test_sweep_writes_rows_and_resumes(tmp_path, monkeypatch):
     assert calls == []
     perturb_sweep(dataclasses.replace(cfg, seed=6), specs, "dropout", [0.5], tmp_path)
     assert len(calls) == 1
+    # Another kind into the same folder reuses the level-0 row, runs its own level.
+    perturb_sweep(cfg, specs, "delay", [0, 2], tmp_path)
+    assert len(calls) == 2 and calls[-1].perturb.delay == 2
 
 
 def test_dagger_learner_is_trained_on_what_it_sensed():
@@ -277,11 +282,12 @@ def test_dagger_learner_is_trained_on_what_it_sensed():
     clean = np.asarray(dnc.features(state))
     # No noise: the learner's features are the true state's (delay 0 at step 0).
     quiet = Perturbed(dnc, Perturbation(delay=2))
-    qp = (params, *_params()[1:])
+    qp = _params(params)
     got = observed_features(quiet, qp, state, quiet.init(qp, state))
     np.testing.assert_array_equal(np.asarray(got), clean)
     # Noisy views: the agent's own slot is exact, its neighbours' slots are not.
-    noisy = Perturbed(dnc, Perturbation(pos_noise=0.3, vel_noise=0.3))
+    noisy = Perturbed(dnc, Perturbation(sensing=True))
+    qp = _params(params, levels=[0.3, 0.3, 0.0])
     got = np.asarray(observed_features(noisy, qp, state, noisy.init(qp, state)))
     assert got.shape == clean.shape
     own = slice(0, 4)  # s0: relative position (0) and velocity

@@ -136,7 +136,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         bars.close()
         if not args.quiet:
             print(robustness_markdown(rows, kind), end="")
-            print(f"wrote {args.out}/robustness.json")
+            print(f"wrote {args.out}/robustness_{kind}.json")
         return 0
     if args.compare_plants:
         comp = compare_plants(cfg, specs, args.out)

@@ -62,20 +62,21 @@ CENTRALIZED = ("cmpc", "dmpc")
 
 @dataclass(frozen=True)
 class Perturbation:
-    """Static settings of :class:`Perturbed` (hashable: a jit static argument)."""
+    """Static settings of :class:`Perturbed` (hashable: a jit static argument). The
+    levels themselves (noise SDs, dropout) are traced params (:func:`sensing_levels`),
+    so a sweep over them compiles its loop once."""
 
-    pos_noise: float = 0.0
-    vel_noise: float = 0.0
+    sensing: bool = False
+    """Whether observations differ between observers (noise or dropout above 0)."""
     delay: int = 0
-    dropout: float = 0.0
     hazards: bool = True
     view: int = 16
     mode: str = "views"
 
-    @property
-    def sensing(self) -> bool:
-        """Whether observations differ between observers (noise or dropout)."""
-        return self.pos_noise > 0 or self.vel_noise > 0 or self.dropout > 0
+
+def sensing_levels(pos_noise: float = 0.0, vel_noise: float = 0.0, dropout: float = 0.0) -> Array:
+    """The traced levels of :class:`Perturbed`: ``[pos_noise, vel_noise, dropout]``."""
+    return jnp.asarray([pos_noise, vel_noise, dropout], jnp.float32)
 
 
 def run_keys(base: Array, first_run: Array, batch: int) -> Array:
@@ -103,7 +104,8 @@ def _far(origin: Array, count: int) -> Array:
 class Perturbed:
     """The controller ``inner`` fed perturbed observations; see the module docstring.
 
-    Params: ``(inner params, base key (2,) uint32, first run (uint32 scalar))``.
+    Params: ``(inner params, base key (2,) uint32, first run (uint32 scalar), levels
+    (3,) float32)`` (:func:`sensing_levels`).
     Carry: ``(inner carry, flock keys (B, 2), step (int32), buffer, held)``; the
     buffer holds the last ``delay + 1`` true ``(pos, vel, pred_pos, pred_vel)``, newest
     first; ``held`` the broadcast mode's last received ``(pos, vel)``.
@@ -120,22 +122,24 @@ class Perturbed:
         return (state.pos, state.vel, state.pred_pos, state.pred_vel)
 
     def init(self, params: Params, state: FlockState) -> Carry:
-        inner_params, base, first = params
+        inner_params, base, first, levels = params
         keys = run_keys(base, first, state.batch)
         now = self._sensed(state)
         buf = tuple(jnp.broadcast_to(x, (self.p.delay + 1, *x.shape)) for x in now)
         held = (state.pos, state.vel)
         step = jnp.zeros((), jnp.int32)
-        obs, _ = self._observe(state, keys, step, buf, held)
+        obs, _ = self._observe(state, keys, step, buf, held, levels)
         return (self.inner.init(inner_params, obs), keys, step, buf, held)
 
     def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
         inner_carry, keys, k, _, _ = carry
-        obs, buf, held = self.observation(state, carry)
+        obs, buf, held = self.observation(params, state, carry)
         acc, inner_carry = self.inner.step(params[0], obs, inner_carry)
         return self.own_rows(acc, state), (inner_carry, keys, k + 1, buf, held)
 
-    def observation(self, state: FlockState, carry: Carry) -> tuple[FlockState, tuple, tuple]:
+    def observation(
+        self, params: Params, state: FlockState, carry: Carry
+    ) -> tuple[FlockState, tuple, tuple]:
         """What the controller sees this step (a state of ``B`` flocks, or ``B * n``
         local views), with the carry's new buffer and held broadcasts."""
         _, keys, k, buf, held = carry
@@ -143,7 +147,7 @@ class Perturbed:
         # Newest first: after the push, entry `delay` is the state `delay` steps old
         # (the initial state, repeated, until that many steps have passed).
         buf = tuple(jnp.concatenate([x[None], b[:-1]]) for x, b in zip(now, buf, strict=True))
-        obs, held = self._observe(state, keys, k, buf, held)
+        obs, held = self._observe(state, keys, k, buf, held, params[3])
         return obs, buf, held
 
     def own_rows(self, per_view: Array, state: FlockState) -> Array:
@@ -155,7 +159,7 @@ class Perturbed:
         return per_view
 
     def _observe(
-        self, state: FlockState, keys: Array, k: Array, buf: tuple, held: tuple
+        self, state: FlockState, keys: Array, k: Array, buf: tuple, held: tuple, levels: Array
     ) -> tuple[FlockState, tuple]:
         pos, vel, pp, pv = (b[self.p.delay] for b in buf)
         old = state.replace(pos=pos, vel=vel, pred_pos=pp, pred_vel=pv)
@@ -163,14 +167,15 @@ class Perturbed:
             return old, held
         step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
         if self.p.mode == "broadcast":
-            return _broadcast(self.p, old, step_keys, held)
-        return _views(self.p, old, step_keys), held
+            return _broadcast(self.p, levels, old, step_keys, held)
+        return _views(self.p, levels, old, step_keys), held
 
 
 def _broadcast(
-    p: Perturbation, state: FlockState, keys: Array, held: tuple
+    p: Perturbation, levels: Array, state: FlockState, keys: Array, held: tuple
 ) -> tuple[FlockState, tuple]:
     """One noisy broadcast per agent; a lost one leaves the last received state."""
+    pos_noise, vel_noise, dropout = levels[0], levels[1], levels[2]
     _, n, d = state.pos.shape
 
     def draws(key: Array) -> tuple[Array, Array, Array, Array, Array]:
@@ -184,17 +189,17 @@ def _broadcast(
         )
 
     zp, zv, u, zpp, zpv = jax.vmap(draws)(keys)
-    pos = state.pos + p.pos_noise * zp
-    vel = state.vel + p.vel_noise * zv
-    lost = (u < p.dropout)[..., None]
+    pos = state.pos + pos_noise * zp
+    vel = state.vel + vel_noise * zv
+    lost = (u < dropout)[..., None]
     pos = jnp.where(lost, held[0], pos)
     vel = jnp.where(lost, held[1], vel)
     out = state.replace(pos=pos, vel=vel)
     if p.hazards:
         out = out.replace(
-            pred_pos=state.pred_pos + p.pos_noise * zpp,
-            pred_vel=state.pred_vel + p.vel_noise * zpv,
-            obstacles=_noisy_obstacles(state.obstacles, p.pos_noise * _obstacle_draw(keys, state)),
+            pred_pos=state.pred_pos + pos_noise * zpp,
+            pred_vel=state.pred_vel + vel_noise * zpv,
+            obstacles=_noisy_obstacles(state.obstacles, pos_noise * _obstacle_draw(keys, state)),
         )
     return out, (pos, vel)
 
@@ -214,8 +219,9 @@ def _noisy_obstacles(obs: Array, offset: Array) -> Array:
     return jnp.concatenate([obs[..., :1], centre, obs[..., 3:]], axis=-1)
 
 
-def _views(p: Perturbation, state: FlockState, keys: Array) -> FlockState:
+def _views(p: Perturbation, levels: Array, state: FlockState, keys: Array) -> FlockState:
     """Every agent's local view: ``B * n`` flocks of ``V + 1`` agents, the observer first."""
+    pos_noise, vel_noise, dropout = levels[0], levels[1], levels[2]
     b, n, d = state.pos.shape
     v = min(p.view, n - 1)
     own = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :, None], (b, n, 1))
@@ -240,9 +246,9 @@ def _views(p: Perturbation, state: FlockState, keys: Array) -> FlockState:
     zp, zv, u, zpp, zpv, uh = jax.vmap(draws)(keys)
     # The observer's own slot (0) stays exact; its neighbours are sensed.
     me_p, me_v = vp[:, :, :1], vv[:, :, :1]
-    nb_p = vp[:, :, 1:] + p.pos_noise * zp
-    nb_v = vv[:, :, 1:] + p.vel_noise * zv
-    drop = (u < p.dropout)[..., None]
+    nb_p = vp[:, :, 1:] + pos_noise * zp
+    nb_v = vv[:, :, 1:] + vel_noise * zv
+    drop = (u < dropout)[..., None]
     nb_p = jnp.where(drop, _far(me_p[:, :, 0], v), nb_p)
     nb_v = jnp.where(drop, me_v, nb_v)
     view_pos = jnp.concatenate([me_p, nb_p], axis=2).reshape(b * n, v + 1, d)
@@ -251,13 +257,13 @@ def _views(p: Perturbation, state: FlockState, keys: Array) -> FlockState:
     pred_v = jnp.broadcast_to(state.pred_vel[:, None], (b, n, npred, d))
     obs = jnp.broadcast_to(state.obstacles[:, None], (b, n, *state.obstacles.shape[1:]))
     if p.hazards:
-        pred_p = pred_p + p.pos_noise * zpp
-        pred_v = pred_v + p.vel_noise * zpv
-        lost = uh < p.dropout
+        pred_p = pred_p + pos_noise * zpp
+        pred_v = pred_v + vel_noise * zpv
+        lost = uh < dropout
         # A predator out of sight is placed behind the observer (-x), FAR per slot.
         behind = 2 * me_p - _far(me_p[:, :, 0], npred)
         pred_p = jnp.where(lost[..., :npred, None], behind, pred_p)
-        obs = _noisy_obstacles(obs, p.pos_noise * _obstacle_draw(keys, state, n))
+        obs = _noisy_obstacles(obs, pos_noise * _obstacle_draw(keys, state, n))
         gone = lost[..., npred:]
         obs = obs.at[..., 0].set(jnp.where(gone, -1.0, obs[..., 0]))
     return FlockState(
@@ -275,14 +281,14 @@ def _views(p: Perturbation, state: FlockState, keys: Array) -> FlockState:
 class Disturbed:
     """``inner``'s command plus actuation noise and wind (see the module docstring).
 
-    Params: ``(inner params, base key, first run)``. Carry: ``(inner carry, flock
-    keys (B, 2), step, wind direction (B, d), disturbance (B, n, d))``; the runner adds
-    :meth:`disturbance` of the new carry to the bounded command.
+    Params: ``(inner params, base key, first run, levels (2,) float32)``, the levels
+    ``[actuation, wind]`` (fractions of amax: traced, so a sweep compiles once).
+    Carry: ``(inner carry, flock keys (B, 2), step, wind direction (B, d),
+    disturbance (B, n, d))``; the runner adds :meth:`disturbance` of the new carry to
+    the bounded command.
     """
 
     inner: Any
-    actuation: float
-    wind: float
     wind_tau: float
     amax: float
     control_dt: float
@@ -292,7 +298,7 @@ class Disturbed:
         return self.inner.name
 
     def init(self, params: Params, state: FlockState) -> Carry:
-        inner_params, base, first = params
+        inner_params, base, first, _ = params
         keys = run_keys(base, first, state.batch)
         d = state.dim
 
@@ -328,7 +334,8 @@ class Disturbed:
             # units it has moved by about one radian.
             drift = wind_dir + jnp.sqrt(self.control_dt / self.wind_tau) * zw
             wind_dir = drift / jnp.maximum(jnp.linalg.norm(drift, axis=-1, keepdims=True), 1e-12)
-        extra = self.actuation * self.amax * za + (self.wind * self.amax) * wind_dir[:, None]
+        actuation, wind = params[3][0], params[3][1]
+        extra = actuation * self.amax * za + (wind * self.amax) * wind_dir[:, None]
         return acc, (inner_carry, keys, k + 1, wind_dir, extra)
 
     def disturbance(self, carry: Carry) -> Array:
@@ -343,32 +350,33 @@ def observed_features(controller: Any, params: Params, state: FlockState, carry:
     if isinstance(controller, Disturbed):
         return observed_features(controller.inner, params[0], state, carry[0])
     if isinstance(controller, Perturbed):
-        obs, _, _ = controller.observation(state, carry)
+        obs, _, _ = controller.observation(params, state, carry)
         return controller.own_rows(controller.inner.features(obs), state)
     return controller.features(state)
 
 
-def _params(inner_params: Params, cfg: Any, salt: int) -> Params:
+def _params(inner_params: Params, cfg: Any, salt: int, levels: Array) -> Params:
     base = base_key(cfg.perturb.seed, cfg.seed, salt)
-    return (inner_params, jnp.asarray(base), jnp.asarray(cfg.first_run, jnp.uint32))
+    first = jnp.asarray(cfg.first_run, jnp.uint32)
+    return (inner_params, jnp.asarray(base), first, levels)
 
 
 def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params]:
     """``controller`` behind :class:`Perturbed` when ``cfg.perturb`` perturbs what it
     senses (noise, delay, dropout); otherwise unchanged (bit-identical runs)."""
     q = cfg.perturb
+    sensing = q.pos_noise > 0 or q.vel_noise > 0 or q.dropout > 0
+    if not (sensing or q.delay):
+        return controller, params
     p = Perturbation(
-        pos_noise=float(q.pos_noise),
-        vel_noise=float(q.vel_noise),
+        sensing=bool(sensing),
         delay=int(q.delay),
-        dropout=float(q.dropout),
         hazards=bool(q.hazards),
         view=int(q.view),
         mode="broadcast" if cfg.controller in CENTRALIZED else "views",
     )
-    if not (p.sensing or p.delay):
-        return controller, params
-    return Perturbed(controller, p), _params(params, cfg, 1)
+    levels = sensing_levels(q.pos_noise, q.vel_noise, q.dropout)
+    return Perturbed(controller, p), _params(params, cfg, 1, levels)
 
 
 def wrap_command(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params]:
@@ -379,13 +387,12 @@ def wrap_command(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params
         return controller, params
     wrapped = Disturbed(
         controller,
-        actuation=float(q.actuation),
-        wind=float(q.wind),
         wind_tau=float(q.wind_tau),
         amax=float(cfg.plant.amax),
         control_dt=float(cfg.plant.control_dt),
     )
-    return wrapped, _params(params, cfg, 2)
+    levels = jnp.asarray([q.actuation, q.wind], jnp.float32)
+    return wrapped, _params(params, cfg, 2, levels)
 
 
 def unwrap(controller: Any, carry: Carry) -> tuple[Any, Carry]:

@@ -6,10 +6,11 @@ seeded initial states at every level of one perturbation of ``[perturb]``
 well, in length / time; ``delay`` in control steps; ``dropout`` a probability;
 ``wind`` and ``actuation`` fractions of amax), the other perturbations as the config
 has them. Each (level, controller) row is written to ``rows/`` when it finishes
-(atomically, with its config), so a killed sweep resumes where it stopped and a row
-whose config changed is recomputed. The sweep writes ``robustness.json``,
-``robustness.md`` and ``robustness_KIND.png`` (one panel per metric, one line per
-controller).
+(atomically, with its config, named by the hash of the run's identity), so a killed
+sweep resumes where it stopped, a row whose config changed is recomputed, and sweeps
+of several kinds into one folder share their level-0 rows. Each sweep writes
+``robustness_KIND.json``, ``robustness_KIND.md`` and ``robustness_KIND.png`` (one
+panel per metric, one line per controller).
 """
 
 from __future__ import annotations
@@ -120,19 +121,19 @@ def perturb_sweep(
     out = Path(out)
     rows = []
     for level, spec, c in configs:
-        path = out / "rows" / f"{kind}-{level:g}-{spec.label.replace('/', '_')}.json"
         key = _row_key(c)
+        path = out / "rows" / f"{key}.json"
         row = _load_row(path, key)
         if row is None:
             step = progress(f"{kind} {level:g}, {spec.label}") if progress else None
             summary = simulate(c, progress=step).summary()
-            row = {"level": level, "controller": spec.label, "runs": c.runs, "key": key}
+            row = {"controller": spec.label, "runs": c.runs, "key": key}
             row.update({k: summary[k] for k in _keys(c) if k in summary})
             write_json(path, {"row": row, "config": dataclasses.asdict(c)})
-        rows.append(row)
+        rows.append({"level": level, **row})
     meta = {"kind": kind, "fields": list(SWEEPS[kind]), "config": dataclasses.asdict(cfg)}
-    write_json(out / "robustness.json", {**meta, "rows": rows})
-    write_text(out / "robustness.md", robustness_markdown(rows, kind))
+    write_json(out / f"robustness_{kind}.json", {**meta, "rows": rows})
+    write_text(out / f"robustness_{kind}.md", robustness_markdown(rows, kind))
     robustness_figure(rows, kind, out / f"robustness_{kind}.png")
     return rows
 
@@ -158,7 +159,7 @@ def _load_row(path: Path, key: str) -> dict[str, Any] | None:
     except (OSError, ValueError, KeyError, TypeError) as err:
         print(f"{path}: unreadable ({err}); running that row again")
         return None
-    return row if row.get("key") == key else None
+    return row if row.get("key") == key and "controller" in row else None
 
 
 def _fmt(value: Any, pct: bool = False) -> str:
