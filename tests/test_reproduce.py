@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from neuroflock.core.errors import ConfigError
+from neuroflock.workflows import report
 from neuroflock.workflows import reproduce as rep
 from neuroflock.workflows.evaluate import parse_controllers
 from neuroflock.workflows.reproduce import (
@@ -348,3 +349,18 @@ def test_quick_chain_check_model_flocks(tmp_path):
     (row,) = json.loads((tmp_path / "eval" / "evaluation.json").read_text())["rows"].values()
     assert row["ic_count"] == 0 and row["components_final_mean"] == 1.0
     assert row["final_diameter_mean"] < 35.0
+
+
+def test_table_iii_evaluations_get_a_filtered_row_per_controller():
+    quick = PROFILES["quick"]
+    assert set(quick.filtered_evaluations) == {"obstacles", "predator", "obstacles_m10"}
+    models = [Path("m/obstacles-dnn-s0"), Path("m/obstacles-dnn-s1")]
+    specs = rep.eval_specs(quick, "obstacles", models)
+    base = ["cmpc", "dmpc", "reynolds", "dnc:m/obstacles-dnn-s0", "dnc:m/obstacles-dnn-s1"]
+    assert specs[: len(base)] == base
+    filtered = [s for s in specs if s.endswith("@cbf")]
+    assert filtered == [f"{s}@cbf" for s in base]  # ensembles are not filtered
+    assert not any("@" in s for s in rep.eval_specs(quick, "basic", models))
+    # The report keeps a filtered row apart from the paper's rows (no claim made of it).
+    assert report.paper_name("dnc-obstacles-dnn@cbf") == "dnc-obstacles-dnn@cbf"
+    assert report.paper_name("dnc-obstacles-dnn") == "DNC-DNN"

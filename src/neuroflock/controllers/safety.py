@@ -67,6 +67,10 @@ _TINY = 1e-12
 _ROUND = 1e-4
 """Tolerance of the exact check (float32 round-off; the margin delta absorbs it)."""
 
+SAFETY_SEP = "@"
+"""``NAME@FILTER`` flies a controller behind a safety filter (``reynolds@cbf``,
+``dnc:MODEL@cbf``); ``+`` stays the ensemble's."""
+
 
 @dataclass(frozen=True)
 class CBFFilter:

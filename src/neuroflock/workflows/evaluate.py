@@ -26,6 +26,7 @@ import numpy as np
 from neuroflock.api import Result, check_config, save_result, simulate
 from neuroflock.controllers import make_controller
 from neuroflock.controllers.dnc import ENSEMBLE_SEP, member_models
+from neuroflock.controllers.safety import SAFETY_SEP
 from neuroflock.core.config import SAFETY_FILTERS, RunConfig
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import atomic_path, write_json, write_text
@@ -77,11 +78,6 @@ class ControllerSpec:
             for path in map(Path, member_models(self.model))
         ]
         return f"dnc-{ENSEMBLE_SEP.join(names)}"
-
-
-SAFETY_SEP = "@"
-"""``NAME@FILTER`` flies a controller behind a safety filter (``reynolds@cbf``,
-``dnc:MODEL@cbf``); ``+`` stays the ensemble's."""
 
 
 def parse_controllers(text: str) -> list[ControllerSpec]:

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from neuroflock.controllers.dnc import ENSEMBLE_SEP
+from neuroflock.controllers.safety import SAFETY_SEP
 from neuroflock.core.io import write_text
 from neuroflock.core.version import __version__
 from neuroflock.learning.modelio import resolve_model, shipped_root
@@ -57,7 +58,10 @@ REFERENCES = {"basic": "CMPC", "collision": "DMPC"}
 
 
 def paper_name(label: str) -> str:
-    """Map our controller labels to the paper's row names (dnc-...-dnn -> DNC-DNN)."""
+    """Map our controller labels to the paper's row names (dnc-...-dnn -> DNC-DNN); a
+    filtered row (``NAME@cbf``) is ours, not the paper's, and keeps its label."""
+    if SAFETY_SEP in label:
+        return label
     if label == "cmpc":
         return "CMPC"
     if label == "dmpc":
@@ -742,8 +746,9 @@ def model_infos(
     where: dict[str, list[str]] = {}
     for key, ls in labels.items():
         for label in ls:
-            # An ensemble (dnc-A+B+C) is no model of its own: its members are listed.
-            if label.startswith("dnc") and ENSEMBLE_SEP not in label:
+            # An ensemble (dnc-A+B+C) is no model of its own: its members are listed;
+            # a filtered row (NAME@cbf) flies the model of its unfiltered one.
+            if label.startswith("dnc") and ENSEMBLE_SEP not in label and SAFETY_SEP not in label:
                 where.setdefault(label, []).append(key)
     out = []
     for label, keys in where.items():
@@ -916,7 +921,12 @@ def _fig5_models(folder: Path | None, table: Mapping[str, Any]) -> dict[str, lis
     spec = (_read_json(folder / "stage.json") or {}).get("spec")
     specs = spec.get("controllers") if isinstance(spec, dict) else None
     for c in specs if isinstance(specs, list) else []:
-        if isinstance(c, str) and c.startswith("dnc:") and ENSEMBLE_SEP not in c:
+        if (
+            isinstance(c, str)
+            and c.startswith("dnc:")
+            and ENSEMBLE_SEP not in c
+            and SAFETY_SEP not in c
+        ):
             model = Path(c[len("dnc:") :])
             # The label rule of evaluate.ControllerSpec: reproduce keeps NAME/model.
             name = model.parent.name if model.name == "model" else model.name

@@ -57,7 +57,7 @@ from neuroflock.learning.modelio import read_meta, shipped_models
 from neuroflock.workflows.compare_plants import compare_plants
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset import generate, open_dataset
-from neuroflock.workflows.evaluate import evaluate, parse_controllers
+from neuroflock.workflows.evaluate import SAFETY_SEP, evaluate, parse_controllers
 from neuroflock.workflows.pool import run_jobs
 from neuroflock.workflows.report import SEED_SUFFIX, write_report
 from neuroflock.workflows.sizes import size_sweep
@@ -103,6 +103,9 @@ class Profile:
     """Controllers evaluated beside the DNCs."""
     timed_evaluations: tuple[str, ...]
     """Evaluations whose step times make the report's timing table."""
+    filtered_evaluations: tuple[str, ...]
+    """Evaluations where every baseline and DNC (ensembles aside) also flies behind the
+    safety filter, as ``NAME@cbf`` rows (Table III's filtered rows, docs/safety.md)."""
     sizes_evaluation: str
     sizes: tuple[int, ...]
     """Flock sizes of the size sweep of ``sizes_evaluation`` (empty: none)."""
@@ -210,6 +213,18 @@ def _profile_table(name: str, seen: tuple[str, ...] = ()) -> dict[str, Any]:
     return merged
 
 
+def eval_specs(profile: Profile, key: str, models: list[Path]) -> list[str]:
+    """The controllers of evaluation ``key``: the baselines, each DNC of ``models``,
+    their seed ensembles, and (in ``filtered_evaluations``) every baseline and single
+    DNC again behind the safety filter (``NAME@cbf``)."""
+    dncs = [*map(str, models), *seed_ensembles(models)]
+    specs = [*profile.baselines] + [f"dnc:{m}" for m in dncs]
+    if key in profile.filtered_evaluations:
+        singles = [*profile.baselines] + [f"dnc:{m}" for m in models]
+        specs += [f"{s}{SAFETY_SEP}cbf" for s in singles]
+    return specs
+
+
 def load_profile(name: str) -> Profile:
     """Profile ``name`` from ``configs/profiles/NAME.toml``; ConfigError if bad or unknown."""
     data = _profile_table(name)
@@ -263,6 +278,11 @@ def load_profile(name: str) -> Profile:
             fields[key] = kind(value)
     for scen in profile.teacher:
         profile.teacher_config(scen, RunConfig())  # unknown keys and bad values: errors
+    unknown = sorted(set(profile.filtered_evaluations) - set(profile.evaluations))
+    if unknown:
+        raise ConfigError(
+            f"profile {name!r}: filtered_evaluations names no evaluation {', '.join(unknown)}"
+        )
     for scen in profile.scenarios:
         # A scenario's training data use its own evaluation config.
         if profile.evaluations.get(scen, ("", ""))[1] != scen:
@@ -685,8 +705,7 @@ def _reproduce(
     for key in keys:
         cfg = eval_config(key, profile, config_dir)
         scen = evaluations[key][1]
-        dncs = [*map(str, models[scen]), *seed_ensembles(models[scen])]
-        specs = [*profile.baselines] + [f"dnc:{m}" for m in dncs]
+        specs = eval_specs(profile, key, models[scen])
         labels = [c.label for c in parse_controllers(",".join(specs))]
         say(f"== evaluate {key}: {', '.join(labels)} ({cfg.runs} runs each)")
         spec = {
