@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=20)
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--epochs", type=int, default=2, help="epochs per retraining")
+    ap.add_argument("--lr", type=float, help="learning rate (default: the model's own)")
     ap.add_argument("--perturb", default="pos_noise=0.2,vel_noise=0.2,delay=1,dropout=0.1")
     args = ap.parse_args()
     model = load_model(shipped_models().get(args.model, args.model))
@@ -46,6 +47,8 @@ def main() -> None:
     model = dataclasses.replace(model, meta={**model.meta, "data": data})
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     cfg = TrainConfig(**{k: v for k, v in model.meta["training"].items() if k in fields})
+    if args.lr is not None:
+        cfg = dataclasses.replace(cfg, lr=args.lr)
     perturb = parse_perturb(args.perturb) if args.perturb else PerturbConfig()
     meta = dict(ds.meta, encoding=model.encoding)
     t0 = time.perf_counter()

@@ -1187,3 +1187,33 @@ def test_player_names_what_it_leaves_out(report, tmp_path, monkeypatch):
     plain = tmp_path / "plain"
     page = write_report(plain, _synthetic(plain), profile="quick").read_text()
     assert "Trajectory player" not in page and "player-data" not in page
+
+
+def test_robustness_section_shows_each_sweep(tmp_path):
+    folder = tmp_path / "robustness"
+    folder.mkdir()
+    rows = [
+        {
+            "level": 0.0,
+            "controller": "cmpc",
+            "runs": 10,
+            "final_diameter_mean": 21.9,
+            "ic_rate": 0.0,
+        },
+        {
+            "level": 0.5,
+            "controller": "cmpc",
+            "runs": 10,
+            "final_diameter_mean": 27.25,
+            "ic_rate": 0.012,
+        },
+    ]
+    (folder / "robustness_noise.json").write_text(json.dumps({"kind": "noise", "rows": rows}))
+    (folder / "robustness_delay.json").write_text("{not json")
+    page = write_report(
+        tmp_path, _synthetic(tmp_path), profile="quick", robustness=folder
+    ).read_text()
+    assert "Robustness to noise" in page
+    assert "<td>0.5</td><td>cmpc</td><td>27.2500</td><td>1.20%</td>" in page
+    assert "robustness_delay.json: unreadable, not shown." in page
+    assert "OC rate" not in page.split("Robustness to noise")[1].split("</table>")[0]

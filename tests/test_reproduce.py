@@ -225,11 +225,13 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     # The set models (#27) are not the paper's DNC rows: left out of them.
     assert not any(m.name.endswith("-set") for ms in shipped.values() for m in ms)
     keys = list(quick.evaluations)
-    n = rep.planned_stages(quick, scenarios, keys, True, shipped, True, True)
+    n = rep.planned_stages(quick, scenarios, keys, True, shipped, True, True, True)
     unshipped = [s for s in scenarios if s not in shipped]
     models = sum(len(rep.model_names(quick, s)) for s in unshipped)
     fig5 = 1 if "basic3d" in shipped else 3
-    assert n == len(unshipped) + models + len(keys) + 1 + fig5 + 3
+    # data and models, evaluations, sizes, robustness, Fig. 5, the chain's three
+    assert n == len(unshipped) + models + len(keys) + 1 + 1 + fig5 + 3
+    assert quick.robustness_evaluation == "basic" and quick.robustness_runs >= 10
     # The paper profile trains everything: data and models of every scenario.
     m = rep.planned_stages(paper, scenarios, keys, True, {}, True, False)
     assert m == len(scenarios) + sum(len(rep.model_names(paper, s)) for s in scenarios) + 10

@@ -1167,6 +1167,49 @@ def _fig5_section(folder: Path, table: dict[str, dict[str, Any]]) -> str:
     )
 
 
+ROBUST_COLUMNS = (
+    ("final_diameter_mean", "Diameter", False),
+    ("final_vc_mean", "VC", False),
+    ("ic_rate", "IC rate", True),
+    ("oc_rate", "OC rate", True),
+    ("pc_rate", "PC rate", True),
+    ("components_final_mean", "Components", False),
+    ("min_distance", "Min distance", False),
+)
+
+
+def _robustness_blocks(folder: Path) -> str:
+    """A table and the curves of each ``robustness_KIND.json`` in ``folder`` (the
+    perturbation sweeps; docs/robustness.md says what each level means)."""
+    parts = [
+        "<p>Metrics against one perturbation's level, the others off, on the same "
+        "initial states (seed 0); the metrics read the true state. noise: the SD of "
+        "sensed neighbours' positions (length) and velocities (length / time); delay: "
+        "control steps; dropout: probability a sensed neighbour is lost per control "
+        "step; wind: fraction of amax (docs/robustness.md).</p>"
+    ]
+    for path in sorted(folder.glob("robustness_*.json")):
+        doc = _read_json(path)
+        rows = doc.get("rows") if doc else None
+        if not isinstance(rows, list) or not rows:
+            parts.append(f"<p>{_e(path.name)}: unreadable, not shown.</p>")
+            continue
+        kind = str(doc.get("kind", path.stem.removeprefix("robustness_")))
+        cols = [c for c in ROBUST_COLUMNS if any(c[0] in r for r in rows)]
+        head = "".join(f"<th>{t}</th>" for _, t, _ in cols)
+        body = "".join(
+            f"<tr><td>{r.get('level', 0):g}</td><td>{_e(str(r.get('controller')))}</td>"
+            + "".join(f"<td>{_num(r[k], rate=rate) if k in r else '-'}</td>" for k, _, rate in cols)
+            + "</tr>"
+            for r in rows
+        )
+        table = f"<table><tr><th>{_e(kind)}</th><th>Model</th>{head}</tr>{body}</table>"
+        png = folder / f"robustness_{kind}.png"
+        figure = _img(png, f"metrics against {kind}") if png.exists() else ""
+        parts.append(_block(f"Robustness to {_e(kind)}", table + figure))
+    return "".join(parts)
+
+
 def _img(path: Path, alt: str) -> str:
     if not path.exists():
         return f"<p><em>missing: {_e(path.name)}</em></p>"
@@ -1209,6 +1252,7 @@ def write_report(
     shipped: Mapping[str, str] | None = None,
     chain: Path | None = None,
     sizes_plot: Path | None = None,
+    robustness: Path | None = None,
 ) -> Path:
     """Write ``root/index.html`` from the evaluation folders ``evals`` (key -> folder).
 
@@ -1237,6 +1281,9 @@ def write_report(
         its own section and header rows, never a claim.
       sizes_plot: the size sweep's ms-per-step figure (``sizes_ms.png``), shown beside
         its table.
+      robustness: folder of the robustness sweeps
+        (:func:`~neuroflock.workflows.robustness.perturb_sweep`): a table and a figure
+        per ``robustness_KIND.json`` found there.
     """
     root = Path(root)
     folders = dict(evals)
@@ -1286,6 +1333,8 @@ def write_report(
             _img(sizes_plot, "ms per control step against flock size"),
         )
     parts.append(_section("tables", "Tables", tables))
+    if robustness is not None:
+        parts.append(_section("robustness", "Robustness", _robustness_blocks(robustness)))
     if chain is not None:
         chain_info = next((i for i in infos if "chain" in i.evaluations), None)
         parts.append(

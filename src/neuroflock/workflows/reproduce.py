@@ -60,6 +60,7 @@ from neuroflock.workflows.dataset import generate, open_dataset
 from neuroflock.workflows.evaluate import SAFETY_SEP, evaluate, parse_controllers
 from neuroflock.workflows.pool import run_jobs
 from neuroflock.workflows.report import SEED_SUFFIX, write_report
+from neuroflock.workflows.robustness import parse_sweep, perturb_sweep
 from neuroflock.workflows.sizes import size_sweep
 from neuroflock.workflows.train import TrainConfig, check_train_config, config_identity, fit
 
@@ -109,6 +110,12 @@ class Profile:
     sizes_evaluation: str
     sizes: tuple[int, ...]
     """Flock sizes of the size sweep of ``sizes_evaluation`` (empty: none)."""
+    robustness_evaluation: str
+    robustness_sweeps: tuple[str, ...]
+    """Perturbation sweeps (``KIND=L1,L2,...``, docs/robustness.md) of the baselines and
+    DNCs of ``robustness_evaluation`` (empty: none), into one folder."""
+    robustness_runs: int
+    """Runs per (level, controller) of the robustness sweeps."""
     animate: bool
     data_runs: int
     """CMPC training runs per scenario."""
@@ -278,6 +285,15 @@ def load_profile(name: str) -> Profile:
             fields[key] = kind(value)
     for scen in profile.teacher:
         profile.teacher_config(scen, RunConfig())  # unknown keys and bad values: errors
+    if profile.robustness_evaluation and profile.robustness_evaluation not in profile.evaluations:
+        raise ConfigError(
+            f"profile {name!r}: robustness_evaluation names no evaluation "
+            f"{profile.robustness_evaluation!r}"
+        )
+    for text in profile.robustness_sweeps:
+        parse_sweep(text)  # a bad sweep is an error on load, not after hours of work
+    if profile.robustness_runs < 1:
+        raise ConfigError(f"profile {name!r}: robustness_runs must be at least 1")
     unknown = sorted(set(profile.filtered_evaluations) - set(profile.evaluations))
     if unknown:
         raise ConfigError(
@@ -615,9 +631,11 @@ def reproduce(
     scenarios = sorted({evaluations[k][1] for k in keys}, key=profile.scenarios.index)
     shipped = shipped_for(profile, [*scenarios, *(["basic3d"] if fig5 else [])])
     sized = profile.sizes_evaluation in keys and bool(profile.sizes)
+    robust = profile.robustness_evaluation in keys and bool(profile.robustness_sweeps)
     # The chain check goes with the basic evaluation (``--only fig5`` trains nothing).
     chained = profile.chain_check and "basic" in keys
-    stage = Stages(planned_stages(profile, scenarios, keys, fig5, shipped, sized, chained), say)
+    n_stages = planned_stages(profile, scenarios, keys, fig5, shipped, sized, chained, robust)
+    stage = Stages(n_stages, say)
     clock = WallClock(root / WALL_FILE, workers)
     clock.start()
     try:
@@ -790,6 +808,27 @@ def _reproduce(
         )
         sizes_rows = json.loads((folder / "sizes.json").read_text())["rows"]
         sizes_plot = folder / "sizes_ms.png"
+    robust_folder = None
+    rkey = profile.robustness_evaluation
+    if rkey in keys and profile.robustness_sweeps:
+        cfg = dataclasses.replace(
+            eval_config(rkey, profile, config_dir), runs=profile.robustness_runs
+        )
+        swept = models[evaluations[rkey][1]]
+        specs = [*profile.baselines] + [f"dnc:{m}" for m in swept]
+        robust_folder = root / "eval" / "robustness"
+        say(f"== robustness {', '.join(profile.robustness_sweeps)}: {rkey}")
+        stage(
+            robust_folder,
+            {
+                "stage": "robustness",
+                "config": run_identity(cfg),
+                "sweeps": list(profile.robustness_sweeps),
+                "controllers": specs,
+                "models": [_model_hash(m) for m in swept],
+            },
+            _robustness_work(cfg, specs, profile.robustness_sweeps),
+        )
     chain = (root / "eval" / "chain") if chain_model is not None else None
     _, dnn_epochs, dnn_rounds, dnn_retrain = profile.budget("dnn")
     _, lstm_epochs, lstm_rounds, lstm_retrain = profile.budget("lstm")
@@ -848,6 +887,7 @@ def _reproduce(
         timing_rows=timings,
         sizes_rows=sizes_rows,
         sizes_plot=sizes_plot,
+        robustness=robust_folder,
         models=given,
         shipped=ships,
         chain=chain,
@@ -931,6 +971,26 @@ def _sizes_work(cfg: RunConfig, specs: list[str], sizes: tuple[int, ...]) -> Cal
     return work
 
 
+def _robustness_work(
+    cfg: RunConfig, specs: list[str], sweeps: tuple[str, ...]
+) -> Callable[[Path], None]:
+    """The robustness stage's work: each sweep into one folder (shared level-0 rows;
+    a killed stage resumes from its finished rows)."""
+
+    def work(folder: Path) -> None:
+        bars = ControllerBars(cfg.control_steps, prefix="robustness: ")
+        try:
+            for text in sweeps:
+                kind, levels = parse_sweep(text)
+                perturb_sweep(
+                    cfg, parse_controllers(",".join(specs)), kind, levels, folder, progress=bars
+                )
+        finally:
+            bars.close()
+
+    return work
+
+
 def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]:
     """Scenario -> the shipped model folders a ``shipped`` profile evaluates for it (DNNs
     before LSTMs, by name); empty for a profile that trains its own."""
@@ -958,10 +1018,11 @@ def planned_stages(
     shipped: dict[str, list[Path]],
     sized: bool,
     chained: bool,
+    robust: bool = False,
 ) -> int:
     """How many stages :func:`reproduce` runs (for its ``[k/N]`` counter)."""
     n = sum(1 + len(model_names(profile, s)) for s in scenarios if not shipped.get(s))
-    n += len(keys) + int(sized)
+    n += len(keys) + int(sized) + int(robust)
     if fig5:
         n += 1 if shipped.get("basic3d") else 3
     if chained:
