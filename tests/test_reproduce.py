@@ -157,6 +157,10 @@ def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):
         ("[scenario_budget.obstacles]\ndnn_dagger_rounds = 2.5\n", "must be a whole number"),
         ("[scenario_budget.obstacles]\ndnn_minutes = -1\n", "must be a number >= 0"),
         ('[scenario_budget.obstacles]\ndnn_epochs = "9"\n', "must be a number >= 0"),
+        ('robustness_sweeps = ["gust=1"]\n', "KIND one of noise, delay"),
+        ('robustness_evaluation = "nope"\n', "robustness_evaluation names no evaluation"),
+        ("robustness_runs = 0\n", "robustness_runs must be at least 1"),
+        ('filtered_evaluations = ["nope"]\n', "filtered_evaluations names no evaluation nope"),
     ):
         (tmp_path / "bad.toml").write_text('extends = "paper"\n' + body)
         with pytest.raises(ConfigError, match=match):
