@@ -18,9 +18,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from neuroflock import RunConfig, ScenarioConfig, simulate
+from neuroflock.controllers import make_controller
 from neuroflock.controllers.safety import (
     CBFFilter,
+    _agent_filter,
     _dual_qp,
+    _screen,
     barrier_values,
     braking_acc,
     braking_distance,
@@ -30,13 +33,24 @@ from neuroflock.controllers.safety import (
 from neuroflock.core.config import SafetyConfig, override, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.geometry import signed_distance
-from neuroflock.core.state import FlockState
+from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.state import FlockState, bound_norm
 from neuroflock.plants.point_mass import PointMass, point_mass_substeps
+from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.simulation import Dynamics, world_step
 
 N_AGENTS = 6
 STEPS = 300
 DMIN = 2.0
+MODES = ("random", "centroid", "nearest", "junk")
+"""Nominal accelerations of the property test."""
+WORLDS = {
+    "2d": (2, 0, False),
+    "3d": (3, 0, False),
+    "obstacles": (2, 3, False),
+    "predator": (2, 0, True),
+}
+"""(dimension, obstacles, predator) of each world the tests fly."""
 
 
 def make_filter(dim: int, obstacles: bool = False, predator: bool = False) -> CBFFilter:
@@ -156,6 +170,98 @@ def test_a_safe_nominal_passes_unchanged():
     assert float(counts[0, 1]) == 0  # no agent modified
 
 
+@pytest.fixture(scope="module")
+def checks():
+    """Per world: the fused check of every nominal (``_screen``) and the per-agent
+    reference (``_agent_filter(..., check_only=True)``), jitted, on 8 kNN slots."""
+    k = 8
+
+    def reference(f, state, acc):
+        idx = knn(state.pos, k)
+        npos, nvel = gather(state.pos, idx), gather(state.vel, idx)
+        nmask = jnp.sqrt(jnp.sum((state.pos[:, :, None] - npos) ** 2, -1)) <= f.sensing_radius
+        one = partial(_agent_filter, f, check_only=True)
+        per = jax.vmap(jax.vmap(one, in_axes=(0,) * 6 + (None,) * 3))
+        return per(
+            state.pos,
+            state.vel,
+            acc,
+            npos,
+            nvel,
+            nmask,
+            state.obstacles,
+            state.pred_pos,
+            state.pred_vel,
+        )[1]
+
+    def fused(f, state, acc):
+        return _screen(f, state, bound_norm(acc, f.amax), knn(state.pos, k), k)[0]
+
+    out = {}
+    for name, (dim, n_obs, predator) in WORLDS.items():
+        f = make_filter(dim, n_obs > 0, predator)
+        out[name] = (jax.jit(partial(reference, f)), jax.jit(partial(fused, f)))
+    return out
+
+
+@pytest.mark.parametrize("world", list(WORLDS))
+def test_fused_check_agrees_with_the_per_agent_check(checks, world):
+    """The check every agent's nominal gets (one fused pass over the flock) says what the
+    per-agent check says, agent by agent: it decides who skips the solve, so a wrong
+    'pass' would let an unsafe nominal through."""
+    dim, n_obs, predator = WORLDS[world]
+    reference, fused = checks[world]
+    rng = np.random.default_rng(7)
+    passed = failed = 0
+    for spread in (6.0, 12.0, 30.0):  # crowded to sparse: both outcomes occur
+        pos = rng.uniform(-spread, spread, (4, 16, dim))
+        dirs = rng.normal(size=(4, 16, dim))
+        vel = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True) * rng.uniform(0, 2, (4, 16, 1))
+        acc = rng.normal(size=(4, 16, dim)) * rng.choice([0.3, 1.5, 1e6], (4, 16, 1))
+        obs = None
+        if n_obs:
+            circles = [[0, *rng.uniform(-spread, spread, 2), rng.uniform(0.5, 3), 0, 0]]
+            rects = [[1, *rng.uniform(-spread, spread, 2), *rng.uniform(0.5, 3, 2), 1.0]] * 2
+            obs = np.array([circles + rects] * 4)
+        pred = rng.uniform(-spread, spread, (4, 1, dim)) if predator else None
+        state = flock(pos, vel, obs, pred)
+        if predator:
+            state = state.replace(pred_vel=jnp.asarray(rng.normal(size=(4, 1, dim)), jnp.float32))
+        acc = jnp.asarray(acc, jnp.float32)
+        want, got = np.asarray(reference(state, acc)), np.asarray(fused(state, acc))
+        np.testing.assert_array_equal(got, want)
+        passed, failed = passed + want.sum(), failed + (~want).sum()
+    assert passed > 20 and failed > 20
+
+
+def test_filtered_dnc_shares_its_knn():
+    """A DNC behind the filter reads the filter's kNN (one of max(N, K + 1) slots)
+    instead of its own: the DNC's accelerations are the same bits, and the filtered
+    step holds one kNN, not two."""
+    cfg = RunConfig(
+        scenario=ScenarioConfig(name="collision", agents=30),
+        controller="dnc",
+        model="collision-dnn",
+        safety=SafetyConfig(filter="cbf"),
+    )
+    ctrl, params = make_controller(cfg, scenario_of(cfg))
+    state = initial_state(cfg)
+    carry = ctrl.init(params, state)
+    dnc = ctrl.inner
+    assert dnc.knn_slots == 5 < ctrl.filt.neighbors + 1
+
+    @jax.jit
+    def both(params, state):
+        own, _ = dnc.step(params, state, carry[0])
+        shared, _ = dnc.step(params, state, carry[0], idx=knn(state.pos, 13))
+        return own, shared
+
+    own, shared = both(params, state)
+    np.testing.assert_array_equal(np.asarray(shared), np.asarray(own))
+    jaxpr = str(jax.make_jaxpr(ctrl.step)(params, state, carry))
+    assert jaxpr.count("top_k[") == 1
+
+
 # --- config and wiring ----------------------------------------------------------------
 
 
@@ -202,14 +308,6 @@ def test_filtered_run_reports_its_counts():
 
 
 # --- the property test ----------------------------------------------------------------
-
-MODES = ("random", "centroid", "nearest", "junk")
-WORLDS = {
-    "2d": (2, 0, False),
-    "3d": (3, 0, False),
-    "obstacles": (2, 3, False),
-    "predator": (2, 0, True),
-}
 
 
 def _sample(rng, f, dim, n_obs, predator, barrier):

@@ -70,14 +70,22 @@ class DNC:
             shape = (self.members, *shape)
         return (jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.float32))
 
-    def features(self, state: FlockState) -> Array:
-        """Raw (unnormalised) features ``(B, n, F)``."""
-        return encode(state, self.scenario, self.encoding, self.neighbors, self.radius)
+    @property
+    def knn_slots(self) -> int:
+        """kNN slots its features read (0: none, the ``tokens`` encoding); a wrapper that
+        has the flock's kNN passes it to :meth:`step` (``idx``) instead of a second one."""
+        return 0 if self.encoding == "tokens" else self.neighbors
 
-    def step(self, params: dict[str, Any], state: FlockState, carry: tuple) -> tuple[Array, tuple]:
-        # Imported here (at trace time): flax stays unimported for the other controllers.
+    def features(self, state: FlockState, idx: Array | None = None) -> Array:
+        """Raw (unnormalised) features ``(B, n, F)``; ``idx``: see :meth:`step`."""
+        return encode(state, self.scenario, self.encoding, self.neighbors, self.radius, idx)
 
-        feats = self.features(state)
+    def step(
+        self, params: dict[str, Any], state: FlockState, carry: tuple, idx: Array | None = None
+    ) -> tuple[Array, tuple]:
+        """Accelerations ``(B, n, d)`` and the carry; ``idx (B, n, K)``, ``K >=``
+        :attr:`knn_slots`: the flock's kNN if the caller has it (the same slots)."""
+        feats = self.features(state, idx)
         if self.members == 1:
             acc, carry = self._network(params, feats, carry)
         else:

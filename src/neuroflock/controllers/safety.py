@@ -416,42 +416,69 @@ def _dual_qp(a0: Array, G: Array, b: Array, amax: float, iterations: int) -> Arr
     return primal(lam)
 
 
-def filter_accelerations(f: CBFFilter, state: FlockState, acc: Array) -> tuple[Array, Array]:
+def filter_slots(f: CBFFilter, n: int) -> int:
+    """kNN slots the filter reads for ``n`` agents: its ``neighbors`` and one more, which
+    tells whether they held everyone that matters (fewer when the flock is smaller)."""
+    k = min(f.neighbors, n - 1)
+    return k + 1 if k + 1 <= n - 1 else k
+
+
+def _knn_once(pos: Array, k: int) -> Array:
+    """``knn(pos, k)`` ``(B, n, k)`` for several readers taking their own slices.
+
+    Behind a barrier: XLA turns the kNN's sort back into its fast TopK only where one
+    slice of the sort reads it; several slices (the filter's k slots, the one beyond,
+    a DNC's first N) would reach through and leave a full n x n sort (~200 ms at
+    1,000 agents, against 4 ms).
+    """
+    return jax.lax.optimization_barrier(knn(pos, k))
+
+
+def filter_accelerations(
+    f: CBFFilter, state: FlockState, acc: Array, idx: Array | None = None
+) -> tuple[Array, Array]:
     """Filter nominal accelerations ``acc (B, n, d)`` for ``state``.
 
+    ``idx (B, n, K')``: the flock's kNN (:func:`neuroflock.core.neighbors.knn`),
+    nearest first, with ``K' >= safety.neighbors + 1`` (or ``n - 1``) slots, when the
+    caller already has it (a DNC's, computed once for both); otherwise computed here.
     Returns the safe accelerations ``(B, n, d)`` (norm at most amax) and per-flock
     counts ``(B, len(COUNT_KEYS))`` of this control step.
     """
     n = state.agents
     acc = jnp.where(jnp.isfinite(acc), acc, 0.0)
     k = min(f.neighbors, n - 1)
-    extra = k + 1 <= n - 1  # one more slot tells whether the K slots held everyone
-    idx = knn(state.pos, k + 1 if extra else k)
-    npos = gather(state.pos, idx)
-    nvel = gather(state.vel, idx)
-    dist = jnp.sqrt(jnp.sum((state.pos[:, :, None] - npos) ** 2, -1))
-    reach = _reach(jnp.linalg.norm(state.vel, axis=-1), f)  # (B, n)
-    if extra:
-        # The first agent left out must be too far to matter within this step.
-        need = f.dmin + f.margin + reach + f.reach_max
-        uncertified = dist[..., k] <= need
-        npos, nvel, dist = npos[:, :, :k], nvel[:, :, :k], dist[..., :k]
-    else:
-        uncertified = jnp.zeros(state.pos.shape[:2], bool)
-    nmask = dist <= f.sensing_radius
+    slots = filter_slots(f, n)
+    if idx is None:
+        idx = _knn_once(state.pos, slots)
+    elif idx.shape[-1] < slots:
+        raise ValueError(f"the filter needs {slots} kNN slots, got {idx.shape[-1]}")
+    idx = idx[..., :slots]
+    nominal = bound_norm(acc, f.amax)
+    ok, uncertified = _screen(f, state, nominal, idx, k)
 
-    def per_agent(check_only: bool):
-        return jax.vmap(
+    def per_agent(pos: Array, vel: Array, a: Array, nidx: Array) -> tuple[Array, Array]:
+        """The full per-agent solve of the agents ``(B, m, d)`` with slots ``nidx``."""
+        npos, nvel = gather(state.pos, nidx), gather(state.vel, nidx)
+        dist = jnp.sqrt(jnp.sum((pos[:, :, None] - npos) ** 2, -1))
+        solve = jax.vmap(
             jax.vmap(
-                lambda *a: _agent_filter(f, *a, check_only=check_only),
-                in_axes=(0, 0, 0, 0, 0, 0, None, None, None),
-            ),
-            in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0),
+                lambda *xs: _agent_filter(f, *xs), in_axes=(0, 0, 0, 0, 0, 0, None, None, None)
+            )
+        )
+        return solve(
+            pos,
+            vel,
+            a,
+            npos,
+            nvel,
+            dist <= f.sensing_radius,
+            obstacles,
+            state.pred_pos,
+            state.pred_vel,
         )
 
     obstacles = state.obstacles if f.obstacles else jnp.zeros((state.batch, 0, 6))
-    args = (state.pos, state.vel, acc, npos, nvel, nmask, obstacles, state.pred_pos, state.pred_vel)
-    nominal, ok = per_agent(True)(*args)
     # Most agents of a flock that flies well need no change: the exact check of the
     # nominal is all they cost. The few that fail (at most `cap` per flock) are
     # gathered and solved alone; more than that, and every agent is solved (real
@@ -462,8 +489,8 @@ def filter_accelerations(f: CBFFilter, state: FlockState, acc: Array) -> tuple[A
     def few() -> tuple[Array, Array]:
         rows = jax.vmap(lambda o: jnp.nonzero(~o, size=cap, fill_value=0)[0])(ok)  # (B, cap)
         pick = jax.vmap(lambda x, r: x[r])
-        sub = [pick(x, rows) for x in args[:6]] + list(args[6:])
-        solved, sub_flags = per_agent(False)(*sub)
+        sub = [pick(x, rows) for x in (state.pos, state.vel, acc, idx[..., :k])]
+        solved, sub_flags = per_agent(*sub)
         valid = jnp.take_along_axis(~ok, rows, axis=1)[..., None]
         b = jnp.arange(state.batch)[:, None]
         # Fill slots (agent 0 again, or an agent that passed) keep their nominal.
@@ -476,7 +503,11 @@ def filter_accelerations(f: CBFFilter, state: FlockState, acc: Array) -> tuple[A
 
     out, flags = jax.lax.switch(
         branch(jnp.max(jnp.sum(~ok, axis=1))),
-        [lambda: (nominal, zeros), few, lambda: per_agent(False)(*args)],
+        [
+            lambda: (nominal, zeros),
+            few,
+            lambda: per_agent(state.pos, state.vel, acc, idx[..., :k]),
+        ],
     )
     per_flock = jnp.concatenate(
         [
@@ -493,6 +524,261 @@ def _reach(speed: Array, f: CBFFilter) -> Array:
     """Bound on how far an agent's next braking segment reaches from where it is now."""
     s1 = jnp.minimum(speed + f.hold * f.amax, f.vmax)
     return f.hold * s1 + braking_distance(s1, f)
+
+
+# --- the exact check of every agent's nominal, fused --------------------------------
+#
+# The same arithmetic as `_agent_filter(..., check_only=True)`, written on vectors held
+# as tuples of per-axis arrays (`Vec`: d arrays of one shape, agents leading) instead
+# of arrays with a trailing axis of 2 or 3. A sum over that short axis is an XLA
+# reduction, and each becomes its own loop over memory; per axis it is an add, and the
+# whole check (kNN slots gathered, segments, substeps, every constraint) fuses into a
+# handful of loops: at 30 agents the per-kernel overhead was most of the filter's time,
+# at 10,000 the memory traffic of the (B, n, K, d) temporaries.
+
+Vec = tuple[Array, ...]
+"""A vector as its ``d`` components, each an array of the same shape."""
+
+
+def _split(x: Array) -> Vec:
+    return tuple(x[..., a] for a in range(x.shape[-1]))
+
+
+def _vdot(x: Vec, y: Vec) -> Array:
+    out = x[0] * y[0]
+    for a, b in zip(x[1:], y[1:], strict=True):
+        out = out + a * b
+    return out
+
+
+def _vadd(x: Vec, y: Vec) -> Vec:
+    return tuple(a + b for a, b in zip(x, y, strict=True))
+
+
+def _vsub(x: Vec, y: Vec) -> Vec:
+    return tuple(a - b for a, b in zip(x, y, strict=True))
+
+
+def _vscale(x: Vec, s: Array | float) -> Vec:
+    return tuple(a * s for a in x)
+
+
+def _vwhere(c: Array, x: Vec, y: Vec) -> Vec:
+    return tuple(jnp.where(c, a, b) for a, b in zip(x, y, strict=True))
+
+
+# The guards below take safe denominators by `max`, not by `where(cond, x, 1)`: XLA
+# copies a cheap elementwise value such as `sq` into every fusion that reads it, and
+# LLVM may contract `x*x + y*y` to an FMA in one copy and not in another, so a
+# condition at its boundary (a bounded vector's `sq` is at `limit**2` by construction)
+# can read true in one kernel and false in the next. With `where(over, sq, 1)` that
+# once scaled an already bounded acceleration by 1.5; with `max` both readings give
+# the same value to an ulp. Where the condition holds consistently, the values are
+# those of the reference helpers bit for bit (`max(sq, c) == sq` there).
+
+
+def _vunit(x: Vec, fallback: Vec) -> Vec:
+    """:func:`_unit` on components (``fallback`` where ``|x|`` is ~0), without the norm."""
+    sq = _vdot(x, x)
+    norm = jnp.sqrt(jnp.maximum(sq, _TINY))
+    return tuple(jnp.where(sq > _TINY, a / norm, b) for a, b in zip(x, fallback, strict=True))
+
+
+def _vbound(x: Vec, limit: float) -> Vec:
+    """:func:`bound_norm` on components, for vectors whose squared norm is finite
+    (velocities and bounded accelerations: the overflow branch never applies).
+    Below the limit the scale is ``limit / sqrt(limit**2)``, exactly 1."""
+    sq = _vdot(x, x)
+    scale = limit / jnp.sqrt(jnp.maximum(sq, limit * limit))
+    return tuple(a * scale for a in x)
+
+
+def _vsegment(vel: Vec, f: CBFFilter) -> Vec:
+    """:func:`_segment_vec` on components."""
+    sq = _vdot(vel, vel)
+    speed = jnp.sqrt(jnp.maximum(sq, _TINY))
+    scale = braking_distance(speed, f) / speed
+    return tuple(jnp.where(sq > _TINY, a * scale, 0.0) for a in vel)
+
+
+def _vsegment_points(p1: Vec, d1: Vec, p2: Vec, d2: Vec) -> tuple[Vec, Vec]:
+    """:func:`_segment_points` on components (same branches; denominators safe by max)."""
+    r = _vsub(p1, p2)
+    a = _vdot(d1, d1)
+    e = _vdot(d2, d2)
+    f = _vdot(d2, r)
+    c = _vdot(d1, r)
+    b = _vdot(d1, d2)
+    eps = 1e-10
+    a_ok, e_ok = a > eps, e > eps
+    sa = jnp.maximum(a, eps)  # a where a_ok: the values the reference divides by
+    se = jnp.maximum(e, eps)
+    denom = a * e - b * b
+    # Non-parallel: the general formula; the divisor is safe by `max` (see above).
+    # Nearly parallel (either reading of the guard): any s in [0, 1] gives a closest
+    # pair after the clamps below, to within the angle times the length.
+    thresh = eps * a * e + _TINY
+    s_gen = jnp.where(denom > thresh, (b * f - c * e) / jnp.maximum(denom, thresh), 0.0)
+    s_gen = jnp.clip(s_gen, 0.0, 1.0)
+    t_gen = (b * s_gen + f) / se
+    s_gen = jnp.where(t_gen < 0.0, jnp.clip(-c / sa, 0.0, 1.0), s_gen)
+    s_gen = jnp.where(t_gen > 1.0, jnp.clip((b - c) / sa, 0.0, 1.0), s_gen)
+    t_gen = jnp.clip(t_gen, 0.0, 1.0)
+    s = jnp.where(a_ok, jnp.where(e_ok, s_gen, jnp.clip(-c / sa, 0.0, 1.0)), 0.0)
+    t = jnp.where(e_ok, jnp.where(a_ok, t_gen, jnp.clip(f / se, 0.0, 1.0)), 0.0)
+    return _vadd(p1, _vscale(d1, s)), _vadd(p2, _vscale(d2, t))
+
+
+def _vseg_low(e: Vec, p: Vec, d: Vec) -> Array:
+    return _vdot(e, p) + jnp.minimum(_vdot(e, d), 0.0)
+
+
+def _vseg_high(e: Vec, p: Vec, d: Vec) -> Array:
+    return _vdot(e, p) + jnp.maximum(_vdot(e, d), 0.0)
+
+
+def _vobstacle_witness(p: Vec, seg: Vec, obs: Array) -> tuple[Vec, Array]:
+    """:func:`_obstacle_witness` on components: ``p``, ``seg`` ``(B, n, 1)`` each, ``obs
+    (B, 1, M, 6)``; the axis ``e`` and support ``(B, n, M)``."""
+    kind, c = obs[..., 0], (obs[..., 1], obs[..., 2])
+    p1, p2 = obs[..., 3], obs[..., 4]
+    zero = jnp.zeros_like(p1)
+    q_c, _ = _vsegment_points(p, seg, c, (zero, zero))
+    e_c = _vunit(_vsub(q_c, c), (1.0, 0.0))
+    supp_c = _vdot(e_c, c) + p1
+    th = obs[..., 5]
+    u1 = (jnp.cos(th), jnp.sin(th))
+    u2 = (-jnp.sin(th), jnp.cos(th))
+    h1, h2 = _vscale(u1, p1), _vscale(u2, p2)
+    corners = [
+        _vadd(_vadd(c, h1), h2),
+        _vadd(_vsub(c, h1), h2),
+        _vsub(_vsub(c, h1), h2),
+        _vsub(_vadd(c, h1), h2),
+    ]
+    best = None
+    for i, corner in enumerate(corners):
+        edge = _vsub(corners[(i + 1) % 4], corner)
+        qs, qo = _vsegment_points(p, seg, corner, edge)
+        diff = _vsub(qs, qo)
+        d2 = _vdot(diff, diff)
+        if best is None:
+            best = (d2, diff)
+        else:
+            # argmin keeps the first of equal distances: replace only on a strict drop.
+            closer = d2 < best[0]
+            best = (jnp.where(closer, d2, best[0]), _vwhere(closer, diff, best[1]))
+    e_r = _vunit(best[1], u1)
+    supp_r = _vdot(e_r, c) + p1 * jnp.abs(_vdot(e_r, u1)) + p2 * jnp.abs(_vdot(e_r, u2))
+    rect = kind > 0.5
+    return _vwhere(rect, e_r, e_c), jnp.where(rect, supp_r, supp_c)
+
+
+def _screen(
+    f: CBFFilter,
+    state: FlockState,
+    a0: Array,
+    idx: Array,
+    k: int,
+) -> tuple[Array, Array]:
+    """The exact check of every agent's bounded nominal ``a0 (B, n, d)`` at once.
+
+    ``idx (B, n, K')``: the kNN slots, nearest first, ``K' >= k``; the first ``k`` are
+    the agent's constraints and slot ``k`` (when ``K' > k``) is the first agent left
+    out. Returns ``ok (B, n)``, the nominal meets every constraint (what
+    ``_agent_filter(..., check_only=True)`` returns), and ``uncertified (B, n)``, the
+    first agent left out could matter within this step (assumption 2).
+    """
+    D = f.dmin + f.margin
+    B, n, d = state.pos.shape
+    pos, vel = _split(state.pos), _split(state.vel)
+    seg = _vsegment(vel, f)  # (B, n) each: every agent's segment, once
+
+    def nb(x: Array, j: slice) -> Array:
+        return jax.vmap(lambda xb, ib: xb[ib])(x, idx[..., j])  # (B, n) -> (B, n, K)
+
+    p = tuple(x[..., None] for x in pos)  # (B, n, 1): broadcasts against the slots
+    v = tuple(x[..., None] for x in vel)
+    s = tuple(x[..., None] for x in seg)
+    npos = tuple(nb(x, slice(0, k)) for x in pos)
+    nseg = tuple(nb(x, slice(0, k)) for x in seg)
+    rel = _vsub(p, npos)
+    nmask = jnp.sqrt(_vdot(rel, rel)) <= f.sensing_radius
+    if idx.shape[-1] > k:
+        last = _vsub(p, tuple(nb(x, slice(k, k + 1)) for x in pos))
+        need = D + _reach(jnp.sqrt(_vdot(v, v)), f) + f.reach_max
+        uncertified = (jnp.sqrt(_vdot(last, last)) <= need)[..., 0]
+    else:
+        uncertified = jnp.zeros((B, n), bool)
+
+    # The pairs' separating axes and bounds (as in _agent_filter).
+    first = (1.0,) + (0.0,) * (d - 1)
+    qi, qj = _vsegment_points(p, s, npos, nseg)
+    e_pair = _vunit(_vsub(qi, qj), _vunit(rel, first))
+    lo_i = _vseg_low(e_pair, p, s)
+    hi_j = _vseg_high(e_pair, npos, nseg)
+    h_pair = lo_i - hi_j - D
+    rhs_pair = jnp.where(h_pair >= 0, (1.0 - f.gamma) * h_pair, h_pair)
+    bound_pair = (lo_i + hi_j) / 2.0 + D / 2.0 + rhs_pair / 2.0
+    groups = [(e_pair, bound_pair, nmask)]
+    if f.obstacles and state.obstacles.shape[1]:
+        obs = state.obstacles[:, None]  # (B, 1, M, 6)
+        e_obs, supp = _vobstacle_witness(p, s, obs)
+        h_obs = _vseg_low(e_obs, p, s) - supp - D
+        rhs_obs = jnp.where(h_obs >= 0, (1.0 - f.gamma) * h_obs, h_obs)
+        groups.append((e_obs, supp + D + rhs_obs, obs[..., 0] > -0.5))
+
+    # The plant's substeps under the nominal (_substeps, twice bounded as there).
+    acc = _vbound(_split(a0), f.amax)
+    ps, vs = [], tuple(x for x in vel)
+    pp = pos
+    for _ in range(f.eta):
+        vs = _vbound(_vadd(vs, _vscale(acc, f.dt)), f.vmax)
+        pp = _vadd(pp, _vscale(vs, f.dt))
+        ps.append(tuple(x[..., None] for x in pp))
+    seg3 = tuple(x[..., None] for x in _vsegment(vs, f))
+    ok = jnp.ones((B, n), bool)
+    for e, bound, mask in groups:
+        low = _vseg_low(e, ps[-1], seg3)
+        for q in ps[:-1]:
+            low = jnp.minimum(_vdot(e, q), low)
+        hard = jnp.where(mask, low - bound, _BIG)
+        ok = ok & jnp.all(hard >= -_ROUND, axis=-1)
+
+    if f.predator and state.pred_pos.shape[1] > 0:
+        ok = ok & (
+            _vpredator(f, pos, vel, [tuple(x[..., 0] for x in q) for q in ps], vs, state) >= 0.0
+        )
+    return ok, uncertified
+
+
+def _vpredator(f: CBFFilter, p: Vec, v: Vec, ps: list[Vec], v3: Vec, state: FlockState) -> Array:
+    """The predator's constraint value ``(B, n)`` (>= 0 holds) for substeps ``ps`` and
+    final velocity ``v3`` (as ``constraints`` in :func:`_agent_filter`)."""
+    ppos, pvel = _split(state.pred_pos[:, :1]), _split(state.pred_vel[:, :1])  # (B, 1)
+    dp = f.dpred_min + f.margin
+    first = (1.0,) + (0.0,) * (f.dim - 1)
+    rel = _vsub(p, ppos)
+    sq = _vdot(rel, rel)
+    d0 = jnp.where(sq > _TINY, jnp.sqrt(jnp.maximum(sq, _TINY)), 0.0)
+    n0 = _vunit(rel, first)
+    c0 = -_vdot(n0, _vsub(v, pvel))
+    h_pred = d0 - dp - f.pred_headway * jnp.maximum(c0, 0.0)
+    rhs_pred = (1.0 - f.pred_gamma) * h_pred
+    steps = jnp.arange(1, f.eta + 1, dtype=jnp.float32)
+    t_hat = steps * f.dt
+    r_hat = f.dt**2 * f.pred_amax * steps * (steps + 1) / 2.0
+    dists = []
+    for s, q in enumerate(ps):
+        gap = _vsub(q, _vadd(ppos, _vscale(pvel, t_hat[s])))
+        dists.append(jnp.sqrt(_vdot(gap, gap) + _TINY) - r_hat[s])
+    n3 = _vunit(gap, n0)
+    c3 = -_vdot(n3, _vsub(v3, pvel)) + f.hold * f.pred_amax
+    h3 = dists[-1] - dp - f.pred_headway * jnp.maximum(c3, 0.0)
+    low = dists[0]
+    for x in dists[1:]:
+        low = jnp.minimum(low, x)
+    return jnp.minimum(low - dp, h3 - rhs_pred)
 
 
 @dataclass(frozen=True)
@@ -516,8 +802,17 @@ class SafetyFiltered:
 
     def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
         inner_carry, counts = carry
-        acc, inner_carry = self.inner.step(params, state, inner_carry)
-        safe, step_counts = filter_accelerations(self.filt, state, acc)
+        # A controller that reads kNN slots (a DNC: `knn_slots`) takes the filter's:
+        # one kNN of the larger count serves both, since the first N slots of a kNN
+        # of K >= N are the kNN of N (nearest first, ties by index: core/neighbors).
+        own = getattr(self.inner, "knn_slots", 0)
+        if own:
+            idx = _knn_once(state.pos, max(own, filter_slots(self.filt, state.agents)))
+            acc, inner_carry = self.inner.step(params, state, inner_carry, idx=idx)
+        else:
+            idx = None
+            acc, inner_carry = self.inner.step(params, state, inner_carry)
+        safe, step_counts = filter_accelerations(self.filt, state, acc, idx)
         return safe, (inner_carry, counts + step_counts)
 
 

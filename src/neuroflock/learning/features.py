@@ -73,14 +73,17 @@ def feature_names(
     return names
 
 
-def neighbor_slots(pos: Array, neighbors: int) -> Array:
+def neighbor_slots(pos: Array, neighbors: int, idx: Array | None = None) -> Array:
     """Agent indices of every agent's slots ``(B, n, N+1)``: itself first, then neighbours.
 
     ``pos``: ``(B, n, d)``; neighbours are nearest first, equidistant ones by lower index.
+    ``idx (B, n, K)``, ``K >= N``: the flock's kNN when the caller has it already (the
+    safety filter computes one for both); its first N slots are ``knn(pos, N)``.
     """
     b, n, _ = pos.shape
     own = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :, None], (b, n, 1))
-    return jnp.concatenate([own, knn(pos, neighbors).astype(jnp.int32)], axis=-1)
+    near = knn(pos, neighbors) if idx is None else idx[..., :neighbors]
+    return jnp.concatenate([own, near.astype(jnp.int32)], axis=-1)
 
 
 def encode(
@@ -89,6 +92,7 @@ def encode(
     encoding: str = "relative",
     neighbors: int = DEFAULT_NEIGHBORS,
     radius: float = _tokens.DEFAULT_RADIUS,
+    idx: Array | None = None,
 ) -> Array:
     """Feature vectors of every agent of every flock.
 
@@ -100,6 +104,8 @@ def encode(
       encoding: ``absolute``, ``relative`` or ``tokens``.
       neighbors: N, the neighbourhood size (``1 <= N <= n - 1``); ``tokens``: the cap K.
       radius: the sensing radius of ``tokens`` (unused by the slot encodings).
+      idx: ``(B, n, K)`` kNN indices with ``K >= N`` (:func:`neighbor_slots`), or None
+        to compute them; unused by ``tokens``.
     Returns:
       ``(B, n, F)`` with F = :func:`feature_size`, in the dtype of ``state.pos``.
     """
@@ -111,7 +117,7 @@ def encode(
     b, n, d = pos.shape
     if d != scenario.dim:
         raise ValueError(f"state has dimension {d}, scenario {scenario.name!r} has {scenario.dim}")
-    slots = neighbor_slots(pos, neighbors)  # (B, n, S)
+    slots = neighbor_slots(pos, neighbors, idx)  # (B, n, S)
     # (B, n, 1, d): every agent's own position, or the origin for the paper's encoding
     origin = pos[:, :, None, :] if encoding == "relative" else jnp.zeros((b, n, 1, d), pos.dtype)
     blocks = [gather(pos, slots) - origin, gather(vel, slots)]
