@@ -24,6 +24,7 @@ from neuroflock.controllers.safety import (
     _agent_filter,
     _dual_qp,
     _screen,
+    _vsolve,
     barrier_values,
     braking_acc,
     braking_distance,
@@ -232,6 +233,53 @@ def test_fused_check_agrees_with_the_per_agent_check(checks, world):
         np.testing.assert_array_equal(got, want)
         passed, failed = passed + want.sum(), failed + (~want).sum()
     assert passed > 20 and failed > 20
+
+
+@pytest.mark.slow  # 20 s a world, mostly compiling the per-agent reference solve
+@pytest.mark.parametrize("world", ["3d", "obstacles"])
+def test_fused_solve_is_safe_and_agrees_with_the_per_agent_solve(world):
+    """The solve of the agents whose nominal fails (on components, every agent at once)
+    returns accelerations that pass the per-agent exact check, and mostly the same as
+    the per-agent solve: the dual QP stops after 30 iterations, where round-off can
+    tip it (or the check at its tolerance) to another candidate (docs/safety.md)."""
+    dim, n_obs, predator = WORLDS[world]
+    f = make_filter(dim, n_obs > 0, predator)
+    k = 8
+
+    def reference(state, acc):
+        idx = knn(state.pos, k)
+        npos, nvel = gather(state.pos, idx), gather(state.vel, idx)
+        nmask = jnp.sqrt(jnp.sum((state.pos[:, :, None] - npos) ** 2, -1)) <= f.sensing_radius
+        args = (state.obstacles, state.pred_pos, state.pred_vel)
+        per = jax.vmap(jax.vmap(partial(_agent_filter, f), in_axes=(0,) * 6 + (None,) * 3))
+        want, _ = per(state.pos, state.vel, acc, npos, nvel, nmask, *args)
+        rows = jnp.broadcast_to(jnp.arange(state.agents), state.pos.shape[:2])
+        got, _ = _vsolve(f, state, rows, idx, acc)
+        check = jax.vmap(
+            jax.vmap(partial(_agent_filter, f, check_only=True), in_axes=(0,) * 6 + (None,) * 3)
+        )
+        return want, got, check(state.pos, state.vel, got, npos, nvel, nmask, *args)[1]
+
+    reference = jax.jit(reference)
+    rng = np.random.default_rng(11)
+    close = total = 0
+    for spread in (6.0, 12.0):
+        pos = rng.uniform(-spread, spread, (4, 16, dim))
+        dirs = rng.normal(size=(4, 16, dim))
+        vel = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True) * rng.uniform(0, 2, (4, 16, 1))
+        acc = rng.normal(size=(4, 16, dim)) * rng.choice([0.3, 1.5, 1e6], (4, 16, 1))
+        obs = None
+        if n_obs:
+            circles = [[0, *rng.uniform(-spread, spread, 2), rng.uniform(0.5, 3), 0, 0]]
+            rects = [[1, *rng.uniform(-spread, spread, 2), *rng.uniform(0.5, 3, 2), 1.0]] * 2
+            obs = np.array([circles + rects] * 4)
+        want, got, safe = (
+            np.asarray(x) for x in reference(flock(pos, vel, obs), jnp.asarray(acc, jnp.float32))
+        )
+        assert safe.all()
+        close += (np.abs(want - got).max(-1) < 1e-3).sum()
+        total += safe.size
+    assert close >= 0.9 * total
 
 
 def test_filtered_dnc_shares_its_knn():

@@ -32,10 +32,15 @@ candidates (the nominal, the QP's answer, points on the way from it to braking, 
 braking itself; fleeing from the predator when there is one) are evaluated with the
 true nonlinear constraints through the plant, and the closest candidate that
 satisfies them all wins. So the guarantee never rests on the solver's accuracy.
+
+Every agent's nominal is checked first in one fused pass (:func:`_screen`); only the
+agents whose nominal fails are solved (:func:`_vsolve`). Both hold vectors as tuples
+of per-axis arrays, so that XLA fuses them into a few loops (docs/safety.md, Speed).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.neighbors import knn
 from neuroflock.core.state import Array, FlockState, bound_norm
 
 COUNT_KEYS: tuple[str, ...] = (
@@ -258,6 +263,10 @@ def _agent_filter(
 ) -> tuple[Array, Array]:
     """One agent's filtered acceleration ``(d,)`` and its flags ``(4,)``.
 
+    The per-agent statement of the filter, vmapped over agents: the reference that
+    :func:`_screen` and :func:`_vsolve` (the same arithmetic on per-axis arrays, what
+    :func:`filter_accelerations` runs) are tested against.
+
     Args:
       p, v, a_nom: the agent's position, velocity and nominal acceleration ``(d,)``.
       npos, nvel, nmask: its sensed neighbours ``(K, d)``, ``(K, d)``, ``(K,)``.
@@ -457,58 +466,27 @@ def filter_accelerations(
     nominal = bound_norm(acc, f.amax)
     ok, uncertified = _screen(f, state, nominal, idx, k)
 
-    def per_agent(pos: Array, vel: Array, a: Array, nidx: Array) -> tuple[Array, Array]:
-        """The full per-agent solve of the agents ``(B, m, d)`` with slots ``nidx``."""
-        npos, nvel = gather(state.pos, nidx), gather(state.vel, nidx)
-        dist = jnp.sqrt(jnp.sum((pos[:, :, None] - npos) ** 2, -1))
-        solve = jax.vmap(
-            jax.vmap(
-                lambda *xs: _agent_filter(f, *xs), in_axes=(0, 0, 0, 0, 0, 0, None, None, None)
-            )
-        )
-        return solve(
-            pos,
-            vel,
-            a,
-            npos,
-            nvel,
-            dist <= f.sensing_radius,
-            obstacles,
-            state.pred_pos,
-            state.pred_vel,
-        )
-
-    obstacles = state.obstacles if f.obstacles else jnp.zeros((state.batch, 0, 6))
     # Most agents of a flock that flies well need no change: the exact check of the
-    # nominal is all they cost. The few that fail (at most `cap` per flock) are
-    # gathered and solved alone; more than that, and every agent is solved (real
-    # branches: this runs outside vmap).
+    # nominal is all they cost. Those that fail are gathered, `cap` per flock at a
+    # time, and solved; a while loop, so the solver is one copy in the program: XLA's
+    # CPU runtime pays per call for every kernel of the program, run or not (two
+    # copies, one per branch of a switch, cost 50 us a step at 30 agents).
     cap = min(n, max(32, n // 32))
+    b = jnp.arange(state.batch)[:, None]
+    pick = jax.vmap(lambda x, r: x[r])
+
+    def solve_some(carry: tuple[Array, Array, Array]) -> tuple[Array, Array, Array]:
+        out, flags, todo = carry
+        # Rows past the failing agents hold n: read as agent n - 1, their writes dropped.
+        rows = jax.vmap(lambda t: jnp.nonzero(t, size=cap, fill_value=n)[0])(todo)
+        at = jnp.minimum(rows, n - 1)
+        solved, sub_flags = _vsolve(f, state, at, pick(idx[..., :k], at), pick(acc, at))
+        out = out.at[b, rows].set(solved, mode="drop")
+        flags = flags.at[b, rows].set(sub_flags, mode="drop")
+        return out, flags, todo.at[b, rows].set(False, mode="drop")
+
     zeros = jnp.zeros((*acc.shape[:2], 4), jnp.float32)
-
-    def few() -> tuple[Array, Array]:
-        rows = jax.vmap(lambda o: jnp.nonzero(~o, size=cap, fill_value=0)[0])(ok)  # (B, cap)
-        pick = jax.vmap(lambda x, r: x[r])
-        sub = [pick(x, rows) for x in (state.pos, state.vel, acc, idx[..., :k])]
-        solved, sub_flags = per_agent(*sub)
-        valid = jnp.take_along_axis(~ok, rows, axis=1)[..., None]
-        b = jnp.arange(state.batch)[:, None]
-        # Fill slots (agent 0 again, or an agent that passed) keep their nominal.
-        out = nominal.at[b, rows].set(jnp.where(valid, solved, nominal[b, rows]))
-        flags = zeros.at[b, rows].set(jnp.where(valid, sub_flags, 0.0))
-        return out, flags
-
-    def branch(count: Array) -> int:
-        return jnp.where(count == 0, 0, jnp.where(count <= cap, 1, 2))
-
-    out, flags = jax.lax.switch(
-        branch(jnp.max(jnp.sum(~ok, axis=1))),
-        [
-            lambda: (nominal, zeros),
-            few,
-            lambda: per_agent(state.pos, state.vel, acc, idx[..., :k]),
-        ],
-    )
+    out, flags, _ = jax.lax.while_loop(lambda c: jnp.any(c[2]), solve_some, (nominal, zeros, ~ok))
     per_flock = jnp.concatenate(
         [
             jnp.full((state.batch, 1), n, jnp.float32),
@@ -587,9 +565,13 @@ def _vunit(x: Vec, fallback: Vec) -> Vec:
 def _vbound(x: Vec, limit: float) -> Vec:
     """:func:`bound_norm` on components, for vectors whose squared norm is finite
     (velocities and bounded accelerations: the overflow branch never applies).
-    Below the limit the scale is ``limit / sqrt(limit**2)``, exactly 1."""
+
+    The same values and derivatives (the identity unless over the limit: the QP's
+    linearisation at a bounded nominal, which sits on the limit, depends on it); a
+    kernel that reads ``over`` differently from another still gets a scale within
+    an ulp of 1 there, since ``limit / sqrt(max(sq, limit**2))`` is 1 below it."""
     sq = _vdot(x, x)
-    scale = limit / jnp.sqrt(jnp.maximum(sq, limit * limit))
+    scale = jnp.where(sq > limit * limit, limit / jnp.sqrt(jnp.maximum(sq, limit * limit)), 1.0)
     return tuple(a * scale for a in x)
 
 
@@ -674,6 +656,84 @@ def _vobstacle_witness(p: Vec, seg: Vec, obs: Array) -> tuple[Vec, Array]:
     return _vwhere(rect, e_r, e_c), jnp.where(rect, supp_r, supp_c)
 
 
+def _local(
+    f: CBFFilter, state: FlockState, p: Vec, v: Vec, s: Vec, npos: Vec, nseg: Vec
+) -> Callable[[Vec], tuple[Array, Array]]:
+    """The constraints of agents ``p``, ``v``, ``s`` (position, velocity, segment; ``(B,
+    m)`` each) with neighbours ``npos``, ``nseg`` (``(B, m, K)``), as in _agent_filter.
+
+    Returns ``values(a)``: for accelerations ``a`` of shape ``(B, m)`` or ``(B, m, C)``
+    (C candidates each), the hard constraint values ``(..., K + M)`` (>= 0 holds;
+    ``_BIG`` where a slot holds nothing) and the predator's ``(...)`` (``_BIG``
+    without one).
+    """
+    D = f.dmin + f.margin
+    d = f.dim
+    first = (1.0,) + (0.0,) * (d - 1)
+    pe, se = (tuple(x[..., None] for x in y) for y in (p, s))  # against the slots
+    rel = _vsub(pe, npos)
+    nmask = jnp.sqrt(_vdot(rel, rel)) <= f.sensing_radius
+    qi, qj = _vsegment_points(pe, se, npos, nseg)
+    e_pair = _vunit(_vsub(qi, qj), _vunit(rel, first))
+    lo_i = _vseg_low(e_pair, pe, se)
+    hi_j = _vseg_high(e_pair, npos, nseg)
+    h_pair = lo_i - hi_j - D
+    rhs_pair = jnp.where(h_pair >= 0, (1.0 - f.gamma) * h_pair, h_pair)
+    groups = [(e_pair, (lo_i + hi_j) / 2.0 + D / 2.0 + rhs_pair / 2.0, nmask)]
+    if f.obstacles and state.obstacles.shape[1]:
+        obs = state.obstacles[:, None]  # (B, 1, M, 6)
+        e_obs, supp = _vobstacle_witness(pe, se, obs)
+        h_obs = _vseg_low(e_obs, pe, se) - supp - D
+        rhs_obs = jnp.where(h_obs >= 0, (1.0 - f.gamma) * h_obs, h_obs)
+        groups.append((e_obs, supp + D + rhs_obs, obs[..., 0] > -0.5))
+    has_pred = f.predator and state.pred_pos.shape[1] > 0
+
+    def values(a: Vec) -> tuple[Array, Array]:
+        extra = a[0].ndim - p[0].ndim  # 1 with a candidate axis
+
+        def lift(x: Array) -> Array:  # (B, m, ...) -> (B, m, [1,] ...)
+            return x.reshape(x.shape[:2] + (1,) * extra + x.shape[2:])
+
+        # The plant's substeps (_substeps: the acceleration bounded once more there).
+        acc = _vbound(a, f.amax)
+        vs, pp, ps = tuple(lift(x) for x in v), tuple(lift(x) for x in p), []
+        for _ in range(f.eta):
+            vs = _vbound(_vadd(vs, _vscale(acc, f.dt)), f.vmax)
+            pp = _vadd(pp, _vscale(vs, f.dt))
+            ps.append(pp)
+        seg3 = tuple(x[..., None] for x in _vsegment(vs, f))
+        hard = []
+        for e, bound, mask in groups:
+            e = tuple(lift(x) for x in e)
+            low = _vseg_low(e, tuple(x[..., None] for x in ps[-1]), seg3)
+            for q in ps[:-1]:
+                low = jnp.minimum(_vdot(e, tuple(x[..., None] for x in q)), low)
+            hard.append(jnp.where(lift(mask), low - lift(bound), _BIG))
+        hard = jnp.concatenate(hard, -1) if len(hard) > 1 else hard[0]
+        if not has_pred:
+            return hard, jnp.full(hard.shape[:-1], _BIG, hard.dtype)
+        lp = tuple(lift(x) for x in p)
+        return hard, _vpredator(f, lp, tuple(lift(x) for x in v), ps, vs, state, 2 + extra)
+
+    return values
+
+
+def _neighbourhood(
+    f: CBFFilter, state: FlockState, seg: Vec, rows: Array | None, nidx: Array
+) -> tuple[Vec, Vec, Vec, Vec, Vec]:
+    """``p, v, s`` of agents ``rows (B, m)`` (all when None) and ``npos, nseg`` of their
+    slots ``nidx (B, m, K)``, on components."""
+    pos, vel = _split(state.pos), _split(state.vel)
+    take = jax.vmap(lambda x, r: x[r])
+    if rows is None:
+        p, v, s = pos, vel, seg
+    else:
+        p, v, s = (tuple(take(x, rows) for x in y) for y in (pos, vel, seg))
+    npos = tuple(take(x, nidx) for x in pos)
+    nseg = tuple(take(x, nidx) for x in seg)
+    return p, v, s, npos, nseg
+
+
 def _screen(
     f: CBFFilter,
     state: FlockState,
@@ -689,73 +749,135 @@ def _screen(
     ``_agent_filter(..., check_only=True)`` returns), and ``uncertified (B, n)``, the
     first agent left out could matter within this step (assumption 2).
     """
-    D = f.dmin + f.margin
-    B, n, d = state.pos.shape
-    pos, vel = _split(state.pos), _split(state.vel)
-    seg = _vsegment(vel, f)  # (B, n) each: every agent's segment, once
-
-    def nb(x: Array, j: slice) -> Array:
-        return jax.vmap(lambda xb, ib: xb[ib])(x, idx[..., j])  # (B, n) -> (B, n, K)
-
-    p = tuple(x[..., None] for x in pos)  # (B, n, 1): broadcasts against the slots
-    v = tuple(x[..., None] for x in vel)
-    s = tuple(x[..., None] for x in seg)
-    npos = tuple(nb(x, slice(0, k)) for x in pos)
-    nseg = tuple(nb(x, slice(0, k)) for x in seg)
-    rel = _vsub(p, npos)
-    nmask = jnp.sqrt(_vdot(rel, rel)) <= f.sensing_radius
+    seg = _vsegment(_split(state.vel), f)  # every agent's segment, once
+    p, v, s, npos, nseg = _neighbourhood(f, state, seg, None, idx[..., :k])
     if idx.shape[-1] > k:
-        last = _vsub(p, tuple(nb(x, slice(k, k + 1)) for x in pos))
-        need = D + _reach(jnp.sqrt(_vdot(v, v)), f) + f.reach_max
-        uncertified = (jnp.sqrt(_vdot(last, last)) <= need)[..., 0]
+        take = jax.vmap(lambda x, r: x[r])
+        last = _vsub(p, tuple(take(x, idx[..., k]) for x in p))
+        need = f.dmin + f.margin + _reach(jnp.sqrt(_vdot(v, v)), f) + f.reach_max
+        uncertified = jnp.sqrt(_vdot(last, last)) <= need
     else:
-        uncertified = jnp.zeros((B, n), bool)
+        uncertified = jnp.zeros(state.pos.shape[:2], bool)
+    hard, pred = _local(f, state, p, v, s, npos, nseg)(_split(a0))
+    return jnp.all(hard >= -_ROUND, axis=-1) & (pred >= 0.0), uncertified
 
-    # The pairs' separating axes and bounds (as in _agent_filter).
-    first = (1.0,) + (0.0,) * (d - 1)
-    qi, qj = _vsegment_points(p, s, npos, nseg)
-    e_pair = _vunit(_vsub(qi, qj), _vunit(rel, first))
-    lo_i = _vseg_low(e_pair, p, s)
-    hi_j = _vseg_high(e_pair, npos, nseg)
-    h_pair = lo_i - hi_j - D
-    rhs_pair = jnp.where(h_pair >= 0, (1.0 - f.gamma) * h_pair, h_pair)
-    bound_pair = (lo_i + hi_j) / 2.0 + D / 2.0 + rhs_pair / 2.0
-    groups = [(e_pair, bound_pair, nmask)]
-    if f.obstacles and state.obstacles.shape[1]:
-        obs = state.obstacles[:, None]  # (B, 1, M, 6)
-        e_obs, supp = _vobstacle_witness(p, s, obs)
-        h_obs = _vseg_low(e_obs, p, s) - supp - D
-        rhs_obs = jnp.where(h_obs >= 0, (1.0 - f.gamma) * h_obs, h_obs)
-        groups.append((e_obs, supp + D + rhs_obs, obs[..., 0] > -0.5))
 
-    # The plant's substeps under the nominal (_substeps, twice bounded as there).
-    acc = _vbound(_split(a0), f.amax)
-    ps, vs = [], tuple(x for x in vel)
-    pp = pos
-    for _ in range(f.eta):
-        vs = _vbound(_vadd(vs, _vscale(acc, f.dt)), f.vmax)
-        pp = _vadd(pp, _vscale(vs, f.dt))
-        ps.append(tuple(x[..., None] for x in pp))
-    seg3 = tuple(x[..., None] for x in _vsegment(vs, f))
-    ok = jnp.ones((B, n), bool)
-    for e, bound, mask in groups:
-        low = _vseg_low(e, ps[-1], seg3)
-        for q in ps[:-1]:
-            low = jnp.minimum(_vdot(e, q), low)
-        hard = jnp.where(mask, low - bound, _BIG)
-        ok = ok & jnp.all(hard >= -_ROUND, axis=-1)
+def _vsolve(
+    f: CBFFilter, state: FlockState, rows: Array, nidx: Array, a_nom: Array
+) -> tuple[Array, Array]:
+    """The filtered accelerations ``(B, m, d)`` and flags ``(B, m, 4)`` of agents ``rows
+    (B, m)`` with slots ``nidx (B, m, K)`` and nominals ``a_nom (B, m, d)``: what
+    :func:`_agent_filter` computes, on components (one fused pass per stage).
 
+    Linearise at the bounded nominal, solve the QP (:func:`_vdual_qp`), then check the
+    candidates exactly and keep the closest that meets every hard constraint (then
+    the predator's); braking is the last resort. Flags as in :func:`_agent_filter`.
+    """
+    seg = _vsegment(_split(state.vel), f)
+    p, v, s, npos, nseg = _neighbourhood(f, state, seg, rows, nidx)
+    values = _local(f, state, p, v, s, npos, nseg)
+
+    def g_all(a: Vec) -> Array:
+        hard, pred = values(a)
+        return jnp.concatenate([hard, pred[..., None]], -1)
+
+    a0 = _split(bound_norm(a_nom, f.amax))
+    g0 = g_all(a0)
+    # Each agent's values depend on its own acceleration only: one forward pass per
+    # axis gives every agent's Jacobian (jacfwd in _agent_filter).
+    jac = []
+    for c in range(f.dim):
+        tangent = tuple(jnp.ones_like(x) if i == c else jnp.zeros_like(x) for i, x in enumerate(a0))
+        jac.append(jax.jvp(g_all, (a0,), (tangent,))[1])
+    active = g0 < _BIG / 2
+    G = tuple(jnp.where(active, -j, 0.0) for j in jac)
+    lin = jac[0] * a0[0][..., None]
+    for j, x in zip(jac[1:], a0[1:], strict=True):
+        lin = lin + j * x[..., None]
+    b = jnp.where(active, g0 - lin - 1e-3, _BIG)
+    a_qp = _vdual_qp(a0, G, b, f.amax, f.iterations)
+
+    brake = tuple(-x for x in _vbound(tuple(x / f.hold for x in v), f.amax))
+    cands = [a0, a_qp]
+    cands += [_vadd(brake, _vscale(_vsub(a_qp, brake), t)) for t in (0.75, 0.5, 0.25)]
+    cands.append(brake)
     if f.predator and state.pred_pos.shape[1] > 0:
-        ok = ok & (
-            _vpredator(f, pos, vel, [tuple(x[..., 0] for x in q) for q in ps], vs, state) >= 0.0
-        )
-    return ok, uncertified
+        # Out of the predator's way: away from it, and sideways off its line of travel.
+        first = (1.0,) + (0.0,) * (f.dim - 1)
+        pp, pv = _split(state.pred_pos[:, :1]), _split(state.pred_vel[:, :1])
+        rel = _vsub(p, pp)
+        n0 = _vunit(rel, first)
+        u_p = _vunit(tuple(jnp.broadcast_to(x, rel[0].shape) for x in pv), n0)
+        side = _vunit(_vsub(rel, _vscale(u_p, _vdot(rel, u_p))), n0)
+        lateral = _vunit(_vadd(side, n0), n0)
+        cands += [_vscale(n0, f.amax), _vscale(side, f.amax), _vscale(lateral, f.amax)]
+    C = tuple(jnp.stack([c[i] for c in cands], -1) for i in range(f.dim))  # (B, m, NC)
+    hard, pred = values(C)
+    hard_ok = jnp.all(hard >= -_ROUND, axis=-1)
+    pred_ok = pred >= 0.0
+    diff = _vsub(C, tuple(x[..., None] for x in a0))
+    dist2 = _vdot(diff, diff)
+    # Every hard constraint first, then the predator's, then closeness; braking
+    # (index 5) is the last resort that keeps the hard ones.
+    score = dist2 + jnp.where(hard_ok, 0.0, 1e8) + jnp.where(pred_ok, 0.0, 1e4)
+    score = score.at[..., 5].set(jnp.where(hard_ok[..., 5], score[..., 5], 1e8 - 1.0))
+    kbest = jnp.argmin(score, axis=-1)[..., None]
+
+    def pick(x: Array) -> Array:
+        return jnp.take_along_axis(x, kbest, axis=-1)[..., 0]
+
+    acc = jnp.stack([pick(x) for x in C], -1)
+    delta = jnp.sqrt(pick(dist2))
+    infeasible = ~(pick(hard_ok) & pick(pred_ok))
+    modified = delta > 1e-6 * f.amax
+    flags = jnp.stack(
+        [
+            modified.astype(jnp.float32),
+            delta,
+            ((kbest[..., 0] == 5) & modified).astype(jnp.float32),
+            infeasible.astype(jnp.float32),
+        ],
+        -1,
+    )
+    return acc, flags
 
 
-def _vpredator(f: CBFFilter, p: Vec, v: Vec, ps: list[Vec], v3: Vec, state: FlockState) -> Array:
+def _vdual_qp(a0: Vec, G: Vec, b: Array, amax: float, iterations: int) -> Vec:
+    """:func:`_dual_qp` on components: ``a0`` ``(B, m)`` each, rows ``G`` ``(B, m, L)``
+    each, ``b (B, m, L)``; the same iteration, every agent at once."""
+    sq = _vdot(G, G)
+    ok = sq > 1e-18  # |G_i| > 1e-9
+    norm = jnp.sqrt(jnp.maximum(sq, 1e-18))
+    G = tuple(jnp.where(ok, x / norm, 0.0) for x in G)
+    b = jnp.where(ok, b / norm, jnp.abs(b))
+    gram = _vdot(tuple(x[..., :, None] for x in G), tuple(x[..., None, :] for x in G))
+    step = 1.0 / (jnp.max(jnp.sum(jnp.abs(gram), -1), -1) + 1e-9)  # (B, m): Gershgorin
+
+    def primal(lam: Array) -> Vec:
+        return _vbound(tuple(a - jnp.sum(g * lam, -1) for a, g in zip(a0, G, strict=True)), amax)
+
+    def body(i: int, carry: tuple[Array, Array]) -> tuple[Array, Array]:
+        lam, y = carry
+        u = primal(y)
+        grad = _vdot(G, tuple(x[..., None] for x in u)) - b
+        new = jnp.maximum(y + step[..., None] * grad, 0.0)
+        y = new + (i / (i + 3.0)) * (new - lam)
+        return new, y
+
+    lam0 = jnp.zeros_like(b)
+    lam, _ = jax.lax.fori_loop(0, iterations, body, (lam0, lam0))
+    return primal(lam)
+
+
+def _vpredator(
+    f: CBFFilter, p: Vec, v: Vec, ps: list[Vec], v3: Vec, state: FlockState, ndim: int
+) -> Array:
     """The predator's constraint value ``(B, n)`` (>= 0 holds) for substeps ``ps`` and
     final velocity ``v3`` (as ``constraints`` in :func:`_agent_filter`)."""
-    ppos, pvel = _split(state.pred_pos[:, :1]), _split(state.pred_vel[:, :1])  # (B, 1)
+    # The predator (B, 1, ...): broadcast against the agents' (B, m[, C]).
+    shape = (state.batch,) + (1,) * (ndim - 1)
+    ppos = tuple(x.reshape(shape) for x in _split(state.pred_pos[:, 0]))
+    pvel = tuple(x.reshape(shape) for x in _split(state.pred_vel[:, 0]))
     dp = f.dpred_min + f.margin
     first = (1.0,) + (0.0,) * (f.dim - 1)
     rel = _vsub(p, ppos)
