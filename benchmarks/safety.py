@@ -9,10 +9,10 @@ waited for) of the shipped DNC alone and of the same DNC wrapped in the CBF filt
 (``safety.filter = "cbf"``), in two states: ``formed``, the flock after 100 control
 steps of the DNC from its initial state (the typical step: every nominal passes the
 exact check, which is then all the filter runs), and ``initial``, the sampled initial
-state (some agents need the full per-agent solve, so every agent runs it: the worst
-case). Then the filter's own share and, for the filtered DNC, steps per second. The issue's goals:
-the filter adds at most the DNC's own step time at 30 agents, and a filtered flock of
-10,000 agents runs at least 20 steps/s. ``--threads N`` pins XLA to N threads (set
+state (some agents fail the check and are solved). Then the filter's own share and,
+for the filtered DNC, steps per second. The issue's goals: the filter adds at most
+the DNC's own step time at 30 agents, and a filtered flock of 10,000 agents runs at
+least 20 steps/s. ``--threads N`` pins XLA to N threads (set
 before JAX starts: the script re-executes itself with XLA_FLAGS).
 """
 

@@ -9,8 +9,11 @@ start, an LSTM's (h, c), or ``()``):
 - ``step(params, state, carry) -> (acc, carry)`` with ``acc`` shaped ``(B, n, d)``.
 
 The closed-loop runner bounds ``acc`` by ``amax`` before the plant sees it, so a
-controller cannot exceed the plant's limits. Controllers are built by name from a
-:class:`~neuroflock.core.config.RunConfig` through :func:`make_controller`.
+controller cannot exceed the plant's limits. Optionally, a controller whose step reads
+the flock's kNN declares ``knn_slots`` (how many) and takes it as
+``step(..., idx=(B, n, K))``: the safety filter then computes one kNN for both.
+Controllers are built by name from a :class:`~neuroflock.core.config.RunConfig`
+through :func:`make_controller`.
 """
 
 from __future__ import annotations
