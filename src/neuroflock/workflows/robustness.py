@@ -24,6 +24,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from neuroflock.api import check_config, simulate
 from neuroflock.core.config import RunConfig, run_identity, validate
 from neuroflock.core.errors import ConfigError
@@ -192,9 +194,15 @@ def robustness_figure(rows: Sequence[dict[str, Any]], kind: str, path: str | Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(3.0 * len(PANELS), 3.0), dpi=100)
+    def has(key: str) -> bool:
+        keys = ("oc_rate", "pc_rate") if key == "hazard_rate" else (key,)
+        return any(r.get(k) is not None for r in rows for k in keys)
+
+    panels = [p for p in PANELS if has(p[0])]  # no OC / PC panel without a hazard
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.0 * len(panels), 3.0), dpi=100)
+    axes = np.atleast_1d(axes)
     labels = list(dict.fromkeys(r["controller"] for r in rows))
-    for ax, (key, title) in zip(axes, PANELS, strict=True):
+    for ax, (key, title) in zip(axes, panels, strict=True):
         for label in labels:
             pts = []
             for r in rows:
