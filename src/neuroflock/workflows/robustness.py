@@ -199,7 +199,7 @@ def robustness_figure(rows: Sequence[dict[str, Any]], kind: str, path: str | Pat
         return any(r.get(k) is not None for r in rows for k in keys)
 
     panels = [p for p in PANELS if has(p[0])]  # no OC / PC panel without a hazard
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.0 * len(panels), 3.0), dpi=100)
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.0 * len(panels), 3.0), dpi=70)
     axes = np.atleast_1d(axes)
     labels = list(dict.fromkeys(r["controller"] for r in rows))
     for ax, (key, title) in zip(axes, panels, strict=True):
