@@ -1135,16 +1135,16 @@ def _data_size(data: dict) -> int:
 
 
 def test_player_data_stays_within_its_budget(tmp_path):
-    """At the quick profile's sizes 30 controllers (the quick page plays 28: 6
-    evaluations and the chain check) fit the budget with 3 runs each; a smaller budget
-    keeps fewer runs, then fewer frames, and the data still decode."""
+    """At the quick profile's sizes 20 controllers fit the budget with 3 runs each (the
+    quick page plays about 40 with its filtered Table III rows: 2 runs each); a smaller
+    budget keeps fewer runs, then fewer frames, and the data still decode."""
     from neuroflock.workflows.player import PLAYER_BYTES, decode_series, player_data
 
     labels = ["cmpc", "dmpc", "reynolds", "dnc-a", "dnc-b"]
     _quick_sized(tmp_path, labels)
     full = player_data({"basic": tmp_path}, {"basic": labels})
     assert full["runs"] == 3 and full["max_frames"] == 400
-    assert 6 * _data_size(full) <= PLAYER_BYTES
+    assert 4 * _data_size(full) <= PLAYER_BYTES
     fewer = player_data({"basic": tmp_path}, {"basic": labels}, budget=_data_size(full) // 2)
     assert fewer["runs"] == 1 and fewer["max_frames"] == 400
     assert _data_size(fewer) <= _data_size(full) // 2
