@@ -82,7 +82,8 @@ QUANTUM = 0.01
 """Quantisation step of positions, in length units (agents are about 2 apart)."""
 PLAYER_BYTES = 1_200_000
 """Budget of the player's embedded data (compact JSON), bytes: with the rest of the quick
-profile's page (1.3 MB, its figures) and the robustness curves the page stays under 3 MB (docs/results.md)."""
+profile's page (its figures and the robustness curves, 1.5 MB) the page stays under
+3 MB (docs/results.md)."""
 _LEVELS = 65535  # largest 16-bit code
 
 
