@@ -358,15 +358,16 @@ def test_quick_chain_check_model_flocks(tmp_path):
 
 
 def test_table_iii_evaluations_get_a_filtered_row_per_controller():
-    quick = PROFILES["quick"]
-    assert set(quick.filtered_evaluations) == {"obstacles", "predator", "obstacles_m10"}
+    paper, quick = PROFILES["paper"], PROFILES["quick"]
+    assert set(paper.filtered_evaluations) == {"obstacles", "predator", "obstacles_m10"}
+    assert set(quick.filtered_evaluations) <= set(paper.filtered_evaluations)
     models = [Path("m/obstacles-dnn-s0"), Path("m/obstacles-dnn-s1")]
-    specs = rep.eval_specs(quick, "obstacles", models)
+    specs = rep.eval_specs(paper, "obstacles", models)
     base = ["cmpc", "dmpc", "reynolds", "dnc:m/obstacles-dnn-s0", "dnc:m/obstacles-dnn-s1"]
     assert specs[: len(base)] == base
     filtered = [s for s in specs if s.endswith("@cbf")]
     assert filtered == [f"{s}@cbf" for s in base]  # ensembles are not filtered
-    assert not any("@" in s for s in rep.eval_specs(quick, "basic", models))
+    assert not any("@" in s for s in rep.eval_specs(paper, "basic", models))
     # The report keeps a filtered row apart from the paper's rows (no claim made of it).
     assert report.paper_name("dnc-obstacles-dnn@cbf") == "dnc-obstacles-dnn@cbf"
     assert report.paper_name("dnc-obstacles-dnn") == "DNC-DNN"
