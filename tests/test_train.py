@@ -317,3 +317,34 @@ def test_hazard_weighted_fit_runs_and_records_its_share(arch):
     assert m["metrics"]["hazard_fraction"] == pytest.approx(share, abs=1e-6)
     assert 0.2 < share < 0.6 and np.isfinite(m["metrics"]["val_loss"])
     assert m["training"]["hazard_weight"] == 5.0
+
+
+def test_dagger_perturbs_the_rounds_it_is_asked_to(tmp_path, monkeypatch):
+    """--dagger-perturb: the rounds fly perturbed (every k-th with perturb_every), the
+    perturbation is in model.json and in the rounds' fingerprint."""
+    from neuroflock.core.config import PerturbConfig
+    from neuroflock.workflows import dagger as dg
+
+    flown = []
+
+    def fake_rollout(model, cfg):
+        flown.append(cfg.perturb)
+        x, y = teacher_data(runs=cfg.runs, k=30, n=6, seed=cfg.first_run)
+        return x, y, 0.0
+
+    monkeypatch.setattr(dg, "rollout_and_label", fake_rollout)
+    d = _TeacherData(agents=6, k=30)
+    cfg = dataclasses.replace(SMALL, epochs=1)
+    base = fit(d.features, d.labels, d.meta, cfg, progress=False)
+    noisy = PerturbConfig(pos_noise=0.2, delay=1)
+    out = dg.dagger(
+        base, d, cfg, tmp_path, rounds=3, runs=2, progress=False, perturb=noisy, perturb_every=2
+    )
+    assert flown == [noisy, PerturbConfig(), noisy]
+    assert out.meta["dagger_perturb"]["pos_noise"] == 0.2
+    assert out.meta["dagger_perturb"]["every"] == 2
+    # Kept rounds of another perturbation are not reused.
+    with pytest.raises(ConfigError, match="another base model or training config"):
+        dg.dagger(base, d, cfg, tmp_path, rounds=1, runs=2, progress=False, perturb=PerturbConfig())
+    with pytest.raises(ConfigError, match="perturb_every must be at least 1"):
+        dg.dagger(base, d, cfg, None, rounds=1, runs=2, progress=False, perturb_every=0)

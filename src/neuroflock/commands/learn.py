@@ -140,6 +140,14 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         "dropout=0.1 (fields of [perturb], docs/robustness.md); the learner is trained on "
         "what it sensed, CMPC labels the true state",
     )
+    p.add_argument(
+        "--dagger-perturb-every",
+        type=int,
+        default=1,
+        metavar="K",
+        help="with --dagger-perturb: only rounds 1, 1+K, ... fly perturbed, the others clean "
+        "(default 1: every round)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=cmd_train)
 
@@ -256,6 +264,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     perturb = parse_perturb(args.dagger_perturb) if args.dagger_perturb else None
     if perturb is not None and not args.dagger:
         raise ConfigError("--dagger-perturb perturbs the DAgger rollouts: give --dagger K too")
+    if args.dagger_perturb_every < 1:
+        raise ConfigError(
+            f"--dagger-perturb-every must be at least 1, got {args.dagger_perturb_every}"
+        )
     load_scenario_module(args.scenario_module or "")
     ds = open_dataset(args.data)
     if not ds.complete:
@@ -309,6 +321,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 meta=meta,
                 fresh=args.fresh,
                 perturb=perturb,
+                perturb_every=args.dagger_perturb_every,
             )
     if not args.quiet:
         m = model.meta["metrics"]

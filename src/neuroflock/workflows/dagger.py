@@ -116,6 +116,7 @@ def dagger(
     meta: dict[str, Any] | None = None,
     fresh: bool = False,
     perturb: PerturbConfig | None = None,
+    perturb_every: int = 1,
 ) -> TrainedModel:
     """``rounds`` DAgger rounds from ``model`` trained on dataset ``ds``.
 
@@ -132,6 +133,8 @@ def dagger(
       perturb: the learner flies its rollouts under these perturbations (sensing
         noise, delay, dropout, actuation noise, wind) and is trained on what it
         sensed; CMPC labels the true state (issue #29, docs/robustness.md).
+      perturb_every: only every k-th round (1, 1+k, ...) flies perturbed, the others
+        clean, so the aggregate keeps both distributions (1: every round).
     Returns:
       The retrained model after the last round.
     """
@@ -158,15 +161,18 @@ def dagger(
     val_runs = list(model.meta["data"]["val_runs"])
     next_run = max(run_ids) + 1 if run_ids else base.first_run + base.runs
     perturb = perturb or PerturbConfig()
-    tag = _fingerprint(model, cfg, runs, perturb)
+    if perturb_every < 1:
+        raise ConfigError(f"perturb_every must be at least 1, got {perturb_every}")
+    tag = _fingerprint(model, cfg, runs, perturb, perturb_every)
     base_wall = (model.meta.get("provenance") or {}).get("training_wall_seconds")
     if base_wall is None:
         base_wall = (model.meta.get("metrics") or {}).get("wall_seconds")
     kept = _kept_rounds(Path(out) / ROUNDS_DIR, tag, fresh) if out is not None else []
     history = []
     for r in range(rounds):
+        flown = perturb if r % perturb_every == 0 else PerturbConfig()
         rc = dataclasses.replace(
-            base, runs=runs, first_run=next_run, controller="cmpc", perturb=perturb
+            base, runs=runs, first_run=next_run, controller="cmpc", perturb=flown
         )
         rdir = Path(out) / ROUNDS_DIR / f"round-{r + 1:03d}" if out is not None else None
         resumed = r < len(kept)
@@ -227,7 +233,7 @@ def dagger(
             )
     meta_out = {**model.meta, "dagger": history}
     if perturb != PerturbConfig():
-        meta_out["dagger_perturb"] = dataclasses.asdict(perturb)
+        meta_out["dagger_perturb"] = {**dataclasses.asdict(perturb), "every": perturb_every}
     if "provenance" in model.meta:
         # The whole training's wall time: the first fit's plus every round's (labelling
         # and retraining), the figure the report and `neuroflock models` quote.
@@ -243,7 +249,9 @@ def dagger(
     return model
 
 
-def _fingerprint(model: TrainedModel, cfg: Any, runs: int, perturb: Any = None) -> str:
+def _fingerprint(
+    model: TrainedModel, cfg: Any, runs: int, perturb: Any = None, every: int = 1
+) -> str:
     """Identity of a DAgger run: the base model's weights, the retraining config, runs,
     and the rollouts' perturbations when there are any (so earlier tags still match)."""
     h = hashlib.sha256()
@@ -259,6 +267,8 @@ def _fingerprint(model: TrainedModel, cfg: Any, runs: int, perturb: Any = None) 
     h.update(json.dumps([fields, runs], sort_keys=True).encode())
     if perturb is not None and perturb != PerturbConfig():
         h.update(json.dumps(dataclasses.asdict(perturb), sort_keys=True).encode())
+        if every != 1:
+            h.update(f"every {every}".encode())
     return h.hexdigest()[:16]
 
 
