@@ -1001,6 +1001,9 @@ def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]
         doc = read_meta(folder)
         # The paper's rows only: a set model (#27) is not the paper's DNC, and its rows of
         # their own in the report are not built yet.
+        # Nor is a model trained under perturbations (#29: docs/robustness.md).
+        if doc.get("dagger_perturb"):
+            continue
         if doc["scenario"]["name"] in scenarios and doc["architecture"]["arch"] in ARCHS:
             arch = ARCHS.index(doc["architecture"]["arch"])
             found.append((doc["scenario"]["name"], arch, folder.name, folder))
