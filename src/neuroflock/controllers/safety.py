@@ -166,6 +166,34 @@ def _unit(x: Array, fallback: Array) -> tuple[Array, Array]:
     return jnp.where(ok, x / norm, fallback), jnp.where(ok, norm, 0.0)[..., 0]
 
 
+def _closest_params(a: Array, b: Array, c: Array, e: Array, f: Array) -> tuple[Array, Array]:
+    """The parameters ``(s, t)`` in [0, 1] of the closest points of two segments from
+    their dot products (``a = d1.d1, e = d2.d2, b = d1.d2, c = d1.r, f = d2.r``, ``r =
+    p1 - p2``); shared by :func:`_segment_points` and :func:`_vsegment_points`.
+    Degenerate segments (points) are handled and every divisor is made safe by ``max``,
+    not ``where(cond, x, 1)``: XLA may read a condition at its boundary differently in
+    two kernels (one contracting ``x*x + y*y`` to an FMA), and ``max`` leaves no branch to
+    disagree on; in the branch taken the divisor is the value itself."""
+    eps = 1e-10
+    a_ok, e_ok = a > eps, e > eps
+    sa = jnp.maximum(a, eps)  # = a wherever a_ok, the only place it is used
+    se = jnp.maximum(e, eps)
+    denom = a * e - b * b
+    # Non-parallel: the general formula. Nearly parallel (either reading of the guard):
+    # any s in [0, 1] gives a closest pair after the clamps below, to within the angle
+    # times the length.
+    thresh = eps * a * e + _TINY
+    s_gen = jnp.where(denom > thresh, (b * f - c * e) / jnp.maximum(denom, thresh), 0.0)
+    s_gen = jnp.clip(s_gen, 0.0, 1.0)
+    t_gen = (b * s_gen + f) / se
+    s_gen = jnp.where(t_gen < 0.0, jnp.clip(-c / sa, 0.0, 1.0), s_gen)
+    s_gen = jnp.where(t_gen > 1.0, jnp.clip((b - c) / sa, 0.0, 1.0), s_gen)
+    t_gen = jnp.clip(t_gen, 0.0, 1.0)
+    s = jnp.where(a_ok, jnp.where(e_ok, s_gen, jnp.clip(-c / sa, 0.0, 1.0)), 0.0)
+    t = jnp.where(e_ok, jnp.where(a_ok, t_gen, jnp.clip(f / se, 0.0, 1.0)), 0.0)
+    return s, t
+
+
 def _segment_points(p1: Array, d1: Array, p2: Array, d2: Array) -> tuple[Array, Array]:
     """Closest points of segments ``p1 + s d1`` and ``p2 + t d2`` (s, t in [0, 1]).
 
@@ -178,21 +206,7 @@ def _segment_points(p1: Array, d1: Array, p2: Array, d2: Array) -> tuple[Array, 
     f = jnp.sum(d2 * r, -1)
     c = jnp.sum(d1 * r, -1)
     b = jnp.sum(d1 * d2, -1)
-    eps = 1e-10
-    a_ok, e_ok = a > eps, e > eps
-    sa = jnp.where(a_ok, a, 1.0)
-    se = jnp.where(e_ok, e, 1.0)
-    denom = a * e - b * b
-    s_gen = jnp.where(
-        denom > eps * a * e + _TINY, (b * f - c * e) / jnp.where(denom > 0, denom, 1.0), 0.0
-    )
-    s_gen = jnp.clip(s_gen, 0.0, 1.0)
-    t_gen = (b * s_gen + f) / se
-    s_gen = jnp.where(t_gen < 0.0, jnp.clip(-c / sa, 0.0, 1.0), s_gen)
-    s_gen = jnp.where(t_gen > 1.0, jnp.clip((b - c) / sa, 0.0, 1.0), s_gen)
-    t_gen = jnp.clip(t_gen, 0.0, 1.0)
-    s = jnp.where(a_ok, jnp.where(e_ok, s_gen, jnp.clip(-c / sa, 0.0, 1.0)), 0.0)
-    t = jnp.where(e_ok, jnp.where(a_ok, t_gen, jnp.clip(f / se, 0.0, 1.0)), 0.0)
+    s, t = _closest_params(a, b, c, e, f)
     return p1 + s[..., None] * d1, p2 + t[..., None] * d2
 
 
@@ -595,23 +609,7 @@ def _vsegment_points(p1: Vec, d1: Vec, p2: Vec, d2: Vec) -> tuple[Vec, Vec]:
     f = _vdot(d2, r)
     c = _vdot(d1, r)
     b = _vdot(d1, d2)
-    eps = 1e-10
-    a_ok, e_ok = a > eps, e > eps
-    sa = jnp.maximum(a, eps)  # a where a_ok: the values the reference divides by
-    se = jnp.maximum(e, eps)
-    denom = a * e - b * b
-    # Non-parallel: the general formula; the divisor is safe by `max` (see above).
-    # Nearly parallel (either reading of the guard): any s in [0, 1] gives a closest
-    # pair after the clamps below, to within the angle times the length.
-    thresh = eps * a * e + _TINY
-    s_gen = jnp.where(denom > thresh, (b * f - c * e) / jnp.maximum(denom, thresh), 0.0)
-    s_gen = jnp.clip(s_gen, 0.0, 1.0)
-    t_gen = (b * s_gen + f) / se
-    s_gen = jnp.where(t_gen < 0.0, jnp.clip(-c / sa, 0.0, 1.0), s_gen)
-    s_gen = jnp.where(t_gen > 1.0, jnp.clip((b - c) / sa, 0.0, 1.0), s_gen)
-    t_gen = jnp.clip(t_gen, 0.0, 1.0)
-    s = jnp.where(a_ok, jnp.where(e_ok, s_gen, jnp.clip(-c / sa, 0.0, 1.0)), 0.0)
-    t = jnp.where(e_ok, jnp.where(a_ok, t_gen, jnp.clip(f / se, 0.0, 1.0)), 0.0)
+    s, t = _closest_params(a, b, c, e, f)
     return _vadd(p1, _vscale(d1, s)), _vadd(p2, _vscale(d2, t))
 
 
