@@ -205,6 +205,22 @@ def checks():
     return out
 
 
+def _crowd(rng, spread: float, dim: int, n_obs: int):
+    """4 flocks of 16 agents in a box of half side ``spread``: positions, speeds up to 2,
+    nominal accelerations of three scales up to junk 1e6, and (``n_obs``) a circle and
+    two rectangles per flock, or None."""
+    pos = rng.uniform(-spread, spread, (4, 16, dim))
+    dirs = rng.normal(size=(4, 16, dim))
+    vel = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True) * rng.uniform(0, 2, (4, 16, 1))
+    acc = rng.normal(size=(4, 16, dim)) * rng.choice([0.3, 1.5, 1e6], (4, 16, 1))
+    obs = None
+    if n_obs:
+        circles = [[0, *rng.uniform(-spread, spread, 2), rng.uniform(0.5, 3), 0, 0]]
+        rects = [[1, *rng.uniform(-spread, spread, 2), *rng.uniform(0.5, 3, 2), 1.0]] * 2
+        obs = np.array([circles + rects] * 4)
+    return pos, vel, acc, obs
+
+
 @pytest.mark.parametrize("world", list(WORLDS))
 def test_fused_check_agrees_with_the_per_agent_check(checks, world):
     """The check every agent's nominal gets (one fused pass over the flock) says what the
@@ -215,15 +231,7 @@ def test_fused_check_agrees_with_the_per_agent_check(checks, world):
     rng = np.random.default_rng(7)
     passed = failed = 0
     for spread in (6.0, 12.0, 30.0):  # crowded to sparse: both outcomes occur
-        pos = rng.uniform(-spread, spread, (4, 16, dim))
-        dirs = rng.normal(size=(4, 16, dim))
-        vel = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True) * rng.uniform(0, 2, (4, 16, 1))
-        acc = rng.normal(size=(4, 16, dim)) * rng.choice([0.3, 1.5, 1e6], (4, 16, 1))
-        obs = None
-        if n_obs:
-            circles = [[0, *rng.uniform(-spread, spread, 2), rng.uniform(0.5, 3), 0, 0]]
-            rects = [[1, *rng.uniform(-spread, spread, 2), *rng.uniform(0.5, 3, 2), 1.0]] * 2
-            obs = np.array([circles + rects] * 4)
+        pos, vel, acc, obs = _crowd(rng, spread, dim, n_obs)
         pred = rng.uniform(-spread, spread, (4, 1, dim)) if predator else None
         state = flock(pos, vel, obs, pred)
         if predator:
@@ -264,15 +272,7 @@ def test_fused_solve_is_safe_and_agrees_with_the_per_agent_solve(world):
     rng = np.random.default_rng(11)
     close = total = 0
     for spread in (6.0, 12.0):
-        pos = rng.uniform(-spread, spread, (4, 16, dim))
-        dirs = rng.normal(size=(4, 16, dim))
-        vel = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True) * rng.uniform(0, 2, (4, 16, 1))
-        acc = rng.normal(size=(4, 16, dim)) * rng.choice([0.3, 1.5, 1e6], (4, 16, 1))
-        obs = None
-        if n_obs:
-            circles = [[0, *rng.uniform(-spread, spread, 2), rng.uniform(0.5, 3), 0, 0]]
-            rects = [[1, *rng.uniform(-spread, spread, 2), *rng.uniform(0.5, 3, 2), 1.0]] * 2
-            obs = np.array([circles + rects] * 4)
+        pos, vel, acc, obs = _crowd(rng, spread, dim, n_obs)
         want, got, safe = (
             np.asarray(x) for x in reference(flock(pos, vel, obs), jnp.asarray(acc, jnp.float32))
         )
