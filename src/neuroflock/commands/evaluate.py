@@ -180,6 +180,15 @@ def reproduce_estimate(name: str, only: tuple[str, ...]) -> Estimate:
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
 
+    if args.plan:
+        from neuroflock.workflows.plan import build_plan, format_plan
+
+        only = tuple(k.strip() for k in (args.only or "").split(",") if k.strip())
+        plan = build_plan(args.profile, only=only, train_seeds=args.train_seeds, out=args.out)
+        print(format_plan(plan))
+        return 0
+    if args.out is None:
+        raise ConfigError("reproduce needs --out REPORT (only --plan runs without one)")
     profile = PROFILES[args.profile]
     known = [*profile.evaluations, "fig5"]
     only: tuple[str, ...] = ()
@@ -250,7 +259,14 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         help="a profile of src/neuroflock/configs/profiles/: quick (the shipped models, 20 runs "
         "per controller) or paper (the paper's sizes)",
     )
-    p.add_argument("--out", required=True, metavar="REPORT", help="report folder")
+    p.add_argument("--out", metavar="REPORT", help="report folder (required unless --plan)")
+    p.add_argument(
+        "--plan",
+        action="store_true",
+        help="print the stages, their dependencies, estimated costs and critical path, and "
+        "how long 1-8 workers or Ray nodes would take; runs nothing (with --out: measured "
+        "seconds of the stages done there)",
+    )
     names = sorted({k for prof in PROFILES.values() for k in prof.evaluations} | {"fig5"})
     p.add_argument(
         "--only",
