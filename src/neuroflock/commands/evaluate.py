@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import inspect
 from collections.abc import Callable
+from pathlib import Path
 
 from neuroflock.api import check_config
 from neuroflock.commands.common import build_config, check_budget, check_controller, scenario_help
@@ -207,11 +208,37 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")
     check_output_dir(args.out, reproduce_estimate(args.profile, only).disk)
     with folder_lock(args.out, what="reproduce"):
-        index = reproduce(
-            args.profile, args.out, only=only, train_seeds=args.train_seeds, workers=args.workers
-        )
+        if args.ray is None:
+            index = reproduce(
+                args.profile,
+                args.out,
+                only=only,
+                train_seeds=args.train_seeds,
+                workers=args.workers,
+            )
+        else:
+            index = _reproduce_on_ray(args, only)
     print(f"wrote {index}")
     return 0
+
+
+def _reproduce_on_ray(args: argparse.Namespace, only: tuple[str, ...]) -> Path:
+    """``reproduce --ray``: every stage a Ray task declaring the plan's memory."""
+    # Imported here: a local run imports neither Ray nor the executor.
+    from neuroflock.workflows.cluster import RayExecutor
+    from neuroflock.workflows.plan import build_plan
+
+    plan = build_plan(args.profile, only=only, train_seeds=args.train_seeds)
+    memory = {s.name: s.memory for s in plan.stages}
+    with RayExecutor(args.ray, Path(args.out), memory=memory, cpus=args.workers) as executor:
+        return reproduce(
+            args.profile,
+            args.out,
+            only=only,
+            train_seeds=args.train_seeds,
+            workers=args.workers,
+            executor=executor,
+        )
 
 
 def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
@@ -286,5 +313,13 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         help="local processes generating data, then training the models and running the "
         "untimed evaluations side by side, one XLA thread each (default: the profile's; "
         "paper 2, quick 1)",
+    )
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run every stage as a Ray task (one CPU, the plan's memory; retried on a "
+        "lost node): 'local' starts a cluster of --workers CPUs here, else "
+        "ray.init(address=ADDRESS); REPORT on a disk every node shares (docs/cluster.md; "
+        "needs neuroflock[cluster])",
     )
     p.set_defaults(func=_cmd_reproduce)

@@ -380,11 +380,13 @@ class Stages:
     ``total`` is the number of stages the run plans (:func:`planned_stages`).
     """
 
-    def __init__(self, total: int, say: Callable[[str], None]) -> None:
+    def __init__(self, total: int, say: Callable[[str], None], executor: Any = None) -> None:
         self.total = total
         self.say = say
         self.done = 0
         self.t0 = time.perf_counter()
+        self.executor = executor
+        """A started :class:`~neuroflock.workflows.cluster.RayExecutor`, or None (local)."""
 
     def __call__(
         self,
@@ -397,7 +399,15 @@ class Stages:
         head = self._count(f"{folder.parent.name}/{folder.name}")
         self.say(head)
         t = time.perf_counter()
-        ran = run_stage(folder, spec, work, self.say, resumable)
+        if (
+            self.executor is not None
+            and spec.get("stage") != "data"
+            and not stage_done(folder, spec)
+        ):
+            # On Ray a stage is a task; a data stage stays here and spreads its chunks.
+            ran, _ = self.executor.run_one(StageJob(folder, spec, work, resumable))
+        else:
+            ran = run_stage(folder, spec, work, self.say, resumable)
         self._ended(head, ran, time.perf_counter() - t)
         return ran
 
@@ -421,16 +431,22 @@ class Stages:
                 self(job.folder, job.spec, job.work, job.resumable)  # says skipped
             else:
                 todo.append(job)
+
+        def done(name: str, result: tuple[bool, float]) -> None:
+            self._ended(self._count(name), *result)
+
+        if self.executor is not None and todo:
+            # On Ray every stage is a task; the timed ones (step times) one at a time.
+            alone = any(job.spec.get("timed") for job in todo)
+            self.say(f"{len(todo)} stages on Ray: {', '.join(job.name for job in todo)}")
+            self.executor.run(todo, done, one_at_a_time=alone)
+            return
         if workers == 1 or len(todo) <= 1:
             for job in todo:
                 self(job.folder, job.spec, job.work, job.resumable)
             return
         names = [job.name for job in todo]
         self.say(f"{len(todo)} stages, {min(workers, len(todo))} at a time: {', '.join(names)}")
-
-        def done(name: str, result: tuple[bool, float]) -> None:
-            self._ended(self._count(name), *result)
-
         run_jobs([(job.name, job) for job in todo], workers, done)
 
 
@@ -590,6 +606,7 @@ def reproduce(
     only: tuple[str, ...] = (),
     train_seeds: int | None = None,
     workers: int | None = None,
+    executor: Any = None,
 ) -> Path:
     """Run the chain of ``profile_name`` (a name in :data:`PROFILES` or a Profile) into
     ``out``; return the report's path.
@@ -601,7 +618,10 @@ def reproduce(
     as many train the models and run the untimed evaluations side by side, one XLA
     thread each (:func:`neuroflock.workflows.pool.run_jobs`). Stages run in this order:
     every scenario's data, every model (LSTMs first), the untimed evaluations, then
-    alone the timed ones (step times) and the flock-size sweep.
+    alone the timed ones (step times) and the flock-size sweep. ``executor``: a started
+    :class:`~neuroflock.workflows.cluster.RayExecutor` runs every stage as a Ray task
+    instead (the same order, records and folders; ``workers`` then only names the
+    report's notes).
     """
 
     if isinstance(profile_name, Profile):
@@ -635,7 +655,7 @@ def reproduce(
     # The chain check goes with the basic evaluation (``--only fig5`` trains nothing).
     chained = profile.chain_check and "basic" in keys
     n_stages = planned_stages(profile, scenarios, keys, fig5, shipped, sized, chained, robust)
-    stage = Stages(n_stages, say)
+    stage = Stages(n_stages, say, executor)
     clock = WallClock(root / WALL_FILE, workers)
     clock.start()
     try:
@@ -1118,7 +1138,11 @@ def _data_and_models(
         data_dir,
         {"stage": "data", "config": run_identity(data_cfg), "chunk_runs": profile.chunk_runs},
         lambda folder: generate(
-            data_cfg, folder / "store", chunk_runs=profile.chunk_runs, workers=workers
+            data_cfg,
+            folder / "store",
+            chunk_runs=profile.chunk_runs,
+            workers=workers,
+            ray_address=stage.executor.address if stage.executor is not None else None,
         ),
     )
     paths, jobs = [], []
