@@ -14,7 +14,8 @@ calibrated on (docs/cluster.md compares them with measured runs):
 
 - training: per fit, epochs x optimiser steps x seconds per step (:data:`STEP_SECONDS`,
   one XLA thread), capped by the profile's minutes per fit, plus each DAgger round's
-  rollout and CMPC labels (:data:`LABEL_SECONDS`) and a compile per fit;
+  rollout and CMPC labels (:data:`LABEL_SECONDS`) and the compiles (the first fit, the
+  first retraining, and every one whose data shapes change);
 - data generation: CMPC's flocks x control steps at :data:`LABEL_SECONDS`;
 - evaluations, the size sweep, Fig. 5 and robustness: :func:`neuroflock.core.budget.
   run_estimate` per controller plus a compile each (:data:`COMPILE_SECONDS`).
@@ -224,16 +225,25 @@ def _cmpc_seconds(flocks: int, steps: int, agents: int) -> float:
 
 
 def _fit_seconds(
-    tcfg: Any, epochs: int, runs: int, steps_per_run: int, agents: int, minutes: float
+    tcfg: Any,
+    epochs: int,
+    runs: int,
+    steps_per_run: int,
+    agents: int,
+    minutes: float,
+    compiled: bool = False,
 ) -> float:
-    """One fit: ``epochs`` epochs on ``runs`` runs, capped by ``minutes``."""
+    """One fit: ``epochs`` epochs on ``runs`` runs, capped by ``minutes``; a compile
+    unless ``compiled`` (a retraining with fixed ``epoch_steps`` reuses its program; on
+    passes over the growing aggregate every round has new shapes)."""
     if tcfg.epoch_steps:
         steps = tcfg.epoch_steps
     else:
         train_runs = max(1, runs - max(1, round(tcfg.val_fraction * runs)))
         steps = max(1, train_runs * steps_per_run * agents // tcfg.batch)
     seconds = epochs * steps * STEP_SECONDS[tcfg.arch]
-    return COMPILE_SECONDS + min(seconds, minutes * 60.0 if minutes else seconds)
+    compile_s = 0.0 if compiled and tcfg.epoch_steps else COMPILE_SECONDS
+    return compile_s + min(seconds, minutes * 60.0 if minutes else seconds)
 
 
 def train_seconds(profile: rep.Profile, scen: str, arch: str, data_cfg: RunConfig) -> float:
@@ -245,7 +255,7 @@ def train_seconds(profile: rep.Profile, scen: str, arch: str, data_cfg: RunConfi
     for r in range(1, rounds + 1):
         total += _cmpc_seconds(profile.dagger_runs, k, n)
         runs = data_cfg.runs + r * profile.dagger_runs
-        total += _fit_seconds(tcfg, retrain, runs, k, n, minutes)
+        total += _fit_seconds(tcfg, retrain, runs, k, n, minutes, compiled=r > 1)
     return total
 
 

@@ -438,7 +438,8 @@ class Stages:
         if self.executor is not None and todo:
             # On Ray every stage is a task; the timed ones (step times) one at a time.
             alone = any(job.spec.get("timed") for job in todo)
-            self.say(f"{len(todo)} stages on Ray: {', '.join(job.name for job in todo)}")
+            n = len(todo)
+            self.say(f"{n} stage{'s' * (n != 1)} on Ray: {', '.join(j.name for j in todo)}")
             self.executor.run(todo, done, one_at_a_time=alone)
             return
         if workers == 1 or len(todo) <= 1:
