@@ -9,9 +9,11 @@ folder (Ray's default token authentication writes its token there) and this chec
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -135,9 +137,14 @@ def test_task_options_declare_cpu_memory_retries():
 def cluster(tmp_path_factory):
     """A head (0 CPUs) and two 1-CPU nodes; yields the Cluster, connected."""
     home = tmp_path_factory.mktemp("home")
-    saved = {k: os.environ.get(k) for k in ("HOME", "PYTHONPATH", "RAY_AUTH_MODE")}
+    names = ("HOME", "PYTHONPATH", "RAY_AUTH_MODE", "RAY_memory_usage_threshold")
+    saved = {k: os.environ.get(k) for k in names}
     os.environ["HOME"] = str(home)  # Ray's token goes here, not into the real HOME
     os.environ.pop("RAY_AUTH_MODE", None)  # Ray's default authentication
+    # Ray's memory monitor kills the newest task when the host's memory passes 95%; this
+    # host is shared with jobs Ray does not know of (a training took 8 GB of 24 here), so
+    # the nodes only kill at 99%.
+    os.environ["RAY_memory_usage_threshold"] = "0.99"  # noqa: SIM112 - Ray's own name
     paths = [str(Path(neuroflock.__file__).parents[1]), str(TESTS)]
     os.environ["PYTHONPATH"] = os.pathsep.join([*paths, saved["PYTHONPATH"] or ""]).rstrip(
         os.pathsep
@@ -147,7 +154,22 @@ def cluster(tmp_path_factory):
 
     if ray.is_initialized():
         ray.shutdown()
+    # The Cluster records its address where a plain ray.init() on this host looks for
+    # one to join (/tmp/ray/ray_current_cluster): put back what was there, so that
+    # other jobs' local Ray instances (generate --ray local) do not join this one.
+    from ray._private.utils import get_ray_address_file
+
+    address_file = Path(get_ray_address_file(None))
+    before = address_file.read_bytes() if address_file.exists() else None
+
+    def restore_address_file() -> None:
+        if before is None:
+            address_file.unlink(missing_ok=True)
+        else:
+            address_file.write_bytes(before)
+
     c = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+    restore_address_file()
     try:
         for _ in range(2):
             c.add_node(num_cpus=1)
@@ -157,6 +179,7 @@ def cluster(tmp_path_factory):
         if ray.is_initialized():
             ray.shutdown()
         c.shutdown()
+        restore_address_file()
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -189,6 +212,17 @@ def test_stages_run_as_tasks_on_both_nodes_and_rerun_skips(cluster, tmp_path):
     assert [len(_attempts(j)) for j in jobs] == [1, 1]  # nothing redone
     assert sum("skipped" in m for m in said) == 2
     assert not any("on Ray" in m for m in said)  # no task at all
+
+
+def test_local_starts_its_own_instance_beside_a_running_cluster(cluster, tmp_path):
+    said: list[str] = []
+    job = _job(tmp_path, "here", 0.1)
+    with cl.RayExecutor("local", tmp_path, cpus=1, say=said.append) as ex:
+        ex.run([job])
+    # One node of one CPU: not the test's cluster (three nodes), which ray.init()
+    # without an address would have joined.
+    assert "1 node(s) with CPUs, 1 CPUs" in said[0]
+    assert stage_done(job.folder, job.spec)
 
 
 def test_a_stages_own_error_is_raised_not_retried(cluster, tmp_path):
@@ -281,37 +315,123 @@ def test_a_lost_node_costs_only_its_task(cluster, tmp_path):
 
 # --------------------------------------------------------------------- the chain
 
+_CLAIM = re.compile(r'<li class="claim"><span class="\w+">(PASS|FAIL)</span> (.*?)</li>')
 
-def _claims(report: Path) -> dict:
-    """What a report claims and measures, without wall times and step times."""
-    doc = json.loads((report / "eval" / "basic" / "evaluation.json").read_text())
-    rows = {
-        label: {k: v for k, v in row.items() if "ms" not in k and "seconds" not in k}
-        for label, row in doc["rows"].items()
-    }
+
+def _metrics(rows: dict | list) -> object:
+    """Evaluation rows without their timings (wall-clock, not deterministic)."""
+    if isinstance(rows, dict):
+        return {k: _metrics(v) for k, v in rows.items() if "ms" not in k and "seconds" not in k}
+    if isinstance(rows, list):
+        return [_metrics(v) for v in rows]
     return rows
 
 
-@pytest.mark.slow  # the quick profile's basic stages twice: ~15 min on two cores
-def test_quick_basic_on_ray_matches_the_local_run(cluster, tmp_path):
-    from neuroflock.workflows.plan import build_plan
-    from neuroflock.workflows.reproduce import reproduce
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
-    local = reproduce("quick", tmp_path / "local", only=("basic",), log=lambda m: None)
-    memory = {s.name: s.memory for s in build_plan("quick", only=("basic",)).stages}
-    with cl.RayExecutor(cluster.address, tmp_path / "ray", memory=memory) as ex:
-        on_ray = reproduce("quick", tmp_path / "ray", only=("basic",), executor=ex)
-    assert on_ray.exists() and local.exists()
-    # Deterministic stages: bit-identical files.
-    for rel in (
-        "data/basic/store",
-        "models/chain-basic-dnn/model/weights.safetensors",
+
+def _compare_runs(local: Path, ray: Path) -> dict[str, object]:
+    """Where two reports of the same command agree: {what: True or what differs}."""
+    out: dict[str, object] = {}
+    for rel in ("data/basic/store", "models/chain-basic-dnn/model"):
+        a, b = _files(local / rel), _files(ray / rel)
+        keep = [
+            k for k in a if k.endswith((".safetensors", ".npz")) or "/c/" in k or k == "zarr.json"
+        ]
+        out[rel] = [
+            k for k in sorted(set(a) | set(b)) if k in keep and a.get(k) != b.get(k)
+        ] or True
+    for rel, key in (
+        ("eval/basic/evaluation.json", "rows"),
+        ("eval/chain/evaluation.json", "rows"),
+        ("eval/sizes/sizes.json", "rows"),
     ):
-        a, b = tmp_path / "local" / rel, tmp_path / "ray" / rel
-        files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file()) if a.is_dir() else []
-        for f in files or [Path()]:
-            assert (a / f).read_bytes() == (b / f).read_bytes(), rel
-    assert _claims(tmp_path / "local") == _claims(tmp_path / "ray")
-    local_page, ray_page = local.read_text(), on_ray.read_text()
-    assert local_page.count("PASS") == ray_page.count("PASS")
-    assert local_page.count("FAIL") == ray_page.count("FAIL")
+        a = _metrics(json.loads((local / rel).read_text())[key])
+        b = _metrics(json.loads((ray / rel).read_text())[key])
+        out[rel] = True if a == b else {"local": a, "ray": b}
+    for name in sorted(p.name for p in (local / "eval" / "robustness").glob("*.json")):
+        a = _metrics(json.loads((local / "eval" / "robustness" / name).read_text()))
+        b = _metrics(json.loads((ray / "eval" / "robustness" / name).read_text()))
+        out[f"eval/robustness/{name}"] = a == b or {"local": a, "ray": b}
+    ca = _CLAIM.findall((local / "index.html").read_text())
+    cb = _CLAIM.findall((ray / "index.html").read_text())
+    out["claims"] = ca == cb or {"local": ca, "ray": cb}
+    return out
+
+
+@pytest.mark.slow  # the quick profile's basic stages twice: ~15-20 min on two busy cores
+def test_quick_basic_on_ray_matches_the_local_run(cluster, tmp_path):
+    """``reproduce --profile quick --only basic`` locally (one process) and with
+    ``--ray ADDRESS`` on the two-node cluster: the same data, model, metrics and claims.
+    Step times and wall times differ (they are measured) and are left out."""
+    env = dict(os.environ)
+    base = [sys.executable, "-m", "neuroflock.commands.cli", "reproduce", "--profile", "quick"]
+    base += ["--only", "basic"]
+    runs = {}
+    for name, extra in (("local", []), ("ray", ["--ray", cluster.address])):
+        t0 = time.monotonic()
+        proc = subprocess.run(
+            [*base, *extra, "--out", str(tmp_path / name)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=3600,
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        runs[name] = time.monotonic() - t0
+    result = _compare_runs(tmp_path / "local", tmp_path / "ray")
+    print(json.dumps({"seconds": runs, "same": result}, indent=1, default=str)[:20000])
+    assert all(v is True for v in result.values()), [k for k, v in result.items() if v is not True]
+
+
+@pytest.mark.slow  # a small model trained twice on the cluster: a few minutes
+def test_a_node_killed_while_training_gives_the_undisturbed_model(cluster, tmp_path):
+    """A worker node killed while it trains (after its first DAgger round was kept):
+    the task runs again on a new node, resumes from the kept round, and the model
+    equals the one trained undisturbed; the finished stage is not redone."""
+    from neuroflock.workflows import reproduce as rep
+
+    quick = rep.PROFILES["quick"]
+    tiny = dataclasses.replace(
+        quick, data_runs=4, data_time=20.0, dnn_epochs=5, dnn_dagger_rounds=3,
+        dnn_dagger_epochs=3, dagger_runs=2, chunk_runs=2,
+    )  # fmt: skip
+    data_cfg = dataclasses.replace(
+        rep.eval_config("basic", tiny), runs=tiny.data_runs, time=tiny.data_time
+    )
+    _, (job,) = rep._data_and_models(
+        tmp_path, "basic", data_cfg, [("m", "dnn", 0)], tiny, 1, lambda m: None
+    )
+    calm = dataclasses.replace(job, folder=tmp_path / "models" / "calm")
+    hit = dataclasses.replace(job, folder=tmp_path / "models" / "hit")
+    with cl.RayExecutor(cluster.address, tmp_path, say=lambda m: None) as ex:
+        ex.run([calm])
+        calm_marker = (calm.folder / "stage.json").read_bytes()
+        errors: list[BaseException] = []
+
+        def run() -> None:
+            try:
+                ex.run([hit])
+            except BaseException as exc:  # re-raised below
+                errors.append(exc)
+
+        thread = threading.Thread(target=run)
+        thread.start()
+        kept = hit.folder / "model" / "dagger" / "round-001" / "model" / "model.json"
+        _wait_for(kept.exists, 600, "the first kept DAgger round")
+        kept_bytes = kept.read_bytes()
+        assert not (hit.folder / "stage.json").exists(), "trained before the kill"
+        for node in list(cluster.worker_nodes):
+            cluster.remove_node(node, allow_graceful=False)
+        cluster.add_node(num_cpus=1)
+        thread.join(timeout=900)
+        assert not thread.is_alive() and not errors, errors
+    try:
+        weights = "model/weights.safetensors"
+        assert (hit.folder / weights).read_bytes() == (calm.folder / weights).read_bytes()
+        assert kept.read_bytes() == kept_bytes  # the kept round was not trained again
+        assert (calm.folder / "stage.json").read_bytes() == calm_marker  # not redone
+    finally:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()

@@ -145,6 +145,9 @@ class RayExecutor:
         if not ray.is_initialized():
             if self.address == "local":
                 kwargs: dict[str, Any] = {
+                    # "local" always starts a new instance: without an address ray.init
+                    # joins the last cluster `ray start` (or a test) left on this host.
+                    "address": "local",
                     "num_cpus": self.cpus or os.cpu_count() or 1,
                     "include_dashboard": False,
                 }
