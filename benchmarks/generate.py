@@ -45,7 +45,8 @@ def main() -> None:
 
     from neuroflock.commands.common import enable_compilation_cache
     from neuroflock.core.config import RunConfig, ScenarioConfig, override
-    from neuroflock.workflows.dataset import generate, open_dataset
+    from neuroflock.workflows.dataset.generation import generate
+    from neuroflock.workflows.dataset.reader import open_dataset
 
     enable_compilation_cache()
     cfg = RunConfig(

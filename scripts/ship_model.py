@@ -29,7 +29,7 @@ from neuroflock.learning.modelio import (
     read_meta,
     seed_blocks,
 )
-from neuroflock.workflows.dataset import open_dataset
+from neuroflock.workflows.dataset.reader import open_dataset
 
 SHIPPED = Path(__file__).resolve().parents[1] / "src" / "neuroflock" / "learning" / "shipped"
 

@@ -22,7 +22,7 @@ from neuroflock.commands.learn import parse_perturb
 from neuroflock.core.config import PerturbConfig
 from neuroflock.learning.modelio import load_model, shipped_models
 from neuroflock.workflows.dagger import dagger
-from neuroflock.workflows.dataset import open_dataset
+from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.train import TrainConfig
 
 

@@ -53,7 +53,7 @@ def main() -> None:
     from neuroflock.controllers import make_controller
     from neuroflock.core.config import override
     from neuroflock.scenarios import get_scenario, initial_state
-    from neuroflock.workflows.dataset import open_dataset
+    from neuroflock.workflows.dataset.reader import open_dataset
 
     ds = open_dataset(args.data)
     steps = [int(k) for k in args.steps.split(",")]

@@ -26,8 +26,10 @@ from neuroflock.core.errors import ConfigError, FileFormatError, NeuroflockError
 from neuroflock.core.state import FlockState
 from neuroflock.learning.features import encode
 from neuroflock.scenarios import get_scenario
-from neuroflock.workflows import dataset as ds_mod
-from neuroflock.workflows.dataset import ARRAYS, generate, open_dataset
+from neuroflock.workflows.dataset import generation, reader
+from neuroflock.workflows.dataset.generation import generate
+from neuroflock.workflows.dataset.layout import ARRAYS
+from neuroflock.workflows.dataset.reader import open_dataset
 
 # 3 runs in chunks of 2: the second chunk is short (padded to the batch shape).
 _BASE = RunConfig(
@@ -182,14 +184,14 @@ def test_killed_run_resumes_to_the_identical_store(reference, tmp_path, monkeypa
     script = textwrap.dedent(
         f"""
         import sys, time
-        import neuroflock.workflows.dataset as d
-        mark = d._mark_done
+        import neuroflock.workflows.dataset.store as d
+        mark = d.mark_done
         def slow_mark(group, chunk):
             if chunk == 1:
                 open({str(sentinel)!r}, "w").close()
                 time.sleep(600)
             mark(group, chunk)
-        d._mark_done = slow_mark
+        d.mark_done = slow_mark
         from neuroflock.commands.cli import main
         sys.exit(main({[*ARGV, "--out", str(out)]!r}))
         """
@@ -215,13 +217,13 @@ def test_killed_run_resumes_to_the_identical_store(reference, tmp_path, monkeypa
     assert "INCOMPLETE" in _info_text(out)
 
     computed = []
-    original = ds_mod.compute_chunk
+    original = generation.compute_chunk
 
     def spy(cfg, chunk, *args, **kwargs):
         computed.append(chunk)
         return original(cfg, chunk, *args, **kwargs)
 
-    monkeypatch.setattr(ds_mod, "compute_chunk", spy)
+    monkeypatch.setattr(generation, "compute_chunk", spy)
     monkeypatch.setenv("NEUROFLOCK_JAX_CACHE", _cache_dir())
     assert main([*ARGV, "--out", str(out)]) == 0  # the same command again
     assert computed == [1]
@@ -336,7 +338,7 @@ def test_a_failed_fingerprint_is_said_and_recorded(reference, monkeypatch, capsy
     def broken(self):
         raise OSError("marker unreadable")
 
-    monkeypatch.setattr(ds_mod.Dataset, "fingerprint", broken)
+    monkeypatch.setattr(reader.Dataset, "fingerprint", broken)
     ds = open_dataset(reference)
     err = capsys.readouterr().err
     assert f"cannot fingerprint {reference}" in err and "marker unreadable" in err

@@ -319,7 +319,7 @@ def test_cli_rejects_bad_and_mismatched_models_with_status_2(saved, tmp_path, ca
 
 
 class FakeDataset:
-    """What ``neuroflock.workflows.dataset.open_dataset`` returns, for a CLI test."""
+    """What ``neuroflock.workflows.dataset.reader.open_dataset`` returns, for a CLI test."""
 
     def __init__(self, runs: int = 4, k: int = 12, n: int = 8):
         rng = np.random.default_rng(0)

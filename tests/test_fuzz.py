@@ -39,7 +39,8 @@ from neuroflock.core.config import PENALTY_FORMS, RULES, RunConfig
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.io import load_trajectory
 from neuroflock.learning.modelio import META_FILE, WEIGHTS_FILE, load_model, save_model
-from neuroflock.workflows.dataset import _ABSENT, _ENTRY, ARRAYS, open_dataset
+from neuroflock.workflows.dataset.layout import ABSENT, ARRAYS, ENTRY
+from neuroflock.workflows.dataset.reader import open_dataset
 from test_dnc import make_model
 
 SCALE = max(1, int(os.environ.get("NEUROFLOCK_FUZZ_SCALE", "1")))
@@ -713,10 +714,10 @@ def test_the_fuzzed_store_has_the_files_expected(store):
 def record_meaning(raw: bytes) -> Any:
     """What verify reads from a chunk's integrity record: per array its file's size and
     digest, or None for an array stored without a file (its digest bytes are unused)."""
-    if len(raw) != len(ARRAYS) * _ENTRY:
+    if len(raw) != len(ARRAYS) * ENTRY:
         return raw
-    entries = [raw[i : i + _ENTRY] for i in range(0, len(raw), _ENTRY)]
-    return [None if int.from_bytes(e[:8], "little") == _ABSENT else e for e in entries]
+    entries = [raw[i : i + ENTRY] for i in range(0, len(raw), ENTRY)]
+    return [None if int.from_bytes(e[:8], "little") == ABSENT else e for e in entries]
 
 
 @st.composite

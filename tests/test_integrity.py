@@ -24,8 +24,9 @@ import pytest
 from neuroflock.commands.cli import main
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.locks import folder_lock, lock_path
-from neuroflock.workflows import dataset as ds_mod
-from neuroflock.workflows.dataset import ARRAYS, open_dataset
+from neuroflock.workflows.dataset import generation, integrity
+from neuroflock.workflows.dataset.layout import ARRAYS
+from neuroflock.workflows.dataset.reader import open_dataset
 
 # 4 runs in 2 chunks of 2, 6 agents, 30 control steps: a store of a few kB.
 ARGV = [
@@ -110,13 +111,13 @@ def run_cli(capsys, argv: list[str]) -> tuple[int, str, str]:
 def computed(monkeypatch) -> list[int]:
     """The chunks generate computes (the real computation, spied on)."""
     calls: list[int] = []
-    original = ds_mod.compute_chunk
+    original = generation.compute_chunk
 
     def spy(cfg, chunk, *args, **kwargs):
         calls.append(chunk)
         return original(cfg, chunk, *args, **kwargs)
 
-    monkeypatch.setattr(ds_mod, "compute_chunk", spy)
+    monkeypatch.setattr(generation, "compute_chunk", spy)
     return calls
 
 
@@ -274,7 +275,7 @@ def _strip_records(store: Path) -> None:
 def test_store_without_records_is_read_with_a_warning(store, capsys, monkeypatch, computed):
     _strip_records(store)
     legacy = all_files(store)
-    monkeypatch.setattr(ds_mod, "_WARNED", set())
+    monkeypatch.setattr(integrity, "_WARNED", set())
     capsys.readouterr()
     ds = open_dataset(store)
     err = capsys.readouterr().err
@@ -306,7 +307,7 @@ def test_nan_labels_in_a_done_chunk_are_an_error(store, capsys, monkeypatch):
     import zarr
 
     _strip_records(store)  # without records, a rewritten chunk looks intact
-    monkeypatch.setattr(ds_mod, "_WARNED", {str(store)})
+    monkeypatch.setattr(integrity, "_WARNED", {str(store)})
     labels = zarr.open_group(str(store), mode="r+")["labels"]
     y = labels[2:4]
     y[0, 3, 1] = np.nan
@@ -458,7 +459,7 @@ def test_ray_local_keeps_rays_authentication(monkeypatch):
     monkeypatch.delenv("RAY_AUTH_MODE", raising=False)
     fake = types.ModuleType("ray")
     monkeypatch.setitem(sys.modules, "ray", fake)
-    assert ds_mod._import_ray("local") is fake
+    assert generation._import_ray("local") is fake
     assert "RAY_AUTH_MODE" not in os.environ
 
 

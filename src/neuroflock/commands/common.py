@@ -28,7 +28,7 @@ from neuroflock.core.paths import check_output_dir
 from neuroflock.learning.features import DEFAULT_NEIGHBORS, feature_size
 from neuroflock.learning.modelio import load_model
 from neuroflock.scenarios import scenario_names, scenario_of
-from neuroflock.workflows.dataset import check_request
+from neuroflock.workflows.dataset.generation import check_request
 
 
 class Parser(argparse.ArgumentParser):
@@ -181,7 +181,7 @@ def check_generate(
 ) -> Path:
     """Every check of ``neuroflock generate`` that must come before the store exists.
 
-    Those of :func:`~neuroflock.workflows.dataset.check_request` (chunk and worker
+    Those of :func:`~neuroflock.workflows.dataset.generation.check_request` (chunk and worker
     counts, encoding, enough agents for the features' ``neighbors``), then the memory
     of a chunk per worker, a warning for a long run, and the output folder (created,
     probed, free space for the whole store unless it is resumed). ``workers``: the

@@ -18,7 +18,9 @@ from neuroflock.commands.common import build_config, check_generate, scenario_he
 from neuroflock.core.config import TRAIN_SEED
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.learning.features import DEFAULT_NEIGHBORS
-from neuroflock.workflows.dataset import damage_message, generate, open_dataset
+from neuroflock.workflows.dataset.generation import generate
+from neuroflock.workflows.dataset.integrity import damage_message
+from neuroflock.workflows.dataset.reader import open_dataset
 
 ENCODING_CHOICES = ("relative", "absolute")  # = features.ENCODINGS, without importing JAX
 

@@ -24,7 +24,7 @@ from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import load_model, read_meta, shipped_models
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.dagger import dagger
-from neuroflock.workflows.dataset import open_dataset
+from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.export import check_onnx, export_onnx
 from neuroflock.workflows.train import TrainConfig, check_train_config, fit
 

@@ -122,7 +122,7 @@ def dagger(
 
     Args:
       model: the model trained on ``ds`` (its split is kept).
-      ds: the dataset (``neuroflock.workflows.dataset.Dataset``): config and labels.
+      ds: the dataset (``neuroflock.workflows.dataset.reader.Dataset``): config and labels.
       cfg: the :class:`~neuroflock.workflows.train.TrainConfig` of every retraining.
       out: model folder for the final model (None: not saved).
       rounds, runs: number of rounds and new flocks per round.

@@ -56,7 +56,8 @@ from neuroflock.core.version import __version__
 from neuroflock.learning.modelio import read_meta, shipped_models
 from neuroflock.workflows.compare_plants import compare_plants
 from neuroflock.workflows.dagger import dagger
-from neuroflock.workflows.dataset import generate, open_dataset
+from neuroflock.workflows.dataset.generation import generate
+from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.evaluate import SAFETY_SEP, evaluate, parse_controllers
 from neuroflock.workflows.pool import run_jobs
 from neuroflock.workflows.report import SEED_SUFFIX, write_report
