@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neuroflock.workflows.report import SEED_SUFFIX, seed_groups
+from neuroflock.workflows.report.tables import SEED_SUFFIX, seed_groups
 
 BUDGET_MIN = {"dnn": 15.0, "lstm": 30.0}
 

@@ -22,7 +22,8 @@ from neuroflock.api import trajectory_metrics
 from neuroflock.core.config import RunConfig, ScenarioConfig, from_dict
 from neuroflock.core.io import load_trajectory
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
-from neuroflock.workflows.report import claims, load_evaluation, write_report
+from neuroflock.workflows.report.claims import claims, load_evaluation
+from neuroflock.workflows.report.page import write_report
 
 
 @pytest.fixture(scope="module")
@@ -822,7 +823,7 @@ def test_chromium_renders_report(report, tmp_path):
 def test_seeded_models_get_their_across_seed_mean_and_sd():
     """Rows NAME-s0, NAME-s1, ... make one row of mean and SD over the seeds; a single
     seed or an unseeded label makes none."""
-    from neuroflock.workflows.report import _seed_table, seed_groups
+    from neuroflock.workflows.report.tables import seed_groups, seed_table
 
     def row(d, vc):
         return {
@@ -845,9 +846,9 @@ def test_seeded_models_get_their_across_seed_mean_and_sd():
     }
     groups = seed_groups(rows)
     assert list(groups) == ["dnc-basic-dnn"] and len(groups["dnc-basic-dnn"]) == 3
-    html_ = _seed_table("Table I", {"rows": rows})
+    html_ = seed_table("Table I", {"rows": rows})
     assert "dnc-basic-dnn" in html_ and "24.0000" in html_ and "1.0000" in html_  # mean, SD
-    assert "lstm" not in html_ and _seed_table("T", {"rows": {"cmpc": rows["cmpc"]}}) == ""
+    assert "lstm" not in html_ and seed_table("T", {"rows": {"cmpc": rows["cmpc"]}}) == ""
 
 
 # --- the trajectory player -------------------------------------------------------------

@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from neuroflock.core.errors import ConfigError
-from neuroflock.workflows import report
 from neuroflock.workflows import reproduce as rep
 from neuroflock.workflows.evaluate import parse_controllers
+from neuroflock.workflows.report.claims import paper_name
 from neuroflock.workflows.reproduce import (
     PROFILES,
     eval_config,
@@ -369,5 +369,5 @@ def test_table_iii_evaluations_get_a_filtered_row_per_controller():
     assert filtered == [f"{s}@cbf" for s in base]  # ensembles are not filtered
     assert not any("@" in s for s in rep.eval_specs(paper, "basic", models))
     # The report keeps a filtered row apart from the paper's rows (no claim made of it).
-    assert report.paper_name("dnc-obstacles-dnn@cbf") == "dnc-obstacles-dnn@cbf"
-    assert report.paper_name("dnc-obstacles-dnn") == "DNC-DNN"
+    assert paper_name("dnc-obstacles-dnn@cbf") == "dnc-obstacles-dnn@cbf"
+    assert paper_name("dnc-obstacles-dnn") == "DNC-DNN"

@@ -60,7 +60,8 @@ from neuroflock.workflows.dataset.generation import generate
 from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.evaluate import SAFETY_SEP, evaluate, parse_controllers
 from neuroflock.workflows.pool import run_jobs
-from neuroflock.workflows.report import SEED_SUFFIX, write_report
+from neuroflock.workflows.report.page import write_report
+from neuroflock.workflows.report.tables import SEED_SUFFIX
 from neuroflock.workflows.robustness import parse_sweep, perturb_sweep
 from neuroflock.workflows.sizes import size_sweep
 from neuroflock.workflows.train import TrainConfig, check_train_config, config_identity, fit
