@@ -23,8 +23,8 @@ import json
 import time
 from pathlib import Path
 
-from neuroflock.workflows import reproduce as rep
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
+from neuroflock.workflows.reproduce import profiles, work
 
 
 def main() -> None:
@@ -37,19 +37,19 @@ def main() -> None:
     fields = {}
     for item in args.set:
         key, _, value = item.partition("=")
-        fields[key] = type(getattr(rep.PROFILES["quick"], key))(value)
-    profile = dataclasses.replace(rep.PROFILES["quick"], **fields)
+        fields[key] = type(getattr(profiles.PROFILES["quick"], key))(value)
+    profile = dataclasses.replace(profiles.PROFILES["quick"], **fields)
     t0 = time.perf_counter()
     data_cfg = dataclasses.replace(
-        rep.eval_config("basic", profile), runs=profile.data_runs, time=profile.data_time
+        profiles.eval_config("basic", profile), runs=profile.data_runs, time=profile.data_time
     )
     names = [("chain-basic-dnn", "dnn", args.seed)]
-    (model,), jobs = rep._data_and_models(args.out, "basic", data_cfg, names, profile, 1, print)
+    (model,), jobs = work.data_and_models(args.out, "basic", data_cfg, names, profile, 1, print)
     t1 = time.perf_counter()
     for job in jobs:
         job()
     t2 = time.perf_counter()
-    cfg = dataclasses.replace(rep.eval_config("basic", profile), runs=rep.CHAIN_RUNS)
+    cfg = dataclasses.replace(profiles.eval_config("basic", profile), runs=profiles.CHAIN_RUNS)
     evaluate(cfg, parse_controllers(f"dnc:{model}"), args.out / "eval")
     t3 = time.perf_counter()
     (row,) = json.loads((args.out / "eval" / "evaluation.json").read_text())["rows"].values()

@@ -53,7 +53,7 @@ def main() -> None:
     from neuroflock.plants import make_plant
     from neuroflock.scenarios import initial_state, scenario_of
     from neuroflock.simulation import make_dynamics, run_closed_loop, world_step
-    from neuroflock.workflows.reproduce import PROFILES, paper_config
+    from neuroflock.workflows.reproduce.profiles import PROFILES, paper_config
 
     model = load_model(args.model)
     cfg = paper_config(PROFILES["paper"].evaluations[model.scenario][0])

@@ -52,7 +52,7 @@ def main() -> None:
 
     from neuroflock.api import simulate
     from neuroflock.learning.modelio import load_model
-    from neuroflock.workflows.reproduce import PROFILES, paper_config
+    from neuroflock.workflows.reproduce.profiles import PROFILES, paper_config
 
     kept = sorted((args.model / "dagger").glob("round-*/round.json"))
     # Rounds are numbered from 1 without gaps (train --dagger writes them in order).

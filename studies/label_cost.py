@@ -29,7 +29,7 @@ def main() -> None:
     from neuroflock.core.config import override
     from neuroflock.learning.modelio import load_model
     from neuroflock.workflows.dagger import rollout_and_label
-    from neuroflock.workflows.reproduce import PROFILES, paper_config
+    from neuroflock.workflows.reproduce.profiles import PROFILES, paper_config
 
     scenario = load_model(args.model).scenario
     cfg = paper_config(PROFILES["paper"].evaluations[scenario][0])

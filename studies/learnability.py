@@ -57,7 +57,7 @@ def main() -> None:
     from neuroflock.core.metrics import diameter, velocity_convergence
     from neuroflock.workflows.dataset.generation import generate
     from neuroflock.workflows.dataset.reader import open_dataset
-    from neuroflock.workflows.reproduce import load_profile
+    from neuroflock.workflows.reproduce.profiles import load_profile
     from neuroflock.workflows.train import fit, split_runs
 
     cfg = RunConfig()

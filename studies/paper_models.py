@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from neuroflock.workflows import reproduce as rp
+from neuroflock.workflows.reproduce import profiles, work
 
 
 def main() -> None:
@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--profile", default="paper")
     ap.add_argument("--workers", type=int, default=1)
     args = ap.parse_args()
-    profile = rp.PROFILES[args.profile]
+    profile = profiles.PROFILES[args.profile]
     root = Path(args.out)
 
     def say(msg: str) -> None:
@@ -39,22 +39,22 @@ def main() -> None:
     for name in args.names:
         t0 = time.perf_counter()
         if name == "basic3d-dnn":
-            base = rp.paper_config(profile.fig5_config)
+            base = profiles.paper_config(profile.fig5_config)
             data_cfg = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
-            _, jobs = rp._data_and_models(
+            _, jobs = work.data_and_models(
                 root, "basic3d", data_cfg, [(name, "dnn", 0)], profile, args.workers, say
             )
         else:
             scen = name.split("-")[0]
-            known = {n: (n, a, s) for n, a, s in rp.model_names(profile, scen)}
+            known = {n: (n, a, s) for n, a, s in profiles.model_names(profile, scen)}
             if name not in known:
                 sys.exit(f"unknown model {name!r} (known for {scen}: {', '.join(known)})")
             data_cfg = dataclasses.replace(
-                rp.eval_config(scen, profile),
+                profiles.eval_config(scen, profile),
                 runs=profile.data_runs,
                 time=profile.data_time,
             )
-            _, jobs = rp._data_and_models(
+            _, jobs = work.data_and_models(
                 root, scen, data_cfg, [known[name]], profile, args.workers, say
             )
         for job in jobs:

@@ -11,8 +11,8 @@ import sys
 
 import pytest
 
-from neuroflock.workflows import reproduce as rep
 from neuroflock.workflows.pool import MALLOC_ENV, SINGLE_THREAD_XLA, _Prefixed, run_jobs
+from neuroflock.workflows.reproduce.stages import StageJob, Stages, WallClock, stage_done
 
 
 def _env_and_pid(tag: str) -> tuple[str, str | None, int, dict[str, str | None]]:
@@ -75,9 +75,9 @@ def test_prefixed_stream_marks_every_line_and_redraw():
 
 def test_run_all_skips_done_stages_and_runs_the_rest_in_workers(tmp_path):
     said = []
-    stages = rep.Stages(3, said.append)
+    stages = Stages(3, said.append)
     jobs = [
-        rep.StageJob(tmp_path / "a" / f"s{i}", {"i": i}, functools.partial(_touch, text=str(i)))
+        StageJob(tmp_path / "a" / f"s{i}", {"i": i}, functools.partial(_touch, text=str(i)))
         for i in range(3)
     ]
     jobs[0]()  # done before: skipped without a process
@@ -85,16 +85,16 @@ def test_run_all_skips_done_stages_and_runs_the_rest_in_workers(tmp_path):
     assert [(tmp_path / "a" / f"s{i}" / "out.txt").read_text() for i in range(3)] == ["0", "1", "2"]
     assert any("a/s0: skipped" in m for m in said)
     assert sum(": done in" in m for m in said) == 2 and any("2 at a time" in m for m in said)
-    assert all(rep.stage_done(j.folder, j.spec) for j in jobs)
-    assert not rep.stage_done(jobs[0].folder, {"i": 9})
+    assert all(stage_done(j.folder, j.spec) for j in jobs)
+    assert not stage_done(jobs[0].folder, {"i": 9})
 
 
 def test_wall_clock_keeps_every_invocation(tmp_path):
     path = tmp_path / "wall.json"
-    first = rep.WallClock(path, workers=2)
+    first = WallClock(path, workers=2)
     first.start()
     first.stop()
-    second = rep.WallClock(path, workers=1)
+    second = WallClock(path, workers=1)
     second.started = first.started + "-2"  # two invocations within the same second
     second.write()
     entries = json.loads(path.read_text())["invocations"]
@@ -102,7 +102,7 @@ def test_wall_clock_keeps_every_invocation(tmp_path):
     assert [e["workers"] for e in entries] == [2, 1]
     assert "of all 2 invocations" in second.summary()
     path.write_text("not json")
-    assert rep.WallClock(path, 1).earlier() == []
+    assert WallClock(path, 1).earlier() == []
 
 
 if __name__ == "__main__":

@@ -10,16 +10,29 @@ from pathlib import Path
 import pytest
 
 from neuroflock.core.errors import ConfigError
-from neuroflock.workflows import reproduce as rep
+from neuroflock.workflows import reproduce as reproduce_package
 from neuroflock.workflows.evaluate import parse_controllers
 from neuroflock.workflows.report.claims import paper_name
-from neuroflock.workflows.reproduce import (
+from neuroflock.workflows.reproduce import profiles
+from neuroflock.workflows.reproduce.orchestrate import (
+    _training_times,
+    eval_specs,
+    planned_stages,
+    reproduce,
+    seed_ensembles,
+    shipped_for,
+)
+from neuroflock.workflows.reproduce.profiles import (
+    CHAIN_RUNS,
+    CONFIGS,
     PROFILES,
     eval_config,
     load_profile,
-    run_stage,
-    seed_ensembles,
+    model_names,
+    profile_summary,
 )
+from neuroflock.workflows.reproduce.stages import WALL_FILE, Stages, run_stage
+from neuroflock.workflows.reproduce.work import data_and_models
 from neuroflock.workflows.train import TrainConfig
 
 
@@ -105,8 +118,8 @@ def test_quick_extends_paper_and_train_overrides_only_what_differs():
 
 
 def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):
-    monkeypatch.setattr(rep, "PROFILE_DIR", tmp_path)
-    (tmp_path / "paper.toml").write_text((rep.CONFIGS / "profiles" / "paper.toml").read_text())
+    monkeypatch.setattr(profiles, "PROFILE_DIR", tmp_path)
+    (tmp_path / "paper.toml").write_text((CONFIGS / "profiles" / "paper.toml").read_text())
     assert load_profile("paper") == PROFILES["paper"]
     (tmp_path / "loop.toml").write_text('extends = "loop"\n')
     with pytest.raises(ConfigError, match="extends itself"):
@@ -199,7 +212,7 @@ def test_micro_chain_writes_every_section(tmp_path):
         chain_check=False,
     )
     # Two workers: the models and untimed evaluations in spawned processes.
-    index = rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=lambda m: None, workers=2)
+    index = reproduce(micro, tmp_path, only=("basic", "fig5"), log=lambda m: None, workers=2)
     page = index.read_text()
     for text in ("Table I", "Fig. 3", "Fig. 5", "Flock size", "dnc-basic-dnn", "dnc-basic-lstm"):
         assert text in page
@@ -209,10 +222,10 @@ def test_micro_chain_writes_every_section(tmp_path):
     assert len(lstm["dagger"]) == 2  # the LSTM's own round count
     # A rerun skips every stage.
     said = []
-    rep.reproduce(micro, tmp_path, only=("basic", "fig5"), log=said.append)
+    reproduce(micro, tmp_path, only=("basic", "fig5"), log=said.append)
     assert all(not m.startswith("skip") or "same config" in m for m in said)
     assert sum(m.startswith("skip") for m in said) >= 7
-    wall = json.loads((tmp_path / rep.WALL_FILE).read_text())["invocations"]
+    wall = json.loads((tmp_path / WALL_FILE).read_text())["invocations"]
     assert [(e["workers"], e["finished"]) for e in wall] == [(2, True), (1, True)]
     assert "of all 2 invocations" in index.read_text()
 
@@ -222,28 +235,28 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     assert quick.shipped and quick.chain_check and not paper.shipped
     assert quick.eval_runs >= 20 and quick.eval_time == paper.eval_time
     scenarios = list(quick.scenarios)
-    shipped = rep.shipped_for(quick, scenarios)
-    assert rep.shipped_for(paper, scenarios) == {}
+    shipped = shipped_for(quick, scenarios)
+    assert shipped_for(paper, scenarios) == {}
     # DNNs before LSTMs; every folder is a shipped model of its scenario.
     assert [m.name for m in shipped["basic"]][:2] == ["basic-dnn", "basic-lstm"]
     # The set models (#27) are not the paper's DNC rows: left out of them.
     assert not any(m.name.endswith("-set") for ms in shipped.values() for m in ms)
     keys = list(quick.evaluations)
-    n = rep.planned_stages(quick, scenarios, keys, True, shipped, True, True, True)
+    n = planned_stages(quick, scenarios, keys, True, shipped, True, True, True)
     unshipped = [s for s in scenarios if s not in shipped]
-    models = sum(len(rep.model_names(quick, s)) for s in unshipped)
+    models = sum(len(model_names(quick, s)) for s in unshipped)
     fig5 = 1 if "basic3d" in shipped else 3
     # data and models, evaluations, sizes, robustness, Fig. 5, the chain's three
     assert n == len(unshipped) + models + len(keys) + 1 + 1 + fig5 + 3
     assert quick.robustness_evaluation == "basic" and quick.robustness_runs >= 10
     # The paper profile trains everything: data and models of every scenario.
-    m = rep.planned_stages(paper, scenarios, keys, True, {}, True, False)
-    assert m == len(scenarios) + sum(len(rep.model_names(paper, s)) for s in scenarios) + 10
+    m = planned_stages(paper, scenarios, keys, True, {}, True, False)
+    assert m == len(scenarios) + sum(len(model_names(paper, s)) for s in scenarios) + 10
 
 
 def test_stage_counter_reports_each_stage(tmp_path):
     said = []
-    stages = rep.Stages(2, said.append)
+    stages = Stages(2, said.append)
     stages(tmp_path / "a" / "one", {"x": 1}, lambda f: None)
     stages(tmp_path / "a" / "one", {"x": 1}, lambda f: None)
     assert said[0] == "[1/2] a/one" and said[-1].startswith("[2/2] a/one: skipped in")
@@ -252,11 +265,11 @@ def test_stage_counter_reports_each_stage(tmp_path):
 
 def test_only_takes_known_keys(tmp_path):
     with pytest.raises(ConfigError, match="unknown evaluation"):
-        rep.reproduce("quick", tmp_path, only=("basic", "tabel1"))
+        reproduce("quick", tmp_path, only=("basic", "tabel1"))
     with pytest.raises(ConfigError, match="unknown profile"):
-        rep.reproduce("fast", tmp_path)
+        reproduce("fast", tmp_path)
     with pytest.raises(ConfigError, match="train seeds"):
-        rep.reproduce("quick", tmp_path, train_seeds=0)
+        reproduce("quick", tmp_path, train_seeds=0)
 
 
 @pytest.mark.slow
@@ -309,7 +322,7 @@ def test_training_time_note_names_unreadable_files(tmp_path):
         (models / name / "model" / "model.json").write_text(
             meta if isinstance(meta, str) else json.dumps(meta)
         )
-    times, unread = rep._training_times(models)
+    times, unread = _training_times(models)
     assert times == [("a-dnn", 120.0), ("c-dnn", 30.0)]
     (b, c) = unread
     assert b.startswith("b-dnn: training time unknown") and "stage.json unreadable" in b
@@ -324,14 +337,14 @@ def test_profile_notes_come_from_the_profile():
     quick = PROFILES["quick"]
     assert all(p.description for p in PROFILES.values())
     moved = dataclasses.replace(quick, eval_runs=37, dnn_dagger_rounds=9, description="Hello.")
-    text = rep.profile_summary(moved)
+    text = profile_summary(moved)
     assert text.startswith("Hello.") and "37 runs x 100 time units" in text
     assert "9 DAgger rounds of" in text
-    assert f"{quick.eval_runs} runs x" in rep.profile_summary(quick)
+    assert f"{quick.eval_runs} runs x" in profile_summary(quick)
     # The module's own account of the quick profile quotes no stale count.
-    for n in re.findall(r"(\d+) runs per controller", rep.__doc__ or ""):
+    for n in re.findall(r"(\d+) runs per controller", reproduce_package.__doc__ or ""):
         assert int(n) == quick.eval_runs
-    assert "about 10 minutes" not in (rep.__doc__ or "")
+    assert "about 10 minutes" not in (reproduce_package.__doc__ or "")
 
 
 @pytest.mark.slow
@@ -345,12 +358,12 @@ def test_quick_chain_check_model_flocks(tmp_path):
     data_cfg = dataclasses.replace(
         eval_config("basic", quick), runs=quick.data_runs, time=quick.data_time
     )
-    (model,), jobs = rep._data_and_models(
+    (model,), jobs = data_and_models(
         tmp_path, "basic", data_cfg, [("chain-basic-dnn", "dnn", 0)], quick, 1, lambda m: None
     )
     for job in jobs:
         job()
-    cfg = dataclasses.replace(eval_config("basic", quick), runs=rep.CHAIN_RUNS)
+    cfg = dataclasses.replace(eval_config("basic", quick), runs=CHAIN_RUNS)
     evaluate(cfg, parse_controllers(f"dnc:{model}"), tmp_path / "eval")
     (row,) = json.loads((tmp_path / "eval" / "evaluation.json").read_text())["rows"].values()
     assert row["ic_count"] == 0 and row["components_final_mean"] == 1.0
@@ -362,12 +375,12 @@ def test_table_iii_evaluations_get_a_filtered_row_per_controller():
     assert set(paper.filtered_evaluations) == {"obstacles", "predator", "obstacles_m10"}
     assert set(quick.filtered_evaluations) <= set(paper.filtered_evaluations)
     models = [Path("m/obstacles-dnn-s0"), Path("m/obstacles-dnn-s1")]
-    specs = rep.eval_specs(paper, "obstacles", models)
+    specs = eval_specs(paper, "obstacles", models)
     base = ["cmpc", "dmpc", "reynolds", "dnc:m/obstacles-dnn-s0", "dnc:m/obstacles-dnn-s1"]
     assert specs[: len(base)] == base
     filtered = [s for s in specs if s.endswith("@cbf")]
     assert filtered == [f"{s}@cbf" for s in base]  # ensembles are not filtered
-    assert not any("@" in s for s in rep.eval_specs(paper, "basic", models))
+    assert not any("@" in s for s in eval_specs(paper, "basic", models))
     # The report keeps a filtered row apart from the paper's rows (no claim made of it).
     assert paper_name("dnc-obstacles-dnn@cbf") == "dnc-obstacles-dnn@cbf"
     assert paper_name("dnc-obstacles-dnn") == "DNC-DNN"

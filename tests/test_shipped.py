@@ -20,7 +20,7 @@ from neuroflock.learning.modelio import (
     seed_blocks,
     shipped_models,
 )
-from neuroflock.workflows.reproduce import paper_config
+from neuroflock.workflows.reproduce.profiles import paper_config
 
 SHIPPED = shipped_models()
 # The paper config each scenario's model is evaluated with (held-out seed 0).

@@ -24,12 +24,12 @@ from neuroflock.workflows.evaluate import (
     evaluate,
     parse_controllers,
 )
-from neuroflock.workflows.reproduce import (
+from neuroflock.workflows.reproduce.orchestrate import reproduce
+from neuroflock.workflows.reproduce.profiles import (
     PROFILES,
     eval_config,
     model_names,
     profile_names,
-    reproduce,
 )
 from neuroflock.workflows.robustness import (
     parse_sweep,

@@ -21,7 +21,7 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir, check_output_file
 from neuroflock.learning.features import feature_size
-from neuroflock.learning.modelio import load_model, read_meta, shipped_models
+from neuroflock.learning.modelio import ARCHS, load_model, read_meta, shipped_models
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset.reader import open_dataset
@@ -47,7 +47,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     )
     p.add_argument(
         "--arch",
-        choices=("dnn", "lstm", "set"),
+        choices=ARCHS,
         help="default dnn; set: neighbourhood tokens within --radius, at most --tokens, "
         "pooled permutation-invariantly (not the paper's; the data are re-encoded)",
     )

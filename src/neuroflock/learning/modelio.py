@@ -53,7 +53,10 @@ MODEL_FORMAT = "neuroflock-model"
 MODEL_VERSION = 1
 WEIGHTS_FILE = "weights.safetensors"
 META_FILE = "model.json"
-ARCHS = ("dnn", "lstm", "set")
+PAPER_ARCHS = ("dnn", "lstm")
+"""The paper's learned controllers (DNC-DNN, DNC-LSTM): those ``reproduce`` trains."""
+ARCHS = (*PAPER_ARCHS, "set")
+"""Every model architecture (``set``: neighbourhood tokens, not the paper's)."""
 ACTIVATIONS = ("sigmoid", "relu", "tanh")
 ENCODINGS = ("absolute", "relative", "tokens")
 """Feature encodings (as :data:`neuroflock.learning.features.ENCODINGS`; repeated here so

@@ -68,6 +68,7 @@ from neuroflock.core.version import __version__, git_commit
 from neuroflock.learning import models
 from neuroflock.learning.features import hazard_distance
 from neuroflock.learning.modelio import (
+    ARCHS,
     ModelSpec,
     Normalizer,
     TrainedModel,
@@ -177,8 +178,9 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
             raise ConfigError(f"{f.name} must be a number or a name, got {value!r}")
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"{f.name} must be a finite number, got {value!r}")
-    if cfg.arch not in ("dnn", "lstm", "set"):
-        raise ConfigError(f"arch must be dnn, lstm or set, got {cfg.arch!r}")
+    if cfg.arch not in ARCHS:
+        known = f"{', '.join(ARCHS[:-1])} or {ARCHS[-1]}"
+        raise ConfigError(f"arch must be {known}, got {cfg.arch!r}")
     if not 1 <= cfg.tokens <= 1024 or isinstance(cfg.tokens, float):
         raise ConfigError(f"tokens must be an integer in 1..1024, got {cfg.tokens}")
     if not 0 < cfg.radius <= 1e6:

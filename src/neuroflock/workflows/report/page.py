@@ -66,7 +66,7 @@ def write_report(
         :func:`~neuroflock.workflows.compare_plants.compare_plants`.
       profile: the profile's name, shown in the header.
       description: what the profile runs, from the profile itself
-        (:func:`~neuroflock.workflows.reproduce.profile_summary`), shown after its name.
+        (:func:`~neuroflock.workflows.reproduce.profiles.profile_summary`), shown after its name.
       notes: lines of the Notes section.
       timing_rows: ``{"label", "step_ms"}`` rows of the timing table.
       sizes_rows: rows of the flock-size sweep.
@@ -78,7 +78,7 @@ def write_report(
         unless its ``model.json`` provenance has ``shipped_as`` or its folder lies in
         the package's shipped models.
       chain: evaluation folder of the chain check (a small model trained end to end in
-        this run, :func:`~neuroflock.workflows.reproduce.reproduce`'s quick profile):
+        this run, :func:`~neuroflock.workflows.reproduce.orchestrate.reproduce`'s quick profile):
         its own section and header rows, never a claim.
       sizes_plot: the size sweep's ms-per-step figure (``sizes_ms.png``), shown beside
         its table.
