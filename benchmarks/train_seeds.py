@@ -43,7 +43,8 @@ def run(seeds: int, steps: int, repeats: int) -> None:
     import numpy as np
 
     from neuroflock.learning import models
-    from neuroflock.workflows.train import Adam, TrainConfig, make_epoch
+    from neuroflock.workflows.train.config import TrainConfig
+    from neuroflock.workflows.train.epoch import Adam, make_epoch
 
     spec = TrainConfig().spec(38, 2)
     opt = Adam(1e-3, 0.9, 0.999, 1e-8)

@@ -58,7 +58,7 @@ def main() -> None:
     from neuroflock.workflows.dataset.generation import generate
     from neuroflock.workflows.dataset.reader import open_dataset
     from neuroflock.workflows.reproduce.profiles import load_profile
-    from neuroflock.workflows.train import fit, split_runs
+    from neuroflock.workflows.train.fit import fit, split_runs
 
     cfg = RunConfig()
     cfg = override(

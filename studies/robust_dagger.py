@@ -23,7 +23,7 @@ from neuroflock.core.config import PerturbConfig
 from neuroflock.learning.modelio import load_model, shipped_models
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset.reader import open_dataset
-from neuroflock.workflows.train import TrainConfig
+from neuroflock.workflows.train.config import TrainConfig
 
 
 def main() -> None:

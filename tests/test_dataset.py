@@ -333,7 +333,8 @@ def test_bad_settings_are_config_errors(tmp_path):
 def test_a_failed_fingerprint_is_said_and_recorded(reference, monkeypatch, capsys):
     """A store whose fingerprint cannot be computed: a warning names the store and the
     reason, which the dataset's meta and a model's provenance keep (was: None, unsaid)."""
-    from neuroflock.workflows.train import TrainConfig, provenance
+    from neuroflock.workflows.train.config import TrainConfig
+    from neuroflock.workflows.train.fit import provenance
 
     def broken(self):
         raise OSError("marker unreadable")

@@ -33,7 +33,7 @@ from neuroflock.workflows.reproduce.profiles import (
 )
 from neuroflock.workflows.reproduce.stages import WALL_FILE, Stages, run_stage
 from neuroflock.workflows.reproduce.work import data_and_models
-from neuroflock.workflows.train import TrainConfig
+from neuroflock.workflows.train.config import TrainConfig
 
 
 def test_stage_skips_same_spec_and_reruns_changed_spec(tmp_path):

@@ -27,7 +27,7 @@ from neuroflock.learning.modelio import (
 )
 from neuroflock.learning.numpy_infer import NumpyPolicy, encode_tokens
 from neuroflock.scenarios import get_scenario, initial_state
-from neuroflock.workflows.train import TrainConfig, check_train_config
+from neuroflock.workflows.train.config import TrainConfig, check_train_config
 
 K = 16
 RADIUS = 9.0
@@ -267,7 +267,7 @@ def test_training_config_is_checked():
     spec = TrainConfig(arch="set", tokens=8).spec(8 * 5 + 3, 2)
     assert spec.tokens == 8 and spec.arch == "set"
     # The set fields do not enter the DNN's identity (its checkpoints still resume).
-    from neuroflock.workflows.train import config_identity
+    from neuroflock.workflows.train.config import config_identity
 
     assert "tokens" not in config_identity(TrainConfig())
     assert config_identity(TrainConfig(arch="set"))["radius"] == 10.0
@@ -294,7 +294,7 @@ def test_train_cli_refuses_bad_set_flags(capsys, tmp_path):
 
 def test_fit_trains_a_set_model_on_token_features(tmp_path):
     """A tiny fit end to end: token data in, a set model out that loads and flies."""
-    from neuroflock.workflows.train import fit
+    from neuroflock.workflows.train.fit import fit
 
     scen = get_scenario("basic")
     cfg_run = RunConfig(scenario=ScenarioConfig(agents=8), runs=3, seed=3)

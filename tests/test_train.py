@@ -11,7 +11,9 @@ import pytest
 
 from neuroflock.core.errors import ConfigError
 from neuroflock.learning.modelio import load_model
-from neuroflock.workflows.train import CHECKPOINT_FILE, TrainConfig, fit, split_runs
+from neuroflock.workflows.train.checkpoint import CHECKPOINT_FILE
+from neuroflock.workflows.train.config import TrainConfig
+from neuroflock.workflows.train.fit import fit, split_runs
 
 META = {
     "config": {"scenario": {"name": "basic"}, "plant": {"amax": 1.5}},
@@ -253,7 +255,7 @@ def test_dagger_round_cost_does_not_grow(tmp_path, monkeypatch):
 
 def test_weighted_loss_is_the_weighted_mean_of_per_sample_errors():
     from neuroflock.learning import models
-    from neuroflock.workflows.train import _loss
+    from neuroflock.workflows.train.epoch import _loss
 
     spec = SMALL.spec(24, 2)
     params = models.init_params(spec, 0)
@@ -269,7 +271,7 @@ def test_weighted_loss_is_the_weighted_mean_of_per_sample_errors():
 
 
 def test_hazard_weighting_needs_a_hazard_and_stays_out_of_old_identities():
-    from neuroflock.workflows.train import config_identity
+    from neuroflock.workflows.train.config import config_identity
 
     x, y = teacher_data()
     cfg = dataclasses.replace(SMALL, epochs=1, hazard_weight=5.0)
@@ -287,7 +289,7 @@ def test_hazard_weighting_needs_a_hazard_and_stays_out_of_old_identities():
 
 def test_hazard_weights_count_near_samples_more():
     # Predator layout (28 features): the predator's offset from the agent is 24-25.
-    from neuroflock.workflows.train import _hazard_weights
+    from neuroflock.workflows.train.fit import _hazard_weights
 
     x = np.random.default_rng(0).normal(size=(2, 3, 4, 28)).astype(np.float32)
     x[..., 24:26] = 0.0

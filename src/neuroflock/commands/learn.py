@@ -26,7 +26,8 @@ from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.export import check_onnx, export_onnx
-from neuroflock.workflows.train import TrainConfig, check_train_config, fit
+from neuroflock.workflows.train.config import TrainConfig, check_train_config
+from neuroflock.workflows.train.fit import fit
 
 
 def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -180,7 +181,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
 
 
 def train_config(args: argparse.Namespace) -> Any:
-    """The :class:`~neuroflock.workflows.train.TrainConfig` of the ``train`` flags."""
+    """The :class:`~neuroflock.workflows.train.config.TrainConfig` of the ``train`` flags."""
 
     # Flags default to None so that TrainConfig stays the one source of defaults.
     names = (

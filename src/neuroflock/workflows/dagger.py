@@ -51,7 +51,8 @@ from neuroflock.learning.modelio import TrainedModel, load_model, save_model
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.simulation import make_dynamics, world_step
-from neuroflock.workflows.train import SESSION_FIELDS, config_identity, fit
+from neuroflock.workflows.train.config import SESSION_FIELDS, config_identity
+from neuroflock.workflows.train.fit import fit
 
 ROUNDS_DIR = "dagger"
 ROUND_FORMAT = "neuroflock-dagger-round-v1"
@@ -123,12 +124,12 @@ def dagger(
     Args:
       model: the model trained on ``ds`` (its split is kept).
       ds: the dataset (``neuroflock.workflows.dataset.reader.Dataset``): config and labels.
-      cfg: the :class:`~neuroflock.workflows.train.TrainConfig` of every retraining.
+      cfg: the :class:`~neuroflock.workflows.train.config.TrainConfig` of every retraining.
       out: model folder for the final model (None: not saved).
       rounds, runs: number of rounds and new flocks per round.
       epochs: epoch budget of each retraining (0: ``cfg.epochs``).
       features: the dataset's features if re-encoded (default ``ds.features``).
-      meta: the dataset metadata as given to :func:`~neuroflock.workflows.train.fit`.
+      meta: the dataset metadata as given to :func:`~neuroflock.workflows.train.fit.fit`.
       fresh: discard the finished rounds kept in ``out`` instead of resuming them.
       perturb: the learner flies its rollouts under these perturbations (sensing
         noise, delay, dropout, actuation noise, wind) and is trained on what it

@@ -19,7 +19,7 @@ from neuroflock.core.config import RunConfig, from_dict, load_config, override
 from neuroflock.core.errors import ConfigError
 from neuroflock.learning.modelio import PAPER_ARCHS
 from neuroflock.workflows.robustness import parse_sweep
-from neuroflock.workflows.train import TrainConfig, check_train_config
+from neuroflock.workflows.train.config import TrainConfig, check_train_config
 
 CONFIGS: Traversable = resources.files("neuroflock") / "configs"
 """The package's config data (a folder in a checkout and in an installed wheel)."""

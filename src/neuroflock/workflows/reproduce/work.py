@@ -22,7 +22,8 @@ from neuroflock.workflows.reproduce.profiles import Profile
 from neuroflock.workflows.reproduce.stages import StageJob, Stages, spec_hash
 from neuroflock.workflows.robustness import parse_sweep, perturb_sweep
 from neuroflock.workflows.sizes import size_sweep
-from neuroflock.workflows.train import TrainConfig, config_identity, fit
+from neuroflock.workflows.train.config import TrainConfig, config_identity
+from neuroflock.workflows.train.fit import fit
 
 
 def _evaluate_stage(
