@@ -145,16 +145,7 @@ def dagger(
     base = ds.config
     if model.encoding != (meta or ds.meta).get("encoding", model.encoding):
         raise ValueError("model and dataset encodings differ")
-    # The aggregate lives in buffers sized for every round, filled round by round: a
-    # concatenation per round copied the whole aggregate (0.7 GB by round 40, seconds of
-    # page faults each) and made a resumed run's kept rounds cost O(rounds^2).
-    base_f = np.asarray((ds.features if features is None else features)[:], np.float32)
-    base_l = np.asarray(ds.labels[:], np.float32)
-    filled = base_f.shape[0]
-    feat_buf = np.empty((filled + rounds * runs, *base_f.shape[1:]), np.float32)
-    label_buf = np.empty((filled + rounds * runs, *base_l.shape[1:]), np.float32)
-    feat_buf[:filled], label_buf[:filled] = base_f, base_l
-    del base_f, base_l
+    feat_buf, label_buf, filled = _aggregate(ds, features, rounds * runs)
     meta = dict(meta or ds.meta)
     seeds = dict(meta.get("seeds", {}))
     run_ids = list(seeds.get("runs", range(base.first_run, base.first_run + base.runs)))
@@ -213,16 +204,7 @@ def dagger(
             split=(np.asarray(train_runs), np.asarray(val_runs)),
         )
         m = model.meta["metrics"]
-        entry = {
-            "round": r + 1,
-            "new_runs": [int(rc.first_run), int(rc.first_run + runs - 1)],
-            "on_policy_mse": on_policy,
-            "val_loss": m["val_loss"],
-            "val_mse": m["val_mse"],
-            "epochs": m["epochs"],
-            "optimizer_steps": m["optimizer_steps"],
-            "wall_seconds": round(time.perf_counter() - t0, 2),
-        }
+        entry = _round_entry(r, rc.first_run, runs, on_policy, m, time.perf_counter() - t0)
         history.append(entry)
         if rdir is not None:
             _keep_round(rdir, f_new, l_new, model, {"format": ROUND_FORMAT, "tag": tag, **entry})
@@ -232,22 +214,70 @@ def dagger(
                 f"retrained val MSE {m['val_mse']:.4g}",
                 flush=True,
             )
-    meta_out = {**model.meta, "dagger": history}
+    model = dataclasses.replace(
+        model, meta=_final_meta(model.meta, history, perturb, perturb_every, base_wall)
+    )
+    if out is not None:
+        save_model(out, model)
+    return model
+
+
+def _aggregate(ds: Any, features: Any, extra: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Feature and label buffers for the dataset's runs and ``extra`` runs of rounds,
+    the dataset's rows filled; and how many rows that is.
+
+    The aggregate lives in buffers sized for every round, filled round by round: a
+    concatenation per round copied the whole aggregate (0.7 GB by round 40, seconds of
+    page faults each) and made a resumed run's kept rounds cost O(rounds^2).
+    """
+    base_f = np.asarray((ds.features if features is None else features)[:], np.float32)
+    base_l = np.asarray(ds.labels[:], np.float32)
+    filled = base_f.shape[0]
+    feat_buf = np.empty((filled + extra, *base_f.shape[1:]), np.float32)
+    label_buf = np.empty((filled + extra, *base_l.shape[1:]), np.float32)
+    feat_buf[:filled], label_buf[:filled] = base_f, base_l
+    return feat_buf, label_buf, filled
+
+
+def _round_entry(
+    r: int, first_run: int, runs: int, on_policy: float, m: dict[str, Any], seconds: float
+) -> dict[str, Any]:
+    """Round ``r``'s record (0-based ``r``): its new runs, the learner's on-policy error,
+    the retrained metrics ``m`` and the round's wall time."""
+    return {
+        "round": r + 1,
+        "new_runs": [int(first_run), int(first_run + runs - 1)],
+        "on_policy_mse": on_policy,
+        "val_loss": m["val_loss"],
+        "val_mse": m["val_mse"],
+        "epochs": m["epochs"],
+        "optimizer_steps": m["optimizer_steps"],
+        "wall_seconds": round(seconds, 2),
+    }
+
+
+def _final_meta(
+    meta: dict[str, Any],
+    history: list[dict[str, Any]],
+    perturb: PerturbConfig,
+    perturb_every: int,
+    base_wall: float | None,
+) -> dict[str, Any]:
+    """The last round's ``model.json`` with every round's record, the rollouts'
+    perturbations (if any) and the whole training's wall time."""
+    meta_out = {**meta, "dagger": history}
     if perturb != PerturbConfig():
         meta_out["dagger_perturb"] = {**dataclasses.asdict(perturb), "every": perturb_every}
-    if "provenance" in model.meta:
+    if "provenance" in meta:
         # The whole training's wall time: the first fit's plus every round's (labelling
         # and retraining), the figure the report and `neuroflock models` quote.
         first = float(base_wall or 0.0)
         total = first + sum(float(e["wall_seconds"]) for e in history)
         meta_out["provenance"] = {
-            **model.meta["provenance"],
+            **meta["provenance"],
             "training_wall_seconds": round(total, 2),
         }
-    model = dataclasses.replace(model, meta=meta_out)
-    if out is not None:
-        save_model(out, model)
-    return model
+    return meta_out
 
 
 def _fingerprint(
