@@ -15,7 +15,9 @@ import neuroflock
 
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("neuroflock", "neuroflock.commands"),  # the package facade and the CLIs
-    ("neuroflock.workflows",),  # datasets, training, DAgger, evaluation, reproduce, report
+    ("neuroflock.workflows.reproduce",),  # profiles, stages and the chain that runs them
+    ("neuroflock.workflows.report",),  # the HTML report, built from files on disk
+    ("neuroflock.workflows",),  # datasets, training, DAgger, evaluation, sweeps, the pool
     ("neuroflock.api", "neuroflock.viz"),
     ("neuroflock.simulation",),
     ("neuroflock.controllers",),
