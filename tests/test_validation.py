@@ -9,6 +9,7 @@ computed: the work functions are replaced by ones that fail the test if called.
 from __future__ import annotations
 
 import os
+import re
 from collections import namedtuple
 from pathlib import Path
 from types import SimpleNamespace
@@ -37,6 +38,7 @@ from neuroflock.learning import models
 from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import Normalizer, TrainedModel, save_model
 from neuroflock.scenarios import get_scenario
+from neuroflock.workflows.train.config import TrainConfig, check_train_config
 
 TINY = ["--agents", "6", "--time", "1", "--quiet"]
 """A run small enough to compile and simulate in a second or two."""
@@ -520,3 +522,19 @@ def test_train_lr_inf_is_refused(here, no_work, monkeypatch, capsys):
     fails(capsys, ["train", "DATA", "--seed", "-1", "--out", "m"], "seed must be a non-negative")
     fails(capsys, ["train", "DATA", "--budget-minutes", "nan", "--out", "m"], "budget_minutes")
     assert not Path("m").exists()
+
+
+def test_training_settings_are_type_checked_as_run_configs_are():
+    """One type check for configs and training settings (#31): core.config's
+    check_fields. The old check of TrainConfig let a fractional count through."""
+    for bad, needle in (
+        (dict(epochs=2.5), "epochs must be an integer, got 2.5"),
+        (dict(batch=True), "batch must be an integer, got True"),
+        (dict(lr=float("nan")), "lr must be a finite number, got nan"),
+        (dict(lr="fast"), "lr must be a number, got 'fast'"),
+        (dict(arch=3), "arch must be a string, got 3"),
+        (dict(epochs=2**40), "epochs must be at most"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            check_train_config(TrainConfig(**bad))
+    check_train_config(TrainConfig(budget_minutes=5))  # an integer is a number

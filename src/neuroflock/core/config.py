@@ -422,9 +422,14 @@ INFINITE_OK: frozenset[tuple[type, str]] = frozenset({(MPCConfig, "r")})
 of a config must be finite."""
 
 
-def _check_fields(obj: Any, where: str = "") -> None:
+def check_fields(obj: Any, where: str = "") -> None:
     """Every field of the config dataclass ``obj`` has its declared type; floats are
-    finite except :data:`INFINITE_OK` (NaN never is)."""
+    finite except :data:`INFINITE_OK` (NaN never is).
+
+    The one type check of the package's settings: run configs (:func:`validate`) and
+    training settings (``workflows.train.config.check_train_config``) add only their
+    range checks to it. ``where``: the dotted path of ``obj`` in messages.
+    """
     hints = _field_types(type(obj))
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
@@ -433,7 +438,7 @@ def _check_fields(obj: Any, where: str = "") -> None:
         if dataclasses.is_dataclass(typ):
             if not isinstance(value, typ):
                 raise ConfigError(f"{path} must be a table")
-            _check_fields(value, path)
+            check_fields(value, path)
         elif typ is float:
             if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise ConfigError(f"{path} must be a number, got {value!r}")
@@ -537,7 +542,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     string) and every float must be finite unless :data:`INFINITE_OK` says otherwise.
     Returns ``cfg``.
     """
-    _check_fields(cfg)
+    check_fields(cfg)
     p, s = cfg.plant, cfg.scenario
     positive = {
         "time": cfg.time,

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any
 
+from neuroflock.core.config import check_fields
 from neuroflock.core.errors import ConfigError
 from neuroflock.learning import models
 from neuroflock.learning.modelio import ARCHS, ModelSpec
@@ -99,19 +99,16 @@ class TrainConfig:
 def check_train_config(cfg: TrainConfig) -> TrainConfig:
     """ConfigError (one line) for an out-of-range training config.
 
-    Every number must be finite (``lr = inf`` would train nothing and save the initial
-    weights), counts integers (not bools), and the seed non-negative (numpy seeds).
+    The types are checked as a run config's are (:func:`~neuroflock.core.config.check_fields`):
+    every number finite (``lr = inf`` would train nothing and save the initial weights),
+    counts integers (not bools, not 2.5); then the ranges, the seed non-negative (numpy
+    seeds).
     """
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if isinstance(value, bool) or not isinstance(value, int | float | str):
-            raise ConfigError(f"{f.name} must be a number or a name, got {value!r}")
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ConfigError(f"{f.name} must be a finite number, got {value!r}")
+    check_fields(cfg)
     if cfg.arch not in ARCHS:
         known = f"{', '.join(ARCHS[:-1])} or {ARCHS[-1]}"
         raise ConfigError(f"arch must be {known}, got {cfg.arch!r}")
-    if not 1 <= cfg.tokens <= 1024 or isinstance(cfg.tokens, float):
+    if not 1 <= cfg.tokens <= 1024:
         raise ConfigError(f"tokens must be an integer in 1..1024, got {cfg.tokens}")
     if not 0 < cfg.radius <= 1e6:
         raise ConfigError(f"radius must be a number in (0, 1e6], got {cfg.radius}")
