@@ -139,6 +139,28 @@ def test_network_is_invariant_to_token_order_and_padding(basic):
     assert idx.size
 
 
+def test_fused_pools_equal_the_stored_pools_with_the_same_invariances(basic, monkeypatch):
+    # Large flocks pool token by token (SetNet._pools_fused), training batches over
+    # phi's stored output: the same function, to float32 round-off.
+    model, ctrl, params, _, net = basic
+    s = _state(agents=12)
+    xn = (np.asarray(ctrl.features(s)) - model.x_norm.mean) / model.x_norm.std
+    monkeypatch.setattr(models, "FUSED_ROWS", 0)  # read when traced: this jit fuses
+    fused = jax.jit(lambda x: models.apply_dnn(model.spec, params["net"], x))
+    y = np.asarray(fused(xn))
+    np.testing.assert_allclose(y, np.asarray(net(xn)), rtol=0, atol=1e-5)
+    rng = np.random.default_rng(1)
+    tok = xn[..., : K * 5].reshape(2, 12, K, 5)
+    perm = rng.permutation(K)
+    shuffled = np.concatenate([tok[:, :, perm].reshape(2, 12, -1), xn[..., K * 5 :]], -1)
+    np.testing.assert_allclose(np.asarray(fused(shuffled)), y, rtol=0, atol=1e-6)
+    garbage = tok.copy()
+    pad = garbage[..., 0] == 0
+    garbage[..., 1:][pad] = rng.normal(size=(int(pad.sum()), 4)) * 1e3
+    junk = np.concatenate([garbage.reshape(2, 12, -1), xn[..., K * 5 :]], -1)
+    np.testing.assert_array_equal(np.asarray(fused(junk)), y)
+
+
 def test_step_is_equivariant_to_agent_relabelling(basic):
     _, _, _, step, _ = basic
     s = _state(agents=12)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 from typing import Any
 
 import jax
@@ -68,6 +69,10 @@ __all__ = [
 
 Params = Any
 """A model's trainable arrays as a nested dict (``nnx.to_pure_dict`` of its state)."""
+
+FUSED_ROWS = 4096
+"""Above this many agents in one call, :class:`SetNet` pools its tokens one by one
+(:meth:`SetNet._pools_fused`); at or below, over phi's stored output (training)."""
 
 _ACT = {"sigmoid": jax.nn.sigmoid, "relu": jax.nn.relu, "tanh": jnp.tanh}
 
@@ -167,10 +172,20 @@ class SetNet(nnx.Module):
         self.token_size = spec.token_size
 
     def __call__(self, x: Array) -> Array:
+        k, t = self.tokens, self.token_size
+        rows = math.prod(x.shape[:-1])
+        pools = self._pools_fused(x) if rows > FUSED_ROWS else self._pools_stored(x)
+        y = jnp.concatenate([*pools, x[..., k * t :]], axis=-1)
+        act = _ACT[self.activation]
+        for layer in self.rho:
+            y = act(layer(y))
+        return self.head(y)
+
+    def _pools_stored(self, x: Array) -> tuple[Array, Array]:
+        """The masked mean and max over phi of every token, phi stored ``(..., K, h)``."""
         act = _ACT[self.activation]
         k, t = self.tokens, self.token_size
         tok = x[..., : k * t].reshape(*x.shape[:-1], k, t)
-        ctx = x[..., k * t :]
         seen = tok[..., :1] > 0.5  # (..., K, 1)
         z = tok[..., 1:]
         for layer in self.phi:
@@ -178,13 +193,43 @@ class SetNet(nnx.Module):
         count = jnp.sum(seen, axis=-2).astype(z.dtype)  # (..., 1)
         # where, not a product: a padding token's phi must not reach the sum even as 0 * x.
         total = jnp.sum(jnp.where(seen, z, 0.0), axis=-2)
-        mean = total / jnp.maximum(count, 1.0)
         top = jnp.max(jnp.where(seen, z, -jnp.inf), axis=-2)
-        top = jnp.where(count > 0, top, 0.0)
-        y = jnp.concatenate([mean, top, ctx], axis=-1)
-        for layer in self.rho:
-            y = act(layer(y))
-        return self.head(y)
+        return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0)
+
+    def _pools_fused(self, x: Array) -> tuple[Array, Array]:
+        """The same pools token by token: a running sum, max and count.
+
+        XLA fuses the loop into one pass that never stores phi's ``(..., K, h)``:
+        at 10,000 agents on one CPU thread, storing it cost more than computing it
+        (the step 187 ms against 68 ms; benchmarks/set.py), and phi's first layer,
+        a dense layer on a 4-wide token, ran far below the matmul rate, so it is
+        written as a sum over its few input columns. Its gradient costs 2.6x the
+        stored form's in a training step of 500 samples, hence two forms.
+        """
+        act = _ACT[self.activation]
+        k, t = self.tokens, self.token_size
+        total = top = count = jnp.zeros(())
+        for j in range(k):
+            tok = x[..., j * t : (j + 1) * t]
+            seen = tok[..., :1] > 0.5  # (..., 1)
+            z = tok[..., 1:]
+            for i, layer in enumerate(self.phi):
+                z = act(_narrow_dense(layer, z) if i == 0 else layer(z))
+            zs, zm = jnp.where(seen, z, 0.0), jnp.where(seen, z, -jnp.inf)
+            if j == 0:
+                total, top, count = zs, zm, seen.astype(z.dtype)
+            else:
+                total, top, count = total + zs, jnp.maximum(top, zm), count + seen
+        return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0)
+
+
+def _narrow_dense(layer: nnx.Linear, z: Array) -> Array:
+    """``layer(z)`` for a narrow input ``z (..., c)``: bias plus one broadcast product per
+    input column (elementwise, fused by XLA; the same sums as the matmul, in column order)."""
+    w, out = layer.kernel[...], layer.bias[...]
+    for i in range(z.shape[-1]):
+        out = out + z[..., i : i + 1] * w[i]
+    return out
 
 
 class KerasLSTMCell(nnx.Module):
