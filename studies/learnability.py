@@ -55,9 +55,10 @@ def main() -> None:
 
     from neuroflock.core.config import RunConfig, override, validate
     from neuroflock.core.metrics import diameter, velocity_convergence
-    from neuroflock.workflows.dataset import generate, open_dataset
-    from neuroflock.workflows.reproduce import load_profile
-    from neuroflock.workflows.train import fit, split_runs
+    from neuroflock.workflows.dataset.generation import generate
+    from neuroflock.workflows.dataset.reader import open_dataset
+    from neuroflock.workflows.reproduce.profiles import load_profile
+    from neuroflock.workflows.train.fit import fit, split_runs
 
     cfg = RunConfig()
     cfg = override(

@@ -45,8 +45,8 @@ def drive(address: str, root: str, seconds: float) -> None:
     """A driver: stages ``a`` (quick) and ``b`` (``seconds``) on the cluster."""
     import functools
 
-    from neuroflock.workflows.cluster import RayExecutor
-    from neuroflock.workflows.reproduce import StageJob, Stages
+    from neuroflock.workflows.reproduce.cluster import RayExecutor
+    from neuroflock.workflows.reproduce.stages import StageJob, Stages
 
     base = Path(root)
     jobs = [

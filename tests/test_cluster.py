@@ -28,8 +28,8 @@ import neuroflock
 from conftest import require
 from neuroflock.commands.cli import main
 from neuroflock.core.errors import NeuroflockError
-from neuroflock.workflows import cluster as cl
-from neuroflock.workflows.reproduce import StageJob, Stages, stage_done
+from neuroflock.workflows.reproduce import cluster as cl
+from neuroflock.workflows.reproduce.stages import StageJob, Stages, stage_done
 
 TESTS = Path(__file__).parent
 sys.path.insert(0, str(TESTS))
@@ -60,7 +60,7 @@ def test_a_local_run_imports_no_ray():
     code = (
         "import sys\n"
         "import neuroflock.commands.cli, neuroflock.workflows.reproduce\n"
-        "import neuroflock.workflows.plan, neuroflock.workflows.cluster\n"
+        "import neuroflock.workflows.reproduce.plan, neuroflock.workflows.reproduce.cluster\n"
         "assert 'ray' not in sys.modules, 'ray imported'\n"
     )
     env = dict(os.environ, PYTHONPATH=str(Path(neuroflock.__file__).parents[1]))
@@ -390,17 +390,17 @@ def test_a_node_killed_while_training_gives_the_undisturbed_model(cluster, tmp_p
     """A worker node killed while it trains (after its first DAgger round was kept):
     the task runs again on a new node, resumes from the kept round, and the model
     equals the one trained undisturbed; the finished stage is not redone."""
-    from neuroflock.workflows import reproduce as rep
+    from neuroflock.workflows.reproduce import profiles, work
 
-    quick = rep.PROFILES["quick"]
+    quick = profiles.PROFILES["quick"]
     tiny = dataclasses.replace(
         quick, data_runs=4, data_time=20.0, dnn_epochs=5, dnn_dagger_rounds=3,
         dnn_dagger_epochs=3, dagger_runs=2, chunk_runs=2,
     )  # fmt: skip
     data_cfg = dataclasses.replace(
-        rep.eval_config("basic", tiny), runs=tiny.data_runs, time=tiny.data_time
+        profiles.eval_config("basic", tiny), runs=tiny.data_runs, time=tiny.data_time
     )
-    _, (job,) = rep._data_and_models(
+    _, (job,) = work.data_and_models(
         tmp_path, "basic", data_cfg, [("m", "dnn", 0)], tiny, 1, lambda m: None
     )
     calm = dataclasses.replace(job, folder=tmp_path / "models" / "calm")

@@ -9,24 +9,26 @@ import pytest
 
 from neuroflock.commands.cli import main
 from neuroflock.core.errors import ConfigError
-from neuroflock.workflows import reproduce as rep
-from neuroflock.workflows.plan import Plan, PlanStage, build_plan, format_plan
+from neuroflock.workflows.reproduce import orchestrate, profiles
+from neuroflock.workflows.reproduce.plan import Plan, PlanStage, build_plan, format_plan
 
 
 def _planned(name: str, only: tuple[str, ...] = ()) -> int:
     """planned_stages with the arguments reproduce() derives for ``only``."""
-    profile = rep.PROFILES[name]
+    profile = profiles.PROFILES[name]
     keys = [k for k, (_, s) in profile.evaluations.items() if s in profile.scenarios]
     fig5 = True
     if only:
         keys = [k for k in keys if k in only]
         fig5 = "fig5" in only
     scenarios = sorted({profile.evaluations[k][1] for k in keys}, key=profile.scenarios.index)
-    shipped = rep.shipped_for(profile, [*scenarios, *(["basic3d"] if fig5 else [])])
+    shipped = orchestrate.shipped_for(profile, [*scenarios, *(["basic3d"] if fig5 else [])])
     sized = profile.sizes_evaluation in keys and bool(profile.sizes)
     robust = profile.robustness_evaluation in keys and bool(profile.robustness_sweeps)
     chained = profile.chain_check and "basic" in keys
-    return rep.planned_stages(profile, scenarios, keys, fig5, shipped, sized, chained, robust)
+    return orchestrate.planned_stages(
+        profile, scenarios, keys, fig5, shipped, sized, chained, robust
+    )
 
 
 @pytest.mark.parametrize(

@@ -27,7 +27,7 @@ from neuroflock.learning.modelio import (
 )
 from neuroflock.learning.numpy_infer import NumpyPolicy, encode_tokens
 from neuroflock.scenarios import get_scenario, initial_state
-from neuroflock.workflows.train import TrainConfig, check_train_config
+from neuroflock.workflows.train.config import TrainConfig, check_train_config
 
 K = 16
 RADIUS = 9.0
@@ -137,6 +137,28 @@ def test_network_is_invariant_to_token_order_and_padding(basic):
     # A neighbour out of view (beyond the radius and the floor) moved further changes nothing.
     idx = np.argwhere(pad[..., :11])
     assert idx.size
+
+
+def test_fused_pools_equal_the_stored_pools_with_the_same_invariances(basic, monkeypatch):
+    # Large flocks pool token by token (SetNet._pools_fused), training batches over
+    # phi's stored output: the same function, to float32 round-off.
+    model, ctrl, params, _, net = basic
+    s = _state(agents=12)
+    xn = (np.asarray(ctrl.features(s)) - model.x_norm.mean) / model.x_norm.std
+    monkeypatch.setattr(models, "FUSED_ROWS", 0)  # read when traced: this jit fuses
+    fused = jax.jit(lambda x: models.apply_dnn(model.spec, params["net"], x))
+    y = np.asarray(fused(xn))
+    np.testing.assert_allclose(y, np.asarray(net(xn)), rtol=0, atol=1e-5)
+    rng = np.random.default_rng(1)
+    tok = xn[..., : K * 5].reshape(2, 12, K, 5)
+    perm = rng.permutation(K)
+    shuffled = np.concatenate([tok[:, :, perm].reshape(2, 12, -1), xn[..., K * 5 :]], -1)
+    np.testing.assert_allclose(np.asarray(fused(shuffled)), y, rtol=0, atol=1e-6)
+    garbage = tok.copy()
+    pad = garbage[..., 0] == 0
+    garbage[..., 1:][pad] = rng.normal(size=(int(pad.sum()), 4)) * 1e3
+    junk = np.concatenate([garbage.reshape(2, 12, -1), xn[..., K * 5 :]], -1)
+    np.testing.assert_array_equal(np.asarray(fused(junk)), y)
 
 
 def test_step_is_equivariant_to_agent_relabelling(basic):
@@ -267,7 +289,7 @@ def test_training_config_is_checked():
     spec = TrainConfig(arch="set", tokens=8).spec(8 * 5 + 3, 2)
     assert spec.tokens == 8 and spec.arch == "set"
     # The set fields do not enter the DNN's identity (its checkpoints still resume).
-    from neuroflock.workflows.train import config_identity
+    from neuroflock.workflows.train.config import config_identity
 
     assert "tokens" not in config_identity(TrainConfig())
     assert config_identity(TrainConfig(arch="set"))["radius"] == 10.0
@@ -294,7 +316,7 @@ def test_train_cli_refuses_bad_set_flags(capsys, tmp_path):
 
 def test_fit_trains_a_set_model_on_token_features(tmp_path):
     """A tiny fit end to end: token data in, a set model out that loads and flies."""
-    from neuroflock.workflows.train import fit
+    from neuroflock.workflows.train.fit import fit
 
     scen = get_scenario("basic")
     cfg_run = RunConfig(scenario=ScenarioConfig(agents=8), runs=3, seed=3)

@@ -25,12 +25,14 @@ from neuroflock.workflows.evaluate import (
     evaluate,
     parse_controllers,
 )
-from neuroflock.workflows.reproduce import (
+from neuroflock.workflows.reproduce.cluster import RayExecutor
+from neuroflock.workflows.reproduce.orchestrate import reproduce
+from neuroflock.workflows.reproduce.plan import build_plan, format_plan
+from neuroflock.workflows.reproduce.profiles import (
     PROFILES,
     eval_config,
     model_names,
     profile_names,
-    reproduce,
 )
 from neuroflock.workflows.robustness import (
     parse_sweep,
@@ -182,8 +184,6 @@ def reproduce_estimate(name: str, only: tuple[str, ...]) -> Estimate:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
 
     if args.plan:
-        from neuroflock.workflows.plan import build_plan, format_plan
-
         only = tuple(k.strip() for k in (args.only or "").split(",") if k.strip())
         plan = build_plan(args.profile, only=only, train_seeds=args.train_seeds, out=args.out)
         print(format_plan(plan))
@@ -224,10 +224,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def _reproduce_on_ray(args: argparse.Namespace, only: tuple[str, ...]) -> Path:
     """``reproduce --ray``: every stage a Ray task declaring the plan's memory."""
-    # Imported here: a local run imports neither Ray nor the executor.
-    from neuroflock.workflows.cluster import RayExecutor
-    from neuroflock.workflows.plan import build_plan
-
+    # RayExecutor imports Ray when it starts: a local run never does.
     plan = build_plan(args.profile, only=only, train_seeds=args.train_seeds)
     memory = {s.name: s.memory for s in plan.stages}
     with RayExecutor(args.ray, Path(args.out), memory=memory, cpus=args.workers) as executor:

@@ -21,12 +21,13 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir, check_output_file
 from neuroflock.learning.features import feature_size
-from neuroflock.learning.modelio import load_model, read_meta, shipped_models
+from neuroflock.learning.modelio import ARCHS, load_model, read_meta, shipped_models
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.dagger import dagger
-from neuroflock.workflows.dataset import open_dataset
+from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.export import check_onnx, export_onnx
-from neuroflock.workflows.train import TrainConfig, check_train_config, fit
+from neuroflock.workflows.train.config import TrainConfig, check_train_config
+from neuroflock.workflows.train.fit import fit
 
 
 def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -47,7 +48,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     )
     p.add_argument(
         "--arch",
-        choices=("dnn", "lstm", "set"),
+        choices=ARCHS,
         help="default dnn; set: neighbourhood tokens within --radius, at most --tokens, "
         "pooled permutation-invariantly (not the paper's; the data are re-encoded)",
     )
@@ -180,7 +181,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
 
 
 def train_config(args: argparse.Namespace) -> Any:
-    """The :class:`~neuroflock.workflows.train.TrainConfig` of the ``train`` flags."""
+    """The :class:`~neuroflock.workflows.train.config.TrainConfig` of the ``train`` flags."""
 
     # Flags default to None so that TrainConfig stays the one source of defaults.
     names = (

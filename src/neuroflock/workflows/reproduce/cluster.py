@@ -1,19 +1,19 @@
 """``reproduce --ray ADDRESS|local``: the stages of a reproduction as Ray tasks.
 
-:class:`RayExecutor` is the stage runner's (:class:`~neuroflock.workflows.reproduce.
+:class:`RayExecutor` is the stage runner's (:class:`~neuroflock.workflows.reproduce.stages.
 Stages`) other way to run its jobs: every stage that the runner would hand to a local
 process becomes a Ray task that declares one CPU and the stage's estimated memory
-(:mod:`neuroflock.workflows.plan`), with one XLA thread and the pool's glibc settings in
+(:mod:`neuroflock.workflows.reproduce.plan`), with one XLA thread and the pool's glibc settings in
 its environment (:data:`~neuroflock.workflows.pool.SINGLE_THREAD_XLA`,
 :data:`~neuroflock.workflows.pool.MALLOC_ENV`). The driver keeps what it does locally:
-it decides what is done (``stage.json``, :func:`~neuroflock.workflows.reproduce.
+it decides what is done (``stage.json``, :func:`~neuroflock.workflows.reproduce.stages.
 stage_done`) and skips it without a task, and it submits the stages in the runner's
 order (data, the models, the untimed evaluations at once, then the timed ones, the size
 sweep and robustness one at a time). A data stage runs in the driver and spreads its
 chunks as Ray tasks (:func:`~neuroflock.workflows.dataset.generate`'s ``ray_address``).
 
 Faults: a task whose worker or node dies is retried (``max_retries``, :data:`RETRIES`)
-on another node; its stage runs :func:`~neuroflock.workflows.reproduce.run_stage` again
+on another node; its stage runs :func:`~neuroflock.workflows.reproduce.stages.run_stage` again
 on the same folder, so a model resumes from its epoch checkpoint and kept DAgger rounds,
 a data stage from its finished chunks. A stage's own exception is not retried (it would
 fail again); the driver raises it once the other submitted stages have ended. Killing
@@ -45,7 +45,7 @@ from neuroflock.core.errors import NeuroflockError
 from neuroflock.workflows.pool import MALLOC_ENV, SINGLE_THREAD_XLA, _run_named
 
 if TYPE_CHECKING:
-    from neuroflock.workflows.reproduce import StageJob
+    from neuroflock.workflows.reproduce.stages import StageJob
 
 RETRIES = 3
 """Times a stage's task is run again after its worker or node died."""

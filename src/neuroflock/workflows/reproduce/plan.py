@@ -1,8 +1,8 @@
 """``neuroflock reproduce --plan``: the stage graph of a profile, each stage's estimated
 cost, the critical path, and how long N workers (local processes or Ray nodes) would take.
 
-The graph holds the stages :func:`neuroflock.workflows.reproduce.reproduce` runs (the
-same folders, the same count as :func:`~neuroflock.workflows.reproduce.planned_stages`),
+The graph holds the stages :func:`neuroflock.workflows.reproduce.orchestrate.reproduce` runs (the
+same folders, the same count as :func:`~neuroflock.workflows.reproduce.orchestrate.planned_stages`),
 each with the stages whose outputs it reads:
 
 - ``data/SCEN``: none; ``models/NAME``: its scenario's data;
@@ -44,11 +44,10 @@ from typing import Any
 
 from neuroflock.core.budget import RUNTIME_BYTES, fmt_bytes, run_estimate, sequence_estimate
 from neuroflock.core.config import TRAIN_SEED, RunConfig
-from neuroflock.core.errors import ConfigError
 from neuroflock.learning.features import feature_size
 from neuroflock.scenarios import scenario_of
-from neuroflock.workflows import reproduce as rep
 from neuroflock.workflows.evaluate import parse_controllers
+from neuroflock.workflows.reproduce import orchestrate, profiles
 from neuroflock.workflows.robustness import parse_sweep
 from neuroflock.workflows.sizes import MPC_MAX_AGENTS, MPC_NAMES
 
@@ -246,7 +245,7 @@ def _fit_seconds(
     return compile_s + min(seconds, minutes * 60.0 if minutes else seconds)
 
 
-def train_seconds(profile: rep.Profile, scen: str, arch: str, data_cfg: RunConfig) -> float:
+def train_seconds(profile: profiles.Profile, scen: str, arch: str, data_cfg: RunConfig) -> float:
     """Estimated seconds of one model stage: the first fit and every DAgger round."""
     minutes, epochs, rounds, retrain = profile.budget(arch, scen)
     tcfg = dataclasses.replace(profile.train_for(scen), arch=arch)
@@ -259,7 +258,7 @@ def train_seconds(profile: rep.Profile, scen: str, arch: str, data_cfg: RunConfi
     return total
 
 
-def train_memory(profile: rep.Profile, scen: str, arch: str, data_cfg: RunConfig) -> int:
+def train_memory(profile: profiles.Profile, scen: str, arch: str, data_cfg: RunConfig) -> int:
     """Estimated peak bytes of one model stage: its data and DAgger aggregate, twice
     (the float32 splits beside the buffers; ``neuroflock train``'s estimate)."""
     _, _, rounds, _ = profile.budget(arch, scen)
@@ -285,199 +284,159 @@ def _controllers_memory(cfg: RunConfig, specs: Iterable[str]) -> int:
 
 
 def build_plan(
-    profile_name: str | rep.Profile,
+    profile_name: str | profiles.Profile,
     *,
     only: tuple[str, ...] = (),
     train_seeds: int | None = None,
     out: str | Path | None = None,
-    config_dir: Traversable | Path = rep.CONFIG_DIR,
+    config_dir: Traversable | Path = profiles.CONFIG_DIR,
 ) -> Plan:
     """The stage graph of ``reproduce(profile_name, out, only=..., train_seeds=...)``.
 
     ``out``: a report folder; stages it records as done (``stage.json``) carry their
     measured seconds (:attr:`PlanStage.measured`), which the schedules then use."""
-    profile = (
-        profile_name if isinstance(profile_name, rep.Profile) else rep.PROFILES.get(profile_name)
-    )
-    if profile is None:
-        raise ConfigError(f"unknown profile {profile_name!r} (known: {', '.join(rep.PROFILES)})")
-    if train_seeds is not None:
-        profile = dataclasses.replace(profile, train_seeds=train_seeds)
-    evaluations = profile.evaluations
-    keys = [k for k in evaluations if evaluations[k][1] in profile.scenarios]
-    fig5 = True
-    if only:
-        unknown = set(only) - set(evaluations) - {"fig5"}
-        if unknown:
-            raise ConfigError(f"unknown evaluation(s) {sorted(unknown)}")
-        keys = [k for k in keys if k in only]
-        fig5 = "fig5" in only
-    scenarios = sorted({evaluations[k][1] for k in keys}, key=profile.scenarios.index)
-    shipped = rep.shipped_for(profile, [*scenarios, *(["basic3d"] if fig5 else [])])
+    profile, keys, fig5, scenarios, shipped = orchestrate.select(profile_name, only, train_seeds)
     root = Path(out) if out is not None else Path("REPORT")
-    plan = Plan(profile.name)
-    stages: dict[str, PlanStage] = {}
-
-    def add(stage: PlanStage) -> None:
-        # The chain check's data folder is its scenario's (data/basic): one stage.
-        stages.setdefault(stage.name, stage)
-
-    def data_config(scen: str) -> RunConfig:
-        return dataclasses.replace(
-            rep.eval_config(scen, profile, config_dir),
-            runs=profile.data_runs,
-            time=profile.data_time,
-        )
-
-    models: dict[str, list[Path]] = {}
-    model_stage: dict[Path, str] = {}
-
-    def data_and_models(scen: str, cfg: RunConfig, names: list[tuple[str, str, int]]) -> None:
-        cfg = profile.teacher_config(
-            scen, dataclasses.replace(cfg, controller="cmpc", seed=TRAIN_SEED, first_run=0)
-        )
-        data = f"data/{scen}"
-        chunks = -(-cfg.runs // profile.chunk_runs)
-        dim = scenario_of(cfg).dim
-        add(
-            PlanStage(
-                data,
-                "data",
-                (),
-                COMPILE_SECONDS + _cmpc_seconds(cfg.runs, cfg.control_steps, cfg.scenario.agents),
-                run_estimate(cfg, dim, runs=profile.chunk_runs).memory,
-                "data",
-                parallel=chunks,
-            )
-        )
-        for name, arch, _ in names:
-            add(
-                PlanStage(
-                    f"models/{name}",
-                    "train",
-                    (data,),
-                    train_seconds(profile, scen, arch, cfg),
-                    train_memory(profile, scen, arch, cfg),
-                    "train",
-                )
-            )
-            path = root / "models" / name / "model"
-            models.setdefault(scen, []).append(path)
-            model_stage[path] = f"models/{name}"
-
+    b = _Builder(profile, root, config_dir)
     for scen in scenarios:
         if shipped.get(scen):
-            models[scen] = shipped[scen]
-            continue
-        data_and_models(scen, data_config(scen), rep.model_names(profile, scen))
+            b.models[scen] = shipped[scen]
+        else:
+            b.data_and_models(scen, b.data_config(scen), profiles.model_names(profile, scen))
     model3d: Path | None = None
     if fig5:
         if shipped.get("basic3d"):
             model3d = shipped["basic3d"][0]
         else:
-            base = rep.paper_config(profile.fig5_config, config_dir)
+            base = profiles.paper_config(profile.fig5_config, config_dir)
             cfg3 = dataclasses.replace(base, runs=profile.data3d_runs, time=profile.data3d_time)
-            data_and_models("basic3d", cfg3, [("basic3d-dnn", "dnn", 0)])
-            model3d = models.pop("basic3d")[0]
+            b.data_and_models("basic3d", cfg3, [("basic3d-dnn", "dnn", 0)])
+            model3d = b.models.pop("basic3d")[0]
     chain_model: Path | None = None
     if profile.chain_check and "basic" in keys:
-        before = list(models.get("basic", []))
-        data_and_models("basic", data_config("basic"), [("chain-basic-dnn", "dnn", 0)])
-        chain_model = models["basic"][-1]
-        models["basic"] = before
-
-    def deps(paths: Iterable[Path]) -> tuple[str, ...]:
-        return tuple(model_stage[p] for p in paths if p in model_stage)
-
+        before = list(b.models.get("basic", []))
+        b.data_and_models("basic", b.data_config("basic"), [("chain-basic-dnn", "dnn", 0)])
+        chain_model = b.models["basic"][-1]
+        b.models["basic"] = before
     for key in keys:
-        cfg = rep.eval_config(key, profile, config_dir)
-        scen = evaluations[key][1]
-        specs = rep.eval_specs(profile, key, models[scen])
-        timed = key in profile.timed_evaluations
-        add(
-            PlanStage(
-                f"eval/{key}",
-                "eval",
-                deps(models[scen]),
-                _controllers_seconds(cfg, specs) + (COMPILE_SECONDS * len(specs) if timed else 0),
-                _controllers_memory(cfg, specs),
-                "timed" if timed else "eval",
-            )
+        b.evaluation(key)
+    if model3d is not None:
+        b.fig5(model3d)
+    if chain_model is not None:
+        b.chain(chain_model)
+    if profile.sizes_evaluation in keys and profile.sizes:
+        b.sizes()
+    if profile.robustness_evaluation in keys and profile.robustness_sweeps:
+        b.robustness()
+    plan = Plan(profile.name)
+    done = b.stages.values()
+    plan.stages = [_with_measured(s, root) for s in done] if out else list(done)
+    return plan
+
+
+class _Builder:
+    """The stages of one plan as :func:`build_plan` adds them, in reproduce's order."""
+
+    def __init__(self, profile: profiles.Profile, root: Path, config_dir: Traversable | Path):
+        self.profile = profile
+        self.root = root
+        self.config_dir = config_dir
+        self.stages: dict[str, PlanStage] = {}
+        self.models: dict[str, list[Path]] = {}
+        """Per scenario, the model paths its evaluations fly."""
+        self.model_stage: dict[Path, str] = {}
+        """The stage that trains each model path (none for a shipped one)."""
+
+    def add(self, stage: PlanStage) -> None:
+        # The chain check's data folder is its scenario's (data/basic): one stage.
+        self.stages.setdefault(stage.name, stage)
+
+    def deps(self, paths: Iterable[Path]) -> tuple[str, ...]:
+        return tuple(self.model_stage[p] for p in paths if p in self.model_stage)
+
+    def config(self, key: str, **changes: Any) -> RunConfig:
+        cfg = profiles.eval_config(key, self.profile, self.config_dir)
+        return dataclasses.replace(cfg, **changes) if changes else cfg
+
+    def data_config(self, scen: str) -> RunConfig:
+        p = self.profile
+        return self.config(scen, runs=p.data_runs, time=p.data_time)
+
+    def data_and_models(self, scen: str, cfg: RunConfig, names: list[tuple[str, str, int]]) -> None:
+        p = self.profile
+        cfg = p.teacher_config(
+            scen, dataclasses.replace(cfg, controller="cmpc", seed=TRAIN_SEED, first_run=0)
         )
-    if fig5 and model3d is not None:
+        data = f"data/{scen}"
+        chunks = -(-cfg.runs // p.chunk_runs)
+        seconds = COMPILE_SECONDS + _cmpc_seconds(cfg.runs, cfg.control_steps, cfg.scenario.agents)
+        memory = run_estimate(cfg, scenario_of(cfg).dim, runs=p.chunk_runs).memory
+        self.add(PlanStage(data, "data", (), seconds, memory, "data", parallel=chunks))
+        for name, arch, _ in names:
+            seconds, memory = train_seconds(p, scen, arch, cfg), train_memory(p, scen, arch, cfg)
+            self.add(PlanStage(f"models/{name}", "train", (data,), seconds, memory, "train"))
+            path = self.root / "models" / name / "model"
+            self.models.setdefault(scen, []).append(path)
+            self.model_stage[path] = f"models/{name}"
+
+    def evaluation(self, key: str) -> None:
+        p = self.profile
+        cfg = self.config(key)
+        models = self.models[p.evaluations[key][1]]
+        specs = orchestrate.eval_specs(p, key, models)
+        timed = key in p.timed_evaluations
+        seconds = _controllers_seconds(cfg, specs) + (COMPILE_SECONDS * len(specs) if timed else 0)
+        memory = _controllers_memory(cfg, specs)
+        kind = "timed" if timed else "eval"
+        self.add(PlanStage(f"eval/{key}", "eval", self.deps(models), seconds, memory, kind))
+
+    def fig5(self, model3d: Path) -> None:
+        p = self.profile
         cfg = dataclasses.replace(
-            rep.paper_config(profile.fig5_config, config_dir),
-            runs=profile.fig5_runs,
-            time=profile.fig5_time,
+            profiles.paper_config(p.fig5_config, self.config_dir),
+            runs=p.fig5_runs,
+            time=p.fig5_time,
         )
         specs = ["cmpc", f"dnc:{model3d}"]
         point = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, kind="point"))
-        add(
-            PlanStage(
-                "eval/fig5",
-                "fig5",
-                deps([model3d]),
-                _controllers_seconds(cfg, specs) + _controllers_seconds(point, specs),
-                _controllers_memory(cfg, specs),
-                "eval",
-            )
-        )
-    if chain_model is not None:
-        cfg = dataclasses.replace(
-            rep.eval_config("basic", profile, config_dir), runs=rep.CHAIN_RUNS
-        )
-        specs = [f"dnc:{chain_model}"]
-        add(
-            PlanStage(
-                "eval/chain",
-                "eval",
-                deps([chain_model]),
-                _controllers_seconds(cfg, specs),
-                _controllers_memory(cfg, specs),
-                "eval",
-            )
-        )
-    skey = profile.sizes_evaluation
-    if skey in keys and profile.sizes:
-        cfg = dataclasses.replace(
-            rep.eval_config(skey, profile, config_dir), runs=min(profile.eval_runs, 10)
-        )
-        swept = models[evaluations[skey][1]]
-        specs = [*profile.baselines] + [f"dnc:{m}" for m in swept]
+        seconds = _controllers_seconds(cfg, specs) + _controllers_seconds(point, specs)
+        memory = _controllers_memory(cfg, specs)
+        self.add(PlanStage("eval/fig5", "fig5", self.deps([model3d]), seconds, memory, "eval"))
+
+    def chain(self, model: Path) -> None:
+        cfg = self.config("basic", runs=profiles.CHAIN_RUNS)
+        specs = [f"dnc:{model}"]
+        seconds, memory = _controllers_seconds(cfg, specs), _controllers_memory(cfg, specs)
+        self.add(PlanStage("eval/chain", "eval", self.deps([model]), seconds, memory, "eval"))
+
+    def _swept(self, key: str) -> tuple[list[Path], list[str]]:
+        models = self.models[self.profile.evaluations[key][1]]
+        return models, [*self.profile.baselines] + [f"dnc:{m}" for m in models]
+
+    def sizes(self) -> None:
+        p = self.profile
+        cfg = self.config(p.sizes_evaluation, runs=min(p.eval_runs, 10))
+        models, specs = self._swept(p.sizes_evaluation)
         seconds, memory = 0.0, RUNTIME_BYTES
-        for n in profile.sizes:
+        for n in p.sizes:
             # size_sweep's defaults: 2 flocks from 500 agents, no MPC above its cap.
             at = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, agents=n))
             runs = 2 if n >= 500 else cfg.runs
             kept = [s for s in specs if not (s.split(":")[0] in MPC_NAMES and n > MPC_MAX_AGENTS)]
             seconds += _controllers_seconds(at, kept, runs=runs) + COMPILE_SECONDS * len(kept)
             memory = max(memory, _controllers_memory(at, kept[:1]))
-        add(PlanStage("eval/sizes", "sizes", deps(swept), seconds, memory, "sizes"))
-    rkey = profile.robustness_evaluation
-    if rkey in keys and profile.robustness_sweeps:
-        cfg = dataclasses.replace(
-            rep.eval_config(rkey, profile, config_dir), runs=profile.robustness_runs
-        )
-        swept = models[evaluations[rkey][1]]
-        specs = [*profile.baselines] + [f"dnc:{m}" for m in swept]
+        self.add(PlanStage("eval/sizes", "sizes", self.deps(models), seconds, memory, "sizes"))
+
+    def robustness(self) -> None:
+        p = self.profile
+        cfg = self.config(p.robustness_evaluation, runs=p.robustness_runs)
+        models, specs = self._swept(p.robustness_evaluation)
         # Level 0 is shared between the sweeps: one pass of it, then the other levels.
-        levels = 1 + sum(
-            len([x for x in parse_sweep(t)[1] if x != 0]) for t in profile.robustness_sweeps
-        )
-        add(
-            PlanStage(
-                "eval/robustness",
-                "robustness",
-                deps(swept),
-                levels * _controllers_seconds(cfg, specs),
-                _controllers_memory(cfg, specs),
-                "robustness",
-            )
-        )
-    plan.stages = (
-        [_with_measured(s, root) for s in stages.values()] if out else list(stages.values())
-    )
-    return plan
+        levels = 1 + sum(len([x for x in parse_sweep(t)[1] if x != 0]) for t in p.robustness_sweeps)
+        seconds = levels * _controllers_seconds(cfg, specs)
+        memory = _controllers_memory(cfg, specs)
+        deps = self.deps(models)
+        self.add(PlanStage("eval/robustness", "robustness", deps, seconds, memory, "robustness"))
 
 
 def _with_measured(stage: PlanStage, root: Path) -> PlanStage:
