@@ -22,7 +22,7 @@ from neuroflock.api import trajectory_metrics
 from neuroflock.core.config import RunConfig, ScenarioConfig, from_dict
 from neuroflock.core.io import load_trajectory
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
-from neuroflock.workflows.report.claims import claims, load_evaluation
+from neuroflock.workflows.report.claims import claims, load_evaluation, paper_name
 from neuroflock.workflows.report.page import write_report
 
 
@@ -1218,3 +1218,13 @@ def test_robustness_section_shows_each_sweep(tmp_path):
     assert "<td>0.5</td><td>cmpc</td><td>27.2500</td><td>1.20%</td>" in page
     assert "robustness_delay.json: unreadable, not shown." in page
     assert "OC rate" not in page.split("Robustness to noise")[1].split("</table>")[0]
+
+
+def test_set_models_and_filtered_rows_keep_their_own_labels():
+    """A set model (#27) is not the paper's DNC-DNN: its rows carry no paper figure."""
+    assert paper_name("dnc-basic-dnn") == "DNC-DNN"
+    assert paper_name("dnc-basic-lstm-s1") == "DNC-LSTM"
+    for label in ("dnc-basic-set", "dnc-basic-set-s2", "dnc-basic-dnn@cbf"):
+        assert paper_name(label) == label
+    # "-set" inside a longer word is no set model.
+    assert paper_name("dnc-my-settled-dnn") == "DNC-DNN"

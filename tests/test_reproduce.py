@@ -237,10 +237,11 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     scenarios = list(quick.scenarios)
     shipped = shipped_for(quick, scenarios)
     assert shipped_for(paper, scenarios) == {}
-    # DNNs before LSTMs; every folder is a shipped model of its scenario.
-    assert [m.name for m in shipped["basic"]][:2] == ["basic-dnn", "basic-lstm"]
-    # The set models (#27) are not the paper's DNC rows: left out of them.
-    assert not any(m.name.endswith("-set") for ms in shipped.values() for m in ms)
+    # DNNs, LSTMs, then the set models (#27) in rows of their own; every folder is a
+    # shipped model of its scenario; none trained under perturbations.
+    assert [m.name for m in shipped["basic"]] == ["basic-dnn", "basic-lstm", "basic-set"]
+    assert [m.name for m in shipped["collision"]][-1] == "collision-set"
+    assert not any(m.name.endswith("-robust") for ms in shipped.values() for m in ms)
     keys = list(quick.evaluations)
     n = planned_stages(quick, scenarios, keys, True, shipped, True, True, True)
     unshipped = [s for s in scenarios if s not in shipped]

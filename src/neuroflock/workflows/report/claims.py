@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,8 @@ from neuroflock.workflows.report.intervals import (
 
 DNC_NAMES = ("DNC-DNN", "DNC-LSTM")
 """The paper's names of the learned controllers, in its table order."""
+_SET_MODEL = re.compile(r"-set(?![a-z0-9])")
+"""A set model's label (``dnc-basic-set``, ``dnc-basic-set-s1``): ours, not the paper's."""
 TABLE_I_TOLERANCE = 0.10
 """Table I's claim: a DNC's final diameter within this fraction of CMPC's."""
 REFERENCES = {"basic": "CMPC", "collision": "DMPC"}
@@ -33,8 +36,9 @@ REFERENCES = {"basic": "CMPC", "collision": "DMPC"}
 
 def paper_name(label: str) -> str:
     """Map our controller labels to the paper's row names (dnc-...-dnn -> DNC-DNN); a
-    filtered row (``NAME@cbf``) is ours, not the paper's, and keeps its label."""
-    if SAFETY_SEP in label:
+    filtered row (``NAME@cbf``) and a set model's row (#27) are ours, not the paper's,
+    and keep their labels."""
+    if SAFETY_SEP in label or _SET_MODEL.search(label):
         return label
     if label == "cmpc":
         return "CMPC"

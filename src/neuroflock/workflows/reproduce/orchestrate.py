@@ -21,7 +21,7 @@ from neuroflock.controllers.dnc import ENSEMBLE_SEP
 from neuroflock.controllers.safety import SAFETY_SEP
 from neuroflock.core.config import TRAIN_SEED, RunConfig, run_identity
 from neuroflock.core.errors import ConfigError
-from neuroflock.learning.modelio import PAPER_ARCHS, read_meta, shipped_models
+from neuroflock.learning.modelio import ARCHS, read_meta, shipped_models
 from neuroflock.workflows.evaluate import parse_controllers
 from neuroflock.workflows.report.page import write_report
 from neuroflock.workflows.report.tables import SEED_SUFFIX
@@ -448,20 +448,19 @@ def _model_name(model: Path) -> str:
 
 
 def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]:
-    """Scenario -> the shipped model folders a ``shipped`` profile evaluates for it (DNNs
-    before LSTMs, by name); empty for a profile that trains its own."""
+    """Scenario -> the shipped model folders a ``shipped`` profile evaluates for it (DNNs,
+    LSTMs, then set models (#27, rows of their own), by name); empty for a profile that
+    trains its own."""
     if not profile.shipped:
         return {}
     found = []
     for folder in shipped_models().values():
         doc = read_meta(folder)
-        # The paper's rows only: a set model (#27) is not the paper's DNC, and its rows of
-        # their own in the report are not built yet.
-        # Nor is a model trained under perturbations (#29: docs/robustness.md).
+        # Not a model trained under perturbations (#29: docs/robustness.md shows it).
         if doc.get("dagger_perturb"):
             continue
-        if doc["scenario"]["name"] in scenarios and doc["architecture"]["arch"] in PAPER_ARCHS:
-            arch = PAPER_ARCHS.index(doc["architecture"]["arch"])
+        if doc["scenario"]["name"] in scenarios and doc["architecture"]["arch"] in ARCHS:
+            arch = ARCHS.index(doc["architecture"]["arch"])
             found.append((doc["scenario"]["name"], arch, folder.name, folder))
     out: dict[str, list[Path]] = {}
     for scen, _, _, folder in sorted(found, key=lambda f: f[1:3]):
