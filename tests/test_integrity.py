@@ -459,7 +459,7 @@ def test_ray_local_keeps_rays_authentication(monkeypatch):
     monkeypatch.delenv("RAY_AUTH_MODE", raising=False)
     fake = types.ModuleType("ray")
     monkeypatch.setitem(sys.modules, "ray", fake)
-    assert generation._import_ray("local") is fake
+    assert generation.import_ray() is fake
     assert "RAY_AUTH_MODE" not in os.environ
 
 

@@ -271,7 +271,7 @@ def generate(
     cfg = dataclasses.replace(cfg, controller="cmpc")
     check_request(cfg, chunk_runs, workers, encoding, neighbors)
     if ray_address is not None:
-        _import_ray(ray_address)  # fail before any work when Ray is missing
+        import_ray()  # fail before any work when Ray is missing
     out = Path(out).absolute()
     # One writer per folder: a second generate on it would redo (or, creating it,
     # delete) the first one's work. Workers write under their coordinator's lock.
@@ -350,8 +350,8 @@ def _run_processes(
     run_jobs(jobs, workers, on_done=lambda _name, c: bar.update(runs_of[c]))
 
 
-def _import_ray(address: str) -> Any:
-    """Import Ray (ImportError -> one-line NeuroflockError)."""
+def import_ray() -> Any:
+    """Ray, or a one-line NeuroflockError saying how to install it."""
     # Ray's own authentication setting (RAY_AUTH_MODE, or its default) is kept, also
     # for ``local``: with it disabled, anyone who reaches the cluster's ports can run
     # code as this user. Under token authentication (the default of Ray 2.61; 2.52
@@ -372,7 +372,7 @@ def _run_ray(
     import logging
     import warnings
 
-    ray = _import_ray(address)
+    ray = import_ray()
     started = False
     if not ray.is_initialized():
         if address == "local":

@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from neuroflock.core.errors import NeuroflockError
+from neuroflock.workflows.dataset.generation import import_ray
 from neuroflock.workflows.pool import MALLOC_ENV, SINGLE_THREAD_XLA, _run_named
 
 if TYPE_CHECKING:
@@ -55,17 +56,6 @@ PROBE_DIR = ".ray-probe"
 """Folder of the shared-disk probe's files, inside the report folder (removed after)."""
 TASK_ENV = {"XLA_FLAGS": SINGLE_THREAD_XLA, **MALLOC_ENV}
 """A stage task's environment: one XLA thread for its one CPU, the pool's glibc settings."""
-
-
-def import_ray() -> Any:
-    """Ray, or a one-line NeuroflockError saying how to install it."""
-    try:
-        import ray
-    except ImportError:
-        raise NeuroflockError(
-            "--ray needs Ray, which is not installed: pip install 'neuroflock[cluster]'"
-        ) from None
-    return ray
 
 
 def _check_reachable(address: str, seconds: float = 10.0) -> None:

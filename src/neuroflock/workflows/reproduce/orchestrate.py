@@ -315,51 +315,39 @@ def _run_evaluations(run: _Run, keys: list[str], fig5: bool, models: _Models) ->
 def _sizes_stage(run: _Run, models: _Models) -> tuple[list[dict[str, Any]], Path]:
     """The flock-size sweep's stage; its rows and its ms-per-step figure."""
     profile = run.profile
-    sizes_key = profile.sizes_evaluation
-    cfg = dataclasses.replace(
-        eval_config(sizes_key, profile, run.config_dir), runs=min(profile.eval_runs, 10)
-    )
-    sweep = models.by_scenario[profile.evaluations[sizes_key][1]]
-    specs = [*profile.baselines] + [f"dnc:{m}" for m in sweep]
-    folder = run.root / "eval" / "sizes"
-    run.say(f"== flock sizes {', '.join(map(str, profile.sizes))}: {sizes_key}")
-    run.stage(
-        folder,
-        {
-            "stage": "sizes",
-            "config": run_identity(cfg),
-            "sizes": list(profile.sizes),
-            "controllers": specs,
-            "models": [model_hash(m) for m in sweep],
-        },
-        sizes_work(cfg, specs, profile.sizes),
-    )
+    runs = min(profile.eval_runs, 10)
+    extra = {"sizes": list(profile.sizes)}
+    folder = _sweep_stage(run, models, "sizes", profile.sizes_evaluation, runs, extra)
     return json.loads((folder / "sizes.json").read_text())["rows"], folder / "sizes_ms.png"
 
 
 def _robustness_stage(run: _Run, models: _Models) -> Path:
     """The robustness sweeps' stage; its folder."""
     profile = run.profile
-    rkey = profile.robustness_evaluation
-    cfg = dataclasses.replace(
-        eval_config(rkey, profile, run.config_dir), runs=profile.robustness_runs
-    )
-    swept = models.by_scenario[profile.evaluations[rkey][1]]
+    extra = {"sweeps": list(profile.robustness_sweeps)}
+    key = profile.robustness_evaluation
+    return _sweep_stage(run, models, "robustness", key, profile.robustness_runs, extra)
+
+
+def _sweep_stage(
+    run: _Run, models: _Models, kind: str, key: str, runs: int, extra: dict[str, Any]
+) -> Path:
+    """Stage ``eval/KIND`` (``sizes`` or ``robustness``): the baselines and every DNC of
+    evaluation ``key``'s scenario, ``runs`` runs, swept over ``extra``; its folder."""
+    profile = run.profile
+    cfg = dataclasses.replace(eval_config(key, profile, run.config_dir), runs=runs)
+    swept = models.by_scenario[profile.evaluations[key][1]]
     specs = [*profile.baselines] + [f"dnc:{m}" for m in swept]
-    robust_folder = run.root / "eval" / "robustness"
-    run.say(f"== robustness {', '.join(profile.robustness_sweeps)}: {rkey}")
-    run.stage(
-        robust_folder,
-        {
-            "stage": "robustness",
-            "config": run_identity(cfg),
-            "sweeps": list(profile.robustness_sweeps),
-            "controllers": specs,
-            "models": [model_hash(m) for m in swept],
-        },
-        robustness_work(cfg, specs, profile.robustness_sweeps),
-    )
-    return robust_folder
+    folder = run.root / "eval" / kind
+    if kind == "sizes":
+        run.say(f"== flock sizes {', '.join(map(str, profile.sizes))}: {key}")
+        work = sizes_work(cfg, specs, profile.sizes)
+    else:
+        run.say(f"== robustness {', '.join(profile.robustness_sweeps)}: {key}")
+        work = robustness_work(cfg, specs, profile.robustness_sweeps)
+    spec = {"stage": kind, "config": run_identity(cfg), **extra, "controllers": specs}
+    run.stage(folder, {**spec, "models": [model_hash(m) for m in swept]}, work)
+    return folder
 
 
 def _notes(
