@@ -37,13 +37,13 @@ AMAX = 1.5
 def make_set_model(scenario: str = "basic", seed: int = 0) -> TrainedModel:
     """An untrained set model with a normaliser of the token kind (shared per slot)."""
     scen = get_scenario(scenario)
-    f, d, extra = feature_size(scen, K, "tokens"), scen.dim, tokens.token_extra(scen)
-    spec = models.paper_spec("set", f, d, tokens=K, token_extra=extra)
+    f, d = feature_size(scen, K, "tokens"), scen.dim
+    spec = models.paper_spec("set", f, d, tokens=K)
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(64, f)).astype(np.float32) * 3
-    t = tokens.token_size(d, extra)
+    t = tokens.token_size(d)
     x[:, : K * t : t] = rng.random((64, K)) < 0.7  # masks
-    x_norm = tokens.fit_token_normalizer(x, K, t, 1e-3)
+    x_norm = tokens.fit_token_normalizer(x, K, d, 1e-3)
     y_norm = Normalizer(np.full(d, 0.1, np.float32), np.full(d, 3.0, np.float32), 1e-3)
     meta = {
         "features": {"encoding": "tokens", "neighbors": K, "size": f, "radius": RADIUS},
@@ -81,14 +81,10 @@ def test_parameter_count_and_layout():
     assert param_count(spec) == 320 + 8448 + 4160 + 130 == 13_058
     assert len(models.to_tensors(models.init_params(spec))) == len(spec.tensor_shapes())
     assert feature_size(get_scenario("predator"), K, "tokens") == K * 5 + 3 + 4
-    # Obstacles: each token also carries its neighbour's closest obstacle point.
-    assert feature_size(get_scenario("obstacles"), K, "tokens") == K * 7 + 3 + 4
+    assert feature_size(get_scenario("obstacles"), K, "tokens") == K * 5 + 3 + 4
     assert feature_size(get_scenario("basic3d"), K, "tokens") == K * 7 + 4
     names = feature_names(get_scenario("obstacles"), K, "tokens")
-    assert names[:7] == ["t0.m", "t0.px", "t0.py", "t0.vx", "t0.vy", "t0.ox", "t0.oy"]
-    assert "s0.ox" in names and tokens.token_extra(get_scenario("basic")) == 0
-    spec = models.paper_spec("set", K * 7 + 7, 2, tokens=K, token_extra=2)
-    assert spec.tensor_shapes()["phi.0.kernel"] == (6, 64)
+    assert names[:5] == ["t0.m", "t0.px", "t0.py", "t0.vx", "t0.vy"] and "s0.ox" in names
     with pytest.raises(ValueError, match="tokens"):
         models.paper_spec("set", f, 2)  # no tokens
     with pytest.raises(ValueError, match=r"leaves|needs more"):
@@ -219,41 +215,6 @@ def test_numpy_reference_of_the_predator_scenario():
     np.testing.assert_allclose(acc, want, rtol=0, atol=1e-5)
 
 
-def test_obstacle_tokens_carry_each_neighbours_closest_point(tmp_path):
-    """A token of neighbour j holds ``o_j - p_i``, j's closest obstacle point seen from i;
-    the NumPy reference and ONNX give the JAX step's acceleration."""
-    scen = get_scenario("obstacles")
-    model = make_set_model("obstacles")
-    s = _state("obstacles", agents=10, flocks=1)
-    ctrl, params = make_dnc(model, scen, AMAX)
-    x = np.asarray(ctrl.features(s))[0]
-    ((point, _),) = [f for e in scen.elements for f in e.slot_features(s)]
-    o, pos, vel = np.asarray(point[0]), np.asarray(s.pos[0]), np.asarray(s.vel[0])
-    t = tokens.token_size(2, 2)
-    tok = x[:, : K * t].reshape(10, K, t)
-    seen = 0
-    for i in range(10):
-        for j in np.flatnonzero(tok[i, :, 0]):
-            other = np.argmin(np.sum((pos - (tok[i, j, 1:3] + pos[i])) ** 2, axis=-1))
-            np.testing.assert_allclose(tok[i, j, 5:7], o[other] - pos[i], atol=1e-4)
-            seen += 1
-    assert seen >= 50 and np.all(tok[:, 9:] == 0)  # 9 others: the rest is padding
-    ref = encode_tokens(
-        pos, vel, tokens=K, radius=RADIUS, obstacle_points=o, target=np.asarray(s.target[0])
-    )
-    np.testing.assert_allclose(ref, x, rtol=0, atol=1e-5)
-    want = np.asarray(ctrl.step(params, s, ())[0])[0]
-    acc, _ = NumpyPolicy.from_trained(model).step(ref, ())
-    np.testing.assert_allclose(acc, want, rtol=0, atol=1e-5)
-    folder = save_model(tmp_path / "m", model)
-    assert load_model(folder).spec.token_extra == 2
-    require("onnxruntime")
-    from neuroflock.workflows.export import export_onnx, run_onnx
-
-    (got,) = run_onnx(export_onnx(model, tmp_path / "o.onnx"), x)
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
-
-
 def test_onnx_equals_the_numpy_reference(basic, tmp_path):
     require("onnxruntime")
     from neuroflock.workflows.export import check_onnx, export_onnx, run_onnx
@@ -298,10 +259,6 @@ def test_saved_model_loads_and_is_schema_checked(tmp_path):
     broken(lambda d: d["features"].update(radius=float("nan")), "features.radius")
     # A DNN file may not claim tokens.
     broken(lambda d: d["architecture"].update(arch="dnn"), "architecture.tokens")
-    # World values per token change the token width: the inputs no longer fit it.
-    broken(lambda d: d["architecture"].update(token_extra=2), "architecture.inputs")
-    broken(lambda d: d["architecture"].update(token_extra=-1), "architecture.token_extra")
-    assert "token_extra" not in doc["architecture"]  # a basic model's file is unchanged
 
 
 def test_any_flock_size_and_compatibility_checks():
@@ -340,7 +297,7 @@ def test_training_config_is_checked():
 
 def test_token_normaliser_is_shared_by_every_slot():
     model = make_set_model()
-    t = tokens.token_size(2)  # basic: no world values per token
+    t = tokens.token_size(2)
     mean = model.x_norm.mean[: K * t].reshape(K, t)
     std = model.x_norm.std[: K * t].reshape(K, t)
     assert np.all(mean == mean[0]) and np.all(std == std[0])

@@ -98,11 +98,10 @@ class ModelSpec:
     ``inputs``/``outputs``: feature size F and acceleration dimension d.
     ``window``: LSTM training window W in control steps (0 for the DNN).
     ``set`` (beyond the paper, :class:`neuroflock.learning.models.SetNet`): the input is
-    ``tokens`` neighbour tokens of ``1 + 2 d + token_extra`` values (mask, relative
-    position, relative velocity, the neighbour's world values) then a context vector;
-    ``phi`` (one layer of ``hidden``) maps every token, a masked mean and max pool them,
-    ``rho`` (``layers`` x ``hidden``) and a linear head map the pools and the context to
-    the acceleration.
+    ``tokens`` neighbour tokens of ``1 + 2 d`` values (mask, relative position, relative
+    velocity) then a context vector; ``phi`` (one layer of ``hidden``) maps every token,
+    a masked mean and max pool them, ``rho`` (``layers`` x ``hidden``) and a linear head
+    map the pools and the context to the acceleration.
     """
 
     arch: str
@@ -114,14 +113,11 @@ class ModelSpec:
     window: int = 0
     tokens: int = 0
     """Neighbour tokens K of a ``set`` model (0 for the DNN and LSTM)."""
-    token_extra: int = 0
-    """World values per token of a ``set`` model beyond mask, position and velocity (the
-    neighbour's closest obstacle point in the obstacles scenario; 0 elsewhere)."""
 
     @property
     def token_size(self) -> int:
-        """Values per neighbour token of a ``set`` model: mask, position, velocity, world."""
-        return 1 + 2 * self.outputs + self.token_extra
+        """Values per neighbour token of a ``set`` model: mask, position, velocity."""
+        return 1 + 2 * self.outputs
 
     @property
     def context(self) -> int:
@@ -141,8 +137,6 @@ class ModelSpec:
             raise ValueError("an LSTM needs a training window >= 1")
         if (self.arch == "set") != (self.tokens > 0) or self.tokens < 0:
             raise ValueError("a set model needs tokens >= 1, the DNN and LSTM tokens = 0")
-        if self.token_extra < 0 or (self.token_extra and self.arch != "set"):
-            raise ValueError("token_extra must be >= 0, and 0 for the DNN and LSTM")
         if self.arch == "set" and self.context < 1:
             raise ValueError(
                 f"a set model of {self.tokens} tokens of {self.token_size} needs more than "
@@ -153,9 +147,9 @@ class ModelSpec:
         """Name -> shape of every trainable tensor (the safetensors contents)."""
         h, shapes = self.hidden, {}
         if self.arch == "set":
-            # phi (one layer) sees a token's position, velocity and world values; its
-            # mask only gates the pools. rho has ``layers`` layers.
-            shapes["phi.0.kernel"] = (self.token_size - 1, h)
+            # phi (one layer) sees a token's position and velocity; its mask only gates
+            # the pools. rho has ``layers`` layers.
+            shapes["phi.0.kernel"] = (2 * self.outputs, h)
             shapes["phi.0.bias"] = (h,)
             for i in range(self.layers):
                 shapes[f"rho.{i}.kernel"] = (2 * h + self.context if i == 0 else h, h)
@@ -286,8 +280,6 @@ def save_model(path: str | Path, model: TrainedModel) -> Path:
     arch = asdict(model.spec)
     if not arch["tokens"]:
         del arch["tokens"]  # DNN and LSTM files stay as they were
-    if not arch["token_extra"]:
-        del arch["token_extra"]  # as do set models without world values per token
     arch["parameters"] = param_count(model.spec)
     doc = {
         "format": MODEL_FORMAT,
@@ -455,20 +447,14 @@ def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
         raise _SchemaError(
             "architecture.tokens", f"must be >= 1 for a set model and 0 otherwise, got {tokens}"
         )
-    extra = _as_int(a.get("token_extra", 0), "architecture.token_extra", 0, MAX_INPUTS)
-    if extra and arch != "set":
-        raise _SchemaError("architecture.token_extra", f"must be 0 for a {arch} model")
-    width = 1 + 2 * sizes["outputs"] + extra
-    if arch == "set" and sizes["inputs"] <= tokens * width:
+    if arch == "set" and sizes["inputs"] <= tokens * (1 + 2 * sizes["outputs"]):
         raise _SchemaError(
             "architecture.inputs",
-            f"is {sizes['inputs']}: {tokens} tokens of {width} leave no context",
+            f"is {sizes['inputs']}: {tokens} tokens of {1 + 2 * sizes['outputs']} leave no context",
         )
     if "parameters" in a:  # informational (the weights file is checked against the shapes)
         _as_int(a["parameters"], "architecture.parameters", 0)
-    spec = ModelSpec(
-        arch=arch, activation=activation, window=window, tokens=tokens, token_extra=extra, **sizes
-    )
+    spec = ModelSpec(arch=arch, activation=activation, window=window, tokens=tokens, **sizes)
     count = param_count(spec)
     if count > MAX_PARAMETERS:
         raise _SchemaError(

@@ -87,7 +87,6 @@ def paper_spec(
     activation: str | None = None,
     window: int = 16,
     tokens: int = 0,
-    token_extra: int = 0,
 ) -> ModelSpec:
     """The paper's architecture for ``arch`` (``dnn`` or ``lstm``), fields overridable.
 
@@ -105,7 +104,6 @@ def paper_spec(
             layers=layers or 2,
             activation=activation or "relu",
             tokens=tokens,
-            token_extra=token_extra,
         )
     if arch == "dnn":
         h, n, act = (84, 5, "relu") if outputs == 3 else (64, 5, "sigmoid")
@@ -152,14 +150,13 @@ class DNN(nnx.Module):
 
 
 class SetNet(nnx.Module):
-    """DeepSets over neighbourhood tokens ``(..., K (1 + 2 d + E) + C) -> (..., d)``.
+    """DeepSets over neighbourhood tokens ``(..., K (1 + 2 d) + C) -> (..., d)``.
 
-    The flat input is unflattened into ``K`` tokens ``[mask, p, v, w]`` and the context;
-    ``phi`` acts on every token's ``[p, v, w]`` (``w``: the neighbour's world blocks),
-    the pools are the mean and the max of ``phi`` over the tokens whose mask is 1 (both
-    0 when none is), and ``rho`` maps ``[mean, max, context]``. The mask enters only as
-    a gate, so a padding token's values take no part in any arithmetic that reaches the
-    output.
+    The flat input is unflattened into ``K`` tokens ``[mask, p, v]`` and the context;
+    ``phi`` acts on every token's ``[p, v]``, the pools are the mean and the max of
+    ``phi`` over the tokens whose mask is 1 (both 0 when none is), and ``rho`` maps
+    ``[mean, max, context]``. The mask enters only as a gate, so a padding token's
+    values take no part in any arithmetic that reaches the output.
     """
 
     def __init__(self, spec: ModelSpec, *, rngs: nnx.Rngs):
@@ -167,7 +164,7 @@ class SetNet(nnx.Module):
         rho_in = [2 * h + spec.context] + [h] * spec.layers
         # One layer: phi runs on every token (K per agent), so its cost is K times rho's;
         # a second 64 x 64 layer made a training step 3x dearer (benchmarks/set.py).
-        self.phi = nnx.List([_dense(spec.token_size - 1, h, rngs)])
+        self.phi = nnx.List([_dense(2 * spec.outputs, h, rngs)])
         self.rho = nnx.List([_dense(a, b, rngs) for a, b in itertools.pairwise(rho_in)])
         self.head = _dense(h, spec.outputs, rngs)
         self.activation = spec.activation

@@ -104,9 +104,8 @@ def _tensor_shapes(a: dict[str, Any]) -> dict[str, tuple[int, ...]]:
     f, h, n, d = int(a["inputs"]), int(a["hidden"]), int(a["layers"]), int(a["outputs"])
     shapes: dict[str, tuple[int, ...]] = {}
     if a["arch"] == "set":
-        width = 1 + 2 * d + int(a.get("token_extra", 0))
-        context = f - int(a["tokens"]) * width
-        shapes |= {"phi.0.kernel": (width - 1, h), "phi.0.bias": (h,)}
+        context = f - int(a["tokens"]) * (1 + 2 * d)
+        shapes |= {"phi.0.kernel": (2 * d, h), "phi.0.bias": (h,)}
         for i in range(n):
             shapes[f"rho.{i}.kernel"] = (2 * h + context if i == 0 else h, h)
             shapes[f"rho.{i}.bias"] = (h,)
@@ -157,7 +156,6 @@ class NumpyPolicy:
         self.inputs: int = int(a["inputs"])
         self.outputs: int = int(a["outputs"])
         self.tokens: int = int(a.get("tokens", 0))
-        self.token_size: int = 1 + 2 * self.outputs + int(a.get("token_extra", 0))
         self.encoding: str = meta["features"]["encoding"]
         self.neighbors: int = int(meta["features"]["neighbors"])
         self.radius: float = float(meta["features"].get("radius", 0.0))
@@ -217,7 +215,7 @@ class NumpyPolicy:
 
     def _set(self, x: np.ndarray) -> np.ndarray:
         """DeepSets over tokens (``models.SetNet``): masked mean and max of phi, then rho."""
-        k, t = self.tokens, self.token_size
+        k, t = self.tokens, 1 + 2 * self.outputs
         tok = x[:, : k * t].reshape(x.shape[0], k, t)
         seen = tok[..., :1] > 0.5
         z = tok[..., 1:]
@@ -314,8 +312,7 @@ def encode_tokens(
     """Token features ``(n, F)`` of one flock, the layout of ``neuroflock.learning.tokens``.
 
     Every agent's ``tokens`` nearest others (ties to the lower index), those beyond
-    ``radius`` past the ``floor`` nearest masked out, as ``[mask, p_j - p_i, v_j - v_i]``
-    (and ``o_j - p_i``, neighbour j's closest obstacle point, given ``obstacle_points``);
+    ``radius`` past the ``floor`` nearest masked out, as ``[mask, p_j - p_i, v_j - v_i]``;
     then ``[v_i, count / tokens]`` and the world blocks (as :func:`encode`).
     """
     pos = np.asarray(pos, np.float32)
@@ -330,11 +327,8 @@ def encode_tokens(
     rel_v = vel[idx] - vel[:, None, :]
     dist2 = np.sum(rel_p * rel_p, axis=-1)
     mask = ((np.arange(k)[None, :] < floor) | (dist2 <= np.float32(radius) ** 2)).astype(np.float32)
-    world = []
-    if obstacle_points is not None:  # each neighbour's closest obstacle point
-        world.append(np.asarray(obstacle_points, np.float32)[idx] - pos[:, None, :])
-    tok = np.concatenate([mask[..., None], rel_p, rel_v, *world], axis=-1) * mask[..., None]
-    tok = np.concatenate([tok, np.zeros((n, tokens - k, tok.shape[-1]), np.float32)], axis=1)
+    tok = np.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
+    tok = np.concatenate([tok, np.zeros((n, tokens - k, 1 + 2 * d), np.float32)], axis=1)
     feats = [tok.reshape(n, -1), vel, mask.sum(axis=1, keepdims=True) / np.float32(tokens)]
     if obstacle_points is not None:
         feats.append(np.asarray(obstacle_points, np.float32) - pos)

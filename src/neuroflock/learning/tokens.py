@@ -3,13 +3,10 @@
 Every agent i sees the set of its neighbours within the sensing radius ``radius``, with
 its :data:`TOKEN_FLOOR` nearest always in (an isolated agent still sees someone, as
 the DMPC's neighbourhood of SPEC), capped at its ``K`` nearest. Each neighbour j is a
-token of ``1 + 2 d + E`` values::
+token of ``1 + 2 d`` values::
 
-    [mask, p_j - p_i, v_j - v_i, w_j - p_i]
+    [mask, p_j - p_i, v_j - v_i]
 
-where ``w_j`` are the scenario's per-agent world blocks of neighbour j (the obstacles
-scenario's closest obstacle point to j: ``E = d``; none elsewhere, ``E = 0``), so an
-agent sees where the hazard is for each neighbour, as the paper's slot features do
 (mask 1 for a neighbour in view; padding tokens, beyond the view or beyond the flock's
 ``n - 1`` others, are all zeros). The tokens are ordered nearest first only because the
 kNN returns them so: the network pools them permutation-invariantly and never reads
@@ -24,7 +21,7 @@ flock-wide blocks (the target, the predator's position relative to p_i and its
 velocity). Positions are relative throughout (translation invariance); the own
 velocity stays absolute (the speed bound vmax acts on it).
 
-The flat layout ``(..., K (1 + 2 d + E) + C)`` lets tokens travel through the data, DAgger
+The flat layout ``(..., K (1 + 2 d) + C)`` lets tokens travel through the data, DAgger
 and the controller as the slot features do; :class:`neuroflock.learning.models.SetNet`
 unflattens them. Units are the state's.
 """
@@ -47,16 +44,9 @@ DEFAULT_RADIUS = 10.0
 """Default sensing radius [length]."""
 
 
-def token_size(dim: int, extra: int = 0) -> int:
-    """Values per neighbour token in ``dim`` dimensions: mask, position, velocity and
-    ``extra`` world values (:func:`token_extra`)."""
-    return 1 + 2 * dim + extra
-
-
-def token_extra(scenario: Scenario) -> int:
-    """World values per neighbour token of ``scenario``: ``d`` per per-agent block
-    (the obstacles scenario's closest obstacle point), 0 where there is none."""
-    return scenario.dim * sum(len(e.slot_blocks) for e in scenario.elements)
+def token_size(dim: int) -> int:
+    """Values per neighbour token in ``dim`` dimensions: mask, position, velocity."""
+    return 1 + 2 * dim
 
 
 def token_names(scenario: Scenario, tokens: int) -> list[str]:
@@ -65,9 +55,9 @@ def token_names(scenario: Scenario, tokens: int) -> list[str]:
     ``pred.px``, ``pred.vx``), named as in the slot features so hazard weighting reads them.
     """
     axes = "xyz"[: scenario.dim]
-    world = [b for e in scenario.elements for b in e.slot_blocks]
-    per_token = ["m", *(f"{q}{a}" for q in ("p", "v", *world) for a in axes)]
-    names = [f"t{t}.{b}" for t in range(tokens) for b in per_token]
+    names = [
+        f"t{t}.{b}" for t in range(tokens) for b in ["m", *(f"{q}{a}" for q in "pv" for a in axes)]
+    ]
     names += [f"s0.v{a}" for a in axes] + ["count"]
     for e in scenario.elements:
         names += [f"s0.{b}{a}" for b in e.slot_blocks for a in axes]
@@ -87,7 +77,7 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
       radius: sensing radius [length]; the :data:`TOKEN_FLOOR` nearest are in view
         beyond it.
     Returns:
-      ``(B, n, K (1 + 2 d + E) + C)`` in the dtype of ``state.pos``.
+      ``(B, n, K (1 + 2 d) + C)`` in the dtype of ``state.pos``.
     """
     pos, vel = state.pos, state.vel
     b, n, d = pos.shape
@@ -99,16 +89,10 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
     idx = knn(pos, k).astype(jnp.int32)  # (B, n, k), nearest first
     rel_p = gather(pos, idx) - pos[:, :, None, :]
     rel_v = gather(vel, idx) - vel[:, :, None, :]
-    # Each neighbour's own world blocks, positions relative to the observer.
-    world = [
-        gather(value.astype(pos.dtype), idx) - (pos[:, :, None, :] if is_position else 0.0)
-        for e in scenario.elements
-        for value, is_position in e.slot_features(state)
-    ]
     dist2 = jnp.sum(rel_p * rel_p, axis=-1)
     rank = jnp.arange(k)[None, None, :]
     mask = ((rank < TOKEN_FLOOR) | (dist2 <= radius * radius)).astype(pos.dtype)
-    tok = jnp.concatenate([mask[..., None], rel_p, rel_v, *world], axis=-1) * mask[..., None]
+    tok = jnp.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
     if k < tokens:
         tok = jnp.pad(tok, ((0, 0), (0, 0), (0, tokens - k), (0, 0)))
     parts = [tok.reshape(b, n, -1), vel, jnp.sum(mask, axis=-1, keepdims=True) / tokens]
@@ -122,15 +106,14 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
     return jnp.concatenate([p.astype(pos.dtype) for p in parts], axis=-1)
 
 
-def fit_token_normalizer(x: np.ndarray, tokens: int, width: int, floor: float) -> Normalizer:
+def fit_token_normalizer(x: np.ndarray, tokens: int, dim: int, floor: float) -> Normalizer:
     """Input normaliser of token features ``x (..., F)`` that keeps the set symmetric.
 
     Every token slot gets the same mean and std per value (fitted over the tokens in
     view only, so padding does not pull them), and the mask is left as it is (mean 0,
     std 1: it stays exactly 0 or 1 for the pools). The context is normalised per value.
-    ``width``: values per token (:func:`token_size`).
     """
-    t = width
+    t = token_size(dim)
     flat = np.asarray(x, np.float32).reshape(-1, x.shape[-1])
     tok = flat[:, : tokens * t].reshape(-1, t)
     seen = tok[tok[:, 0] > 0.5]

@@ -74,9 +74,7 @@ class TrainConfig:
         minutes = self.budget_minutes or (30.0 if self.arch == "lstm" else 15.0)
         return 60.0 * minutes
 
-    def spec(self, inputs: int, outputs: int, token_extra: int = 0) -> ModelSpec:
-        """The architecture for ``inputs`` features and ``outputs`` acceleration values;
-        ``token_extra``: world values per token of a set model (``tokens.token_extra``)."""
+    def spec(self, inputs: int, outputs: int) -> ModelSpec:
         if self.arch == "set":
             return models.paper_spec(
                 "set",
@@ -86,7 +84,6 @@ class TrainConfig:
                 layers=self.layers or None,
                 activation=self.activation or None,
                 tokens=self.tokens,
-                token_extra=token_extra,
             )
         return models.paper_spec(
             self.arch,

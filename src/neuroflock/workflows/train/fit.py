@@ -70,8 +70,8 @@ from neuroflock.learning.modelio import (
     save_model,
     seed_blocks,
 )
-from neuroflock.learning.tokens import fit_token_normalizer, token_extra
-from neuroflock.scenarios import Scenario, get_scenario
+from neuroflock.learning.tokens import fit_token_normalizer
+from neuroflock.scenarios import get_scenario
 from neuroflock.workflows.train.checkpoint import (
     CHECKPOINT_FILE,
     jsonable,
@@ -149,7 +149,8 @@ def _hazard_weights(
     if not cfg.hazard_weight:
         return None, 0.0
     info = data_info(meta)
-    scenario = data_scenario(meta)
+    scen = ((meta.get("config") or {}).get("scenario")) or {}
+    scenario = get_scenario(info["scenario"], str(scen.get("module", "")))
     dist = hazard_distance(x, scenario, info["encoding"], info["neighbors"])
     if dist is None:
         raise ConfigError(
@@ -160,12 +161,6 @@ def _hazard_weights(
     w = (1.0 + cfg.hazard_weight * near).astype(np.float32)
     w = w.reshape(-1) if arch != "lstm" else w.transpose(0, 2, 1).reshape(-1, w.shape[1])
     return w, round(float(near.mean()), 6)
-
-
-def data_scenario(meta: dict[str, Any]) -> Scenario:
-    """The scenario a dataset's ``meta`` was generated in (its module too, if any)."""
-    scen = ((meta.get("config") or {}).get("scenario")) or {}
-    return get_scenario(data_info(meta)["scenario"], str(scen.get("module", "")))
 
 
 def data_info(meta: dict[str, Any]) -> dict[str, Any]:
@@ -219,12 +214,7 @@ def fit(
     runs, k_steps, _, f = shape
     d = tuple(np.shape(labels))[-1]
     info = data_info(meta)
-    if init is not None:
-        spec = init.spec
-    else:
-        # A set model's tokens carry each neighbour's world blocks (obstacle points).
-        extra = token_extra(data_scenario(meta)) if cfg.arch == "set" else 0
-        spec = cfg.spec(f, d, token_extra=extra)
+    spec = init.spec if init is not None else cfg.spec(f, d)
     _check_encoding(spec, info, cfg)
     train_idx, val_idx = _split(runs, cfg, split)
     xt, yt = _take_runs(features, train_idx), _take_runs(labels, train_idx)
@@ -317,9 +307,10 @@ def _normalizers(
         return init.x_norm, init.y_norm
     if spec.arch == "set":
         # One mean and std per token value, shared by every slot: the set stays a set.
-        return fit_token_normalizer(
-            xt, spec.tokens, spec.token_size, cfg.std_floor
-        ), Normalizer.fit(yt, cfg.std_floor)
+        d = yt.shape[-1]
+        return fit_token_normalizer(xt, spec.tokens, d, cfg.std_floor), Normalizer.fit(
+            yt, cfg.std_floor
+        )
     return Normalizer.fit(xt, cfg.std_floor), Normalizer.fit(yt, cfg.std_floor)
 
 
