@@ -164,15 +164,22 @@ def test_two_workers_make_the_same_store(reference, tmp_path):
     assert_same_store(reference, out)
 
 
-def test_ray_local_cluster_makes_the_same_store(reference, tmp_path, monkeypatch):
-    # Before Ray's first import (it reads the variable then): no token under $HOME.
-    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
-    ray = require("ray")
-    try:
-        out = generate(CFG, tmp_path / "ray", chunk_runs=CHUNK, ray_address="local", progress=False)
-    finally:
-        if ray.is_initialized():
-            ray.shutdown()
+def test_ray_local_cluster_makes_the_same_store(reference, tmp_path):
+    """``generate --ray local`` in a fresh process (Ray keeps its authentication state
+    per process: one that met another cluster before cannot start a clean one) with
+    Ray's default token authentication, HOME moved so its token stays in tmp_path."""
+    require("ray")
+    out = tmp_path / "ray"
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {**os.environ, "HOME": str(home), "NEUROFLOCK_JAX_CACHE": _cache_dir()}
+    env.pop("RAY_ADDRESS", None)
+    script = (
+        "import sys\nfrom neuroflock.commands.cli import main\n"
+        f"sys.exit(main({[*ARGV, '--ray', 'local', '--out', str(out)]!r}))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_store(reference, out)
 
 

@@ -24,6 +24,7 @@ import pytest
 from neuroflock.commands.cli import main
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.locks import folder_lock, lock_path
+from neuroflock.workflows import pool
 from neuroflock.workflows.dataset import generation, integrity
 from neuroflock.workflows.dataset.layout import ARRAYS
 from neuroflock.workflows.dataset.reader import open_dataset
@@ -459,7 +460,7 @@ def test_ray_local_keeps_rays_authentication(monkeypatch):
     monkeypatch.delenv("RAY_AUTH_MODE", raising=False)
     fake = types.ModuleType("ray")
     monkeypatch.setitem(sys.modules, "ray", fake)
-    assert generation.import_ray() is fake
+    assert pool.import_ray() is fake
     assert "RAY_AUTH_MODE" not in os.environ
 
 

@@ -23,6 +23,8 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, TextIO
 
+from neuroflock.core.errors import NeuroflockError
+
 SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 """XLA_FLAGS of a pool worker: one compute thread, so that W workers use W cores."""
 
@@ -170,3 +172,41 @@ def run_jobs(
     if failure is not None:
         raise failure
     return [results[i] for i in range(len(jobs))]
+
+
+def import_ray() -> Any:
+    """Ray, or a one-line NeuroflockError saying how to install it."""
+    # Ray's own authentication setting (RAY_AUTH_MODE, or its default) is kept, also
+    # for ``local``: with it disabled, anyone who reaches the cluster's ports can run
+    # code as this user. Under token authentication (the default of Ray 2.61; 2.52
+    # introduced it, off by default) a local ray.init() creates ~/.ray/auth_token.
+    try:
+        import ray
+    except ImportError:
+        raise NeuroflockError(
+            "--ray needs Ray, which is not installed: pip install 'neuroflock[cluster]'"
+        ) from None
+    return ray
+
+
+def init_ray(ray: Any, address: str, cpus: int) -> None:
+    """``ray.init`` for ``address`` (``local``: a new one-machine instance of ``cpus``
+    CPUs, never the last cluster recorded on this host); a failure is one
+    NeuroflockError line."""
+    import logging
+    import warnings
+
+    if address == "local":
+        # Without an address ray.init joins the last cluster `ray start` (or a test)
+        # left on this host, whose token this process may not hold.
+        kwargs: dict[str, Any] = {"address": "local", "num_cpus": cpus, "include_dashboard": False}
+    else:
+        kwargs = {"address": address}
+    try:
+        with warnings.catch_warnings():
+            # Ray starts its daemons by fork + exec, which JAX warns about needlessly.
+            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+            ray.init(**kwargs, logging_level=logging.WARNING, log_to_driver=False)
+    except Exception as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise NeuroflockError(f"cannot start or reach Ray at {address!r}: {first}") from None

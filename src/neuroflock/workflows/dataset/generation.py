@@ -22,7 +22,7 @@ import numpy as np
 from neuroflock.api import check_config
 from neuroflock.controllers import make_controller
 from neuroflock.core.config import RunConfig
-from neuroflock.core.errors import ConfigError, FileFormatError, NeuroflockError
+from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.progress import progress_bar
 from neuroflock.learning.features import DEFAULT_NEIGHBORS, ENCODINGS, encode_trajectory
@@ -43,7 +43,7 @@ from neuroflock.workflows.dataset.store import (
     remove_partial_files,
     write_chunk,
 )
-from neuroflock.workflows.pool import run_jobs
+from neuroflock.workflows.pool import import_ray, init_ray, run_jobs
 
 # ----------------------------------------------------------------------------- computing
 
@@ -350,47 +350,14 @@ def _run_processes(
     run_jobs(jobs, workers, on_done=lambda _name, c: bar.update(runs_of[c]))
 
 
-def import_ray() -> Any:
-    """Ray, or a one-line NeuroflockError saying how to install it."""
-    # Ray's own authentication setting (RAY_AUTH_MODE, or its default) is kept, also
-    # for ``local``: with it disabled, anyone who reaches the cluster's ports can run
-    # code as this user. Under token authentication (the default of Ray 2.61; 2.52
-    # introduced it, off by default) a local ray.init() creates ~/.ray/auth_token.
-    try:
-        import ray
-    except ImportError:
-        raise NeuroflockError(
-            "--ray needs Ray, which is not installed: pip install 'neuroflock[cluster]'"
-        ) from None
-    return ray
-
-
 def _run_ray(
     out: Path, pending: list[int], runs_of: dict[int, int], address: str, workers: int, bar: Any
 ) -> None:
     """Chunks as Ray tasks (one CPU each); every task writes its own chunk into the store."""
-    import logging
-    import warnings
-
     ray = import_ray()
     started = False
     if not ray.is_initialized():
-        if address == "local":
-            kwargs: dict[str, Any] = {
-                "num_cpus": workers if workers > 1 else os.cpu_count() or 1,
-                "include_dashboard": False,
-            }
-        else:
-            kwargs = {"address": address}
-        try:
-            with warnings.catch_warnings():
-                # Ray starts its daemons by fork + exec, which JAX warns about needlessly.
-                warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-                ray.init(**kwargs, logging_level=logging.WARNING, log_to_driver=False)
-        except Exception as exc:
-            raise NeuroflockError(
-                f"cannot start or reach Ray at {address!r}: {str(exc).splitlines()[0]}"
-            ) from None
+        init_ray(ray, address, workers if workers > 1 else os.cpu_count() or 1)
         started = True
     try:
         task = ray.remote(num_cpus=1, max_retries=2)(_chunk_job)

@@ -31,19 +31,22 @@ Ray is imported only here, and only when an executor starts.
 from __future__ import annotations
 
 import contextlib
-import logging
 import os
 import socket
 import sys
 import uuid
-import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from neuroflock.core.errors import NeuroflockError
-from neuroflock.workflows.dataset.generation import import_ray
-from neuroflock.workflows.pool import MALLOC_ENV, SINGLE_THREAD_XLA, _run_named
+from neuroflock.workflows.pool import (
+    MALLOC_ENV,
+    SINGLE_THREAD_XLA,
+    _run_named,
+    import_ray,
+    init_ray,
+)
 
 if TYPE_CHECKING:
     from neuroflock.workflows.reproduce.stages import StageJob
@@ -133,27 +136,9 @@ class RayExecutor:
         ray = import_ray()
         self._ray = ray
         if not ray.is_initialized():
-            if self.address == "local":
-                kwargs: dict[str, Any] = {
-                    # "local" always starts a new instance: without an address ray.init
-                    # joins the last cluster `ray start` (or a test) left on this host.
-                    "address": "local",
-                    "num_cpus": self.cpus or os.cpu_count() or 1,
-                    "include_dashboard": False,
-                }
-            else:
+            if self.address != "local":
                 _check_reachable(self.address)
-                kwargs = {"address": self.address}
-            try:
-                with warnings.catch_warnings():
-                    # Ray starts its daemons by fork + exec, which JAX warns about needlessly.
-                    warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-                    ray.init(**kwargs, logging_level=logging.WARNING, log_to_driver=False)
-            except Exception as exc:
-                first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-                raise NeuroflockError(
-                    f"cannot start or reach Ray at {self.address!r}: {first}"
-                ) from None
+            init_ray(ray, self.address, self.cpus or os.cpu_count() or 1)
             self._started = True
         try:
             nodes = self._nodes()
