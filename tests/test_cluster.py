@@ -277,6 +277,23 @@ def test_driver_killed_and_rerun_skips_finished_stages(cluster, tmp_path):
     assert (b / "stage.json").exists()
 
 
+def _run_in_thread(
+    ex: cl.RayExecutor, job: StageJob
+) -> tuple[threading.Thread, list[BaseException]]:
+    """``ex.run([job])`` in a started thread; what it raises lands in the list."""
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            ex.run([job])
+        except BaseException as exc:  # re-raised by the test
+            errors.append(exc)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    return thread, errors
+
+
 def test_a_lost_node_costs_only_its_task(cluster, tmp_path):
     """A node killed while it runs a stage: Ray runs the task again on the other node,
     which keeps the steps the first one finished; the finished stage is not redone."""
@@ -284,16 +301,7 @@ def test_a_lost_node_costs_only_its_task(cluster, tmp_path):
     long = _job(tmp_path, "long", 2.0, count=4)
     with cl.RayExecutor(cluster.address, tmp_path, say=lambda m: None) as ex:
         ex.run([done_first])
-        errors: list[BaseException] = []
-
-        def run() -> None:
-            try:
-                ex.run([long])
-            except BaseException as exc:  # re-raised below
-                errors.append(exc)
-
-        thread = threading.Thread(target=run)
-        thread.start()
+        thread, errors = _run_in_thread(ex, long)
         _wait_for(lambda: (long.folder / "step-0").exists(), 120, "the first step")
         victim = (long.folder / "running").read_text()
         (node,) = [n for n in cluster.list_all_nodes() if n.node_id == victim]
@@ -336,8 +344,13 @@ def _compare_runs(local: Path, ray: Path) -> dict[str, object]:
     out: dict[str, object] = {}
     for rel in ("data/basic/store", "models/chain-basic-dnn/model"):
         a, b = _files(local / rel), _files(ray / rel)
+        # Not checkpoint.safetensors: it records the fit's elapsed wall time (the budget).
         keep = [
-            k for k in a if k.endswith((".safetensors", ".npz")) or "/c/" in k or k == "zarr.json"
+            k
+            for k in a
+            if (k.endswith((".safetensors", ".npz")) and not k.endswith("checkpoint.safetensors"))
+            or "/c/" in k
+            or k == "zarr.json"
         ]
         out[rel] = [
             k for k in sorted(set(a) | set(b)) if k in keep and a.get(k) != b.get(k)
@@ -408,16 +421,7 @@ def test_a_node_killed_while_training_gives_the_undisturbed_model(cluster, tmp_p
     with cl.RayExecutor(cluster.address, tmp_path, say=lambda m: None) as ex:
         ex.run([calm])
         calm_marker = (calm.folder / "stage.json").read_bytes()
-        errors: list[BaseException] = []
-
-        def run() -> None:
-            try:
-                ex.run([hit])
-            except BaseException as exc:  # re-raised below
-                errors.append(exc)
-
-        thread = threading.Thread(target=run)
-        thread.start()
+        thread, errors = _run_in_thread(ex, hit)
         kept = hit.folder / "model" / "dagger" / "round-001" / "model" / "model.json"
         _wait_for(kept.exists, 600, "the first kept DAgger round")
         kept_bytes = kept.read_bytes()
