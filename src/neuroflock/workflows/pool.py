@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import multiprocessing
 import os
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, TextIO
@@ -193,9 +195,6 @@ def init_ray(ray: Any, address: str, cpus: int) -> None:
     """``ray.init`` for ``address`` (``local``: a new one-machine instance of ``cpus``
     CPUs, never the last cluster recorded on this host); a failure is one
     NeuroflockError line."""
-    import logging
-    import warnings
-
     if address == "local":
         # Without an address ray.init joins the last cluster `ray start` (or a test)
         # left on this host, whose token this process may not hold.

@@ -314,30 +314,38 @@ def _run_evaluations(run: _Run, keys: list[str], fig5: bool, models: _Models) ->
 
 def _sizes_stage(run: _Run, models: _Models) -> tuple[list[dict[str, Any]], Path]:
     """The flock-size sweep's stage; its rows and its ms-per-step figure."""
-    profile = run.profile
-    runs = min(profile.eval_runs, 10)
-    extra = {"sizes": list(profile.sizes)}
-    folder = _sweep_stage(run, models, "sizes", profile.sizes_evaluation, runs, extra)
+    folder = _sweep_stage(run, models, "sizes", {"sizes": list(run.profile.sizes)})
     return json.loads((folder / "sizes.json").read_text())["rows"], folder / "sizes_ms.png"
 
 
 def _robustness_stage(run: _Run, models: _Models) -> Path:
     """The robustness sweeps' stage; its folder."""
-    profile = run.profile
-    extra = {"sweeps": list(profile.robustness_sweeps)}
-    key = profile.robustness_evaluation
-    return _sweep_stage(run, models, "robustness", key, profile.robustness_runs, extra)
+    return _sweep_stage(run, models, "robustness", {"sweeps": list(run.profile.robustness_sweeps)})
 
 
-def _sweep_stage(
-    run: _Run, models: _Models, kind: str, key: str, runs: int, extra: dict[str, Any]
-) -> Path:
-    """Stage ``eval/KIND`` (``sizes`` or ``robustness``): the baselines and every DNC of
-    evaluation ``key``'s scenario, ``runs`` runs, swept over ``extra``; its folder."""
+def sweep_config(
+    profile: Profile, kind: str, config_dir: Traversable | Path = CONFIG_DIR
+) -> tuple[str, RunConfig]:
+    """The evaluation key and config that sweep stage ``eval/KIND`` (``sizes`` or
+    ``robustness``) flies, with its number of runs."""
+    if kind == "sizes":
+        key, runs = profile.sizes_evaluation, min(profile.eval_runs, 10)
+    else:
+        key, runs = profile.robustness_evaluation, profile.robustness_runs
+    return key, dataclasses.replace(eval_config(key, profile, config_dir), runs=runs)
+
+
+def sweep_specs(profile: Profile, models: list[Path]) -> list[str]:
+    """The controllers of a sweep stage: the baselines and every DNC of ``models``."""
+    return [*profile.baselines] + [f"dnc:{m}" for m in models]
+
+
+def _sweep_stage(run: _Run, models: _Models, kind: str, extra: dict[str, Any]) -> Path:
+    """Stage ``eval/KIND`` (:func:`sweep_config`), swept over ``extra``; its folder."""
     profile = run.profile
-    cfg = dataclasses.replace(eval_config(key, profile, run.config_dir), runs=runs)
+    key, cfg = sweep_config(profile, kind, run.config_dir)
     swept = models.by_scenario[profile.evaluations[key][1]]
-    specs = [*profile.baselines] + [f"dnc:{m}" for m in swept]
+    specs = sweep_specs(profile, swept)
     folder = run.root / "eval" / kind
     if kind == "sizes":
         run.say(f"== flock sizes {', '.join(map(str, profile.sizes))}: {key}")

@@ -409,14 +409,15 @@ class _Builder:
         seconds, memory = _controllers_seconds(cfg, specs), _controllers_memory(cfg, specs)
         self.add(PlanStage("eval/chain", "eval", self.deps([model]), seconds, memory, "eval"))
 
-    def _swept(self, key: str) -> tuple[list[Path], list[str]]:
+    def _sweep(self, kind: str) -> tuple[RunConfig, list[Path], list[str]]:
+        """The config, models and controllers of sweep stage ``eval/KIND``, as run."""
+        key, cfg = orchestrate.sweep_config(self.profile, kind, self.config_dir)
         models = self.models[self.profile.evaluations[key][1]]
-        return models, [*self.profile.baselines] + [f"dnc:{m}" for m in models]
+        return cfg, models, orchestrate.sweep_specs(self.profile, models)
 
     def sizes(self) -> None:
         p = self.profile
-        cfg = self.config(p.sizes_evaluation, runs=min(p.eval_runs, 10))
-        models, specs = self._swept(p.sizes_evaluation)
+        cfg, models, specs = self._sweep("sizes")
         seconds, memory = 0.0, RUNTIME_BYTES
         for n in p.sizes:
             # size_sweep's defaults: 2 flocks from 500 agents, no MPC above its cap.
@@ -429,8 +430,7 @@ class _Builder:
 
     def robustness(self) -> None:
         p = self.profile
-        cfg = self.config(p.robustness_evaluation, runs=p.robustness_runs)
-        models, specs = self._swept(p.robustness_evaluation)
+        cfg, models, specs = self._sweep("robustness")
         # Level 0 is shared between the sweeps: one pass of it, then the other levels.
         levels = 1 + sum(len([x for x in parse_sweep(t)[1] if x != 0]) for t in p.robustness_sweeps)
         seconds = levels * _controllers_seconds(cfg, specs)
