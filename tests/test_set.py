@@ -34,16 +34,16 @@ RADIUS = 9.0
 AMAX = 1.5
 
 
-def make_set_model(scenario: str = "basic", seed: int = 0) -> TrainedModel:
+def make_set_model(scenario: str = "basic", seed: int = 0, phi: str = "pv") -> TrainedModel:
     """An untrained set model with a normaliser of the token kind (shared per slot)."""
     scen = get_scenario(scenario)
     f, d = feature_size(scen, K, "tokens"), scen.dim
-    spec = models.paper_spec("set", f, d, tokens=K)
+    spec = models.paper_spec("set", f, d, tokens=K, phi_inputs=phi)
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(64, f)).astype(np.float32) * 3
     t = tokens.token_size(d)
     x[:, : K * t : t] = rng.random((64, K)) < 0.7  # masks
-    x_norm = tokens.fit_token_normalizer(x, K, d, 1e-3)
+    x_norm = tokens.fit_token_normalizer(x, K, d, 1e-3, isotropic=phi == "geo")
     y_norm = Normalizer(np.full(d, 0.1, np.float32), np.full(d, 3.0, np.float32), 1e-3)
     meta = {
         "features": {"encoding": "tokens", "neighbors": K, "size": f, "radius": RADIUS},
@@ -62,10 +62,11 @@ def _state(name: str = "basic", agents: int = 12, flocks: int = 2):
     return initial_state(cfg)
 
 
-@pytest.fixture(scope="module")
-def basic():
-    """The basic scenario's untrained set model, its controller and one jitted step."""
-    model = make_set_model()
+@pytest.fixture(scope="module", params=["pv", "geo"])
+def basic(request):
+    """The basic scenario's untrained set model (each phi input), its controller and one
+    jitted step."""
+    model = make_set_model(phi=request.param)
     ctrl, params = make_dnc(model, get_scenario("basic"), AMAX)
     step = jax.jit(lambda s: ctrl.step(params, s, ())[0])
     net = jax.jit(lambda x: models.apply_dnn(model.spec, params["net"], x))
@@ -80,6 +81,12 @@ def test_parameter_count_and_layout():
     # phi 4 x 64 + 64; rho (2 * 64 + 3) x 64 + 64, 64 x 64 + 64; head 64 x 2 + 2
     assert param_count(spec) == 320 + 8448 + 4160 + 130 == 13_058
     assert len(models.to_tensors(models.init_params(spec))) == len(spec.tensor_shapes())
+    # geo: phi 8 x 64 + 64 ([p, v, r, p / r^2, radial]); rho (3 * 64 + 3) x 64 + 64, ...
+    geo = models.paper_spec("set", f, 2, tokens=K, phi_inputs="geo")
+    assert param_count(geo) == 576 + 12_544 + 4160 + 130 == 17_410
+    assert len(models.to_tensors(models.init_params(geo))) == len(geo.tensor_shapes())
+    with pytest.raises(ValueError, match="phi_inputs"):
+        models.paper_spec("set", f, 2, tokens=K, phi_inputs="gnn")
     assert feature_size(get_scenario("predator"), K, "tokens") == K * 5 + 3 + 4
     assert feature_size(get_scenario("obstacles"), K, "tokens") == K * 5 + 3 + 4
     assert feature_size(get_scenario("basic3d"), K, "tokens") == K * 7 + 4
@@ -259,6 +266,37 @@ def test_saved_model_loads_and_is_schema_checked(tmp_path):
     broken(lambda d: d["features"].update(radius=float("nan")), "features.radius")
     # A DNN file may not claim tokens.
     broken(lambda d: d["architecture"].update(arch="dnn"), "architecture.tokens")
+    assert "phi_inputs" not in doc["architecture"]  # pv files stay as they were
+    broken(lambda d: d["architecture"].update(phi_inputs="gnn"), "architecture.phi_inputs")
+    # geo weights under a pv architecture do not fit its tensor shapes.
+    broken(lambda d: d["architecture"].update(phi_inputs="geo"), "tensor|shape")
+
+
+def test_geo_model_file_round_trips_and_says_its_phi(tmp_path):
+    model = make_set_model(phi="geo")
+    folder = save_model(tmp_path / "g", model)
+    doc = json.loads((folder / META_FILE).read_text())
+    assert doc["architecture"]["phi_inputs"] == "geo"
+    assert doc["architecture"]["parameters"] == 17_410
+    assert load_model(folder).spec == model.spec
+    assert NumpyPolicy.load(folder).geo
+    doc["architecture"]["phi_inputs"] = "pv"  # pv shapes: the weights no longer fit
+    (folder / META_FILE).write_text(json.dumps(doc))
+    with pytest.raises(FileFormatError):
+        load_model(folder)
+
+
+def test_geo_inputs_are_distance_inverse_vector_and_radial_speed():
+    z = np.array([[3.0, 4.0, 1.0, -2.0], [0.0, 0.0, 5.0, 5.0]], np.float32)
+    g = np.asarray(models.geo_inputs(jax.numpy.asarray(z), jax.numpy))
+    r = np.sqrt(25.0 + 0.01)
+    want0 = [3, 4, 1, -2, r, 3 / (r * r), 4 / (r * r), (3 - 8) / r]
+    np.testing.assert_allclose(g[0], want0, rtol=1e-6)
+    # A zero position (padding, or an agent on top of another) stays finite.
+    np.testing.assert_allclose(g[1], [0, 0, 5, 5, 0.1, 0, 0, 0], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(models.geo_inputs(z, np), g, rtol=1e-6)
+    grad = jax.grad(lambda q: models.geo_inputs(q, jax.numpy).sum())(jax.numpy.zeros((4,)))
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_any_flock_size_and_compatibility_checks():
@@ -283,6 +321,7 @@ def test_training_config_is_checked():
         (dict(radius=0.0), "radius must be"),
         (dict(radius=float("inf")), "radius must be a finite"),
         (dict(arch="gnn"), "arch must be"),
+        (dict(phi_inputs="xyz"), "phi inputs must be"),
     ):
         with pytest.raises(ConfigError, match=needle):
             check_train_config(TrainConfig(**{"arch": "set", **bad}))
@@ -293,6 +332,11 @@ def test_training_config_is_checked():
 
     assert "tokens" not in config_identity(TrainConfig())
     assert config_identity(TrainConfig(arch="set"))["radius"] == 10.0
+    # pv set models trained before phi_inputs existed keep their identity; geo is another.
+    assert "phi_inputs" not in config_identity(TrainConfig(arch="set"))
+    assert config_identity(TrainConfig(arch="set", phi_inputs="geo"))["phi_inputs"] == "geo"
+    with pytest.raises(ConfigError, match="set arch"):
+        check_train_config(TrainConfig(phi_inputs="geo"))
 
 
 def test_token_normaliser_is_shared_by_every_slot():
@@ -302,6 +346,12 @@ def test_token_normaliser_is_shared_by_every_slot():
     std = model.x_norm.std[: K * t].reshape(K, t)
     assert np.all(mean == mean[0]) and np.all(std == std[0])
     assert mean[0, 0] == 0 and std[0, 0] == 1  # the mask stays 0 or 1
+    # isotropic (geo): positions and velocities keep mean 0 and one scale for all axes.
+    geo = make_set_model(phi="geo")
+    gm = geo.x_norm.mean[: K * t].reshape(K, t)
+    gs = geo.x_norm.std[: K * t].reshape(K, t)
+    assert np.all(gm == 0) and np.all(gs == gs[0])
+    assert gs[0, 1] == gs[0, 2] and gs[0, 3] == gs[0, 4] and gs[0, 1] != gs[0, 3]
 
 
 def test_train_cli_refuses_bad_set_flags(capsys, tmp_path):
@@ -337,3 +387,5 @@ def test_fit_trains_a_set_model_on_token_features(tmp_path):
     with pytest.raises(ConfigError, match="cannot train"):
         fit(x, y, dict(meta, encoding="relative"), cfg, None, progress=False)
     assert dataclasses.asdict(model.spec)["tokens"] == K
+    geo = fit(x, y, meta, dataclasses.replace(cfg, phi_inputs="geo"), None, progress=False)
+    assert geo.spec.phi_inputs == "geo" and np.all(geo.x_norm.mean[: K * 5] == 0)

@@ -21,7 +21,7 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir, check_output_file
 from neuroflock.learning.features import feature_size
-from neuroflock.learning.modelio import ARCHS, load_model, read_meta, shipped_models
+from neuroflock.learning.modelio import ARCHS, PHI_INPUTS, load_model, read_meta, shipped_models
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset.reader import open_dataset
@@ -55,6 +55,12 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     p.add_argument("--tokens", type=int, help="set: the most neighbour tokens K (default 16)")
     p.add_argument(
         "--radius", type=float, help="set: sensing radius (default 10; the 5 nearest always)"
+    )
+    p.add_argument(
+        "--phi-inputs",
+        choices=PHI_INPUTS,
+        help="set: what phi sees of a token: pv (position, velocity; default) or geo (also "
+        "distance, inverse-distance vector, radial speed; and a sum pool)",
     )
     p.add_argument("--out", required=True, metavar="MODEL", help="model folder to write")
     p.add_argument("--hidden", type=int, help="units per layer (0: the paper's)")
@@ -204,6 +210,7 @@ def train_config(args: argparse.Namespace) -> Any:
         "hazard_radius",
         "tokens",
         "radius",
+        "phi_inputs",
     )
     given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
     return check_train_config(TrainConfig(**given))
@@ -369,6 +376,8 @@ def model_summary(name: str, doc: dict[str, Any]) -> dict[str, Any]:
     shape = f"{arch['layers']} x {arch['hidden']} {arch['activation']}"
     if arch["arch"] == "set":  # phi is one layer; rho has `layers`
         shape = f"K {arch['tokens']}, rho {shape}"
+        if arch.get("phi_inputs", "pv") != "pv":
+            shape += f", phi {arch['phi_inputs']}"
     return {
         "name": name,
         "scenario": doc["scenario"]["name"],

@@ -62,6 +62,11 @@ ENCODINGS = ("absolute", "relative", "tokens")
 """Feature encodings (as :data:`neuroflock.learning.features.ENCODINGS`; repeated here so
 the loader needs no JAX; a test keeps the two equal)."""
 DIMS = (2, 3)
+PHI_INPUTS = ("pv", "geo")
+"""What a ``set`` model's phi sees of a token: ``pv`` its position and velocity; ``geo``
+also the distance, the inverse-distance vector and the radial speed (:func:`geo_inputs`)."""
+GEO_EPS = 0.01
+"""Softening of ``geo``'s distance (normalised units squared): finite at a zero token."""
 """Spatial dimensions a model can act in (the scenarios')."""
 
 # Bounds of the model.json schema (:func:`check_meta`). Generous for real models (the
@@ -113,11 +118,23 @@ class ModelSpec:
     window: int = 0
     tokens: int = 0
     """Neighbour tokens K of a ``set`` model (0 for the DNN and LSTM)."""
+    phi_inputs: str = "pv"
+    """A ``set`` model's phi input (:data:`PHI_INPUTS`); ``geo`` adds a third, sum pool."""
 
     @property
     def token_size(self) -> int:
         """Values per neighbour token of a ``set`` model: mask, position, velocity."""
         return 1 + 2 * self.outputs
+
+    @property
+    def phi_width(self) -> int:
+        """Values phi takes per token: ``2 d`` (``pv``) or ``3 d + 2`` (``geo``)."""
+        return 2 * self.outputs + (self.outputs + 2 if self.phi_inputs == "geo" else 0)
+
+    @property
+    def pools(self) -> int:
+        """Pools of phi over the tokens: mean and max, and for ``geo`` the sum / K."""
+        return 3 if self.phi_inputs == "geo" else 2
 
     @property
     def context(self) -> int:
@@ -135,6 +152,8 @@ class ModelSpec:
             raise ValueError(f"sizes must be positive: {self}")
         if self.arch == "lstm" and self.window < 1:
             raise ValueError("an LSTM needs a training window >= 1")
+        if self.phi_inputs not in PHI_INPUTS or (self.arch != "set" and self.phi_inputs != "pv"):
+            raise ValueError(f"phi_inputs must be one of {PHI_INPUTS} (set only), got {self}")
         if (self.arch == "set") != (self.tokens > 0) or self.tokens < 0:
             raise ValueError("a set model needs tokens >= 1, the DNN and LSTM tokens = 0")
         if self.arch == "set" and self.context < 1:
@@ -149,10 +168,11 @@ class ModelSpec:
         if self.arch == "set":
             # phi (one layer) sees a token's position and velocity; its mask only gates
             # the pools. rho has ``layers`` layers.
-            shapes["phi.0.kernel"] = (2 * self.outputs, h)
+            shapes["phi.0.kernel"] = (self.phi_width, h)
             shapes["phi.0.bias"] = (h,)
             for i in range(self.layers):
-                shapes[f"rho.{i}.kernel"] = (2 * h + self.context if i == 0 else h, h)
+                fan_in = self.pools * h + self.context if i == 0 else h
+                shapes[f"rho.{i}.kernel"] = (fan_in, h)
                 shapes[f"rho.{i}.bias"] = (h,)
         elif self.arch == "dnn":
             sizes = [self.inputs] + [h] * self.layers
@@ -280,6 +300,8 @@ def save_model(path: str | Path, model: TrainedModel) -> Path:
     arch = asdict(model.spec)
     if not arch["tokens"]:
         del arch["tokens"]  # DNN and LSTM files stay as they were
+    if arch["phi_inputs"] == "pv":
+        del arch["phi_inputs"]  # and so do the first set models
     arch["parameters"] = param_count(model.spec)
     doc = {
         "format": MODEL_FORMAT,
@@ -454,7 +476,12 @@ def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
         )
     if "parameters" in a:  # informational (the weights file is checked against the shapes)
         _as_int(a["parameters"], "architecture.parameters", 0)
-    spec = ModelSpec(arch=arch, activation=activation, window=window, tokens=tokens, **sizes)
+    phi = _as_choice(a.get("phi_inputs", "pv"), "architecture.phi_inputs", PHI_INPUTS)
+    if phi != "pv" and arch != "set":
+        raise _SchemaError("architecture.phi_inputs", f"is {phi!r}, but only a set model has phi")
+    spec = ModelSpec(
+        arch=arch, activation=activation, window=window, tokens=tokens, phi_inputs=phi, **sizes
+    )
     count = param_count(spec)
     if count > MAX_PARAMETERS:
         raise _SchemaError(

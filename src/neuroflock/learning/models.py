@@ -24,7 +24,9 @@ neighbourhood tokens (:mod:`neuroflock.learning.tokens`): ``phi`` (one layer of 
 ReLU) maps every token, a masked mean and a masked max pool them, and ``rho`` (2 x 64 ReLU) plus a
 linear head map the two pools and the context (own velocity, token count, world
 features) to the acceleration. Permutation invariant in the tokens; padding tokens
-(mask 0) take no part. 13,058 parameters in 2D basic (K = 16).
+(mask 0) take no part. 13,058 parameters in 2D basic (K = 16). ``phi_inputs = "geo"``
+gives phi each token's distance, inverse-distance vector and radial speed as well
+(:func:`geo_inputs`) and rho a third pool, the sum / K.
 
 Initialisation follows Keras (the authors' framework): Glorot-uniform kernels, zero
 biases, orthogonal recurrent kernels and a forget-gate bias of 1.
@@ -48,7 +50,7 @@ import numpy as np
 from flax import nnx
 
 from neuroflock.core.state import Array
-from neuroflock.learning.modelio import ModelSpec, check_tensors, param_count
+from neuroflock.learning.modelio import GEO_EPS, ModelSpec, check_tensors, param_count
 
 __all__ = [
     "DNN",
@@ -87,13 +89,15 @@ def paper_spec(
     activation: str | None = None,
     window: int = 16,
     tokens: int = 0,
+    phi_inputs: str = "pv",
 ) -> ModelSpec:
     """The paper's architecture for ``arch`` (``dnn`` or ``lstm``), fields overridable.
 
     ``dnn`` picks 5 x 64 sigmoid in 2D (``outputs == 2``) and 5 x 84 ReLU in 3D
     (``outputs == 3``, paper Sec. V-A). ``lstm`` is 2 x 34 with a sigmoid cell
     activation, trained on windows of ``window`` control steps. ``set`` (not the
-    paper's) is phi (1 x 64) and rho (2 x 64) ReLU over ``tokens`` neighbour tokens.
+    paper's) is phi (1 x 64) and rho (2 x 64) ReLU over ``tokens`` neighbour tokens,
+    phi seeing ``phi_inputs`` of each.
     """
     if arch == "set":
         return ModelSpec(
@@ -104,6 +108,7 @@ def paper_spec(
             layers=layers or 2,
             activation=activation or "relu",
             tokens=tokens,
+            phi_inputs=phi_inputs,
         )
     if arch == "dnn":
         h, n, act = (84, 5, "relu") if outputs == 3 else (64, 5, "sigmoid")
@@ -161,42 +166,46 @@ class SetNet(nnx.Module):
 
     def __init__(self, spec: ModelSpec, *, rngs: nnx.Rngs):
         h = spec.hidden
-        rho_in = [2 * h + spec.context] + [h] * spec.layers
+        rho_in = [spec.pools * h + spec.context] + [h] * spec.layers
         # One layer: phi runs on every token (K per agent), so its cost is K times rho's;
         # a second 64 x 64 layer made a training step 3x dearer (benchmarks/set.py).
-        self.phi = nnx.List([_dense(2 * spec.outputs, h, rngs)])
+        self.phi = nnx.List([_dense(spec.phi_width, h, rngs)])
         self.rho = nnx.List([_dense(a, b, rngs) for a, b in itertools.pairwise(rho_in)])
         self.head = _dense(h, spec.outputs, rngs)
         self.activation = spec.activation
         self.tokens = spec.tokens
         self.token_size = spec.token_size
+        self.geo = spec.phi_inputs == "geo"
 
     def __call__(self, x: Array) -> Array:
         k, t = self.tokens, self.token_size
         rows = math.prod(x.shape[:-1])
-        pools = self._pools_fused(x) if rows > FUSED_ROWS else self._pools_stored(x)
-        y = jnp.concatenate([*pools, x[..., k * t :]], axis=-1)
+        mean, top, count = self._pools_fused(x) if rows > FUSED_ROWS else self._pools_stored(x)
+        # geo: the sum / K as well (the cohesion term is a sum over the neighbourhood)
+        extra = [mean * count / k] if self.geo else []
+        y = jnp.concatenate([mean, top, *extra, x[..., k * t :]], axis=-1)
         act = _ACT[self.activation]
         for layer in self.rho:
             y = act(layer(y))
         return self.head(y)
 
-    def _pools_stored(self, x: Array) -> tuple[Array, Array]:
-        """The masked mean and max over phi of every token, phi stored ``(..., K, h)``."""
+    def _pools_stored(self, x: Array) -> tuple[Array, Array, Array]:
+        """The masked mean and max over phi of every token, and the count of tokens in
+        view, phi stored ``(..., K, h)``."""
         act = _ACT[self.activation]
         k, t = self.tokens, self.token_size
         tok = x[..., : k * t].reshape(*x.shape[:-1], k, t)
         seen = tok[..., :1] > 0.5  # (..., K, 1)
-        z = tok[..., 1:]
+        z = geo_inputs(tok[..., 1:], jnp) if self.geo else tok[..., 1:]
         for layer in self.phi:
             z = act(layer(z))
         count = jnp.sum(seen, axis=-2).astype(z.dtype)  # (..., 1)
         # where, not a product: a padding token's phi must not reach the sum even as 0 * x.
         total = jnp.sum(jnp.where(seen, z, 0.0), axis=-2)
         top = jnp.max(jnp.where(seen, z, -jnp.inf), axis=-2)
-        return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0)
+        return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0), count
 
-    def _pools_fused(self, x: Array) -> tuple[Array, Array]:
+    def _pools_fused(self, x: Array) -> tuple[Array, Array, Array]:
         """The same pools token by token: a running sum, max and count.
 
         XLA fuses the loop into one pass that never stores phi's ``(..., K, h)``:
@@ -212,7 +221,7 @@ class SetNet(nnx.Module):
         for j in range(k):
             tok = x[..., j * t : (j + 1) * t]
             seen = tok[..., :1] > 0.5  # (..., 1)
-            z = tok[..., 1:]
+            z = geo_inputs(tok[..., 1:], jnp) if self.geo else tok[..., 1:]
             for i, layer in enumerate(self.phi):
                 z = act(_narrow_dense(layer, z) if i == 0 else layer(z))
             zs, zm = jnp.where(seen, z, 0.0), jnp.where(seen, z, -jnp.inf)
@@ -220,7 +229,24 @@ class SetNet(nnx.Module):
                 total, top, count = zs, zm, seen.astype(z.dtype)
             else:
                 total, top, count = total + zs, jnp.maximum(top, zm), count + seen
-        return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0)
+        return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0), count
+
+
+def geo_inputs(z: Any, xp: Any) -> Any:
+    """phi's ``geo`` input of normalised tokens ``z (..., 2 d)`` = ``[p, v]``:
+    ``[p, v, r, p / r^2, (p . v) / r]`` with ``r^2 = |p|^2 + GEO_EPS``, ``(..., 3 d + 2)``.
+
+    The separation cost's gradient is a sum of inverse-distance vectors and a collision
+    is foretold by the closing speed; one ReLU layer of ``[p, v]`` can only approximate
+    either piecewise linearly (the ``pv`` set model underfits near hazards, issue #27).
+    ``xp`` is ``jax.numpy`` or ``numpy`` (the NumPy reference computes the same).
+    """
+    d = z.shape[-1] // 2
+    p, v = z[..., :d], z[..., d:]
+    r2 = xp.sum(p * p, axis=-1, keepdims=True) + GEO_EPS
+    r = xp.sqrt(r2)
+    radial = xp.sum(p * v, axis=-1, keepdims=True) / r
+    return xp.concatenate([p, v, r, p / r2, radial], axis=-1)
 
 
 def _narrow_dense(layer: nnx.Linear, z: Array) -> Array:

@@ -105,9 +105,12 @@ def _tensor_shapes(a: dict[str, Any]) -> dict[str, tuple[int, ...]]:
     shapes: dict[str, tuple[int, ...]] = {}
     if a["arch"] == "set":
         context = f - int(a["tokens"]) * (1 + 2 * d)
-        shapes |= {"phi.0.kernel": (2 * d, h), "phi.0.bias": (h,)}
+        if a.get("phi_inputs", "pv") not in ("pv", "geo"):
+            raise ValueError(f"unknown phi_inputs {a.get('phi_inputs')!r:.40}")
+        geo = a.get("phi_inputs", "pv") == "geo"
+        shapes |= {"phi.0.kernel": (3 * d + 2 if geo else 2 * d, h), "phi.0.bias": (h,)}
         for i in range(n):
-            shapes[f"rho.{i}.kernel"] = (2 * h + context if i == 0 else h, h)
+            shapes[f"rho.{i}.kernel"] = ((3 if geo else 2) * h + context if i == 0 else h, h)
             shapes[f"rho.{i}.bias"] = (h,)
         return shapes | {"head.kernel": (h, d), "head.bias": (d,)}
     for i in range(n):
@@ -156,6 +159,7 @@ class NumpyPolicy:
         self.inputs: int = int(a["inputs"])
         self.outputs: int = int(a["outputs"])
         self.tokens: int = int(a.get("tokens", 0))
+        self.geo: bool = a.get("phi_inputs", "pv") == "geo"
         self.encoding: str = meta["features"]["encoding"]
         self.neighbors: int = int(meta["features"]["neighbors"])
         self.radius: float = float(meta["features"].get("radius", 0.0))
@@ -219,12 +223,19 @@ class NumpyPolicy:
         tok = x[:, : k * t].reshape(x.shape[0], k, t)
         seen = tok[..., :1] > 0.5
         z = tok[..., 1:]
+        if self.geo:  # [p, v, r, p / r^2, (p . v) / r], r^2 = |p|^2 + 0.01
+            d = self.outputs
+            p, v = z[..., :d], z[..., d:]
+            r2 = np.sum(p * p, axis=-1, keepdims=True) + np.float32(0.01)
+            r = np.sqrt(r2)
+            z = np.concatenate([p, v, r, p / r2, np.sum(p * v, axis=-1, keepdims=True) / r], -1)
         z = self.activation(self._dense("phi.0", z))
         count = np.sum(seen, axis=1).astype(np.float32)
         mean = np.sum(np.where(seen, z, np.float32(0)), axis=1) / np.maximum(count, 1)
         top = np.max(np.where(seen, z, -np.inf), axis=1).astype(np.float32)
         top = np.where(count > 0, top, np.float32(0))
-        y = np.concatenate([mean, top, x[:, k * t :]], axis=-1)
+        extra = [mean * count / np.float32(k)] if self.geo else []
+        y = np.concatenate([mean, top, *extra, x[:, k * t :]], axis=-1)
         for i in range(self.layers):
             y = self.activation(self._dense(f"rho.{i}", y))
         return y

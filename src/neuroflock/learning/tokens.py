@@ -106,12 +106,17 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
     return jnp.concatenate([p.astype(pos.dtype) for p in parts], axis=-1)
 
 
-def fit_token_normalizer(x: np.ndarray, tokens: int, dim: int, floor: float) -> Normalizer:
+def fit_token_normalizer(
+    x: np.ndarray, tokens: int, dim: int, floor: float, isotropic: bool = False
+) -> Normalizer:
     """Input normaliser of token features ``x (..., F)`` that keeps the set symmetric.
 
     Every token slot gets the same mean and std per value (fitted over the tokens in
     view only, so padding does not pull them), and the mask is left as it is (mean 0,
     std 1: it stays exactly 0 or 1 for the pools). The context is normalised per value.
+    ``isotropic`` (the ``geo`` phi): positions and velocities keep mean 0 and take one
+    scale each (the RMS over the axes), so a normalised token is the relative position
+    and velocity in new units, and its distance and radial speed are true ones scaled.
     """
     t = token_size(dim)
     flat = np.asarray(x, np.float32).reshape(-1, x.shape[-1])
@@ -123,6 +128,11 @@ def fit_token_normalizer(x: np.ndarray, tokens: int, dim: int, floor: float) -> 
         t_std = np.sqrt(np.maximum(seen.var(axis=0, dtype=np.float64), 0.0))
     else:
         t_mean, t_std = np.zeros(t), np.ones(t)
+    if isotropic and seen.shape[0]:
+        for lo in (1, 1 + dim):
+            block = seen[:, lo : lo + dim].astype(np.float64)
+            t_mean[lo : lo + dim] = 0.0
+            t_std[lo : lo + dim] = np.sqrt(np.mean(block * block))
     t_mean[0], t_std[0] = 0.0, 1.0
     t_std = np.maximum(t_std, floor)
     t_std[0] = 1.0

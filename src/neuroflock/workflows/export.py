@@ -26,7 +26,7 @@ import numpy as np
 
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import atomic_path
-from neuroflock.learning.modelio import MAX_MAGNITUDE, TrainedModel, check_model
+from neuroflock.learning.modelio import GEO_EPS, MAX_MAGNITUDE, TrainedModel, check_model
 from neuroflock.learning.numpy_infer import NumpyPolicy
 
 OPSET = 17
@@ -91,7 +91,20 @@ def _set_graph(spec: Any, x: str, op: Any, const: Any, dense: Any, act: str) -> 
     tok = op("Reshape", cut(x, 0, k * t, 1), const("token_shape", np.array([-1, k, t], np.int64)))
     ctx = cut(x, k * t, spec.inputs, 1)
     seen = op("Greater", cut(tok, 0, 1, 2), const("half", np.array(0.5, f32)))
-    z = op(act, dense("phi.0", cut(tok, 1, t, 2)))
+    z = cut(tok, 1, t, 2)
+    if spec.phi_inputs == "geo":  # models.geo_inputs
+        d = spec.outputs
+        p, v = cut(z, 0, d, 2), cut(z, d, 2 * d, 2)
+        last = const("token_value_axis", np.array([2], np.int64))
+        r2 = op(
+            "Add",
+            op("ReduceSum", op("Mul", p, p), last, keepdims=1),
+            const("geo_eps", np.array(GEO_EPS, f32)),
+        )
+        r = op("Sqrt", r2)
+        radial = op("Div", op("ReduceSum", op("Mul", p, v), last, keepdims=1), r)
+        z = op("Concat", p, v, r, op("Div", p, r2), radial, axis=-1)
+    z = op(act, dense("phi.0", z))
     zero = const("zero", np.array(0.0, f32))
     axis = const("token_axis", np.array([1], np.int64))
     count = op("ReduceSum", op("Cast", seen, to=1), axis, keepdims=0)  # (N, 1); to=FLOAT
@@ -107,7 +120,11 @@ def _set_graph(spec: Any, x: str, op: Any, const: Any, dense: Any, act: str) -> 
         keepdims=0,
     )
     top = op("Where", op("Greater", count, zero), top, zero)
-    y = op("Concat", mean, top, ctx, axis=-1)
+    pools = [mean, top]
+    if spec.phi_inputs == "geo":  # the sum / K
+        k_f = const("tokens_k", np.array(float(k), f32))
+        pools.append(op("Div", op("Mul", mean, count), k_f))
+    y = op("Concat", *pools, ctx, axis=-1)
     for i in range(spec.layers):
         y = op(act, dense(f"rho.{i}", y))
     return y

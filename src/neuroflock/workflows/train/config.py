@@ -9,7 +9,7 @@ from typing import Any
 from neuroflock.core.config import check_fields
 from neuroflock.core.errors import ConfigError
 from neuroflock.learning import models
-from neuroflock.learning.modelio import ARCHS, ModelSpec
+from neuroflock.learning.modelio import ARCHS, PHI_INPUTS, ModelSpec
 
 SCHEDULES = ("constant", "cosine")
 
@@ -69,6 +69,8 @@ class TrainConfig:
     """``set``: the most neighbour tokens K an agent sees (the data are re-encoded)."""
     radius: float = 10.0
     """``set``: sensing radius [length]; the 5 nearest are in view beyond it."""
+    phi_inputs: str = "pv"
+    """``set``: what phi sees of a token, ``pv`` or ``geo`` (``modelio.PHI_INPUTS``)."""
 
     def budget_seconds(self) -> float:
         minutes = self.budget_minutes or (30.0 if self.arch == "lstm" else 15.0)
@@ -84,6 +86,7 @@ class TrainConfig:
                 layers=self.layers or None,
                 activation=self.activation or None,
                 tokens=self.tokens,
+                phi_inputs=self.phi_inputs,
             )
         return models.paper_spec(
             self.arch,
@@ -112,6 +115,11 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"tokens must be an integer in 1..1024, got {cfg.tokens}")
     if not 0 < cfg.radius <= 1e6:
         raise ConfigError(f"radius must be a number in (0, 1e6], got {cfg.radius}")
+    if cfg.phi_inputs not in PHI_INPUTS:
+        known = ", ".join(PHI_INPUTS)
+        raise ConfigError(f"phi inputs must be one of {known}, got {cfg.phi_inputs!r}")
+    if cfg.arch != "set" and cfg.phi_inputs != "pv":
+        raise ConfigError("--phi-inputs is the set arch's: add --arch set")
     if cfg.lr_schedule not in SCHEDULES:
         raise ConfigError(f"lr schedule must be one of {', '.join(SCHEDULES)}")
     if cfg.activation and cfg.activation not in ("sigmoid", "relu", "tanh"):
@@ -140,7 +148,7 @@ LATER_FIELDS = ("hazard_weight", "hazard_radius")
 """TrainConfig fields added after models were trained: left out of a config's identity
 while hazard weighting is off, so those models' checkpoints, DAgger rounds and
 ``reproduce`` stages still resume."""
-SET_FIELDS = ("tokens", "radius")
+SET_FIELDS = ("tokens", "radius", "phi_inputs")
 """TrainConfig fields of the set arch only: left out of the DNN's and LSTM's identity."""
 
 
@@ -153,6 +161,8 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.arch != "set":
         for k in SET_FIELDS:
             fields.pop(k)
+    elif cfg.phi_inputs == "pv":
+        fields.pop("phi_inputs")  # the set models trained before it still resume
     return fields
 
 

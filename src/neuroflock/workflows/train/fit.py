@@ -308,7 +308,8 @@ def _normalizers(
     if spec.arch == "set":
         # One mean and std per token value, shared by every slot: the set stays a set.
         d = yt.shape[-1]
-        return fit_token_normalizer(xt, spec.tokens, d, cfg.std_floor), Normalizer.fit(
+        geo = spec.phi_inputs == "geo"
+        return fit_token_normalizer(xt, spec.tokens, d, cfg.std_floor, geo), Normalizer.fit(
             yt, cfg.std_floor
         )
     return Normalizer.fit(xt, cfg.std_floor), Normalizer.fit(yt, cfg.std_floor)
