@@ -9,7 +9,10 @@ waited for) of the shipped DNC alone and of the same DNC wrapped in the CBF filt
 (``safety.filter = "cbf"``), in two states: ``formed``, the flock after 100 control
 steps of the DNC from its initial state (the typical step: every nominal passes the
 exact check, which is then all the filter runs), and ``initial``, the sampled initial
-state (some agents fail the check and are solved). Then the filter's own share and,
+state (some agents fail the check and are solved); and ``run``, a whole closed loop of
+``--steps`` control steps from the initial state (``run_closed_loop``, compile excluded
+by a first call; median of 3), where the filter's share is the difference of the two
+loops per control step against the unfiltered loop's own step (the DNC and the plant). Then the filter's share and,
 for the filtered DNC, steps per second. The issue's goals: the filter adds at most
 the DNC's own step time at 30 agents, and a filtered flock of 10,000 agents runs at
 least 20 steps/s. ``--threads N`` pins XLA to N threads (set
@@ -40,7 +43,9 @@ def _timings(fn, args, repeats: int) -> tuple[float, float]:
     return statistics.median(times), min(times)
 
 
-def run(sizes: list[int], repeats: int, scenario: str, model: str, neighbors: int) -> None:
+def run(
+    sizes: list[int], repeats: int, scenario: str, model: str, neighbors: int, steps: int
+) -> None:
     import jax
     import jax.numpy as jnp
 
@@ -78,6 +83,23 @@ def run(sizes: list[int], repeats: int, scenario: str, model: str, neighbors: in
                 f"DNC+filter {1e3 * fn:8.3f} ms (min {1e3 * fmin:.3f})  "
                 f"filter adds {(fn - dn) / dn:6.2f} x DNC  {1.0 / fn:8.1f} filtered steps/s"
             )
+        if steps and n <= 1000:
+            loop = {}
+            for filt in ("none", "cbf"):
+                cfg = dataclasses.replace(
+                    base, safety=SafetyConfig(filter=filt, neighbors=neighbors)
+                )
+                ctrl, params = make_controller(cfg, scen)
+                med, _ = _timings(
+                    lambda c=ctrl, p=params: run_closed_loop(c, p, start, dyn, steps).pos, (), 3
+                )
+                loop[filt] = med / steps
+            added = loop["cbf"] - loop["none"]
+            print(
+                f"{n:>6} agents {'run':>7}  {steps} control steps: loop {1e3 * loop['none']:.3f}"
+                f" ms / step, filtered {1e3 * loop['cbf']:.3f}; the filter adds "
+                f"{1e3 * added:.3f} ms / step = {added / loop['none']:.2f} x the unfiltered step"
+            )
 
 
 def main() -> None:
@@ -88,12 +110,15 @@ def main() -> None:
     ap.add_argument("--model", default="collision-dnn")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--neighbors", type=int, default=12, help="safety.neighbors (slots)")
+    ap.add_argument(
+        "--steps", type=int, default=334, help="control steps of the whole-run row (0: none)"
+    )
     args = ap.parse_args()
     flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads="
     if args.threads and flags not in os.environ.get("XLA_FLAGS", ""):
         env = dict(os.environ, XLA_FLAGS=f"{flags}{args.threads}")
         sys.exit(subprocess.call([sys.executable, *sys.argv], env=env))
-    run(args.sizes, args.repeats, args.scenario, args.model, args.neighbors)
+    run(args.sizes, args.repeats, args.scenario, args.model, args.neighbors, args.steps)
 
 
 if __name__ == "__main__":
