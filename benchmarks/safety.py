@@ -12,7 +12,8 @@ exact check, which is then all the filter runs), and ``initial``, the sampled in
 state (some agents fail the check and are solved); and ``run``, a whole closed loop of
 ``--steps`` control steps from the initial state (``run_closed_loop``, compile excluded
 by a first call; median of 3), where the filter's share is the difference of the two
-loops per control step against the unfiltered loop's own step (the DNC and the plant). Then the filter's share and,
+loops per control step against the unfiltered loop's own step (the DNC and the plant).
+Then the filter's share and,
 for the filtered DNC, steps per second. The issue's goals: the filter adds at most
 the DNC's own step time at 30 agents, and a filtered flock of 10,000 agents runs at
 least 20 steps/s. ``--threads N`` pins XLA to N threads (set
@@ -91,7 +92,9 @@ def run(
                 )
                 ctrl, params = make_controller(cfg, scen)
                 med, _ = _timings(
-                    lambda c=ctrl, p=params: run_closed_loop(c, p, start, dyn, steps).pos, (), 3
+                    lambda c, p, s0, dy: run_closed_loop(c, p, s0, dy, steps).pos,
+                    (ctrl, params, start, dyn),
+                    3,
                 )
                 loop[filt] = med / steps
             added = loop["cbf"] - loop["none"]
