@@ -313,3 +313,32 @@ def test_bad_dagger_perturb_is_refused(text, needle):
     with pytest.raises(ConfigError, match=re.escape(needle)):
         parse_perturb(text)
     assert parse_perturb("pos_noise=0.2,delay=1") == PerturbConfig(pos_noise=0.2, delay=1)
+
+
+@pytest.mark.parametrize("name", ["basic-dnn", "basic-lstm"])
+def test_views_run_only_the_observers_network(name):
+    """make_controller gives the DNC inside noisy views rows = 1 (the observer's row is
+    the only one used); its commands and LSTM carry equal computing every row's."""
+    from neuroflock.controllers.perturb import unwrap
+
+    cfg = dataclasses.replace(
+        CFG,
+        scenario=ScenarioConfig(name="basic", agents=10),
+        controller="dnc",
+        model=name,
+        perturb=PerturbConfig(pos_noise=0.2, vel_noise=0.2, dropout=0.1),
+    )
+    ctrl, params = make_controller(cfg, get_scenario("basic"))
+    ctrl, _ = unwrap(ctrl, None)
+    assert isinstance(ctrl, Perturbed) and ctrl.inner.rows == 1
+    full = Perturbed(dataclasses.replace(ctrl.inner, rows=0), ctrl.p)
+    state = initial_state(cfg)
+    a_carry, b_carry = ctrl.init(params, state), full.init(params, state)
+    for _ in range(3):
+        a, a_carry = ctrl.step(params, state, a_carry)
+        b, b_carry = full.step(params, state, b_carry)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
+    if name == "basic-lstm":  # the observer's carry is row 0 of the full one
+        np.testing.assert_allclose(
+            np.asarray(a_carry[0][0]), np.asarray(b_carry[0][0][:, :1]), rtol=0, atol=1e-6
+        )

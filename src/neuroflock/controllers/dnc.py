@@ -61,11 +61,16 @@ class DNC:
     """Models averaged (1: one model; more: params stacked on a leading axis)."""
     radius: float = 0.0
     """Sensing radius of a ``set`` model's tokens (unused by the slot encodings)."""
+    rows: int = 0
+    """Command only each flock's first ``rows`` agents (0: all). A local view of the
+    perturbation model (``controllers/perturb.py``) is a flock whose row 0 is the
+    observer and only its command is used: the others' networks need not run."""
 
     def init(self, params: dict[str, Any], state: FlockState) -> tuple:
         if self.spec.arch != "lstm":
             return ()
-        shape = (state.batch, state.agents, self.spec.layers, self.spec.hidden)
+        agents = min(self.rows, state.agents) if self.rows else state.agents
+        shape = (state.batch, agents, self.spec.layers, self.spec.hidden)
         if self.members > 1:
             shape = (self.members, *shape)
         return (jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.float32))
@@ -83,9 +88,12 @@ class DNC:
     def step(
         self, params: dict[str, Any], state: FlockState, carry: tuple, idx: Array | None = None
     ) -> tuple[Array, tuple]:
-        """Accelerations ``(B, n, d)`` and the carry; ``idx (B, n, K)``, ``K >=``
-        :attr:`knn_slots`: the flock's kNN if the caller has it (the same slots)."""
+        """Accelerations ``(B, n, d)`` (``(B, rows, d)`` with :attr:`rows`) and the carry;
+        ``idx (B, n, K)``, ``K >=`` :attr:`knn_slots`: the flock's kNN if the caller
+        has it (the same slots)."""
         feats = self.features(state, idx)
+        if self.rows:
+            feats = feats[:, : self.rows]
         if self.members == 1:
             acc, carry = self._network(params, feats, carry)
         else:

@@ -40,6 +40,7 @@ run's perturbations are the same alone or in a batch.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -376,6 +377,10 @@ def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Pa
         mode="broadcast" if cfg.controller in CENTRALIZED else "views",
     )
     levels = sensing_levels(q.pos_noise, q.vel_noise, q.dropout)
+    if p.mode == "views" and p.sensing and hasattr(controller, "rows"):
+        # Only the observer's command of each view is used: a DNC computes that row alone
+        # (its features still see the whole view), 17x less network work per step.
+        controller = dataclasses.replace(controller, rows=1)
     return Perturbed(controller, p), _params(params, cfg, 1, levels)
 
 
