@@ -1,6 +1,6 @@
 """Speed of the set controller's step (issue #27): features (kNN + tokens) + network.
 
-Usage: python benchmarks/set.py [--repeats 300] [--tokens 16] [--threads 1]
+Usage: python benchmarks/set.py [--repeats 300] [--tokens 16] [--threads 1] [--phi pv geo]
 
 Cases: 30 agents in one flock (microseconds per control step), 10,000 and 100,000
 agents in one flock (control steps per second; neighbours by the strip search of
@@ -11,6 +11,8 @@ take minutes at 100,000). Each figure is the median (and minimum) wall time of o
 call of the step compiled ahead of time with the weights built in
 (:func:`neuroflock.controllers.dnc.compile_step`), with synchronous dispatch, after a
 warm-up call. ``--threads N`` pins XLA to N threads (the script re-executes itself).
+``--phi`` times each phi input (``pv``, ``geo``) at every size, one after the other in
+the same run (compare them as ratios), and the token features alone (kNN + tokens).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ def _median(fn, args, repeats: int) -> tuple[float, float]:
     return statistics.median(times), min(times)
 
 
-def run(repeats: int, tokens: int, threads: int) -> None:
+def run(repeats: int, tokens: int, threads: int, phis: list[str]) -> None:
     import jax
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
@@ -50,7 +52,6 @@ def run(repeats: int, tokens: int, threads: int) -> None:
 
     scen = get_scenario("basic")
     f = feature_size(scen, tokens, "tokens")
-    spec = models.paper_spec("set", f, 2, tokens=tokens)
     ones = Normalizer(np.zeros(f, np.float32), np.ones(f, np.float32), 1e-3)
     out = Normalizer(np.zeros(2, np.float32), np.ones(2, np.float32), 1e-3)
     meta = {
@@ -58,8 +59,11 @@ def run(repeats: int, tokens: int, threads: int) -> None:
         "scenario": {"name": "basic", "dim": 2},
         "plant": {"amax": 1.5},
     }
-    tensors = models.to_tensors(models.init_params(spec))
-    ctrl, params = make_dnc(TrainedModel(spec, tensors, ones, out, meta), scen, 1.5)
+    ctrls = {}
+    for phi in phis:
+        spec = models.paper_spec("set", f, 2, tokens=tokens, phi_inputs=phi)
+        tensors = models.to_tensors(models.init_params(spec))
+        ctrls[phi] = make_dnc(TrainedModel(spec, tensors, ones, out, meta), scen, 1.5)
     pinned = f"XLA threads pinned to {threads}" if threads else "XLA on all cores"
     print(f"jax {jax.__version__}, {os.cpu_count()} CPUs, {pinned}, sync dispatch, K={tokens}")
     small = initial_state(RunConfig(scenario=ScenarioConfig(agents=30), runs=1))
@@ -72,14 +76,22 @@ def run(repeats: int, tokens: int, threads: int) -> None:
             pos = rng.uniform(-side / 2, side / 2, (1, agents, 2)).astype(np.float32)
             vel = rng.uniform(-1, 1, (1, agents, 2)).astype(np.float32)
             state = small.replace(pos=jnp.asarray(pos), vel=jnp.asarray(vel))
-        step = compile_step(ctrl, params, state)
         reps = repeats if agents <= 30 else max(5, repeats // (30 if agents <= 10_000 else 100))
-        sec, best = _median(step, (state, ()), reps)
+        ctrl = next(iter(ctrls.values()))[0]
+        sec, best = _median(jax.jit(ctrl.features), (state,), reps)
         print(
-            f"set {agents:7d} agents: median {1e6 * sec:12.1f} us per control step "
-            f"({1 / sec:8.1f} steps/s; min {1e6 * best:.1f} us, {reps} calls)",
+            f"tokens {agents:7d} agents: median {1e6 * sec:12.1f} us (kNN + tokens alone; "
+            f"min {1e6 * best:.1f} us)",
             flush=True,
         )
+        for phi, (ctrl, params) in ctrls.items():
+            step = compile_step(ctrl, params, state)
+            sec, best = _median(step, (state, ()), reps)
+            print(
+                f"set-{phi} {agents:7d} agents: median {1e6 * sec:12.1f} us per control step "
+                f"({1 / sec:8.1f} steps/s; min {1e6 * best:.1f} us, {reps} calls)",
+                flush=True,
+            )
 
 
 def main() -> None:
@@ -87,6 +99,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=300)
     ap.add_argument("--tokens", type=int, default=16)
     ap.add_argument("--threads", type=int, default=0, help="pin XLA to N threads (0: all)")
+    ap.add_argument("--phi", nargs="+", default=["pv", "geo"], choices=["pv", "geo"])
     args = ap.parse_args()
     if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
         env = dict(os.environ, NEUROFLOCK_BENCH_PINNED="1")
@@ -95,7 +108,7 @@ def main() -> None:
             f"intra_op_parallelism_threads={args.threads}"
         ).strip()
         os.execve(sys.executable, [sys.executable, *sys.argv], env)
-    run(args.repeats, args.tokens, args.threads)
+    run(args.repeats, args.tokens, args.threads, args.phi)
 
 
 if __name__ == "__main__":

@@ -221,9 +221,12 @@ class SetNet(nnx.Module):
         for j in range(k):
             tok = x[..., j * t : (j + 1) * t]
             seen = tok[..., :1] > 0.5  # (..., 1)
-            z = geo_inputs(tok[..., 1:], jnp) if self.geo else tok[..., 1:]
-            for i, layer in enumerate(self.phi):
-                z = act(_narrow_dense(layer, z) if i == 0 else layer(z))
+            # Column by column: a concatenated geo input is stored, not fused (14x slower
+            # pools at 10,000 agents, benchmarks/set.py).
+            cols = geo_columns(tok[..., 1:], jnp) if self.geo else _columns(tok[..., 1:])
+            z = act(_narrow_dense(self.phi[0], cols))
+            for layer in self.phi[1:]:
+                z = act(layer(z))
             zs, zm = jnp.where(seen, z, 0.0), jnp.where(seen, z, -jnp.inf)
             if j == 0:
                 total, top, count = zs, zm, seen.astype(z.dtype)
@@ -241,20 +244,30 @@ def geo_inputs(z: Any, xp: Any) -> Any:
     either piecewise linearly (the ``pv`` set model underfits near hazards, issue #27).
     ``xp`` is ``jax.numpy`` or ``numpy`` (the NumPy reference computes the same).
     """
+    return xp.concatenate(geo_columns(z, xp), axis=-1)
+
+
+def _columns(z: Array) -> list[Array]:
+    return [z[..., i : i + 1] for i in range(z.shape[-1])]
+
+
+def geo_columns(z: Any, xp: Any) -> list[Any]:
+    """:func:`geo_inputs` as its ``3 d + 2`` columns ``(..., 1)``, in order."""
     d = z.shape[-1] // 2
-    p, v = z[..., :d], z[..., d:]
-    r2 = xp.sum(p * p, axis=-1, keepdims=True) + GEO_EPS
+    p, v = _columns(z[..., :d]), _columns(z[..., d:])
+    r2 = sum(c * c for c in p) + GEO_EPS
     r = xp.sqrt(r2)
-    radial = xp.sum(p * v, axis=-1, keepdims=True) / r
-    return xp.concatenate([p, v, r, p / r2, radial], axis=-1)
+    radial = sum(a * b for a, b in zip(p, v, strict=True)) / r
+    return [*p, *v, r, *(c / r2 for c in p), radial]
 
 
-def _narrow_dense(layer: nnx.Linear, z: Array) -> Array:
-    """``layer(z)`` for a narrow input ``z (..., c)``: bias plus one broadcast product per
-    input column (elementwise, fused by XLA; the same sums as the matmul, in column order)."""
+def _narrow_dense(layer: nnx.Linear, cols: list[Array]) -> Array:
+    """``layer(z)`` for a narrow input given as its columns ``(..., 1)``: bias plus one
+    broadcast product per column (elementwise, fused by XLA; the same sums as the
+    matmul, in column order)."""
     w, out = layer.kernel[...], layer.bias[...]
-    for i in range(z.shape[-1]):
-        out = out + z[..., i : i + 1] * w[i]
+    for i, c in enumerate(cols):
+        out = out + c * w[i]
     return out
 
 
