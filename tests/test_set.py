@@ -38,12 +38,13 @@ def make_set_model(scenario: str = "basic", seed: int = 0, phi: str = "pv") -> T
     """An untrained set model with a normaliser of the token kind (shared per slot)."""
     scen = get_scenario(scenario)
     f, d = feature_size(scen, K, "tokens"), scen.dim
-    spec = models.paper_spec("set", f, d, tokens=K, phi_inputs=phi)
+    hz = tokens.hazard_tokens(scen)
+    spec = models.paper_spec("set", f, d, tokens=K, phi_inputs=phi, hazard_tokens=hz)
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(64, f)).astype(np.float32) * 3
     t = tokens.token_size(d)
-    x[:, : K * t : t] = rng.random((64, K)) < 0.7  # masks
-    x_norm = tokens.fit_token_normalizer(x, K, d, 1e-3, isotropic=phi == "geo")
+    x[:, : (K + hz) * t : t] = rng.random((64, K + hz)) < 0.7  # masks
+    x_norm = tokens.fit_token_normalizer(x, K, d, 1e-3, phi == "geo", hz)
     y_norm = Normalizer(np.full(d, 0.1, np.float32), np.full(d, 3.0, np.float32), 1e-3)
     meta = {
         "features": {"encoding": "tokens", "neighbors": K, "size": f, "radius": RADIUS},
@@ -88,10 +89,12 @@ def test_parameter_count_and_layout():
     with pytest.raises(ValueError, match="phi_inputs"):
         models.paper_spec("set", f, 2, tokens=K, phi_inputs="gnn")
     assert feature_size(get_scenario("predator"), K, "tokens") == K * 5 + 3 + 4
-    assert feature_size(get_scenario("obstacles"), K, "tokens") == K * 5 + 3 + 4
+    # obstacles: 4 obstacle-part tokens after the neighbours', then the context
+    assert feature_size(get_scenario("obstacles"), K, "tokens") == (K + 4) * 5 + 3 + 4
     assert feature_size(get_scenario("basic3d"), K, "tokens") == K * 7 + 4
     names = feature_names(get_scenario("obstacles"), K, "tokens")
     assert names[:5] == ["t0.m", "t0.px", "t0.py", "t0.vx", "t0.vy"] and "s0.ox" in names
+    assert names[K * 5 : K * 5 + 5] == ["o0.m", "o0.px", "o0.py", "o0.vx", "o0.vy"]
     with pytest.raises(ValueError, match="tokens"):
         models.paper_spec("set", f, 2)  # no tokens
     with pytest.raises(ValueError, match=r"leaves|needs more"):
@@ -389,3 +392,106 @@ def test_fit_trains_a_set_model_on_token_features(tmp_path):
     assert dataclasses.asdict(model.spec)["tokens"] == K
     geo = fit(x, y, meta, dataclasses.replace(cfg, phi_inputs="geo"), None, progress=False)
     assert geo.spec.phi_inputs == "geo" and np.all(geo.x_norm.mean[: K * 5] == 0)
+
+
+@pytest.fixture(scope="module")
+def obstacles():
+    """A geo set model of the obstacles scenario (4 obstacle tokens, their own phi), a
+    state with 5 obstacles, its controller and one jitted network."""
+    model = make_set_model("obstacles", phi="geo")
+    cfg = RunConfig(scenario=ScenarioConfig(name="obstacles", agents=10), runs=2, seed=3)
+    state = initial_state(cfg)
+    ctrl, params = make_dnc(model, get_scenario("obstacles"), AMAX)
+    net = jax.jit(lambda x: models.apply_dnn(model.spec, params["net"], x))
+    return model, state, ctrl, params, net
+
+
+def test_obstacle_tokens_are_the_nearest_parts_in_view(obstacles):
+    from neuroflock.scenarios.obstacles import signed_distance_and_closest
+
+    model, state, ctrl, _, _ = obstacles
+    assert model.spec.hazard_tokens == tokens.HAZARD_TOKENS == 4
+    assert "psi.0.kernel" in model.tensors
+    # Move the flock next to the obstacles so that some are in view and some are not.
+    centre = np.asarray(state.obstacles)[:, :1, 1:3]
+    s = state.replace(pos=state.pos - jnp_mean(state.pos) + centre + 3.0)
+    x = np.asarray(ctrl.features(s))
+    tok = x[..., K * 5 : (K + 4) * 5].reshape(2, 10, 4, 5)
+    dist, point = (np.asarray(a) for a in signed_distance_and_closest(s.pos, s.obstacles))
+    order = np.argsort(dist, axis=-1, kind="stable")[..., :4]
+    near = np.take_along_axis(dist, order, axis=-1)
+    np.testing.assert_array_equal(tok[..., 0], (near <= RADIUS) * 1.0)
+    assert 0 < tok[..., 0].mean() < 1
+    want = np.take_along_axis(point, order[..., None], axis=2) - np.asarray(s.pos)[:, :, None]
+    seen = tok[..., 0] > 0
+    np.testing.assert_allclose(tok[..., 1:3][seen], want[seen], atol=1e-5)
+    np.testing.assert_allclose(
+        tok[..., 3:5][seen], -np.broadcast_to(np.asarray(s.vel)[:, :, None], want.shape)[seen]
+    )
+    assert np.all(tok[~seen] == 0)
+    # Without obstacles every obstacle token is padding.
+    none = s.replace(obstacles=s.obstacles[:, :0])
+    assert np.all(np.asarray(ctrl.features(none))[..., K * 5 : (K + 4) * 5] == 0)
+
+
+def jnp_mean(pos):
+    return np.asarray(pos).mean(axis=1, keepdims=True)
+
+
+def test_obstacle_tokens_are_a_set_of_their_own(obstacles):
+    model, state, ctrl, _, net = obstacles
+    centre = np.asarray(state.obstacles)[:, :1, 1:3]
+    s = state.replace(pos=state.pos - jnp_mean(state.pos) + centre + 3.0)
+    xn = (np.asarray(ctrl.features(s)) - model.x_norm.mean) / model.x_norm.std
+    y = np.asarray(net(xn))
+    lo, hi = K * 5, (K + 4) * 5
+    tok = xn[..., lo:hi].reshape(2, 10, 4, 5)
+    shuffled = xn.copy()
+    shuffled[..., lo:hi] = tok[:, :, [2, 0, 3, 1]].reshape(2, 10, -1)
+    np.testing.assert_allclose(np.asarray(net(shuffled)), y, rtol=0, atol=1e-6)
+    junk = tok.copy()
+    pad = junk[..., 0] == 0
+    assert pad.any()
+    junk[..., 1:][pad] = 1e3
+    garbage = xn.copy()
+    garbage[..., lo:hi] = junk.reshape(2, 10, -1)
+    np.testing.assert_array_equal(np.asarray(net(garbage)), y)
+    # An obstacle token is not a neighbour token: swapping the groups changes the output.
+    swapped = xn.copy()
+    swapped[..., :20], swapped[..., lo:hi] = xn[..., lo:hi], xn[..., :20]
+    assert np.abs(np.asarray(net(swapped)) - y).max() > 1e-3
+
+
+def test_obstacle_tokens_numpy_and_onnx_equal_jax(obstacles, tmp_path):
+    from neuroflock.scenarios.obstacles import nearest_obstacle, signed_distance_and_closest
+
+    model, state, ctrl, params, _ = obstacles
+    want = np.asarray(ctrl.step(params, state, ())[0])
+    dist, point = signed_distance_and_closest(state.pos, state.obstacles)
+    _, closest = nearest_obstacle(state.pos, state.obstacles)
+    policy = NumpyPolicy.from_trained(model)
+    for b in range(2):
+        x = encode_tokens(
+            np.asarray(state.pos[b]),
+            np.asarray(state.vel[b]),
+            tokens=K,
+            radius=RADIUS,
+            obstacle_points=np.asarray(closest[b]),
+            target=np.asarray(state.target[b]),
+            obstacle_parts=(np.asarray(dist[b]), np.asarray(point[b])),
+        )
+        np.testing.assert_allclose(x, np.asarray(ctrl.features(state))[b], rtol=0, atol=1e-5)
+        acc, _ = policy.step(x, ())
+        np.testing.assert_allclose(acc, want[b], rtol=0, atol=1e-5)
+    require("onnxruntime")
+    from neuroflock.workflows.export import check_onnx, export_onnx
+
+    assert check_onnx(model, export_onnx(model, tmp_path / "obstacles.onnx")) < 1e-5
+    folder = save_model(tmp_path / "m", model)
+    doc = json.loads((folder / META_FILE).read_text())
+    assert doc["architecture"]["hazard_tokens"] == 4
+    assert load_model(folder).spec == model.spec and NumpyPolicy.load(folder).hazard_tokens == 4
+    # A set model of the obstacles' width that does not split off their tokens is refused.
+    flat = dataclasses.replace(model, spec=dataclasses.replace(model.spec, hazard_tokens=0))
+    with pytest.raises(ConfigError, match="takes 0 world tokens"):
+        check_compatible(flat, get_scenario("obstacles"), 10, "m")

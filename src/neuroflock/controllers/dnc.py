@@ -44,6 +44,7 @@ from neuroflock.learning import models
 from neuroflock.learning.features import encode, feature_size
 from neuroflock.learning.modelio import ModelSpec, TrainedModel, load_model
 from neuroflock.learning.models import from_tensors
+from neuroflock.learning.tokens import hazard_tokens
 from neuroflock.scenarios import Scenario
 
 
@@ -156,6 +157,11 @@ def check_compatible(model: TrainedModel, scenario: Scenario, agents: int, where
             f"scenario {scenario.name!r} gives {want} / {scenario.dim}D"
         )
     if model.encoding == "tokens":
+        if model.spec.hazard_tokens != hazard_tokens(scenario):
+            raise ConfigError(
+                f"model {where!r} takes {model.spec.hazard_tokens} world tokens, scenario "
+                f"{scenario.name!r} gives {hazard_tokens(scenario)}"
+            )
         # A set model takes any flock of two or more (fewer neighbours: padding tokens).
         if agents < 2:
             raise ConfigError(f"model {where!r} needs at least 2 agents per flock")

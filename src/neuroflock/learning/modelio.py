@@ -120,6 +120,9 @@ class ModelSpec:
     """Neighbour tokens K of a ``set`` model (0 for the DNN and LSTM)."""
     phi_inputs: str = "pv"
     """A ``set`` model's phi input (:data:`PHI_INPUTS`); ``geo`` adds a third, sum pool."""
+    hazard_tokens: int = 0
+    """World tokens after the neighbours' (a ``set`` model in a world with obstacles:
+    ``tokens.HAZARD_TOKENS`` obstacle parts), mapped by their own phi (``psi``)."""
 
     @property
     def token_size(self) -> int:
@@ -139,7 +142,13 @@ class ModelSpec:
     @property
     def context(self) -> int:
         """Context values after the tokens of a ``set`` model (own velocity, count, ...)."""
-        return self.inputs - self.tokens * self.token_size
+        return self.inputs - (self.tokens + self.hazard_tokens) * self.token_size
+
+    @property
+    def rho_inputs(self) -> int:
+        """rho's input: every token group's pools of ``hidden``, then the context."""
+        groups = 1 + (self.hazard_tokens > 0)
+        return groups * self.pools * self.hidden + self.context
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
@@ -154,6 +163,8 @@ class ModelSpec:
             raise ValueError("an LSTM needs a training window >= 1")
         if self.phi_inputs not in PHI_INPUTS or (self.arch != "set" and self.phi_inputs != "pv"):
             raise ValueError(f"phi_inputs must be one of {PHI_INPUTS} (set only), got {self}")
+        if self.hazard_tokens < 0 or (self.arch != "set" and self.hazard_tokens):
+            raise ValueError(f"hazard_tokens must be >= 0 (set only), got {self}")
         if (self.arch == "set") != (self.tokens > 0) or self.tokens < 0:
             raise ValueError("a set model needs tokens >= 1, the DNN and LSTM tokens = 0")
         if self.arch == "set" and self.context < 1:
@@ -170,8 +181,11 @@ class ModelSpec:
             # the pools. rho has ``layers`` layers.
             shapes["phi.0.kernel"] = (self.phi_width, h)
             shapes["phi.0.bias"] = (h,)
+            if self.hazard_tokens:
+                shapes["psi.0.kernel"] = (self.phi_width, h)
+                shapes["psi.0.bias"] = (h,)
             for i in range(self.layers):
-                fan_in = self.pools * h + self.context if i == 0 else h
+                fan_in = self.rho_inputs if i == 0 else h
                 shapes[f"rho.{i}.kernel"] = (fan_in, h)
                 shapes[f"rho.{i}.bias"] = (h,)
         elif self.arch == "dnn":
@@ -302,6 +316,8 @@ def save_model(path: str | Path, model: TrainedModel) -> Path:
         del arch["tokens"]  # DNN and LSTM files stay as they were
     if arch["phi_inputs"] == "pv":
         del arch["phi_inputs"]  # and so do the first set models
+    if not arch["hazard_tokens"]:
+        del arch["hazard_tokens"]
     arch["parameters"] = param_count(model.spec)
     doc = {
         "format": MODEL_FORMAT,
@@ -469,10 +485,16 @@ def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
         raise _SchemaError(
             "architecture.tokens", f"must be >= 1 for a set model and 0 otherwise, got {tokens}"
         )
-    if arch == "set" and sizes["inputs"] <= tokens * (1 + 2 * sizes["outputs"]):
+    hazards = _as_int(a.get("hazard_tokens", 0), "architecture.hazard_tokens", 0, MAX_NEIGHBORS)
+    if hazards and arch != "set":
+        raise _SchemaError(
+            "architecture.hazard_tokens", f"is {hazards}, but only a set model has them"
+        )
+    if arch == "set" and sizes["inputs"] <= (tokens + hazards) * (1 + 2 * sizes["outputs"]):
         raise _SchemaError(
             "architecture.inputs",
-            f"is {sizes['inputs']}: {tokens} tokens of {1 + 2 * sizes['outputs']} leave no context",
+            f"is {sizes['inputs']}: {tokens + hazards} tokens of {1 + 2 * sizes['outputs']} "
+            "leave no context",
         )
     if "parameters" in a:  # informational (the weights file is checked against the shapes)
         _as_int(a["parameters"], "architecture.parameters", 0)
@@ -480,7 +502,13 @@ def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
     if phi != "pv" and arch != "set":
         raise _SchemaError("architecture.phi_inputs", f"is {phi!r}, but only a set model has phi")
     spec = ModelSpec(
-        arch=arch, activation=activation, window=window, tokens=tokens, phi_inputs=phi, **sizes
+        arch=arch,
+        activation=activation,
+        window=window,
+        tokens=tokens,
+        phi_inputs=phi,
+        hazard_tokens=hazards,
+        **sizes,
     )
     count = param_count(spec)
     if count > MAX_PARAMETERS:

@@ -90,6 +90,7 @@ def paper_spec(
     window: int = 16,
     tokens: int = 0,
     phi_inputs: str = "pv",
+    hazard_tokens: int = 0,
 ) -> ModelSpec:
     """The paper's architecture for ``arch`` (``dnn`` or ``lstm``), fields overridable.
 
@@ -109,6 +110,7 @@ def paper_spec(
             activation=activation or "relu",
             tokens=tokens,
             phi_inputs=phi_inputs,
+            hazard_tokens=hazard_tokens,
         )
     if arch == "dnn":
         h, n, act = (84, 5, "relu") if outputs == 3 else (64, 5, "sigmoid")
@@ -166,38 +168,48 @@ class SetNet(nnx.Module):
 
     def __init__(self, spec: ModelSpec, *, rngs: nnx.Rngs):
         h = spec.hidden
-        rho_in = [spec.pools * h + spec.context] + [h] * spec.layers
+        rho_in = [spec.rho_inputs] + [h] * spec.layers
         # One layer: phi runs on every token (K per agent), so its cost is K times rho's;
         # a second 64 x 64 layer made a training step 3x dearer (benchmarks/set.py).
         self.phi = nnx.List([_dense(spec.phi_width, h, rngs)])
+        # The world's tokens (obstacle parts) are another kind of thing: their own phi.
+        self.psi = nnx.List([_dense(spec.phi_width, h, rngs)] if spec.hazard_tokens else [])
         self.rho = nnx.List([_dense(a, b, rngs) for a, b in itertools.pairwise(rho_in)])
         self.head = _dense(h, spec.outputs, rngs)
         self.activation = spec.activation
         self.tokens = spec.tokens
+        self.hazards = spec.hazard_tokens
         self.token_size = spec.token_size
         self.geo = spec.phi_inputs == "geo"
 
     def __call__(self, x: Array) -> Array:
         k, t = self.tokens, self.token_size
         rows = math.prod(x.shape[:-1])
-        mean, top, count = self._pools_fused(x) if rows > FUSED_ROWS else self._pools_stored(x)
-        # geo: the sum / K as well (the cohesion term is a sum over the neighbourhood)
-        extra = [mean * count / k] if self.geo else []
-        y = jnp.concatenate([mean, top, *extra, x[..., k * t :]], axis=-1)
+        pools = self._pools_fused if rows > FUSED_ROWS else self._pools_stored
+        groups = [(0, k, self.phi)] + ([(k, self.hazards, self.psi)] if self.hazards else [])
+        parts = []
+        for first, count, layers in groups:
+            mean, top, seen = pools(x, first, count, layers)
+            parts += [mean, top]
+            if self.geo:  # the sum / K as well (the cohesion term is a sum)
+                parts.append(mean * seen / count)
+        y = jnp.concatenate([*parts, x[..., (k + self.hazards) * t :]], axis=-1)
         act = _ACT[self.activation]
         for layer in self.rho:
             y = act(layer(y))
         return self.head(y)
 
-    def _pools_stored(self, x: Array) -> tuple[Array, Array, Array]:
-        """The masked mean and max over phi of every token, and the count of tokens in
-        view, phi stored ``(..., K, h)``."""
+    def _pools_stored(
+        self, x: Array, first: int, k: int, layers: Any
+    ) -> tuple[Array, Array, Array]:
+        """The masked mean and max over ``layers`` (phi, psi) of tokens ``first`` ..
+        ``first + k - 1``, and the count of them in view, phi stored ``(..., k, h)``."""
         act = _ACT[self.activation]
-        k, t = self.tokens, self.token_size
-        tok = x[..., : k * t].reshape(*x.shape[:-1], k, t)
-        seen = tok[..., :1] > 0.5  # (..., K, 1)
+        t = self.token_size
+        tok = x[..., first * t : (first + k) * t].reshape(*x.shape[:-1], k, t)
+        seen = tok[..., :1] > 0.5  # (..., k, 1)
         z = geo_inputs(tok[..., 1:], jnp) if self.geo else tok[..., 1:]
-        for layer in self.phi:
+        for layer in layers:
             z = act(layer(z))
         count = jnp.sum(seen, axis=-2).astype(z.dtype)  # (..., 1)
         # where, not a product: a padding token's phi must not reach the sum even as 0 * x.
@@ -205,7 +217,7 @@ class SetNet(nnx.Module):
         top = jnp.max(jnp.where(seen, z, -jnp.inf), axis=-2)
         return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0), count
 
-    def _pools_fused(self, x: Array) -> tuple[Array, Array, Array]:
+    def _pools_fused(self, x: Array, first: int, k: int, layers: Any) -> tuple[Array, Array, Array]:
         """The same pools token by token: a running sum, max and count.
 
         XLA fuses the loop into one pass that never stores phi's ``(..., K, h)``:
@@ -216,19 +228,19 @@ class SetNet(nnx.Module):
         stored form's in a training step of 500 samples, hence two forms.
         """
         act = _ACT[self.activation]
-        k, t = self.tokens, self.token_size
+        t = self.token_size
         total = top = count = jnp.zeros(())
-        for j in range(k):
+        for j in range(first, first + k):
             tok = x[..., j * t : (j + 1) * t]
             seen = tok[..., :1] > 0.5  # (..., 1)
             # Column by column: a concatenated geo input is stored, not fused (14x slower
             # pools at 10,000 agents, benchmarks/set.py).
             cols = geo_columns(tok[..., 1:], jnp) if self.geo else _columns(tok[..., 1:])
-            z = act(_narrow_dense(self.phi[0], cols))
-            for layer in self.phi[1:]:
+            z = act(_narrow_dense(layers[0], cols))
+            for layer in layers[1:]:
                 z = act(layer(z))
             zs, zm = jnp.where(seen, z, 0.0), jnp.where(seen, z, -jnp.inf)
-            if j == 0:
+            if j == first:
                 total, top, count = zs, zm, seen.astype(z.dtype)
             else:
                 total, top, count = total + zs, jnp.maximum(top, zm), count + seen

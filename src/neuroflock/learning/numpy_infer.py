@@ -104,13 +104,18 @@ def _tensor_shapes(a: dict[str, Any]) -> dict[str, tuple[int, ...]]:
     f, h, n, d = int(a["inputs"]), int(a["hidden"]), int(a["layers"]), int(a["outputs"])
     shapes: dict[str, tuple[int, ...]] = {}
     if a["arch"] == "set":
-        context = f - int(a["tokens"]) * (1 + 2 * d)
+        hz = int(a.get("hazard_tokens", 0))
+        context = f - (int(a["tokens"]) + hz) * (1 + 2 * d)
         if a.get("phi_inputs", "pv") not in ("pv", "geo"):
             raise ValueError(f"unknown phi_inputs {a.get('phi_inputs')!r:.40}")
         geo = a.get("phi_inputs", "pv") == "geo"
-        shapes |= {"phi.0.kernel": (3 * d + 2 if geo else 2 * d, h), "phi.0.bias": (h,)}
+        width = 3 * d + 2 if geo else 2 * d
+        shapes |= {"phi.0.kernel": (width, h), "phi.0.bias": (h,)}
+        if hz:
+            shapes |= {"psi.0.kernel": (width, h), "psi.0.bias": (h,)}
+        pooled = (3 if geo else 2) * h * (2 if hz else 1)
         for i in range(n):
-            shapes[f"rho.{i}.kernel"] = ((3 if geo else 2) * h + context if i == 0 else h, h)
+            shapes[f"rho.{i}.kernel"] = (pooled + context if i == 0 else h, h)
             shapes[f"rho.{i}.bias"] = (h,)
         return shapes | {"head.kernel": (h, d), "head.bias": (d,)}
     for i in range(n):
@@ -160,6 +165,7 @@ class NumpyPolicy:
         self.outputs: int = int(a["outputs"])
         self.tokens: int = int(a.get("tokens", 0))
         self.geo: bool = a.get("phi_inputs", "pv") == "geo"
+        self.hazard_tokens: int = int(a.get("hazard_tokens", 0))
         self.encoding: str = meta["features"]["encoding"]
         self.neighbors: int = int(meta["features"]["neighbors"])
         self.radius: float = float(meta["features"].get("radius", 0.0))
@@ -218,9 +224,20 @@ class NumpyPolicy:
         return x @ self.t[f"{name}.kernel"] + self.t[f"{name}.bias"]
 
     def _set(self, x: np.ndarray) -> np.ndarray:
-        """DeepSets over tokens (``models.SetNet``): masked mean and max of phi, then rho."""
-        k, t = self.tokens, 1 + 2 * self.outputs
-        tok = x[:, : k * t].reshape(x.shape[0], k, t)
+        """DeepSets over tokens (``models.SetNet``): masked pools of phi over the
+        neighbour tokens (and of psi over the world's), then rho."""
+        k, hz, t = self.tokens, self.hazard_tokens, 1 + 2 * self.outputs
+        pools = self._pools(x[:, : k * t], k, "phi.0")
+        if hz:
+            pools += self._pools(x[:, k * t : (k + hz) * t], hz, "psi.0")
+        y = np.concatenate([*pools, x[:, (k + hz) * t :]], axis=-1)
+        for i in range(self.layers):
+            y = self.activation(self._dense(f"rho.{i}", y))
+        return y
+
+    def _pools(self, block: np.ndarray, k: int, layer: str) -> list[np.ndarray]:
+        t = 1 + 2 * self.outputs
+        tok = block.reshape(block.shape[0], k, t)
         seen = tok[..., :1] > 0.5
         z = tok[..., 1:]
         if self.geo:  # [p, v, r, p / r^2, (p . v) / r], r^2 = |p|^2 + 0.01
@@ -229,16 +246,12 @@ class NumpyPolicy:
             r2 = np.sum(p * p, axis=-1, keepdims=True) + np.float32(0.01)
             r = np.sqrt(r2)
             z = np.concatenate([p, v, r, p / r2, np.sum(p * v, axis=-1, keepdims=True) / r], -1)
-        z = self.activation(self._dense("phi.0", z))
+        z = self.activation(self._dense(layer, z))
         count = np.sum(seen, axis=1).astype(np.float32)
         mean = np.sum(np.where(seen, z, np.float32(0)), axis=1) / np.maximum(count, 1)
         top = np.max(np.where(seen, z, -np.inf), axis=1).astype(np.float32)
         top = np.where(count > 0, top, np.float32(0))
-        extra = [mean * count / np.float32(k)] if self.geo else []
-        y = np.concatenate([mean, top, *extra, x[:, k * t :]], axis=-1)
-        for i in range(self.layers):
-            y = self.activation(self._dense(f"rho.{i}", y))
-        return y
+        return [mean, top, *([mean * count / np.float32(k)] if self.geo else [])]
 
     def step(self, features: np.ndarray, carry: tuple) -> tuple[np.ndarray, tuple]:
         """One control step of every agent: ``features (n, F)`` -> ``(acc (n, d), carry)``."""
@@ -319,12 +332,17 @@ def encode_tokens(
     target: np.ndarray | None = None,
     pred_pos: np.ndarray | None = None,
     pred_vel: np.ndarray | None = None,
+    obstacle_parts: tuple[np.ndarray, np.ndarray] | None = None,
+    hazards: int = 4,
 ) -> np.ndarray:
     """Token features ``(n, F)`` of one flock, the layout of ``neuroflock.learning.tokens``.
 
     Every agent's ``tokens`` nearest others (ties to the lower index), those beyond
     ``radius`` past the ``floor`` nearest masked out, as ``[mask, p_j - p_i, v_j - v_i]``;
-    then ``[v_i, count / tokens]`` and the world blocks (as :func:`encode`).
+    then, with ``obstacle_parts = (dist (n, M), point (n, M, d))`` (every agent's
+    distance to each obstacle and its closest boundary point, what a range sensor
+    gives), ``hazards`` tokens ``[mask, q - p_i, -v_i]`` of its nearest obstacles within
+    ``radius``; then ``[v_i, count / tokens]`` and the world blocks (as :func:`encode`).
     """
     pos = np.asarray(pos, np.float32)
     vel = np.asarray(vel, np.float32)
@@ -340,7 +358,19 @@ def encode_tokens(
     mask = ((np.arange(k)[None, :] < floor) | (dist2 <= np.float32(radius) ** 2)).astype(np.float32)
     tok = np.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
     tok = np.concatenate([tok, np.zeros((n, tokens - k, 1 + 2 * d), np.float32)], axis=1)
-    feats = [tok.reshape(n, -1), vel, mask.sum(axis=1, keepdims=True) / np.float32(tokens)]
+    feats = [tok.reshape(n, -1)]
+    if obstacle_parts is not None:
+        dist = np.asarray(obstacle_parts[0], np.float32)
+        point = np.asarray(obstacle_parts[1], np.float32)
+        h = min(hazards, dist.shape[1])
+        near = np.argsort(dist, axis=1, kind="stable")[:, :h]
+        q = np.take_along_axis(point, near[..., None], axis=1) - pos[:, None, :]
+        seen = (np.take_along_axis(dist, near, axis=1) <= np.float32(radius)).astype(np.float32)
+        rel = np.broadcast_to(-vel[:, None, :], q.shape)
+        otok = np.concatenate([seen[..., None], q, rel], axis=-1) * seen[..., None]
+        otok = np.concatenate([otok, np.zeros((n, hazards - h, 1 + 2 * d), np.float32)], axis=1)
+        feats.append(otok.reshape(n, -1))
+    feats += [vel, mask.sum(axis=1, keepdims=True) / np.float32(tokens)]
     if obstacle_points is not None:
         feats.append(np.asarray(obstacle_points, np.float32) - pos)
     if target is not None:

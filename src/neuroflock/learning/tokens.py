@@ -10,7 +10,12 @@ token of ``1 + 2 d`` values::
 (mask 1 for a neighbour in view; padding tokens, beyond the view or beyond the flock's
 ``n - 1`` others, are all zeros). The tokens are ordered nearest first only because the
 kNN returns them so: the network pools them permutation-invariantly and never reads
-their order. After the ``K`` tokens comes the agent's context::
+their order. Then, for each world element with tokens of its own type
+(``WorldElement.token_block``: the obstacles), :data:`HAZARD_TOKENS` tokens of the same
+layout, ``[mask, q - p_i, -v_i]`` for the closest point q of each of the element's
+nearest parts within the radius (an obstacle is still, so its relative velocity is
+``-v_i``); a world of any number of obstacles fills them with its nearest four. After
+the tokens comes the agent's context::
 
     [v_i, count / K, own world features..., flock world features...]
 
@@ -28,6 +33,7 @@ unflattens them. Units are the state's.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -42,6 +48,13 @@ DEFAULT_TOKENS = 16
 """Default cap K on the neighbour tokens."""
 DEFAULT_RADIUS = 10.0
 """Default sensing radius [length]."""
+HAZARD_TOKENS = 4
+"""Tokens of each world element with tokens of its own type (its nearest parts)."""
+
+
+def hazard_tokens(scenario: Scenario) -> int:
+    """Tokens after the neighbours' in ``scenario``'s layout (0: none)."""
+    return HAZARD_TOKENS * sum(1 for e in scenario.elements if e.token_block)
 
 
 def token_size(dim: int) -> int:
@@ -58,6 +71,13 @@ def token_names(scenario: Scenario, tokens: int) -> list[str]:
     names = [
         f"t{t}.{b}" for t in range(tokens) for b in ["m", *(f"{q}{a}" for q in "pv" for a in axes)]
     ]
+    for e in scenario.elements:
+        if e.token_block:
+            names += [
+                f"{e.token_block}{t}.{b}"
+                for t in range(HAZARD_TOKENS)
+                for b in ["m", *(f"{q}{a}" for q in "pv" for a in axes)]
+            ]
     names += [f"s0.v{a}" for a in axes] + ["count"]
     for e in scenario.elements:
         names += [f"s0.{b}{a}" for b in e.slot_blocks for a in axes]
@@ -95,7 +115,12 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
     tok = jnp.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
     if k < tokens:
         tok = jnp.pad(tok, ((0, 0), (0, 0), (0, tokens - k), (0, 0)))
-    parts = [tok.reshape(b, n, -1), vel, jnp.sum(mask, axis=-1, keepdims=True) / tokens]
+    parts = [tok.reshape(b, n, -1)]
+    for e in scenario.elements:
+        if e.token_block:
+            tok_e = _part_tokens(e.token_points(state), pos, vel, radius)
+            parts.append(tok_e.reshape(b, n, -1))
+    parts += [vel, jnp.sum(mask, axis=-1, keepdims=True) / tokens]
     for e in scenario.elements:
         for value, is_position in e.slot_features(state):
             parts.append(value - pos if is_position else value)
@@ -106,8 +131,31 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
     return jnp.concatenate([p.astype(pos.dtype) for p in parts], axis=-1)
 
 
+def _part_tokens(parts: tuple[Array, Array], pos: Array, vel: Array, radius: float) -> Array:
+    """``(B, n, HAZARD_TOKENS, 1 + 2 d)`` tokens of an element's nearest parts in view
+    from ``(dist (B, n, M), point (B, n, M, d))`` (padding parts: a distance beyond
+    every radius)."""
+    dist, point = parts
+    b, n, m = dist.shape
+    h = min(HAZARD_TOKENS, m)
+    if h == 0:
+        return jnp.zeros((b, n, HAZARD_TOKENS, 1 + 2 * vel.shape[-1]), vel.dtype)
+    neg, idx = jax.lax.top_k(-dist, h)  # nearest first
+    near = jnp.take_along_axis(point, idx[..., None], axis=2)
+    rel_p = near - pos[:, :, None]
+    mask = (-neg <= radius).astype(vel.dtype)
+    rel_v = jnp.broadcast_to(-vel[:, :, None], rel_p.shape)
+    tok = jnp.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
+    return jnp.pad(tok, ((0, 0), (0, 0), (0, HAZARD_TOKENS - h), (0, 0)))
+
+
 def fit_token_normalizer(
-    x: np.ndarray, tokens: int, dim: int, floor: float, isotropic: bool = False
+    x: np.ndarray,
+    tokens: int,
+    dim: int,
+    floor: float,
+    isotropic: bool = False,
+    hazards: int = 0,
 ) -> Normalizer:
     """Input normaliser of token features ``x (..., F)`` that keeps the set symmetric.
 
@@ -117,12 +165,27 @@ def fit_token_normalizer(
     ``isotropic`` (the ``geo`` phi): positions and velocities keep mean 0 and take one
     scale each (the RMS over the axes), so a normalised token is the relative position
     and velocity in new units, and its distance and radial speed are true ones scaled.
+    ``hazards``: the world tokens after the ``tokens`` neighbour tokens, normalised
+    the same way as a group of their own.
     """
     t = token_size(dim)
     flat = np.asarray(x, np.float32).reshape(-1, x.shape[-1])
-    tok = flat[:, : tokens * t].reshape(-1, t)
+    end = (tokens + hazards) * t
+    groups = [_slot_stats(flat[:, : tokens * t], tokens, t, dim, floor, isotropic)]
+    if hazards:
+        groups.append(_slot_stats(flat[:, tokens * t : end], hazards, t, dim, floor, isotropic))
+    ctx = Normalizer.fit(flat[:, end:], floor)
+    mean = np.concatenate([*(np.tile(m, c) for m, _, c in groups), ctx.mean])
+    std = np.concatenate([*(np.tile(v, c) for _, v, c in groups), ctx.std])
+    return Normalizer(mean.astype(np.float32), std.astype(np.float32), float(floor))
+
+
+def _slot_stats(
+    block: np.ndarray, count: int, t: int, dim: int, floor: float, isotropic: bool
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """One token's mean and std ``(t,)`` over the tokens in view of ``block``."""
+    tok = block.reshape(-1, t)
     seen = tok[tok[:, 0] > 0.5]
-    ctx = Normalizer.fit(flat[:, tokens * t :], floor)
     if seen.shape[0]:
         t_mean = seen.mean(axis=0, dtype=np.float64)
         t_std = np.sqrt(np.maximum(seen.var(axis=0, dtype=np.float64), 0.0))
@@ -130,12 +193,10 @@ def fit_token_normalizer(
         t_mean, t_std = np.zeros(t), np.ones(t)
     if isotropic and seen.shape[0]:
         for lo in (1, 1 + dim):
-            block = seen[:, lo : lo + dim].astype(np.float64)
+            part = seen[:, lo : lo + dim].astype(np.float64)
             t_mean[lo : lo + dim] = 0.0
-            t_std[lo : lo + dim] = np.sqrt(np.mean(block * block))
+            t_std[lo : lo + dim] = np.sqrt(np.mean(part * part))
     t_mean[0], t_std[0] = 0.0, 1.0
     t_std = np.maximum(t_std, floor)
     t_std[0] = 1.0
-    mean = np.concatenate([np.tile(t_mean, tokens), ctx.mean]).astype(np.float32)
-    std = np.concatenate([np.tile(t_std, tokens), ctx.std]).astype(np.float32)
-    return Normalizer(mean, std, float(floor))
+    return t_mean, t_std, count

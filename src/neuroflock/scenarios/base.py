@@ -76,6 +76,9 @@ class WorldElement:
     hazard: ClassVar[str] = ""
     """Feature block (``s0.o``, ``pred.p``) whose offset from the agent is its distance to
     this element's hazard; training's hazard weighting reads it (empty: no hazard)."""
+    token_block: ClassVar[str] = ""
+    """Name of the set model's tokens of this element (``o``: obstacle parts), read by
+    :meth:`token_points`; empty: none."""
 
     def check(self, cfg: RunConfig, dim: int) -> None:
         """Raise :class:`ConfigError` when the run config does not fit this element."""
@@ -99,6 +102,12 @@ class WorldElement:
     def metric_inputs(self, traj: Trajectory) -> dict[str, np.ndarray]:
         """Keyword arguments of :func:`neuroflock.core.metrics.compute_metrics` it adds."""
         return {}
+
+    def token_points(self, state: FlockState) -> tuple[Array, Array] | None:
+        """What a set model senses of this element as tokens of its own type (issue #27):
+        ``(dist (B, n, M), point (B, n, M, d))``, every agent's distance to each of the
+        element's M parts and the closest point of it; None: no tokens (the default)."""
+        return None
 
 
 _EMPTY: dict[str, Callable[[int, int], np.ndarray]] = {

@@ -23,7 +23,12 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import Array, FlockState
 from neuroflock.core.trajectory import Trajectory
 from neuroflock.scenarios.base import Layout, Scenario, WorldElement, register_scenario
-from neuroflock.scenarios.obstacles import generate_layout, nearest_obstacle, pad_obstacles
+from neuroflock.scenarios.obstacles import (
+    generate_layout,
+    nearest_obstacle,
+    pad_obstacles,
+    signed_distance_and_closest,
+)
 
 
 @dataclass(frozen=True)
@@ -35,6 +40,7 @@ class Obstacles(WorldElement):
     slot_blocks: ClassVar[tuple[str, ...]] = ("o",)
     table: ClassVar[str] = "obstacles"
     hazard: ClassVar[str] = "s0.o"
+    token_block: ClassVar[str] = "o"
 
     def check(self, cfg: RunConfig, dim: int) -> None:
         if dim != 2:
@@ -56,6 +62,11 @@ class Obstacles(WorldElement):
     def slot_features(self, state: FlockState) -> tuple[tuple[Array, bool], ...]:
         _, point = nearest_obstacle(state.pos, state.obstacles)  # (B, n, d)
         return ((point.astype(state.pos.dtype), True),)
+
+    def token_points(self, state: FlockState) -> tuple[Array, Array]:
+        # Every obstacle's signed distance (padding rows: FAR) and closest boundary point.
+        dist, point = signed_distance_and_closest(state.pos, state.obstacles)
+        return dist.astype(state.pos.dtype), point.astype(state.pos.dtype)
 
     def metric_inputs(self, traj: Trajectory) -> dict[str, np.ndarray]:
         return {"obstacles": traj.obstacles}

@@ -70,7 +70,7 @@ def checked_amax(model: TrainedModel, amax: float | None = None) -> float:
 
 def _set_graph(spec: Any, x: str, op: Any, const: Any, dense: Any, act: str) -> str:
     """The set network's nodes (``models.SetNet``) on normalised features ``x (N, F)``."""
-    k, t, f32 = spec.tokens, spec.token_size, np.float32
+    k, t = spec.tokens, spec.token_size
     made: dict[str, str] = {}
     new_const = const
 
@@ -88,8 +88,25 @@ def _set_graph(spec: Any, x: str, op: Any, const: Any, dense: Any, act: str) -> 
             const(f"axis_{axis}", np.array([axis], np.int64)),
         )
 
-    tok = op("Reshape", cut(x, 0, k * t, 1), const("token_shape", np.array([-1, k, t], np.int64)))
-    ctx = cut(x, k * t, spec.inputs, 1)
+    hz = spec.hazard_tokens
+    ctx = cut(x, (k + hz) * t, spec.inputs, 1)
+    pools = _group(spec, cut(x, 0, k * t, 1), k, "phi.0", op, const, cut, dense, act)
+    if hz:
+        block = cut(x, k * t, (k + hz) * t, 1)
+        pools += _group(spec, block, hz, "psi.0", op, const, cut, dense, act)
+    y = op("Concat", *pools, ctx, axis=-1)
+    for i in range(spec.layers):
+        y = op(act, dense(f"rho.{i}", y))
+    return y
+
+
+def _group(
+    spec: Any, block: str, k: int, layer: str, op: Any, const: Any, cut: Any, dense: Any, act: str
+) -> list[str]:
+    """The pools of one token group (``models.SetNet``): ``block (N, k t)`` -> mean, max
+    (and for ``geo`` the sum / k) of ``layer`` over the tokens in view, each ``(N, h)``."""
+    t, f32 = spec.token_size, np.float32
+    tok = op("Reshape", block, const(f"token_shape_{k}", np.array([-1, k, t], np.int64)))
     seen = op("Greater", cut(tok, 0, 1, 2), const("half", np.array(0.5, f32)))
     z = cut(tok, 1, t, 2)
     if spec.phi_inputs == "geo":  # models.geo_inputs
@@ -104,7 +121,7 @@ def _set_graph(spec: Any, x: str, op: Any, const: Any, dense: Any, act: str) -> 
         r = op("Sqrt", r2)
         radial = op("Div", op("ReduceSum", op("Mul", p, v), last, keepdims=1), r)
         z = op("Concat", p, v, r, op("Div", p, r2), radial, axis=-1)
-    z = op(act, dense("phi.0", z))
+    z = op(act, dense(layer, z))
     zero = const("zero", np.array(0.0, f32))
     axis = const("token_axis", np.array([1], np.int64))
     count = op("ReduceSum", op("Cast", seen, to=1), axis, keepdims=0)  # (N, 1); to=FLOAT
@@ -121,13 +138,10 @@ def _set_graph(spec: Any, x: str, op: Any, const: Any, dense: Any, act: str) -> 
     )
     top = op("Where", op("Greater", count, zero), top, zero)
     pools = [mean, top]
-    if spec.phi_inputs == "geo":  # the sum / K
-        k_f = const("tokens_k", np.array(float(k), f32))
+    if spec.phi_inputs == "geo":  # the sum / k
+        k_f = const(f"tokens_{k}", np.array(float(k), f32))
         pools.append(op("Div", op("Mul", mean, count), k_f))
-    y = op("Concat", *pools, ctx, axis=-1)
-    for i in range(spec.layers):
-        y = op(act, dense(f"rho.{i}", y))
-    return y
+    return pools
 
 
 def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:

@@ -76,7 +76,9 @@ class TrainConfig:
         minutes = self.budget_minutes or (30.0 if self.arch == "lstm" else 15.0)
         return 60.0 * minutes
 
-    def spec(self, inputs: int, outputs: int) -> ModelSpec:
+    def spec(self, inputs: int, outputs: int, hazards: int = 0) -> ModelSpec:
+        """The architecture for ``inputs`` features and ``outputs`` values; ``hazards``:
+        the set layout's world tokens (``tokens.hazard_tokens`` of the scenario)."""
         if self.arch == "set":
             return models.paper_spec(
                 "set",
@@ -87,6 +89,7 @@ class TrainConfig:
                 activation=self.activation or None,
                 tokens=self.tokens,
                 phi_inputs=self.phi_inputs,
+                hazard_tokens=hazards,
             )
         return models.paper_spec(
             self.arch,

@@ -70,7 +70,7 @@ from neuroflock.learning.modelio import (
     save_model,
     seed_blocks,
 )
-from neuroflock.learning.tokens import fit_token_normalizer
+from neuroflock.learning.tokens import fit_token_normalizer, hazard_tokens
 from neuroflock.scenarios import get_scenario
 from neuroflock.workflows.train.checkpoint import (
     CHECKPOINT_FILE,
@@ -214,7 +214,7 @@ def fit(
     runs, k_steps, _, f = shape
     d = tuple(np.shape(labels))[-1]
     info = data_info(meta)
-    spec = init.spec if init is not None else cfg.spec(f, d)
+    spec = init.spec if init is not None else cfg.spec(f, d, _hazards(cfg, meta))
     _check_encoding(spec, info, cfg)
     train_idx, val_idx = _split(runs, cfg, split)
     xt, yt = _take_runs(features, train_idx), _take_runs(labels, train_idx)
@@ -276,6 +276,14 @@ def _check_shapes(features: Any, labels: Any) -> tuple[int, int, int, int]:
     return shape  # type: ignore[return-value]
 
 
+def _hazards(cfg: TrainConfig, meta: dict[str, Any]) -> int:
+    """The world tokens of the data's scenario in a set model's layout (0 otherwise)."""
+    if cfg.arch != "set":
+        return 0
+    scen = ((meta.get("config") or {}).get("scenario")) or {}
+    return hazard_tokens(get_scenario(data_info(meta)["scenario"], str(scen.get("module", ""))))
+
+
 def _check_encoding(spec: ModelSpec, info: dict[str, Any], cfg: TrainConfig) -> None:
     """ConfigError unless the data's encoding is the one ``spec``'s arch reads."""
     if (spec.arch == "set") != (info["encoding"] == "tokens") or (
@@ -308,8 +316,8 @@ def _normalizers(
     if spec.arch == "set":
         # One mean and std per token value, shared by every slot: the set stays a set.
         d = yt.shape[-1]
-        geo = spec.phi_inputs == "geo"
-        return fit_token_normalizer(xt, spec.tokens, d, cfg.std_floor, geo), Normalizer.fit(
+        geo, hz = spec.phi_inputs == "geo", spec.hazard_tokens
+        return fit_token_normalizer(xt, spec.tokens, d, cfg.std_floor, geo, hz), Normalizer.fit(
             yt, cfg.std_floor
         )
     return Normalizer.fit(xt, cfg.std_floor), Normalizer.fit(yt, cfg.std_floor)
