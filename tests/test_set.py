@@ -336,10 +336,12 @@ def test_training_config_is_checked():
     assert "tokens" not in config_identity(TrainConfig())
     assert config_identity(TrainConfig(arch="set"))["radius"] == 10.0
     # pv set models trained before phi_inputs existed keep their identity; geo is another.
-    assert "phi_inputs" not in config_identity(TrainConfig(arch="set"))
+    assert "phi_inputs" not in config_identity(TrainConfig(arch="set", phi_inputs="pv"))
     assert config_identity(TrainConfig(arch="set", phi_inputs="geo"))["phi_inputs"] == "geo"
-    with pytest.raises(ConfigError, match="set arch"):
-        check_train_config(TrainConfig(phi_inputs="geo"))
+    assert config_identity(TrainConfig(arch="set", phi_inputs="pv")) == config_identity(
+        dataclasses.replace(TrainConfig(arch="set"), phi_inputs="pv")
+    )
+    assert "phi_inputs" not in config_identity(TrainConfig())  # the DNN's
 
 
 def test_token_normaliser_is_shared_by_every_slot():
@@ -361,6 +363,7 @@ def test_train_cli_refuses_bad_set_flags(capsys, tmp_path):
     for argv, needle in (
         (["--tokens", "0"], "tokens must be"),
         (["--radius", "-2"], "radius must be"),
+        (["--arch", "dnn", "--phi-inputs", "geo"], "set arch"),
     ):
         rc = main(["train", str(tmp_path / "nodata"), "--arch", "set", *argv, "--out", "m"])
         err = capsys.readouterr().err.strip().splitlines()

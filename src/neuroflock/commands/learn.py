@@ -59,8 +59,9 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     p.add_argument(
         "--phi-inputs",
         choices=PHI_INPUTS,
-        help="set: what phi sees of a token: pv (position, velocity; default) or geo (also "
-        "distance, inverse-distance vector, radial speed; and a sum pool)",
+        help="set: what phi sees of a token: geo (default: position, velocity, distance, "
+        "inverse-distance vector, radial speed; and a sum pool) or pv (position and velocity "
+        "only, the first set models)",
     )
     p.add_argument("--out", required=True, metavar="MODEL", help="model folder to write")
     p.add_argument("--hidden", type=int, help="units per layer (0: the paper's)")
@@ -265,6 +266,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     """``neuroflock train DATA --arch A --out MODEL``."""
 
     cfg = train_config(args)
+    if cfg.arch != "set" and getattr(args, "phi_inputs", None):
+        raise ConfigError("--phi-inputs is the set arch's: add --arch set")
     if args.resume and args.fresh:
         raise ConfigError("--resume and --fresh exclude each other")
     if args.dagger < 0 or args.dagger_runs < 1 or args.dagger_epochs < 0:

@@ -69,8 +69,9 @@ class TrainConfig:
     """``set``: the most neighbour tokens K an agent sees (the data are re-encoded)."""
     radius: float = 10.0
     """``set``: sensing radius [length]; the 5 nearest are in view beyond it."""
-    phi_inputs: str = "pv"
-    """``set``: what phi sees of a token, ``pv`` or ``geo`` (``modelio.PHI_INPUTS``)."""
+    phi_inputs: str = "geo"
+    """``set``: what phi sees of a token, ``geo`` or ``pv`` (the first set models;
+    ``modelio.PHI_INPUTS``); unused by the DNN and LSTM."""
 
     def budget_seconds(self) -> float:
         minutes = self.budget_minutes or (30.0 if self.arch == "lstm" else 15.0)
@@ -121,8 +122,6 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
     if cfg.phi_inputs not in PHI_INPUTS:
         known = ", ".join(PHI_INPUTS)
         raise ConfigError(f"phi inputs must be one of {known}, got {cfg.phi_inputs!r}")
-    if cfg.arch != "set" and cfg.phi_inputs != "pv":
-        raise ConfigError("--phi-inputs is the set arch's: add --arch set")
     if cfg.lr_schedule not in SCHEDULES:
         raise ConfigError(f"lr schedule must be one of {', '.join(SCHEDULES)}")
     if cfg.activation and cfg.activation not in ("sigmoid", "relu", "tanh"):
