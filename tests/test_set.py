@@ -88,7 +88,10 @@ def test_parameter_count_and_layout():
     assert len(models.to_tensors(models.init_params(geo))) == len(geo.tensor_shapes())
     with pytest.raises(ValueError, match="phi_inputs"):
         models.paper_spec("set", f, 2, tokens=K, phi_inputs="gnn")
-    assert feature_size(get_scenario("predator"), K, "tokens") == K * 5 + 3 + 4
+    # predator: one predator token (always in view) after the neighbours'
+    assert feature_size(get_scenario("predator"), K, "tokens") == (K + 1) * 5 + 3 + 4
+    pnames = feature_names(get_scenario("predator"), K, "tokens")
+    assert pnames[K * 5 : K * 5 + 5] == ["pr0.m", "pr0.px", "pr0.py", "pr0.vx", "pr0.vy"]
     # obstacles: 4 obstacle-part tokens after the neighbours', then the context
     assert feature_size(get_scenario("obstacles"), K, "tokens") == (K + 4) * 5 + 3 + 4
     assert feature_size(get_scenario("basic3d"), K, "tokens") == K * 7 + 4
@@ -222,6 +225,16 @@ def test_numpy_reference_of_the_predator_scenario():
     )
     np.testing.assert_allclose(x, np.asarray(ctrl.features(s))[0], rtol=0, atol=1e-5)
     acc, _ = NumpyPolicy.from_trained(model).step(x, ())
+    np.testing.assert_allclose(acc, want, rtol=0, atol=1e-5)
+    # The predator's token: [1, p_pred - p_i, v_pred - v_i] for every agent.
+    pred = x[:, K * 5 : K * 5 + 5]
+    assert np.all(pred[:, 0] == 1)
+    np.testing.assert_allclose(pred[:, 1:3], np.asarray(s.pred_pos[0, 0] - s.pos[0]), atol=1e-6)
+    np.testing.assert_allclose(pred[:, 3:5], np.asarray(s.pred_vel[0, 0] - s.vel[0]), atol=1e-6)
+    geo = make_set_model("predator", phi="geo")
+    ctrl_g, params_g = make_dnc(geo, scen, AMAX)
+    acc, _ = NumpyPolicy.from_trained(geo).step(x, ())
+    want = np.asarray(ctrl_g.step(params_g, s, ())[0])[0]
     np.testing.assert_allclose(acc, want, rtol=0, atol=1e-5)
 
 

@@ -342,7 +342,8 @@ def encode_tokens(
     then, with ``obstacle_parts = (dist (n, M), point (n, M, d))`` (every agent's
     distance to each obstacle and its closest boundary point, what a range sensor
     gives), ``hazards`` tokens ``[mask, q - p_i, -v_i]`` of its nearest obstacles within
-    ``radius``; then ``[v_i, count / tokens]`` and the world blocks (as :func:`encode`).
+    ``radius``; with ``pred_pos``, the predator's token ``[1, p_pred - p_i, v_pred - v_i]``;
+    then ``[v_i, count / tokens]`` and the world blocks (as :func:`encode`).
     """
     pos = np.asarray(pos, np.float32)
     vel = np.asarray(vel, np.float32)
@@ -370,6 +371,9 @@ def encode_tokens(
         otok = np.concatenate([seen[..., None], q, rel], axis=-1) * seen[..., None]
         otok = np.concatenate([otok, np.zeros((n, hazards - h, 1 + 2 * d), np.float32)], axis=1)
         feats.append(otok.reshape(n, -1))
+    if pred_pos is not None:  # the predator's token, always in view
+        pp, pv = np.asarray(pred_pos, np.float32), np.asarray(pred_vel, np.float32)
+        feats.append(np.concatenate([np.ones((n, 1), np.float32), pp - pos, pv - vel], -1))
     feats += [vel, mask.sum(axis=1, keepdims=True) / np.float32(tokens)]
     if obstacle_points is not None:
         feats.append(np.asarray(obstacle_points, np.float32) - pos)

@@ -11,11 +11,12 @@ token of ``1 + 2 d`` values::
 ``n - 1`` others, are all zeros). The tokens are ordered nearest first only because the
 kNN returns them so: the network pools them permutation-invariantly and never reads
 their order. Then, for each world element with tokens of its own type
-(``WorldElement.token_block``: the obstacles), :data:`HAZARD_TOKENS` tokens of the same
-layout, ``[mask, q - p_i, -v_i]`` for the closest point q of each of the element's
-nearest parts within the radius (an obstacle is still, so its relative velocity is
-``-v_i``); a world of any number of obstacles fills them with its nearest four. After
-the tokens comes the agent's context::
+(``WorldElement.token_block``: the obstacles, the predator), ``token_count`` tokens of
+the same layout, ``[mask, q - p_i, u - v_i]`` for the closest point q and velocity u of
+each of the element's nearest parts within the radius (an obstacle is still, so its
+relative velocity is ``-v_i``; the predator is always in view); a world of any number
+of obstacles fills its :data:`HAZARD_TOKENS` with the nearest four. After the tokens
+comes the agent's context::
 
     [v_i, count / K, own world features..., flock world features...]
 
@@ -49,12 +50,12 @@ DEFAULT_TOKENS = 16
 DEFAULT_RADIUS = 10.0
 """Default sensing radius [length]."""
 HAZARD_TOKENS = 4
-"""Tokens of each world element with tokens of its own type (its nearest parts)."""
+"""Obstacle tokens (``Obstacles.token_count``): an agent's nearest four obstacles."""
 
 
 def hazard_tokens(scenario: Scenario) -> int:
-    """Tokens after the neighbours' in ``scenario``'s layout (0: none)."""
-    return HAZARD_TOKENS * sum(1 for e in scenario.elements if e.token_block)
+    """World tokens after the neighbours' in ``scenario``'s layout (0: none)."""
+    return sum(e.token_count for e in scenario.elements if e.token_block)
 
 
 def token_size(dim: int) -> int:
@@ -75,7 +76,7 @@ def token_names(scenario: Scenario, tokens: int) -> list[str]:
         if e.token_block:
             names += [
                 f"{e.token_block}{t}.{b}"
-                for t in range(HAZARD_TOKENS)
+                for t in range(e.token_count)
                 for b in ["m", *(f"{q}{a}" for q in "pv" for a in axes)]
             ]
     names += [f"s0.v{a}" for a in axes] + ["count"]
@@ -118,7 +119,7 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
     parts = [tok.reshape(b, n, -1)]
     for e in scenario.elements:
         if e.token_block:
-            tok_e = _part_tokens(e.token_points(state), pos, vel, radius)
+            tok_e = _part_tokens(e.token_points(state), pos, vel, radius, e.token_count)
             parts.append(tok_e.reshape(b, n, -1))
     parts += [vel, jnp.sum(mask, axis=-1, keepdims=True) / tokens]
     for e in scenario.elements:
@@ -131,22 +132,24 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
     return jnp.concatenate([p.astype(pos.dtype) for p in parts], axis=-1)
 
 
-def _part_tokens(parts: tuple[Array, Array], pos: Array, vel: Array, radius: float) -> Array:
-    """``(B, n, HAZARD_TOKENS, 1 + 2 d)`` tokens of an element's nearest parts in view
-    from ``(dist (B, n, M), point (B, n, M, d))`` (padding parts: a distance beyond
-    every radius)."""
-    dist, point = parts
+def _part_tokens(
+    parts: tuple[Array, Array, Array], pos: Array, vel: Array, radius: float, count: int
+) -> Array:
+    """``(B, n, count, 1 + 2 d)`` tokens ``[mask, q - p_i, u - v_i]`` of an element's
+    nearest ``count`` parts in view from ``WorldElement.token_points`` (a padding part
+    lies beyond every radius)."""
+    dist, point, part_vel = parts
     b, n, m = dist.shape
-    h = min(HAZARD_TOKENS, m)
+    h = min(count, m)
     if h == 0:
-        return jnp.zeros((b, n, HAZARD_TOKENS, 1 + 2 * vel.shape[-1]), vel.dtype)
+        return jnp.zeros((b, n, count, 1 + 2 * vel.shape[-1]), vel.dtype)
     neg, idx = jax.lax.top_k(-dist, h)  # nearest first
     near = jnp.take_along_axis(point, idx[..., None], axis=2)
     rel_p = near - pos[:, :, None]
+    rel_v = gather(part_vel, idx) - vel[:, :, None]
     mask = (-neg <= radius).astype(vel.dtype)
-    rel_v = jnp.broadcast_to(-vel[:, :, None], rel_p.shape)
     tok = jnp.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
-    return jnp.pad(tok, ((0, 0), (0, 0), (0, HAZARD_TOKENS - h), (0, 0)))
+    return jnp.pad(tok, ((0, 0), (0, 0), (0, count - h), (0, 0)))
 
 
 def fit_token_normalizer(

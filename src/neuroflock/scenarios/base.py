@@ -77,8 +77,10 @@ class WorldElement:
     """Feature block (``s0.o``, ``pred.p``) whose offset from the agent is its distance to
     this element's hazard; training's hazard weighting reads it (empty: no hazard)."""
     token_block: ClassVar[str] = ""
-    """Name of the set model's tokens of this element (``o``: obstacle parts), read by
-    :meth:`token_points`; empty: none."""
+    """Name of the set model's tokens of this element (``o``: obstacle parts, ``pr``: the
+    predator), read by :meth:`token_points`; empty: none."""
+    token_count: ClassVar[int] = 0
+    """Tokens of this element in a set model's layout (its nearest parts in view)."""
 
     def check(self, cfg: RunConfig, dim: int) -> None:
         """Raise :class:`ConfigError` when the run config does not fit this element."""
@@ -103,10 +105,11 @@ class WorldElement:
         """Keyword arguments of :func:`neuroflock.core.metrics.compute_metrics` it adds."""
         return {}
 
-    def token_points(self, state: FlockState) -> tuple[Array, Array] | None:
+    def token_points(self, state: FlockState) -> tuple[Array, Array, Array] | None:
         """What a set model senses of this element as tokens of its own type (issue #27):
-        ``(dist (B, n, M), point (B, n, M, d))``, every agent's distance to each of the
-        element's M parts and the closest point of it; None: no tokens (the default)."""
+        ``(dist (B, n, M), point (B, n, M, d), vel (B, M, d))``, every agent's distance to
+        each of the element's M parts (a part farther than the sensing radius is out of
+        view), the closest point of it and the part's velocity; None: no tokens."""
         return None
 
 

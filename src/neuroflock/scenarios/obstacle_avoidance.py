@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+import jax.numpy as jnp
 import numpy as np
 
 from neuroflock.core.config import RunConfig
@@ -41,6 +42,7 @@ class Obstacles(WorldElement):
     table: ClassVar[str] = "obstacles"
     hazard: ClassVar[str] = "s0.o"
     token_block: ClassVar[str] = "o"
+    token_count: ClassVar[int] = 4
 
     def check(self, cfg: RunConfig, dim: int) -> None:
         if dim != 2:
@@ -63,10 +65,13 @@ class Obstacles(WorldElement):
         _, point = nearest_obstacle(state.pos, state.obstacles)  # (B, n, d)
         return ((point.astype(state.pos.dtype), True),)
 
-    def token_points(self, state: FlockState) -> tuple[Array, Array]:
-        # Every obstacle's signed distance (padding rows: FAR) and closest boundary point.
+    def token_points(self, state: FlockState) -> tuple[Array, Array, Array]:
+        # Every obstacle's signed distance (padding rows: FAR) and closest boundary point;
+        # obstacles do not move.
         dist, point = signed_distance_and_closest(state.pos, state.obstacles)
-        return dist.astype(state.pos.dtype), point.astype(state.pos.dtype)
+        dt = state.pos.dtype
+        still = jnp.zeros((*state.obstacles.shape[:2], state.pos.shape[-1]), dt)
+        return dist.astype(dt), point.astype(dt), still
 
     def metric_inputs(self, traj: Trajectory) -> dict[str, np.ndarray]:
         return {"obstacles": traj.obstacles}

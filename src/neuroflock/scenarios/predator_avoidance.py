@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+import jax.numpy as jnp
 import numpy as np
 
 from neuroflock.core.state import Array, FlockState
@@ -37,6 +38,8 @@ class Predator(WorldElement):
     flock_blocks: ClassVar[tuple[str, ...]] = ("pred.p", "pred.v")
     table: ClassVar[str] = "predator"
     hazard: ClassVar[str] = "pred.p"
+    token_block: ClassVar[str] = "pr"
+    token_count: ClassVar[int] = 1
 
     def sample(self, layout: Layout) -> np.ndarray:
         centre = layout.pos.mean(axis=0)
@@ -46,6 +49,12 @@ class Predator(WorldElement):
         if state.pred_pos.shape[1] < 1:
             raise ValueError("the predator scenario needs a predator in the state")
         return ((state.pred_pos[:, :1], True), (state.pred_vel[:, :1], False))
+
+    def token_points(self, state: FlockState) -> tuple[Array, Array, Array]:
+        # The predator is always in view (as in the context): distance 0 for the view test.
+        b, n = state.pos.shape[:2]
+        point = jnp.broadcast_to(state.pred_pos[:, None, :1], (b, n, 1, state.pos.shape[-1]))
+        return jnp.zeros((b, n, 1), state.pos.dtype), point, state.pred_vel[:, :1]
 
     def metric_inputs(self, traj: Trajectory) -> dict[str, np.ndarray]:
         return {"pred_pos": traj.control_pred_pos()}
