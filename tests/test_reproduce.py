@@ -239,7 +239,12 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     assert shipped_for(paper, scenarios) == {}
     # DNNs, LSTMs, then the set models (#27) in rows of their own; every folder is a
     # shipped model of its scenario; none trained under perturbations.
-    assert [m.name for m in shipped["basic"]] == ["basic-dnn", "basic-lstm", "basic-set"]
+    assert [m.name for m in shipped["basic"]] == [
+        "basic-dnn",
+        "basic-lstm",
+        "basic-set",
+        "basic-set-pv",
+    ]
     assert [m.name for m in shipped["collision"]][-1] == "collision-set"
     assert not any(m.name.endswith("-robust") for ms in shipped.values() for m in ms)
     keys = list(quick.evaluations)
