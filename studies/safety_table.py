@@ -9,7 +9,8 @@ Usage:
 row is what ``neuroflock simulate SCEN --controller C [--model M] --agents N --runs R
 --seed 0 --time 100 [--obstacles K] --safety cbf|none`` writes to metrics.json, cut to
 the table's columns); ``--only`` keeps the jobs whose tag ``scenario:obstacles:
-controller:model`` contains one of the words. ``table`` prints the markdown table.
+controller:model`` contains one of the words; rerun after a kill, it skips the rows
+OUT already holds. ``table`` prints the markdown table.
 Run it with one XLA thread on a shared machine.
 """
 
@@ -32,6 +33,10 @@ JOBS = [
     ("basic3d", 5, "dnc", "basic3d-dnn"),
     ("basic", 5, "dnc", "basic-lstm"),
     ("collision", 5, "dnc", "collision-lstm"),
+    ("basic", 5, "dnc", "basic-set"),
+    ("collision", 5, "dnc", "collision-set"),
+    ("predator", 5, "dnc", "predator-set"),
+    ("basic3d", 5, "dnc", "basic3d-set"),
     ("basic", 5, "reynolds", ""),
     ("collision", 5, "reynolds", ""),
     ("obstacles", 5, "reynolds", ""),
@@ -64,12 +69,29 @@ KEYS = [
 ]
 
 
+def _done(out: Path) -> set[tuple]:
+    """The (scenario, obstacles, controller, model, filter, agents, runs) rows in OUT."""
+    if not out.exists():
+        return set()
+    rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
+    return {_key(r) for r in rows}
+
+
+def _key(r: dict) -> tuple:
+    names = ("scenario", "obstacles", "controller", "model", "filter", "agents", "runs")
+    return tuple(r[k] for k in names)
+
+
 def run(out: Path, runs: int, agents: int, only: list[str] | None) -> None:
+    # Rerunning the same command after a kill skips the rows OUT already holds.
+    done = {k[:5] for k in _done(out) if k[5:] == (agents, runs)}
     for scen, obstacles, ctrl, model in JOBS:
         tag = f"{scen}:{obstacles}:{ctrl}:{model}"
         if only and not any(w in tag for w in only):
             continue
         for filt in ("none", "cbf"):
+            if (scen, obstacles, ctrl, model, filt) in done:
+                continue
             cfg = RunConfig(
                 scenario=ScenarioConfig(name=scen, agents=agents, obstacles=obstacles),
                 controller=ctrl,

@@ -48,8 +48,11 @@ DENSE_MAX = 1024
 """Flocks of at most this many agents use the dense ``(n, n)`` path."""
 BLOCK = 256
 """Rows per block of the exact brute-force fallback (memory ``BLOCK * n``)."""
-CHUNK = 2048
-"""Agents per block of the first level's pass over all agents."""
+CHUNK_ELEMENTS = 2**17
+"""(candidate, agent) pairs per block of the first level's pass over all agents: the
+block's temporaries (distances, candidate indices) then stay near the core's 1 MB L2.
+At 100,000 agents and k = 24 (234 candidates), blocks of 2,048 agents ran 2.1x slower
+than blocks of 512; at k = 16 the two were equal (``benchmarks/set.py --tokens``)."""
 FIX_FRACTION = 64
 """Agents that fail a level are redone ``max(128, n // FIX_FRACTION)`` at a time."""
 STRIP_HEIGHT = {2: 1.6, 3: 1.3}
@@ -368,15 +371,26 @@ def _redo(
     return idx, failed
 
 
+def _chunk(plan: _Plan, k: int) -> int:
+    """Agents per first-level block: a power of two, 128 .. 2048, with at most
+    :data:`CHUNK_ELEMENTS` (candidate, agent) pairs."""
+    h, w = plan.levels[0]
+    candidates = (2 * h + 1) ** (plan.d - 1) * 2 * w
+    chunk = 128
+    while chunk < 2048 and 2 * chunk * candidates <= CHUNK_ELEMENTS:
+        chunk *= 2
+    return chunk
+
+
 def _knn_strips(points: Array, k: int) -> Array:
     """Exact kNN ``(n, k)`` of one flock ``points (n, d)``, d in {2, 3}, by strips."""
     n, d = points.shape
     plan = _plan(n, d, k)
     st = _build(points, plan)
     h, w = plan.levels[0]
-    # Every agent, CHUNK at a time: the (candidates, agents) temporaries of a chunk
+    # Every agent, a chunk at a time: the (candidates, agents) temporaries of a chunk
     # stay in cache (at 100,000 agents, one pass over all was three times slower).
-    chunk = min(CHUNK, n)
+    chunk = min(_chunk(plan, k), n)
     chunks = -(-n // chunk)
     rows = jnp.minimum(jnp.arange(chunks * chunk, dtype=jnp.int32), n - 1)
     idx, exact = jax.lax.map(
