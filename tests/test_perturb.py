@@ -270,6 +270,30 @@ def test_sweep_writes_rows_and_resumes(tmp_path, monkeypatch):
     assert len(calls) == 2 and calls[-1].perturb.delay == 2
 
 
+def test_sweep_row_of_a_model_given_new_weights_is_recomputed(tmp_path, monkeypatch):
+    import shutil
+
+    from neuroflock.learning.modelio import shipped_models
+    from neuroflock.workflows.evaluate import ControllerSpec
+
+    shipped = shipped_models()
+    folder = tmp_path / "model"
+    shutil.copytree(shipped["basic-dnn"], folder)
+    cfg = dataclasses.replace(CFG, runs=1, time=0.9)
+    specs = [ControllerSpec("dnc", model=str(folder))]
+    calls = []
+    real = robustness.simulate
+    monkeypatch.setattr(robustness, "simulate", lambda c, **k: calls.append(c) or real(c, **k))
+    perturb_sweep(cfg, specs, "noise", [0.1], tmp_path / "out")
+    perturb_sweep(cfg, specs, "noise", [0.1], tmp_path / "out")
+    assert len(calls) == 1
+    # The same folder name and config, other weights: the stored row is not theirs.
+    shutil.rmtree(folder)
+    shutil.copytree(shipped["basic-dnn-robust"], folder)
+    perturb_sweep(cfg, specs, "noise", [0.1], tmp_path / "out")
+    assert len(calls) == 2
+
+
 def test_dagger_learner_is_trained_on_what_it_sensed():
     from neuroflock.controllers.dnc import make_dnc
     from neuroflock.controllers.perturb import observed_features

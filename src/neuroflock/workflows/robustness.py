@@ -27,9 +27,11 @@ from typing import Any
 import numpy as np
 
 from neuroflock.api import check_config, simulate
+from neuroflock.controllers.dnc import member_models
 from neuroflock.core.config import RunConfig, run_identity, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import write_json, write_text
+from neuroflock.learning.modelio import read_meta, resolve_model
 from neuroflock.scenarios import scenario_of
 from neuroflock.workflows.evaluate import ControllerSpec, check_seeds
 
@@ -89,7 +91,14 @@ def perturbed(cfg: RunConfig, kind: str, level: float) -> RunConfig:
 
 
 def _row_key(c: RunConfig) -> str:
-    blob = json.dumps(run_identity(c), sort_keys=True, default=str).encode()
+    """The row's name: its run identity and, for a DNC, its models' weight digests (the
+    config names a model, and a shipped name or folder can be given new weights)."""
+    ident: dict[str, Any] = run_identity(c)
+    if c.controller == "dnc":
+        ident["model_weights"] = [
+            read_meta(resolve_model(m)).get("weights_sha256") for m in member_models(c.model)
+        ]
+    blob = json.dumps(ident, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
