@@ -1,6 +1,7 @@
 """Speed of the set controller's step (issue #27): features (kNN + tokens) + network.
 
-Usage: python benchmarks/set.py [--repeats 300] [--tokens 16] [--threads 1] [--phi pv geo]
+Usage: python benchmarks/set.py [--repeats 300] [--tokens 24 16] [--radius 20] [--threads 1]
+    [--phi pv geo]
 
 Cases: 30 agents in one flock (microseconds per control step), 10,000 and 100,000
 agents in one flock (control steps per second; neighbours by the strip search of
@@ -12,7 +13,9 @@ call of the step compiled ahead of time with the weights built in
 (:func:`neuroflock.controllers.dnc.compile_step`), with synchronous dispatch, after a
 warm-up call. ``--threads N`` pins XLA to N threads (the script re-executes itself).
 ``--phi`` times each phi input (``pv``, ``geo``) at every size, one after the other in
-the same run (compare them as ratios), and the token features alone (kNN + tokens).
+the same run (compare them as ratios), and the token features alone (kNN + tokens);
+``--tokens`` likewise times each view size K (the shipped set models: K = 24 within
+radius 20).
 """
 
 from __future__ import annotations
@@ -36,7 +39,9 @@ def _median(fn, args, repeats: int) -> tuple[float, float]:
     return statistics.median(times), min(times)
 
 
-def run(repeats: int, tokens: int, threads: int, phis: list[str]) -> None:
+def run(
+    repeats: int, views: list[int], radius: float, threads: int, phis: list[str], sizes: list[int]
+) -> None:
     import jax
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
@@ -51,25 +56,30 @@ def run(repeats: int, tokens: int, threads: int, phis: list[str]) -> None:
     from neuroflock.scenarios import get_scenario, initial_state
 
     scen = get_scenario("basic")
-    f = feature_size(scen, tokens, "tokens")
-    ones = Normalizer(np.zeros(f, np.float32), np.ones(f, np.float32), 1e-3)
     out = Normalizer(np.zeros(2, np.float32), np.ones(2, np.float32), 1e-3)
-    meta = {
-        "features": {"encoding": "tokens", "neighbors": tokens, "size": f, "radius": 10.0},
-        "scenario": {"name": "basic", "dim": 2},
-        "plant": {"amax": 1.5},
-    }
     ctrls = {}
-    for phi in phis:
-        spec = models.paper_spec("set", f, 2, tokens=tokens, phi_inputs=phi)
-        tensors = models.to_tensors(models.init_params(spec))
-        ctrls[phi] = make_dnc(TrainedModel(spec, tensors, ones, out, meta), scen, 1.5)
+    for tokens in views:
+        f = feature_size(scen, tokens, "tokens")
+        ones = Normalizer(np.zeros(f, np.float32), np.ones(f, np.float32), 1e-3)
+        meta = {
+            "features": {"encoding": "tokens", "neighbors": tokens, "size": f, "radius": radius},
+            "scenario": {"name": "basic", "dim": 2},
+            "plant": {"amax": 1.5},
+        }
+        for phi in phis:
+            spec = models.paper_spec("set", f, 2, tokens=tokens, phi_inputs=phi)
+            tensors = models.to_tensors(models.init_params(spec))
+            model = TrainedModel(spec, tensors, ones, out, meta)
+            ctrls[f"{phi}-K{tokens}"] = make_dnc(model, scen, 1.5)
     pinned = f"XLA threads pinned to {threads}" if threads else "XLA on all cores"
-    print(f"jax {jax.__version__}, {os.cpu_count()} CPUs, {pinned}, sync dispatch, K={tokens}")
+    print(
+        f"jax {jax.__version__}, {os.cpu_count()} CPUs, {pinned}, sync dispatch, "
+        f"K in {views}, radius {radius}"
+    )
     small = initial_state(RunConfig(scenario=ScenarioConfig(agents=30), runs=1))
-    for agents in (30, 10_000, 100_000):
-        if agents == 30:
-            state = small
+    for agents in sizes:
+        if agents <= 30:
+            state = initial_state(RunConfig(scenario=ScenarioConfig(agents=agents), runs=1))
         else:
             rng = np.random.default_rng(0)
             side = 30.0 * np.sqrt(agents / 30)
@@ -77,13 +87,14 @@ def run(repeats: int, tokens: int, threads: int, phis: list[str]) -> None:
             vel = rng.uniform(-1, 1, (1, agents, 2)).astype(np.float32)
             state = small.replace(pos=jnp.asarray(pos), vel=jnp.asarray(vel))
         reps = repeats if agents <= 30 else max(5, repeats // (30 if agents <= 10_000 else 100))
-        ctrl = next(iter(ctrls.values()))[0]
-        sec, best = _median(jax.jit(ctrl.features), (state,), reps)
-        print(
-            f"tokens {agents:7d} agents: median {1e6 * sec:12.1f} us (kNN + tokens alone; "
-            f"min {1e6 * best:.1f} us)",
-            flush=True,
-        )
+        for tokens in views:
+            ctrl = ctrls[f"{phis[0]}-K{tokens}"][0]
+            sec, best = _median(jax.jit(ctrl.features), (state,), reps)
+            print(
+                f"tokens-K{tokens} {agents:7d} agents: median {1e6 * sec:12.1f} us (kNN + "
+                f"tokens alone; min {1e6 * best:.1f} us)",
+                flush=True,
+            )
         for phi, (ctrl, params) in ctrls.items():
             step = compile_step(ctrl, params, state)
             sec, best = _median(step, (state, ()), reps)
@@ -97,8 +108,10 @@ def run(repeats: int, tokens: int, threads: int, phis: list[str]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=300)
-    ap.add_argument("--tokens", type=int, default=16)
+    ap.add_argument("--tokens", type=int, nargs="+", default=[24], help="view sizes K")
+    ap.add_argument("--radius", type=float, default=20.0, help="sensing radius")
     ap.add_argument("--threads", type=int, default=0, help="pin XLA to N threads (0: all)")
+    ap.add_argument("--agents", type=int, nargs="+", default=[30, 10_000, 100_000])
     ap.add_argument("--phi", nargs="+", default=["pv", "geo"], choices=["pv", "geo"])
     args = ap.parse_args()
     if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
@@ -108,7 +121,7 @@ def main() -> None:
             f"intra_op_parallelism_threads={args.threads}"
         ).strip()
         os.execve(sys.executable, [sys.executable, *sys.argv], env)
-    run(args.repeats, args.tokens, args.threads, args.phi)
+    run(args.repeats, args.tokens, args.radius, args.threads, args.phi, args.agents)
 
 
 if __name__ == "__main__":

@@ -347,7 +347,7 @@ def test_training_config_is_checked():
     from neuroflock.workflows.train.config import config_identity
 
     assert "tokens" not in config_identity(TrainConfig())
-    assert config_identity(TrainConfig(arch="set"))["radius"] == 10.0
+    assert config_identity(TrainConfig(arch="set"))["radius"] == 20.0
     # pv set models trained before phi_inputs existed keep their identity; geo is another.
     assert "phi_inputs" not in config_identity(TrainConfig(arch="set", phi_inputs="pv"))
     assert config_identity(TrainConfig(arch="set", phi_inputs="geo"))["phi_inputs"] == "geo"

@@ -52,9 +52,9 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         help="default dnn; set: neighbourhood tokens within --radius, at most --tokens, "
         "pooled permutation-invariantly (not the paper's; the data are re-encoded)",
     )
-    p.add_argument("--tokens", type=int, help="set: the most neighbour tokens K (default 16)")
+    p.add_argument("--tokens", type=int, help="set: the most neighbour tokens K (default 24)")
     p.add_argument(
-        "--radius", type=float, help="set: sensing radius (default 10; the 5 nearest always)"
+        "--radius", type=float, help="set: sensing radius (default 20; the 5 nearest always)"
     )
     p.add_argument(
         "--phi-inputs",

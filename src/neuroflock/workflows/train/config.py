@@ -65,9 +65,11 @@ class TrainConfig:
     counts ``1 + hazard_weight`` times. 0: every sample counts once (the paper's)."""
     hazard_radius: float = 4.0
     """Distance to a hazard [length] under which ``hazard_weight`` applies."""
-    tokens: int = 16
-    """``set``: the most neighbour tokens K an agent sees (the data are re-encoded)."""
-    radius: float = 10.0
+    tokens: int = 24
+    """``set``: the most neighbour tokens K an agent sees (the data are re-encoded).
+    24 within radius 20 since 2026-12-22: a wider view flew 4.2% -> 0.4% over CMPC
+    (docs/learning.md section 4); the set models before it used 16 within 10."""
+    radius: float = 20.0
     """``set``: sensing radius [length]; the 5 nearest are in view beyond it."""
     phi_inputs: str = "geo"
     """``set``: what phi sees of a token, ``geo`` or ``pv`` (the first set models;
