@@ -34,6 +34,25 @@ from neuroflock.workflows.dataset.reader import open_dataset
 SHIPPED = Path(__file__).resolve().parents[1] / "src" / "neuroflock" / "learning" / "shipped"
 
 
+def portable(path: Path | str) -> str:
+    """``path`` as a shipped file may record it: never this machine's absolute prefix.
+
+    A path under a ``runs`` folder is kept from ``runs/`` on (the convention of the
+    other shipped models); another absolute path is made relative to the working
+    directory when it lies below it, else reduced to its last two parts.
+    """
+    p = Path(path)
+    if not p.is_absolute():
+        return p.as_posix()
+    parts = p.parts
+    if "runs" in parts:
+        return Path(*parts[len(parts) - parts[::-1].index("runs") - 1 :]).as_posix()
+    try:
+        return p.relative_to(Path.cwd()).as_posix()
+    except ValueError:
+        return Path(*parts[-2:]).as_posix()
+
+
 def _row(rows: dict[str, Any], label: str | None, model: Path) -> tuple[str, dict[str, Any]]:
     """The evaluation row of the model: ``label`` or the one dnc-* row naming it."""
     if label:
@@ -51,7 +70,7 @@ def held_out(folder: Path, label: str | None, model: Path, cmpc: Path | None) ->
     name, row = _row(doc["rows"], label, model)
     base = json.loads(((cmpc or folder) / "evaluation.json").read_text())["rows"].get("cmpc")
     out: dict[str, Any] = {
-        "evaluation": str(folder),
+        "evaluation": portable(folder),
         "row": name,
         "scenario": row["scenario"],
         "agents": row["agents"],
@@ -122,7 +141,14 @@ def main() -> None:
     if args.note:
         prov["note"] = args.note
     prov["shipped_as"] = args.name
-    prov["source_folder"] = str(args.model)
+    prov["source_folder"] = portable(args.model)
+    if doc["data"].get("path"):
+        doc["data"]["path"] = portable(doc["data"]["path"])
+    # The command is kept as it was typed, except this machine's prefix of runs/.
+    prov["command"] = " ".join(
+        portable(w) if w.startswith("/") and "/runs/" in w else w
+        for w in prov["command"].split(" ")
+    )
     doc["provenance"] = prov
     doc["held_out"] = held_out(args.eval, args.label, args.model, args.cmpc_eval)
     doc.pop("history", None)

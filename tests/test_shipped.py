@@ -53,6 +53,10 @@ def test_shipped_model_loads_and_carries_its_provenance(name):
     assert held["seed"] == 0 and held["runs"] >= 20
     assert all(int(b["seed"]) != 0 for b in seed_blocks(doc["data"]["seeds"]))
     assert held["diameter"] > 0 and held["cmpc_diameter"] > 0
+    # What ships names no folder of the machine it was trained on.
+    recorded = [prov["source_folder"], held["evaluation"], doc["data"].get("path", "")]
+    assert not any(p.startswith("/") for p in recorded), recorded
+    assert not any(w.startswith("/") for w in prov["command"].split()), prov["command"]
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
