@@ -18,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from neuroflock import RunConfig, ScenarioConfig, simulate
-from neuroflock.controllers import make_controller
+from neuroflock.controllers import make_controller, safety
 from neuroflock.controllers.safety import (
     CBFFilter,
     _agent_filter,
@@ -321,8 +321,8 @@ def test_filtered_dnc_shares_its_knn():
         ("safety.gamma", "0", "safety.gamma must be in (0, 1]"),
         ("safety.gamma", "1.5", "safety.gamma must be in (0, 1]"),
         ("safety.predator_gamma", "-1", "safety.predator_gamma must be in (0, 1]"),
-        ("safety.neighbors", "0", "safety.neighbors must be in [1, 64]"),
-        ("safety.neighbors", "65", "safety.neighbors must be in [1, 64]"),
+        ("safety.neighbors", "-1", "safety.neighbors must be in [0, 64] (0: by dimension)"),
+        ("safety.neighbors", "65", "safety.neighbors must be in [0, 64] (0: by dimension)"),
         ("safety.iterations", "0", "safety.iterations in [1, 10000]"),
         ("safety.iterations", "100000", "safety.iterations in [1, 10000]"),
         ("safety.predator_headway", "-0.5", "safety.predator_headway must be in [0, 1e+06]"),
@@ -333,6 +333,17 @@ def test_filtered_dnc_shares_its_knn():
 def test_bad_safety_config_is_one_line_error(key, value, message):
     with pytest.raises(ConfigError, match=re.escape(message)):
         validate(override(RunConfig(), {key: value}))
+
+
+@pytest.mark.parametrize("name, slots", [("basic", 12), ("basic3d", 24), ("basic3d:6", 6)])
+def test_default_slots_follow_the_dimension(name, slots):
+    """safety.neighbors = 0 (the default) gives 12 slots in 2D and 24 in 3D; a value wins."""
+    scen, _, given = name.partition(":")
+    cfg = RunConfig(
+        scenario=ScenarioConfig(name=scen),
+        safety=SafetyConfig(filter="cbf", neighbors=int(given or 0)),
+    )
+    assert safety.make_filter(cfg, scenario_of(cfg)).neighbors == slots
 
 
 def test_filtered_run_reports_its_counts():

@@ -72,6 +72,11 @@ _TINY = 1e-12
 _ROUND = 1e-4
 """Tolerance of the exact check (float32 round-off; the margin delta absorbs it)."""
 
+SAFETY_SLOTS = {2: 12, 3: 24}
+"""Neighbour slots of ``safety.neighbors = 0`` by dimension: a formed 3D flock holds more
+than 12 agents within an agent's reach (basic3d-set: 18% of agent-steps uncertified
+with 12, none with 24; docs/safety.md)."""
+
 SAFETY_SEP = "@"
 """``NAME@FILTER`` flies a controller behind a safety filter (``reynolds@cbf``,
 ``dnc:MODEL@cbf``); ``+`` stays the ensemble's."""
@@ -953,7 +958,7 @@ def make_filter(cfg: Any, scenario: Any) -> CBFFilter:
         dpred_min=float(sc.dpred_min),
         margin=float(s.margin),
         gamma=float(s.gamma),
-        neighbors=int(s.neighbors),
+        neighbors=int(s.neighbors) or SAFETY_SLOTS[scenario.dim],
         iterations=int(s.iterations),
         obstacles=any(el.field == "obstacles" for el in scenario.elements),
         predator=bool(scenario.has_predator),

@@ -280,9 +280,11 @@ class SafetyConfig:
     gamma: float = 1.0
     """Largest fraction of a non-negative barrier given up per control step, in (0, 1]
     (1: only h >= 0 at the next step, the least invasive)."""
-    neighbors: int = 12
-    """Neighbour slots per agent, nearest first, within the sensing radius (>= 1); steps
-    where one more agent was in range count as uncertified."""
+    neighbors: int = 0
+    """Neighbour slots per agent, nearest first, within the sensing radius; steps where
+    one more agent was in range count as uncertified. 0 (default): 12 in 2D, 24 in 3D
+    (a tight 3D flock has more than 12 agents within reach: with 12, basic3d-set left
+    18% of its agent-steps uncertified, with 24 none; docs/safety.md)."""
     iterations: int = 30
     """Dual gradient iterations of the per-agent QP (>= 1); the answer is checked exactly."""
     predator_headway: float = 3.0
@@ -523,9 +525,10 @@ def _check_safety(s: SafetyConfig) -> None:
         value = getattr(s, name)
         if not 0 < value <= 1:
             raise ConfigError(f"safety.{name} must be in (0, 1], got {value!r}")
-    if not (1 <= s.neighbors <= SAFETY_MAX_SLOTS and 1 <= s.iterations <= SAFETY_MAX_ITERATIONS):
+    if not (0 <= s.neighbors <= SAFETY_MAX_SLOTS and 1 <= s.iterations <= SAFETY_MAX_ITERATIONS):
         raise ConfigError(
-            f"safety.neighbors must be in [1, {SAFETY_MAX_SLOTS}] and safety.iterations in "
+            f"safety.neighbors must be in [0, {SAFETY_MAX_SLOTS}] (0: by dimension) and "
+            f"safety.iterations in "
             f"[1, {SAFETY_MAX_ITERATIONS}], got {s.neighbors} and {s.iterations}"
         )
     if not 0 <= s.predator_headway <= SAFETY_MAX_LENGTH:
