@@ -37,6 +37,8 @@ JOBS = [
     ("collision", 5, "dnc", "collision-set"),
     ("predator", 5, "dnc", "predator-set"),
     ("basic3d", 5, "dnc", "basic3d-set"),
+    ("obstacles", 5, "dnc", "obstacles-set"),
+    ("obstacles", 10, "dnc", "obstacles-set"),
     ("basic", 5, "dnc", "basic-set-pv"),
     ("basic", 5, "dnc", "basic-dnn-robust"),
     ("basic", 5, "reynolds", ""),
