@@ -144,10 +144,9 @@ def main() -> None:
     prov["source_folder"] = portable(args.model)
     if doc["data"].get("path"):
         doc["data"]["path"] = portable(doc["data"]["path"])
-    # The command is kept as it was typed, except this machine's prefix of runs/.
+    # The command is kept as it was typed, except its absolute paths (portable's rule).
     prov["command"] = " ".join(
-        portable(w) if w.startswith("/") and "/runs/" in w else w
-        for w in prov["command"].split(" ")
+        portable(w) if w.startswith("/") else w for w in prov["command"].split(" ")
     )
     doc["provenance"] = prov
     doc["held_out"] = held_out(args.eval, args.label, args.model, args.cmpc_eval)

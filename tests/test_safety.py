@@ -335,13 +335,14 @@ def test_bad_safety_config_is_one_line_error(key, value, message):
         validate(override(RunConfig(), {key: value}))
 
 
-@pytest.mark.parametrize("name, slots", [("basic", 12), ("basic3d", 24), ("basic3d:6", 6)])
-def test_default_slots_follow_the_dimension(name, slots):
+@pytest.mark.parametrize(
+    "scen, given, slots", [("basic", 0, 12), ("basic3d", 0, 24), ("basic3d", 6, 6)]
+)
+def test_default_slots_follow_the_dimension(scen, given, slots):
     """safety.neighbors = 0 (the default) gives 12 slots in 2D and 24 in 3D; a value wins."""
-    scen, _, given = name.partition(":")
     cfg = RunConfig(
         scenario=ScenarioConfig(name=scen),
-        safety=SafetyConfig(filter="cbf", neighbors=int(given or 0)),
+        safety=SafetyConfig(filter="cbf", neighbors=given),
     )
     assert safety.make_filter(cfg, scenario_of(cfg)).neighbors == slots
 
