@@ -48,11 +48,13 @@ DENSE_MAX = 1024
 """Flocks of at most this many agents use the dense ``(n, n)`` path."""
 BLOCK = 256
 """Rows per block of the exact brute-force fallback (memory ``BLOCK * n``)."""
-CHUNK_ELEMENTS = 2**17
+CHUNK_ELEMENTS = 2**15
 """(candidate, agent) pairs per block of the first level's pass over all agents: the
-block's temporaries (distances, candidate indices) then stay near the core's 1 MB L2.
-At 100,000 agents and k = 24 (234 candidates), blocks of 2,048 agents ran 2.1x slower
-than blocks of 512; at k = 16 the two were equal (``benchmarks/set.py --tokens``)."""
+block's temporaries (distances, candidate indices, about 128 KB each) then stay in
+the core's L2 beside the selection loop's other arrays. At 10,000 agents and k = 24
+(234 candidates) on one thread, blocks of 128 agents ran 1.6x faster than blocks of
+256 and 2.4x faster than 512; at 100,000, 128 against 512: 1.8x; at k = 13 (the
+safety filter's 12 slots), 256 as fast as 64 or 128 (``benchmarks/knn_chunks.py``)."""
 FIX_FRACTION = 64
 """Agents that fail a level are redone ``max(128, n // FIX_FRACTION)`` at a time."""
 STRIP_HEIGHT = {2: 1.6, 3: 1.3}
@@ -372,11 +374,11 @@ def _redo(
 
 
 def _chunk(plan: _Plan, k: int) -> int:
-    """Agents per first-level block: a power of two, 128 .. 2048, with at most
-    :data:`CHUNK_ELEMENTS` (candidate, agent) pairs."""
+    """Agents per first-level block: the largest power of two in 64 .. 2048 with at
+    most :data:`CHUNK_ELEMENTS` (candidate, agent) pairs (64 if none is)."""
     h, w = plan.levels[0]
     candidates = (2 * h + 1) ** (plan.d - 1) * 2 * w
-    chunk = 128
+    chunk = 64
     while chunk < 2048 and 2 * chunk * candidates <= CHUNK_ELEMENTS:
         chunk *= 2
     return chunk
