@@ -287,6 +287,55 @@ def test_hazard_weighting_needs_a_hazard_and_stays_out_of_old_identities():
     assert config_identity(cfg)["hazard_weight"] == 5.0
 
 
+def test_pair_weights_read_the_nearest_neighbour_in_every_layout():
+    # Slot layouts: the nearest neighbour is slot 1 (absolute: minus slot 0, the agent);
+    # the token layout: token 0. Weights add to the hazard weight where both apply.
+    from neuroflock.learning.features import feature_names, neighbour_distance
+    from neuroflock.scenarios import get_scenario
+    from neuroflock.workflows.train.fit import _hazard_weights
+
+    scen = get_scenario("predator")
+    rng = np.random.default_rng(1)
+    for encoding, k in (("relative", 5), ("absolute", 5), ("tokens", 8)):
+        names = feature_names(scen, k, encoding)
+        x = rng.normal(size=(2, 3, 4, len(names))).astype(np.float32) + 10.0
+        first = "t0.p" if encoding == "tokens" else "s1.p"
+        ix, iy = names.index(f"{first}x"), names.index(f"{first}y")
+        ox = x[..., names.index("s0.px")] if encoding == "absolute" else 0.0
+        oy = x[..., names.index("s0.py")] if encoding == "absolute" else 0.0
+        off = np.broadcast_to(np.float32([3.0, 4.0]), (2, 3, 4, 2)).copy()  # all 5 away...
+        off[1, 2, 3] = [0.6, -0.8]  # ...but run 1, step 2, agent 3: 1 away
+        x[..., ix], x[..., iy] = ox + off[..., 0], oy + off[..., 1]
+        want = np.where(np.arange(24).reshape(2, 3, 4) == 23, 1.0, 5.0)
+        np.testing.assert_allclose(neighbour_distance(x, scen, encoding, k), want, rtol=1e-5)
+        if encoding != "relative":
+            continue
+        x[..., names.index("pred.px") : names.index("pred.px") + 2] = 0.0  # all at the predator
+        x[0, 0, 0, names.index("pred.px")] = 50.0  # but agent 0 of run 0 at step 0
+        meta = {**META, "config": {"scenario": {"name": "predator"}, "plant": {}}}
+        cfg = dataclasses.replace(SMALL, pair_weight=3.0, pair_radius=2.0)
+        w, frac = _hazard_weights(x, meta, cfg, "dnn")
+        assert w.reshape(2, 3, 4)[1, 2, 3] == 4.0 and np.sum(w != 1.0) == 1
+        assert frac == pytest.approx(1 / 24, abs=1e-6)
+        both = dataclasses.replace(cfg, hazard_weight=9.0, hazard_radius=1.0)
+        w, frac = _hazard_weights(x, meta, both, "dnn")
+        w = w.reshape(2, 3, 4)
+        assert w[1, 2, 3] == 13.0 and w[0, 0, 0] == 1.0 and w[0, 1, 0] == 10.0
+        assert frac == pytest.approx(23 / 24, abs=1e-6)
+
+
+def test_pair_weighting_is_checked_and_stays_out_of_old_identities():
+    from neuroflock.workflows.train.config import check_train_config, config_identity
+
+    with pytest.raises(ConfigError, match="pair weight must be >= 0"):
+        check_train_config(dataclasses.replace(SMALL, pair_weight=-1.0))
+    with pytest.raises(ConfigError, match="pair radius > 0"):
+        check_train_config(dataclasses.replace(SMALL, pair_weight=1.0, pair_radius=0.0))
+    assert "pair_weight" not in config_identity(SMALL)
+    assert "pair_radius" not in config_identity(SMALL)
+    assert config_identity(dataclasses.replace(SMALL, pair_weight=2.0))["pair_radius"] == 3.0
+
+
 def test_hazard_weights_count_near_samples_more():
     # Predator layout (28 features): the predator's offset from the agent is 24-25.
     from neuroflock.workflows.train.fit import _hazard_weights

@@ -108,6 +108,17 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         type=float,
         help="distance to a hazard under which --hazard-weight applies (default 4)",
     )
+    p.add_argument(
+        "--pair-weight",
+        type=float,
+        help="extra loss weight of samples whose nearest neighbour is nearer than "
+        "--pair-radius: they count 1 + W times (default 0: off)",
+    )
+    p.add_argument(
+        "--pair-radius",
+        type=float,
+        help="nearest-neighbour distance under which --pair-weight applies (default 3)",
+    )
     p.add_argument("--val-fraction", type=float, help="runs held out (0.2)")
     p.add_argument("--seed", type=int, help="split, init and shuffle seed")
     p.add_argument(
@@ -209,6 +220,8 @@ def train_config(args: argparse.Namespace) -> Any:
         "val_max",
         "hazard_weight",
         "hazard_radius",
+        "pair_weight",
+        "pair_radius",
         "tokens",
         "radius",
         "phi_inputs",

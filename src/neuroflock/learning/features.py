@@ -216,3 +216,34 @@ def hazard_distance(
         d = np.sqrt(np.sum(np.square(offset, dtype=np.float32), axis=-1))
         dist = d if dist is None else np.minimum(dist, d)
     return dist
+
+
+def neighbour_distance(
+    features: np.ndarray,
+    scenario: Scenario,
+    encoding: str = "relative",
+    neighbors: int = DEFAULT_NEIGHBORS,
+) -> np.ndarray:
+    """Every sample's distance to its nearest neighbour, read from its feature vector.
+
+    The slot layouts hold the neighbours nearest first (slot 1, ``s1.p``; minus the
+    agent's own ``s0.p`` under ``absolute`` encoding), the token layout likewise (token
+    0, always in view: ``tokens.TOKEN_FLOOR``).
+
+    Args:
+      features: ``(..., F)`` raw (not normalised) features of ``scenario``'s layout.
+    Returns:
+      ``(...)`` distances in length units (float32).
+    """
+    names = feature_names(scenario, neighbors, encoding)
+    if features.shape[-1] != len(names):
+        raise ValueError(
+            f"features have {features.shape[-1]} values; {scenario.name!r} with "
+            f"{neighbors} neighbours has {len(names)}"
+        )
+    axes = "xyz"[: scenario.dim]
+    block = "t0.p" if encoding == "tokens" else "s1.p"
+    offset = features[..., [names.index(f"{block}{a}") for a in axes]]
+    if encoding == "absolute":
+        offset = offset - features[..., [names.index(f"s0.p{a}") for a in axes]]
+    return np.sqrt(np.sum(np.square(offset, dtype=np.float32), axis=-1))

@@ -65,6 +65,12 @@ class TrainConfig:
     counts ``1 + hazard_weight`` times. 0: every sample counts once (the paper's)."""
     hazard_radius: float = 4.0
     """Distance to a hazard [length] under which ``hazard_weight`` applies."""
+    pair_weight: float = 0.0
+    """Extra loss weight of samples whose nearest neighbour is nearer than
+    ``pair_radius`` (``features.neighbour_distance``): the states a collision comes
+    from. Added to ``hazard_weight`` where both apply. 0: off."""
+    pair_radius: float = 3.0
+    """Distance to the nearest neighbour [length] under which ``pair_weight`` applies."""
     tokens: int = 24
     """``set``: the most neighbour tokens K an agent sees (the data are re-encoded).
     24 within radius 20 since 2026-12-22: a wider view flew 4.2% -> 0.4% over CMPC
@@ -136,6 +142,11 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
             f"hazard weight must be >= 0 and hazard radius > 0, got {cfg.hazard_weight} "
             f"and {cfg.hazard_radius}"
         )
+    if cfg.pair_weight < 0 or not cfg.pair_radius > 0:
+        raise ConfigError(
+            f"pair weight must be >= 0 and pair radius > 0, got {cfg.pair_weight} "
+            f"and {cfg.pair_radius}"
+        )
     for name in ("epoch_steps", "val_max"):
         if getattr(cfg, name) < 0:
             raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
@@ -148,10 +159,16 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
-LATER_FIELDS = ("hazard_weight", "hazard_radius")
-"""TrainConfig fields added after models were trained: left out of a config's identity
-while hazard weighting is off, so those models' checkpoints, DAgger rounds and
-``reproduce`` stages still resume."""
+LATER_FIELDS = {
+    "hazard_weight": ("hazard_weight", "hazard_radius"),
+    "pair_weight": (
+        "pair_weight",
+        "pair_radius",
+    ),
+}
+"""TrainConfig fields added after models were trained, by the weight that switches them
+on: left out of a config's identity while it is 0, so those models' checkpoints, DAgger
+rounds and ``reproduce`` stages still resume."""
 SET_FIELDS = ("tokens", "radius", "phi_inputs")
 """TrainConfig fields of the set arch only: left out of the DNN's and LSTM's identity."""
 
@@ -159,9 +176,10 @@ SET_FIELDS = ("tokens", "radius", "phi_inputs")
 def config_identity(cfg: TrainConfig) -> dict[str, Any]:
     """The fields of ``cfg`` that name a training run (hashed by resumable jobs)."""
     fields = dataclasses.asdict(cfg)
-    if not cfg.hazard_weight:
-        for k in LATER_FIELDS:
-            fields.pop(k)
+    for switch, names in LATER_FIELDS.items():
+        if not getattr(cfg, switch):
+            for k in names:
+                fields.pop(k)
     if cfg.arch != "set":
         for k in SET_FIELDS:
             fields.pop(k)

@@ -61,7 +61,7 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.progress import progress_bar
 from neuroflock.core.version import __version__, git_commit
 from neuroflock.learning import models
-from neuroflock.learning.features import hazard_distance
+from neuroflock.learning.features import hazard_distance, neighbour_distance
 from neuroflock.learning.modelio import (
     ModelSpec,
     Normalizer,
@@ -141,26 +141,39 @@ def _hazard_weights(
     x: np.ndarray, meta: dict[str, Any], cfg: TrainConfig, arch: str
 ) -> tuple[np.ndarray | None, float]:
     """Sample weights of raw training features ``x (R, K, n, F)`` and the fraction of
-    samples near a hazard; ``(None, 0)`` while hazard weighting is off.
+    samples weighted up; ``(None, 0)`` while hazard and pair weighting are off.
 
+    A sample nearer than ``hazard_radius`` to a hazard counts ``1 + hazard_weight``
+    times, one whose nearest neighbour is nearer than ``pair_radius`` ``1 +
+    pair_weight`` times, one that is both ``1 + hazard_weight + pair_weight`` times.
     Weights are laid out like the prepared labels less their last axis: DNN ``(R K n,)``,
-    LSTM ``(R n, K)``. ConfigError when the scenario has no hazard to weight.
+    LSTM ``(R n, K)``. ConfigError when hazard weighting is asked of a scenario with no
+    hazard.
     """
-    if not cfg.hazard_weight:
+    if not (cfg.hazard_weight or cfg.pair_weight):
         return None, 0.0
     info = data_info(meta)
     scen = ((meta.get("config") or {}).get("scenario")) or {}
     scenario = get_scenario(info["scenario"], str(scen.get("module", "")))
-    dist = hazard_distance(x, scenario, info["encoding"], info["neighbors"])
-    if dist is None:
-        raise ConfigError(
-            f"hazard weighting needs a scenario with a hazard (obstacles, predator); "
-            f"{scenario.name!r} has none"
-        )
-    near = dist < cfg.hazard_radius
-    w = (1.0 + cfg.hazard_weight * near).astype(np.float32)
+    w = np.ones(x.shape[:-1], np.float32)
+    up = np.zeros(x.shape[:-1], bool)
+    if cfg.hazard_weight:
+        dist = hazard_distance(x, scenario, info["encoding"], info["neighbors"])
+        if dist is None:
+            raise ConfigError(
+                f"hazard weighting needs a scenario with a hazard (obstacles, predator); "
+                f"{scenario.name!r} has none"
+            )
+        near = dist < cfg.hazard_radius
+        w += np.float32(cfg.hazard_weight) * near
+        up |= near
+    if cfg.pair_weight:
+        near = neighbour_distance(x, scenario, info["encoding"], info["neighbors"])
+        near = near < cfg.pair_radius
+        w += np.float32(cfg.pair_weight) * near
+        up |= near
     w = w.reshape(-1) if arch != "lstm" else w.transpose(0, 2, 1).reshape(-1, w.shape[1])
-    return w, round(float(near.mean()), 6)
+    return w, round(float(up.mean()), 6)
 
 
 def data_info(meta: dict[str, Any]) -> dict[str, Any]:
@@ -472,7 +485,8 @@ def _metrics(
     hazard_fraction: float | None,
 ) -> dict[str, Any]:
     """The fit's ``metrics`` of ``model.json``: how it stopped, its losses and costs
-    (``hazard_fraction``: of the training samples, while hazard weighting is on)."""
+    (``hazard_fraction``: of the training samples weighted up, while hazard or pair
+    weighting is on)."""
     _, k_steps, agents, _ = shape
     per_comp = evaluate(state["best"])
     history = state["history"]
