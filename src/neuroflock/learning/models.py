@@ -77,6 +77,10 @@ FUSED_ROWS = 4096
 (:meth:`SetNet._pools_fused`); at or below, over phi's stored output (training)."""
 
 _ACT = {"sigmoid": jax.nn.sigmoid, "relu": jax.nn.relu, "tanh": jnp.tanh}
+_NONNEGATIVE = ("sigmoid", "relu")
+"""Activations with no negative value: a masked max pool of theirs may read the padding
+tokens as 0 (it changes no max over one or more tokens in view, and is the pool's 0 when
+none is), so the sum and the max read one masked array."""
 
 
 def paper_spec(
@@ -213,7 +217,11 @@ class SetNet(nnx.Module):
             z = act(layer(z))
         count = jnp.sum(seen, axis=-2).astype(z.dtype)  # (..., 1)
         # where, not a product: a padding token's phi must not reach the sum even as 0 * x.
-        total = jnp.sum(jnp.where(seen, z, 0.0), axis=-2)
+        zs = jnp.where(seen, z, 0.0)
+        total = jnp.sum(zs, axis=-2)
+        if self.activation in _NONNEGATIVE:
+            # One masked array for both pools (at 30 agents a (30, K, h) array less).
+            return total / jnp.maximum(count, 1.0), jnp.max(zs, axis=-2), count
         top = jnp.max(jnp.where(seen, z, -jnp.inf), axis=-2)
         return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0), count
 
@@ -239,11 +247,14 @@ class SetNet(nnx.Module):
             z = act(_narrow_dense(layers[0], cols))
             for layer in layers[1:]:
                 z = act(layer(z))
-            zs, zm = jnp.where(seen, z, 0.0), jnp.where(seen, z, -jnp.inf)
+            zs = jnp.where(seen, z, 0.0)
+            zm = zs if self.activation in _NONNEGATIVE else jnp.where(seen, z, -jnp.inf)
             if j == first:
                 total, top, count = zs, zm, seen.astype(z.dtype)
             else:
                 total, top, count = total + zs, jnp.maximum(top, zm), count + seen
+        if self.activation in _NONNEGATIVE:
+            return total / jnp.maximum(count, 1.0), top, count
         return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0), count
 
 
