@@ -51,10 +51,11 @@ BLOCK = 256
 CHUNK_ELEMENTS = 2**15
 """(candidate, agent) pairs per block of the first level's pass over all agents: the
 block's temporaries (distances, candidate indices, about 128 KB each) then stay in
-the core's L2 beside the selection loop's other arrays. At 10,000 agents and k = 24
-(234 candidates) on one thread, blocks of 128 agents ran 1.6x faster than blocks of
-256 and 2.4x faster than 512; at 100,000, 128 against 512: 1.8x; at k = 13 (the
-safety filter's 12 slots), 256 as fast as 64 or 128 (``benchmarks/knn_chunks.py``)."""
+the core's L2 beside the selection loop's other arrays. At k = 24 (234 candidates),
+blocks of 128 agents against 512: 1.5x faster at 10,000 agents and 1.8x at 100,000
+with two other jobs on the 2 cores, 1.07-1.10x on a quiet machine; at k = 13 (the
+safety filter's 12 slots) 256 as fast as 64 or 128 (``benchmarks/knn_chunks.py``,
+docs/scaling.md)."""
 FIX_FRACTION = 64
 """Agents that fail a level are redone ``max(128, n // FIX_FRACTION)`` at a time."""
 STRIP_HEIGHT = {2: 1.6, 3: 1.3}
