@@ -115,6 +115,11 @@ def main() -> None:
         "--data", type=Path, help="the training dataset, if model.json does not name it"
     )
     ap.add_argument("--note", help="a remark kept in provenance.note (e.g. on its wall time)")
+    ap.add_argument(
+        "--member-of",
+        help="the shipped ensemble this model is a member of (provenance.member_of, e.g. "
+        "obstacles-set): the quick profile then gives it no row of its own",
+    )
     args = ap.parse_args()
 
     load_model(args.model)  # the whole check: schema, weights' checksum and shapes
@@ -141,6 +146,8 @@ def main() -> None:
     if args.note:
         prov["note"] = args.note
     prov["shipped_as"] = args.name
+    if args.member_of:
+        prov["member_of"] = args.member_of
     prov["source_folder"] = portable(args.model)
     if doc["data"].get("path"):
         doc["data"]["path"] = portable(doc["data"]["path"])

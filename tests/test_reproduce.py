@@ -247,6 +247,15 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     ]
     assert [m.name for m in shipped["collision"]][-1] == "collision-set"
     assert not any(m.name.endswith("-robust") for ms in shipped.values() for m in ms)
+    # Seeds shipped only as members of an ensemble (#27) get no rows of their own.
+    from neuroflock.learning.modelio import read_meta, shipped_models
+
+    members = {
+        n for n, f in shipped_models().items() if read_meta(f)["provenance"].get("member_of")
+    }
+    assert {"obstacles-set-s0", "predator-set-s1"} <= members
+    assert not members & {m.name for ms in shipped.values() for m in ms}
+    assert [m.name for m in shipped["obstacles"]][-1] == "obstacles-set"
     keys = list(quick.evaluations)
     n = planned_stages(quick, scenarios, keys, True, shipped, True, True, True)
     unshipped = [s for s in scenarios if s not in shipped]

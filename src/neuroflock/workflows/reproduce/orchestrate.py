@@ -445,15 +445,17 @@ def _model_name(model: Path) -> str:
 
 def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]:
     """Scenario -> the shipped model folders a ``shipped`` profile evaluates for it (DNNs,
-    LSTMs, then set models (#27, rows of their own), by name); empty for a profile that
-    trains its own."""
+    LSTMs, then set models (#27, rows of their own), by name; not the seeds shipped as an
+    ensemble's members, ``provenance.member_of``); empty for a profile that trains its
+    own."""
     if not profile.shipped:
         return {}
     found = []
     for folder in shipped_models().values():
         doc = read_meta(folder)
-        # Not a model trained under perturbations (#29: docs/robustness.md shows it).
-        if doc.get("dagger_perturb"):
+        # Not a model trained under perturbations (#29: docs/robustness.md shows it), nor
+        # a seed shipped only as an ensemble's member (#27: docs/results.md shows it).
+        if doc.get("dagger_perturb") or (doc.get("provenance") or {}).get("member_of"):
             continue
         if doc["scenario"]["name"] in scenarios and doc["architecture"]["arch"] in ARCHS:
             arch = ARCHS.index(doc["architecture"]["arch"])
