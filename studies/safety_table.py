@@ -39,6 +39,10 @@ JOBS = [
     ("basic3d", 5, "dnc", "basic3d-set"),
     ("obstacles", 5, "dnc", "obstacles-set"),
     ("obstacles", 10, "dnc", "obstacles-set"),
+    # The three-seed ensembles of the obstacle and predator set models (#27).
+    ("obstacles", 5, "dnc", "obstacles-set-s0+obstacles-set-s1+obstacles-set"),
+    ("obstacles", 10, "dnc", "obstacles-set-s0+obstacles-set-s1+obstacles-set"),
+    ("predator", 5, "dnc", "predator-set+predator-set-s1+predator-set-s2"),
     ("basic", 5, "dnc", "basic-set-pv"),
     ("basic", 5, "dnc", "basic-dnn-robust"),
     ("basic", 5, "reynolds", ""),

@@ -256,6 +256,17 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     assert {"obstacles-set-s0", "predator-set-s1"} <= members
     assert not members & {m.name for ms in shipped.values() for m in ms}
     assert [m.name for m in shipped["obstacles"]][-1] == "obstacles-set"
+    # ...but the ensemble of the seeds has one, members in order of training seed.
+    ens = [s for s in eval_specs(quick, "obstacles", shipped["obstacles"]) if "+" in s]
+    assert [[Path(m).name for m in e[4:].split("+")] for e in ens] == [
+        ["obstacles-set-s0", "obstacles-set-s1", "obstacles-set"]
+    ]
+    ens = [s for s in eval_specs(quick, "predator", shipped["predator"]) if "+" in s]
+    assert [Path(m).name for m in ens[0][4:].split("+")] == [
+        "predator-set",
+        "predator-set-s1",
+        "predator-set-s2",
+    ]
     keys = list(quick.evaluations)
     n = planned_stages(quick, scenarios, keys, True, shipped, True, True, True)
     unshipped = [s for s in scenarios if s not in shipped]

@@ -415,9 +415,10 @@ def _notes(
 
 def eval_specs(profile: Profile, key: str, models: list[Path]) -> list[str]:
     """The controllers of evaluation ``key``: the baselines, each DNC of ``models``,
-    their seed ensembles, and (in ``filtered_evaluations``) every baseline and single
-    DNC again behind the safety filter (``NAME@cbf``)."""
-    dncs = [*map(str, models), *seed_ensembles(models)]
+    their seed ensembles (trained ones, and shipped ones: :func:`shipped_ensembles`), and
+    (in ``filtered_evaluations``) every baseline and single DNC again behind the safety
+    filter (``NAME@cbf``)."""
+    dncs = [*map(str, models), *seed_ensembles(models), *shipped_ensembles(models)]
     specs = [*profile.baselines] + [f"dnc:{m}" for m in dncs]
     if key in profile.filtered_evaluations:
         singles = [*profile.baselines] + [f"dnc:{m}" for m in models]
@@ -435,6 +436,29 @@ def seed_ensembles(paths: list[Path]) -> list[str]:
         if m:
             groups.setdefault(m.group("model"), []).append(p)
     return [ENSEMBLE_SEP.join(map(str, g)) for g in groups.values() if len(g) > 1]
+
+
+def shipped_ensembles(paths: list[Path]) -> list[str]:
+    """``A+B+C`` of every shipped model among ``paths`` whose other training seeds ship as
+    its ensemble's members (``provenance.member_of`` naming it), the model and its members
+    in order of training seed: the mean is summed in that order, the order in which
+    docs/results.md measured them (#27)."""
+    shipped = shipped_models()
+    members: dict[str, list[Path]] = {}
+    for folder in shipped.values():
+        owner = (read_meta(folder).get("provenance") or {}).get("member_of")
+        if owner:
+            members.setdefault(str(owner), []).append(folder)
+
+    def seed(folder: Path) -> int:
+        return int((read_meta(folder).get("provenance") or {}).get("training_seeds", [0])[0])
+
+    out = []
+    for p in paths:
+        if shipped.get(p.name) == p and members.get(p.name):
+            group = sorted([p, *members[p.name]], key=lambda f: (seed(f), f.name))
+            out.append(ENSEMBLE_SEP.join(map(str, group)))
+    return out
 
 
 def _model_name(model: Path) -> str:
