@@ -59,7 +59,17 @@ def test_shipped_model_loads_and_carries_its_provenance(name):
     assert not any(w.startswith("/") for w in prov["command"].split()), prov["command"]
 
 
-@pytest.mark.parametrize("name", sorted(SHIPPED))
+def _is_member(name: str) -> bool:
+    return bool(json.loads((SHIPPED[name] / META_FILE).read_text())["provenance"].get("member_of"))
+
+
+# An ensemble's members (#27: the other seeds of a shipped set model) have the same
+# architecture and code path as the model they serve: their flights run with -m slow,
+# which keeps the default suite inside its 10 minutes.
+FLIGHTS = [pytest.param(n, marks=pytest.mark.slow) if _is_member(n) else n for n in sorted(SHIPPED)]
+
+
+@pytest.mark.parametrize("name", FLIGHTS)
 def test_shipped_model_flies(name):
     """4 flocks of the held-out seed, 30 time units, finite throughout: one component
     for the 2D flocking models (basic, collision), no collision for the collision and 3D
