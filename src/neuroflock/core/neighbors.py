@@ -59,9 +59,9 @@ docs/scaling.md)."""
 FIX_FRACTION = 400
 """Agents that fail a level are redone ``max(128, n // FIX_FRACTION)`` at a time.
 Smaller passes keep a pass's candidates in cache: at 100,000 agents on one thread,
-passes of 250 against 1,562 (``FIX_FRACTION`` 64, before 2026-12-24) took the whole kNN
-of 24 in 2D from 264 to 229 ms, of 16 in 3D from 484 to 384 ms, and of 16 in a
-clustered 3D flock where 75% of agents fail the first level from 3.57 to 2.88 s."""
+passes of 250 against 1,562 (``FIX_FRACTION`` 64, before 2026-12-24) took the kNN of 24
+in 2D from 236 to 203 ms, of 16 in 3D from 390 to 305 ms, and of 16 in a clustered 3D
+flock from 2.86 to 2.39 s (``benchmarks/knn_chunks.py --fix-fractions``)."""
 STRIP_HEIGHT = {2: 1.6, 3: 1.3}
 """Strip (slab) thickness over a uniform flock's mean k-th neighbour distance, by d.
 Measured on Reynolds and DNC flocks of 10,000 agents: thinner strips fail more agents
