@@ -34,6 +34,8 @@ import subprocess
 import sys
 import time
 
+from _pin import pin_threads
+
 
 def _timings(fn, args, repeats: int) -> tuple[float, float]:
     """(median, minimum) seconds of ``fn(*args)`` over ``repeats`` calls after a warm-up."""
@@ -108,13 +110,7 @@ def main() -> None:
     ap.add_argument("--dispatch", choices=["both", "async", "sync"], default="both")
     ap.add_argument("--threads", type=int, default=0, help="pin XLA to N threads (0: all)")
     args = ap.parse_args()
-    if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
-        env = dict(os.environ, NEUROFLOCK_BENCH_PINNED="1")
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
-            f"intra_op_parallelism_threads={args.threads}"
-        ).strip()
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+    pin_threads(args.threads)
     if args.dispatch == "both":
         # One process per mode: JAX fixes the mode when its CPU client starts.
         for mode in ("async", "sync"):

@@ -13,10 +13,10 @@ step of each, and their ratio.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import sys
 import time
+
+from _pin import pin_threads
 
 CASES = (
     ("obstacles", "obstacles-set", "obstacles-set-s0+obstacles-set-s1+obstacles-set"),
@@ -72,13 +72,7 @@ def main() -> None:
     ap.add_argument("--agents", type=int, default=30)
     ap.add_argument("--threads", type=int, default=1, help="pin XLA to N threads (0: all)")
     args = ap.parse_args()
-    if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
-        env = dict(os.environ, NEUROFLOCK_BENCH_PINNED="1")
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
-            f"intra_op_parallelism_threads={args.threads}"
-        ).strip()
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+    pin_threads(args.threads)
     run(args.repeats, args.agents)
 
 

@@ -17,10 +17,10 @@ checks that every variant gives the same indices. The library's own choices are 
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import sys
 import time
+
+from _pin import pin_threads
 
 
 def run(
@@ -96,13 +96,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=1, help="pin XLA to N threads (0: all)")
     args = ap.parse_args()
-    if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
-        env = dict(os.environ, NEUROFLOCK_BENCH_PINNED="1")
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
-            f"intra_op_parallelism_threads={args.threads}"
-        ).strip()
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+    pin_threads(args.threads)
     run(args.agents, args.k, args.chunks, args.fix_fractions, args.dim, args.state, args.repeats)
 
 

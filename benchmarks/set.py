@@ -23,8 +23,9 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
+
+from _pin import pin_threads
 
 
 def _median(fn, args, repeats: int) -> tuple[float, float]:
@@ -114,13 +115,7 @@ def main() -> None:
     ap.add_argument("--agents", type=int, nargs="+", default=[30, 10_000, 100_000])
     ap.add_argument("--phi", nargs="+", default=["pv", "geo"], choices=["pv", "geo"])
     args = ap.parse_args()
-    if args.threads and "NEUROFLOCK_BENCH_PINNED" not in os.environ:
-        env = dict(os.environ, NEUROFLOCK_BENCH_PINNED="1")
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
-            f"intra_op_parallelism_threads={args.threads}"
-        ).strip()
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+    pin_threads(args.threads)
     run(args.repeats, args.tokens, args.radius, args.threads, args.phi, args.agents)
 
 

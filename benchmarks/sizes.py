@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-PINNED = "NEUROFLOCK_BENCH_PINNED"
+from _pin import pin_threads
 
 
 def _timings(fn: Any, args: tuple, repeats: int) -> tuple[float, float, float]:
@@ -171,13 +171,7 @@ def main() -> None:
     ap.add_argument("--memory", type=int, nargs="*", default=[1000, 10_000, 100_000])
     ap.add_argument("--memory-child", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.threads and PINNED not in os.environ:
-        env = dict(os.environ, **{PINNED: "1"})
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false "
-            f"intra_op_parallelism_threads={args.threads}"
-        ).strip()
-        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+    pin_threads(args.threads)
     if args.memory_child:
         peak_memory(args.memory_child, args.model)
         return
