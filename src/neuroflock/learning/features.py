@@ -28,6 +28,7 @@ time. Units are the state's: positions in length, velocities in length / time.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 
 import jax
@@ -198,22 +199,13 @@ def hazard_distance(
       ``(...)`` distances in length units (float32), or None when the scenario has no
       hazard.
     """
-    names = feature_names(scenario, neighbors, encoding)
-    if features.shape[-1] != len(names):
-        raise ValueError(
-            f"features have {features.shape[-1]} values; {scenario.name!r} with "
-            f"{neighbors} neighbours has {len(names)}"
-        )
     blocks = [e.hazard for e in scenario.elements if e.hazard]
+    distance = _block_distance(features, scenario, encoding, neighbors)
     if not blocks:
         return None
-    axes = "xyz"[: scenario.dim]
     dist = None
     for block in blocks:
-        offset = features[..., [names.index(f"{block}{a}") for a in axes]]
-        if encoding == "absolute":
-            offset = offset - features[..., [names.index(f"s0.p{a}") for a in axes]]
-        d = np.sqrt(np.sum(np.square(offset, dtype=np.float32), axis=-1))
+        d = distance(block)
         dist = d if dist is None else np.minimum(dist, d)
     return dist
 
@@ -235,6 +227,17 @@ def neighbour_distance(
     Returns:
       ``(...)`` distances in length units (float32).
     """
+    distance = _block_distance(features, scenario, encoding, neighbors)
+    return distance("t0.p" if encoding == "tokens" else "s1.p")
+
+
+def _block_distance(
+    features: np.ndarray, scenario: Scenario, encoding: str, neighbors: int
+) -> Callable[[str], np.ndarray]:
+    """``distance(block) (...)``: the length of the position block ``block`` (``s0.o``,
+    ``pred.p``, ``s1.p``) of ``features (..., F)`` as an offset from the agent (under
+    ``absolute`` encoding minus its own ``s0.p``). ValueError now if ``features`` is not
+    ``scenario``'s layout."""
     names = feature_names(scenario, neighbors, encoding)
     if features.shape[-1] != len(names):
         raise ValueError(
@@ -242,8 +245,11 @@ def neighbour_distance(
             f"{neighbors} neighbours has {len(names)}"
         )
     axes = "xyz"[: scenario.dim]
-    block = "t0.p" if encoding == "tokens" else "s1.p"
-    offset = features[..., [names.index(f"{block}{a}") for a in axes]]
-    if encoding == "absolute":
-        offset = offset - features[..., [names.index(f"s0.p{a}") for a in axes]]
-    return np.sqrt(np.sum(np.square(offset, dtype=np.float32), axis=-1))
+
+    def distance(block: str) -> np.ndarray:
+        offset = features[..., [names.index(f"{block}{a}") for a in axes]]
+        if encoding == "absolute":
+            offset = offset - features[..., [names.index(f"s0.p{a}") for a in axes]]
+        return np.sqrt(np.sum(np.square(offset, dtype=np.float32), axis=-1))
+
+    return distance

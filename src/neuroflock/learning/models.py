@@ -221,9 +221,10 @@ class SetNet(nnx.Module):
         total = jnp.sum(zs, axis=-2)
         if self.activation in _NONNEGATIVE:
             # One masked array for both pools (at 30 agents a (30, K, h) array less).
-            return total / jnp.maximum(count, 1.0), jnp.max(zs, axis=-2), count
-        top = jnp.max(jnp.where(seen, z, -jnp.inf), axis=-2)
-        return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0), count
+            top = jnp.max(zs, axis=-2)
+        else:
+            top = jnp.where(count > 0, jnp.max(jnp.where(seen, z, -jnp.inf), axis=-2), 0.0)
+        return total / jnp.maximum(count, 1.0), top, count
 
     def _pools_fused(self, x: Array, first: int, k: int, layers: Any) -> tuple[Array, Array, Array]:
         """The same pools token by token: a running sum, max and count.
@@ -253,9 +254,9 @@ class SetNet(nnx.Module):
                 total, top, count = zs, zm, seen.astype(z.dtype)
             else:
                 total, top, count = total + zs, jnp.maximum(top, zm), count + seen
-        if self.activation in _NONNEGATIVE:
-            return total / jnp.maximum(count, 1.0), top, count
-        return total / jnp.maximum(count, 1.0), jnp.where(count > 0, top, 0.0), count
+        if self.activation not in _NONNEGATIVE:
+            top = jnp.where(count > 0, top, 0.0)
+        return total / jnp.maximum(count, 1.0), top, count
 
 
 def geo_inputs(z: Any, xp: Any) -> Any:

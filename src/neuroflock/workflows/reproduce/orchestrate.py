@@ -444,20 +444,15 @@ def shipped_ensembles(paths: list[Path]) -> list[str]:
     in order of training seed: the mean is summed in that order, the order in which
     docs/results.md measured them (#27)."""
     shipped = shipped_models()
-    members: dict[str, list[Path]] = {}
-    for folder in shipped.values():
-        owner = (read_meta(folder).get("provenance") or {}).get("member_of")
-        if owner:
-            members.setdefault(str(owner), []).append(folder)
-
-    def seed(folder: Path) -> int:
-        return int((read_meta(folder).get("provenance") or {}).get("training_seeds", [0])[0])
-
+    prov = {name: read_meta(f).get("provenance") or {} for name, f in shipped.items()}
     out = []
     for p in paths:
-        if shipped.get(p.name) == p and members.get(p.name):
-            group = sorted([p, *members[p.name]], key=lambda f: (seed(f), f.name))
-            out.append(ENSEMBLE_SEP.join(map(str, group)))
+        if shipped.get(p.name) != p:
+            continue
+        group = [p.name, *(n for n, pr in prov.items() if pr.get("member_of") == p.name)]
+        if len(group) > 1:
+            group.sort(key=lambda n: (int(prov[n].get("training_seeds", [0])[0]), n))
+            out.append(ENSEMBLE_SEP.join(str(shipped[n]) for n in group))
     return out
 
 

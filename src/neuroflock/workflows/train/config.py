@@ -161,10 +161,7 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
 
 LATER_FIELDS = {
     "hazard_weight": ("hazard_weight", "hazard_radius"),
-    "pair_weight": (
-        "pair_weight",
-        "pair_radius",
-    ),
+    "pair_weight": ("pair_weight", "pair_radius"),
 }
 """TrainConfig fields added after models were trained, by the weight that switches them
 on: left out of a config's identity while it is 0, so those models' checkpoints, DAgger
