@@ -220,6 +220,69 @@ def test_dagger_rounds_are_kept_and_resumed(tmp_path, monkeypatch):
     assert calls == [3] and not (tmp_path / "b/dagger/round-002").exists()
 
 
+def test_split_flocks_makes_runs_of_n_agents():
+    from neuroflock.workflows.dagger import split_flocks
+
+    # (B=2, K=3, 3 n = 12, F=2): value = 100 b + 10 k + agent, feature 1 the same + 0.5.
+    b, k, a = np.meshgrid(np.arange(2), np.arange(3), np.arange(12), indexing="ij")
+    x = np.stack([100 * b + 10 * k + a, 100 * b + 10 * k + a + 0.5], -1).astype(np.float32)
+    out = split_flocks(x, 4)
+    assert out.shape == (6, 3, 4, 2)
+    # Row 3 g + ... : flock b = row // 3, agents 4 (row % 3) .. + 3, every step kept.
+    for row in range(6):
+        fb, g = divmod(row, 3)
+        np.testing.assert_array_equal(out[row, :, :, 0], x[fb, :, 4 * g : 4 * g + 4, 0])
+    np.testing.assert_array_equal(out[..., 1], out[..., 0] + 0.5)
+
+
+def test_dagger_flies_larger_flocks_as_runs_of_n(tmp_path, monkeypatch):
+    """--dagger-agents: a round at N = 3 n flies runs n / N flocks, each joining the data
+    as N / n runs; kept rounds of another size are refused, bad sizes say why."""
+    from neuroflock.commands.learn import parse_dagger_agents
+    from neuroflock.workflows import dagger as dg
+
+    flown = []
+
+    def fake_rollout(model, cfg):
+        flown.append((cfg.first_run, cfg.runs, cfg.scenario.agents))
+        x, y = teacher_data(runs=cfg.runs, k=30, n=cfg.scenario.agents, seed=cfg.first_run)
+        return x, y, 0.0
+
+    monkeypatch.setattr(dg, "rollout_and_label", fake_rollout)
+    d = _TeacherData(agents=6, k=30)
+    cfg = dataclasses.replace(SMALL, epochs=1)
+    base = fit(d.features, d.labels, d.meta, cfg, progress=False)
+    sizes = parse_dagger_agents("6x1,18x2", 3)
+    assert sizes == (6, 18, 18)
+    m = dg.dagger(base, d, cfg, tmp_path / "a", rounds=3, runs=3, progress=False, agents=sizes)
+    # 3 runs of 6; then 1 flock of 18 (3 * 6 / 18) = 3 runs of 6 agents, twice.
+    assert flown == [(3, 3, 6), (6, 1, 18), (7, 1, 18)]
+    data = m.meta["data"]
+    assert data["seeds"]["runs"] == list(range(8))  # the flocks flown, for check_seeds
+    rows = sorted(data["train_runs"] + data["val_runs"])
+    assert rows == list(range(3 + 3 + 3 + 3))  # 3 dataset runs + 9 runs of 6 agents
+    assert [e.get("agents") for e in m.meta["dagger"]] == [None, 18, 18]
+    assert [e["new_runs"] for e in m.meta["dagger"]] == [[3, 5], [6, 6], [7, 7]]
+    # The rows of round 2 are flock 6's agents 0-5, 6-11, 12-17.
+    with np.load(tmp_path / "a/dagger/round-002/data.npz") as z:
+        want, _ = teacher_data(runs=1, k=30, n=18, seed=6)
+        np.testing.assert_array_equal(z["features"], dg.split_flocks(want, 6))
+    # The same rounds asked at another size: refused; extended at the same: reused.
+    with pytest.raises(ConfigError, match="flew 18 agents, this run asks for 6"):
+        dg.dagger(base, d, cfg, tmp_path / "a", rounds=3, runs=3, progress=False)
+    flown.clear()
+    dg.dagger(
+        base, d, cfg, tmp_path / "a", rounds=4, runs=3, progress=False, agents=(6, 18, 18, 12)
+    )
+    assert flown == [(8, 2, 12)]  # round(3 * 6 / 12) = 2 flocks of 12
+    with pytest.raises(ConfigError, match="multiple of the dataset's 6 agents, got 20"):
+        dg.dagger(base, d, cfg, None, rounds=1, runs=3, progress=False, agents=20)
+    with pytest.raises(ConfigError, match="gives 2 rounds, --dagger asks for 3"):
+        parse_dagger_agents("6x2", 3)
+    with pytest.raises(ConfigError, match="takes N or NxR"):
+        parse_dagger_agents("6x", 1)
+
+
 def test_lstm_minibatch_counts_samples_not_windows():
     """batch 500 means 500 (state, action) samples per step for both architectures."""
     x, y = teacher_data(runs=4, k=16, n=4)

@@ -23,7 +23,7 @@ from neuroflock.core.paths import check_output_dir, check_output_file
 from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import ARCHS, PHI_INPUTS, load_model, read_meta, shipped_models
 from neuroflock.scenarios import load_scenario_module
-from neuroflock.workflows.dagger import dagger
+from neuroflock.workflows.dagger import dagger, round_plan
 from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.export import check_onnx, export_onnx
 from neuroflock.workflows.train.config import TrainConfig, check_train_config
@@ -147,6 +147,14 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         "--dagger-runs", type=int, default=10, help="flocks rolled out per DAgger round (10)"
     )
     p.add_argument(
+        "--dagger-agents",
+        metavar="N|NxR,...",
+        help="flock size of the DAgger rollouts, a multiple of the data's n: N for every "
+        "round, or NxR,... for R rounds at N each, in order, summing to --dagger (e.g. "
+        "30x24,300x6); a round at N > n flies --dagger-runs * n / N flocks (at least one), "
+        "each split into runs of n agents. Default: the data's n",
+    )
+    p.add_argument(
         "--dagger-epochs",
         type=int,
         default=0,
@@ -235,19 +243,21 @@ MODEL_BYTES = 16 * 2**20
 
 
 def train_estimate(
-    ds: Any, features: Any, dagger_rounds: int, dagger_runs: int, size: int = 0
+    ds: Any, features: Any, dagger_rounds: int, dagger_runs: int, size: int = 0, extra: int = -1
 ) -> Estimate:
     """Memory and disk of ``train`` on the dataset ``ds``: its features and labels are
-    read whole (with a float32 copy of each split), every DAgger round writes its
-    ``dagger_runs`` flocks' features and labels and keeps them for the next fit.
-    ``size``: the feature size F trained on when the data are re-encoded (0: the store's)."""
+    read whole (with a float32 copy of each split), every DAgger round writes about
+    ``dagger_runs`` runs' features and labels and keeps them for the next fit (a round
+    of larger flocks about as many agent trajectories: ``--dagger-agents``).
+    ``size``: the feature size F trained on when the data are re-encoded (0: the store's);
+    ``extra``: the runs the rounds add when known (-1: ``dagger_rounds * dagger_runs``)."""
     shape = features.shape  # (R, K, n, F)
     runs, k, n, f = (int(x) for x in shape)
     f = size or f
     d = int(ds.labels.shape[-1])
     per_run = k * n * (f + d) * 4
     data = runs * per_run
-    rounds = dagger_rounds * dagger_runs * per_run
+    rounds = (dagger_rounds * dagger_runs if extra < 0 else extra) * per_run
     return Estimate(
         memory=RUNTIME_BYTES + 2 * (data + rounds),
         disk=MODEL_BYTES * (1 + dagger_rounds) + rounds,
@@ -275,6 +285,30 @@ class _PerturbOnly:
     perturb: PerturbConfig = dataclasses.field(default_factory=PerturbConfig)
 
 
+def parse_dagger_agents(text: str | None, rounds: int) -> tuple[int, ...] | int:
+    """``--dagger-agents``: ``N`` (every round) or ``NxR,...`` (R rounds at N, in order,
+    summing to ``rounds``) -> one size, or one per round (ConfigError, one line)."""
+    if text is None:
+        return 0
+    sizes: list[int] = []
+    for item in (t.strip() for t in text.split(",")):
+        size, sep, count = item.partition("x")
+        try:
+            n, r = int(size), int(count) if sep else 1
+        except ValueError:
+            n = r = 0
+        if n < 1 or r < 1:
+            raise ConfigError(f"--dagger-agents takes N or NxR,NxR,..., got {text!r}")
+        sizes += [n] * r
+    if "x" not in text and len(sizes) == 1:
+        return sizes[0]
+    if len(sizes) != rounds:
+        raise ConfigError(
+            f"--dagger-agents {text!r} gives {len(sizes)} rounds, --dagger asks for {rounds}"
+        )
+    return tuple(sizes)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     """``neuroflock train DATA --arch A --out MODEL``."""
 
@@ -286,6 +320,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.dagger < 0 or args.dagger_runs < 1 or args.dagger_epochs < 0:
         raise ConfigError("--dagger and --dagger-epochs must be >= 0, --dagger-runs >= 1")
     perturb = parse_perturb(args.dagger_perturb) if args.dagger_perturb else None
+    if args.dagger_agents is not None and not args.dagger:
+        raise ConfigError("--dagger-agents sizes the DAgger rollouts: give --dagger K too")
     if perturb is not None and not args.dagger:
         raise ConfigError("--dagger-perturb perturbs the DAgger rollouts: give --dagger K too")
     if args.dagger_perturb_every < 1:
@@ -310,7 +346,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     size = 0
     if cfg.arch == "set":  # the tokens are wider than the stored slot features
         size = feature_size(ds.scenario, cfg.tokens, "tokens")
-    est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs, size))
+    # Flock sizes checked before any work (a size that is no multiple of n, a schedule
+    # of the wrong length), and the rounds' share of memory from them.
+    agents = parse_dagger_agents(args.dagger_agents, args.dagger)
+    n = int(ds.labels.shape[2])
+    extra = sum(round_plan(agents, args.dagger, args.dagger_runs, n)[2]) if args.dagger else 0
+    est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs, size, extra))
     # Before re-encoding or fitting: a bad MODEL folder must not cost the training.
     check_output_dir(args.out, est.disk)
     # One writer per model folder: a second train on it gets a one-line error.
@@ -346,6 +387,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 fresh=args.fresh,
                 perturb=perturb,
                 perturb_every=args.dagger_perturb_every,
+                agents=agents,
             )
     if not args.quiet:
         m = model.meta["metrics"]

@@ -4,7 +4,8 @@ Round r (Ross et al., 2011, with beta = 0: the learner alone drives the flocks):
 
 1. ``runs`` new flocks (the dataset's config and seed, runs continuing after the
    dataset's last run, so their ``(seed, run)`` pairs are new) are flown by the
-   current DNC for the dataset's K control steps;
+   current DNC for the dataset's K control steps; a round may fly fewer, larger
+   flocks (``agents``), each cut into runs of the dataset's n agents;
 2. at every visited state CMPC computes its action (warm-started from its own
    previous solution along the learner's trajectory), bounded by amax: the label;
 3. the new runs join the data (20% of them, by run, join the validation runs; the
@@ -32,6 +33,7 @@ import hashlib
 import json
 import shutil
 import time
+from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -118,6 +120,7 @@ def dagger(
     fresh: bool = False,
     perturb: PerturbConfig | None = None,
     perturb_every: int = 1,
+    agents: int | Sequence[int] = 0,
 ) -> TrainedModel:
     """``rounds`` DAgger rounds from ``model`` trained on dataset ``ds``.
 
@@ -126,7 +129,8 @@ def dagger(
       ds: the dataset (``neuroflock.workflows.dataset.reader.Dataset``): config and labels.
       cfg: the :class:`~neuroflock.workflows.train.config.TrainConfig` of every retraining.
       out: model folder for the final model (None: not saved).
-      rounds, runs: number of rounds and new flocks per round.
+      rounds, runs: number of rounds and new runs of n agents per round (a round of
+        larger flocks of N agents flies ``max(1, round(runs n / N))`` of them).
       epochs: epoch budget of each retraining (0: ``cfg.epochs``).
       features: the dataset's features if re-encoded (default ``ds.features``).
       meta: the dataset metadata as given to :func:`~neuroflock.workflows.train.fit.fit`.
@@ -136,6 +140,13 @@ def dagger(
         sensed; CMPC labels the true state (issue #29, docs/robustness.md).
       perturb_every: only every k-th round (1, 1+k, ...) flies perturbed, the others
         clean, so the aggregate keeps both distributions (1: every round).
+      agents: flock size of every round's rollouts, or one size per round (0: the
+        dataset's n); each a multiple of n: a flock of m n agents joins the data as m
+        runs of n agents (agents ``0..n-1``, ``n..2n-1``, ...), the split drawn over
+        those runs. A learner trained at 30 agents sees, in a larger flock,
+        neighbourhoods cut off by its K tokens that the 30-agent data never showed it
+        (issue #27: one component at 10,000 agents). Kept rounds record their size
+        and are reused only where the schedule asks for the same.
     Returns:
       The retrained model after the last round.
     """
@@ -145,7 +156,9 @@ def dagger(
     base = ds.config
     if model.encoding != (meta or ds.meta).get("encoding", model.encoding):
         raise ValueError("model and dataset encodings differ")
-    feat_buf, label_buf, filled = _aggregate(ds, features, rounds * runs)
+    n = int(ds.labels.shape[2])
+    sizes, flocks, new_rows = round_plan(agents, rounds, runs, n)
+    feat_buf, label_buf, filled = _aggregate(ds, features, sum(new_rows))
     meta = dict(meta or ds.meta)
     seeds = dict(meta.get("seeds", {}))
     run_ids = list(seeds.get("runs", range(base.first_run, base.first_run + base.runs)))
@@ -164,10 +177,20 @@ def dagger(
     for r in range(rounds):
         flown = perturb if r % perturb_every == 0 else PerturbConfig()
         rc = dataclasses.replace(
-            base, runs=runs, first_run=next_run, controller="cmpc", perturb=flown
+            base,
+            runs=flocks[r],
+            first_run=next_run,
+            controller="cmpc",
+            perturb=flown,
+            scenario=dataclasses.replace(base.scenario, agents=sizes[r]),
         )
         rdir = Path(out) / ROUNDS_DIR / f"round-{r + 1:03d}" if out is not None else None
         resumed = r < len(kept)
+        if resumed and kept[r].get("agents", n) != sizes[r]:
+            raise ConfigError(
+                f"{str(rdir)!r} flew {kept[r].get('agents', n)} agents, this run asks for "
+                f"{sizes[r]} in round {r + 1}; use another --out or --fresh to discard it"
+            )
         t0 = time.perf_counter()
         if resumed:
             with np.load(rdir / "data.npz", allow_pickle=False) as z:
@@ -175,16 +198,18 @@ def dagger(
             on_policy = kept[r]["on_policy_mse"]
         else:
             f_new, l_new, on_policy = rollout_and_label(model, rc)
+            f_new, l_new = split_flocks(f_new, n), split_flocks(l_new, n)
+        rows = new_rows[r]
         first = filled
-        feat_buf[first : first + runs], label_buf[first : first + runs] = f_new, l_new
-        filled += runs
+        feat_buf[first : first + rows], label_buf[first : first + rows] = f_new, l_new
+        filled += rows
         feats, labels = feat_buf[:filled], label_buf[:filled]  # views, no copy
-        new = np.random.default_rng([cfg.seed, 2, r]).permutation(runs) + first
-        n_val = max(1, round(cfg.val_fraction * runs)) if runs > 1 else 0
+        new = np.random.default_rng([cfg.seed, 2, r]).permutation(rows) + first
+        n_val = max(1, round(cfg.val_fraction * rows)) if rows > 1 else 0
         val_runs += sorted(int(i) for i in new[:n_val])
         train_runs += sorted(int(i) for i in new[n_val:])
-        run_ids += list(range(next_run, next_run + runs))
-        next_run += runs
+        run_ids += list(range(next_run, next_run + flocks[r]))
+        next_run += flocks[r]
         seeds["runs"] = run_ids
         if resumed:
             model = load_model(rdir / "model")
@@ -204,7 +229,9 @@ def dagger(
             split=(np.asarray(train_runs), np.asarray(val_runs)),
         )
         m = model.meta["metrics"]
-        entry = _round_entry(r, rc.first_run, runs, on_policy, m, time.perf_counter() - t0)
+        entry = _round_entry(r, rc.first_run, flocks[r], on_policy, m, time.perf_counter() - t0)
+        if sizes[r] != n:
+            entry["agents"] = sizes[r]
         history.append(entry)
         if rdir is not None:
             _keep_round(rdir, f_new, l_new, model, {"format": ROUND_FORMAT, "tag": tag, **entry})
@@ -220,6 +247,37 @@ def dagger(
     if out is not None:
         save_model(out, model)
     return model
+
+
+def round_plan(
+    agents: int | Sequence[int], rounds: int, runs: int, n: int
+) -> tuple[list[int], list[int], list[int]]:
+    """Per round: flock size, flocks flown and runs of ``n`` agents they add.
+
+    ``agents``: one size for all rounds (0: ``n``) or one per round, each a multiple of
+    ``n`` (ConfigError, one line, otherwise). A round of ``n`` flies ``runs`` flocks, one
+    of N > n flies ``max(1, round(runs n / N))``: about as many agent trajectories.
+    """
+    sizes = [agents] * rounds if isinstance(agents, int) else [int(a) for a in agents]
+    if len(sizes) != rounds:
+        raise ConfigError(f"{len(sizes)} DAgger flock sizes given for {rounds} rounds")
+    sizes = [a or n for a in sizes]
+    for a in sizes:
+        if a < n or a % n:
+            raise ConfigError(
+                f"DAgger flocks must be a multiple of the dataset's {n} agents, got {a}"
+            )
+    flocks = [runs if a == n else max(1, round(runs * n / a)) for a in sizes]
+    return sizes, flocks, [f * a // n for f, a in zip(flocks, sizes, strict=True)]
+
+
+def split_flocks(a: np.ndarray, n: int) -> np.ndarray:
+    """``(B, K, m n, ...)`` flocks -> ``(B m, K, n, ...)`` runs of n agents each: flock
+    b's agents ``g n .. (g + 1) n - 1`` become row ``b m + g``."""
+    b, k, big = a.shape[:3]
+    g = big // n
+    a = a.reshape(b, k, g, n, *a.shape[3:])
+    return np.moveaxis(a, 2, 1).reshape(b * g, k, n, *a.shape[4:])
 
 
 def _aggregate(ds: Any, features: Any, extra: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -284,7 +342,8 @@ def _fingerprint(
     model: TrainedModel, cfg: Any, runs: int, perturb: Any = None, every: int = 1
 ) -> str:
     """Identity of a DAgger run: the base model's weights, the retraining config, runs,
-    and the rollouts' perturbations when there are any (so earlier tags still match)."""
+    and the rollouts' perturbations when there are any (so earlier tags still match).
+    Flock sizes are checked round by round instead (a longer schedule extends a run)."""
     h = hashlib.sha256()
     for name in sorted(model.tensors):
         h.update(name.encode())
