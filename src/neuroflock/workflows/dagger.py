@@ -140,13 +140,10 @@ def dagger(
         sensed; CMPC labels the true state (issue #29, docs/robustness.md).
       perturb_every: only every k-th round (1, 1+k, ...) flies perturbed, the others
         clean, so the aggregate keeps both distributions (1: every round).
-      agents: flock size of every round's rollouts, or one size per round (0: the
-        dataset's n); each a multiple of n: a flock of m n agents joins the data as m
-        runs of n agents (agents ``0..n-1``, ``n..2n-1``, ...), the split drawn over
-        those runs. A learner trained at 30 agents sees, in a larger flock,
-        neighbourhoods cut off by its K tokens that the 30-agent data never showed it
-        (issue #27: one component at 10,000 agents). Kept rounds record their size
-        and are reused only where the schedule asks for the same.
+      agents: flock size of every round's rollouts, or one per round (0: the dataset's
+        n), multiples of n (:func:`round_plan`, :func:`split_flocks`): in a larger
+        flock an agent's K tokens cut off the rest, which 30-agent data never show
+        (issue #27). Kept rounds record their size; another one is refused.
     Returns:
       The retrained model after the last round.
     """
@@ -176,38 +173,19 @@ def dagger(
     history = []
     for r in range(rounds):
         flown = perturb if r % perturb_every == 0 else PerturbConfig()
-        rc = dataclasses.replace(
-            base,
-            runs=flocks[r],
-            first_run=next_run,
-            controller="cmpc",
-            perturb=flown,
-            scenario=dataclasses.replace(base.scenario, agents=sizes[r]),
-        )
+        rc = _round_config(base, flocks[r], sizes[r], next_run, flown)
         rdir = Path(out) / ROUNDS_DIR / f"round-{r + 1:03d}" if out is not None else None
         resumed = r < len(kept)
-        if resumed and kept[r].get("agents", n) != sizes[r]:
-            raise ConfigError(
-                f"{str(rdir)!r} flew {kept[r].get('agents', n)} agents, this run asks for "
-                f"{sizes[r]} in round {r + 1}; use another --out or --fresh to discard it"
-            )
         t0 = time.perf_counter()
-        if resumed:
-            with np.load(rdir / "data.npz", allow_pickle=False) as z:
-                f_new, l_new = z["features"], z["labels"]
-            on_policy = kept[r]["on_policy_mse"]
-        else:
-            f_new, l_new, on_policy = rollout_and_label(model, rc)
-            f_new, l_new = split_flocks(f_new, n), split_flocks(l_new, n)
+        f_new, l_new, on_policy = _round_data(model, rc, rdir, kept[r] if resumed else None, n)
         rows = new_rows[r]
         first = filled
         feat_buf[first : first + rows], label_buf[first : first + rows] = f_new, l_new
         filled += rows
         feats, labels = feat_buf[:filled], label_buf[:filled]  # views, no copy
-        new = np.random.default_rng([cfg.seed, 2, r]).permutation(rows) + first
-        n_val = max(1, round(cfg.val_fraction * rows)) if rows > 1 else 0
-        val_runs += sorted(int(i) for i in new[:n_val])
-        train_runs += sorted(int(i) for i in new[n_val:])
+        new_val, new_train = _split_new(cfg, r, rows, first)
+        val_runs += new_val
+        train_runs += new_train
         run_ids += list(range(next_run, next_run + flocks[r]))
         next_run += flocks[r]
         seeds["runs"] = run_ids
@@ -230,8 +208,7 @@ def dagger(
         )
         m = model.meta["metrics"]
         entry = _round_entry(r, rc.first_run, flocks[r], on_policy, m, time.perf_counter() - t0)
-        if sizes[r] != n:
-            entry["agents"] = sizes[r]
+        entry.update({"agents": sizes[r]} if sizes[r] != n else {})
         history.append(entry)
         if rdir is not None:
             _keep_round(rdir, f_new, l_new, model, {"format": ROUND_FORMAT, "tag": tag, **entry})
@@ -247,6 +224,42 @@ def dagger(
     if out is not None:
         save_model(out, model)
     return model
+
+
+def _round_config(base: Any, flocks: int, agents: int, first_run: int, perturb: Any) -> Any:
+    """The run config of one round's rollouts: ``flocks`` new runs of ``agents`` agents
+    from run ``first_run`` on, flown under ``perturb``, labelled by CMPC."""
+    sc = dataclasses.replace(base.scenario, agents=agents)
+    return dataclasses.replace(
+        base, runs=flocks, first_run=first_run, controller="cmpc", perturb=perturb, scenario=sc
+    )
+
+
+def _split_new(cfg: Any, r: int, rows: int, first: int) -> tuple[list[int], list[int]]:
+    """Round ``r``'s new runs ``first .. first + rows - 1`` drawn into validation and
+    training runs (a ``val_fraction`` share, at least one, of more than one run)."""
+    new = np.random.default_rng([cfg.seed, 2, r]).permutation(rows) + first
+    n_val = max(1, round(cfg.val_fraction * rows)) if rows > 1 else 0
+    return sorted(int(i) for i in new[:n_val]), sorted(int(i) for i in new[n_val:])
+
+
+def _round_data(
+    model: TrainedModel, rc: Any, rdir: Path | None, kept: dict[str, Any] | None, n: int
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """A round's features and labels as runs of ``n`` agents, and the learner's on-policy
+    error: read back from ``rdir`` when the round is ``kept`` (its record), else flown
+    (config ``rc``) and labelled. A kept round of another flock size is refused."""
+    if kept is None:
+        f_new, l_new, on_policy = rollout_and_label(model, rc)
+        return split_flocks(f_new, n), split_flocks(l_new, n), on_policy
+    flown, asked = kept.get("agents", n), rc.scenario.agents
+    if flown != asked:
+        raise ConfigError(
+            f"{str(rdir)!r} flew {flown} agents, this run asks for {asked} in round "
+            f"{kept['round']}; use another --out or --fresh to discard it"
+        )
+    with np.load(rdir / "data.npz", allow_pickle=False) as z:
+        return z["features"], z["labels"], kept["on_policy_mse"]
 
 
 def round_plan(
