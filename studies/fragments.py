@@ -25,23 +25,14 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
-
-def labels(pos: np.ndarray, r: float) -> np.ndarray:
-    """Component label per agent of ``pos (n, d)``, agents joined when closer than ``r``."""
-    pairs = cKDTree(pos).query_pairs(r, output_type="ndarray")
-    n = pos.shape[0]
-    graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    return connected_components(graph, directed=False, return_labels=True)[1]
+from neuroflock.core.metrics import component_labels, components
 
 
 def fragments(pos: np.ndarray, vel: np.ndarray, r: float, top: int) -> list[tuple]:
     """``(size, radial position, relative speed)`` of the largest component, then of the
     next ``top`` fragments, largest first, for one state ``pos, vel (n, d)``."""
-    lab = labels(pos, r)
+    lab = component_labels(pos, r)
     sizes = np.bincount(lab)
     order = np.argsort(-sizes, kind="stable")
     centre = pos.mean(axis=0)
@@ -90,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{folder}: {runs} runs of {pos.shape[2]} agents, components at r = {r:g}")
     print("steps " + " ".join(f"{s:>5d}" for s in at))
     for b in range(runs):
-        counts = [int(labels(pos[b, s], r).max() + 1) for s in at]
+        counts = [components(pos[b, s], r) for s in at]
         print(f"run {b:<2d}" + " ".join(f"{c:>5d}" for c in counts))
     print("final fragments: (agents, distance from the centroid / largest, speed vs the largest)")
     for b in range(runs):

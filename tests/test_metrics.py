@@ -52,6 +52,22 @@ def test_components_hand_computed() -> None:
     assert mt.components(np.array([[0.0, 0.0], [1.5, 0.0], [3.0, 0.0]]), 2.0) == 1
 
 
+def test_component_labels_match_components() -> None:
+    pos = np.array([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0], [20.0, 0.0], [21.0, 0.0]])
+    lab = mt.component_labels(pos, 2.0)
+    # Agents 0-1 and 3-4 share a label, 2 stands alone; as many labels as components.
+    assert lab[0] == lab[1] and lab[3] == lab[4] and len({*lab.tolist()}) == 3
+    assert sorted(set(lab.tolist())) == [0, 1, 2] == list(range(mt.components(pos, 2.0)))
+    # Strictly closer than r, as components: a pair at exactly r is two components.
+    pair = np.array([[0.0, 0.0], [2.0, 0.0]])
+    assert mt.component_labels(pair, 2.0).tolist() in ([0, 1], [1, 0])
+    # Beyond the dense path's size the counts agree too (a random 1,500-agent state).
+    big = np.random.default_rng(0).uniform(0, 120, (1500, 2))
+    assert mt.component_labels(big, 3.0).max() + 1 == mt.components(big, 3.0)
+    with pytest.raises(ValueError, match="shape \\(n, d\\), n >= 1"):
+        mt.component_labels(np.zeros((0, 2)), 1.0)
+
+
 def test_final_stats_population_sd() -> None:
     mean, sd = mt.final_stats(np.array([1.0, 3.0]))
     assert (mean, sd) == (pytest.approx(2.0), pytest.approx(1.0))

@@ -596,13 +596,35 @@ def _pairs_within(tree: cKDTree, p: np.ndarray, radius: float) -> np.ndarray:
     return pairs[dist < radius]
 
 
-def _components_tree(tree: cKDTree, p: np.ndarray, r: float) -> int:
+def _graph_within(tree: cKDTree, p: np.ndarray, r: float) -> coo_matrix:
+    """The ``(n, n)`` sparse graph joining the agents of ``p`` strictly closer than ``r``."""
     n = p.shape[0]
     pairs = _pairs_within(tree, p, r)
-    graph = coo_matrix(
+    return coo_matrix(
         (np.ones(pairs.shape[0], dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n)
     )
-    return int(connected_components(graph, directed=False, return_labels=False))
+
+
+def _components_tree(tree: cKDTree, p: np.ndarray, r: float) -> int:
+    return int(connected_components(_graph_within(tree, p, r), directed=False, return_labels=False))
+
+
+def component_labels(pos: np.ndarray, r: float) -> np.ndarray:
+    """Component of each agent in the graph of :func:`components` (agents joined when
+    strictly closer than ``r``).
+
+    Args:
+        pos: ``(n, d)`` positions of one state [length], ``n >= 1``.
+        r: connection radius [length].
+
+    Returns:
+        ``(n,)`` int labels ``0 .. c - 1``, ``c`` the number of components.
+    """
+    pos = np.asarray(pos, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[0] == 0:
+        raise ValueError(f"component_labels expects pos of shape (n, d), n >= 1, got {pos.shape}")
+    graph = _graph_within(cKDTree(pos), pos, r)
+    return connected_components(graph, directed=False, return_labels=True)[1]
 
 
 def _max_pair_distance(p: np.ndarray) -> float:
