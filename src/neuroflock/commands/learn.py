@@ -243,21 +243,20 @@ MODEL_BYTES = 16 * 2**20
 
 
 def train_estimate(
-    ds: Any, features: Any, dagger_rounds: int, dagger_runs: int, size: int = 0, extra: int = -1
+    ds: Any, features: Any, dagger_rounds: int, dagger_rows: int, size: int = 0
 ) -> Estimate:
     """Memory and disk of ``train`` on the dataset ``ds``: its features and labels are
-    read whole (with a float32 copy of each split), every DAgger round writes about
-    ``dagger_runs`` runs' features and labels and keeps them for the next fit (a round
-    of larger flocks about as many agent trajectories: ``--dagger-agents``).
-    ``size``: the feature size F trained on when the data are re-encoded (0: the store's);
-    ``extra``: the runs the rounds add when known (-1: ``dagger_rounds * dagger_runs``)."""
+    read whole (with a float32 copy of each split); ``dagger_rounds`` DAgger rounds write
+    ``dagger_rows`` runs of the data's n agents in all (``round_plan``: a round of larger
+    flocks about as many agent trajectories as one of n) and keep them for the next fit.
+    ``size``: the feature size F trained on when the data are re-encoded (0: the store's)."""
     shape = features.shape  # (R, K, n, F)
     runs, k, n, f = (int(x) for x in shape)
     f = size or f
     d = int(ds.labels.shape[-1])
     per_run = k * n * (f + d) * 4
     data = runs * per_run
-    rounds = (dagger_rounds * dagger_runs if extra < 0 else extra) * per_run
+    rounds = dagger_rows * per_run
     return Estimate(
         memory=RUNTIME_BYTES + 2 * (data + rounds),
         disk=MODEL_BYTES * (1 + dagger_rounds) + rounds,
@@ -350,8 +349,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     # of the wrong length), and the rounds' share of memory from them.
     agents = parse_dagger_agents(args.dagger_agents, args.dagger)
     n = int(ds.labels.shape[2])
-    extra = sum(round_plan(agents, args.dagger, args.dagger_runs, n)[2]) if args.dagger else 0
-    est = check_budget(train_estimate(ds, features, args.dagger, args.dagger_runs, size, extra))
+    rows = sum(round_plan(agents, args.dagger, args.dagger_runs, n)[2])
+    est = check_budget(train_estimate(ds, features, args.dagger, rows, size))
     # Before re-encoding or fitting: a bad MODEL folder must not cost the training.
     check_output_dir(args.out, est.disk)
     # One writer per model folder: a second train on it gets a one-line error.
