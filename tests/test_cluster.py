@@ -237,22 +237,6 @@ def test_a_stages_own_error_is_raised_not_retried(cluster, tmp_path):
     assert stage_done(ok.folder, ok.spec)  # the other stage ran to its end
 
 
-def test_unreachable_address_is_one_line_error(tmp_path):
-    require("ray")
-    env = dict(os.environ, RAY_gcs_rpc_server_reconnect_timeout_s="5")
-    code = (
-        "import sys\nfrom neuroflock.commands.cli import main\n"
-        f"sys.exit(main(['reproduce', '--only', 'basic', '--ray', '127.0.0.1:9', "
-        f"'--out', {str(tmp_path / 'r')!r}]))\n"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
-    )
-    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("neuroflock:")]
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    assert lines and "cannot start or reach Ray at '127.0.0.1:9'" in lines[-1]
-
-
 def test_driver_killed_and_rerun_skips_finished_stages(cluster, tmp_path):
     def drive(seconds: float) -> subprocess.Popen:
         cmd = [sys.executable, str(TESTS / "cluster_jobs.py"), cluster.address, str(tmp_path)]

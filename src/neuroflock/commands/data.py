@@ -21,6 +21,7 @@ from neuroflock.learning.features import DEFAULT_NEIGHBORS
 from neuroflock.workflows.dataset.generation import generate
 from neuroflock.workflows.dataset.integrity import damage_message
 from neuroflock.workflows.dataset.reader import open_dataset
+from neuroflock.workflows.pool import check_ray_address
 
 ENCODING_CHOICES = ("relative", "absolute")  # = features.ENCODINGS, without importing JAX
 
@@ -106,6 +107,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
         encoding=args.encoding,
         neighbors=args.neighbors,
     )
+    if args.ray not in (None, "local"):
+        check_ray_address(args.ray)  # before the store exists: a typo costs seconds
     t0 = time.perf_counter()
     out = generate(
         cfg,

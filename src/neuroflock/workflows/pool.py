@@ -17,6 +17,7 @@ import io
 import logging
 import multiprocessing
 import os
+import socket
 import sys
 import threading
 import time
@@ -191,21 +192,109 @@ def import_ray() -> Any:
     return ray
 
 
-def init_ray(ray: Any, address: str, cpus: int) -> None:
+RAY_PROBE_SECONDS = 5.0
+"""How long the address check waits for a TCP connection, then for a gRPC reply."""
+RAY_INIT_SECONDS = 25.0
+"""How long ``ray.init`` may take at an address that passed the check (its own retries
+run far longer: a minute of log lines, or forever, whatever its settings)."""
+RAY_HINT = "check the address and port: `ray status` on the head node prints them (default 6379)"
+# The client preface of HTTP/2 (RFC 9113, 3.4) and an empty SETTINGS frame: a gRPC
+# server, as Ray's GCS and its client server are, answers with a SETTINGS frame (type 4).
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` of ``HOST:PORT`` or ``ray://HOST:PORT``; None for other forms."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return None
+    return host.strip("[]"), int(port)
+
+
+def check_ray_address(address: str, seconds: float = RAY_PROBE_SECONDS) -> None:
+    """NeuroflockError unless ``HOST:PORT`` (or ``ray://HOST:PORT``) is a gRPC server.
+
+    Ray's client retries an address that nothing answers for minutes (``generate``
+    once waited forever) and prints its warnings meanwhile; a listener that is not
+    Ray takes the TCP connection and never replies. Both are told apart here in at most
+    ``2 * seconds``: a refused or silent TCP connect, then no HTTP/2 SETTINGS frame in
+    reply to the client preface. Other forms (``auto``) are left to Ray.
+    """
+    hp = _host_port(address)
+    if hp is None:
+        return
+    where = f"Ray at {address!r}"
+    try:
+        conn = socket.create_connection(hp, timeout=seconds)
+    except OSError as exc:
+        why = exc.strerror or str(exc) or type(exc).__name__
+        raise NeuroflockError(f"cannot reach {where}: {why}; {RAY_HINT}") from None
+    try:
+        conn.settimeout(seconds)
+        conn.sendall(_H2_PREFACE)
+        head = conn.recv(9)
+    except OSError:
+        head = b""
+    finally:
+        conn.close()
+    if len(head) < 4 or head[3] != 4:
+        raise NeuroflockError(
+            f"cannot reach {where}: something answers there but not as a Ray head node "
+            f"(no gRPC reply within {seconds:g} s); {RAY_HINT}"
+        )
+
+
+def _init(ray: Any, kwargs: dict[str, Any], level: int) -> None:
+    with warnings.catch_warnings():
+        # Ray starts its daemons by fork + exec, which JAX warns about needlessly.
+        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+        ray.init(**kwargs, logging_level=level, log_to_driver=False)
+
+
+def _init_within(ray: Any, kwargs: dict[str, Any], seconds: float) -> None:
+    """``ray.init(**kwargs)`` in a daemon thread; TimeoutError after ``seconds``.
+
+    Ray's warnings are kept out of the terminal (the one about the SIGTERM handler,
+    which only the main thread may set, among them: a driver of a remote cluster
+    needs none, the cluster cleans up after a driver that is gone).
+    """
+    failure: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            _init(ray, kwargs, logging.ERROR)
+        except BaseException as exc:  # handed to the caller's thread
+            failure.append(exc)
+
+    thread = threading.Thread(target=target, name="neuroflock-ray-init", daemon=True)
+    thread.start()
+    thread.join(seconds)
+    if thread.is_alive():
+        raise TimeoutError(f"no connection within {seconds:g} s")
+    if failure:
+        raise failure[0]
+
+
+def init_ray(ray: Any, address: str, cpus: int, seconds: float = RAY_INIT_SECONDS) -> None:
     """``ray.init`` for ``address`` (``local``: a new one-machine instance of ``cpus``
     CPUs, never the last cluster recorded on this host); a failure is one
-    NeuroflockError line."""
-    if address == "local":
-        # Without an address ray.init joins the last cluster `ray start` (or a test)
-        # left on this host, whose token this process may not hold.
-        kwargs: dict[str, Any] = {"address": "local", "num_cpus": cpus, "include_dashboard": False}
-    else:
-        kwargs = {"address": address}
+    NeuroflockError line, within ``seconds`` plus the address check's time.
+
+    The one way every ``--ray`` command reaches Ray: a remote address is checked first
+    (:func:`check_ray_address`), so a typo costs seconds and no Ray log lines.
+    """
+    if address != "local":
+        check_ray_address(address)  # its own one-line errors
     try:
-        with warnings.catch_warnings():
-            # Ray starts its daemons by fork + exec, which JAX warns about needlessly.
-            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-            ray.init(**kwargs, logging_level=logging.WARNING, log_to_driver=False)
+        if address == "local":
+            # Without an address ray.init joins the last cluster `ray start` (or a test)
+            # left on this host, whose token this process may not hold. In the main
+            # thread: the local instance's daemons are stopped by its SIGTERM handler.
+            local = {"address": "local", "num_cpus": cpus, "include_dashboard": False}
+            _init(ray, local, logging.WARNING)
+        else:
+            _init_within(ray, {"address": address}, seconds)
     except Exception as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise NeuroflockError(f"cannot start or reach Ray at {address!r}: {first}") from None
+        hint = "" if address == "local" else f"; {RAY_HINT}"
+        raise NeuroflockError(f"cannot start or reach Ray at {address!r}: {first}{hint}") from None

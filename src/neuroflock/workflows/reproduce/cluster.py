@@ -61,22 +61,6 @@ TASK_ENV = {"XLA_FLAGS": SINGLE_THREAD_XLA, **MALLOC_ENV}
 """A stage task's environment: one XLA thread for its one CPU, the pool's glibc settings."""
 
 
-def _check_reachable(address: str, seconds: float = 10.0) -> None:
-    """NeuroflockError unless ``HOST:PORT`` (or ``ray://HOST:PORT``) takes a TCP
-    connection: Ray's own client ends the process, after a minute of log lines, when
-    its GCS cannot be reached. Other forms (``auto``) are left to Ray."""
-    host, sep, port = address.removeprefix("ray://").rpartition(":")
-    if not sep or not port.isdigit():
-        return
-    try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=seconds).close()
-    except OSError as exc:
-        raise NeuroflockError(
-            f"cannot start or reach Ray at {address!r}: {exc.strerror or exc} (is `ray start "
-            "--head` running there, and the port open?)"
-        ) from None
-
-
 def _stage_task(job: StageJob) -> tuple[bool, float]:
     """A stage in a Ray worker: (whether it ran, its seconds), output lines prefixed."""
     return _run_named(job.name, job)
@@ -136,8 +120,6 @@ class RayExecutor:
         ray = import_ray()
         self._ray = ray
         if not ray.is_initialized():
-            if self.address != "local":
-                _check_reachable(self.address)
             init_ray(ray, self.address, self.cpus or os.cpu_count() or 1)
             self._started = True
         try:
