@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from neuroflock.controllers import controller_names, make_controller
+from neuroflock.controllers.guarantee import guarantee_entries, warn_without_guarantee
 from neuroflock.controllers.perturb import unwrap
 from neuroflock.controllers.safety import SafetyFiltered, safety_summary
 from neuroflock.core.config import RunConfig, dumps_toml, to_dict, validate
@@ -51,7 +52,8 @@ class Result:
         """``metrics.json`` content: run identification plus the metric summary.
 
         ``control_steps`` is the run's requested number; a stopped run adds
-        ``nonfinite`` (its metrics cover control steps ``0..step-1``).
+        ``nonfinite`` (its metrics cover control steps ``0..step-1``); a filtered run
+        adds ``guarantee`` (``proved`` or ``none``) and ``guarantee_why``.
         """
         c = self.config
         head = {
@@ -63,6 +65,7 @@ class Result:
             "control_steps": c.control_steps,
             "seed": c.seed,
             "version": __version__,
+            **guarantee_entries(c),
         }
         if self.nonfinite is not None:
             head["nonfinite"] = self.nonfinite
@@ -144,6 +147,7 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
         step (nothing finite to return).
     """
     check_config(cfg)
+    warn_without_guarantee(cfg)  # a filter outside its proof says so before it runs
     scen = scenario_of(cfg)
     controller, params = make_controller(cfg, scen)
     plant = make_plant(cfg.plant, scen.dim)

@@ -196,6 +196,10 @@ TABLE_COLUMNS = {
 }
 
 
+NO_GUARANTEE_MARK = " \u2020"
+"""Marks a table row whose safety filter runs outside its assumptions (``guarantee = none``)."""
+
+
 def _fmt(key: str, value: Any) -> str:
     if value is None:
         return "-"
@@ -215,10 +219,15 @@ def markdown_table(rows: dict[str, dict[str, Any]], table: str) -> str:
     head = "| Model | " + " | ".join(title for _, title in cols) + " |"
     sep = "|---|" + "---|" * len(cols)
     body = [
-        f"| {label} | " + " | ".join(_fmt(k, m.get(k)) for k, _ in cols) + " |"
+        f"| {label}{NO_GUARANTEE_MARK if m.get('guarantee') == 'none' else ''} | "
+        + " | ".join(_fmt(k, m.get(k)) for k, _ in cols)
+        + " |"
         for label, m in rows.items()
     ]
-    return "\n".join([head, sep, *body]) + "\n"
+    notes = {m.get("guarantee_why") for m in rows.values() if m.get("guarantee") == "none"}
+    mark = NO_GUARANTEE_MARK.strip()
+    foot = [f"\n{mark} no guarantee from the safety filter: {w}" for w in notes]
+    return "\n".join([head, sep, *body]) + "\n" + "".join(f"{f}\n" for f in sorted(foot))
 
 
 def csv_text(rows: dict[str, dict[str, Any]]) -> str:

@@ -100,3 +100,16 @@ def img(path: Path, alt: str) -> str:
     mime = {"png": "image/png", "gif": "image/gif", "svg": "image/svg+xml"}[path.suffix[1:]]
     data = base64.b64encode(path.read_bytes()).decode()
     return f'<img alt="{esc(alt)}" src="data:{mime};base64,{data}">'
+
+
+NO_GUARANTEE_TITLE = "safety filter outside its assumptions: collision counts measured, not proved"
+"""Tooltip of the mark on a row whose ``metrics.json`` says ``guarantee = none``."""
+
+
+def row_name(label: str, row: Mapping[str, Any] | None) -> str:
+    """A row's label as HTML, marked with a dagger when its filter has no guarantee
+    (a quadrotor or a wind outside the proof: ``guarantee_why`` in the tooltip)."""
+    if not row or row.get("guarantee") != "none":
+        return esc(label)
+    why = str(row.get("guarantee_why") or NO_GUARANTEE_TITLE)
+    return f"{esc(label)} <span class='no-guarantee' title='{esc(why)}'>&dagger;</span>"

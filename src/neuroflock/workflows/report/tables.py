@@ -20,6 +20,7 @@ from neuroflock.workflows.report.cells import (
     num,
     pct,
     percent,
+    row_name,
     with_bounds,
 )
 from neuroflock.workflows.report.claims import REFERENCES, paper_name
@@ -64,7 +65,7 @@ def flocking_table(key: str, ev: dict[str, Any], title: str) -> str:
                 v = relative_difference(ev, label, ref_label, "final_vc")
                 cells = f"<td>{with_bounds(d, pct)}</td><td>{with_bounds(v, pct)}</td>"
         body.append(
-            f"<tr><td>{esc(label)}</td><td>{num(r.get('runs'))}</td>"
+            f"<tr><td>{row_name(label, r)}</td><td>{num(r.get('runs'))}</td>"
             f"<td>{num(r['final_diameter_mean'])}</td>"
             f"<td>{num(r.get('final_diameter_sd'))}</td>"
             f"<td>{bounds(mean_interval(r, 'final_diameter'))}</td>"
@@ -163,8 +164,12 @@ def safety_table(
             ptxt = (
                 "<td>" + (" / ".join(f"{p[c][1]:.2f}%" for c in ("ic", "oc", "pc")) if p else "-")
             ) + "</td>"
+        row = next((ev["rows"][label] for _, ev, _ in groups if label in ev["rows"]), None)
         body.append(
-            f"<tr><td>{esc(label)}</td>" + "".join(f"<td>{c}</td>" for c in cells) + ptxt + "</tr>"
+            f"<tr><td>{row_name(label, row)}</td>"
+            + "".join(f"<td>{c}</td>" for c in cells)
+            + ptxt
+            + "</tr>"
         )
     table = (
         f"<table><tr><th rowspan='2'>Model</th>{top}{paper_head}</tr><tr>{sub}</tr>"
