@@ -22,6 +22,7 @@ from neuroflock.commands.common import (
     run_budget,
     scenario_help,
 )
+from neuroflock.commands.flags import check_flags
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import load_trajectory
 from neuroflock.core.locks import folder_lock
@@ -127,14 +128,23 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def subparser(parser: argparse.ArgumentParser, command: str) -> argparse.ArgumentParser:
+    """The parser of subcommand ``command`` of :func:`make_parser`'s ``parser``."""
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return subs.choices[command]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``neuroflock`` console script; returns the exit status."""
     parser = make_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help/--version (0) or a usage error (2)
         return int(exc.code or 0)
     try:
+        # Flags that cannot act together are refused before any work (commands/flags.py).
+        check_flags(args.command, subparser(parser, args.command), argv)
         enable_compilation_cache()
         return int(args.func(args))
     except NeuroflockError as exc:
