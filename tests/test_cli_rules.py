@@ -1,6 +1,6 @@
 """Issue #47's three hostile inputs: a cluster address that does not answer (or is not
 Ray), the safety filter on a plant outside its proof, and flags that cannot act
-together (commands/flags.py: one rule, walked pairwise here)."""
+together (commands/modes.py: one rule, walked pairwise here)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import pytest
 
 from conftest import require
 from neuroflock.commands.cli import main, make_parser, subparser
-from neuroflock.commands.flags import DEFAULT, MODES, RUN_FLAGS, check_flags
+from neuroflock.commands.modes import DEFAULT, MODES, RUN_FLAGS, check_flags
 from neuroflock.controllers.guarantee import filter_guarantee
 from neuroflock.core.config import PerturbConfig, PlantConfig, RunConfig, SafetyConfig
 from neuroflock.core.errors import ConfigError
@@ -185,7 +185,7 @@ ONE_MODE = {
     "models": "one listing",
 }
 """Subcommands without modes, each with why: a new subcommand must be classified here or
-in commands.flags.MODES."""
+in commands.modes.MODES."""
 
 
 def _options(command: str) -> set[str]:

@@ -22,7 +22,7 @@ from neuroflock.commands.common import (
     run_budget,
     scenario_help,
 )
-from neuroflock.commands.flags import check_flags
+from neuroflock.commands.modes import check_flags
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.io import load_trajectory
 from neuroflock.core.locks import folder_lock
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse: --help/--version (0) or a usage error (2)
         return int(exc.code or 0)
     try:
-        # Flags that cannot act together are refused before any work (commands/flags.py).
+        # Flags that cannot act together are refused before any work (commands/modes.py).
         check_flags(args.command, subparser(parser, args.command), argv)
         enable_compilation_cache()
         return int(args.func(args))
