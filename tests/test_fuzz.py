@@ -389,7 +389,7 @@ FOUND = [
     # a long-run warning) and plants/quadrotor.py (basic3d, quadrotor; no warning).
     pytest.param("cmpc", ["cmpc.iterations=2147483648"], id="cmpc-iterations-2-31"),
     pytest.param("reynolds", ["plant.quad.substeps=2147483648"], id="quad-substeps-2-31"),
-    # ZeroDivisionError in costs/planar.py: 1 / r**2 with r**2 == 0.0.
+    # ZeroDivisionError in costs/gradients.py: 1 / r**2 with r**2 == 0.0.
     pytest.param("cmpc", ["cmpc.r=1e-200"], id="cmpc-r-tiny"),
     pytest.param("dmpc", ["dmpc.r=1e-200"], id="dmpc-r-tiny"),
 ]

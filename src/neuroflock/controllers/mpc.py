@@ -65,6 +65,9 @@ from neuroflock.controllers.solver import SolverSettings, autodiff, solve
 from neuroflock.core.config import MPCConfig, RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.neighbors import gather, knn
+from neuroflock.core.planar import Vec, planes
+from neuroflock.core.planar import add as _add
+from neuroflock.core.planar import dot as _dot
 from neuroflock.core.state import Array, FlockState
 from neuroflock.costs import terms
 from neuroflock.costs.base import (
@@ -81,10 +84,8 @@ from neuroflock.costs.base import (
     flock_cost,
     resolve_terms,
 )
+from neuroflock.costs.gradients import slot_sum
 from neuroflock.costs.pairs import drift_bound, pair_list
-from neuroflock.costs.planar import Vec, planes, slot_sum
-from neuroflock.costs.planar import add as _add
-from neuroflock.costs.planar import dot as _dot
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.scenarios import Scenario
 

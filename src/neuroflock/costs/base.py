@@ -57,9 +57,9 @@ import jax.numpy as jnp
 
 from neuroflock.core.config import PENALTY_FORMS, MPCConfig, RunConfig, ScenarioConfig
 from neuroflock.core.errors import ConfigError
+from neuroflock.core.planar import Vec, add, planes
 from neuroflock.core.state import Array
 from neuroflock.costs import terms
-from neuroflock.costs.planar import Vec, add, planes
 
 __all__ = [
     "OMEGA_CMPC",

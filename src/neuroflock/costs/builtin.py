@@ -26,7 +26,7 @@ Eq. 8 has none: ``r = inf``). The paper's objectives are sums of these (Eq. 10):
 
 Each term has its reference value (``jax.numpy`` on natural ``(n, d)`` arrays, the
 oracle) and its hand-derived value and gradient in the planar layout (the fast path of
-the MPC controllers, :mod:`neuroflock.costs.planar`). ``hand=False`` builds the same
+the MPC controllers, :mod:`neuroflock.costs.gradients`). ``hand=False`` builds the same
 term without its hand gradient: the controllers then differentiate its reference value
 (tests compare the two).
 """
@@ -37,9 +37,9 @@ from dataclasses import dataclass
 
 import jax.numpy as jnp
 
-from neuroflock.core import geometry
+from neuroflock.core import geometry, planar
 from neuroflock.core.state import Array
-from neuroflock.costs import planar, terms
+from neuroflock.costs import gradients, terms
 from neuroflock.costs.base import CostTerm, CostWeights, Part, Planar, World, register_term
 
 __all__ = ["Cohesion", "Collision", "Obstacle", "Predator", "Separation", "Target"]
@@ -119,7 +119,7 @@ class Separation(CostTerm):
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
-        sep, pw = planar.separation(flock.d2, w.omega, w.r, w.smooth_cutoff, flock.mask)
+        sep, pw = gradients.separation(flock.d2, w.omega, w.r, w.smooth_cutoff, flock.mask)
         # Full (n, n) pair matrices or symmetric neighbour lists: each unordered pair
         # appears twice (halve the value).
         return Part(0.5 * jnp.sum(sep, axis=(0, 2, 3)), None, pw)
@@ -131,7 +131,7 @@ class Separation(CostTerm):
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
-        sep, wp = planar.separation(flock.d2, w.omega, w.r, w.smooth_cutoff, flock.mask)
+        sep, wp = gradients.separation(flock.d2, w.omega, w.r, w.smooth_cutoff, flock.mask)
         return Part(jnp.sum(sep, axis=-1), None, wp)
 
 
@@ -154,7 +154,7 @@ class Collision(CostTerm):
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
-        viol, wv = planar.violation(flock.d2, w.dmin, flock.mask)
+        viol, wv = gradients.violation(flock.d2, w.dmin, flock.mask)
         # Each unordered pair appears twice in the full matrix (or symmetric lists).
         return Part(0.5 * jnp.sum(viol * viol, axis=(-2, -1)), None, wv)
 
@@ -164,7 +164,7 @@ class Collision(CostTerm):
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
-        viol, wv = planar.violation(flock.d2, w.dmin, flock.mask)
+        viol, wv = gradients.violation(flock.d2, w.dmin, flock.mask)
         return Part(jnp.sum(viol * viol, axis=-1), None, wv)
 
 
@@ -187,7 +187,7 @@ class Obstacle(CostTerm):
     def _planar(self, flock: Planar, w: CostWeights, sum_agents: bool) -> Part | None:
         if not self.hand:
             return None
-        so, dso = planar.obstacle_terms(flock.P, flock.obstacles, w.dmin)
+        so, dso = gradients.obstacle_terms(flock.P, flock.obstacles, w.dmin)
         return Part(jnp.sum(so, axis=-1) if sum_agents else so, dso)
 
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
@@ -225,7 +225,7 @@ class Predator(CostTerm):
         if not self.hand:
             return None
         Q, q_back = flock.predator()
-        sp, dsp, dsq = planar.predator_terms(flock.P, Q, w.dpred_min)
+        sp, dsp, dsq = gradients.predator_terms(flock.P, Q, w.dpred_min)
         back = None
         if q_back is not None:
             back = lambda k: q_back(tuple(k * d for d in dsq))  # noqa: E731
@@ -237,7 +237,7 @@ class Predator(CostTerm):
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
         if not self.hand:
             return None
-        sp, dsp, _ = planar.predator_terms(flock.P, flock.predator()[0], w.dpred_min)
+        sp, dsp, _ = gradients.predator_terms(flock.P, flock.predator()[0], w.dpred_min)
         return Part(sp, dsp)
 
 

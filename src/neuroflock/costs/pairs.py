@@ -40,9 +40,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from neuroflock.core import planar
+from neuroflock.core.planar import Vec
 from neuroflock.core.state import Array
-from neuroflock.costs import planar
-from neuroflock.costs.planar import Vec
 
 __all__ = ["SLACK", "PairList", "drift_bound", "pair_list", "segment_d2"]
 

@@ -1,10 +1,11 @@
 """Helpers of the hand-derived cost gradients in the planar layout.
 
 The MPC controllers store every vector quantity as one array per spatial component
-(:data:`Vec`, e.g. ``x`` and ``y`` arrays of shape ``(T, B, n)``), so that pairwise
-quantities are dense ``(T, B, n, n)`` arrays vectorised along agents. These helpers
-give the built-in cost terms (:mod:`neuroflock.costs.builtin`) their values together
-with the gradients; ``jax.grad`` of the terms' reference values is their test oracle.
+(:data:`neuroflock.core.planar.Vec`, e.g. ``x`` and ``y`` arrays of shape ``(T, B,
+n)``), so that pairwise quantities are dense ``(T, B, n, n)`` arrays vectorised along
+agents. These helpers give the built-in cost terms (:mod:`neuroflock.costs.builtin`)
+their values together with the gradients; ``jax.grad`` of the terms' reference values
+is their test oracle.
 """
 
 from __future__ import annotations
@@ -13,29 +14,9 @@ import jax
 import jax.numpy as jnp
 
 from neuroflock.core import geometry
+from neuroflock.core.planar import Vec, dot
 from neuroflock.core.state import Array
 from neuroflock.costs import terms
-
-Vec = tuple[Array, ...]
-"""One array per spatial component (the planar layout), all of the same shape."""
-
-
-def planes(a: Array) -> Vec:
-    """``(..., d)`` -> one ``(...)`` array per component."""
-    return tuple(a[..., k] for k in range(a.shape[-1]))
-
-
-def dot(a: Vec, b: Vec) -> Array:
-    """Componentwise dot product of two planar vectors."""
-    out = a[0] * b[0]
-    for ak, bk in zip(a[1:], b[1:], strict=True):
-        out = out + ak * bk
-    return out
-
-
-def add(a: Vec, b: Vec) -> Vec:
-    """Sum of two planar vectors."""
-    return tuple(ak + bk for ak, bk in zip(a, b, strict=True))
 
 
 def slot_sum(x: Array) -> Array:
