@@ -1,5 +1,6 @@
-"""Accuracy of the filter's dual QP (``controllers.safety._dual_qp``) against the exact
-2D solution (:func:`neuroflock.controllers.safety.exact_qp_2d`), by iteration count.
+"""Accuracy of the filter's dual QP (``dual_qp`` of the tests' reference filter,
+``tests/safety_reference.py``) against the exact 2D solution (its ``exact_qp_2d``), by
+iteration count.
 
 Usage: python benchmarks/safety_qp.py [--problems 200]
 
@@ -12,13 +13,16 @@ Prints the median, 90th percentile and maximum distance to the exact optimum and
 from __future__ import annotations
 
 import argparse
+import sys
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.controllers.safety import _dual_qp, exact_qp_2d
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from safety_reference import dual_qp, exact_qp_2d  # the tests' oracle
 
 
 def main() -> None:
@@ -26,7 +30,7 @@ def main() -> None:
     ap.add_argument("--problems", type=int, default=200)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    qp = jax.jit(partial(_dual_qp, amax=1.5), static_argnames="iterations")
+    qp = jax.jit(partial(dual_qp, amax=1.5), static_argnames="iterations")
     counts = (10, 30, 100, 300, 1000)
     errs: dict[int, list[tuple[float, float]]] = {it: [] for it in counts}
     for _ in range(args.problems):

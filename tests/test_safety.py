@@ -1,4 +1,4 @@
-"""The safety filter (controllers/safety.py, docs/safety.md): its braking law, its
+"""The safety filter (controllers/safety/, docs/safety.md): its braking law, its
 barrier's invariance under braking, its QP against an exact solver, its config
 checks, its counts in the metrics, and the property test: from random filter-safe
 states, random, adversarial and junk nominal accelerations never bring a pair
@@ -22,16 +22,11 @@ from neuroflock.controllers import make_controller, safety
 from neuroflock.controllers.safety import (
     COUNT_KEYS,
     CBFFilter,
-    _agent_filter,
-    _dual_qp,
-    _screen,
-    _vsolve,
-    barrier_values,
     braking_acc,
     braking_distance,
-    exact_qp_2d,
     filter_accelerations,
 )
+from neuroflock.controllers.safety.fused import check_nominals, solve_agents
 from neuroflock.core.config import SafetyConfig, override, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.geometry import signed_distance
@@ -40,6 +35,7 @@ from neuroflock.core.state import FlockState, bound_norm
 from neuroflock.plants.point_mass import PointMass, point_mass_substeps
 from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.simulation import Dynamics, world_step
+from safety_reference import agent_filter, barrier_values, dual_qp, exact_qp_2d
 
 N_AGENTS = 6
 STEPS = 300
@@ -145,7 +141,7 @@ def test_braking_never_decreases_any_barrier(brake_and_barrier):
 
 def test_dual_qp_close_to_an_exact_solver():
     rng = np.random.default_rng(0)
-    qp = jax.jit(partial(_dual_qp, amax=1.5), static_argnames="iterations")
+    qp = jax.jit(partial(dual_qp, amax=1.5), static_argnames="iterations")
     errs = {30: [], 300: []}
     for _ in range(60):
         m = int(rng.integers(1, 8))
@@ -174,15 +170,15 @@ def test_a_safe_nominal_passes_unchanged():
 
 @pytest.fixture(scope="module")
 def checks():
-    """Per world: the fused check of every nominal (``_screen``) and the per-agent
-    reference (``_agent_filter(..., check_only=True)``), jitted, on 8 kNN slots."""
+    """Per world: the fused check of every nominal (``check_nominals``) and the per-agent
+    reference (``agent_filter(..., check_only=True)``), jitted, on 8 kNN slots."""
     k = 8
 
     def reference(f, state, acc):
         idx = knn(state.pos, k)
         npos, nvel = gather(state.pos, idx), gather(state.vel, idx)
         nmask = jnp.sqrt(jnp.sum((state.pos[:, :, None] - npos) ** 2, -1)) <= f.sensing_radius
-        one = partial(_agent_filter, f, check_only=True)
+        one = partial(agent_filter, f, check_only=True)
         per = jax.vmap(jax.vmap(one, in_axes=(0,) * 6 + (None,) * 3))
         return per(
             state.pos,
@@ -197,7 +193,7 @@ def checks():
         )[1]
 
     def fused(f, state, acc):
-        return _screen(f, state, bound_norm(acc, f.amax), knn(state.pos, k), k)[0]
+        return check_nominals(f, state, bound_norm(acc, f.amax), knn(state.pos, k), k)[0]
 
     out = {}
     for name, (dim, n_obs, predator) in WORLDS.items():
@@ -260,12 +256,12 @@ def test_fused_solve_is_safe_and_agrees_with_the_per_agent_solve(world):
         npos, nvel = gather(state.pos, idx), gather(state.vel, idx)
         nmask = jnp.sqrt(jnp.sum((state.pos[:, :, None] - npos) ** 2, -1)) <= f.sensing_radius
         args = (state.obstacles, state.pred_pos, state.pred_vel)
-        per = jax.vmap(jax.vmap(partial(_agent_filter, f), in_axes=(0,) * 6 + (None,) * 3))
+        per = jax.vmap(jax.vmap(partial(agent_filter, f), in_axes=(0,) * 6 + (None,) * 3))
         want, _ = per(state.pos, state.vel, acc, npos, nvel, nmask, *args)
         rows = jnp.broadcast_to(jnp.arange(state.agents), state.pos.shape[:2])
-        got, _ = _vsolve(f, state, rows, idx, acc)
+        got, _ = solve_agents(f, state, rows, idx, acc)
         check = jax.vmap(
-            jax.vmap(partial(_agent_filter, f, check_only=True), in_axes=(0,) * 6 + (None,) * 3)
+            jax.vmap(partial(agent_filter, f, check_only=True), in_axes=(0,) * 6 + (None,) * 3)
         )
         return want, got, check(state.pos, state.vel, got, npos, nvel, nmask, *args)[1]
 
