@@ -5,7 +5,7 @@ Usage: python benchmarks/dnc.py [--repeats 200] [--arch dnn lstm] [--dispatch bo
 
 Cases: 30 agents in one flock; 30 agents per flock in a batch of 100 flocks (reported
 per flock and per batch); 10,000 agents in one flock (neighbours by the strip search of
-``neuroflock.core.neighbors``; ``benchmarks/sizes.py`` goes to 100,000). The paper's
+``neuroflock.spatial.neighbors``; ``benchmarks/sizes.py`` goes to 100,000). The paper's
 architectures with freshly initialised weights (speed does not depend on the values).
 Each figure is the median (and the minimum, which shows the speed when no other
 process preempts ours on a shared machine) wall time of one call (compile excluded by

@@ -1,4 +1,4 @@
-"""Block sizes of the strip kNN (``neuroflock.core.neighbors``): the first level's
+"""Block sizes of the strip kNN (``neuroflock.spatial.neighbors``): the first level's
 blocks and the passes that redo the agents it could not vouch for.
 
 Usage: python benchmarks/knn_chunks.py [--agents 10000] [--k 24 13] [--chunks 64 128 256 512]
@@ -49,7 +49,7 @@ def run(
     import numpy as np
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
-    from neuroflock.core import neighbors as nb
+    from neuroflock.spatial import neighbors as nb
 
     rng = np.random.default_rng(0)
     side = 30.0 * (agents / 30) ** (1 / dim)

@@ -3,7 +3,7 @@
 Usage: python benchmarks/reynolds.py [--steps 100] [--repeats 5]
 
 Cases: 30 agents x 100 flocks, and 10,000 agents x 1 flock. Neighbours at 10,000
-agents are found by the strip search of ``neuroflock.core.neighbors`` (O(n log n) time,
+agents are found by the strip search of ``neuroflock.spatial.neighbors`` (O(n log n) time,
 O(n) memory; ``benchmarks/sizes.py`` times it up to 100,000 agents). Compile time is excluded
 (one warm-up call). XLA uses all cores of this machine (2) unless XLA_FLAGS pins it.
 """

@@ -5,7 +5,7 @@ Usage: python benchmarks/set.py [--repeats 300] [--tokens 24 16] [--radius 20] [
 
 Cases: 30 agents in one flock (microseconds per control step), 10,000 and 100,000
 agents in one flock (control steps per second; neighbours by the strip search of
-``neuroflock.core.neighbors`` beyond 1,024 agents). A freshly initialised basic set
+``neuroflock.spatial.neighbors`` beyond 1,024 agents). A freshly initialised basic set
 model (speed does not depend on the weights). Large flocks are uniform in a square of
 side ``30 sqrt(n / 30)`` (SPEC's initial density; the sampler's agent-by-agent redraws
 take minutes at 100,000). Each figure is the median (and minimum) wall time of one

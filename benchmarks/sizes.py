@@ -6,13 +6,13 @@ Usage: python benchmarks/sizes.py [--sizes 1000 10000 100000] [--repeats 7] [--t
 For each size n (one flock of the ``basic`` scenario, seeded initial state, the
 initial box growing with sqrt(n)) it prints the median (and minimum) wall time of
 
-- ``knn``: the 5 nearest neighbours of every agent (``neuroflock.core.neighbors.knn``),
+- ``knn``: the 5 nearest neighbours of every agent (``neuroflock.spatial.neighbors.knn``),
 - ``reynolds``: Reynolds' control step (kNN + rules),
 - ``dnc``: the DNC's control step (kNN, features, the network): the model at
   ``--model`` (a folder or a shipped name; default the shipped basic DNN) when it
   exists, else an untrained network of the paper's shape (5 x 64,
   sigmoid; speed does not depend on the weights),
-- ``metrics``: :func:`neuroflock.core.metrics.compute_metrics` of a 2-state
+- ``metrics``: :func:`neuroflock.spatial.metrics.compute_metrics` of a 2-state
   trajectory, per state (NumPy/SciPy, after the run, not in the control loop),
 
 each over ``--repeats`` calls after one warm-up call (compile excluded, results
@@ -101,8 +101,8 @@ def run(sizes: list[int], repeats: int, model: str, threads: int) -> None:
     import jax
     import numpy as np
 
-    from neuroflock.core.metrics import compute_metrics
-    from neuroflock.core.neighbors import knn
+    from neuroflock.spatial.metrics import compute_metrics
+    from neuroflock.spatial.neighbors import knn
 
     pinned = f"XLA pinned to {threads} thread(s)" if threads else "XLA on all cores"
     from neuroflock.learning.modelio import resolve_model

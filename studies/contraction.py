@@ -41,8 +41,8 @@ import jax.numpy as jnp
 from neuroflock import simulate
 from neuroflock.controllers import base as controllers
 from neuroflock.core.config import load_config, override
-from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
+from neuroflock.spatial.neighbors import gather, knn
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
-from neuroflock.core.metrics import component_labels, components
+from neuroflock.spatial.metrics import component_labels, components
 
 _CELL = {2: math.sqrt(3.0) / 2.0, 3: 1.0 / math.sqrt(2.0)}
 """Area (volume) per agent of a hexagonal (face-centred cubic) packing of unit spacing."""

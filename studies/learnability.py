@@ -54,7 +54,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from neuroflock.core.config import RunConfig, override, validate
-    from neuroflock.core.metrics import diameter, velocity_convergence
+    from neuroflock.spatial.metrics import diameter, velocity_convergence
     from neuroflock.workflows.dataset.generation import generate
     from neuroflock.workflows.dataset.reader import open_dataset
     from neuroflock.workflows.reproduce.profiles import load_profile

@@ -16,8 +16,6 @@ from hypothesis import strategies as st
 from neuroflock.controllers import make_controller
 from neuroflock.controllers.solver import project
 from neuroflock.core.config import PlantConfig, RunConfig, ScenarioConfig
-from neuroflock.core.metrics import components, diameter, velocity_convergence
-from neuroflock.core.neighbors import knn
 from neuroflock.core.state import bound_norm
 from neuroflock.plants import make_plant
 from neuroflock.plants.point_mass import point_mass_substeps
@@ -25,6 +23,8 @@ from neuroflock.scenarios import get_scenario, initial_state
 from neuroflock.scenarios.predator import pursuit_acceleration
 from neuroflock.scenarios.sampling import run_rng, safe_distance, sample_positions
 from neuroflock.simulation import make_dynamics, run_closed_loop
+from neuroflock.spatial.metrics import components, diameter, velocity_convergence
+from neuroflock.spatial.neighbors import knn
 
 PLANT = PlantConfig()
 
@@ -205,7 +205,7 @@ def test_knn_matches_brute_force_and_breaks_ties_by_index():
 @pytest.mark.parametrize("layout", ["dense", "sparse", "lattice", "clustered", "3d"])
 def test_large_flock_knn_paths_equal_dense(monkeypatch, layout):
     """Grid candidates, their exact patching and the blocked fallback all give the dense answer."""
-    import neuroflock.core.neighbors as nb
+    import neuroflock.spatial.neighbors as nb
 
     rng = np.random.default_rng(1)
     if layout == "dense":

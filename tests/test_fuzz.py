@@ -380,7 +380,7 @@ FOUND = [
     # ValueError "need at least one control step, got 0" from run_closed_loop.
     pytest.param("reynolds", ["time=1e-308"], id="time-1e-308"),
     pytest.param("reynolds", ["plant.dt=1e15"], id="dt-1e15"),
-    # ValueError from core/metrics.py, after the whole closed loop has run.
+    # ValueError from spatial/metrics.py, after the whole closed loop has run.
     pytest.param("reynolds", ["scenario.dpred_min=-1"], id="dpred-min-negative"),
     pytest.param("reynolds", ["scenario.target_radius=-1"], id="target-radius-negative"),
     # ValueError "high - low < 0" from numpy's rng.uniform in scenarios/sampling.py.

@@ -24,7 +24,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("neuroflock.learning",),  # neural models, feature encoding, model files
     ("neuroflock.scenarios",),
     ("neuroflock.plants", "neuroflock.costs"),
-    ("neuroflock.core",),  # config, io, state, trajectories, errors, metrics, kNN
+    ("neuroflock.spatial",),  # the kNN search and the flocking metrics
+    ("neuroflock.core",),  # config, io, state, trajectories, errors, locks, geometry, planar
 )
 ROOT = Path(neuroflock.__file__).parent
 

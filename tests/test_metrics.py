@@ -1,4 +1,4 @@
-"""Tests for neuroflock.core.metrics on hand-computed fixtures."""
+"""Tests for neuroflock.spatial.metrics on hand-computed fixtures."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import pdist, squareform
 
-from neuroflock.core import metrics as mt
+from neuroflock.spatial import metrics as mt
 
 
 def _traj(*states: list[list[float]]) -> np.ndarray:

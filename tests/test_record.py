@@ -24,10 +24,10 @@ from neuroflock.core.config import (
 )
 from neuroflock.core.errors import FileFormatError
 from neuroflock.core.io import load_trajectory
-from neuroflock.core.metrics import PairwiseStream
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import get_scenario, initial_state
 from neuroflock.simulation import _run_chunk, kept_time_steps, make_dynamics, run_closed_loop
+from neuroflock.spatial.metrics import PairwiseStream
 
 CFG = RunConfig(scenario=ScenarioConfig(name="predator", agents=6), runs=2, time=3.0, seed=3)
 """10 control steps, 30 time steps, with a predator (its arrays are thinned too)."""

@@ -862,7 +862,7 @@ def _player_runs(data: dict, key: str, label: str) -> list[dict]:
 def test_player_data_decode_to_the_trajectory_within_the_step(report):
     """What the page stores gives back the control-step states within half a
     quantisation step, and the D and VC curves of the stored float states."""
-    from neuroflock.core.metrics import diameter, velocity_convergence
+    from neuroflock.spatial.metrics import diameter, velocity_convergence
     from neuroflock.workflows.player import QUANTUM, decode_series, player_data
 
     _, ev = report

@@ -30,11 +30,11 @@ from neuroflock.controllers.safety.fused import check_nominals, solve_agents
 from neuroflock.core.config import SafetyConfig, override, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.geometry import signed_distance
-from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import FlockState, bound_norm
 from neuroflock.plants.point_mass import PointMass, point_mass_substeps
 from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.simulation import Dynamics, world_step
+from neuroflock.spatial.neighbors import gather, knn
 from safety_reference import agent_filter, barrier_values, dual_qp, exact_qp_2d
 
 N_AGENTS = 6

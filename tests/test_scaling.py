@@ -18,8 +18,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import cdist
 
-import neuroflock.core.neighbors as nb
-from neuroflock.core import metrics
+import neuroflock.spatial.neighbors as nb
+from neuroflock.spatial import metrics
 
 N = 3000
 knn5 = jax.jit(nb.knn, static_argnums=1)

@@ -19,12 +19,12 @@ from neuroflock.controllers.safety import SafetyFiltered, safety_summary
 from neuroflock.core.config import RunConfig, dumps_toml, to_dict, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import save_trajectory, write_json, write_text
-from neuroflock.core.metrics import Metrics, PairwiseStream, compute_metrics
 from neuroflock.core.trajectory import Trajectory
 from neuroflock.core.version import __version__
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of, world_metric_inputs
 from neuroflock.simulation import make_dynamics, run_closed_loop
+from neuroflock.spatial.metrics import Metrics, PairwiseStream, compute_metrics
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ def trajectory_metrics(
 ) -> Metrics:
     """Metrics of ``traj`` at control steps, with the thresholds of ``cfg``'s scenario;
     ``pairwise``: its pair statistics if already counted (a
-    :class:`~neuroflock.core.metrics.PairwiseStream` of the run, None if incomplete)."""
+    :class:`~neuroflock.spatial.metrics.PairwiseStream` of the run, None if incomplete)."""
     s = cfg.scenario
     scen = scenario_of(cfg)
     metrics = compute_metrics(

@@ -178,7 +178,7 @@ def run_closed_loop(
       on_states: called with ``(k, pos)`` for the agents' positions ``(B, m, n, d)``
         at control states ``k..k+m-1`` as they arrive (the initial state first, then
         each chunk), e.g. to count pairs beside the loop
-        (:class:`~neuroflock.core.metrics.PairwiseStream`).
+        (:class:`~neuroflock.spatial.metrics.PairwiseStream`).
       return_carry: also return the controller's carry after the last chunk run (a
         safety filter keeps its counts there; for a stopped run that chunk includes
         the control steps from the non-finite one to its end).

@@ -64,7 +64,6 @@ from neuroflock.controllers.base import register_controller
 from neuroflock.controllers.solver import SolverSettings, autodiff, solve
 from neuroflock.core.config import MPCConfig, RunConfig
 from neuroflock.core.errors import ConfigError
-from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.planar import Vec, planes
 from neuroflock.core.planar import add as _add
 from neuroflock.core.planar import dot as _dot
@@ -88,6 +87,7 @@ from neuroflock.costs.gradients import slot_sum
 from neuroflock.costs.pairs import drift_bound, pair_list
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.scenarios import Scenario
+from neuroflock.spatial.neighbors import gather, knn
 
 GRADIENTS: tuple[str, ...] = ("analytic", "autodiff")
 PAIR_MODES: tuple[str, ...] = ("auto", "dense", "list")

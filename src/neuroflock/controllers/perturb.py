@@ -48,8 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
+from neuroflock.spatial.neighbors import gather, knn
 
 Params = Any
 Carry = Any

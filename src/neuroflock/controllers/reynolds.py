@@ -19,9 +19,9 @@ import jax.numpy as jnp
 
 from neuroflock.controllers.base import register_controller
 from neuroflock.core.config import RunConfig
-from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
 from neuroflock.scenarios import Scenario
+from neuroflock.spatial.neighbors import gather, knn
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ DMPC_SLOT_ARRAYS = 16
 """DMPC's working set in ``(T, B, n, S)`` float32 arrays over its S neighbour slots."""
 DENSE_KNN_MAX = 1024
 """Flocks up to this size find neighbours through a dense ``(B, n, n)`` distance matrix
-(:data:`neuroflock.core.neighbors.DENSE_MAX`); larger ones through equal-count strips,
+(:data:`neuroflock.spatial.neighbors.DENSE_MAX`); larger ones through equal-count strips,
 O(n k) (docs/scaling.md)."""
 CMPC_LIST_FROM = 128
 """CMPC runs its pair terms over neighbour lists from this many agents on

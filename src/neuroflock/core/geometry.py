@@ -3,7 +3,7 @@
 Obstacles are rows ``[kind, cx, cy, p1, p2, theta]`` (``(..., M, 6)``): kind 0 a circle
 of radius ``p1``, kind 1 a rectangle of half sides ``p1``, ``p2`` rotated by ``theta``
 (radians), kind -1 padding. The functions take the array module ``xp`` (``numpy`` or
-``jax.numpy``), so the float64 metrics (:mod:`neuroflock.core.metrics`), the obstacle
+``jax.numpy``), so the float64 metrics (:mod:`neuroflock.spatial.metrics`), the obstacle
 helpers of :mod:`neuroflock.scenarios.obstacles` and the jitted MPC cost terms share one
 formula. Units: lengths throughout.
 """

@@ -35,10 +35,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
 from neuroflock.learning import tokens as _tokens
 from neuroflock.scenarios import Scenario
+from neuroflock.spatial.neighbors import gather, knn
 
 ENCODINGS = ("absolute", "relative", "tokens")
 SLOT_ENCODINGS = ("absolute", "relative")

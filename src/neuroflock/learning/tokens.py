@@ -38,10 +38,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
 from neuroflock.learning.modelio import Normalizer
 from neuroflock.scenarios import Scenario
+from neuroflock.spatial.neighbors import gather, knn
 
 TOKEN_FLOOR = 5
 """Nearest neighbours always in view, whatever their distance (the paper's N)."""

@@ -102,7 +102,7 @@ class WorldElement:
         return ()
 
     def metric_inputs(self, traj: Trajectory) -> dict[str, np.ndarray]:
-        """Keyword arguments of :func:`neuroflock.core.metrics.compute_metrics` it adds."""
+        """Keyword arguments of :func:`neuroflock.spatial.metrics.compute_metrics` it adds."""
         return {}
 
     def token_points(self, state: FlockState) -> tuple[Array, Array, Array] | None:

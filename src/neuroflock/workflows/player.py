@@ -13,7 +13,7 @@ when there are more than :data:`MAX_FRAMES`, and the last state), as:
   (:func:`encode_series`); the page's script inflates them itself, synchronously
   (a small inflate after zlib's ``puff.c``);
 - its diameter and velocity-convergence curves at the same states, computed here from
-  the stored float states (:mod:`neuroflock.core.metrics`), coded the same way at
+  the stored float states (:mod:`neuroflock.spatial.metrics`), coded the same way at
   1/65,535 of each curve's range;
 - its obstacles, target and the scenario's ``dmin``, ``dpred_min`` and target radius
   as plain numbers.
@@ -52,9 +52,9 @@ import numpy as np
 
 from neuroflock.core.errors import FileFormatError
 from neuroflock.core.io import load_trajectory
-from neuroflock.core.metrics import diameter, velocity_convergence
 from neuroflock.core.trajectory import Trajectory
 from neuroflock.scenarios import get_scenario, scenario_names
+from neuroflock.spatial.metrics import diameter, velocity_convergence
 
 __all__ = [
     "MAX_AGENTS",

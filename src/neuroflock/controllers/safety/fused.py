@@ -37,9 +37,9 @@ from neuroflock.controllers.safety.barrier import (
     reach,
 )
 from neuroflock.core import planar
-from neuroflock.core.neighbors import knn
 from neuroflock.core.planar import Vec
 from neuroflock.core.state import Array, FlockState, bound_norm
+from neuroflock.spatial.neighbors import knn
 
 
 def filter_slots(f: CBFFilter, n: int) -> int:
@@ -65,7 +65,7 @@ def filter_accelerations(
 ) -> tuple[Array, Array]:
     """Filter nominal accelerations ``acc (B, n, d)`` for ``state``.
 
-    ``idx (B, n, K')``: the flock's kNN (:func:`neuroflock.core.neighbors.knn`),
+    ``idx (B, n, K')``: the flock's kNN (:func:`neuroflock.spatial.neighbors.knn`),
     nearest first, with ``K' >= safety.neighbors + 1`` (or ``n - 1``) slots, when the
     caller already has it (a DNC's, computed once for both); otherwise computed here.
     Returns the safe accelerations ``(B, n, d)`` (norm at most amax) and per-flock

@@ -60,7 +60,7 @@ class SafetyFiltered:
         inner_carry, counts = carry
         # A controller that reads kNN slots (a DNC: `knn_slots`) takes the filter's:
         # one kNN of the larger count serves both, since the first N slots of a kNN
-        # of K >= N are the kNN of N (nearest first, ties by index: core/neighbors).
+        # of K >= N are the kNN of N (nearest first, ties by index: spatial/neighbors).
         own = getattr(self.inner, "knn_slots", 0)
         if own:
             idx = knn_once(state.pos, max(own, filter_slots(self.filt, state.agents)))
