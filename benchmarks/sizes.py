@@ -101,7 +101,7 @@ def run(sizes: list[int], repeats: int, model: str, threads: int) -> None:
     import jax
     import numpy as np
 
-    from neuroflock.spatial.metrics import compute_metrics
+    from neuroflock.spatial.metrics import MetricSettings, compute_metrics
     from neuroflock.spatial.neighbors import knn
 
     pinned = f"XLA pinned to {threads} thread(s)" if threads else "XLA on all cores"
@@ -125,7 +125,9 @@ def run(sizes: list[int], repeats: int, model: str, threads: int) -> None:
         pos = np.asarray(state.pos, np.float64)[:, None].repeat(2, axis=1)  # (1, 2, n, 2)
         pos[:, 1] += 0.5
         t0 = time.perf_counter()
-        compute_metrics(pos, np.zeros_like(pos), dmin=2.0, r=6.0, curve_stride=1)
+        compute_metrics(
+            pos, np.zeros_like(pos), settings=MetricSettings(dmin=2.0, r=6.0, curve_stride=1)
+        )
         sec = (time.perf_counter() - t0) / 2
         print(f"metrics  {n:7d} agents: {1e3 * sec:9.2f} ms per state (all metrics)", flush=True)
 

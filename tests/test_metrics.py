@@ -11,6 +11,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import pdist, squareform
 
 from neuroflock.spatial import metrics as mt
+from neuroflock.spatial import pairs
 
 
 def _traj(*states: list[list[float]]) -> np.ndarray:
@@ -137,7 +138,7 @@ def test_ic_counts_states_once_and_ignores_initial_state() -> None:
     k0 = [[0.0, 0.0], [0.5, 0.0], [20.0, 0.0], [30.0, 0.0]]  # collision at k = 0 only
     k2 = [[0.0, 0.0], [1.0, 0.0], [20.0, 0.0], [21.5, 0.0]]  # two colliding pairs
     pos = _traj(k0, far, k2)
-    s = mt.compute_metrics(pos, np.zeros_like(pos), dmin=2.0).summary()
+    s = mt.compute_metrics(pos, np.zeros_like(pos), settings=mt.MetricSettings(dmin=2.0)).summary()
     assert s["ic_count"] == 1
     assert s["ic_pair_events"] == 2
     assert s["ic_rate"] == pytest.approx(1 / 2)
@@ -212,7 +213,9 @@ def test_predator_collisions_counted() -> None:
     k2 = [[5.0, 0.0], [10.0, 0.0], [20.0, 0.0]]
     pos = _traj(k0, k1, k2)
     pred = np.zeros((1, 3, 1, 2))
-    s = mt.compute_metrics(pos, np.zeros_like(pos), pred_pos=pred, dpred_min=4.0).summary()
+    s = mt.compute_metrics(
+        pos, np.zeros_like(pos), pred_pos=pred, settings=mt.MetricSettings(dpred_min=4.0)
+    ).summary()
     assert s["pc_count"] == 1
     assert s["pc_pair_events"] == 2
     assert s["pc_rate"] == pytest.approx(1 / 2)
@@ -256,7 +259,10 @@ def test_target_arrival_time_straight_line() -> None:
     pos = np.stack([toward, away]) + offsets
     target = np.array([[20.0, 0.0], [20.0, 0.0]])
     m = mt.compute_metrics(
-        pos, np.zeros_like(pos), target=target, target_radius=5.0, control_dt=0.3
+        pos,
+        np.zeros_like(pos),
+        target=target,
+        settings=mt.MetricSettings(target_radius=5.0, control_dt=0.3),
     )
     # Distance 20 - k <= 5 first at k = 15 -> t = 4.5; the second run never arrives.
     assert m.per_run["arrival_time"][0] == pytest.approx(4.5)
@@ -275,10 +281,12 @@ def test_target_arrival_time_straight_line() -> None:
 def test_large_n_path_matches_brute_force(d: int) -> None:
     rng = np.random.default_rng(d)
     n, T, r, dmin = 300, 3, 6.0, 2.0
-    assert n > mt._BRUTE_FORCE_MAX_AGENTS
+    assert n > pairs.BRUTE_FORCE_MAX_AGENTS
     pos = rng.uniform(0.0, 60.0, size=(1, T, n, d))
-    m = mt.compute_metrics(pos, np.zeros_like(pos), r=r, dmin=dmin, curve_stride=1)
-    brute = mt._pairwise_small(pos, dmin, r)
+    m = mt.compute_metrics(
+        pos, np.zeros_like(pos), settings=mt.MetricSettings(r=r, dmin=dmin, curve_stride=1)
+    )
+    brute = pairs._pairwise_small(pos, dmin, r)
 
     ref_diam, ref_min, ref_ic, ref_comp = [], [], [], []
     for p in pos[0]:
@@ -307,7 +315,9 @@ def test_large_n_thresholds_are_strict() -> None:
     # 20 x 15 lattice with spacing exactly dmin = r = 2: no pair is strictly closer.
     grid = np.stack(np.meshgrid(np.arange(20.0), np.arange(15.0)), axis=-1).reshape(-1, 2)
     pos = np.broadcast_to(2.0 * grid, (1, 2, 300, 2)).copy()
-    s = mt.compute_metrics(pos, np.zeros_like(pos), dmin=2.0, r=2.0).summary()
+    s = mt.compute_metrics(
+        pos, np.zeros_like(pos), settings=mt.MetricSettings(dmin=2.0, r=2.0)
+    ).summary()
     assert s["ic_count"] == 0
     assert s["min_distance"] == pytest.approx(2.0)
     assert s["components_final_mean"] == 300
@@ -323,7 +333,7 @@ def test_large_n_diameter_degenerate_hull() -> None:
 def test_large_n_curve_stride_subsamples() -> None:
     rng = np.random.default_rng(1)
     pos = rng.uniform(0.0, 60.0, size=(1, 6, 300, 2))
-    m = mt.compute_metrics(pos, np.zeros_like(pos), curve_stride=4)
+    m = mt.compute_metrics(pos, np.zeros_like(pos), settings=mt.MetricSettings(curve_stride=4))
     evaluated = ~np.isnan(m.curves["diameter"][0])
     np.testing.assert_array_equal(evaluated, [True, False, False, False, True, True])
     assert m.summary()["final_diameter_mean"] == pytest.approx(pdist(pos[0, -1]).max())
@@ -354,3 +364,13 @@ def test_invalid_shapes_raise(
     pos = np.arange(math.prod(pos_shape), dtype=np.float64).reshape(pos_shape)
     with pytest.raises(ValueError):
         mt.compute_metrics(pos, np.zeros(vel_shape), **kwargs)
+
+
+@pytest.mark.parametrize("name", ["dmin", "dpred_min", "r", "target_radius", "control_dt"])
+def test_bad_thresholds_raise_naming_the_setting(name: str) -> None:
+    pos = _traj([[0.0, 0.0], [10.0, 0.0]], [[0.0, 0.0], [10.0, 0.0]])
+    bad = mt.MetricSettings(**{name: -1.0})
+    with pytest.raises(
+        ValueError, match=rf"^{name} must be a finite non-negative number, got -1.0$"
+    ):
+        mt.compute_metrics(pos, np.zeros_like(pos), settings=bad)

@@ -19,7 +19,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial.distance import cdist
 
 import neuroflock.spatial.neighbors as nb
-from neuroflock.spatial import metrics
+from neuroflock.spatial import metrics, pairs
 
 N = 3000
 knn5 = jax.jit(nb.knn, static_argnums=1)
@@ -155,7 +155,9 @@ def test_large_metrics_equal_brute_force(d: int) -> None:
     grid = np.stack(np.meshgrid(*[np.arange(side)] * d, indexing="ij"), -1).reshape(-1, d)
     lattice = 5.0 * grid[:20_000] + rng.uniform(0, 0.1, (20_000, d))
     pos = np.stack([states, np.stack([lattice, lattice + 1.0])])
-    m = metrics.compute_metrics(pos, np.zeros_like(pos), dmin=dmin, r=r, curve_stride=1)
+    m = metrics.compute_metrics(
+        pos, np.zeros_like(pos), settings=metrics.MetricSettings(dmin=dmin, r=r, curve_stride=1)
+    )
     refs = [brute_stats(pos[b, 1], dmin, r) for b in range(2)]  # final states
     for b, ref in enumerate(refs):
         assert m.per_run["final_diameter"][b] == pytest.approx(ref["diameter"], rel=1e-12)
@@ -164,7 +166,7 @@ def test_large_metrics_equal_brute_force(d: int) -> None:
         assert m.per_run["ic_count"][b] == int(ref["pairs"] > 0)  # collisions count k >= 1
     assert refs[0]["pairs"] > 0 and m.ic_pair_events == refs[0]["pairs"]
     # The same states where no curve is wanted: pairs within 2 dmin only.
-    bare = metrics._pairwise_large(pos[:, 1:], dmin, r, np.array([False]))
+    bare = pairs._pairwise_large(pos[:, 1:], dmin, r, np.array([False]))
     np.testing.assert_array_equal(bare["ic_pairs"][:, 0], [ref["pairs"] for ref in refs])
     assert bare["min_d"][0, 0] == pytest.approx(refs[0]["min_distance"], rel=1e-12)
     assert refs[0]["components"] > 1  # fragments: the graph is really tested
@@ -176,5 +178,5 @@ def test_polygon_diameter_equals_all_pairs() -> None:
         angle = np.sort(rng.uniform(0, 2 * np.pi, m))
         radius = rng.uniform(1, 3, 2)
         v = np.stack([radius[0] * np.cos(angle), radius[1] * np.sin(angle)], -1)  # an ellipse
-        want = metrics._max_pair_distance(v)
-        assert metrics._polygon_diameter(v) == pytest.approx(want, rel=1e-12)
+        want = pairs._max_pair_distance(v)
+        assert pairs._polygon_diameter(v) == pytest.approx(want, rel=1e-12)

@@ -24,7 +24,7 @@ from neuroflock.core.version import __version__
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of, world_metric_inputs
 from neuroflock.simulation import make_dynamics, run_closed_loop
-from neuroflock.spatial.metrics import Metrics, PairwiseStream, compute_metrics
+from neuroflock.spatial.metrics import Metrics, MetricSettings, PairwiseStream, compute_metrics
 
 
 @dataclass(frozen=True)
@@ -102,11 +102,13 @@ def trajectory_metrics(
         traj.control_vel(),
         pairwise=pairwise,
         **world_metric_inputs(scen, traj),
-        dmin=s.dmin,
-        dpred_min=s.dpred_min,
-        r=s.r,
-        target_radius=s.target_radius,
-        control_dt=cfg.plant.control_dt,
+        settings=MetricSettings(
+            dmin=s.dmin,
+            dpred_min=s.dpred_min,
+            r=s.r,
+            target_radius=s.target_radius,
+            control_dt=cfg.plant.control_dt,
+        ),
     )
     if scen.metrics is None:
         return metrics
