@@ -243,6 +243,118 @@ def _build(points: Array, plan: _Plan) -> _Strips:
     return _Strips(xs, coords, order, where, slab, strip, lo, hi, ys, ylo, yhi)
 
 
+def _sq_gaps(gaps: dict[int, Array], d: int, zero: Array) -> Array:
+    """Squared norm of per-axis gaps (missing axes: 0), shapes broadcast."""
+    parts = [gaps.get(a, zero) for a in range(d)]
+    shape = jnp.broadcast_shapes(*(jnp.shape(p) for p in parts))
+    return _sq_norm([jnp.broadcast_to(p, shape) for p in parts])
+
+
+def _perp(lo: Array, hi: Array, v: Array) -> Array:
+    """Distance along one axis from ``v`` to the range ``[lo, hi]`` (0 inside)."""
+    return jnp.maximum(jnp.maximum(lo - v, v - hi), 0)
+
+
+@dataclass(frozen=True)
+class _Windows:
+    """The strips looked at for ``m`` agents: ``O`` strips each, ``(O, m)`` arrays.
+
+    ``cs``, ``ce`` each strip's first and past-last strip-order position (empty where
+    the strip does not exist), ``dperp`` the per-axis distances (the axes other than
+    x) from the agent to each strip, ``me`` the index among the ``O`` of the agent's own
+    strip, ``iters`` the binary search's steps over a strip, ``bounds`` the squared
+    lower bounds ``(m,)`` on the distance to the agents of the slabs (3D: and strips)
+    not looked at.
+    """
+
+    cs: Array
+    ce: Array
+    dperp: list[Array]
+    me: int
+    iters: int
+    bounds: list[Array]
+
+
+def _windows(points: Array, st: _Strips, plan: _Plan, rows: Array, h: int) -> _Windows:
+    """The strips looked at for agents ``rows (m,)``: ``h`` slabs (3D: and strips in
+    each) each way of the agent's own."""
+    n, d = points.shape
+    m = rows.shape[0]
+    q = points[rows]  # (m, d)
+    inf = jnp.asarray(jnp.inf, points.dtype)
+    zero = jnp.zeros((), points.dtype)
+    axis = d - 1  # the slab axis: y in 2D, z in 3D
+    # Squared lower bounds on the distance to every agent not looked at; the least of
+    # them must exceed the k-th distance. Each is a squared norm of per-axis gaps, each
+    # gap no larger than the matching coordinate difference of every agent it covers,
+    # summed like the distances themselves: float rounding is monotone, so the bound
+    # holds for the float32 distances, not just for the exact ones.
+    bounds: list[Array] = []
+    t0 = st.slab[rows]
+    below, above = t0 - h - 1, t0 + h + 1  # the nearest slabs not looked at
+    gap = jnp.where(below >= 0, q[:, axis] - st.hi[jnp.clip(below, 0, None)], inf)
+    bounds.append(_sq_gaps({axis: gap}, d, zero))
+    top = jnp.clip(above, None, plan.slabs - 1)
+    gap = jnp.where(above < plan.slabs, st.lo[top] - q[:, axis], inf)
+    bounds.append(_sq_gaps({axis: gap}, d, zero))
+    offs = jnp.arange(-h, h + 1)
+    span = 2 * h + 1
+    t = t0[None, :] + offs[:, None]  # (2h+1, m) slabs looked at
+    t_ok = (t >= 0) & (t < plan.slabs)
+    tc = jnp.clip(t, 0, plan.slabs - 1)
+    s_start = tc * plan.s1
+    s_end = jnp.minimum(s_start + plan.s1, n)
+    dz = _perp(st.lo[tc], st.hi[tc], q[None, :, axis])  # (2h+1, m)
+    if d == 2:
+        cs, ce = s_start, jnp.where(t_ok, s_end, s_start)  # (O, m), O = 2h+1
+        return _Windows(cs, ce, [dz], h, int(plan.s1).bit_length() + 1, bounds)
+    # In each slab looked at, the strip holding the agent's y (its own in its own
+    # slab), then h strips each way.
+    qy = jnp.broadcast_to(q[None, :, 1], t.shape)
+    p = _lower_bound(st.ys, s_start, s_end, qy, int(plan.s1).bit_length() + 1)
+    count = -(-(s_end - s_start) // plan.s2)
+    s_mid = jnp.clip((p - s_start) // plan.s2, 0, jnp.maximum(count - 1, 0))
+    s_mid = s_mid.at[h].set(st.strip[rows])
+    lo_strip, hi_strip = s_mid - h - 1, s_mid + h + 1  # the nearest strips skipped
+    yhi = st.yhi[tc, jnp.clip(lo_strip, 0, plan.strips - 1)]
+    ylo = st.ylo[tc, jnp.clip(hi_strip, 0, plan.strips - 1)]
+    gap = jnp.where(t_ok & (lo_strip >= 0), qy - yhi, inf)
+    bounds.append(jnp.min(_sq_gaps({1: gap, 2: dz}, d, zero), axis=0))
+    gap = jnp.where(t_ok & (hi_strip < plan.strips), ylo - qy, inf)
+    bounds.append(jnp.min(_sq_gaps({1: gap, 2: dz}, d, zero), axis=0))
+    s = s_mid[:, None, :] + offs[None, :, None]  # (2h+1, 2h+1, m)
+    ok = t_ok[:, None, :] & (s >= 0) & (s < plan.strips)
+    sc = jnp.clip(s, 0, plan.strips - 1)
+    first = jnp.minimum(s_start[:, None, :] + sc * plan.s2, s_end[:, None, :])
+    last = jnp.minimum(first + plan.s2, s_end[:, None, :])
+    cs = jnp.where(ok, first, 0).reshape(span * span, m)
+    ce = jnp.where(ok, last, 0).reshape(span * span, m)
+    tt = jnp.broadcast_to(tc[:, None, :], sc.shape)
+    dy = _perp(st.ylo[tt, sc], st.yhi[tt, sc], q[None, None, :, 1])
+    dperp = [dy.reshape(-1, m), jnp.broadcast_to(dz[:, None, :], sc.shape).reshape(-1, m)]
+    return _Windows(cs, ce, dperp, h * span + h, int(plan.s2).bit_length() + 1, bounds)
+
+
+def _pick_nearest(d2: Array, cand: Array, k: int, n: int) -> tuple[Array, Array]:
+    """The ``k`` nearest of candidates ``cand (C, m)`` at squared distances ``d2 (C, m)``
+    (``inf`` where invalid): ``(k, m)`` agents, nearest first, the least index among
+    equals, and the k-th squared distance ``(m,)``."""
+    inf = jnp.asarray(jnp.inf, d2.dtype)
+
+    def pick(i: int, carry: tuple[Array, Array, Array]) -> tuple[Array, Array, Array]:
+        # The i-th nearest: the least distance, the least index among equals.
+        d2, picked, _ = carry
+        dmin = jnp.min(d2, axis=0)
+        j = jnp.min(jnp.where(d2 == dmin[None, :], cand, n), axis=0)
+        return jnp.where(cand == j[None, :], inf, d2), picked.at[i].set(j), dmin
+
+    # A loop, not k unrolled rounds: the same speed, a fraction of the compile time.
+    m = d2.shape[1]
+    init = (d2, jnp.zeros((k, m), jnp.int32), jnp.zeros((m,), d2.dtype))
+    _, picked, dmin = jax.lax.fori_loop(0, k, pick, init)
+    return picked, dmin
+
+
 def _query(
     points: Array, st: _Strips, plan: _Plan, rows: Array, k: int, h: int, w: int
 ) -> tuple[Array, Array]:
@@ -256,83 +368,18 @@ def _query(
     m = rows.shape[0]
     q = points[rows]  # (m, d)
     qx = q[:, 0]
-    dt_ = points.dtype
-    inf = jnp.asarray(jnp.inf, dt_)
-    zero = jnp.zeros((), dt_)
-    axis = d - 1  # the slab axis: y in 2D, z in 3D
-
-    def sq(gaps: dict[int, Array]) -> Array:
-        """Squared norm of per-axis gaps (missing axes: 0), shapes broadcast."""
-        parts = [gaps.get(a, zero) for a in range(d)]
-        shape = jnp.broadcast_shapes(*(jnp.shape(p) for p in parts))
-        return _sq_norm([jnp.broadcast_to(p, shape) for p in parts])
-
-    def perp(lo: Array, hi: Array, v: Array) -> Array:
-        """Distance along one axis from ``v`` to the range ``[lo, hi]`` (0 inside)."""
-        return jnp.maximum(jnp.maximum(lo - v, v - hi), 0)
-
-    # Squared lower bounds on the distance to every agent not looked at; the least of
-    # them must exceed the k-th distance. Each is a squared norm of per-axis gaps, each
-    # gap no larger than the matching coordinate difference of every agent it covers,
-    # summed like the distances themselves: float rounding is monotone, so the bound
-    # holds for the float32 distances, not just for the exact ones.
-    bounds: list[Array] = []
-    t0 = st.slab[rows]
-    below, above = t0 - h - 1, t0 + h + 1  # the nearest slabs not looked at
-    gap = jnp.where(below >= 0, q[:, axis] - st.hi[jnp.clip(below, 0, None)], inf)
-    bounds.append(sq({axis: gap}))
-    top = jnp.clip(above, None, plan.slabs - 1)
-    bounds.append(sq({axis: jnp.where(above < plan.slabs, st.lo[top] - q[:, axis], inf)}))
-    offs = jnp.arange(-h, h + 1)
-    span = 2 * h + 1
-    t = t0[None, :] + offs[:, None]  # (2h+1, m) slabs looked at
-    t_ok = (t >= 0) & (t < plan.slabs)
-    tc = jnp.clip(t, 0, plan.slabs - 1)
-    s_start = tc * plan.s1
-    s_end = jnp.minimum(s_start + plan.s1, n)
-    dz = perp(st.lo[tc], st.hi[tc], q[None, :, axis])  # (2h+1, m)
-    if d == 2:
-        cs, ce = s_start, jnp.where(t_ok, s_end, s_start)  # (O, m), O = 2h+1
-        dperp = [dz]
-        me = h  # the agent's own strip
-        iters = int(plan.s1).bit_length() + 1
-    else:
-        # In each slab looked at, the strip holding the agent's y (its own in its own
-        # slab), then h strips each way.
-        iters = int(plan.s1).bit_length() + 1
-        qy = jnp.broadcast_to(q[None, :, 1], t.shape)
-        p = _lower_bound(st.ys, s_start, s_end, qy, iters)
-        count = -(-(s_end - s_start) // plan.s2)
-        s_mid = jnp.clip((p - s_start) // plan.s2, 0, jnp.maximum(count - 1, 0))
-        s_mid = s_mid.at[h].set(st.strip[rows])
-        lo_strip, hi_strip = s_mid - h - 1, s_mid + h + 1  # the nearest strips skipped
-        yhi = st.yhi[tc, jnp.clip(lo_strip, 0, plan.strips - 1)]
-        ylo = st.ylo[tc, jnp.clip(hi_strip, 0, plan.strips - 1)]
-        gap = jnp.where(t_ok & (lo_strip >= 0), qy - yhi, inf)
-        bounds.append(jnp.min(sq({1: gap, 2: dz}), axis=0))
-        gap = jnp.where(t_ok & (hi_strip < plan.strips), ylo - qy, inf)
-        bounds.append(jnp.min(sq({1: gap, 2: dz}), axis=0))
-        s = s_mid[:, None, :] + offs[None, :, None]  # (2h+1, 2h+1, m)
-        ok = t_ok[:, None, :] & (s >= 0) & (s < plan.strips)
-        sc = jnp.clip(s, 0, plan.strips - 1)
-        first = jnp.minimum(s_start[:, None, :] + sc * plan.s2, s_end[:, None, :])
-        last = jnp.minimum(first + plan.s2, s_end[:, None, :])
-        cs = jnp.where(ok, first, 0).reshape(span * span, m)
-        ce = jnp.where(ok, last, 0).reshape(span * span, m)
-        tt = jnp.broadcast_to(tc[:, None, :], sc.shape)
-        dy = perp(st.ylo[tt, sc], st.yhi[tt, sc], q[None, None, :, 1])
-        dperp = [dy.reshape(-1, m), jnp.broadcast_to(dz[:, None, :], sc.shape).reshape(-1, m)]
-        me = h * span + h
-        iters = int(plan.s2).bit_length() + 1
+    inf = jnp.asarray(jnp.inf, points.dtype)
+    win = _windows(points, st, plan, rows, h)
+    cs, ce, bounds = win.cs, win.ce, win.bounds
     # Where the agent's x falls in each strip: a binary search (any insertion point
     # serves the bounds below), its own position in its own strip.
-    ins = _lower_bound(st.xs, cs, ce, jnp.broadcast_to(qx, cs.shape), iters)
-    ins = ins.at[me].set(st.where[rows])
+    ins = _lower_bound(st.xs, cs, ce, jnp.broadcast_to(qx, cs.shape), win.iters)
+    ins = ins.at[win.me].set(st.where[rows])
     left, right = ins - w - 1, ins + w  # the first agents past either end of the window
     gap_l = jnp.where(left >= cs, qx - st.xs[jnp.clip(left, 0, n - 1)], inf)
     gap_r = jnp.where(right < ce, st.xs[jnp.clip(right, 0, n - 1)] - qx, inf)
     for g in (gap_l, gap_r):
-        bounds.append(jnp.min(_sq_norm([g, *dperp]), axis=0))
+        bounds.append(jnp.min(_sq_norm([g, *win.dperp]), axis=0))
     bound = jnp.min(jnp.stack(bounds), axis=0)
     # Candidates (C, m), C = O * 2w, agents as the leading axis: the reductions below
     # then run across rows of contiguous memory, several times faster on CPU.
@@ -346,17 +393,7 @@ def _query(
     # coordinates are read in strip order, where every window is a contiguous run.
     d2 = _sq_norm([q[:, a][None, :] - st.coords[a][at] for a in range(d)])
     d2 = jnp.where(valid, d2, inf)
-
-    def pick(i: int, carry: tuple[Array, Array, Array]) -> tuple[Array, Array, Array]:
-        # The i-th nearest: the least distance, the least index among equals.
-        d2, picked, _ = carry
-        dmin = jnp.min(d2, axis=0)
-        j = jnp.min(jnp.where(d2 == dmin[None, :], cand, n), axis=0)
-        return jnp.where(cand == j[None, :], inf, d2), picked.at[i].set(j), dmin
-
-    # A loop, not k unrolled rounds: the same speed, a fraction of the compile time.
-    init = (d2, jnp.zeros((k, m), jnp.int32), jnp.zeros((m,), dt_))
-    _, picked, dmin = jax.lax.fori_loop(0, k, pick, init)
+    picked, dmin = _pick_nearest(d2, cand, k, n)
     # A few ulps of margin on top: the bounds are summed like the distances, so this
     # only guards against a compiler fusing one of them differently.
     exact = dmin < bound * (1 - 1e-6)
