@@ -64,7 +64,7 @@ def run(
     else:
         pts = rng.uniform(-side / 2, side / 2, (agents, dim))
     pos = jnp.asarray(pts[None].astype(np.float32))
-    own, own_fraction, own_window, own_plan = nb._chunk, nb.FIX_FRACTION, nb.WINDOW, nb._plan
+    own, own_fraction, own_window, own_plan = nb._block_rows, nb.FIX_FRACTION, nb.WINDOW, nb._plan
 
     def before(n: int, d: int, k: int):
         """The 2D search before 2026-12-24: the full window, no second level."""
@@ -83,7 +83,7 @@ def run(
     try:
         for k in ks:
             for label, ch, fraction, window, plan_fn in variants:
-                nb._chunk = own if ch is None else (lambda plan, k, ch=ch: ch)
+                nb._block_rows = own if ch is None else (lambda plan, k, ch=ch: ch)
                 nb.FIX_FRACTION = fraction
                 nb.WINDOW = own_window if window is None else window
                 nb._plan = plan_fn
@@ -100,7 +100,8 @@ def run(
                 h, w = plan.levels[0]
                 cands[key] = ((2 * h + 1) ** (dim - 1) * 2 * w, ours)
     finally:
-        nb._chunk, nb.FIX_FRACTION, nb.WINDOW, nb._plan = own, own_fraction, own_window, own_plan
+        nb._block_rows, nb.FIX_FRACTION = own, own_fraction
+        nb.WINDOW, nb._plan = own_window, own_plan
     times: dict[tuple, list[float]] = {key: [] for key in fns}
     for _ in range(repeats):
         for key, fn in fns.items():

@@ -26,6 +26,7 @@ from neuroflock.controllers.solver import RULES, autodiff, project, solve
 from neuroflock.core import geometry
 from neuroflock.core.config import MPCConfig, RunConfig, ScenarioConfig, override, validate
 from neuroflock.core.errors import ConfigError
+from neuroflock.core.planar import planes
 from neuroflock.core.state import FlockState
 from neuroflock.plants import make_plant
 from neuroflock.plants.point_mass import point_mass_substeps
@@ -492,7 +493,7 @@ def test_predicted_pursuit_equals_the_simulated_rule() -> None:
         acc = jnp.transpose(x, (0, 2, 3, 1))
         ps, _ = ctrl.plant.predict(state.pos, state.vel, acc)  # (T, B, n, d)
         ctx = ctrl.context(state)
-        got = jnp.stack(ctrl._predator(mpc_mod.planes(ps), ctx)[0], axis=-1)  # (T, B, P, d)
+        got = jnp.stack(ctrl._predator(planes(ps), ctx)[0], axis=-1)  # (T, B, P, d)
         p, v, a = state.pred_pos, state.pred_vel, state.pred_acc
         plant = ctrl.plant
         for t, agents in enumerate(jnp.concatenate([state.pos[None], ps[:-1]])):

@@ -184,20 +184,20 @@ class Obstacle(CostTerm):
     def agent_violations(self, pos_i: Array, nbr: Array, world: World, w: CostWeights) -> Array:
         return self.violations(pos_i[None], world, w)
 
-    def _planar(self, flock: Planar, w: CostWeights, sum_agents: bool) -> Part | None:
+    def _hand_part(self, flock: Planar, w: CostWeights, sum_agents: bool) -> Part | None:
         if not self.hand:
             return None
         so, dso = gradients.obstacle_terms(flock.P, flock.obstacles, w.dmin)
         return Part(jnp.sum(so, axis=-1) if sum_agents else so, dso)
 
     def cmpc(self, flock: Planar, w: CostWeights) -> Part | None:
-        return self._planar(flock, w, True)
+        return self._hand_part(flock, w, True)
 
     def pair_cutoff(self, w: CostWeights) -> float | None:
         return 0.0  # agent-obstacle only
 
     def dmpc(self, flock: Planar, w: CostWeights) -> Part | None:
-        return self._planar(flock, w, False)
+        return self._hand_part(flock, w, False)
 
 
 @register_term

@@ -6,7 +6,7 @@ within the cutoff if its agents' *constant-velocity* paths come within the cutof
 how far any admissible plan can stray from them, so a list of such pairs, built once
 per control step, holds every pair any solver iterate can make interact.
 
-The drift bound (:func:`drift_bound`). The prediction (``controllers.mpc.rollout``)
+The drift bound (:func:`drift_bound`). The prediction (``controllers.mpc.rollout.rollout``)
 integrates ``u = v + dt a``, ``v <- bound(u, vmax)``, ``p <- p + dt v`` with every
 acceleration in the ``amax`` ball (the solver projects each iterate). The speed bound
 is a projection onto a convex ball, so it never increases the distance to a point of

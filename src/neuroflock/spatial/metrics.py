@@ -172,9 +172,9 @@ class Metrics:
         for f in dataclasses.fields(self):
             if f.name in ("curves", "per_run", "extra"):
                 continue
-            out[f.name] = _plain(getattr(self, f.name))
+            out[f.name] = _json_number(getattr(self, f.name))
         for name, value in self.extra.items():
-            out.setdefault(name, _plain(value))
+            out.setdefault(name, _json_number(value))
         return out
 
 
@@ -508,7 +508,7 @@ def _nan_stat(values: np.ndarray, fn: Callable[..., np.ndarray]) -> np.ndarray:
     return out
 
 
-def _plain(value: object) -> SummaryValue:
+def _json_number(value: object) -> SummaryValue:
     """Convert NumPy scalars to plain Python numbers and non-finite floats to None."""
     if value is None:
         return None

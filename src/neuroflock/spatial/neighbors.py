@@ -400,7 +400,7 @@ def _query(
     return picked.T, exact
 
 
-def _redo(
+def _redo_inexact(
     idx: Array, todo: Array, rows_per_pass: int, solve: Callable[[Array], tuple[Array, Array]]
 ) -> tuple[Array, Array]:
     """Recompute the agents flagged in ``todo (n,)``, ``rows_per_pass`` at a time.
@@ -427,7 +427,7 @@ def _redo(
     return idx, failed
 
 
-def _chunk(plan: _Plan, k: int) -> int:
+def _block_rows(plan: _Plan, k: int) -> int:
     """Agents per first-level block: the largest power of two in 64 .. 2048 with at
     most :data:`CHUNK_ELEMENTS` (candidate, agent) pairs (64 if none is)."""
     h, w = plan.levels[0]
@@ -446,7 +446,7 @@ def _knn_strips(points: Array, k: int) -> Array:
     h, w = plan.levels[0]
     # Every agent, a chunk at a time: the (candidates, agents) temporaries of a chunk
     # stay in cache (at 100,000 agents, one pass over all was three times slower).
-    chunk = min(_chunk(plan, k), n)
+    chunk = min(_block_rows(plan, k), n)
     chunks = -(-n // chunk)
     rows = jnp.minimum(jnp.arange(chunks * chunk, dtype=jnp.int32), n - 1)
     idx, exact = jax.lax.map(
@@ -456,14 +456,14 @@ def _knn_strips(points: Array, k: int) -> Array:
     failed = ~exact
     rows = max(1, min(n, max(128, n // FIX_FRACTION)))
     for h, w in plan.levels[1:]:
-        idx, failed = _redo(
+        idx, failed = _redo_inexact(
             idx, failed, rows, lambda r, h=h, w=w: _query(points, st, plan, r, k, h, w)
         )
 
     def brute(r: Array) -> tuple[Array, Array]:
         return _knn_rows(points[r], r, points, k), jnp.ones(r.shape, bool)
 
-    idx, _ = _redo(idx, failed, min(BLOCK, n), brute)
+    idx, _ = _redo_inexact(idx, failed, min(BLOCK, n), brute)
     return idx
 
 

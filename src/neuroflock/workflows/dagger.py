@@ -61,7 +61,7 @@ ROUND_FORMAT = "neuroflock-dagger-round-v1"
 
 
 @partial(jax.jit, static_argnames=("learner", "teacher", "dyn", "steps"))
-def _rollout(learner, teacher, dyn, steps, l_params, t_params, state):
+def _fly_and_label(learner, teacher, dyn, steps, l_params, t_params, state):
 
     def body(c, _):
         s, lc, tc = c
@@ -97,7 +97,7 @@ def rollout_and_label(model: TrainedModel, cfg: Any) -> tuple[np.ndarray, np.nda
     learner, l_params = wrap_observation(learner, l_params, as_dnc)
     learner, l_params = wrap_command(learner, l_params, cfg)
     dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)
-    feats, labels, acts = _rollout(
+    feats, labels, acts = _fly_and_label(
         learner, teacher, dyn, cfg.control_steps, l_params, t_params, initial_state(cfg)
     )
     feats, labels = np.asarray(feats, np.float32), np.asarray(labels, np.float32)
@@ -158,37 +158,23 @@ def dagger(
     feat_buf, label_buf, filled = _aggregate(ds, features, sum(new_rows))
     meta = dict(meta or ds.meta)
     seeds = dict(meta.get("seeds", {}))
-    run_ids = list(seeds.get("runs", range(base.first_run, base.first_run + base.runs)))
-    train_runs = list(model.meta["data"]["train_runs"])
-    val_runs = list(model.meta["data"]["val_runs"])
-    next_run = max(run_ids) + 1 if run_ids else base.first_run + base.runs
+    pool = _Pool.start(feat_buf, label_buf, filled, model, seeds, base)
     perturb = perturb or PerturbConfig()
     if perturb_every < 1:
         raise ConfigError(f"perturb_every must be at least 1, got {perturb_every}")
     tag = _fingerprint(model, cfg, runs, perturb, perturb_every)
-    base_wall = (model.meta.get("provenance") or {}).get("training_wall_seconds")
-    if base_wall is None:
-        base_wall = (model.meta.get("metrics") or {}).get("wall_seconds")
+    base_wall = _training_wall(model)
     kept = _kept_rounds(Path(out) / ROUNDS_DIR, tag, fresh) if out is not None else []
     history = []
     for r in range(rounds):
         flown = perturb if r % perturb_every == 0 else PerturbConfig()
-        rc = _round_config(base, flocks[r], sizes[r], next_run, flown)
+        rc = _round_config(base, flocks[r], sizes[r], pool.next_run, flown)
         rdir = Path(out) / ROUNDS_DIR / f"round-{r + 1:03d}" if out is not None else None
         resumed = r < len(kept)
         t0 = time.perf_counter()
         f_new, l_new, on_policy = _round_data(model, rc, rdir, kept[r] if resumed else None, n)
-        rows = new_rows[r]
-        first = filled
-        feat_buf[first : first + rows], label_buf[first : first + rows] = f_new, l_new
-        filled += rows
-        feats, labels = feat_buf[:filled], label_buf[:filled]  # views, no copy
-        new_val, new_train = _split_new(cfg, r, rows, first)
-        val_runs += new_val
-        train_runs += new_train
-        run_ids += list(range(next_run, next_run + flocks[r]))
-        next_run += flocks[r]
-        seeds["runs"] = run_ids
+        feats, labels = pool.add(cfg, r, f_new, l_new, new_rows[r], flocks[r])
+        seeds["runs"] = pool.run_ids
         if resumed:
             model = load_model(rdir / "model")
             history.append({k: v for k, v in kept[r].items() if k not in ("format", "tag")})
@@ -197,14 +183,7 @@ def dagger(
             continue
         meta_r = dict(meta, seeds=seeds, dagger_rounds=r + 1)
         model = fit(
-            feats,
-            labels,
-            meta_r,
-            cfg,
-            None,
-            progress=progress,
-            init=model,
-            split=(np.asarray(train_runs), np.asarray(val_runs)),
+            feats, labels, meta_r, cfg, None, progress=progress, init=model, split=pool.split()
         )
         m = model.meta["metrics"]
         entry = _round_entry(r, rc.first_run, flocks[r], on_policy, m, time.perf_counter() - t0)
@@ -224,6 +203,71 @@ def dagger(
     if out is not None:
         save_model(out, model)
     return model
+
+
+@dataclasses.dataclass
+class _Pool:
+    """What every retraining sees, grown round by round: the feature and label buffers
+    (sized for every round, the first ``filled`` rows in use: :func:`_aggregate`), the
+    training and validation runs (the model's split, then each round's new runs), every
+    run's id and the next new run's."""
+
+    feats: np.ndarray
+    labels: np.ndarray
+    filled: int
+    train_runs: list[int]
+    val_runs: list[int]
+    run_ids: list[int]
+    next_run: int
+
+    @classmethod
+    def start(
+        cls,
+        feats: np.ndarray,
+        labels: np.ndarray,
+        filled: int,
+        model: TrainedModel,
+        seeds: dict[str, Any],
+        base: Any,
+    ) -> _Pool:
+        """The pool of the dataset (config ``base``, its ``seeds`` record) and ``model``'s split."""
+        run_ids = list(seeds.get("runs", range(base.first_run, base.first_run + base.runs)))
+        return cls(
+            feats,
+            labels,
+            filled,
+            list(model.meta["data"]["train_runs"]),
+            list(model.meta["data"]["val_runs"]),
+            run_ids,
+            max(run_ids) + 1 if run_ids else base.first_run + base.runs,
+        )
+
+    def add(
+        self, cfg: Any, r: int, f_new: np.ndarray, l_new: np.ndarray, rows: int, flocks: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Round ``r``'s ``rows`` new runs (``flocks`` flown) joined: the features and
+        labels of every run so far (views of the buffers, no copy)."""
+        first = self.filled
+        self.feats[first : first + rows], self.labels[first : first + rows] = f_new, l_new
+        self.filled += rows
+        new_val, new_train = _split_new(cfg, r, rows, first)
+        self.val_runs += new_val
+        self.train_runs += new_train
+        self.run_ids += list(range(self.next_run, self.next_run + flocks))
+        self.next_run += flocks
+        return self.feats[: self.filled], self.labels[: self.filled]
+
+    def split(self) -> tuple[np.ndarray, np.ndarray]:
+        """The training and validation runs, as ``fit``'s ``split``."""
+        return np.asarray(self.train_runs), np.asarray(self.val_runs)
+
+
+def _training_wall(model: TrainedModel) -> Any:
+    """The base model's training wall time (s) as its metadata records it, or None."""
+    base_wall = (model.meta.get("provenance") or {}).get("training_wall_seconds")
+    if base_wall is None:
+        base_wall = (model.meta.get("metrics") or {}).get("wall_seconds")
+    return base_wall
 
 
 def _round_config(base: Any, flocks: int, agents: int, first_run: int, perturb: Any) -> Any:
