@@ -380,7 +380,7 @@ FOUND = [
     # ValueError "need at least one control step, got 0" from run_closed_loop.
     pytest.param("reynolds", ["time=1e-308"], id="time-1e-308"),
     pytest.param("reynolds", ["plant.dt=1e15"], id="dt-1e15"),
-    # ValueError from core/metrics.py, after the whole closed loop has run.
+    # ValueError from spatial/metrics.py, after the whole closed loop has run.
     pytest.param("reynolds", ["scenario.dpred_min=-1"], id="dpred-min-negative"),
     pytest.param("reynolds", ["scenario.target_radius=-1"], id="target-radius-negative"),
     # ValueError "high - low < 0" from numpy's rng.uniform in scenarios/sampling.py.
@@ -389,7 +389,7 @@ FOUND = [
     # a long-run warning) and plants/quadrotor.py (basic3d, quadrotor; no warning).
     pytest.param("cmpc", ["cmpc.iterations=2147483648"], id="cmpc-iterations-2-31"),
     pytest.param("reynolds", ["plant.quad.substeps=2147483648"], id="quad-substeps-2-31"),
-    # ZeroDivisionError in costs/planar.py: 1 / r**2 with r**2 == 0.0.
+    # ZeroDivisionError in costs/gradients.py: 1 / r**2 with r**2 == 0.0.
     pytest.param("cmpc", ["cmpc.r=1e-200"], id="cmpc-r-tiny"),
     pytest.param("dmpc", ["dmpc.r=1e-200"], id="dmpc-r-tiny"),
 ]
