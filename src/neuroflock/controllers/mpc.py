@@ -62,7 +62,7 @@ import jax.numpy as jnp
 
 from neuroflock.controllers.base import register_controller
 from neuroflock.controllers.solver import SolverSettings, autodiff, solve
-from neuroflock.core.config import MPCConfig, RunConfig
+from neuroflock.core.config import GRADIENTS, MPCConfig, RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.neighbors import gather, knn
 from neuroflock.core.state import Array, FlockState
@@ -88,7 +88,6 @@ from neuroflock.costs.planar import dot as _dot
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.scenarios import Scenario
 
-GRADIENTS: tuple[str, ...] = ("analytic", "autodiff")
 PAIR_MODES: tuple[str, ...] = ("auto", "dense", "list")
 """CMPC's pair layout: ``dense`` ``(n, n)`` arrays every iteration, ``list`` neighbour
 lists rebuilt once per control step (:mod:`neuroflock.costs.pairs`), ``auto`` the lists
@@ -879,8 +878,8 @@ def cost_weights(m: MPCConfig, cfg: RunConfig) -> CostWeights:
 
 
 def _common(m: MPCConfig, cfg: RunConfig, scenario: Scenario, problem_axes: tuple) -> dict:
-    if m.gradient not in GRADIENTS:
-        raise ConfigError(f"MPC gradient must be analytic or autodiff, got {m.gradient!r}")
+    if m.gradient not in GRADIENTS:  # a config built in Python and never validated
+        raise ConfigError(f"gradient must be one of {', '.join(GRADIENTS)}, got {m.gradient!r}")
     p = cfg.plant
     # MPC predicts with the point mass even when another plant flies the agents.
     plant = PointMass(dim=scenario.dim, dt=p.dt, eta=p.eta, vmax=p.vmax, amax=p.amax)

@@ -7,19 +7,24 @@ overrides fields of a loaded or default config (``section.field=value``).
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import numbers
-import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomli_w
-
 from neuroflock.core.errors import ConfigError
+from neuroflock.core.fields import (
+    MAX_INT,
+    check_fields,
+    dumps_toml,
+    from_dict,
+    override,
+    read_toml,
+    setting,
+    to_dict,
+)
+
+__all__ = ["MAX_INT", "check_fields", "dumps_toml", "from_dict", "override", "to_dict"]
 
 
 @dataclass(frozen=True)
@@ -179,6 +184,12 @@ PENALTY_FORMS: tuple[str, ...] = ("exact", "smooth", "eps")
 PREDATOR_CENTROIDS: tuple[str, ...] = ("sensed", "flock")
 """The centroid DMPC's predicted predator chases (:class:`MPCConfig.predator_centroid`)."""
 
+PREDATOR_MODELS: tuple[str, ...] = ("pursuit", "constant_velocity")
+"""The predator inside an MPC's prediction (:class:`MPCConfig.predator_model`)."""
+
+GRADIENTS: tuple[str, ...] = ("analytic", "autodiff")
+"""Gradients of the MPC objective (:class:`MPCConfig.gradient`)."""
+
 
 @dataclass(frozen=True)
 class MPCConfig:
@@ -193,7 +204,7 @@ class MPCConfig:
     omega: float = 2000.0
     """Separation weight of J1 (paper: 2000 for CMPC, 30 for DMPC; ours 150 for DMPC).
     Every objective weight (omega, rho, omega_t, lam) is in [0, :data:`MAX_WEIGHT`]."""
-    r: float = 3.75
+    r: float = setting(3.75, inf_ok=True)
     """Separation cutoff, > 0: 3.75 gives CMPC Table I's final diameter (22.1 vs 22.0 on
     40 runs); inf is allowed and means no cutoff (paper Eq. 8, DMPC's default)."""
     smooth_cutoff: bool = True
@@ -202,7 +213,7 @@ class MPCConfig:
     """Keep omega J_sep in J2-J4 (Eq. 10b-d drop it): else J2 packs at dmin, D 12 (paper: 21.4)."""
     rho: float = 1e5
     """Penalty weight of J2-J4 (the paper's)."""
-    penalty_form: str = "exact"
+    penalty_form: str = setting("exact", choices=PENALTY_FORMS)
     """exact (paper's 2-norm), smooth (squared) or eps: exact has the fewest OC/PC (docs/mpc.md)."""
     omega_t: float = 10.0
     """Target weight of J3 (authors' value)."""
@@ -212,7 +223,7 @@ class MPCConfig:
     """Prediction horizon T in control steps (authors: 6)."""
     iterations: int = 25
     """Gradient iterations per control step: more rotate flocks (VC) and cost time; fewer hit OC."""
-    rule: str = "adam"
+    rule: str = setting("adam", choices=RULES)
     """Step rule fixed, adaptive or adam: adam (scale-free under rho = 1e5); fixed is too slow
     to contract the flock, adaptive (the authors') fragments it."""
     step: float = 0.04
@@ -240,15 +251,15 @@ class MPCConfig:
     plan_sharing: bool = False
     """DMPC: predict a neighbour by its last plan shifted one control step, not at constant
     velocity (beyond the paper: neighbours share their plans)."""
-    predator_model: str = "pursuit"
+    predator_model: str = setting("pursuit", choices=PREDATOR_MODELS)
     """Predator inside the prediction: pursuit (its known rule; CMPC chases the flock's
     centroid, DMPC the one each agent estimates from its neighbourhood) or
     constant_velocity."""
-    predator_centroid: str = "sensed"
+    predator_centroid: str = setting("sensed", choices=PREDATOR_CENTROIDS)
     """DMPC, pursuit: the centroid each agent's predicted predator chases: sensed (itself
     and its sensed neighbours, local information) or flock (every agent of the flock at
     constant velocity: beyond local information, as if the flock shared its centroid)."""
-    gradient: str = "analytic"
+    gradient: str = setting("analytic", choices=GRADIENTS)
     """Gradient of the objective: analytic (hand-derived, fast) or autodiff (jax.vjp, oracle)."""
 
 
@@ -271,7 +282,7 @@ SAFETY_FILTERS: tuple[str, ...] = ("none", "cbf")
 class SafetyConfig:
     """The safety filter that wraps any controller (docs/safety.md)."""
 
-    filter: str = "none"
+    filter: str = setting("none", choices=SAFETY_FILTERS)
     """none, or cbf: each agent takes the closest acceleration that keeps its braking
     barrier of every pair and obstacle (and, best effort, the predator) non-negative."""
     margin: float = 0.05
@@ -307,58 +318,47 @@ class RecordConfig:
     accelerations): for large flocks whose metrics are all that is wanted."""
 
 
-@dataclass(frozen=True)
-class PerturbConfig:
-    """Sensing and actuation perturbations (:mod:`neuroflock.controllers.perturb`,
-    docs/robustness.md). Applied between the world and the controller, never to the
-    true state the metrics read; every level 0 (the default) leaves runs bit-identical."""
-
-    pos_noise: float = 0.0
-    """SD of each sensed neighbour's (and hazard's) position, per observer and control
-    step [length], >= 0."""
-    vel_noise: float = 0.0
-    """SD of each sensed neighbour's velocity [length / time], >= 0."""
-    delay: int = 0
-    """Observations this many control steps old (the initial state until then), >= 0."""
-    dropout: float = 0.0
-    """Probability that a sensed neighbour (obstacle, predator) is lost for a control
-    step, in [0, 1); the agent itself is never lost."""
-    actuation: float = 0.0
-    """SD of the actuation noise per component, as a fraction of amax, >= 0."""
-    wind: float = 0.0
-    """Magnitude of a uniform wind acceleration per flock, as a fraction of amax, >= 0."""
-    wind_tau: float = 0.0
-    """Correlation time of the wind's direction [time]; 0: constant direction."""
-    hazards: bool = True
-    """Obstacles and the predator are sensed with the same noise, delay and dropout."""
-    view: int = 16
-    """Neighbours in each agent's local view (the candidates it senses), >= 1."""
-    seed: int = 0
-    """Seed of the perturbations, mixed with the run's seed and index, >= 0."""
-
-
+SAFETY_MAX_SLOTS = 64
+"""Most neighbour slots of the safety filter (each agent holds a constraint per slot)."""
 PERTURB_MAX_DELAY = 1000
 """Most control steps of sensing delay (the buffer holds delay + 1 states)."""
 PERTURB_MAX_LEVEL = 1e3
 """Largest noise SD and actuation/wind fraction: beyond, a float32 position is noise."""
 
 
+@dataclass(frozen=True)
+class PerturbConfig:
+    """Sensing and actuation perturbations (:mod:`neuroflock.controllers.perturb`,
+    docs/robustness.md). Applied between the world and the controller, never to the
+    true state the metrics read; every level 0 (the default) leaves runs bit-identical."""
+
+    pos_noise: float = setting(0.0, ge=0, le=PERTURB_MAX_LEVEL)
+    """SD of each sensed neighbour's (and hazard's) position, per observer and control
+    step [length], >= 0."""
+    vel_noise: float = setting(0.0, ge=0, le=PERTURB_MAX_LEVEL)
+    """SD of each sensed neighbour's velocity [length / time], >= 0."""
+    delay: int = setting(0, ge=0, le=PERTURB_MAX_DELAY)
+    """Observations this many control steps old (the initial state until then), >= 0."""
+    dropout: float = setting(0.0, ge=0, lt=1)
+    """Probability that a sensed neighbour (obstacle, predator) is lost for a control
+    step, in [0, 1); the agent itself is never lost."""
+    actuation: float = setting(0.0, ge=0, le=PERTURB_MAX_LEVEL)
+    """SD of the actuation noise per component, as a fraction of amax, >= 0."""
+    wind: float = setting(0.0, ge=0, le=PERTURB_MAX_LEVEL)
+    """Magnitude of a uniform wind acceleration per flock, as a fraction of amax, >= 0."""
+    wind_tau: float = setting(0.0, ge=0, le=PERTURB_MAX_LEVEL)
+    """Correlation time of the wind's direction [time]; 0: constant direction."""
+    hazards: bool = True
+    """Obstacles and the predator are sensed with the same noise, delay and dropout."""
+    view: int = setting(16, ge=1, le=SAFETY_MAX_SLOTS)
+    """Neighbours in each agent's local view (the candidates it senses), >= 1."""
+    seed: int = setting(0, ge=0)
+    """Seed of the perturbations, mixed with the run's seed and index, >= 0."""
+
+
 def check_perturb(q: PerturbConfig, plant_kind: str = "point") -> PerturbConfig:
     """Ranges of a ``[perturb]`` section (ConfigError with one line); returns ``q``."""
-    for name in ("pos_noise", "vel_noise", "actuation", "wind", "wind_tau"):
-        value = getattr(q, name)
-        if not 0 <= value <= PERTURB_MAX_LEVEL:
-            raise ConfigError(
-                f"perturb.{name} must be in [0, {PERTURB_MAX_LEVEL:g}], got {value!r}"
-            )
-    if not 0 <= q.dropout < 1:
-        raise ConfigError(f"perturb.dropout must be in [0, 1), got {q.dropout!r}")
-    if not 0 <= q.delay <= PERTURB_MAX_DELAY:
-        raise ConfigError(f"perturb.delay must be in [0, {PERTURB_MAX_DELAY}], got {q.delay!r}")
-    if not 1 <= q.view <= SAFETY_MAX_SLOTS:
-        raise ConfigError(f"perturb.view must be in [1, {SAFETY_MAX_SLOTS}], got {q.view!r}")
-    if q.seed < 0:
-        raise ConfigError(f"perturb.seed must be a non-negative integer, got {q.seed}")
+    check_fields(q, "perturb")
     if plant_kind != "point" and (q.actuation > 0 or q.wind > 0):
         raise ConfigError(
             "perturb.actuation and perturb.wind act on the point-mass plant only "
@@ -402,8 +402,6 @@ class RunConfig:
         return math.ceil(round(self.time / self.plant.control_dt, 9))
 
 
-MAX_INT = 2**31 - 1
-"""Largest integer config value (JAX's int32 loop counters and sizes)."""
 MAX_OBSTACLES = 100
 """Most obstacles a scenario may have. The paper flies 5 and 10; the seeded layout
 sampler fills a band across the flock's path and widens it once that is full, one
@@ -419,67 +417,10 @@ squared gradients are float32 (largest 3.4e38): beyond about 1e16 a weight overf
 them, and an overflowing iteration silently moves nowhere (the flock flies
 uncontrolled)."""
 
-INFINITE_OK: frozenset[tuple[type, str]] = frozenset({(MPCConfig, "r")})
-"""Float fields that may be ``inf`` (their docstrings say so); every other float field
-of a config must be finite."""
-
-
-def check_fields(obj: Any, where: str = "") -> None:
-    """Every field of the config dataclass ``obj`` has its declared type; floats are
-    finite except :data:`INFINITE_OK` (NaN never is).
-
-    The one type check of the package's settings: run configs (:func:`validate`) and
-    training settings (``workflows.train.config.check_train_config``) add only their
-    range checks to it. ``where``: the dotted path of ``obj`` in messages.
-    """
-    hints = _field_types(type(obj))
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        path = f"{where}.{f.name}" if where else f.name
-        typ = hints[f.name]
-        if dataclasses.is_dataclass(typ):
-            if not isinstance(value, typ):
-                raise ConfigError(f"{path} must be a table")
-            check_fields(value, path)
-        elif typ is float:
-            if isinstance(value, bool) or not isinstance(value, numbers.Real):
-                raise ConfigError(f"{path} must be a number, got {value!r}")
-            if math.isnan(value) or (math.isinf(value) and (type(obj), f.name) not in INFINITE_OK):
-                raise ConfigError(f"{path} must be a finite number, got {value!r}")
-        elif typ is int:
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-                raise ConfigError(f"{path} must be an integer, got {value!r}")
-            if abs(value) > MAX_INT:
-                # Counts become int32 loop lengths and array sizes inside JAX.
-                # (str() of a huge int is itself refused by Python beyond 4300 digits)
-                bits = int(value).bit_length()
-                shown = str(value) if bits <= 64 else f"an integer of {bits} bits"
-                raise ConfigError(f"{path} must be at most {MAX_INT} in size, got {shown}")
-        elif typ is bool:
-            if not isinstance(value, bool):
-                raise ConfigError(f"{path} must be true or false, got {value!r}")
-        elif typ is str and not isinstance(value, str):
-            raise ConfigError(f"{path} must be a string, got {value!r}")
-
 
 def _check_mpc(name: str, m: MPCConfig) -> None:
     if m.horizon < 1 or m.iterations < 1:
         raise ConfigError(f"{name}.horizon and {name}.iterations must be at least 1")
-    if m.rule not in RULES:
-        raise ConfigError(f"{name}.rule must be one of {', '.join(RULES)}, got {m.rule!r}")
-    if m.penalty_form not in PENALTY_FORMS:
-        raise ConfigError(
-            f"{name}.penalty_form must be one of {', '.join(PENALTY_FORMS)}, got {m.penalty_form!r}"
-        )
-    if m.predator_model not in ("pursuit", "constant_velocity"):
-        raise ConfigError(
-            f"{name}.predator_model must be pursuit or constant_velocity, got {m.predator_model!r}"
-        )
-    if m.predator_centroid not in PREDATOR_CENTROIDS:
-        raise ConfigError(
-            f"{name}.predator_centroid must be one of {', '.join(PREDATOR_CENTROIDS)}, "
-            f"got {m.predator_centroid!r}"
-        )
     for weight in ("omega", "rho", "omega_t", "lam"):
         value = getattr(m, weight)
         if not 0 <= value <= MAX_WEIGHT:
@@ -504,8 +445,6 @@ def _check_mpc(name: str, m: MPCConfig) -> None:
         raise ConfigError(f"{name}.sensing_radius must be >= 0, got {m.sensing_radius!r}")
 
 
-SAFETY_MAX_SLOTS = 64
-"""Most neighbour slots of the safety filter (each agent holds a constraint per slot)."""
 SAFETY_MAX_ITERATIONS = 10_000
 """Most dual iterations per control step (a loop count: beyond, a step takes seconds)."""
 SAFETY_MAX_LENGTH = 1e6
@@ -513,10 +452,6 @@ SAFETY_MAX_LENGTH = 1e6
 
 
 def _check_safety(s: SafetyConfig) -> None:
-    if s.filter not in SAFETY_FILTERS:
-        raise ConfigError(
-            f"safety.filter must be one of {', '.join(SAFETY_FILTERS)}, got {s.filter!r}"
-        )
     if not 0 < s.margin <= SAFETY_MAX_LENGTH:
         raise ConfigError(
             f"safety.margin must be positive and at most {SAFETY_MAX_LENGTH:g}, got {s.margin!r}"
@@ -542,7 +477,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     """Check types and ranges; raise :class:`ConfigError` with a one-line message.
 
     Every field must have its declared type (no bool for a number, no number for a
-    string) and every float must be finite unless :data:`INFINITE_OK` says otherwise.
+    string) and every float must be finite unless its field allows ``inf``
+    (:func:`~neuroflock.core.fields.setting`).
     Returns ``cfg``.
     """
     check_fields(cfg)
@@ -610,11 +546,6 @@ def validate(cfg: RunConfig) -> RunConfig:
     return cfg
 
 
-def to_dict(cfg: Any) -> dict[str, Any]:
-    """A nested plain dict of a config dataclass (TOML/JSON-ready)."""
-    return dataclasses.asdict(cfg)
-
-
 OUTPUT_ONLY: tuple[str, ...] = ("record",)
 """RunConfig sections that choose what is written, never what is computed."""
 
@@ -637,144 +568,6 @@ def run_identity(cfg: RunConfig) -> dict[str, Any]:
     }
 
 
-def _field_types(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
-
-
-_TYPE_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
-
-
-def _coerce(value: Any, typ: Any, where: str, text: bool = False) -> Any:
-    """Check a TOML/CLI value against the field's declared type, or raise ConfigError.
-
-    ``text``: the value is command-line text (``--set KEY=VALUE``), parsed as the
-    field's type. Otherwise (TOML, JSON, Python) the value must already have it: no
-    bool for a number (``seed = true`` is not seed 1), no number for a string
-    (``model = 3`` is not ``"3"``); an integer counts as a float, and a float with an
-    integral value as an integer.
-    """
-    if dataclasses.is_dataclass(typ):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a table")
-        return from_dict(typ, value, where)
-    origin = typing.get_origin(typ)
-    if origin in (types.UnionType, typing.Union):
-        args = [a for a in typing.get_args(typ) if a is not type(None)]
-        if value is None:
-            return None
-        typ = args[0]
-        origin = typing.get_origin(typ)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where} must be a list, got {value!r}")
-        args = typing.get_args(typ)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
-        return tuple(value)
-    if typ not in _TYPE_WORDS:
-        return value
-    bad = ConfigError(f"{where} expects {_TYPE_WORDS[typ]}, got {value!r}")
-    if typ is str:
-        if not isinstance(value, str):
-            raise bad
-        return value
-    if text and isinstance(value, str):
-        return _parse(value.strip(), typ, bad)
-    if typ is bool:
-        if not isinstance(value, bool):
-            raise bad
-        return value
-    # numbers.Real / Integral: NumPy scalars count as numbers, bools never do.
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise bad
-    if typ is int:
-        if isinstance(value, numbers.Integral):
-            return int(value)
-        if not float(value).is_integer():
-            raise bad
-        return int(value)
-    return float(value)
-
-
-def _parse(word: str, typ: type, bad: ConfigError) -> Any:
-    """Command-line text as ``typ`` (bool, int or float)."""
-    if typ is bool:
-        if word.lower() in ("true", "1", "yes"):
-            return True
-        if word.lower() in ("false", "0", "no"):
-            return False
-        raise bad
-    try:
-        return int(word) if typ is int else float(word)
-    except ValueError:
-        raise bad from None
-
-
-def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
-    """Build a config dataclass from a nested dict; unknown keys are errors."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where or 'the config'} must be a table")
-    hints = _field_types(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in data.items():
-        path = f"{where}.{key}" if where else key
-        if key not in names:
-            raise ConfigError(f"unknown config key {path!r} (known: {', '.join(sorted(names))})")
-        kwargs[key] = _coerce(value, hints[key], path)
-    return cls(**kwargs)
-
-
-def override(cfg: Any, dotted: dict[str, Any]) -> Any:
-    """Return ``cfg`` with fields replaced, keys like ``"scenario.agents"``.
-
-    A string value is command-line text for a field of another type (``"7"`` for an
-    int); other values must have the field's type.
-    """
-    for key, value in dotted.items():
-        cfg = _replace_path(cfg, key.split("."), value, key)
-    return cfg
-
-
-def _replace_path(obj: Any, parts: list[str], value: Any, full: str, done: str = "") -> Any:
-    if not dataclasses.is_dataclass(obj):
-        # e.g. scenario.agents.x: scenario.agents is a number, not a table of fields.
-        raise ConfigError(f"unknown config key {full!r}: {done!r} is a value, not a table")
-    names = {f.name for f in dataclasses.fields(obj)}
-    head = parts[0]
-    if head not in names:
-        raise ConfigError(f"unknown config key {full!r}")
-    hint = _field_types(type(obj))[head]
-    if len(parts) == 1:
-        return dataclasses.replace(
-            obj, **{head: _coerce(value, hint, full, text=isinstance(value, str))}
-        )
-    here = f"{done}.{head}" if done else head
-    return dataclasses.replace(
-        obj, **{head: _replace_path(getattr(obj, head), parts[1:], value, full, here)}
-    )
-
-
 def load_config(path: str | Path, cls: type = RunConfig) -> Any:
     """Read a TOML config; missing fields take the defaults. Raises ConfigError."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} not found") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"cannot read config {str(path)!r}: {exc}") from None
-    return from_dict(cls, data)
-
-
-def dumps_toml(cfg: Any) -> str:
-    """The config as TOML text (``None`` fields are omitted)."""
-
-    def clean(d: dict[str, Any]) -> dict[str, Any]:
-        return {
-            k: clean(v) if isinstance(v, dict) else (list(v) if isinstance(v, tuple) else v)
-            for k, v in d.items()
-            if v is not None
-        }
-
-    return tomli_w.dumps(clean(to_dict(cfg)))
+    return from_dict(cls, read_toml(path))
