@@ -180,7 +180,7 @@ def test_every_bad_field_is_refused_on_load_naming_file_and_field(saved, tmp_pat
     msg = str(info.value)
     assert str(dst / META_FILE) in msg and "\n" not in msg
     # The field named is the one broken (or, for a list, one of its entries).
-    assert f"field {field}" in msg, msg
+    assert f": {field}" in msg or f"unknown config key {field!r}" in msg, msg
 
 
 def test_huge_architectures_fail_fast_before_allocating(saved, tmp_path):

@@ -142,6 +142,10 @@ def check_fields(obj: Any, where: str = "") -> None:
         value = getattr(obj, f.name)
         path = f"{where}.{f.name}" if where else f.name
         typ = hints[f.name]
+        if typing.get_origin(typ) in (types.UnionType, typing.Union):
+            if value is None:
+                continue
+            typ = next(a for a in typing.get_args(typ) if a is not type(None))
         if dataclasses.is_dataclass(typ):
             if not isinstance(value, typ):
                 raise ConfigError(f"{path} must be a table")
@@ -182,10 +186,6 @@ def coerce(value: Any, typ: Any, where: str, text: bool = False) -> Any:
     (``model = 3`` is not ``"3"``); an integer counts as a float, and a float with an
     integral value as an integer.
     """
-    if dataclasses.is_dataclass(typ):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a table, got {show(value)}")
-        return from_dict(typ, value, where)
     origin = typing.get_origin(typ)
     if origin in (types.UnionType, typing.Union):
         args = [a for a in typing.get_args(typ) if a is not type(None)]
@@ -193,6 +193,10 @@ def coerce(value: Any, typ: Any, where: str, text: bool = False) -> Any:
             return None
         typ = args[0]
         origin = typing.get_origin(typ)
+    if dataclasses.is_dataclass(typ):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where} must be a table, got {show(value)}")
+        return from_dict(typ, value, where)
     if origin is dict or typ is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{where} must be a table, got {show(value)}")

@@ -27,7 +27,8 @@ that do not fit the stated architecture) raises :class:`~neuroflock.core.errors.
 with a one-line message.
 
 Loading treats both files as hostile: ``model.json`` is read with a size cap, its
-nesting bounded and the whole document checked against a schema (:func:`check_meta`:
+nesting bounded and the whole document checked against the schema
+(:func:`~neuroflock.learning.modelcheck.check_meta`:
 types, finite numbers in range, known names, sizes bounded so the implied parameter
 count stays under :data:`MAX_PARAMETERS`) before any number in it sizes anything;
 the weights file is bounded by that architecture before it is read and its header
@@ -39,7 +40,7 @@ from __future__ import annotations
 import hashlib
 import math
 import struct
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -48,246 +49,54 @@ import numpy as np
 from neuroflock.core.errors import FileFormatError
 from neuroflock.core.io import atomic_path, loads_json, write_json
 from neuroflock.core.version import __version__
+from neuroflock.learning.modelcheck import check_meta, check_model, parse_meta
+from neuroflock.learning.modelspec import (
+    ACTIVATIONS,
+    ARCHS,
+    DIMS,
+    ENCODINGS,
+    GEO_EPS,
+    MAX_HEADER_BYTES,
+    MAX_JSON_DEPTH,
+    MAX_MAGNITUDE,
+    MAX_META_BYTES,
+    META_FILE,
+    MODEL_FORMAT,
+    MODEL_VERSION,
+    PAPER_ARCHS,
+    PHI_INPUTS,
+    WEIGHTS_FILE,
+    ModelSpec,
+    Normalizer,
+    TrainedModel,
+    check_tensors,
+    param_count,
+    seed_blocks,
+)
 
-MODEL_FORMAT = "neuroflock-model"
-MODEL_VERSION = 1
-WEIGHTS_FILE = "weights.safetensors"
-META_FILE = "model.json"
-PAPER_ARCHS = ("dnn", "lstm")
-"""The paper's learned controllers (DNC-DNN, DNC-LSTM): those ``reproduce`` trains."""
-ARCHS = (*PAPER_ARCHS, "set")
-"""Every model architecture (``set``: neighbourhood tokens, not the paper's)."""
-ACTIVATIONS = ("sigmoid", "relu", "tanh")
-ENCODINGS = ("absolute", "relative", "tokens")
-"""Feature encodings (as :data:`neuroflock.learning.features.ENCODINGS`; repeated here so
-the loader needs no JAX; a test keeps the two equal)."""
-DIMS = (2, 3)
-PHI_INPUTS = ("pv", "geo")
-"""What a ``set`` model's phi sees of a token: ``pv`` its position and velocity; ``geo``
-also the distance, the inverse-distance vector and the radial speed (:func:`geo_inputs`)."""
-GEO_EPS = 0.01
-"""Softening of ``geo``'s distance (normalised units squared): finite at a zero token."""
-"""Spatial dimensions a model can act in (the scenarios')."""
-
-# Bounds of the model.json schema (:func:`check_meta`). Generous for real models (the
-# paper's have under 32,000 parameters) but small enough that a hostile file is refused
-# before anything is allocated from its numbers.
-MAX_META_BYTES = 16 * 2**20
-"""Largest ``model.json`` read (bytes); its history and metrics are well under 1 MiB."""
-MAX_JSON_DEPTH = 32
-"""Deepest nesting of lists/objects accepted in ``model.json``."""
-MAX_HEADER_BYTES = 2**20
-"""Largest safetensors header (bytes); 64 layers of names and shapes take about 20 KiB."""
-MAX_INPUTS = 4096
-MAX_HIDDEN = 4096
-MAX_LAYERS = 64
-MAX_WINDOW = 100_000
-MAX_NEIGHBORS = 1024
-MAX_ETA = 10_000
-MAX_PARAMETERS = 2**26
-"""Most trainable parameters a model may have (256 MiB of float32)."""
-MAX_MAGNITUDE = 1e6
-"""Largest dt, vmax or amax accepted (the plant's units)."""
-F32_MAX = float(np.finfo(np.float32).max)
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """Static architecture of a distributed neural controller (hashable).
-
-    ``arch``: ``dnn`` (``layers`` dense hidden layers of ``hidden`` units, then a linear
-    head) or ``lstm`` (``layers`` stacked LSTM layers of ``hidden`` cells, Keras gate
-    layout, then a linear head on the last layer's output at every step).
-    ``activation``: the DNN's hidden activation, or the LSTM's cell activation (the
-    candidate and the output squashing; the gates stay sigmoid).
-    ``inputs``/``outputs``: feature size F and acceleration dimension d.
-    ``window``: LSTM training window W in control steps (0 for the DNN).
-    ``set`` (beyond the paper, :class:`neuroflock.learning.models.SetNet`): the input is
-    ``tokens`` neighbour tokens of ``1 + 2 d`` values (mask, relative position, relative
-    velocity) then a context vector; ``phi`` (one layer of ``hidden``) maps every token,
-    a masked mean and max pool them, ``rho`` (``layers`` x ``hidden``) and a linear head
-    map the pools and the context to the acceleration.
-    """
-
-    arch: str
-    inputs: int
-    outputs: int
-    hidden: int
-    layers: int
-    activation: str
-    window: int = 0
-    tokens: int = 0
-    """Neighbour tokens K of a ``set`` model (0 for the DNN and LSTM)."""
-    phi_inputs: str = "pv"
-    """A ``set`` model's phi input (:data:`PHI_INPUTS`); ``geo`` adds a third, sum pool."""
-    hazard_tokens: int = 0
-    """World tokens after the neighbours' (a ``set`` model in a world with obstacles:
-    ``tokens.HAZARD_TOKENS`` obstacle parts), mapped by their own phi (``psi``)."""
-
-    @property
-    def token_size(self) -> int:
-        """Values per neighbour token of a ``set`` model: mask, position, velocity."""
-        return 1 + 2 * self.outputs
-
-    @property
-    def phi_width(self) -> int:
-        """Values phi takes per token: ``2 d`` (``pv``) or ``3 d + 2`` (``geo``)."""
-        return 2 * self.outputs + (self.outputs + 2 if self.phi_inputs == "geo" else 0)
-
-    @property
-    def pools(self) -> int:
-        """Pools of phi over the tokens: mean and max, and for ``geo`` the sum / K."""
-        return 3 if self.phi_inputs == "geo" else 2
-
-    @property
-    def context(self) -> int:
-        """Context values after the tokens of a ``set`` model (own velocity, count, ...)."""
-        return self.inputs - (self.tokens + self.hazard_tokens) * self.token_size
-
-    @property
-    def rho_inputs(self) -> int:
-        """rho's input: every token group's pools of ``hidden``, then the context."""
-        groups = 1 + (self.hazard_tokens > 0)
-        return groups * self.pools * self.hidden + self.context
-
-    def __post_init__(self) -> None:
-        if self.arch not in ARCHS:
-            raise ValueError(f"unknown arch {self.arch!r} (known: {', '.join(ARCHS)})")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(
-                f"unknown activation {self.activation!r} (known: {', '.join(ACTIVATIONS)})"
-            )
-        if min(self.inputs, self.outputs, self.hidden, self.layers) < 1:
-            raise ValueError(f"sizes must be positive: {self}")
-        if self.arch == "lstm" and self.window < 1:
-            raise ValueError("an LSTM needs a training window >= 1")
-        if self.phi_inputs not in PHI_INPUTS or (self.arch != "set" and self.phi_inputs != "pv"):
-            raise ValueError(f"phi_inputs must be one of {PHI_INPUTS} (set only), got {self}")
-        if self.hazard_tokens < 0 or (self.arch != "set" and self.hazard_tokens):
-            raise ValueError(f"hazard_tokens must be >= 0 (set only), got {self}")
-        if (self.arch == "set") != (self.tokens > 0) or self.tokens < 0:
-            raise ValueError("a set model needs tokens >= 1, the DNN and LSTM tokens = 0")
-        if self.arch == "set" and self.context < 1:
-            raise ValueError(
-                f"a set model of {self.tokens} tokens of {self.token_size} needs more than "
-                f"{self.tokens * self.token_size} inputs, got {self.inputs}"
-            )
-
-    def tensor_shapes(self) -> dict[str, tuple[int, ...]]:
-        """Name -> shape of every trainable tensor (the safetensors contents)."""
-        h, shapes = self.hidden, {}
-        if self.arch == "set":
-            # phi (one layer) sees a token's position and velocity; its mask only gates
-            # the pools. rho has ``layers`` layers.
-            shapes["phi.0.kernel"] = (self.phi_width, h)
-            shapes["phi.0.bias"] = (h,)
-            if self.hazard_tokens:
-                shapes["psi.0.kernel"] = (self.phi_width, h)
-                shapes["psi.0.bias"] = (h,)
-            for i in range(self.layers):
-                fan_in = self.rho_inputs if i == 0 else h
-                shapes[f"rho.{i}.kernel"] = (fan_in, h)
-                shapes[f"rho.{i}.bias"] = (h,)
-        elif self.arch == "dnn":
-            sizes = [self.inputs] + [h] * self.layers
-            for i in range(self.layers):
-                shapes[f"hidden.{i}.kernel"] = (sizes[i], h)
-                shapes[f"hidden.{i}.bias"] = (h,)
-        else:
-            for i in range(self.layers):
-                fan_in = self.inputs if i == 0 else h
-                # Keras layout: gates i, f, g (candidate), o side by side in 4h columns.
-                shapes[f"cells.{i}.kernel"] = (fan_in, 4 * h)
-                shapes[f"cells.{i}.recurrent_kernel"] = (h, 4 * h)
-                shapes[f"cells.{i}.bias"] = (4 * h,)
-        shapes["head.kernel"] = (h, self.outputs)
-        shapes["head.bias"] = (self.outputs,)
-        return shapes
-
-
-def param_count(spec: ModelSpec) -> int:
-    """Number of trainable parameters of ``spec``.
-
-    DNN: ``F h + h + (L-1)(h^2 + h) + h d + d``; with h = 64, L = 5, d = 2 that is
-    ``64 F + 16,834`` (F = 24 -> 18,370, the paper's figure); the 3D DNN (h = 84,
-    L = 5, F = 36, d = 3) has 31,923. LSTM (Keras): ``4 h (F + h + 1)`` for the first
-    layer, ``4 h (2h + 1)`` for each further one, plus the head ``h d + d``; 2 x 34
-    with F = 24 gives 17,478.
-    """
-    return sum(math.prod(s) for s in spec.tensor_shapes().values())
-
-
-@dataclass(frozen=True)
-class Normalizer:
-    """Per-feature affine normaliser ``(x - mean) / std``; arrays ``(F,)`` float32."""
-
-    mean: np.ndarray
-    std: np.ndarray
-    floor: float
-
-    @classmethod
-    def fit(cls, x: np.ndarray, floor: float = 1e-3) -> Normalizer:
-        """Fit on samples ``x (..., F)`` (every axis but the last is a sample axis).
-
-        ``floor`` bounds each std from below: under the relative encoding the
-        self-position slot is identically zero and would divide by zero.
-        """
-        flat = np.asarray(x).reshape(-1, np.shape(x)[-1])
-        # float64 accumulation: a million float32 samples lose digits otherwise.
-        mean = flat.mean(axis=0, dtype=np.float64)
-        std = np.sqrt(np.maximum(flat.var(axis=0, dtype=np.float64), 0.0))
-        return cls(mean.astype(np.float32), np.maximum(std, floor).astype(np.float32), float(floor))
-
-    def to_json(self) -> dict[str, Any]:
-        return {"mean": self.mean.tolist(), "std": self.std.tolist(), "floor": self.floor}
-
-    @classmethod
-    def from_json(cls, data: dict[str, Any], size: int) -> Normalizer:
-        mean = np.asarray(data["mean"], np.float32)
-        std = np.asarray(data["std"], np.float32)
-        if mean.shape != (size,) or std.shape != (size,):
-            raise ValueError(f"normaliser of size {mean.shape} / {std.shape}, expected {size}")
-        if not (np.all(np.isfinite(mean)) and np.all(std > 0)):
-            raise ValueError("normaliser has non-finite means or non-positive stds")
-        return cls(mean, std, float(data.get("floor", 0.0)))
-
-
-@dataclass(frozen=True)
-class TrainedModel:
-    """A trained controller as plain NumPy arrays and metadata.
-
-    ``tensors``: name -> float32 array (:meth:`ModelSpec.tensor_shapes`);
-    ``x_norm``/``y_norm``: input (features) and output (acceleration) normalisers;
-    ``meta``: the rest of ``model.json`` (``features``, ``scenario``, ``plant``,
-    ``data``, ``training``, ``metrics``).
-    """
-
-    spec: ModelSpec
-    tensors: dict[str, np.ndarray]
-    x_norm: Normalizer
-    y_norm: Normalizer
-    meta: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def encoding(self) -> str:
-        return str(self.meta["features"]["encoding"])
-
-    @property
-    def neighbors(self) -> int:
-        return int(self.meta["features"]["neighbors"])
-
-    @property
-    def radius(self) -> float:
-        """Sensing radius of token features (0: the slot encodings have none)."""
-        return float(self.meta["features"].get("radius", 0.0))
-
-    @property
-    def scenario(self) -> str:
-        return str(self.meta["scenario"]["name"])
-
-    @property
-    def amax(self) -> float:
-        return float(self.meta["plant"]["amax"])
+__all__ = [
+    "ACTIVATIONS",
+    "ARCHS",
+    "DIMS",
+    "ENCODINGS",
+    "GEO_EPS",
+    "MAX_HEADER_BYTES",
+    "MAX_MAGNITUDE",
+    "META_FILE",
+    "MODEL_FORMAT",
+    "MODEL_VERSION",
+    "PAPER_ARCHS",
+    "PHI_INPUTS",
+    "WEIGHTS_FILE",
+    "ModelSpec",
+    "Normalizer",
+    "TrainedModel",
+    "check_meta",
+    "check_model",
+    "check_tensors",
+    "param_count",
+    "seed_blocks",
+]
 
 
 def _sha256(path: Path) -> str:
@@ -330,320 +139,6 @@ def save_model(path: str | Path, model: TrainedModel) -> Path:
     }
     write_json(out / META_FILE, doc)
     return out
-
-
-def check_tensors(spec: ModelSpec, tensors: dict[str, np.ndarray]) -> None:
-    """Raise ValueError unless ``tensors`` has exactly the names and shapes of ``spec``."""
-    want = spec.tensor_shapes()
-    missing = sorted(set(want) - set(tensors))
-    extra = sorted(set(tensors) - set(want))
-    if missing or extra:
-        raise ValueError(f"tensors missing {missing} / unexpected {extra}")
-    for name, shape in want.items():
-        if tuple(np.shape(tensors[name])) != shape:
-            raise ValueError(f"tensor {name} has shape {np.shape(tensors[name])}, expected {shape}")
-
-
-# ---------------------------------------------------------------------------------------
-# The model.json schema. Everything a loader or a later stage relies on is checked here,
-# before anything is sized from the file: a hostile or damaged file is refused in
-# microseconds with the name of its first bad field, never with an allocation, a
-# RecursionError or a ValueError from deep inside JAX.
-
-
-class _SchemaError(Exception):
-    """A ``model.json`` field breaks the schema; ``field`` is its dotted path."""
-
-    def __init__(self, field: str, problem: str):
-        super().__init__(f"{field} {problem}")
-        self.field = field
-        self.problem = problem
-
-
-def _type_name(value: Any) -> str:
-    return "null" if value is None else type(value).__name__
-
-
-def _get(doc: dict[str, Any], key: str, field: str) -> Any:
-    if key not in doc:
-        raise _SchemaError(field, "is missing")
-    return doc[key]
-
-
-def _as_dict(value: Any, field: str) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise _SchemaError(field, f"must be an object, got {_type_name(value)}")
-    return value
-
-
-def _as_int(value: Any, field: str, lo: int, hi: int | None = None) -> int:
-    # bool is an int subclass: true/false are not counts.
-    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
-        rng = f">= {lo}" if hi is None else f"in {lo}..{hi}"
-        raise _SchemaError(field, f"must be an integer {rng}, got {value!r:.40}")
-    if hi is not None and value > hi:
-        raise _SchemaError(field, f"must be an integer in {lo}..{hi}, got {value!r:.40}")
-    return value
-
-
-def _as_number(value: Any, field: str, *, positive: bool, hi: float = MAX_MAGNITUDE) -> float:
-    """A finite number, > 0 (``positive``) or >= 0, at most ``hi``."""
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
-    # int -> float can overflow for a 300-digit integer; such a value is out of range.
-    x = float(value) if ok and abs(value) <= hi else math.nan
-    if not (math.isfinite(x) and (x > 0 if positive else x >= 0)):
-        sign = "> 0" if positive else ">= 0"
-        raise _SchemaError(
-            field, f"must be a finite number {sign} and <= {hi:g}, got {value!r:.40}"
-        )
-    return x
-
-
-def _as_choice(value: Any, field: str, choices: tuple[str, ...]) -> str:
-    if not isinstance(value, str) or value not in choices:
-        raise _SchemaError(field, f"must be one of {', '.join(choices)}, got {value!r:.40}")
-    return value
-
-
-def _as_str(value: Any, field: str, max_len: int = 4096) -> str:
-    if not isinstance(value, str) or not 0 < len(value) <= max_len:
-        raise _SchemaError(field, f"must be a non-empty string, got {_type_name(value)}")
-    return value
-
-
-def _as_int_list(value: Any, field: str) -> list[int]:
-    if not isinstance(value, list):
-        raise _SchemaError(field, f"must be a list of integers >= 0, got {_type_name(value)}")
-    return [_as_int(v, f"{field}[{i}]", 0) for i, v in enumerate(value)]
-
-
-def _finite_f32(v: Any) -> bool:
-    """Whether ``v`` is a JSON number that is finite as a float32."""
-    # Compare before converting: float(10**400) raises OverflowError.
-    return (
-        isinstance(v, int | float)
-        and not isinstance(v, bool)
-        and abs(v) <= F32_MAX
-        and math.isfinite(float(v))
-    )
-
-
-def _as_vector(value: Any, field: str, size: int, *, positive: bool) -> np.ndarray:
-    """A list of ``size`` finite numbers (> 0 if ``positive``), as float32 ``(size,)``."""
-    if not isinstance(value, list) or len(value) != size:
-        got = f"{len(value)} entries" if isinstance(value, list) else _type_name(value)
-        raise _SchemaError(field, f"must be a list of {size} numbers, got {got}")
-    for i, v in enumerate(value):
-        if not _finite_f32(v):
-            raise _SchemaError(f"{field}[{i}]", f"must be a finite float32 number, got {v!r:.40}")
-    out = np.asarray(value, np.float32)
-    if positive and not np.all(out > 0):
-        # 1e-50 is > 0 as a float64 but 0 as a float32: a division by zero later.
-        raise _SchemaError(field, "must hold numbers > 0 (in float32)")
-    return out
-
-
-def seed_blocks(seeds: Any) -> list[dict[str, Any]]:
-    """A model's (or dataset's) ``data.seeds`` as a list of ``{"seed", "runs"}`` blocks:
-    one dataset gives one block, data aggregated by DAgger a list of them; empty or
-    missing gives none."""
-    if not seeds:
-        return []
-    return [seeds] if isinstance(seeds, dict) else list(seeds)
-
-
-def _check_seed_block(block: Any, field: str) -> None:
-    block = _as_dict(block, field)
-    _as_int(_get(block, "seed", f"{field}.seed"), f"{field}.seed", 0)
-    _as_int_list(_get(block, "runs", f"{field}.runs"), f"{field}.runs")
-
-
-def _check_doc(doc: dict[str, Any]) -> tuple[ModelSpec, Normalizer, Normalizer]:
-    """Check every field of a parsed ``model.json`` (format and version already checked).
-
-    Returns the architecture and the input and output normalisers; raises
-    :class:`_SchemaError` naming the first bad field.
-    """
-    a = _as_dict(_get(doc, "architecture", "architecture"), "architecture")
-    arch = _as_choice(_get(a, "arch", "architecture.arch"), "architecture.arch", ARCHS)
-    activation = _as_choice(
-        _get(a, "activation", "architecture.activation"), "architecture.activation", ACTIVATIONS
-    )
-    sizes = {}
-    for key, lo, hi in (
-        ("inputs", 1, MAX_INPUTS),
-        ("outputs", min(DIMS), max(DIMS)),
-        ("hidden", 1, MAX_HIDDEN),
-        ("layers", 1, MAX_LAYERS),
-    ):
-        sizes[key] = _as_int(_get(a, key, f"architecture.{key}"), f"architecture.{key}", lo, hi)
-    window = _as_int(a.get("window", 0), "architecture.window", 1 if arch == "lstm" else 0)
-    if window > MAX_WINDOW:
-        raise _SchemaError("architecture.window", f"must be at most {MAX_WINDOW}, got {window}")
-    tokens = _as_int(a.get("tokens", 0), "architecture.tokens", 0, MAX_NEIGHBORS)
-    if (arch == "set") != (tokens > 0):
-        raise _SchemaError(
-            "architecture.tokens", f"must be >= 1 for a set model and 0 otherwise, got {tokens}"
-        )
-    hazards = _as_int(a.get("hazard_tokens", 0), "architecture.hazard_tokens", 0, MAX_NEIGHBORS)
-    if hazards and arch != "set":
-        raise _SchemaError(
-            "architecture.hazard_tokens", f"is {hazards}, but only a set model has them"
-        )
-    if arch == "set" and sizes["inputs"] <= (tokens + hazards) * (1 + 2 * sizes["outputs"]):
-        raise _SchemaError(
-            "architecture.inputs",
-            f"is {sizes['inputs']}: {tokens + hazards} tokens of {1 + 2 * sizes['outputs']} "
-            "leave no context",
-        )
-    if "parameters" in a:  # informational (the weights file is checked against the shapes)
-        _as_int(a["parameters"], "architecture.parameters", 0)
-    phi = _as_choice(a.get("phi_inputs", "pv"), "architecture.phi_inputs", PHI_INPUTS)
-    if phi != "pv" and arch != "set":
-        raise _SchemaError("architecture.phi_inputs", f"is {phi!r}, but only a set model has phi")
-    spec = ModelSpec(
-        arch=arch,
-        activation=activation,
-        window=window,
-        tokens=tokens,
-        phi_inputs=phi,
-        hazard_tokens=hazards,
-        **sizes,
-    )
-    count = param_count(spec)
-    if count > MAX_PARAMETERS:
-        raise _SchemaError(
-            "architecture",
-            f"implies {count:,} parameters, more than the {MAX_PARAMETERS:,} this loader accepts",
-        )
-
-    norm = _as_dict(_get(doc, "normalizer", "normalizer"), "normalizer")
-    norms = []
-    for key, size in (("inputs", spec.inputs), ("outputs", spec.outputs)):
-        field = f"normalizer.{key}"
-        n = _as_dict(_get(norm, key, field), field)
-        mean = _as_vector(_get(n, "mean", f"{field}.mean"), f"{field}.mean", size, positive=False)
-        std = _as_vector(_get(n, "std", f"{field}.std"), f"{field}.std", size, positive=True)
-        floor = _as_number(n.get("floor", 0.0), f"{field}.floor", positive=False)
-        norms.append(Normalizer(mean, std, floor))
-
-    feats = _as_dict(_get(doc, "features", "features"), "features")
-    encoding = _as_choice(
-        _get(feats, "encoding", "features.encoding"), "features.encoding", ENCODINGS
-    )
-    neighbors = _as_int(
-        _get(feats, "neighbors", "features.neighbors"), "features.neighbors", 0, MAX_NEIGHBORS
-    )
-    if (encoding == "tokens") != (arch == "set"):
-        raise _SchemaError(
-            "features.encoding", f"is {encoding!r}, which a {arch} model cannot take"
-        )
-    if arch == "set":
-        if neighbors != tokens:
-            raise _SchemaError(
-                "features.neighbors", f"is {neighbors}, but the network takes {tokens} tokens"
-            )
-        _as_number(_get(feats, "radius", "features.radius"), "features.radius", positive=True)
-    size = _as_int(_get(feats, "size", "features.size"), "features.size", 1, MAX_INPUTS)
-    if size != spec.inputs:
-        raise _SchemaError(
-            "features.size", f"is {size}, but the network takes {spec.inputs} inputs"
-        )
-
-    scen = _as_dict(_get(doc, "scenario", "scenario"), "scenario")
-    _as_str(_get(scen, "name", "scenario.name"), "scenario.name", 200)
-    dim = _as_int(_get(scen, "dim", "scenario.dim"), "scenario.dim", min(DIMS), max(DIMS))
-    if dim != spec.outputs:
-        raise _SchemaError("scenario.dim", f"is {dim}, but the network has {spec.outputs} outputs")
-
-    plant = _as_dict(_get(doc, "plant", "plant"), "plant")
-    for key in ("dt", "vmax", "amax"):
-        _as_number(_get(plant, key, f"plant.{key}"), f"plant.{key}", positive=True)
-    _as_int(_get(plant, "eta", "plant.eta"), "plant.eta", 1, MAX_ETA)
-
-    if "data" in doc:
-        data = _as_dict(doc["data"], "data")
-        seeds = data.get("seeds", [])
-        # One dataset gives {"seed": s, "runs": [...]}; aggregated data a list of them.
-        if isinstance(seeds, list):
-            for i, block in enumerate(seeds):
-                _check_seed_block(block, f"data.seeds[{i}]")
-        else:
-            _check_seed_block(seeds, "data.seeds")
-        for key in ("train_runs", "val_runs"):
-            if key in data:
-                _as_int_list(data[key], f"data.{key}")
-        if "path" in data and not isinstance(data["path"], str):
-            raise _SchemaError("data.path", f"must be a string, got {_type_name(data['path'])}")
-    for key in ("training", "metrics", "provenance", "held_out"):
-        if key in doc:
-            _as_dict(doc[key], key)
-    for key in ("history", "dagger"):
-        if key in doc and not isinstance(doc[key], list):
-            raise _SchemaError(key, f"must be a list, got {_type_name(doc[key])}")
-    if "package_version" in doc:
-        _as_str(doc["package_version"], "package_version", 200)
-    sha = _get(doc, "weights_sha256", "weights_sha256")
-    if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
-        raise _SchemaError("weights_sha256", "must be 64 lowercase hex digits")
-    return spec, norms[0], norms[1]
-
-
-def check_meta(doc: Any, where: str = META_FILE) -> ModelSpec:
-    """Check a parsed ``model.json`` against the schema; returns its :class:`ModelSpec`.
-
-    Checked: format and version; architecture (known arch and activation, sizes within
-    :data:`MAX_INPUTS`, :data:`MAX_HIDDEN`, :data:`MAX_LAYERS`, :data:`MAX_WINDOW`, and
-    an implied parameter count within :data:`MAX_PARAMETERS`); normalisers (finite
-    means, finite positive stds, one per input / output); ``features`` (a known
-    encoding of :data:`ENCODINGS`, neighbours, size = inputs); ``scenario`` (name, dim
-    2 or 3 = outputs); ``plant`` (dt, vmax, amax finite and > 0, eta an integer >= 1);
-    ``data`` (seeds: ``{"seed": int, "runs": [int, ...]}`` or a list of those, train
-    and validation run lists of ints); the types of ``training``, ``metrics``,
-    ``history``, ``dagger``; and the weights' SHA-256. ``where`` names the file in the
-    FileFormatError (one line, with the field's dotted path).
-    """
-    if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
-        got = doc.get("format") if isinstance(doc, dict) else None
-        raise FileFormatError(f"{where!r} has format {got!r:.60}, expected {MODEL_FORMAT!r}")
-    version = doc.get("format_version")
-    if not isinstance(version, int) or isinstance(version, bool) or version != MODEL_VERSION:
-        raise FileFormatError(
-            f"{where!r} has format version {version!r:.40}; this neuroflock reads version "
-            f"{MODEL_VERSION}"
-        )
-    try:
-        spec, _, _ = _check_doc(doc)
-    except _SchemaError as exc:
-        raise FileFormatError(
-            f"{where!r} has an invalid field {exc.field}: {exc.problem}"
-        ) from None
-    return spec
-
-
-def check_model(model: TrainedModel) -> None:
-    """ValueError (one line, naming the field) unless the in-memory ``model`` is sound.
-
-    The checks of :func:`check_meta` on the document ``save_model`` would write, plus
-    finite float32 tensors of exactly the architecture's names and shapes. For code
-    that builds or edits a :class:`TrainedModel` in memory (the ONNX export).
-    """
-    doc = {
-        **model.meta,
-        "architecture": {**asdict(model.spec)},
-        "normalizer": {"inputs": model.x_norm.to_json(), "outputs": model.y_norm.to_json()},
-        "weights_sha256": "0" * 64,
-    }
-    try:
-        spec, _, _ = _check_doc(doc)
-    except _SchemaError as exc:
-        raise ValueError(f"field {exc.field}: {exc.problem}") from None
-    if spec != model.spec:  # defensive: the spec is rebuilt from the same fields
-        raise ValueError(f"architecture {spec} differs from the model's {model.spec}")
-    check_tensors(model.spec, model.tensors)
-    for name, t in model.tensors.items():
-        if np.asarray(t).dtype != np.float32 or not np.all(np.isfinite(t)):
-            raise ValueError(f"tensor {name} is not finite float32")
 
 
 def _read_capped(path: Path, cap: int) -> bytes:
@@ -850,7 +345,7 @@ def load_model(path: str | Path) -> TrainedModel:
     folder = resolve_model(path)
     doc = read_meta(folder)
     where = str(folder)
-    spec, x_norm, y_norm = _check_doc(doc)  # checked by read_meta: cannot raise here
+    spec, x_norm, y_norm = parse_meta(doc)  # checked by read_meta: cannot raise here
     weights = folder / WEIGHTS_FILE
     if not weights.is_file():
         raise FileFormatError(f"model {where!r} has no {WEIGHTS_FILE}")
