@@ -18,7 +18,7 @@ import argparse
 import dataclasses
 import time
 
-from neuroflock.commands.learn import parse_perturb
+from neuroflock.workflows.train.recipe import parse_perturb
 from neuroflock.core.config import PerturbConfig
 from neuroflock.learning.modelio import load_model, shipped_models
 from neuroflock.workflows.dagger import dagger

@@ -339,9 +339,9 @@ class FakeDataset:
 
 def test_cli_train_and_export(tmp_path, monkeypatch, capsys):
     pytest.importorskip("onnx")
-    import neuroflock.commands.learn as learn
+    import neuroflock.workflows.train.replay as replay
 
-    monkeypatch.setattr(learn, "open_dataset", lambda path: FakeDataset())
+    monkeypatch.setattr(replay, "open_dataset", lambda path: FakeDataset())
     model = tmp_path / "model"
     args = ["--hidden", "8", "--layers", "1", "--epochs", "2", "--batch", "32", "--lr", "1e-3"]
     assert main(["train", "DATA", "--arch", "dnn", "--out", str(model), *args]) == 0

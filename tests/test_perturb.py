@@ -332,7 +332,7 @@ def test_dagger_learner_is_trained_on_what_it_sensed():
     ],
 )
 def test_bad_dagger_perturb_is_refused(text, needle):
-    from neuroflock.commands.learn import parse_perturb
+    from neuroflock.workflows.train.recipe import parse_perturb
 
     with pytest.raises(ConfigError, match=re.escape(needle)):
         parse_perturb(text)

@@ -337,7 +337,7 @@ def test_training_config_is_checked():
         (dict(radius=0.0), "radius must be"),
         (dict(radius=float("inf")), "radius must be a finite"),
         (dict(arch="gnn"), "arch must be"),
-        (dict(phi_inputs="xyz"), "phi inputs must be"),
+        (dict(phi_inputs="xyz"), "phi_inputs must be"),
     ):
         with pytest.raises(ConfigError, match=needle):
             check_train_config(TrainConfig(**{"arch": "set", **bad}))

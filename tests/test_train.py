@@ -4,6 +4,7 @@ checkpoints that resume to the same result, budgets."""
 from __future__ import annotations
 
 import dataclasses
+import re
 import time
 
 import numpy as np
@@ -126,7 +127,7 @@ def test_bad_training_inputs_are_one_line_errors():
     x, y = teacher_data(runs=4, k=10, n=4)
     with pytest.raises(ConfigError, match="must be"):
         fit(x, y[..., :1, :], META, SMALL, progress=False)
-    with pytest.raises(ConfigError, match="lr schedule"):
+    with pytest.raises(ConfigError, match="fit.lr_schedule must be one of constant, cosine"):
         fit(x, y, META, dataclasses.replace(SMALL, lr_schedule="step"), progress=False)
     with pytest.raises(ConfigError, match="window"):
         fit(x, y, META, TrainConfig(arch="lstm", window=50), progress=False)
@@ -238,7 +239,7 @@ def test_split_flocks_makes_runs_of_n_agents():
 def test_dagger_flies_larger_flocks_as_runs_of_n(tmp_path, monkeypatch):
     """--dagger-agents: a round at N = 3 n flies runs n / N flocks, each joining the data
     as N / n runs; kept rounds of another size are refused, bad sizes say why."""
-    from neuroflock.commands.learn import parse_dagger_agents
+    from neuroflock.workflows.train.recipe import parse_agents as parse_dagger_agents
     from neuroflock.workflows import dagger as dg
 
     flown = []
@@ -277,7 +278,7 @@ def test_dagger_flies_larger_flocks_as_runs_of_n(tmp_path, monkeypatch):
     assert flown == [(8, 2, 12)]  # round(3 * 6 / 12) = 2 flocks of 12
     with pytest.raises(ConfigError, match="multiple of the dataset's 6 agents, got 20"):
         dg.dagger(base, d, cfg, None, rounds=1, runs=3, progress=False, agents=20)
-    with pytest.raises(ConfigError, match="gives 2 rounds, --dagger asks for 3"):
+    with pytest.raises(ConfigError, match="gives 2 rounds, dagger.rounds is 3"):
         parse_dagger_agents("6x2", 3)
     with pytest.raises(ConfigError, match="takes N or NxR"):
         parse_dagger_agents("6x", 1)
@@ -340,9 +341,13 @@ def test_hazard_weighting_needs_a_hazard_and_stays_out_of_old_identities():
     cfg = dataclasses.replace(SMALL, epochs=1, hazard_weight=5.0)
     with pytest.raises(ConfigError, match="'basic' has none"):
         fit(x, y, META, cfg, progress=False)
-    with pytest.raises(ConfigError, match="hazard weight must be >= 0"):
+    with pytest.raises(
+        ConfigError, match=re.escape("hazard.weight must be in [0, 1e+06], got -1.0")
+    ):
         fit(x, y, META, dataclasses.replace(cfg, hazard_weight=-1.0), progress=False)
-    with pytest.raises(ConfigError, match="hazard radius > 0"):
+    with pytest.raises(
+        ConfigError, match=re.escape("hazard.radius must be in (0, 1e+06], got 0.0")
+    ):
         fit(x, y, META, dataclasses.replace(cfg, hazard_radius=0.0), progress=False)
     # Off, the new fields are not part of a run's identity (models trained before they
     # existed still resume); on, they are.
@@ -390,9 +395,13 @@ def test_pair_weights_read_the_nearest_neighbour_in_every_layout():
 def test_pair_weighting_is_checked_and_stays_out_of_old_identities():
     from neuroflock.workflows.train.config import check_train_config, config_identity
 
-    with pytest.raises(ConfigError, match="pair weight must be >= 0"):
+    with pytest.raises(
+        ConfigError, match=re.escape("hazard.pair_weight must be in [0, 1e+06], got -1.0")
+    ):
         check_train_config(dataclasses.replace(SMALL, pair_weight=-1.0))
-    with pytest.raises(ConfigError, match="pair radius > 0"):
+    with pytest.raises(
+        ConfigError, match=re.escape("hazard.pair_radius must be in (0, 1e+06], got 0.0")
+    ):
         check_train_config(dataclasses.replace(SMALL, pair_weight=1.0, pair_radius=0.0))
     assert "pair_weight" not in config_identity(SMALL)
     assert "pair_radius" not in config_identity(SMALL)

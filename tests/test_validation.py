@@ -21,6 +21,7 @@ import neuroflock.commands.cli as cli
 import neuroflock.commands.common as common
 import neuroflock.commands.evaluate as evaluate_cmd
 import neuroflock.commands.learn as learn
+import neuroflock.workflows.train.replay as replay
 import neuroflock.core.paths as paths
 from neuroflock.api import check_config, simulate
 from neuroflock.commands.cli import main
@@ -78,7 +79,7 @@ def no_work(monkeypatch):
         (evaluate_cmd, "size_sweep"),
         (evaluate_cmd, "compare_plants"),
         (evaluate_cmd, "reproduce"),
-        (learn, "fit"),
+        (replay, "fit"),
         (learn, "export_onnx"),
     ):
         monkeypatch.setattr(module, name, forbidden)
@@ -217,7 +218,7 @@ def test_evaluate_sizes_and_compare_plants_check_the_out_first(here, no_work, ca
 
 
 def test_train_out_a_regular_file_is_refused(here, no_work, monkeypatch, capsys):
-    monkeypatch.setattr(learn, "open_dataset", lambda path: TinyDataset())
+    monkeypatch.setattr(replay, "open_dataset", lambda path: TinyDataset())
     Path("F").write_text("")
     argv = ["train", "DATA", "--out", "F", "--quiet"]
     fails(capsys, argv, "--out 'F' exists and is not a folder")
@@ -517,9 +518,9 @@ def test_evaluate_checks_dnc_size_and_sizes_before_simulating(here, no_work, mod
 
 
 def test_train_lr_inf_is_refused(here, no_work, monkeypatch, capsys):
-    monkeypatch.setattr(learn, "open_dataset", lambda path: TinyDataset())
+    monkeypatch.setattr(replay, "open_dataset", lambda path: TinyDataset())
     fails(capsys, ["train", "DATA", "--lr", "inf", "--out", "m"], "lr must be a finite number")
-    fails(capsys, ["train", "DATA", "--seed", "-1", "--out", "m"], "seed must be a non-negative")
+    fails(capsys, ["train", "DATA", "--seed", "-1", "--out", "m"], "fit.seed must be >= 0, got -1")
     fails(capsys, ["train", "DATA", "--budget-minutes", "nan", "--out", "m"], "budget_minutes")
     assert not Path("m").exists()
 

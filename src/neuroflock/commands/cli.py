@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from neuroflock.api import save_result, simulate
-from neuroflock.commands import data, evaluate, learn
+from neuroflock.commands import data, evaluate, learn, models
 from neuroflock.commands.common import (
     Parser,
     add_run_flags,
@@ -96,7 +96,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMAND_MODULES = (evaluate, data, learn)
+COMMAND_MODULES = (evaluate, data, learn, models)
 """Modules contributing subcommands (generate, dataset, train, evaluate, ...)."""
 
 

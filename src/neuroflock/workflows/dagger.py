@@ -53,8 +53,12 @@ from neuroflock.learning.modelio import TrainedModel, load_model, save_model
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.simulation import make_dynamics, world_step
-from neuroflock.workflows.train.config import SESSION_FIELDS, config_identity
+from neuroflock.workflows.train.config import SESSION_FIELDS, TrainConfig, config_identity
 from neuroflock.workflows.train.fit import fit
+from neuroflock.workflows.train.recipe import DaggerRecipe
+
+_SETTINGS = DaggerRecipe()
+"""The DAgger settings' defaults: the recipe's, defined once."""
 
 ROUNDS_DIR = "dagger"
 ROUND_FORMAT = "neuroflock-dagger-round-v1"
@@ -108,18 +112,18 @@ def rollout_and_label(model: TrainedModel, cfg: Any) -> tuple[np.ndarray, np.nda
 def dagger(
     model: TrainedModel,
     ds: Any,
-    cfg: Any,
+    cfg: TrainConfig,
     out: str | Path | None,
     *,
     rounds: int,
-    runs: int = 10,
-    epochs: int = 0,
+    runs: int = _SETTINGS.runs,
+    epochs: int = _SETTINGS.epochs,
     progress: bool = True,
     features: Any = None,
     meta: dict[str, Any] | None = None,
     fresh: bool = False,
     perturb: PerturbConfig | None = None,
-    perturb_every: int = 1,
+    perturb_every: int = _SETTINGS.perturb_every,
     agents: int | Sequence[int] = 0,
 ) -> TrainedModel:
     """``rounds`` DAgger rounds from ``model`` trained on dataset ``ds``.
@@ -129,6 +133,8 @@ def dagger(
       ds: the dataset (``neuroflock.workflows.dataset.reader.Dataset``): config and labels.
       cfg: the :class:`~neuroflock.workflows.train.config.TrainConfig` of every retraining.
       out: model folder for the final model (None: not saved).
+      rounds, runs, epochs, perturb, perturb_every: the recipe's DAgger settings
+        (:class:`~neuroflock.workflows.train.recipe.DaggerRecipe`, their defaults).
       rounds, runs: number of rounds and new runs of n agents per round (a round of
         larger flocks of N agents flies ``max(1, round(runs n / N))`` of them).
       epochs: epoch budget of each retraining (0: ``cfg.epochs``).

@@ -6,17 +6,20 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from neuroflock.core.config import check_fields
-from neuroflock.core.errors import ConfigError
+from neuroflock.core.fields import check_fields
 from neuroflock.learning import models
-from neuroflock.learning.modelio import ARCHS, PHI_INPUTS, ModelSpec
+from neuroflock.learning.modelio import ModelSpec
+from neuroflock.workflows.train.recipe import SCHEDULES, recipe_of_training
 
-SCHEDULES = ("constant", "cosine")
+__all__ = ["SCHEDULES", "TrainConfig", "check_train_config"]
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything that decides a training run (saved in ``model.json``)."""
+    """Everything that decides one fit (saved in ``model.json`` as ``training``): the
+    recipe's arch, fit and hazard sections, flat
+    (:func:`~neuroflock.workflows.train.recipe.train_fields`); each field's help, range
+    and unit are the recipe's (:class:`~neuroflock.workflows.train.recipe.Recipe`)."""
 
     arch: str = "dnn"
     """``dnn``, ``lstm`` (the paper's) or ``set`` (neighbourhood tokens, issue #27)."""
@@ -112,50 +115,11 @@ class TrainConfig:
 
 
 def check_train_config(cfg: TrainConfig) -> TrainConfig:
-    """ConfigError (one line) for an out-of-range training config.
-
-    The types are checked as a run config's are (:func:`~neuroflock.core.config.check_fields`):
-    every number finite (``lr = inf`` would train nothing and save the initial weights),
-    counts integers (not bools, not 2.5); then the ranges, the seed non-negative (numpy
-    seeds).
-    """
+    """ConfigError (one line) for a bad training config: it is checked as the recipe
+    sections it comes from (:func:`~neuroflock.workflows.train.recipe.recipe_of_training`:
+    types, ranges and allowed values of the fields, one mechanism for every setting)."""
     check_fields(cfg)
-    if cfg.arch not in ARCHS:
-        known = f"{', '.join(ARCHS[:-1])} or {ARCHS[-1]}"
-        raise ConfigError(f"arch must be {known}, got {cfg.arch!r}")
-    if not 1 <= cfg.tokens <= 1024:
-        raise ConfigError(f"tokens must be an integer in 1..1024, got {cfg.tokens}")
-    if not 0 < cfg.radius <= 1e6:
-        raise ConfigError(f"radius must be a number in (0, 1e6], got {cfg.radius}")
-    if cfg.phi_inputs not in PHI_INPUTS:
-        known = ", ".join(PHI_INPUTS)
-        raise ConfigError(f"phi inputs must be one of {known}, got {cfg.phi_inputs!r}")
-    if cfg.lr_schedule not in SCHEDULES:
-        raise ConfigError(f"lr schedule must be one of {', '.join(SCHEDULES)}")
-    if cfg.activation and cfg.activation not in ("sigmoid", "relu", "tanh"):
-        raise ConfigError(f"activation must be sigmoid, relu or tanh, got {cfg.activation!r}")
-    for name in ("batch", "epochs", "patience", "window", "eval_chunk"):
-        if getattr(cfg, name) < 1:
-            raise ConfigError(f"{name} must be at least 1, got {getattr(cfg, name)}")
-    if cfg.hazard_weight < 0 or not cfg.hazard_radius > 0:
-        raise ConfigError(
-            f"hazard weight must be >= 0 and hazard radius > 0, got {cfg.hazard_weight} "
-            f"and {cfg.hazard_radius}"
-        )
-    if cfg.pair_weight < 0 or not cfg.pair_radius > 0:
-        raise ConfigError(
-            f"pair weight must be >= 0 and pair radius > 0, got {cfg.pair_weight} "
-            f"and {cfg.pair_radius}"
-        )
-    for name in ("epoch_steps", "val_max"):
-        if getattr(cfg, name) < 0:
-            raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
-    if cfg.seed < 0:
-        raise ConfigError(f"seed must be a non-negative integer, got {cfg.seed}")
-    if min(cfg.hidden, cfg.layers) < 0 or not cfg.lr > 0 or cfg.budget_minutes < 0:
-        raise ConfigError("hidden, layers and budget must be >= 0 and lr > 0")
-    if not 0 < cfg.val_fraction < 1:
-        raise ConfigError(f"val_fraction must be in (0, 1), got {cfg.val_fraction}")
+    recipe_of_training(dataclasses.asdict(cfg))
     return cfg
 
 

@@ -541,7 +541,11 @@ def _model_meta(
             "train_runs": train_idx.tolist(),
             "val_runs": val_idx.tolist(),
             **({"dagger_rounds": meta["dagger_rounds"]} if "dagger_rounds" in meta else {}),
+            # The data's identity: their fingerprint and the run config that made them.
+            **({"fingerprint": meta["fingerprint"]} if meta.get("fingerprint") else {}),
+            **({"generate": jsonable(meta["config"])} if meta.get("config") else {}),
         },
+        **({"recipe": meta["recipe"]} if meta.get("recipe") else {}),
         "training": {**dataclasses.asdict(cfg), "parameters": param_count(spec)},
         "provenance": provenance(meta, cfg, float(metrics["wall_seconds"])),
         "metrics": metrics,
