@@ -18,12 +18,12 @@ import argparse
 import dataclasses
 import time
 
-from neuroflock.workflows.train.recipe import parse_perturb
 from neuroflock.core.config import PerturbConfig
 from neuroflock.learning.modelio import load_model, shipped_models
 from neuroflock.workflows.dagger import dagger
 from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.train.config import TrainConfig
+from neuroflock.workflows.train.recipe import parse_perturb
 
 
 def main() -> None:

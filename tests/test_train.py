@@ -127,7 +127,7 @@ def test_bad_training_inputs_are_one_line_errors():
     x, y = teacher_data(runs=4, k=10, n=4)
     with pytest.raises(ConfigError, match="must be"):
         fit(x, y[..., :1, :], META, SMALL, progress=False)
-    with pytest.raises(ConfigError, match="fit.lr_schedule must be one of constant, cosine"):
+    with pytest.raises(ConfigError, match=r"fit\.lr_schedule must be one of constant, cosine"):
         fit(x, y, META, dataclasses.replace(SMALL, lr_schedule="step"), progress=False)
     with pytest.raises(ConfigError, match="window"):
         fit(x, y, META, TrainConfig(arch="lstm", window=50), progress=False)
@@ -239,8 +239,8 @@ def test_split_flocks_makes_runs_of_n_agents():
 def test_dagger_flies_larger_flocks_as_runs_of_n(tmp_path, monkeypatch):
     """--dagger-agents: a round at N = 3 n flies runs n / N flocks, each joining the data
     as N / n runs; kept rounds of another size are refused, bad sizes say why."""
-    from neuroflock.workflows.train.recipe import parse_agents as parse_dagger_agents
     from neuroflock.workflows import dagger as dg
+    from neuroflock.workflows.train.recipe import parse_agents as parse_dagger_agents
 
     flown = []
 
@@ -278,7 +278,7 @@ def test_dagger_flies_larger_flocks_as_runs_of_n(tmp_path, monkeypatch):
     assert flown == [(8, 2, 12)]  # round(3 * 6 / 12) = 2 flocks of 12
     with pytest.raises(ConfigError, match="multiple of the dataset's 6 agents, got 20"):
         dg.dagger(base, d, cfg, None, rounds=1, runs=3, progress=False, agents=20)
-    with pytest.raises(ConfigError, match="gives 2 rounds, dagger.rounds is 3"):
+    with pytest.raises(ConfigError, match=r"gives 2 rounds, dagger\.rounds is 3"):
         parse_dagger_agents("6x2", 3)
     with pytest.raises(ConfigError, match="takes N or NxR"):
         parse_dagger_agents("6x", 1)

@@ -21,8 +21,8 @@ import neuroflock.commands.cli as cli
 import neuroflock.commands.common as common
 import neuroflock.commands.evaluate as evaluate_cmd
 import neuroflock.commands.learn as learn
-import neuroflock.workflows.train.replay as replay
 import neuroflock.core.paths as paths
+import neuroflock.workflows.train.replay as replay
 from neuroflock.api import check_config, simulate
 from neuroflock.commands.cli import main
 from neuroflock.core import budget
