@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from neuroflock.controllers.mpc.rollout import rollback, rollout, warm_start
 from neuroflock.controllers.solver import SolverSettings, autodiff, solve
-from neuroflock.core.config import MPCConfig, RunConfig
+from neuroflock.core.config import GRADIENTS, MPCConfig, RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.planar import Vec, planes
 from neuroflock.core.planar import add as _add
@@ -32,7 +32,6 @@ from neuroflock.costs.base import (
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.scenarios import Scenario
 
-GRADIENTS: tuple[str, ...] = ("analytic", "autodiff")
 PAIR_MODES: tuple[str, ...] = ("auto", "dense", "list")
 """CMPC's pair layout: ``dense`` ``(n, n)`` arrays every iteration, ``list`` neighbour
 lists rebuilt once per control step (:mod:`neuroflock.costs.pairs`), ``auto`` the lists
@@ -315,8 +314,8 @@ def controller_fields(
 ) -> dict:
     """The fields CMPC and DMPC share, from an MPC config section ``m`` of ``cfg``;
     ``problem_axes``: the solver's axes of one problem in ``x (T, d, B, n)``."""
-    if m.gradient not in GRADIENTS:
-        raise ConfigError(f"MPC gradient must be analytic or autodiff, got {m.gradient!r}")
+    if m.gradient not in GRADIENTS:  # a config built in Python and never validated
+        raise ConfigError(f"gradient must be one of {', '.join(GRADIENTS)}, got {m.gradient!r}")
     p = cfg.plant
     # MPC predicts with the point mass even when another plant flies the agents.
     plant = PointMass(dim=scenario.dim, dt=p.dt, eta=p.eta, vmax=p.vmax, amax=p.amax)
