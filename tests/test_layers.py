@@ -18,7 +18,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("neuroflock.workflows.reproduce",),  # profiles, stages and the chain that runs them
     ("neuroflock.workflows.report",),  # the HTML report, built from files on disk
     ("neuroflock.workflows",),  # datasets, training, DAgger, evaluation, sweeps, the pool
-    ("neuroflock.api", "neuroflock.viz"),
+    ("neuroflock.api", "neuroflock.viz", "neuroflock.envs"),  # envs: the RL environments
     ("neuroflock.simulation",),
     ("neuroflock.controllers",),
     ("neuroflock.learning",),  # neural models, feature encoding, model files

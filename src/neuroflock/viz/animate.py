@@ -45,7 +45,7 @@ from neuroflock.core.progress import progress_bar
 from neuroflock.core.trajectory import Trajectory
 from neuroflock.scenarios.obstacles import bounding_radius
 
-__all__ = ["MAX_FRAMES", "VIDEO_SUFFIXES", "animate", "frame_steps", "snapshot"]
+__all__ = ["MAX_FRAMES", "VIDEO_SUFFIXES", "animate", "frame_rgb", "frame_steps", "snapshot"]
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 """Output suffixes :func:`animate` accepts."""
@@ -550,7 +550,14 @@ def snapshot(
         raise ValueError(f"trail must be >= 0, got {trail}")
     if dpi < 1:
         raise ValueError(f"dpi must be >= 1, got {dpi}")
-    step = step % (n_steps + 1)
+    renderer = _frame(traj, run, step % (n_steps + 1), has_target, trail, title, dpi)
+    return _atomic_write(out, lambda tmp: renderer.fig.savefig(tmp, format="png", dpi=dpi))
+
+
+def _frame(
+    traj: Trajectory, run: int, step: int, has_target: bool, trail: int, title: str, dpi: int
+) -> _Renderer:
+    """The renderer drawn at held state ``step`` (``0..S``), as :func:`snapshot` shows it."""
     eta = int(traj.eta)
     if traj.time_steps is None:
         # Frames at control-step spacing ending exactly on ``step``, as animate shows them.
@@ -560,4 +567,16 @@ def snapshot(
     scene = _scene(traj, run, idx, has_target, max(1, round(_SMOOTH_SECONDS * 20)))
     renderer = _Renderer(scene, trail=trail, title=title, dpi=dpi)
     renderer.draw(len(idx) - 1)
-    return _atomic_write(out, lambda tmp: renderer.fig.savefig(tmp, format="png", dpi=dpi))
+    return renderer
+
+
+def frame_rgb(
+    traj: Trajectory, run: int, *, has_target: bool, trail: int = 15, title: str = "", dpi: int = 64
+) -> np.ndarray:
+    """The last state of run ``run`` drawn as :func:`snapshot` draws it: ``(H, W, 3)`` uint8
+    (6 x 6 inches at ``dpi``), for an environment's ``render_mode="rgb_array"``."""
+    _check_run(traj, run)
+    renderer = _frame(traj, run, traj.pos.shape[1] - 1, has_target, trail, title, dpi)
+    renderer.fig.canvas.draw()
+    rgba = np.asarray(renderer.fig.canvas.buffer_rgba())
+    return np.ascontiguousarray(rgba[..., :3])
