@@ -155,7 +155,8 @@ class FlockEnv:
         if isinstance(pool.plant, tuple) and not pool.plant:
             pool = pool.replace(plant=self.plant.init(pool.pos, pool.vel))
         self.pool = pool
-        obs, _ = self.reset_run(jnp.asarray(0, jnp.int32))
+        # The observation's shape without running (or compiling) anything.
+        obs, _ = jax.eval_shape(self.reset_run, jnp.asarray(0, jnp.int32))
         self.obs_size = int(obs.shape[-1])
 
     def __repr__(self) -> str:
