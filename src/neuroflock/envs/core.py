@@ -144,7 +144,11 @@ class FlockEnv:
         self.agents, self.dim = cfg.scenario.agents, scen.dim
         self.control_steps = cfg.control_steps
         self.amax = float(cfg.plant.amax)
-        self.dmpc, _ = make_dmpc(cfg, scen)
+        # The rewards are DMPC's per-agent objective over the neighbourhood the options ask.
+        reward_cfg = dataclasses.replace(
+            cfg, dmpc=dataclasses.replace(cfg.dmpc, sensing_radius=options.reward_radius)
+        )
+        self.dmpc, _ = make_dmpc(reward_cfg, scen)
         observer = Observer(scen, options.encoding, options.neighbors_for(cfg), options.radius)
         # The perturbation model reads the controller's name to pick local views
         # (distributed controllers) over broadcasts: the agents here are distributed.
@@ -163,9 +167,18 @@ class FlockEnv:
         s = self.config.scenario
         return f"FlockEnv({s.name!r}, agents={s.agents}, control_steps={self.control_steps})"
 
-    def _observe(self, world: FlockState, carry: Any, run: Array) -> tuple[Array, Any]:
-        params = _with_run(self.observer, self.obs_params, (), run)
-        obs, carry = self.observer.step(params, world, carry)
+    def _observe(
+        self, world: FlockState, carry: Any, run: Array, idx: Array | None = None
+    ) -> tuple[Array, Any]:
+        """One flock's observation ``(n, F)``; ``idx (1, n, S)``: the rewards' kNN slots,
+        which unperturbed slot features of at most S neighbours reuse (one kNN a step)."""
+        o = self.observer
+        plain = isinstance(o, Observer) and o.encoding != "tokens"
+        if plain and idx is not None and idx.shape[-1] >= o.neighbors:
+            obs = encode(world, o.scenario, o.encoding, o.neighbors, o.radius, idx)
+            return obs[0], carry
+        params = _with_run(o, self.obs_params, (), run)
+        obs, carry = o.step(params, world, carry)
         return obs[0], carry
 
     def reset_run(self, run: Array) -> tuple[Array, EnvState]:
@@ -207,9 +220,8 @@ class FlockEnv:
         new, _ = world_step(self.dyn, world, acc, extra)
         acc = bound_norm(acc, self.amax)
         s = self.config.scenario
-        ev = rewards.events(self.dmpc, new, s.dmin, s.dpred_min)
-        reward, cost = rewards.agent_rewards(self.dmpc, new, acc, self.options.penalties, ev)
-        obs, obs_carry = self._observe(new, state.obs_carry, state.run)
+        reward, cost, ev, idx = rewards.agent_rewards(self.dmpc, new, acc, self.options.penalties)
+        obs, obs_carry = self._observe(new, state.obs_carry, state.run, idx)
         t = state.t + 1
         finite = jnp.isfinite(new.pos).all() & jnp.isfinite(new.vel).all()
         centroid = jnp.mean(new.pos, axis=1)

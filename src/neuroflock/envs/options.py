@@ -46,6 +46,11 @@ class EnvOptions:
     a non-finite state always does."""
     pool: int = 64
     """Initial states drawn beforehand (runs 0 .. pool-1 of the config's seed)."""
+    reward_radius: float = 0.0
+    """The rewards' neighbourhood: each agent's ``dmpc.neighbors`` nearest (0: paper Eq. 8,
+    the default), or also every agent within this radius [length] (the project's DMPC
+    flies with 10, in up to ``dmpc.max_neighbors`` slots: a kNN of 24 that costs 4x the
+    rest of a step at 30 agents)."""
 
     @property
     def penalties(self) -> Penalties:
@@ -78,7 +83,13 @@ def _check_env_options(o: EnvOptions, cfg: RunConfig) -> None:
             f"neighbors ({o.neighbors_for(cfg)}) must be at most perturb.view ({q.view}): "
             "an agent's features come from its local view"
         )
-    for name in ("radius", "collision_penalty", "obstacle_penalty", "predator_penalty"):
+    for name in (
+        "radius",
+        "collision_penalty",
+        "obstacle_penalty",
+        "predator_penalty",
+        "reward_radius",
+    ):
         v = getattr(o, name)
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
             raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")

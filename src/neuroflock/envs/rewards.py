@@ -60,10 +60,10 @@ def neighbour_positions(dmpc: DMPC, pos: Array) -> tuple[Array, Array, Array | N
     return idx, nbr, mask
 
 
-def agent_objective(dmpc: DMPC, state: FlockState) -> Array:
-    """``(B, n)``: every agent's stage cost :math:`J^D_i` at ``state`` (no effort)."""
+def agent_objective(dmpc: DMPC, state: FlockState, nbr: Array, mask: Array | None) -> Array:
+    """``(B, n)``: every agent's stage cost :math:`J^D_i` at ``state`` (no effort), over
+    the neighbourhood ``nbr``, ``mask`` of :func:`neighbour_positions`."""
     b, n = state.pos.shape[:2]
-    _, nbr, mask = neighbour_positions(dmpc, state.pos)
     # Every agent sees the predator where it is (P = 0 or 1 rows).
     q = jnp.broadcast_to(state.pred_pos[:, None], (b, n, *state.pred_pos.shape[1:]))
     w = dmpc.cost_weights
@@ -74,14 +74,12 @@ def agent_objective(dmpc: DMPC, state: FlockState) -> Array:
     return per(state.pos[None], nbr[None], q[None], state.obstacles, state.target, mask)[0]
 
 
-def events(dmpc: DMPC, state: FlockState, dmin: float, dpred_min: float) -> dict[str, Array]:
+def events(state: FlockState, near: Array, dmin: float, dpred_min: float) -> dict[str, Array]:
     """Per-agent events ``(B, n)`` bool at ``state``: ``collision`` (the nearest other
-    agent closer than dmin), ``obstacle`` (signed distance to some obstacle below dmin),
-    ``predator`` (closer than dpred_min to a predator); and the flock's ``target`` ``(B,)``
-    (its centroid within ``target_radius`` is decided by the caller: here the distance)."""
+    agent, at ``near (B, n, d)``, closer than dmin), ``obstacle``
+    (signed distance to some obstacle below dmin), ``predator`` (closer than dpred_min to
+    a predator); and each flock's smallest of those distances ``(B,)`` (length)."""
     pos = state.pos
-    idx, _ = dmpc.neighbourhood(pos)
-    near = gather(pos, idx[..., :1])[:, :, 0]  # (B, n, d): the nearest other agent
     d_near = jnp.sqrt(jnp.sum((pos - near) ** 2, axis=-1))
     if state.obstacles.shape[1]:
         d_obs = jnp.min(signed_distance(pos, state.obstacles, xp=jnp), axis=-1)
@@ -103,11 +101,15 @@ def events(dmpc: DMPC, state: FlockState, dmin: float, dpred_min: float) -> dict
 
 
 def agent_rewards(
-    dmpc: DMPC, state: FlockState, acc: Array, penalties: Penalties, ev: dict[str, Array]
-) -> tuple[Array, Array]:
-    """``(reward (B, n), objective (B, n))`` after a step that commanded ``acc (B, n, d)``
-    and reached ``state``; ``ev`` is :func:`events` of ``state``."""
-    cost = agent_objective(dmpc, state)
+    dmpc: DMPC, state: FlockState, acc: Array, penalties: Penalties
+) -> tuple[Array, Array, dict[str, Array], Array]:
+    """``(reward (B, n), objective (B, n), events, idx)`` after a step that commanded
+    ``acc (B, n, d)`` and reached ``state``: the events of :func:`events`, and the
+    neighbourhood's slots ``idx (B, n, S)`` (nearest first; computed once for all)."""
+    idx, nbr, mask = neighbour_positions(dmpc, state.pos)
+    # Slot 0 is always the nearest other agent (inside the mask, never parked).
+    ev = events(state, nbr[:, :, 0], dmpc.weights.dmin, dmpc.weights.dpred_min)
+    cost = agent_objective(dmpc, state, nbr, mask)
     effort = dmpc.cost_weights.lam * jnp.sum(acc * acc, axis=-1)
     dt = cost.dtype
     penalty = (
@@ -115,15 +117,15 @@ def agent_rewards(
         + penalties.obstacle * ev["obstacle"].astype(dt)
         + penalties.predator * ev["predator"].astype(dt)
     )
-    return -(cost + effort) - penalty, cost
+    return -(cost + effort) - penalty, cost, ev, idx
 
 
 def flock_metrics(state: FlockState) -> dict[str, Array]:
     """The project's per-state metrics of every flock, ``(B,)`` each: ``diameter``
     D (length) and velocity convergence ``vc`` (length^2 / time^2), as
     :mod:`neuroflock.core.metrics` defines them."""
-    diff = state.pos[:, :, None] - state.pos[:, None]
-    diameter = jnp.sqrt(jnp.max(jnp.sum(diff * diff, axis=-1), axis=(1, 2)))
+    d2 = sum((p[:, :, None] - p[:, None]) ** 2 for p in jnp.moveaxis(state.pos, -1, 0))
+    diameter = jnp.sqrt(jnp.max(d2, axis=(1, 2)))
     dev = state.vel - jnp.mean(state.vel, axis=1, keepdims=True)
     vc = jnp.mean(jnp.sum(dev * dev, axis=-1), axis=-1)
     return {"diameter": diameter, "vc": vc}
