@@ -22,8 +22,8 @@ import pytest
 from conftest import require
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.geometry import signed_distance
+from neuroflock.core.planar import planes
 from neuroflock.core.state import bound_norm
-from neuroflock.costs.planar import planes
 from neuroflock.envs import ENV_IDS, make_env
 from neuroflock.envs.host import jitted
 from neuroflock.learning.features import encode

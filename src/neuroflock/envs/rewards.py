@@ -15,7 +15,7 @@ minus a fixed penalty per event the step ended in:
 
 Units: cost terms in length^2 (cohesion, separation, target) or the penalty's units
 (rho times length for the exact form), effort in length^2 / time^4 times lam. The
-events are those of the metrics (:mod:`neuroflock.core.metrics`): strictly closer than
+events are those of the metrics (:mod:`neuroflock.spatial.metrics`): strictly closer than
 the thresholds, an agent inside an obstacle counts.
 """
 
@@ -28,9 +28,9 @@ import jax.numpy as jnp
 from neuroflock.controllers.mpc import DMPC
 from neuroflock.core.geometry import FAR as GEOMETRY_FAR
 from neuroflock.core.geometry import signed_distance
-from neuroflock.core.neighbors import gather
 from neuroflock.core.state import Array, FlockState
 from neuroflock.costs.base import FAR, agent_cost, agent_map
+from neuroflock.spatial.neighbors import gather
 
 EVENTS: tuple[str, ...] = ("collision", "obstacle", "predator", "target")
 """What ``terminate_on`` may name: the three penalised events and the target reached."""
@@ -123,7 +123,7 @@ def agent_rewards(
 def flock_metrics(state: FlockState) -> dict[str, Array]:
     """The project's per-state metrics of every flock, ``(B,)`` each: ``diameter``
     D (length) and velocity convergence ``vc`` (length^2 / time^2), as
-    :mod:`neuroflock.core.metrics` defines them."""
+    :mod:`neuroflock.spatial.metrics` defines them."""
     d2 = sum((p[:, :, None] - p[:, None]) ** 2 for p in jnp.moveaxis(state.pos, -1, 0))
     diameter = jnp.sqrt(jnp.max(d2, axis=(1, 2)))
     dev = state.vel - jnp.mean(state.vel, axis=1, keepdims=True)
