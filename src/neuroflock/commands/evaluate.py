@@ -272,7 +272,7 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         default=MPC_MAX_AGENTS,
         help=f"with --sizes: skip CMPC/DMPC above this many agents (default {MPC_MAX_AGENTS})",
     )
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or summary")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("reproduce", help="the paper's chain: data, training, evaluation, report")

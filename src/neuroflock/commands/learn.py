@@ -34,7 +34,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     """Add the ``train``, ``export`` and ``models`` subcommands to the subparsers ``sub``."""
     p = sub.add_parser(
         "train",
-        help="train a distributed neural controller (DNN or LSTM) on CMPC data",
+        help="train a distributed neural controller (DNN, LSTM or set) on CMPC data",
         description="Supervised learning of a DNC from a dataset made by `neuroflock "
         "generate`: split by run, normalisers fitted on the training runs, Adam, early "
         "stopping within an epoch and a wall-clock budget. Checkpoints every epoch into "
@@ -83,7 +83,7 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     p.add_argument(
         "--budget-minutes",
         type=float,
-        help="wall-clock budget over all sessions (default 15 for dnn, 30 for lstm)",
+        help="wall-clock budget over every resumed invocation (default 15 for dnn, 30 for lstm)",
     )
     p.add_argument("--patience", type=int, help="early stopping (default 100)")
     p.add_argument(

@@ -60,12 +60,12 @@ docs/scaling.md)."""
 FIX_FRACTION = 400
 """Agents that fail a level are redone ``max(128, n // FIX_FRACTION)`` at a time.
 Smaller passes keep a pass's candidates in cache: at 100,000 agents on one thread,
-passes of 250 against 1,562 (``FIX_FRACTION`` 64, before 2026-12-24) took the kNN of 24
+passes of 250 against 1,562 (``FIX_FRACTION`` 64, the earlier value) took the kNN of 24
 in 2D from 236 to 203 ms, of 16 in 3D from 390 to 305 ms, and of 16 in a clustered 3D
 flock from 2.86 to 2.39 s (``benchmarks/knn_chunks.py --fix-fractions``)."""
 WINDOW = 0.65
 """2D: the first level's window half-width over ``k * STRIP_HEIGHT`` agents. The levels
-(1, 25), (1, 50), (3, 117) at k = 24 against (1, 39), (3, 117) before 2026-12-24 give
+(1, 25), (1, 50), (3, 117) at k = 24 against the earlier (1, 39), (3, 117) give
 the same indices in 0.81-0.90x the time on `basic-set` flocks of 10,000 agents (steps
 250 and 1002 from the scenario's start, 1002 from a packed one) and 0.80x on a uniform
 flock of 100,000; at k = 13 (the filter's) 0.89-0.91x and 0.85x (one thread,

@@ -1,11 +1,18 @@
-"""The package version and, in a source checkout, its git commit."""
+"""The package version, in a source checkout its git commit, and the stamp of the
+machine a result came from (:func:`run_stamp`)."""
 
 from __future__ import annotations
 
+import os
+import platform
+import socket
 import subprocess
 from pathlib import Path
 
 __version__ = "0.1.0"
+
+STAMP_FILE = "stamp.json"
+"""In a results folder (a reproduce run, a sweep): :func:`run_stamp` and its profile."""
 
 
 def git_commit() -> str | None:
@@ -38,3 +45,27 @@ def git_commit() -> str | None:
         return None
     commit = out.stdout.strip()
     return commit if out.returncode == 0 and len(commit) == 40 else None
+
+
+def run_stamp() -> dict[str, str | int | None]:
+    """Where a result comes from: the package version, the git commit (None outside a
+    checkout), the host name, and the machine in words (CPU model, core count, OS), as
+    the results pages print it beside every table."""
+    return {
+        "version": __version__,
+        "git_commit": git_commit(),
+        "host": socket.gethostname(),
+        "machine": f"{_cpu_model()}, {os.cpu_count()} cores, {platform.system()} "
+        f"{platform.machine()}",
+        "cores": os.cpu_count(),
+    }
+
+
+def _cpu_model() -> str:
+    try:  # Linux names the CPU here; elsewhere platform.processor() may be empty
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"

@@ -31,6 +31,7 @@ from neuroflock.controllers.dnc import member_models
 from neuroflock.core.config import RunConfig, run_identity, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import write_json, write_text
+from neuroflock.core.version import run_stamp
 from neuroflock.learning.modelio import read_meta, resolve_model
 from neuroflock.scenarios import scenario_of
 from neuroflock.workflows.evaluate import ControllerSpec, check_seeds
@@ -143,6 +144,7 @@ def perturb_sweep(
             write_json(path, {"row": row, "config": dataclasses.asdict(c)})
         rows.append({"level": level, **row})
     meta = {"kind": kind, "fields": list(SWEEPS[kind]), "config": dataclasses.asdict(cfg)}
+    meta["stamp"] = run_stamp()  # the results pages print where the sweep ran
     write_json(out / f"robustness_{kind}.json", {**meta, "rows": rows})
     write_text(out / f"robustness_{kind}.md", robustness_markdown(rows, kind))
     robustness_figure(rows, kind, out / f"robustness_{kind}.png")

@@ -21,6 +21,8 @@ from neuroflock.controllers.dnc import ENSEMBLE_SEP
 from neuroflock.controllers.safety import SAFETY_SEP
 from neuroflock.core.config import TRAIN_SEED, RunConfig, run_identity
 from neuroflock.core.errors import ConfigError
+from neuroflock.core.io import write_json
+from neuroflock.core.version import STAMP_FILE, run_stamp
 from neuroflock.learning.modelio import ARCHS, read_meta, shipped_models
 from neuroflock.workflows.evaluate import parse_controllers
 from neuroflock.workflows.report.page import write_report
@@ -87,6 +89,8 @@ def reproduce(
     run = _Run(profile, root, config_dir, say, Stages(n_stages, say, executor), workers)
     clock = WallClock(root / WALL_FILE, workers)
     clock.start()
+    # Where the folder's results come from (the results pages print it beside each table).
+    write_json(root / STAMP_FILE, {"profile": profile.name, **run_stamp()})
     try:
         return _reproduce(run, keys, fig5, scenarios, shipped, sized, chained, clock)
     finally:
@@ -510,7 +514,7 @@ def _training_times(models: Path) -> tuple[list[tuple[str, float]], list[str]]:
     per file that could not be read (for the report's notes: none is skipped unsaid).
 
     The seconds recorded in the model's provenance (its first fit plus every DAgger
-    round, also the rounds a resumed stage kept from an earlier session); the stage's
+    round, also the rounds a resumed stage kept from an earlier invocation); the stage's
     own seconds where the model records none (older code). An unreadable stage.json
     leaves the model's time unknown; an unreadable model.json leaves the stage's."""
     out, problems = [], []

@@ -33,8 +33,11 @@ class TrainConfig:
     lr_schedule: str = "constant"
     """``constant`` (the paper's) or ``cosine`` (decay over ``epochs`` to 1% of ``lr``)."""
     b1: float = 0.9
+    """Adam's first-moment decay (the paper's 0.9)."""
     b2: float = 0.999
+    """Adam's second-moment decay (the paper's 0.999)."""
     eps: float = 1e-8
+    """Adam's epsilon (the paper's 1e-8)."""
     batch: int = 500
     """Minibatch size in (state, action) samples (the paper's 500); the LSTM's minibatch
     is ``batch // window`` windows (500 // 16 = 31), the same samples per step."""
@@ -73,8 +76,8 @@ class TrainConfig:
     """Distance to the nearest neighbour [length] under which ``pair_weight`` applies."""
     tokens: int = 24
     """``set``: the most neighbour tokens K an agent sees (the data are re-encoded).
-    24 within radius 20 since 2026-12-22: a wider view flew 4.2% -> 0.4% over CMPC
-    (docs/learning.md section 4); the set models before it used 16 within 10."""
+    24 within radius 20: a wider view flew 4.2% -> 0.4% over CMPC (docs/learning.md
+    section 4); the first set models used 16 within 10."""
     radius: float = 20.0
     """``set``: sensing radius [length]; the 5 nearest are in view beyond it."""
     phi_inputs: str = "geo"
@@ -186,4 +189,4 @@ def config_identity(cfg: TrainConfig) -> dict[str, Any]:
 
 
 SESSION_FIELDS = ("budget_minutes", "patience", "eval_chunk")
-"""TrainConfig fields that may change between sessions of one resumable job."""
+"""TrainConfig fields that may change between invocations of one resumable job."""

@@ -26,12 +26,12 @@ Procedure (:func:`fit`):
   DAgger retraining as cheap as the first one (docs/learning.md).
 - **Stopping**: early stopping on the validation loss (``patience`` epochs without
   improvement; the best epoch's weights are kept), the epoch budget ``epochs`` and a
-  wall-clock budget ``budget_minutes`` (cumulative over resumed sessions; default 15
+  wall-clock budget ``budget_minutes`` (cumulative over resumed runs; default 15
   minutes for the DNN and 30 for the LSTM).
 - **Checkpoint** every epoch, atomically, into ``OUT/checkpoint.safetensors`` (current
   and best params, optimiser state, history; a fingerprint of the config and data).
   A later call with the same fingerprint resumes; a different one is refused unless
-  ``fresh``. Budgets and patience may change between sessions.
+  ``fresh``. Budgets and patience may change between resumed runs.
 
 LSTM: sequences are each agent's K control steps; training samples are windows of W
 (``window``) consecutive steps from the zero state, every output of the window in the
