@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
+import functools
 import importlib
 import inspect
 import itertools
@@ -235,6 +237,7 @@ def _default_instance(cls: type) -> Any:
         return None
 
 
+@functools.cache
 def _validators(cls: type) -> list[Any]:
     """Functions of the config modules whose first parameter is annotated ``cls``: the
     checks (``validate``, ``check_train_config``) that state each field's range."""
@@ -257,8 +260,8 @@ def _replace_path(inst: Any, path: list[str], value: Any) -> Any:
 
 
 PROBES: dict[type, tuple[Any, ...]] = {
-    int: (-1, 0, 10**9),
-    float: (-1.0, 0.0, 1e20),
+    int: (-1, 10**9),
+    float: (-1.0, 1e20),
     str: ("\x01?",),
 }
 """Values each numeric or string field is tried with to read its range from the checks."""
@@ -289,6 +292,23 @@ def probed_range(root: Any, path: str, typ: type) -> str:
     return "; ".join(dict.fromkeys(said))
 
 
+@contextlib.contextmanager
+def _cached_type_hints() -> Iterator[None]:
+    """While probing: the config module's per-call type-hint lookup, cached (the checks
+    resolve every dataclass's hints on each call, most of the probing's time)."""
+    module = importlib.import_module(CONFIG_MODULES[0])
+    original = getattr(module, "_field_types", None)
+    if original is None:
+        yield
+        return
+    module._field_types = functools.cache(original)
+    try:
+        yield
+    finally:
+        module._field_types = original
+
+
+@functools.cache
 def config_fields() -> dict[str, list[FieldDoc]]:
     """Section title -> its fields, for every config dataclass. A top-level dataclass
     (one no other config dataclass holds) is a section; its nested dataclasses are
@@ -296,10 +316,11 @@ def config_fields() -> dict[str, list[FieldDoc]]:
     classes = _config_classes()
     nested = {h for c in classes for h in _hints(c).values() if inspect.isclass(h) and h in classes}
     sections: dict[str, list[FieldDoc]] = {}
-    for cls in classes:
-        if cls not in nested:
-            root = _default_instance(cls)
-            _walk(cls, root, "", cls.__name__, sections, root)
+    with _cached_type_hints():
+        for cls in classes:
+            if cls not in nested:
+                root = _default_instance(cls)
+                _walk(cls, root, "", cls.__name__, sections, root)
     return sections
 
 
