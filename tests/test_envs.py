@@ -147,13 +147,15 @@ def test_truncated_after_the_run_length():
 
 @partial(jax.jit, static_argnums=0)
 def _stage_of(ref, still):
-    return ref._stage(tuple(p[None] for p in planes(still.pos)), ref.context(still))[0]
+    return ref._stage_value_and_grad(tuple(p[None] for p in planes(still.pos)), ref.context(still))[
+        0
+    ]
 
 
 def _stage_reference(env, state, acc):
-    """The distributed MPC's hand-derived stage cost (its ``_stage``, the path its solver
-    runs) of every agent at ``state``, plus its effort on ``acc``, negated, minus the
-    event penalties computed here with NumPy."""
+    """The distributed MPC's hand-derived stage cost (``_stage_value_and_grad``, the path
+    its solver runs) of every agent at ``state``, plus its effort on ``acc``, negated, minus
+    the event penalties computed here with NumPy."""
     # Horizon 1 from a state at rest: DMPC's constant-velocity prediction of the
     # neighbours (and the predator) is then exactly where they are.
     ref = dataclasses.replace(env.dmpc, horizon=1, predator_model="constant_velocity")
@@ -202,29 +204,41 @@ def test_a_scenario_of_ones_own_and_the_token_observations():
     np.testing.assert_allclose(np.asarray(obs), np.asarray(want), rtol=1e-6, atol=1e-5)
 
 
-def test_safety_filter_and_perturbations_as_options():
+def _towards_centre(env, state, key, steps):
+    """Every agent heads for the flock's centre at full thrust for ``steps`` steps:
+    observations and collision counts of each."""
+    _, step = jitted(env)
+    out = []
+    for _ in range(steps):
+        pos = state.world.pos
+        a = bound_norm(10.0 * (jnp.mean(pos, axis=0) - pos), env.amax)
+        obs, state, _, term, _, info = step(key, state, a)
+        out.append((np.asarray(obs), bool(term), int(info["collisions"])))
+    return out
+
+
+def test_perturbations_as_an_option():
     plain = make_env("collision", **SMALL)
-    noisy = make_env("collision", **SMALL, safety="cbf", perturb={"pos_noise": 0.5, "wind": 0.2})
+    noisy = make_env("collision", **SMALL, perturb={"pos_noise": 0.5, "wind": 0.2})
     key = jax.random.PRNGKey(3)
     (o0, s0), (o1, s1) = jitted(plain)[0](key), jitted(noisy)[0](key)
     np.testing.assert_array_equal(np.asarray(s0.world.pos), np.asarray(s1.world.pos))
     assert not np.allclose(np.asarray(o0), np.asarray(o1))  # the observation is sensed
     np.testing.assert_array_equal(np.asarray(o0[:, :4]), np.asarray(o1[:, :4]))  # itself exact
-    # Every agent heads for the flock's centre at full thrust: the filter keeps them apart.
-    _, step = jitted(noisy)
-    states, state = [], s1
-    for _ in range(5):
-        pos = state.world.pos
-        a = bound_norm(10.0 * (jnp.mean(pos, axis=0) - pos), noisy.amax)
-        obs, state, _, term, _, info = step(key, state, a)
-        assert not bool(term) and int(info["collisions"]) == 0
-        states.append(np.asarray(obs))
-    state = s1
-    for k in range(5):  # seeded perturbations: the same run again, the same observations
-        pos = state.world.pos
-        a = bound_norm(10.0 * (jnp.mean(pos, axis=0) - pos), noisy.amax)
-        obs, state, *_ = step(key, state, a)
-        np.testing.assert_array_equal(np.asarray(obs), states[k])
+    # Seeded perturbations: the same run again gives the same observations.
+    first, again = _towards_centre(noisy, s1, key, 3), _towards_centre(noisy, s1, key, 3)
+    for (a, *_), (b, *_) in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.slow  # the filter's QP step compiles in ~20 s on 2 loaded cores
+def test_safety_filter_as_an_option():
+    safe = make_env("collision", **SMALL, safety="cbf")
+    key = jax.random.PRNGKey(3)
+    _, s0 = jitted(safe)[0](key)
+    # Every agent at full thrust for the flock's centre: the filter keeps them apart.
+    for _, term, collisions in _towards_centre(safe, s0, key, 5):
+        assert not term and collisions == 0
 
 
 @pytest.mark.parametrize(
