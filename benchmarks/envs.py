@@ -3,8 +3,8 @@
 Usage: python benchmarks/envs.py [--flocks 1000] [--agents 30] [--steps 50] [--repeats 3]
        [--scenario basic] [--no-vmas]
 
-Runs itself twice, pinned to one thread and on all cores (XLA_FLAGS and torch's thread
-count set before either starts), and prints, for each:
+Runs itself twice, pinned to one thread and on all cores, and prints, for each, the median
+agent-steps/s of:
 
 - ``jax``: the batched functional API, ``jit(vmap(env.step))`` over ``--flocks`` flocks
   inside one ``lax.scan`` of ``--steps`` control steps, random accelerations drawn inside
@@ -13,9 +13,17 @@ count set before either starts), and prints, for each:
 - ``pettingzoo``: the ``ParallelEnv`` wrapper, one flock of ``--agents`` stepped from
   Python with dicts of NumPy actions (the ``envs`` extra);
 - ``vmas``: VMAS's ``flocking`` scenario at the same flocks x agents, random continuous
-  actions (``vmas`` and torch: a benchmark-only dependency; skipped when missing);
+  actions (``vmas`` and torch: the benchmark-only ``bench`` extra,
+  ``pip install -e '.[bench]'``; skipped with a message when missing);
 
 and the ratio jax / vmas. Compile time and the first step are excluded (a warm-up).
+
+One thread means what the other benchmarks mean by it (``benchmarks/_pin.py``): XLA_FLAGS
+``--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1`` set before JAX starts,
+``torch.set_num_threads(1)`` for VMAS, and the process bound to one core (as ``taskset -c``
+would), so neither library's helper threads run beside it. The header prints the load
+average: on a shared machine the figures move with it, the ratio less so (both sides of it
+run in the same process, one after the other).
 """
 
 from __future__ import annotations
@@ -120,6 +128,7 @@ def vmas_rate(flocks: int, agents: int, steps: int, repeats: int) -> float | Non
 def child(args: argparse.Namespace) -> None:
     """Measure in this (pinned or unpinned) process; print one JSON line."""
     if args.threads == 1:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
         try:
             import torch
 
@@ -127,7 +136,7 @@ def child(args: argparse.Namespace) -> None:
         except ImportError:
             pass
     out = {
-        "threads": args.threads or os.cpu_count(),
+        "threads": args.threads or len(os.sched_getaffinity(0)),
         "jax": jax_rate(args.scenario, args.flocks, args.agents, args.steps, args.repeats),
         "pettingzoo": pettingzoo_rate(args.scenario, args.agents, 4 * args.steps, args.repeats),
         "vmas": None
@@ -150,9 +159,11 @@ def main() -> None:
     if args.threads >= 0:
         child(args)
         return
+    load = " ".join(f"{x:.1f}" for x in os.getloadavg())
     print(
         f"{args.scenario}: {args.flocks} flocks x {args.agents} agents, {args.steps} control "
-        f"steps, median of {args.repeats}; agent-steps/s"
+        f"steps, median of {args.repeats}; agent-steps/s; jax {jax.__version__}, "
+        f"{os.cpu_count()} cores, load average {load}"
     )
     for threads in (1, 0):
         env = dict(os.environ)
@@ -169,6 +180,8 @@ def main() -> None:
         def fmt(v: float | None) -> str:
             return "n/a" if v is None else f"{v:.3g}"
 
+        if r["vmas"] is None and not args.no_vmas and threads:
+            print("vmas: not installed, skipped (pip install -e '.[bench]' brings vmas and torch)")
         ratio = f"{r['jax'] / r['vmas']:.1f}x" if r["vmas"] else "n/a"
         print(
             f"{'1 thread ' if threads else str(r['threads']) + ' threads'}: jax {fmt(r['jax'])}"
