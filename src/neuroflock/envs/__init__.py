@@ -1,4 +1,4 @@
-"""The paper's scenarios as reinforcement-learning environments (docs/environments.md).
+"""The paper's scenarios as reinforcement-learning environments (docs/guide/environments.md).
 
 Three interfaces over one set of jitted functions:
 
