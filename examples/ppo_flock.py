@@ -333,7 +333,7 @@ def evaluate(model: ActorCritic, norm: tuple, runs: int, time_: float, agents: i
 
 def save_policy(out: Path, model: ActorCritic, norm: tuple, s: Settings) -> None:
     """``policy.npz`` (parameters by path, ``norm.mean``, ``norm.std``) + ``policy.json``."""
-    flat = jax.tree_util.tree_flatten_with_path(nnx.state(model).to_pure_dict())[0]
+    flat = jax.tree_util.tree_flatten_with_path(nnx.to_pure_dict(nnx.state(model)))[0]
     arrays = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(v) for path, v in flat}
     arrays |= {"norm.mean": np.asarray(norm[0]), "norm.std": np.asarray(norm[1])}
     np.savez(out / "policy.npz", **arrays)
@@ -350,7 +350,7 @@ def load_policy(folder: str | Path) -> tuple[ActorCritic, tuple]:
     model = ActorCritic(info["obs_size"], info["act_size"], s.hidden, nnx.Rngs(0))
     data = np.load(folder / "policy.npz")
     state = nnx.state(model)
-    pure = state.to_pure_dict()
+    pure = nnx.to_pure_dict(state)
     flat, tree = jax.tree_util.tree_flatten_with_path(pure)
     leaves = [
         jnp.asarray(data["/".join(str(getattr(k, "key", k)) for k in path)]) for path, _ in flat

@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import sys
 from pathlib import Path
 
 import jax
@@ -16,13 +17,17 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "ppo_flock.py"
 
 
 def _example():
+    """The example as a module, loaded once (it registers the controller ``ppo``)."""
+    if "ppo_flock" in sys.modules:
+        return sys.modules["ppo_flock"]
     spec = importlib.util.spec_from_file_location("ppo_flock", EXAMPLE)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["ppo_flock"] = mod  # its dataclasses look their module up there
     spec.loader.exec_module(mod)
     return mod
 
 
-@pytest.mark.slow  # ~25 s of compiles on 2 cores (the update, then the evaluation)
+@pytest.mark.slow  # 20-60 s on 2 loaded cores: compiles (the update, then the evaluation)
 def test_two_updates_write_a_policy_that_reloads(tmp_path):
     ppo = _example()
     flags = "--updates 2 --flocks 2 --agents 6 --steps 8 --minibatches 2 --epochs 1 --pool 4"
