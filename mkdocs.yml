@@ -50,7 +50,7 @@ nav:
       - Robustness sweeps: guide/robustness.md
       - Large flocks: scaling.md
       - The cluster: cluster.md
-      - Environments: environments.md
+      - Environments for reinforcement learning: guide/environments.md
   - Concepts:
       - The paper's method: concepts/method.md
       - CMPC and DMPC: mpc.md

@@ -20,7 +20,7 @@ from mkdocs.structure.files import File
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-OPTIONAL_PAGES = ("models.md", "environments.md", "architecture.md", "message_passing.md")
+OPTIONAL_PAGES = ("models.md", "architecture.md", "message_passing.md")
 """Pages written on other branches; the nav lists them once they exist."""
 
 
