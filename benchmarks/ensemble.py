@@ -4,8 +4,8 @@ Usage: python benchmarks/ensemble.py [--repeats 400] [--agents 30] [--threads 1]
 
 One flock of the scenario's held-out initial state (seed 0), the DNC's jitted step
 compiled ahead of time (weights as arguments, as ``simulate`` runs it), synchronous
-dispatch; the single model and its ensemble (``A+B+C``, the members in the order
-docs/results.md measured them) are called in turn, round robin, so a change in the
+dispatch; the single model and its ensemble (the catalogue's entry, its members in the
+order docs/results.md measured them) are called in turn, round robin, so a change in the
 machine's load falls on both alike. Prints the median and minimum wall time per control
 step of each, and their ratio.
 """
@@ -19,8 +19,9 @@ import time
 from _pin import pin_threads
 
 CASES = (
-    ("obstacles", "obstacles-set", "obstacles-set-s0+obstacles-set-s1+obstacles-set"),
-    ("predator", "predator-set", "predator-set+predator-set-s1+predator-set-s2"),
+    # The best single seed (obstacles' seed 2, predator's seed 0) and the ensemble.
+    ("obstacles", "obstacles-set-seed2", "obstacles-set"),
+    ("predator", "predator-set-seed0", "predator-set"),
 )
 
 

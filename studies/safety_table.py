@@ -35,15 +35,17 @@ JOBS = [
     ("collision", 5, "dnc", "collision-lstm"),
     ("basic", 5, "dnc", "basic-set"),
     ("collision", 5, "dnc", "collision-set"),
-    ("predator", 5, "dnc", "predator-set"),
+    ("predator", 5, "dnc", "predator-set-seed0"),
     ("basic3d", 5, "dnc", "basic3d-set"),
+    ("obstacles", 5, "dnc", "obstacles-set-seed2"),
+    ("obstacles", 10, "dnc", "obstacles-set-seed2"),
+    # The three-seed ensembles of the obstacle and predator set models (#27).
     ("obstacles", 5, "dnc", "obstacles-set"),
     ("obstacles", 10, "dnc", "obstacles-set"),
-    # The three-seed ensembles of the obstacle and predator set models (#27).
-    ("obstacles", 5, "dnc", "obstacles-set-s0+obstacles-set-s1+obstacles-set"),
-    ("obstacles", 10, "dnc", "obstacles-set-s0+obstacles-set-s1+obstacles-set"),
-    ("predator", 5, "dnc", "predator-set+predator-set-s1+predator-set-s2"),
-    ("basic", 5, "dnc", "basic-set-pv"),
+    ("predator", 5, "dnc", "predator-set"),
+    # No longer shipped: neuroflock train --recipe studies/recipes/basic-set-pv.toml
+    # --out runs/models/basic-set-pv first.
+    ("basic", 5, "dnc", "runs/models/basic-set-pv"),
     ("basic", 5, "dnc", "basic-dnn-robust"),
     ("basic", 5, "reynolds", ""),
     ("collision", 5, "reynolds", ""),

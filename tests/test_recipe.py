@@ -21,6 +21,7 @@ from neuroflock.core.fields import dumps_toml
 from neuroflock.learning.modelio import META_FILE, load_model, read_meta, shipped_models
 from neuroflock.workflows.train.recipe import Recipe, check_recipe, load_recipe, recipe_from_dict
 
+ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = shipped_models()
 
 
@@ -53,9 +54,7 @@ def test_every_shipped_recipe_parses_and_names_every_field(name):
 def test_basic_set_pv_recipe_names_the_view_its_command_left_out():
     """Its command had no --tokens/--radius/--phi-inputs: the recipe takes them from
     the model's architecture (K 16 within 10, pv), not from today's defaults."""
-    if "basic-set-pv" not in SHIPPED:
-        pytest.skip("basic-set-pv no longer ships")
-    arch = recipe_from_dict(read_meta(SHIPPED["basic-set-pv"])["recipe"]).arch
+    arch = load_recipe(ROOT / "studies" / "recipes" / "basic-set-pv.toml").arch
     assert (arch.tokens, arch.radius, arch.phi_inputs) == (16, 10.0, "pv")
 
 

@@ -160,7 +160,10 @@ def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):
             "[scenario_train.obstacles]\nseed = 2\n",
             r"\[scenario_train.obstacles\] may not set seed",
         ),
-        ("[scenario_train.obstacles]\nhazard_weight = -1.0\n", "hazard weight must be >= 0"),
+        (
+            "[scenario_train.obstacles]\nhazard_weight = -1.0\n",
+            r"hazard.weight must be in \[0, 1e\+06\], got -1.0",
+        ),
         ("[scenario_train]\nobstacles = 3\n", r"\[scenario_train\] holds one table"),
         ('[teacher.obstacles]\n"scenario.dmn" = 2.5\n', "unknown config key 'scenario.dmn'"),
         (
@@ -237,35 +240,27 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     scenarios = list(quick.scenarios)
     shipped = shipped_for(quick, scenarios)
     assert shipped_for(paper, scenarios) == {}
-    # DNNs, LSTMs, then the set models (#27) in rows of their own; every folder is a
-    # shipped model of its scenario; none trained under perturbations.
-    assert [m.name for m in shipped["basic"]] == [
-        "basic-dnn",
-        "basic-lstm",
-        "basic-set",
-        "basic-set-pv",
-    ]
+    # The paper-style DNNs and LSTMs, then the scenario's recommended model (catalogue)
+    # when it is one model; no variant, no ensemble member in a row of its own.
+    assert [m.name for m in shipped["basic"]] == ["basic-dnn", "basic-lstm", "basic-set"]
     assert [m.name for m in shipped["collision"]][-1] == "collision-set"
     assert not any(m.name.endswith("-robust") for ms in shipped.values() for m in ms)
-    # Seeds shipped only as members of an ensemble (#27) get no rows of their own.
-    from neuroflock.learning.modelio import read_meta, shipped_models
+    from neuroflock.learning import catalogue
 
-    members = {
-        n for n, f in shipped_models().items() if read_meta(f)["provenance"].get("member_of")
-    }
-    assert {"obstacles-set-s0", "predator-set-s1"} <= members
+    members = {e.name for e in catalogue.ENTRIES if e.role == "member"}
+    assert {"obstacles-set-seed0", "predator-set-seed1"} <= members
     assert not members & {m.name for ms in shipped.values() for m in ms}
-    assert [m.name for m in shipped["obstacles"]][-1] == "obstacles-set"
-    # ...but the ensemble of the seeds has one, members in order of training seed.
+    assert [m.name for m in shipped["obstacles"]] == ["obstacles-dnn"]
+    # ...the recommended ensemble has one, its members in the catalogue's order.
     ens = [s for s in eval_specs(quick, "obstacles", shipped["obstacles"]) if "+" in s]
     assert [[Path(m).name for m in e[4:].split("+")] for e in ens] == [
-        ["obstacles-set-s0", "obstacles-set-s1", "obstacles-set"]
+        ["obstacles-set-seed0", "obstacles-set-seed1", "obstacles-set-seed2"]
     ]
     ens = [s for s in eval_specs(quick, "predator", shipped["predator"]) if "+" in s]
     assert [Path(m).name for m in ens[0][4:].split("+")] == [
-        "predator-set",
-        "predator-set-s1",
-        "predator-set-s2",
+        "predator-set-seed0",
+        "predator-set-seed1",
+        "predator-set-seed2",
     ]
     keys = list(quick.evaluations)
     n = planned_stages(quick, scenarios, keys, True, shipped, True, True, True)

@@ -25,6 +25,7 @@ from neuroflock.core.budget import (
 from neuroflock.core.config import RunConfig, load_config, override
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.paths import check_output_dir
+from neuroflock.learning.catalogue import recommended
 from neuroflock.learning.features import DEFAULT_NEIGHBORS, feature_size
 from neuroflock.learning.modelio import load_model
 from neuroflock.scenarios import scenario_names, scenario_of
@@ -102,11 +103,19 @@ def build_config(args: argparse.Namespace) -> Any:
 
 def check_controller(cfg: RunConfig) -> RunConfig:
     """Build ``cfg``'s controller once, before any work: every setting it reads is
-    checked, and a dnc model is loaded and must fit the flock. Returns ``cfg``."""
+    checked, and a dnc model is loaded and must fit the flock. Returns ``cfg`` (a dnc
+    without a model: with the scenario's recommended one)."""
     scen = scenario_of(cfg)
     if cfg.controller == "dnc":
         if not cfg.model:
-            raise ConfigError("controller dnc needs a trained model: --model MODEL")
+            # No --model: the scenario's recommended model (catalogue), said once.
+            name = recommended(cfg.scenario.name)
+            print(
+                f"controller dnc: no --model, flying the {cfg.scenario.name} scenario's "
+                f"recommended model {name} (neuroflock models)",
+                file=sys.stderr,
+            )
+            cfg = dataclasses.replace(cfg, model=name)
         # An ensemble's members share their neighbourhood (checked when it is built).
         first = load_model(member_models(cfg.model)[0])
         # A set model pads what a small flock lacks; make_controller checks it below.

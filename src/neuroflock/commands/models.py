@@ -11,6 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 from neuroflock.core.errors import ConfigError
+from neuroflock.learning import catalogue
 from neuroflock.learning.modelio import read_meta, shipped_models
 
 
@@ -22,7 +23,9 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         description="The shipped models, usable by name wherever a model folder is taken "
         "(--model basic-dnn, dnc:basic-dnn; a folder of that name wins): scenario, "
         "architecture, parameters, training seeds, training wall time and the held-out "
-        "figures recorded when they were shipped. With a NAME: that model's provenance.",
+        "figures recorded when they were shipped; * marks each scenario's recommended "
+        "entry (what --controller dnc flies without --model), and an ensemble (dnc:NAME) "
+        "lists its members. With a NAME: that model's provenance.",
     )
     p.add_argument("name", nargs="?", metavar="NAME", help="one shipped model: its details")
     p.add_argument("--json", action="store_true", help="machine-readable output")
@@ -73,23 +76,76 @@ def _held_out_text(held: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
+def ensemble_summary(e: catalogue.Entry, rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """An ensemble's row: its members' architecture, summed parameters and seeds."""
+    members = [rows[m] for m in e.members]
+    return {
+        "name": e.name,
+        "scenario": e.scenario,
+        "arch": f"ensemble of {len(members)}: {members[0]['arch']}",
+        "parameters": sum(r["parameters"] for r in members),
+        "training_seeds": [s for r in members for s in r["training_seeds"]],
+        "training_minutes": None,
+        "held_out": {},
+        "members": list(e.members),
+    }
+
+
+def catalogue_rows(found: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every shipped model and ensemble in the catalogue's order (models it does not
+    name last), each with ``role``, ``about`` and ``recommended``."""
+    singles = {name: model_summary(name, read_meta(folder)) for name, folder in found.items()}
+    rows = []
+    for e in catalogue.ENTRIES:
+        if e.is_ensemble:
+            if not all(m in singles for m in e.members):
+                continue
+            row = ensemble_summary(e, singles)
+        elif e.name in singles:
+            row = singles.pop(e.name)
+        else:
+            continue
+        row.update(
+            role=e.role,
+            about=e.about,
+            recommended=catalogue.RECOMMENDED.get(e.scenario) == e.name,
+        )
+        rows.append(row)
+    for row in singles.values():  # shipped but not catalogued: listed, never chosen
+        row.update(role="", about="", recommended=False)
+        rows.append(row)
+    return rows
+
+
 def cmd_models(args: argparse.Namespace) -> int:
     """``neuroflock models [NAME] [--json]``."""
     found = shipped_models()
     if args.name is not None:
-        if args.name not in found:
+        name = catalogue.canonical(args.name)
+        if name not in found and not catalogue.ensemble_members(name):
             raise ConfigError(
                 f"no shipped model {args.name!r} (shipped: {', '.join(found) or 'none'})"
             )
-        found = {args.name: found[args.name]}
-    rows = []
-    for name, folder in found.items():
+        ens = catalogue.entry(name)
+        if ens is not None and ens.is_ensemble:
+            row = next(r for r in catalogue_rows(found) if r["name"] == name)
+            if args.json:
+                print(json.dumps([row], indent=1))
+                return 0
+            for key in ("name", "scenario", "arch", "parameters", "about", "recommended"):
+                print(f"{key}: {row[key]}")
+            print(f"members (dnc:{name} flies their mean): {', '.join(row['members'])}")
+            return 0
+        found = {name: found[name]}
+    if args.name is not None:
+        folder = found[name]
         doc = read_meta(folder)
         row = model_summary(name, doc)
-        if args.name is not None:
-            row["provenance"] = doc.get("provenance") or {}
-            row["folder"] = str(folder)
-        rows.append(row)
+        row["provenance"] = doc.get("provenance") or {}
+        row["folder"] = str(folder)
+        rows = [row]
+    else:
+        rows = catalogue_rows(found)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
@@ -107,17 +163,23 @@ def cmd_models(args: argparse.Namespace) -> int:
     head = ("name", "scenario", "architecture", "params", "seeds", "train min", "held out")
     table = [
         (
-            r["name"],
+            ("* " if r["recommended"] else "  ")
+            + ("  " if r["role"] == "member" else "")
+            + r["name"],
             r["scenario"],
             r["arch"],
             f"{r['parameters']:,}",
             ",".join(str(s) for s in r["training_seeds"]),
             "-" if r["training_minutes"] is None else f"{r['training_minutes']:g}",
-            _held_out_text(r["held_out"]),
+            _held_out_text(r["held_out"])
+            if not r.get("members")
+            else "members: " + ", ".join(r["members"]),
         )
         for r in rows
     ]
     widths = [max(len(h), *(len(t[i]) for t in table)) for i, h in enumerate(head)]
-    for line in (head, *table):
+    print("  ".join(c.ljust(w) for c, w in zip(head, widths, strict=True)).rstrip())
+    for line in table:
         print("  ".join(c.ljust(w) for c, w in zip(line, widths, strict=True)).rstrip())
+    print("(*: recommended for its scenario, what --controller dnc flies without --model)")
     return 0

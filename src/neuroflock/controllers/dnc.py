@@ -41,6 +41,7 @@ from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import Array, FlockState, bound_norm
 from neuroflock.learning import models
+from neuroflock.learning.catalogue import ensemble_members
 from neuroflock.learning.features import encode, feature_size
 from neuroflock.learning.modelio import ModelSpec, TrainedModel, load_model
 from neuroflock.learning.models import from_tensors
@@ -183,9 +184,13 @@ ENSEMBLE_SEP = "+"
 
 def member_models(model: str) -> list[str]:
     """The model folders (or shipped names) of ``model``: ``"A+B+C"`` -> ``[A, B, C]``,
-    a single model (or an existing folder whose name holds ``+``) -> ``[model]``."""
-    if ENSEMBLE_SEP not in model or Path(model).exists():
+    a shipped ensemble (``obstacles-set``, unless a folder of that name exists) -> its
+    catalogue members, a single model (or an existing folder whose name holds ``+``)
+    -> ``[model]``."""
+    if Path(model).exists():
         return [model]
+    if ENSEMBLE_SEP not in model:
+        return list(ensemble_members(model)) or [model]
     parts = [p.strip() for p in model.split(ENSEMBLE_SEP)]
     if not all(parts):
         raise ConfigError(f"ensemble {model!r} has an empty member (A+B+C)")

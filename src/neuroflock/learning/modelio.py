@@ -49,6 +49,7 @@ import numpy as np
 from neuroflock.core.errors import FileFormatError
 from neuroflock.core.io import atomic_path, loads_json, write_json
 from neuroflock.core.version import __version__
+from neuroflock.learning.catalogue import canonical
 from neuroflock.learning.modelcheck import check_meta, check_model, parse_meta
 from neuroflock.learning.modelspec import (
     ACTIVATIONS,
@@ -202,7 +203,8 @@ def resolve_model(path: str | Path) -> Path:
         return folder
     text = str(path)
     if "/" not in text and "\\" not in text:
-        shipped = shipped_models().get(text)
+        # A retired name (catalogue.ALIASES) resolves to the model's name now.
+        shipped = shipped_models().get(canonical(text))
         if shipped is not None:
             return shipped
     return folder

@@ -21,6 +21,7 @@ from neuroflock.controllers.dnc import ENSEMBLE_SEP
 from neuroflock.controllers.safety import SAFETY_SEP
 from neuroflock.core.config import TRAIN_SEED, RunConfig, run_identity
 from neuroflock.core.errors import ConfigError
+from neuroflock.learning import catalogue
 from neuroflock.learning.modelio import ARCHS, read_meta, shipped_models
 from neuroflock.workflows.evaluate import parse_controllers
 from neuroflock.workflows.report.page import write_report
@@ -439,20 +440,20 @@ def seed_ensembles(paths: list[Path]) -> list[str]:
 
 
 def shipped_ensembles(paths: list[Path]) -> list[str]:
-    """``A+B+C`` of every shipped model among ``paths`` whose other training seeds ship as
-    its ensemble's members (``provenance.member_of`` naming it), the model and its members
-    in order of training seed: the mean is summed in that order, the order in which
-    docs/results.md measured them (#27)."""
+    """``A+B+C`` of the recommended shipped ensemble (catalogue) of each scenario whose
+    shipped models are among ``paths``: its members' folders in the catalogue's order,
+    the order in which the mean is summed and docs/results.md measured them (#27)."""
     shipped = shipped_models()
-    prov = {name: read_meta(f).get("provenance") or {} for name, f in shipped.items()}
-    out = []
+    scenarios = []
     for p in paths:
-        if shipped.get(p.name) != p:
-            continue
-        group = [p.name, *(n for n, pr in prov.items() if pr.get("member_of") == p.name)]
-        if len(group) > 1:
-            group.sort(key=lambda n: (int(prov[n].get("training_seeds", [0])[0]), n))
-            out.append(ENSEMBLE_SEP.join(str(shipped[n]) for n in group))
+        e = catalogue.entry(p.name)
+        if shipped.get(p.name) == p and e is not None and e.scenario not in scenarios:
+            scenarios.append(e.scenario)
+    out = []
+    for scen in scenarios:
+        members = catalogue.ensemble_members(catalogue.RECOMMENDED.get(scen, ""))
+        if members and all(m in shipped for m in members):
+            out.append(ENSEMBLE_SEP.join(str(shipped[m]) for m in members))
     return out
 
 
@@ -463,22 +464,22 @@ def _model_name(model: Path) -> str:
 
 
 def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]:
-    """Scenario -> the shipped model folders a ``shipped`` profile evaluates for it (DNNs,
-    LSTMs, then set models (#27, rows of their own), by name; not the seeds shipped as an
-    ensemble's members, ``provenance.member_of``); empty for a profile that trains its
-    own."""
+    """Scenario -> the shipped model folders a ``shipped`` profile evaluates for it: the
+    paper-style models (the catalogue's role ``paper``: DNNs, then LSTMs) and the
+    scenario's recommended model when it is one model (an ensemble's row:
+    :func:`shipped_ensembles`); variants and ensemble members are the paper profile's
+    and the studies' (docs/results.md, docs/robustness.md). Empty for a profile that
+    trains its own."""
     if not profile.shipped:
         return {}
+    shipped = shipped_models()
     found = []
-    for folder in shipped_models().values():
-        doc = read_meta(folder)
-        # Not a model trained under perturbations (#29: docs/robustness.md shows it), nor
-        # a seed shipped only as an ensemble's member (#27: docs/results.md shows it).
-        if doc.get("dagger_perturb") or (doc.get("provenance") or {}).get("member_of"):
+    for e in catalogue.ENTRIES:
+        if e.scenario not in scenarios or e.name not in shipped:
             continue
-        if doc["scenario"]["name"] in scenarios and doc["architecture"]["arch"] in ARCHS:
-            arch = ARCHS.index(doc["architecture"]["arch"])
-            found.append((doc["scenario"]["name"], arch, folder.name, folder))
+        if e.role == "paper" or catalogue.RECOMMENDED.get(e.scenario) == e.name:
+            arch = ARCHS.index(read_meta(shipped[e.name])["architecture"]["arch"])
+            found.append((e.scenario, arch, e.name, shipped[e.name]))
     out: dict[str, list[Path]] = {}
     for scen, _, _, folder in sorted(found, key=lambda f: f[1:3]):
         out.setdefault(scen, []).append(folder)

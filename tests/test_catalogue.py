@@ -1,0 +1,91 @@
+"""The model catalogue: every shipped model is an entry whose name says what it is, one
+recommended entry per scenario, ensembles with their members, and the catalogue is what
+``neuroflock models`` and ``--controller dnc`` without ``--model`` use."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from neuroflock.commands.cli import main
+from neuroflock.commands.common import check_controller
+from neuroflock.controllers.dnc import member_models
+from neuroflock.core.config import RunConfig, ScenarioConfig
+from neuroflock.core.errors import ConfigError
+from neuroflock.learning import catalogue
+from neuroflock.learning.catalogue import Entry, name_problem
+from neuroflock.learning.modelio import read_meta, resolve_model, shipped_models
+
+SHIPPED = shipped_models()
+
+
+def test_every_name_follows_the_convention():
+    assert [p for e in catalogue.ENTRIES if (p := name_problem(e))] == []
+    # ...and the check can fail: a date, a seed suffix of the old form, a wrong scenario.
+    bad = [
+        Entry("basic-set-2026", "basic", "set", ""),
+        Entry("obstacles-set-s0", "obstacles", "member", ""),
+        Entry("obstacles-set-seed7", "obstacles", "member", ""),
+        Entry("collision-set", "basic", "set", ""),
+    ]
+    assert all(name_problem(e) for e in bad)
+
+
+def test_the_catalogue_is_what_ships():
+    singles = {e.name for e in catalogue.ENTRIES if not e.is_ensemble}
+    assert singles == set(SHIPPED)
+    assert "basic-set-pv" not in SHIPPED  # superseded: its recipe is in studies/recipes
+
+
+@pytest.mark.parametrize("scenario", catalogue.SCENARIOS)
+def test_one_recommended_and_one_paper_model_per_scenario(scenario):
+    rec = catalogue.entry(catalogue.recommended(scenario))
+    assert rec is not None and rec.scenario == scenario and rec.role != "member"
+    for name in rec.members or (rec.name,):
+        assert read_meta(SHIPPED[name])["scenario"]["name"] == scenario
+    paper = catalogue.entry(catalogue.PAPER[scenario])
+    assert paper is not None and paper.role == "paper" and paper.name in SHIPPED
+
+
+def test_ensemble_members_are_their_training_seeds():
+    ensembles = [e for e in catalogue.ENTRIES if e.is_ensemble]
+    assert {e.name for e in ensembles} == {"obstacles-set", "predator-set"}
+    for e in ensembles:
+        for name in e.members:
+            doc = read_meta(SHIPPED[name])
+            seed = int(catalogue.MEMBER.match(name)["seed"])
+            assert doc["recipe"]["fit"]["seed"] == seed, name
+            assert doc["provenance"]["member_of"] == e.name
+            assert doc["provenance"]["shipped_as"] == name
+        assert member_models(e.name) == list(e.members)
+
+
+def test_retired_names_resolve_to_the_renamed_models():
+    for old, new in catalogue.ALIASES.items():
+        assert resolve_model(old) == SHIPPED[new]
+    assert member_models("basic-set") == ["basic-set"]
+    with pytest.raises(ConfigError, match="no recommended model for scenario 'nowhere'"):
+        catalogue.recommended("nowhere")
+
+
+def test_models_marks_the_recommended_and_lists_ensembles(capsys):
+    assert main(["models"]) == 0
+    out = capsys.readouterr().out
+    starred = [line.split()[1] for line in out.splitlines() if line.startswith("* ")]
+    assert sorted(starred) == sorted(catalogue.RECOMMENDED.values())
+    line = next(t for t in out.splitlines() if t.split()[1:2] == ["obstacles-set"])
+    assert "members: obstacles-set-seed0, obstacles-set-seed1, obstacles-set-seed2" in line
+    assert main(["models", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["name"] for r in rows if r["recommended"]] == list(
+        dict.fromkeys(e.name for e in catalogue.ENTRIES if e.name in starred)
+    )
+
+
+def test_dnc_without_a_model_flies_the_recommended_one(capsys):
+    cfg = RunConfig(scenario=ScenarioConfig(name="collision", agents=30), controller="dnc")
+    got = check_controller(cfg)
+    assert got.model == "collision-set"
+    err = capsys.readouterr().err
+    assert "recommended model collision-set" in err and err.count("\n") == 1
