@@ -89,3 +89,27 @@ def test_dnc_without_a_model_flies_the_recommended_one(capsys):
     assert got.model == "collision-set"
     err = capsys.readouterr().err
     assert "recommended model collision-set" in err and err.count("\n") == 1
+
+
+def _shipped_table():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "shipped_table.py"
+    spec = importlib.util.spec_from_file_location("shipped_table", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod, path.parents[1]
+
+
+def test_the_models_tables_are_the_catalogues():
+    """scripts/shipped_table.py: one row per entry, the recommended in bold; every
+    models-table block of the README and docs holds exactly what it prints."""
+    mod, root = _shipped_table()
+    rows = mod.table().splitlines()[2:]
+    assert len(rows) == len(catalogue.ENTRIES)
+    assert sum("(recommended)" in r for r in rows) == len(catalogue.RECOMMENDED)
+    for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        text = doc.read_text()
+        if mod.START in text:
+            assert mod.fill(text, mod.table()) == text, f"{doc.name}: rerun shipped_table.py"

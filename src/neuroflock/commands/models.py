@@ -86,7 +86,8 @@ def ensemble_summary(e: catalogue.Entry, rows: dict[str, dict[str, Any]]) -> dic
         "parameters": sum(r["parameters"] for r in members),
         "training_seeds": [s for r in members for s in r["training_seeds"]],
         "training_minutes": None,
-        "held_out": {},
+        "held_out": dict(e.held_out),
+        "held_out_source": e.held_out_source,
         "members": list(e.members),
     }
 
@@ -134,6 +135,7 @@ def cmd_models(args: argparse.Namespace) -> int:
                 return 0
             for key in ("name", "scenario", "arch", "parameters", "about", "recommended"):
                 print(f"{key}: {row[key]}")
+            print(f"held out: {_held_out_text(row['held_out'])} ({row['held_out_source']})")
             print(f"members (dnc:{name} flies their mean): {', '.join(row['members'])}")
             return 0
         found = {name: found[name]}
@@ -172,8 +174,7 @@ def cmd_models(args: argparse.Namespace) -> int:
             ",".join(str(s) for s in r["training_seeds"]),
             "-" if r["training_minutes"] is None else f"{r['training_minutes']:g}",
             _held_out_text(r["held_out"])
-            if not r.get("members")
-            else "members: " + ", ".join(r["members"]),
+            + (f"; members: {', '.join(r['members'])}" if r.get("members") else ""),
         )
         for r in rows
     ]

@@ -44,6 +44,10 @@ class Entry:
     """One line: what the model is and what it is for."""
     members: tuple[str, ...] = ()
     """An ensemble's members, in the order their accelerations are summed."""
+    held_out: tuple[tuple[str, float], ...] = ()
+    """An ensemble's held-out figures (a model's are in its model.json ``held_out``):
+    model.json's keys, from the evaluation ``held_out_source`` names."""
+    held_out_source: str = ""
 
     @property
     def is_ensemble(self) -> bool:
@@ -84,6 +88,18 @@ ENTRIES: tuple[Entry, ...] = (
         "set",
         "ensemble of three set models (training seeds 0, 1, 2), hazard-weighted loss",
         _members("obstacles-set", (0, 1, 2)),
+        (
+            ("diameter", 23.74),
+            ("cmpc_diameter", 21.88),
+            ("ic_rate", 0.0009),
+            ("cmpc_ic_rate", 0.0005),
+            ("oc_rate", 0.0010),
+            ("cmpc_oc_rate", 0.0023),
+            ("runs", 100),
+            ("seed", 0),
+        ),
+        "docs/results.md, the three seeds as one ensemble: neuroflock evaluate obstacles "
+        "--config table3_obstacles.toml --controllers dnc:obstacles-set --runs 100 --seed 0",
     ),
     *_seed_members("obstacles-set", "obstacles", (0, 1, 2)),
     Entry("predator-dnn", "predator", "paper", "the paper's DNN, its Table III row"),
@@ -93,6 +109,18 @@ ENTRIES: tuple[Entry, ...] = (
         "set",
         "ensemble of three set models (training seeds 0, 1, 2), hazard-weighted loss",
         _members("predator-set", (0, 1, 2)),
+        (
+            ("diameter", 36.27),
+            ("cmpc_diameter", 26.43),
+            ("ic_rate", 0.0008),
+            ("cmpc_ic_rate", 0.0),
+            ("pc_rate", 0.0026),
+            ("cmpc_pc_rate", 0.0064),
+            ("runs", 100),
+            ("seed", 0),
+        ),
+        "docs/results.md, the three seeds as one ensemble: neuroflock evaluate predator "
+        "--config table3_predator.toml --controllers dnc:predator-set --runs 100 --seed 0",
     ),
     *_seed_members("predator-set", "predator", (0, 1, 2)),
 )
