@@ -1228,3 +1228,42 @@ def test_set_models_and_filtered_rows_keep_their_own_labels():
         assert paper_name(label) == label
     # "-set" inside a longer word is no set model.
     assert paper_name("dnc-my-settled-dnn") == "DNC-DNN"
+
+
+def test_each_claim_is_judged_for_the_paper_style_and_the_recommended_model(tmp_path):
+    """A small folder: basic (CMPC, the paper's DNN, the recommended set model) and
+    obstacles (DMPC, the paper's DNN, the recommended three-seed ensemble): the claims
+    table gives both verdicts of each claim side by side, and each column's count."""
+    from neuroflock.workflows.report.claims import claim_pairs, recommended_label
+
+    ens = recommended_label("obstacles")
+    assert ens == "dnc-obstacles-set-seed0+obstacles-set-seed1+obstacles-set-seed2"
+    basic = {
+        "cmpc": _row("cmpc", "basic", 22.0, 1.0, 0.03, 0.01),
+        "dnc-basic-dnn": _row("dnc-basic-dnn", "basic", 25.0, 2.0, 0.02, 0.01),
+        "dnc-basic-set": _row("dnc-basic-set", "basic", 22.3, 1.0, 0.02, 0.01),
+    }
+    obstacles = {
+        "dmpc": _row("dmpc", "obstacles", 40.0, 5.0, 0.2, 0.1, oc=40),
+        "dnc-obstacles-dnn": _row("dnc-obstacles-dnn", "obstacles", 30.0, 4.0, 0.1, 0.05, oc=60),
+        ens: _row(ens, "obstacles", 31.0, 4.0, 0.1, 0.05, oc=5),
+    }
+    folders = {
+        "basic": _evaluation(tmp_path / "eval" / "basic", basic, {}, {}, {}),
+        "obstacles": _evaluation(tmp_path / "eval" / "obstacles", obstacles, {}, {}, {}),
+    }
+    pairs = claim_pairs({k: load_evaluation(f) for k, f in folders.items()})
+    got = {
+        p.topic: ([(c.text.split()[2], c.passed) for c in p.paper], p.recommended.passed)
+        for p in pairs
+    }
+    assert got == {
+        "Table I: final diameter within 10% of CMPC's": ([("dnc-basic-dnn", False)], True),
+        "Table III: OC rate below our DMPC's": ([("dnc-obstacles-dnn", False)], True),
+    }
+    page = write_report(tmp_path / "report", folders, profile="quick").read_text()
+    table = page[page.index("<table class='claims-pairs'>") :]
+    table = table[: table.index("</table>")]
+    assert "paper-style models (the reproduction): 0 of 2 PASS" in table
+    assert "recommended model (what a user gets): 2 of 2 PASS" in table
+    assert table.count("<tr>") == 3 and ens in table

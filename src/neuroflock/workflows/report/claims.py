@@ -7,12 +7,14 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from neuroflock.controllers.dnc import ENSEMBLE_SEP
 from neuroflock.controllers.safety import SAFETY_SEP
+from neuroflock.learning import catalogue
 from neuroflock.workflows import paper
 from neuroflock.workflows.report.cells import bounds, d4, d5, esc, num, pct, percent, with_bounds
 from neuroflock.workflows.report.intervals import (
@@ -224,14 +226,59 @@ def _rate_claim(key_rate: str, label: str, r: dict[str, Any], dm: dict[str, Any]
     )
 
 
-def claims(evals: dict[str, dict[str, Any]], dmpc: Mapping[str, str] | None = None) -> list[Claim]:
-    """PASS/FAIL for each of the paper's claims that the evaluations cover.
+Pick = Callable[[str, dict[str, list[tuple[str, dict[str, Any]]]]], list[str]]
+"""Which DNC rows of an evaluation a claim is judged for: ``pick(key, rows by paper
+name)`` -> labels."""
+
+
+def paper_pick(key: str, rs: dict[str, list[tuple[str, dict[str, Any]]]]) -> list[str]:
+    """The paper-style DNCs (its DNN and LSTM rows), in its table order."""
+    return [label for name in DNC_NAMES for label, _ in rs.get(name, [])]
+
+
+def recommended_label(scenario: str) -> str:
+    """The row label of ``scenario``'s recommended model (catalogue), an ensemble's its
+    members joined (``dnc-A+B+C``, as evaluate labels it); '' when none is."""
+    name = catalogue.RECOMMENDED.get(scenario)
+    if name is None:
+        return ""
+    return "dnc-" + ENSEMBLE_SEP.join(catalogue.ensemble_members(name) or (name,))
+
+
+def evaluation_scenario(key: str) -> str:
+    """The scenario of an evaluation key (``collision_n35`` -> ``collision``)."""
+    return key.split("_", 1)[0]
+
+
+def recommended_pick(key: str, rs: dict[str, list[tuple[str, dict[str, Any]]]]) -> list[str]:
+    """The recommended model's row of the evaluation's scenario, when it flew there."""
+    want = recommended_label(evaluation_scenario(key))
+    return [label for ls in rs.values() for label, _ in ls if want and label == want]
+
+
+def claims(
+    evals: dict[str, dict[str, Any]],
+    dmpc: Mapping[str, str] | None = None,
+    pick: Pick = paper_pick,
+) -> list[Claim]:
+    """PASS/FAIL for each of the paper's claims that the evaluations cover, judged for
+    the DNC rows ``pick`` names (the paper-style DNCs by default).
 
     ``dmpc``: evaluation key -> our DMPC's neighbourhood in words (:func:`our_dmpc`),
     named in the claims against it. Every DNC of Table II is compared with our DMPC
     (same initial states) and with the paper's DMPC figures: the two DMPCs differ.
     """
-    result: list[Claim] = []
+    return [c for _, c in topical_claims(evals, dmpc, pick)]
+
+
+def topical_claims(
+    evals: dict[str, dict[str, Any]],
+    dmpc: Mapping[str, str] | None = None,
+    pick: Pick = paper_pick,
+) -> list[tuple[str, Claim]]:
+    """:func:`claims` with each claim's topic: the claim without the model it is
+    judged for (what pairs a paper-style claim with the recommended model's)."""
+    result: list[tuple[str, Claim]] = []
 
     def rows(key: str) -> dict[str, list[tuple[str, dict[str, Any]]]]:
         return _rows_by_paper_name(evals[key]) if key in evals else {}
@@ -239,36 +286,96 @@ def claims(evals: dict[str, dict[str, Any]], dmpc: Mapping[str, str] | None = No
     basic, col = rows("basic"), rows("collision")
     if "CMPC" in basic:
         ref_label = basic["CMPC"][0][0]
-        for name in DNC_NAMES:
-            for label, _ in basic.get(name, []):
-                result.append(_table_i_claim(evals["basic"], label, ref_label))
+        for label in pick("basic", basic):
+            claim = _table_i_claim(evals["basic"], label, ref_label)
+            result.append(("Table I: final diameter within 10% of CMPC's", claim))
     if "DMPC" in col:
         ref_label = col["DMPC"][0][0]
-        for name in DNC_NAMES:
-            for label, _ in col.get(name, []):
-                which = (dmpc or {}).get("collision", "")
-                result.append(_table_ii_claim(evals["collision"], label, ref_label, which))
-    for name in DNC_NAMES:
-        for label, _ in col.get(name, []):
-            paper_claim = _table_ii_paper_claim(evals["collision"], label)
-            result += [paper_claim] if paper_claim is not None else []
+        for label in pick("collision", col):
+            which = (dmpc or {}).get("collision", "")
+            claim = _table_ii_claim(evals["collision"], label, ref_label, which)
+            result.append(("Table II: beats our DMPC (diameter and VC)", claim))
+    for label in pick("collision", col):
+        paper_claim = _table_ii_paper_claim(evals["collision"], label)
+        if paper_claim is not None:
+            result.append(("Table II: beats the paper's DMPC figures", paper_claim))
     for key, title in (
         ("collision", "30 agents"),
         ("collision_n35", "35 agents (generalisation)"),
         ("obstacles_m10", "10 obstacles (generalisation)"),
     ):
-        for name in DNC_NAMES:
-            for label, r in rows(key).get(name, []):
-                result.append(_zero_ic_claim(label, r, title))
+        rs = rows(key)
+        for label in pick(key, rs):
+            r = evals[key]["rows"][label]
+            result.append(
+                (f"zero inter-agent collisions, {title}", _zero_ic_claim(label, r, title))
+            )
     for key, rate in (("obstacles", "oc_rate"), ("predator", "pc_rate")):
         rs = rows(key)
         if "DMPC" not in rs:
             continue
         dm = rs["DMPC"][0][1]
-        for name in DNC_NAMES:
-            for label, r in rs.get(name, []):
-                result.append(_rate_claim(rate, label, r, dm))
+        for label in pick(key, rs):
+            r = evals[key]["rows"][label]
+            topic = f"Table III: {rate[:2].upper()} rate below our DMPC's"
+            result.append((topic, _rate_claim(rate, label, r, dm)))
     return result
+
+
+@dataclass(frozen=True)
+class ClaimPair:
+    """One of the paper's claims judged twice: for the paper-style models (the
+    reproduction) and for the scenario's recommended model (what a user gets)."""
+
+    topic: str
+    paper: tuple[Claim, ...]
+    recommended: Claim | None
+    """None: the recommended model did not fly this evaluation."""
+
+
+def claim_pairs(
+    evals: dict[str, dict[str, Any]],
+    dmpc: Mapping[str, str] | None = None,
+    extra: tuple[Claim, ...] = (),
+) -> list[ClaimPair]:
+    """Every claim topic the evaluations cover, its paper-style verdicts beside the
+    recommended model's; ``extra``: paper-style claims of their own rows (Fig. 5)."""
+    paper_side = topical_claims(evals, dmpc, paper_pick)
+    ours = dict(topical_claims(evals, dmpc, recommended_pick))
+    topics = list(dict.fromkeys(t for t, _ in paper_side))
+    topics += [t for t in ours if t not in topics]
+    pairs = [ClaimPair(t, tuple(c for u, c in paper_side if u == t), ours.get(t)) for t in topics]
+    return pairs + [ClaimPair(c.text, (c,), None) for c in extra]
+
+
+def _verdict_cell(cl: tuple[Claim, ...]) -> str:
+    if not cl:
+        return "<td>not flown</td>"
+    items = []
+    for c in cl:
+        cls, word = ("pass", "PASS") if c.passed else ("fail", "FAIL")
+        label = c.text.split(": ", 1)[-1].split(" ", 1)[0]
+        items.append(f'<span class="{cls}">{word}</span> {esc(label)}: {esc(c.detail)}')
+    return "<td>" + "<br>".join(items) + "</td>"
+
+
+def pairs_table(pairs: list[ClaimPair]) -> str:
+    """The side-by-side claims table (HTML), with each column's PASS count."""
+    if not pairs:
+        return ""
+    paper = [c for p in pairs for c in p.paper]
+    ours = [p.recommended for p in pairs if p.recommended is not None]
+    head = (
+        "<tr><th>claim</th><th>paper-style models (the reproduction): "
+        f"{sum(c.passed for c in paper)} of {len(paper)} PASS</th><th>recommended model "
+        f"(what a user gets): {sum(c.passed for c in ours)} of {len(ours)} PASS</th></tr>"
+    )
+    body = "".join(
+        f"<tr><td>{esc(p.topic)}</td>{_verdict_cell(p.paper)}"
+        f"{_verdict_cell((p.recommended,) if p.recommended else ())}</tr>"
+        for p in pairs
+    )
+    return f"<table class='claims-pairs'>{head}{body}</table>"
 
 
 def fig5_claim(table: dict[str, dict[str, Any]], runs: int | None = None) -> Claim | None:

@@ -12,10 +12,12 @@ from neuroflock.workflows.report.cells import esc, html_block, html_section, img
 from neuroflock.workflows.report.claims import (
     Claim,
     claim_item,
+    claim_pairs,
     claims,
     fig5_claim,
     load_evaluation,
     our_dmpc,
+    pairs_table,
     paper_name,
 )
 from neuroflock.workflows.report.header import fig5_config, fig5_models, header
@@ -93,9 +95,11 @@ def write_report(
     fig5_doc = (read_json(fig5 / "fig5.json") or {}) if fig5 else {}
     fig5_table: dict[str, dict[str, Any]] = fig5_doc.get("table") or {}
     dmpc_cfgs = _dmpc_configs(folders, loaded)
-    cl = claims(loaded, {k: our_dmpc(c) for k, c in dmpc_cfgs.items()})
+    dmpc_words = {k: our_dmpc(c) for k, c in dmpc_cfgs.items()}
+    cl = claims(loaded, dmpc_words)
     c5 = fig5_claim(fig5_table, fig5_config(fig5).get("runs") if fig5 else None)
     cl += [c5] if c5 is not None else []
+    pairs = claim_pairs(loaded, dmpc_words, (c5,) if c5 is not None else ())
 
     labels = {k: list(ev["rows"]) for k, ev in loaded.items()}
     if fig5_table:
@@ -110,7 +114,7 @@ def write_report(
         root, head_folders, labels, models or {}, shipped or {}, fig5_models(fig5, fig5_table)
     )
     parts = [header(profile, description, infos, head_folders, head_loaded, fig5, cl)]
-    parts.append(_claims_section(cl, loaded, dmpc_cfgs))
+    parts.append(_claims_section(cl, loaded, dmpc_cfgs, pairs_table(pairs)))
     parts.append(_tables_section(loaded, timing_rows, sizes_rows, sizes_plot))
     if robustness is not None:
         parts.append(html_section("robustness", "Robustness", robustness_blocks(robustness)))
@@ -159,13 +163,26 @@ def _claims_section(
     cl: list[Claim],
     loaded: Mapping[str, dict[str, Any]],
     dmpc_cfgs: Mapping[str, Mapping[str, Any]],
+    pairs: str = "",
 ) -> str:
-    """The claims, one PASS/FAIL line each, and which DMPC they compare with."""
+    """The claims, one PASS/FAIL line each, and which DMPC they compare with; then
+    each claim judged twice, side by side (``pairs``: :func:`pairs_table`)."""
     claim_list = "".join(claim_item(c) for c in cl)
+    twice = (
+        html_block(
+            "Each claim twice: the paper-style models and the recommended model",
+            "<p>The lines above judge the paper's DNN and LSTM (the reproduction); here "
+            "each claim is also judged for the scenario's recommended model (<code>neuroflock "
+            "models</code>, what --controller dnc flies without --model), where it flew.</p>"
+            + pairs,
+        )
+        if pairs
+        else ""
+    )
     return html_section(
         "claims",
         "The paper's claims",
-        (f"<ul>{claim_list}</ul>" + which_dmpc(loaded, dmpc_cfgs))
+        (f"<ul>{claim_list}</ul>" + which_dmpc(loaded, dmpc_cfgs) + twice)
         if cl
         else "<p>None of these evaluations covers one of the paper's claims.</p>",
     )
