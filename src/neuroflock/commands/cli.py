@@ -116,9 +116,9 @@ def make_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("animate", help="draw one run of a trajectory file as GIF or MP4")
     p.add_argument("dir", help="output folder of simulate (or its trajectories.npz)")
-    p.add_argument("--run", type=int, default=0, help="which run (default 0)")
+    p.add_argument("--run", type=int, default=0, help="which run (default %(default)s)")
     p.add_argument("--out", required=True, help="FILE.gif or FILE.mp4")
-    p.add_argument("--fps", type=int, default=20, help="frames per second (default 20)")
+    p.add_argument("--fps", type=int, default=20, help="frames per second (default %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_animate)
 

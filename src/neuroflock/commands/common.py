@@ -213,24 +213,31 @@ def scenario_help() -> str:
 
 
 def add_run_flags(p: argparse.ArgumentParser) -> None:
+    """The run config's flags; each help's default is read from :class:`RunConfig`."""
+    d = RunConfig()
     p.add_argument("--config", help="TOML config file; flags override its fields")
     p.add_argument("--controller", help="reynolds | cmpc | dmpc | dnc")
     p.add_argument(
         "--model", help="trained model folder, or a shipped model name (see: neuroflock models)"
     )
-    p.add_argument("--agents", type=int, help="agents per flock (default 30)")
-    p.add_argument("--obstacles", type=int, help="obstacles (scenario obstacles, default 5)")
-    p.add_argument("--runs", type=int, help="flocks simulated side by side (default 1)")
-    p.add_argument("--time", type=float, help="simulated time in time units (default 100)")
-    p.add_argument("--seed", type=int, help="seed of the initial states (default 0)")
-    p.add_argument("--dt", type=float, help="time step (default 0.1)")
-    p.add_argument("--vmax", type=float, help="speed bound (default 2.0)")
-    p.add_argument("--amax", type=float, help="acceleration bound (default 1.5)")
-    p.add_argument("--plant", help="plant model: point (default) or quadrotor")
+    p.add_argument("--agents", type=int, help=f"agents per flock (default {d.scenario.agents})")
+    p.add_argument(
+        "--obstacles",
+        type=int,
+        help=f"obstacles (scenario obstacles, default {d.scenario.obstacles})",
+    )
+    p.add_argument("--runs", type=int, help=f"flocks simulated side by side (default {d.runs})")
+    p.add_argument("--time", type=float, help=f"simulated time in time units (default {d.time:g})")
+    p.add_argument("--seed", type=int, help=f"seed of the initial states (default {d.seed})")
+    p.add_argument("--dt", type=float, help=f"time step (default {d.plant.dt:g})")
+    p.add_argument("--vmax", type=float, help=f"speed bound (default {d.plant.vmax:g})")
+    p.add_argument("--amax", type=float, help=f"acceleration bound (default {d.plant.amax:g})")
+    p.add_argument("--plant", help=f"plant model: point or quadrotor (default {d.plant.kind})")
     p.add_argument(
         "--safety",
         metavar="FILTER",
-        help="safety filter around the controller: none (default) or cbf (docs/safety.md)",
+        help=f"safety filter around the controller: none or cbf (docs/safety.md; default "
+        f"{d.safety.filter})",
     )
     p.add_argument(
         "--scenario-module",

@@ -42,14 +42,14 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         "--chunk-runs",
         type=int,
         default=10,
-        help="runs per chunk: one zarr chunk and one jitted batch of flocks (default 10)",
+        help="runs per chunk: one zarr chunk and one jitted batch of flocks (default %(default)s)",
     )
     p.add_argument(
         "--workers",
         type=int,
         default=1,
-        help="local processes computing chunks in parallel (default 1); with --ray local, "
-        "the cluster's CPUs",
+        help="local processes computing chunks in parallel (default %(default)s); with "
+        "--ray local, the cluster's CPUs",
     )
     p.add_argument(
         "--ray",
@@ -61,13 +61,13 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         "--encoding",
         choices=ENCODING_CHOICES,
         default="relative",
-        help="feature encoding (default relative: positions relative to the agent)",
+        help="feature encoding (default %(default)s; relative: positions relative to the agent)",
     )
     p.add_argument(
         "--neighbors",
         type=int,
         default=DEFAULT_NEIGHBORS,
-        help=f"nearest neighbours in each agent's features (default {DEFAULT_NEIGHBORS}, "
+        help="nearest neighbours in each agent's features (default %(default)s, "
         "the paper's; more is a view beyond the paper)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")

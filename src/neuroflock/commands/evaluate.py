@@ -238,13 +238,18 @@ def _reproduce_on_ray(args: argparse.Namespace, only: tuple[str, ...]) -> Path:
         )
 
 
+def _per_profile(field: str) -> str:
+    """``paper 3, quick 1``: a profile field's value in each shipped profile."""
+    return ", ".join(f"{name} {getattr(prof, field)}" for name, prof in sorted(PROFILES.items()))
+
+
 def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
     p = sub.add_parser("evaluate", help="compare controllers on the same initial states")
     p.add_argument("scenario", help=scenario_help())
     p.add_argument(
         "--controllers",
         default="cmpc,dmpc,reynolds",
-        help="comma list: cmpc,dmpc,reynolds,dnc:MODEL[,dnc:MODEL2] (default cmpc,dmpc,reynolds)",
+        help="comma list: cmpc,dmpc,reynolds,dnc:MODEL[,dnc:MODEL2] (default %(default)s)",
     )
     add_run_flags(p)
     p.add_argument("--out", required=True, help="output folder")
@@ -270,7 +275,7 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         "--mpc-max-agents",
         type=int,
         default=MPC_MAX_AGENTS,
-        help=f"with --sizes: skip CMPC/DMPC above this many agents (default {MPC_MAX_AGENTS})",
+        help="with --sizes: skip CMPC/DMPC above this many agents (default %(default)s)",
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_evaluate)
@@ -301,7 +306,7 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         "--train-seeds",
         type=int,
         help="models per (scenario, architecture) for basic and collision "
-        "(default: the profile's; paper 3, quick 1)",
+        f"(default: the profile's; {_per_profile('train_seeds')})",
     )
     p.add_argument(
         "--workers",
@@ -309,7 +314,7 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         default=None,
         help="local processes generating data, then training the models and running the "
         "untimed evaluations side by side, one XLA thread each (default: the profile's; "
-        "paper 2, quick 1)",
+        f"{_per_profile('workers')})",
     )
     p.add_argument(
         "--ray",
