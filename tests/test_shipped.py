@@ -12,6 +12,7 @@ import pytest
 from neuroflock.api import simulate
 from neuroflock.commands.cli import main
 from neuroflock.core.errors import FileFormatError
+from neuroflock.learning import catalogue
 from neuroflock.learning.modelio import (
     META_FILE,
     WEIGHTS_FILE,
@@ -63,10 +64,14 @@ def _is_member(name: str) -> bool:
     return bool(json.loads((SHIPPED[name] / META_FILE).read_text())["provenance"].get("member_of"))
 
 
-# An ensemble's members (#27: the other seeds of a shipped set model) have the same
-# architecture and code path as the model they serve: their flights run with -m slow,
-# which keeps the default suite inside its 10 minutes.
-FLIGHTS = [pytest.param(n, marks=pytest.mark.slow) if _is_member(n) else n for n in sorted(SHIPPED)]
+# An ensemble's members (#27: the seeds of a shipped set model) fly as their ensemble
+# (the catalogue's entry, one flight of the three); each alone runs with -m slow, which
+# keeps the default suite inside its 10 minutes.
+ENSEMBLES = sorted(e.name for e in catalogue.ENTRIES if e.is_ensemble)
+FLIGHTS = [
+    *(pytest.param(n, marks=pytest.mark.slow) if _is_member(n) else n for n in sorted(SHIPPED)),
+    *ENSEMBLES,
+]
 
 
 @pytest.mark.parametrize("name", FLIGHTS)
@@ -76,7 +81,7 @@ def test_shipped_model_flies(name):
     models. (Obstacles and predator split the flock for a while by design, and the 3D
     DNN leaves one flock in 10 split (held out: 1.10 components): their figures are the
     held-out ones of model.json.)"""
-    scen = load_model(SHIPPED[name]).meta["scenario"]["name"]
+    scen = catalogue.entry(name).scenario
     cfg = paper_config(CONFIG[scen])
     cfg = dataclasses.replace(
         cfg, controller="dnc", model=name, runs=4, time=30.0, seed=0, first_run=0
