@@ -118,7 +118,8 @@ def main() -> None:
     ap.add_argument(
         "--member-of",
         help="the shipped ensemble this model is a member of (provenance.member_of, e.g. "
-        "obstacles-set): the quick profile then gives it no row of its own",
+        "obstacles-set; name it ENSEMBLE-seedK): list it in learning/catalogue.py too, "
+        "which is what neuroflock models and the quick profile read",
     )
     args = ap.parse_args()
 
