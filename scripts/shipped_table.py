@@ -1,27 +1,29 @@
-"""Print the Markdown table of the model catalogue (README, docs/results.md).
+"""Print the Markdown table of the model catalogue, or write it into README.md (or any
+Markdown file) between its ``<!-- models:start -->`` and ``<!-- models:end -->`` markers.
 
     python scripts/shipped_table.py                # print it
-    python scripts/shipped_table.py --write FILE   # fill FILE's marker block
+    python scripts/shipped_table.py --readme       # rewrite README.md's table
+    python scripts/shipped_table.py --write FILE   # rewrite FILE's table
 
 One row per catalogue entry (neuroflock.learning.catalogue) in its order: the models and
 the ensembles, each scenario's recommended entry in bold. Every model's number comes
 from its own model.json (``held_out``, ``provenance``), written by scripts/ship_model.py
 from the named evaluation folder; an ensemble's from the catalogue (the evaluation it
-names). ``--write`` replaces what lies between the lines ``<!-- models-table -->`` and
-``<!-- /models-table -->`` of FILE, and fails when FILE has no such block.
+names). A file without the markers is an error.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
+import re
 from pathlib import Path
 from typing import Any
 
 from neuroflock.learning import catalogue
 from neuroflock.learning.modelio import read_meta, shipped_models
 
-START, END = "<!-- models-table -->", "<!-- /models-table -->"
+README = Path(__file__).resolve().parents[1] / "README.md"
+START, END = "<!-- models:start -->", "<!-- models:end -->"
 
 
 def _pct(v: float | None) -> str:
@@ -46,8 +48,8 @@ def _row(e: catalogue.Entry, h: dict[str, Any], wall: float | None) -> str:
     )
 
 
-def table() -> str:
-    """The catalogue's Markdown table, one line per entry (members after their ensemble)."""
+def table() -> list[str]:
+    """The table's lines, one row per catalogue entry (members after their ensemble)."""
     head = (
         "| model | scenario | role | what | D | CMPC D | over CMPC | IC | CMPC IC | OC / PC "
         "| CMPC OC / PC | runs | training min |"
@@ -61,28 +63,28 @@ def table() -> str:
             doc = read_meta(shipped[e.name])
             wall = (doc.get("provenance") or {}).get("training_wall_seconds")
             lines.append(_row(e, doc.get("held_out") or {}, wall))
-    return "\n".join(lines)
+    return lines
 
 
-def fill(text: str, block: str) -> str:
-    """``text`` with its marker block's contents replaced by ``block``."""
+def readme_with_table(text: str) -> str:
+    """``text`` (README.md or another page) with the table between its markers replaced."""
     if START not in text or END not in text:
-        raise SystemExit(f"no {START} ... {END} block to fill")
-    before, rest = text.split(START, 1)
-    _, after = rest.split(END, 1)
-    return f"{before}{START}\n{block}\n{END}{after}"
+        raise SystemExit(f"no {START} ... {END} markers")
+    body = "\n".join([START, *table(), END])
+    return re.sub(re.escape(START) + ".*?" + re.escape(END), lambda _: body, text, flags=re.S)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--write", metavar="FILE", help="fill FILE's models-table block")
+    ap.add_argument("--readme", action="store_true", help="rewrite README.md's table")
+    ap.add_argument("--write", metavar="FILE", type=Path, help="rewrite FILE's table")
     args = ap.parse_args()
-    if args.write is None:
-        print(table())
+    path = README if args.readme else args.write
+    if path is None:
+        print("\n".join(table()))
         return
-    path = Path(args.write)
-    path.write_text(fill(path.read_text(), table()))
-    print(f"filled {path}", file=sys.stderr)
+    path.write_text(readme_with_table(path.read_text()))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -99,17 +99,20 @@ def _shipped_table():
     spec = importlib.util.spec_from_file_location("shipped_table", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return mod, path.parents[1]
+    return mod
 
 
 def test_the_models_tables_are_the_catalogues():
-    """scripts/shipped_table.py: one row per entry, the recommended in bold; every
-    models-table block of the README and docs holds exactly what it prints."""
-    mod, root = _shipped_table()
-    rows = mod.table().splitlines()[2:]
+    """scripts/shipped_table.py: one row per entry, the recommended in bold; a page with
+    its markers gets the table between them (README.md: what main's test_docs checks)."""
+    mod = _shipped_table()
+    rows = mod.table()[2:]
     assert len(rows) == len(catalogue.ENTRIES)
     assert sum("(recommended)" in r for r in rows) == len(catalogue.RECOMMENDED)
-    for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
-        text = doc.read_text()
-        if mod.START in text:
-            assert mod.fill(text, mod.table()) == text, f"{doc.name}: rerun shipped_table.py"
+    page = f"intro\n{mod.START}\nold table\n{mod.END}\nafter\n"
+    filled = mod.readme_with_table(page)
+    assert filled.startswith("intro\n") and filled.endswith("after\n")
+    assert "old table" not in filled and mod.readme_with_table(filled) == filled
+    assert "| **`obstacles-set`** (recommended) | obstacles | set |" in filled
+    with pytest.raises(SystemExit):
+        mod.readme_with_table("no markers")
