@@ -116,3 +116,12 @@ def test_the_models_tables_are_the_catalogues():
     assert "| **`obstacles-set`** (recommended) | obstacles | set |" in filled
     with pytest.raises(SystemExit):
         mod.readme_with_table("no markers")
+
+
+def test_an_ensemble_replays_member_by_member():
+    from neuroflock.workflows.train.replay import model_recipe
+
+    with pytest.raises(ConfigError, match="'predator-set' is an ensemble: replay each member"):
+        model_recipe("predator-set")
+    recipe, _ = model_recipe("predator-set-seed1")
+    assert recipe.fit.seed == 1

@@ -17,6 +17,7 @@ from typing import Any
 from neuroflock.core.budget import RUNTIME_BYTES, Estimate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.fields import to_dict
+from neuroflock.learning.catalogue import ensemble_members
 from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import TrainedModel, read_meta, resolve_model
 from neuroflock.workflows.dagger import dagger, round_plan
@@ -42,6 +43,11 @@ def model_recipe(name: str) -> tuple[Recipe, dict[str, Any] | None]:
     config its data were generated with (a model's ``data.generate``; None for a file)."""
     if name.endswith(".toml"):
         return load_recipe(name), None
+    members = ensemble_members(name) if not Path(name).exists() else ()
+    if members:
+        raise ConfigError(
+            f"{name!r} is an ensemble: replay each member's recipe ({', '.join(members)})"
+        )
     folder = resolve_model(name)
     doc = read_meta(folder)
     if not doc.get("recipe"):
