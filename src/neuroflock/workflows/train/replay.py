@@ -148,6 +148,15 @@ def run(plan: Plan, out: str | Path, *, progress: bool, fresh: bool, resume: boo
         fresh=fresh,
         require_checkpoint=resume,
     )
+    if model.meta["metrics"].get("stopped") == "budget":
+        # The epoch it stops at depends on the machine's speed: a replay gives the
+        # recorded weights only when each fit stops where the recorded one did.
+        print(
+            f"note: the fit stopped on its wall-clock budget after "
+            f"{model.meta['metrics'].get('epochs')} of {cfg.epochs} epochs; weights then "
+            "depend on this machine's speed (--set fit.budget_minutes=N lifts it)",
+            file=sys.stderr,
+        )
     d = r.dagger
     if d.rounds:
         model = dagger(
