@@ -25,6 +25,7 @@ from neuroflock.core.budget import (
 from neuroflock.core.config import RunConfig, load_config, override
 from neuroflock.core.errors import ConfigError, NeuroflockError
 from neuroflock.core.paths import check_output_dir
+from neuroflock.learning.catalogue import recommended
 from neuroflock.learning.features import DEFAULT_NEIGHBORS, feature_size
 from neuroflock.learning.modelio import load_model
 from neuroflock.scenarios import scenario_names, scenario_of
@@ -102,11 +103,19 @@ def build_config(args: argparse.Namespace) -> Any:
 
 def check_controller(cfg: RunConfig) -> RunConfig:
     """Build ``cfg``'s controller once, before any work: every setting it reads is
-    checked, and a dnc model is loaded and must fit the flock. Returns ``cfg``."""
+    checked, and a dnc model is loaded and must fit the flock. Returns ``cfg`` (a dnc
+    without a model: with the scenario's recommended one)."""
     scen = scenario_of(cfg)
     if cfg.controller == "dnc":
         if not cfg.model:
-            raise ConfigError("controller dnc needs a trained model: --model MODEL")
+            # No --model: the scenario's recommended model (catalogue), said once.
+            name = recommended(cfg.scenario.name)
+            print(
+                f"controller dnc: no --model, flying the {cfg.scenario.name} scenario's "
+                f"recommended model {name} (neuroflock models)",
+                file=sys.stderr,
+            )
+            cfg = dataclasses.replace(cfg, model=name)
         # An ensemble's members share their neighbourhood (checked when it is built).
         first = load_model(member_models(cfg.model)[0])
         # A set model pads what a small flock lacks; make_controller checks it below.
@@ -204,24 +213,31 @@ def scenario_help() -> str:
 
 
 def add_run_flags(p: argparse.ArgumentParser) -> None:
+    """The run config's flags; each help's default is read from :class:`RunConfig`."""
+    d = RunConfig()
     p.add_argument("--config", help="TOML config file; flags override its fields")
     p.add_argument("--controller", help="reynolds | cmpc | dmpc | dnc")
     p.add_argument(
         "--model", help="trained model folder, or a shipped model name (see: neuroflock models)"
     )
-    p.add_argument("--agents", type=int, help="agents per flock (default 30)")
-    p.add_argument("--obstacles", type=int, help="obstacles (scenario obstacles, default 5)")
-    p.add_argument("--runs", type=int, help="flocks simulated side by side (default 1)")
-    p.add_argument("--time", type=float, help="simulated time in time units (default 100)")
-    p.add_argument("--seed", type=int, help="seed of the initial states (default 0)")
-    p.add_argument("--dt", type=float, help="time step (default 0.1)")
-    p.add_argument("--vmax", type=float, help="speed bound (default 2.0)")
-    p.add_argument("--amax", type=float, help="acceleration bound (default 1.5)")
-    p.add_argument("--plant", help="plant model: point (default) or quadrotor")
+    p.add_argument("--agents", type=int, help=f"agents per flock (default {d.scenario.agents})")
+    p.add_argument(
+        "--obstacles",
+        type=int,
+        help=f"obstacles (scenario obstacles, default {d.scenario.obstacles})",
+    )
+    p.add_argument("--runs", type=int, help=f"flocks simulated side by side (default {d.runs})")
+    p.add_argument("--time", type=float, help=f"simulated time in time units (default {d.time:g})")
+    p.add_argument("--seed", type=int, help=f"seed of the initial states (default {d.seed})")
+    p.add_argument("--dt", type=float, help=f"time step (default {d.plant.dt:g})")
+    p.add_argument("--vmax", type=float, help=f"speed bound (default {d.plant.vmax:g})")
+    p.add_argument("--amax", type=float, help=f"acceleration bound (default {d.plant.amax:g})")
+    p.add_argument("--plant", help=f"plant model: point or quadrotor (default {d.plant.kind})")
     p.add_argument(
         "--safety",
         metavar="FILTER",
-        help="safety filter around the controller: none (default) or cbf (docs/safety.md)",
+        help=f"safety filter around the controller: none or cbf (docs/safety.md; default "
+        f"{d.safety.filter})",
     )
     p.add_argument(
         "--scenario-module",
