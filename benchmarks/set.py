@@ -68,7 +68,7 @@ def run(
             "plant": {"amax": 1.5},
         }
         for phi in phis:
-            spec = models.paper_spec("set", f, 2, tokens=tokens, phi_inputs=phi)
+            spec = models.set_spec(f, 2, tokens=tokens, phi_inputs=phi)
             tensors = models.to_tensors(models.init_params(spec))
             model = TrainedModel(spec, tensors, ones, out, meta)
             ctrls[f"{phi}-K{tokens}"] = make_dnc(model, scen, 1.5)

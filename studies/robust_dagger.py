@@ -20,10 +20,10 @@ import time
 
 from neuroflock.core.config import PerturbConfig
 from neuroflock.learning.modelio import load_model, shipped_models
-from neuroflock.workflows.dagger import dagger
+from neuroflock.workflows.dagger import FitInputs, dagger
 from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.train.config import TrainConfig
-from neuroflock.workflows.train.recipe import parse_perturb
+from neuroflock.workflows.train.recipe import DaggerRecipe, parse_perturb
 
 
 def main() -> None:
@@ -57,11 +57,8 @@ def main() -> None:
         ds,
         cfg,
         args.out,
-        rounds=args.rounds,
-        runs=args.runs,
-        epochs=args.epochs,
-        meta=meta,
-        perturb=perturb,
+        DaggerRecipe(rounds=args.rounds, runs=args.runs, epochs=args.epochs, perturb=perturb),
+        given=FitInputs(meta=meta),
     )
     print(f"wrote {args.out} in {(time.perf_counter() - t0) / 60:.1f} min")
 

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from neuroflock.core.trajectory import Trajectory
-from neuroflock.viz.animate import animate, frame_steps, snapshot
+from neuroflock.viz.animate import Video, animate, frame_steps, snapshot
 
 B, N, D, ETA, K = 2, 5, 2, 3, 6
 S = K * ETA  # 18 time steps, 19 states
@@ -72,20 +72,26 @@ def test_frame_steps_default_and_cap() -> None:
 
 
 def test_gif_frames_and_no_temp_file(traj: Trajectory, tmp_path: Path) -> None:
-    out = animate(traj, 1, tmp_path / "run.gif", has_target=True, progress=False, dpi=40)
+    out = animate(
+        traj, 1, tmp_path / "run.gif", has_target=True, progress=False, video=Video(dpi=40)
+    )
     assert out == tmp_path / "run.gif"
     assert out.stat().st_size > 0
     with Image.open(out) as im:
         assert im.n_frames == S // ETA + 1  # one frame per control step, 0..K
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.gif"]
     # An explicit stride sets the frame count.
-    out2 = animate(traj, 0, tmp_path / "s.gif", has_target=False, stride=4, progress=False, dpi=40)
+    out2 = animate(
+        traj, 0, tmp_path / "s.gif", has_target=False, video=Video(stride=4, dpi=40), progress=False
+    )
     with Image.open(out2) as im:
         assert im.n_frames == 5
 
 
 def test_mp4_is_iso_media(traj: Trajectory, tmp_path: Path) -> None:
-    out = animate(traj, 0, tmp_path / "run.mp4", has_target=True, progress=False, dpi=40)
+    out = animate(
+        traj, 0, tmp_path / "run.mp4", has_target=True, progress=False, video=Video(dpi=40)
+    )
     data = out.read_bytes()
     assert len(data) > 100
     assert data[4:8] == b"ftyp"
@@ -116,7 +122,7 @@ def test_failed_render_leaves_no_temp_file(
 
     monkeypatch.setattr(mod._Renderer, "draw", boom)
     with pytest.raises(RuntimeError, match="draw failed"):
-        animate(traj, 0, tmp_path / "run.gif", has_target=True, progress=False, dpi=40)
+        animate(traj, 0, tmp_path / "run.gif", has_target=True, progress=False, video=Video(dpi=40))
     assert list(tmp_path.iterdir()) == []
 
 

@@ -16,6 +16,7 @@ from neuroflock.learning import features
 from neuroflock.learning.features import (
     ENCODINGS,
     SLOT_ENCODINGS,
+    ControlSteps,
     encode_trajectory,
     feature_names,
     feature_size,
@@ -154,7 +155,8 @@ def test_encode_trajectory_equals_encode_at_every_step():
     vel = rng.normal(size=(2, steps, 12, 2)).astype(np.float32)
     pp = np.asarray(s.pred_pos)[:, None] + rng.normal(size=(2, steps, 1, 2)).astype(np.float32)
     pv = rng.normal(size=(2, steps, 1, 2)).astype(np.float32)
-    got = np.asarray(encode_trajectory(pos, vel, pp, pv, s.obstacles, s.target, scenario=scen))
+    steps_in = ControlSteps(pos, vel, pp, pv, s.obstacles, s.target)
+    got = np.asarray(encode_trajectory(steps_in, scenario=scen))
     for k in range(steps):
         state = dataclasses.replace(
             s,

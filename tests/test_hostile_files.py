@@ -42,7 +42,7 @@ from neuroflock.learning import features, modelio
 from neuroflock.learning.modelio import META_FILE, WEIGHTS_FILE, load_model, save_model
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
-from neuroflock.simulation import make_dynamics, run_closed_loop
+from neuroflock.simulation import LoopOptions, make_dynamics, run_closed_loop
 from neuroflock.workflows.export import check_onnx, export_onnx
 from test_dnc import make_model
 
@@ -470,7 +470,9 @@ def _run(controller, cfg: RunConfig = CFG, chunk: int = 64, state=None) -> Traje
     scen = scenario_of(cfg)
     dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, 1.25)
     state = initial_state(cfg) if state is None else state
-    return run_closed_loop(controller, (), state, dyn, cfg.control_steps, chunk=chunk)
+    return run_closed_loop(
+        controller, (), state, dyn, cfg.control_steps, options=LoopOptions(chunk=chunk)
+    )
 
 
 @pytest.mark.parametrize("chunk", [2, 64])
@@ -479,7 +481,12 @@ def test_a_run_stops_at_the_first_nonfinite_control_step(chunk):
     scen = scenario_of(CFG)
     dyn = make_dynamics(make_plant(CFG.plant, 2), scen, 1.25)
     traj = run_closed_loop(
-        NanAt(), (), initial_state(CFG), dyn, CFG.control_steps, chunk=chunk, progress=done.append
+        NanAt(),
+        (),
+        initial_state(CFG),
+        dyn,
+        CFG.control_steps,
+        options=LoopOptions(chunk=chunk, progress=done.append),
     )
     assert traj.nonfinite == {"step": 3, "flocks": [1]}
     assert traj.acc.shape == (3, 3, 8, 2) and traj.pos.shape[1] == 3 * CFG.plant.eta + 1

@@ -28,7 +28,7 @@ from neuroflock.core.config import PerturbConfig, RunConfig, ScenarioConfig, run
 from neuroflock.core.errors import ConfigError
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import get_scenario, initial_state
-from neuroflock.simulation import make_dynamics, run_closed_loop
+from neuroflock.simulation import LoopOptions, make_dynamics, run_closed_loop
 from neuroflock.workflows import robustness
 from neuroflock.workflows.robustness import parse_sweep, perturb_sweep
 
@@ -59,7 +59,13 @@ def _run(controller, params, cfg=CFG, steps=STEPS):
     plant = make_plant(cfg.plant, scen.dim)
     dyn = make_dynamics(plant, scen, cfg.scenario.predator_factor)
     return run_closed_loop(
-        controller, params, initial_state(cfg), dyn, steps, chunk=4, return_carry=True
+        controller,
+        params,
+        initial_state(cfg),
+        dyn,
+        steps,
+        options=LoopOptions(chunk=4),
+        return_carry=True,
     )
 
 

@@ -26,7 +26,13 @@ from neuroflock.core.errors import FileFormatError
 from neuroflock.core.io import load_trajectory
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import get_scenario, initial_state
-from neuroflock.simulation import _run_chunk, kept_time_steps, make_dynamics, run_closed_loop
+from neuroflock.simulation import (
+    LoopOptions,
+    _run_chunk,
+    kept_time_steps,
+    make_dynamics,
+    run_closed_loop,
+)
 from neuroflock.spatial.metrics import PairwiseStream
 
 CFG = RunConfig(scenario=ScenarioConfig(name="predator", agents=6), runs=2, time=3.0, seed=3)
@@ -98,7 +104,7 @@ def test_kept_time_steps_always_hold_the_control_steps():
     t = kept_time_steps(4, 3, 5)
     np.testing.assert_array_equal(t, [0, 3, 5, 6, 9, 10, 12])
     with pytest.raises(ValueError, match="keep must be at least 1"):
-        run_closed_loop(None, (), initial_state(CFG), None, 3, keep=0)
+        run_closed_loop(None, (), initial_state(CFG), None, 3, options=LoopOptions(keep=0))
 
 
 @pytest.mark.parametrize("record", [{"every": 3}, {"final_only": True}], ids=str)

@@ -23,7 +23,7 @@ from neuroflock.core.config import RunConfig, ScenarioConfig, from_dict
 from neuroflock.core.io import load_trajectory
 from neuroflock.workflows.evaluate import evaluate, parse_controllers
 from neuroflock.workflows.report.claims import claims, load_evaluation, paper_name
-from neuroflock.workflows.report.page import write_report
+from neuroflock.workflows.report.page import ReportExtras, write_report
 
 
 @pytest.fixture(scope="module")
@@ -267,7 +267,9 @@ QUICK_NOTE = "A model trained in this run is not expected to meet the paper's cl
 
 @pytest.fixture()
 def synthetic(tmp_path) -> tuple[Path, str]:
-    index = write_report(tmp_path, _synthetic(tmp_path), profile="quick", description=QUICK_NOTE)
+    index = write_report(
+        tmp_path, _synthetic(tmp_path), profile="quick", extras=ReportExtras(description=QUICK_NOTE)
+    )
     return index, index.read_text()
 
 
@@ -384,7 +386,10 @@ def test_header_says_profile_models_origin_runs_and_verdicts(synthetic):
 
 def test_shipped_argument_marks_a_model_shipped(tmp_path):
     page = write_report(
-        tmp_path, _synthetic(tmp_path), profile="paper", shipped={"basic-dnn": "basic-dnn"}
+        tmp_path,
+        _synthetic(tmp_path),
+        profile="paper",
+        extras=ReportExtras(shipped={"basic-dnn": "basic-dnn"}),
     ).read_text()
     row = re.search(r"<tr><td>dnc-basic-dnn</td>(.*?)</tr>", page).group(1)
     assert "shipped with the package as basic-dnn" in row and "trained in this run" not in row
@@ -426,7 +431,10 @@ def test_header_origin_is_checked_not_assumed(tmp_path):
     (other / "model.json").write_text(json.dumps({"provenance": {"command": "x"}}))
     rows = _model_rows(
         write_report(
-            tmp_path, {**folders, "fig5": fig5}, profile="t", models={"collision-dnn": other}
+            tmp_path,
+            {**folders, "fig5": fig5},
+            profile="t",
+            extras=ReportExtras(models={"collision-dnn": other}),
         ).read_text()
     )
     assert "shipped with the package as basic3d-dnn" in rows["dnc-basic3d-dnn"]
@@ -485,7 +493,9 @@ def test_chain_check_states_what_it_proves(tmp_path):
     claim); one that flocks is said to; the loss drop is read from model.json."""
     folders = _synthetic(tmp_path)
     broken = _chain(tmp_path, final_diameter_mean=60.7, ic=3101, components_final_mean=4.7)
-    page = write_report(tmp_path, folders, profile="quick", chain=broken).read_text()
+    page = write_report(
+        tmp_path, folders, profile="quick", extras=ReportExtras(chain=broken)
+    ).read_text()
     section = htmllib.unescape(re.search(r'<section id="chain">.*?</section>', page).group(0))
     assert "not a quality claim" in section
     assert "NO</span> It does not flock on 10 runs" in section and "3101 colliding" in section
@@ -496,7 +506,9 @@ def test_chain_check_states_what_it_proves(tmp_path):
     shutil.rmtree(tmp_path / "eval" / "chain")
     shutil.rmtree(tmp_path / "models" / "chain-basic-dnn")
     good = _chain(tmp_path, final_diameter_mean=25.4, ic=0, components_final_mean=1.0)
-    page = write_report(tmp_path, folders, profile="quick", chain=good).read_text()
+    page = write_report(
+        tmp_path, folders, profile="quick", extras=ReportExtras(chain=good)
+    ).read_text()
     section = htmllib.unescape(re.search(r'<section id="chain">.*?</section>', page).group(0))
     assert "YES</span> It flocks on 10 runs" in section and "0 colliding states" in section
 
@@ -1212,7 +1224,7 @@ def test_robustness_section_shows_each_sweep(tmp_path):
     (folder / "robustness_noise.json").write_text(json.dumps({"kind": "noise", "rows": rows}))
     (folder / "robustness_delay.json").write_text("{not json")
     page = write_report(
-        tmp_path, _synthetic(tmp_path), profile="quick", robustness=folder
+        tmp_path, _synthetic(tmp_path), profile="quick", extras=ReportExtras(robustness=folder)
     ).read_text()
     assert "Robustness to noise" in page
     assert "<td>0.5</td><td>cmpc</td><td>27.2500</td><td>1.20%</td>" in page

@@ -25,7 +25,7 @@ from neuroflock.learning.modelio import (
     param_count,
     save_model,
 )
-from neuroflock.learning.numpy_infer import NumpyPolicy, encode_tokens
+from neuroflock.learning.numpy_infer import NumpyPolicy, Surroundings, encode_tokens
 from neuroflock.scenarios import get_scenario, initial_state
 from neuroflock.workflows.train.config import TrainConfig, check_train_config
 
@@ -39,7 +39,7 @@ def make_set_model(scenario: str = "basic", seed: int = 0, phi: str = "pv") -> T
     scen = get_scenario(scenario)
     f, d = feature_size(scen, K, "tokens"), scen.dim
     hz = tokens.hazard_tokens(scen)
-    spec = models.paper_spec("set", f, d, tokens=K, phi_inputs=phi, hazard_tokens=hz)
+    spec = models.set_spec(f, d, tokens=K, phi_inputs=phi, hazard_tokens=hz)
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(64, f)).astype(np.float32) * 3
     t = tokens.token_size(d)
@@ -78,16 +78,16 @@ def test_parameter_count_and_layout():
     scen = get_scenario("basic")
     f = feature_size(scen, K, "tokens")
     assert f == K * 5 + 3  # tokens [m, px, py, vx, vy], then [vx, vy, count]
-    spec = models.paper_spec("set", f, 2, tokens=K)
+    spec = models.set_spec(f, 2, tokens=K)
     # phi 4 x 64 + 64; rho (2 * 64 + 3) x 64 + 64, 64 x 64 + 64; head 64 x 2 + 2
     assert param_count(spec) == 320 + 8448 + 4160 + 130 == 13_058
     assert len(models.to_tensors(models.init_params(spec))) == len(spec.tensor_shapes())
     # geo: phi 8 x 64 + 64 ([p, v, r, p / r^2, radial]); rho (3 * 64 + 3) x 64 + 64, ...
-    geo = models.paper_spec("set", f, 2, tokens=K, phi_inputs="geo")
+    geo = models.set_spec(f, 2, tokens=K, phi_inputs="geo")
     assert param_count(geo) == 576 + 12_544 + 4160 + 130 == 17_410
     assert len(models.to_tensors(models.init_params(geo))) == len(geo.tensor_shapes())
     with pytest.raises(ValueError, match="phi_inputs"):
-        models.paper_spec("set", f, 2, tokens=K, phi_inputs="gnn")
+        models.set_spec(f, 2, tokens=K, phi_inputs="gnn")
     # predator: one predator token (always in view) after the neighbours'
     assert feature_size(get_scenario("predator"), K, "tokens") == (K + 1) * 5 + 3 + 4
     pnames = feature_names(get_scenario("predator"), K, "tokens")
@@ -101,7 +101,7 @@ def test_parameter_count_and_layout():
     with pytest.raises(ValueError, match="tokens"):
         models.paper_spec("set", f, 2)  # no tokens
     with pytest.raises(ValueError, match=r"leaves|needs more"):
-        models.paper_spec("set", K * 5, 2, tokens=K)  # no context
+        models.set_spec(K * 5, 2, tokens=K)  # no context
 
 
 def test_tokens_see_the_radius_with_the_nearest_as_a_floor():
@@ -220,8 +220,9 @@ def test_numpy_reference_of_the_predator_scenario():
         np.asarray(s.vel[0]),
         tokens=K,
         radius=RADIUS,
-        pred_pos=np.asarray(s.pred_pos[0, 0]),
-        pred_vel=np.asarray(s.pred_vel[0, 0]),
+        world=Surroundings(
+            pred_pos=np.asarray(s.pred_pos[0, 0]), pred_vel=np.asarray(s.pred_vel[0, 0])
+        ),
     )
     np.testing.assert_allclose(x, np.asarray(ctrl.features(s))[0], rtol=0, atol=1e-5)
     acc, _ = NumpyPolicy.from_trained(model).step(x, ())
@@ -492,9 +493,11 @@ def test_obstacle_tokens_numpy_and_onnx_equal_jax(obstacles, tmp_path):
             np.asarray(state.vel[b]),
             tokens=K,
             radius=RADIUS,
-            obstacle_points=np.asarray(closest[b]),
-            target=np.asarray(state.target[b]),
-            obstacle_parts=(np.asarray(dist[b]), np.asarray(point[b])),
+            world=Surroundings(
+                obstacle_points=np.asarray(closest[b]),
+                target=np.asarray(state.target[b]),
+                obstacle_parts=(np.asarray(dist[b]), np.asarray(point[b])),
+            ),
         )
         np.testing.assert_allclose(x, np.asarray(ctrl.features(state))[b], rtol=0, atol=1e-5)
         acc, _ = policy.step(x, ())

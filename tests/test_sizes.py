@@ -10,13 +10,13 @@ from neuroflock.api import simulate
 from neuroflock.core.config import RunConfig, ScenarioConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.workflows.evaluate import ControllerSpec
-from neuroflock.workflows.sizes import size_sweep
+from neuroflock.workflows.sizes import SweepLimits, size_sweep
 
 
 def test_sweep_matches_simulate_and_skips_large_mpc(tmp_path):
     cfg = RunConfig(scenario=ScenarioConfig(name="basic", agents=30), runs=2, time=3.0, seed=0)
     specs = [ControllerSpec("reynolds"), ControllerSpec("cmpc")]
-    rows = size_sweep(cfg, specs, [6, 8], tmp_path, mpc_max_agents=6, repeats=2)
+    rows = size_sweep(cfg, specs, [6, 8], tmp_path, limits=SweepLimits(mpc_max_agents=6, repeats=2))
     assert [(r["agents"], r["controller"]) for r in rows] == [
         (6, "reynolds"),
         (6, "cmpc"),

@@ -14,7 +14,8 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.learning.modelio import load_model
 from neuroflock.workflows.train.checkpoint import CHECKPOINT_FILE
 from neuroflock.workflows.train.config import TrainConfig
-from neuroflock.workflows.train.fit import fit, split_runs
+from neuroflock.workflows.train.fit import FitStart, fit, split_runs
+from neuroflock.workflows.train.recipe import DaggerRecipe
 
 META = {
     "config": {"scenario": {"name": "basic"}, "plant": {"amax": 1.5}},
@@ -95,7 +96,9 @@ def test_checkpoint_resumes_to_the_uninterrupted_result(tmp_path):
     # Interrupted after 2 epochs, then the same command with the full epoch budget.
     fit(x, y, META, dataclasses.replace(cfg, epochs=2), tmp_path / "split", progress=False)
     assert (tmp_path / "split" / CHECKPOINT_FILE).is_file()
-    resumed = fit(x, y, META, cfg, tmp_path / "split", progress=False, require_checkpoint=True)
+    resumed = fit(
+        x, y, META, cfg, tmp_path / "split", progress=False, start=FitStart(require_checkpoint=True)
+    )
     assert resumed.meta["metrics"]["epochs"] == 4
     for name, t in whole.tensors.items():
         np.testing.assert_allclose(resumed.tensors[name], t, rtol=1e-6, atol=1e-7)
@@ -111,9 +114,17 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
     other = dataclasses.replace(SMALL, epochs=1, lr=1e-3)
     with pytest.raises(ConfigError, match="another training config"):
         fit(x, y, META, other, tmp_path, progress=False)
-    fit(x, y, META, other, tmp_path, progress=False, fresh=True)
+    fit(x, y, META, other, tmp_path, progress=False, start=FitStart(fresh=True))
     with pytest.raises(ConfigError, match="no checkpoint"):
-        fit(x, y, META, other, tmp_path / "empty", progress=False, require_checkpoint=True)
+        fit(
+            x,
+            y,
+            META,
+            other,
+            tmp_path / "empty",
+            progress=False,
+            start=FitStart(require_checkpoint=True),
+        )
 
 
 def test_wall_clock_budget_stops_training():
@@ -172,7 +183,7 @@ def test_dagger_labels_the_learners_states_with_cmpc(tmp_path):
     np.testing.assert_allclose(labels[:, 0], want, atol=1e-4)
     np.testing.assert_allclose(feats[:, 0], np.asarray(encode(state, scen)), atol=1e-5)
     small = dataclasses.replace(SMALL, epochs=2)
-    final = dagger(model, d, small, tmp_path, rounds=1, runs=2, progress=False)
+    final = dagger(model, d, small, tmp_path, DaggerRecipe(rounds=1, runs=2), progress=False)
     data = final.meta["data"]
     assert data["seeds"]["runs"] == [0, 1, 2, 3, 4] and data["runs"] == 5
     assert not set(data["train_runs"]) & set(data["val_runs"])
@@ -196,13 +207,15 @@ def test_dagger_rounds_are_kept_and_resumed(tmp_path, monkeypatch):
     d = _TeacherData(agents=6, k=30)
     cfg = dataclasses.replace(SMALL, epochs=2)
     base = fit(d.features, d.labels, d.meta, cfg, progress=False)
-    whole = dg.dagger(base, d, cfg, tmp_path / "a", rounds=3, runs=2, progress=False)
+    whole = dg.dagger(base, d, cfg, tmp_path / "a", DaggerRecipe(rounds=3, runs=2), progress=False)
     assert calls == [3, 5, 7]
     # The "killed" run: 2 rounds kept, then asked for 3.
     calls.clear()
-    dg.dagger(base, d, cfg, tmp_path / "b", rounds=2, runs=2, progress=False)
+    dg.dagger(base, d, cfg, tmp_path / "b", DaggerRecipe(rounds=2, runs=2), progress=False)
     assert (tmp_path / "b/dagger/round-002/round.json").is_file()
-    resumed = dg.dagger(base, d, cfg, tmp_path / "b", rounds=3, runs=2, progress=False)
+    resumed = dg.dagger(
+        base, d, cfg, tmp_path / "b", DaggerRecipe(rounds=3, runs=2), progress=False
+    )
     assert calls == [3, 5, 7]  # rounds 1 and 2 were read back, not flown again
 
     def record(m):  # a round's record but its wall time
@@ -215,9 +228,11 @@ def test_dagger_rounds_are_kept_and_resumed(tmp_path, monkeypatch):
     # Rounds of another retraining config are refused, --fresh discards them.
     other = dataclasses.replace(cfg, lr=1e-3)
     with pytest.raises(ConfigError, match="another base model or training config"):
-        dg.dagger(base, d, other, tmp_path / "b", rounds=1, runs=2, progress=False)
+        dg.dagger(base, d, other, tmp_path / "b", DaggerRecipe(rounds=1, runs=2), progress=False)
     calls.clear()
-    dg.dagger(base, d, other, tmp_path / "b", rounds=1, runs=2, progress=False, fresh=True)
+    dg.dagger(
+        base, d, other, tmp_path / "b", DaggerRecipe(rounds=1, runs=2), progress=False, fresh=True
+    )
     assert calls == [3] and not (tmp_path / "b/dagger/round-002").exists()
 
 
@@ -255,7 +270,14 @@ def test_dagger_flies_larger_flocks_as_runs_of_n(tmp_path, monkeypatch):
     base = fit(d.features, d.labels, d.meta, cfg, progress=False)
     sizes = parse_dagger_agents("6x1,18x2", 3)
     assert sizes == (6, 18, 18)
-    m = dg.dagger(base, d, cfg, tmp_path / "a", rounds=3, runs=3, progress=False, agents=sizes)
+    m = dg.dagger(
+        base,
+        d,
+        cfg,
+        tmp_path / "a",
+        DaggerRecipe(rounds=3, runs=3, agents="6x1,18x2"),
+        progress=False,
+    )
     # 3 runs of 6; then 1 flock of 18 (3 * 6 / 18) = 3 runs of 6 agents, twice.
     assert flown == [(3, 3, 6), (6, 1, 18), (7, 1, 18)]
     data = m.meta["data"]
@@ -270,14 +292,13 @@ def test_dagger_flies_larger_flocks_as_runs_of_n(tmp_path, monkeypatch):
         np.testing.assert_array_equal(z["features"], dg.split_flocks(want, 6))
     # The same rounds asked at another size: refused; extended at the same: reused.
     with pytest.raises(ConfigError, match="flew 18 agents, this run asks for 6"):
-        dg.dagger(base, d, cfg, tmp_path / "a", rounds=3, runs=3, progress=False)
+        dg.dagger(base, d, cfg, tmp_path / "a", DaggerRecipe(rounds=3, runs=3), progress=False)
     flown.clear()
-    dg.dagger(
-        base, d, cfg, tmp_path / "a", rounds=4, runs=3, progress=False, agents=(6, 18, 18, 12)
-    )
+    four = DaggerRecipe(rounds=4, runs=3, agents="6x1,18x2,12x1")
+    dg.dagger(base, d, cfg, tmp_path / "a", four, progress=False)
     assert flown == [(8, 2, 12)]  # round(3 * 6 / 12) = 2 flocks of 12
     with pytest.raises(ConfigError, match="multiple of the dataset's 6 agents, got 20"):
-        dg.dagger(base, d, cfg, None, rounds=1, runs=3, progress=False, agents=20)
+        dg.dagger(base, d, cfg, None, DaggerRecipe(rounds=1, runs=3, agents="20"), progress=False)
     with pytest.raises(ConfigError, match=r"gives 2 rounds, dagger\.rounds is 3"):
         parse_dagger_agents("6x2", 3)
     with pytest.raises(ConfigError, match="takes N or NxR"):
@@ -311,7 +332,9 @@ def test_dagger_round_cost_does_not_grow(tmp_path, monkeypatch):
     for name, epoch_steps in (("fixed", 3), ("pass", 0)):
         cfg = dataclasses.replace(SMALL, epochs=2, patience=10, epoch_steps=epoch_steps)
         base = fit(d.features, d.labels, d.meta, cfg, progress=False)
-        final = dg.dagger(base, d, cfg, tmp_path / name, rounds=5, runs=4, progress=False)
+        final = dg.dagger(
+            base, d, cfg, tmp_path / name, DaggerRecipe(rounds=5, runs=4), progress=False
+        )
         steps[name] = [e["optimizer_steps"] for e in final.meta["dagger"]]
     assert steps["fixed"] == [6] * 5  # 2 epochs x 3 steps, round 1 as round 5
     assert steps["pass"][4] > steps["pass"][0]
@@ -461,13 +484,27 @@ def test_dagger_perturbs_the_rounds_it_is_asked_to(tmp_path, monkeypatch):
     base = fit(d.features, d.labels, d.meta, cfg, progress=False)
     noisy = PerturbConfig(pos_noise=0.2, delay=1)
     out = dg.dagger(
-        base, d, cfg, tmp_path, rounds=3, runs=2, progress=False, perturb=noisy, perturb_every=2
+        base,
+        d,
+        cfg,
+        tmp_path,
+        DaggerRecipe(rounds=3, runs=2, perturb=noisy, perturb_every=2),
+        progress=False,
     )
     assert flown == [noisy, PerturbConfig(), noisy]
     assert out.meta["dagger_perturb"]["pos_noise"] == 0.2
     assert out.meta["dagger_perturb"]["every"] == 2
     # Kept rounds of another perturbation are not reused.
     with pytest.raises(ConfigError, match="another base model or training config"):
-        dg.dagger(base, d, cfg, tmp_path, rounds=1, runs=2, progress=False, perturb=PerturbConfig())
+        dg.dagger(
+            base,
+            d,
+            cfg,
+            tmp_path,
+            DaggerRecipe(rounds=1, runs=2, perturb=PerturbConfig()),
+            progress=False,
+        )
     with pytest.raises(ConfigError, match="perturb_every must be at least 1"):
-        dg.dagger(base, d, cfg, None, rounds=1, runs=2, progress=False, perturb_every=0)
+        dg.dagger(
+            base, d, cfg, None, DaggerRecipe(rounds=1, runs=2, perturb_every=0), progress=False
+        )

@@ -24,7 +24,7 @@ from neuroflock.core.trajectory import Trajectory
 from neuroflock.core.version import __version__
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of, world_metric_inputs
-from neuroflock.simulation import make_dynamics, run_closed_loop
+from neuroflock.simulation import LoopOptions, make_dynamics, run_closed_loop
 from neuroflock.spatial.metrics import Metrics, MetricSettings, PairwiseStream, compute_metrics
 
 
@@ -168,9 +168,7 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
             state,
             dyn,
             cfg.control_steps,
-            progress=progress,
-            keep=keep,
-            on_states=pairs.add,
+            options=LoopOptions(keep=keep, progress=progress, on_states=pairs.add),
             return_carry=True,
         )
     finally:

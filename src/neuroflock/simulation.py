@@ -10,7 +10,8 @@ through ``lax.cond``), so a run compiles its loop once whatever its length: a ru
 334 control steps in chunks of 64 used to compile a second, 14-step loop, which at
 10,000 agents cost more than the run's steps.
 
-The runner keeps every time step by default (the paper's record); ``keep`` thins it on
+The runner keeps every time step by default (the paper's record); ``keep``
+(:class:`LoopOptions`) thins it on
 the host chunk by chunk, never below the control steps, which the metrics read.
 
 Each control step also reports, per flock, whether its accelerations and states
@@ -149,6 +150,29 @@ def kept_time_steps(control_steps: int, eta: int, keep: int) -> np.ndarray:
     return t[mask]
 
 
+@dataclass(frozen=True)
+class LoopOptions:
+    """How :func:`run_closed_loop` slices, thins and reports a run.
+
+    Attributes:
+      chunk: control steps per jitted call (progress granularity); one loop of this
+        length is compiled and serves every chunk, the last partial one included.
+      keep: keep the time steps that are multiples of ``keep`` or of eta (so every
+        control step, which the metrics need); 1 keeps every time step. Thinned chunk
+        by chunk on the host: the run never holds more than that.
+      progress: called with the number of control steps just completed.
+      on_states: called with ``(k, pos)`` for the agents' positions ``(B, m, n, d)``
+        at control states ``k..k+m-1`` as they arrive (the initial state first, then
+        each chunk), e.g. to count pairs beside the loop
+        (:class:`~neuroflock.spatial.metrics.PairwiseStream`).
+    """
+
+    chunk: int = 64
+    keep: int = 1
+    progress: Callable[[int], None] | None = None
+    on_states: Callable[[int, np.ndarray], None] | None = None
+
+
 def run_closed_loop(
     controller: Controller,
     params: Params,
@@ -156,10 +180,7 @@ def run_closed_loop(
     dyn: Dynamics,
     steps: int,
     *,
-    chunk: int = 64,
-    progress: Callable[[int], None] | None = None,
-    keep: int = 1,
-    on_states: Callable[[int, np.ndarray], None] | None = None,
+    options: LoopOptions = LoopOptions(),
     return_carry: bool = False,
 ) -> Trajectory | tuple[Trajectory, Carry]:
     """Simulate ``steps`` control steps of every flock in ``state``.
@@ -169,22 +190,13 @@ def run_closed_loop(
       state: initial :class:`FlockState` with batch B.
       dyn: the run's static dynamics.
       steps: number of control steps K.
-      chunk: control steps per jitted call (progress granularity); one loop of this
-        length is compiled and serves every chunk, the last partial one included.
-      progress: called with the number of control steps just completed.
-      keep: keep the time steps that are multiples of ``keep`` or of eta (so every
-        control step, which the metrics need); 1 keeps every time step. Thinned chunk
-        by chunk on the host: the run never holds more than that.
-      on_states: called with ``(k, pos)`` for the agents' positions ``(B, m, n, d)``
-        at control states ``k..k+m-1`` as they arrive (the initial state first, then
-        each chunk), e.g. to count pairs beside the loop
-        (:class:`~neuroflock.spatial.metrics.PairwiseStream`).
+      options: chunking, thinning and callbacks (:class:`LoopOptions`).
       return_carry: also return the controller's carry after the last chunk run (a
         safety filter keeps its counts there; for a stopped run that chunk includes
         the control steps from the non-finite one to its end).
     Returns:
-      The :class:`Trajectory` at every time step (or those ``keep`` keeps, listed in
-      its ``time_steps``). A run whose state goes non-finite
+      The :class:`Trajectory` at every time step (or those ``options.keep`` keeps,
+      listed in its ``time_steps``). A run whose state goes non-finite
       (NaN or inf: a diverging controller, an overflowing plant) stops there: the
       trajectory keeps the control steps before the first bad one, k, and carries
       ``nonfinite = {"step": k, "flocks": [...]}`` (the flocks bad at step k). k can
@@ -193,17 +205,34 @@ def run_closed_loop(
     """
     if steps < 1:
         raise ValueError(f"need at least one control step, got {steps}")
-    if keep < 1:
-        raise ValueError(f"keep must be at least 1, got {keep}")
+    if options.keep < 1:
+        raise ValueError(f"keep must be at least 1, got {options.keep}")
     if isinstance(state.plant, tuple) and not state.plant:
         # Richer plants (the quadrotor) keep attitude etc. in state.plant.
         state = state.replace(plant=dyn.plant.init(state.pos, state.vel))
     carry = _init_carry(controller, params, state)
-    init = state
-    eta = dyn.plant.eta
-    if on_states is not None:
-        on_states(0, np.asarray(init.pos)[:, None])
-    length = max(1, chunk)
+    if options.on_states is not None:
+        options.on_states(0, np.asarray(state.pos)[:, None])
+    pieces, carry, nonfinite, done = _run_chunks(
+        controller, params, state, carry, dyn, steps, options
+    )
+    traj = _trajectory(state, pieces, dyn, nonfinite, done, options.keep)
+    return (traj, carry) if return_carry else traj
+
+
+def _run_chunks(
+    controller: Controller,
+    params: Params,
+    state: FlockState,
+    carry: Carry,
+    dyn: Dynamics,
+    steps: int,
+    options: LoopOptions,
+) -> tuple[list[list[np.ndarray]], Carry, dict[str, Any] | None, int]:
+    """The loop of :func:`run_closed_loop`, chunk by chunk: the thinned pieces, the last
+    carry, the first non-finite step (None) and the control steps done."""
+    eta, keep, progress = dyn.plant.eta, options.keep, options.progress
+    length = max(1, options.chunk)
     pieces = []
     done = 0
     nonfinite = None
@@ -216,8 +245,8 @@ def run_closed_loop(
         *outs, ok = (o[:n] for o in jax.device_get(outs))
         bad_steps = np.flatnonzero(~ok.all(axis=1))
         good = int(bad_steps[0]) if bad_steps.size else n
-        if on_states is not None and good:
-            on_states(done + 1, np.swapaxes(outs[0][:good, -1], 0, 1))
+        if options.on_states is not None and good:
+            options.on_states(done + 1, np.swapaxes(outs[0][:good, -1], 0, 1))
         if bad_steps.size:
             j = good
             nonfinite = {"step": done + j, "flocks": np.flatnonzero(~ok[j]).tolist()}
@@ -229,6 +258,19 @@ def run_closed_loop(
         done += n
         if progress is not None:
             progress(n)
+    return pieces, carry, nonfinite, done
+
+
+def _trajectory(
+    init: FlockState,
+    pieces: list[list[np.ndarray]],
+    dyn: Dynamics,
+    nonfinite: dict[str, Any] | None,
+    done: int,
+    keep: int,
+) -> Trajectory:
+    """The :class:`Trajectory` of the initial state ``init`` and the chunks' pieces."""
+    eta = dyn.plant.eta
     ps, vs, acc, pps, pvs = (np.concatenate([p[i] for p in pieces]) for i in range(5))
     kept = done if nonfinite is None else nonfinite["step"]
 
@@ -236,7 +278,7 @@ def run_closed_loop(
         # seq: (T, B, m, d) -> (B, T+1, m, d) with the initial state first
         return np.concatenate([np.asarray(first)[:, None], np.moveaxis(seq, 0, 1)], axis=1)
 
-    traj = Trajectory(
+    return Trajectory(
         pos=with_first(ps, init.pos),
         vel=with_first(vs, init.vel),
         acc=np.moveaxis(acc, 0, 1),
@@ -249,7 +291,6 @@ def run_closed_loop(
         nonfinite=nonfinite,
         time_steps=None if keep == 1 else kept_time_steps(kept, eta, keep),
     )
-    return (traj, carry) if return_carry else traj
 
 
 def _thin(outs: list[np.ndarray], done: int, eta: int, keep: int) -> list[np.ndarray]:

@@ -30,7 +30,7 @@ from neuroflock.core.paths import check_output_dir, check_output_file
 from neuroflock.core.progress import progress_bar
 from neuroflock.core.version import __version__
 from neuroflock.scenarios import get_scenario, scenario_names
-from neuroflock.viz.animate import MAX_FRAMES, animate, frame_steps
+from neuroflock.viz.animate import MAX_FRAMES, Video, animate, frame_steps
 
 FRAME_BYTES = 480 * 480
 """Upper estimate of one animation frame on disk (one byte per pixel at dpi 80)."""
@@ -88,7 +88,7 @@ def _cmd_animate(args: argparse.Namespace) -> int:
         args.run,
         args.out,
         has_target=scen is not None and scen.has_target,
-        fps=args.fps,
+        video=Video(fps=args.fps),
         title=title,
         progress=not args.quiet,
     )

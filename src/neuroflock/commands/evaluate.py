@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 from collections.abc import Callable
 from pathlib import Path
 
@@ -40,16 +39,20 @@ from neuroflock.workflows.robustness import (
     perturbed,
     robustness_markdown,
 )
-from neuroflock.workflows.sizes import MPC_MAX_AGENTS, MPC_NAMES, size_sweep, sizes_markdown
+from neuroflock.workflows.sizes import (
+    MPC_MAX_AGENTS,
+    MPC_NAMES,
+    SweepLimits,
+    size_sweep,
+    sizes_markdown,
+)
 
 ANIMATION_BYTES = ANIMATION_FRAMES * 270 * 270
 """Upper estimate of one evaluation animation on disk (270 x 270 pixels a frame)."""
 FIGURE_BYTES = 2 * 2**20
 """Upper estimate of the figures and tables an evaluation writes beside its runs."""
-# The size sweep's flocks per size at large sizes, read from its own defaults.
-_SWEEP = inspect.signature(size_sweep).parameters
-_LARGE_RUNS: int = _SWEEP["large_runs"].default
-_LARGE_FROM: int = _SWEEP["large_from"].default
+_SWEEP = SweepLimits()
+"""The size sweep's defaults (its flocks per size at large sizes)."""
 
 
 def _parse_sizes(text: str) -> list[int]:
@@ -84,7 +87,7 @@ def _plan(
                 if spec.name in MPC_NAMES and n > args.mpc_max_agents:
                     continue  # skipped by the sweep (and said so in its table)
                 scen = dataclasses.replace(cfg.scenario, agents=n)
-                b = _LARGE_RUNS if n >= _LARGE_FROM else cfg.runs
+                b = _SWEEP.large_runs if n >= _SWEEP.large_from else cfg.runs
                 runs.append(_variant(cfg, spec, runs=b, scenario=scen))
         return runs, False, 0
     if args.sweep:
@@ -124,7 +127,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         sizes = _parse_sizes(args.sizes)
         bars = ControllerBars(cfg.control_steps, disable=args.quiet)
         rows = size_sweep(
-            cfg, specs, sizes, args.out, mpc_max_agents=args.mpc_max_agents, progress=bars
+            cfg,
+            specs,
+            sizes,
+            args.out,
+            limits=SweepLimits(mpc_max_agents=args.mpc_max_agents),
+            progress=bars,
         )
         bars.close()
         if not args.quiet:

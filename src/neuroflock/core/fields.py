@@ -41,33 +41,28 @@ MAX_INT = 2**31 - 1
 _MISSING = dataclasses.MISSING
 
 
-def setting(
-    default: Any = _MISSING,
-    *,
-    ge: float | None = None,
-    gt: float | None = None,
-    le: float | None = None,
-    lt: float | None = None,
-    choices: tuple[str, ...] | None = None,
-    unit: str = "",
-    inf_ok: bool = False,
-    flag: str = "",
-    factory: Any = None,
-) -> Any:
-    """A dataclass field with its range (``ge``/``gt``/``le``/``lt``), allowed values
-    (``choices``, defined once where they belong), ``unit`` (shown in help), whether
-    ``inf`` is allowed, and a command-line ``flag`` name where the generated one would
-    not do. No ``default``: the field is required (``is missing`` when absent)."""
-    meta = {
-        "ge": ge,
-        "gt": gt,
-        "le": le,
-        "lt": lt,
-        "choices": choices,
-        "unit": unit,
-        "inf_ok": inf_ok,
-        "flag": flag,
-    }
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """What :func:`setting` records in a field's metadata: its range (``ge``/``gt``/
+    ``le``/``lt``), allowed values (``choices``, defined once where they belong),
+    ``unit`` (shown in help), whether ``inf`` is allowed, and a command-line ``flag``
+    name where the generated one would not do."""
+
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+    choices: tuple[str, ...] | None = None
+    unit: str = ""
+    inf_ok: bool = False
+    flag: str = ""
+
+
+def setting(default: Any = _MISSING, *, factory: Any = None, **limits: Any) -> Any:
+    """A dataclass field with the :class:`Limits` given by keyword (``ge=0``,
+    ``choices=(...)``, ``unit="m"``; an unknown one is a TypeError). No ``default``
+    and no ``factory``: the field is required (``is missing`` when absent)."""
+    meta = dataclasses.asdict(Limits(**limits))
     if factory is not None:
         return dataclasses.field(default_factory=factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)

@@ -184,6 +184,7 @@ class Part(NamedTuple):
     back: Callable[[Array], Vec] | None = None
 
 
+@dataclasses.dataclass(eq=False, kw_only=True)
 class Planar:
     """The predicted flock a hand gradient sees, in the planar layout (one control step).
 
@@ -207,31 +208,22 @@ class Planar:
       nbr: DMPC: neighbours predicted at constant velocity ``(T, B, n, N)`` per
         component (CMPC: ``()``).
       obstacles: ``(B, M, 6)``; target: ``(B,)`` per component.
+      predict: computes :meth:`predator`'s value, on first use only.
     """
 
-    def __init__(
-        self,
-        layout: str,
-        P: Vec,
-        *,
-        diff: Vec,
-        d2: Array,
-        mask: Array | None,
-        nearest: int = 0,
-        centred: Vec,
-        nbr: Vec,
-        obstacles: Array,
-        target: Vec,
-        predator: Callable[[], tuple[Vec, Callable[[Vec], Vec] | None]],
-        pairs: Array | None = None,
-    ) -> None:
-        self.layout = layout
-        self.P, self.diff, self.d2, self.mask, self.nearest = P, diff, d2, mask, nearest
-        self.pairs = pairs
-        self.centred, self.nbr = centred, nbr
-        self.obstacles, self.target = obstacles, target
-        self._predict = predator
-        self._predator: tuple | None = None
+    layout: str = dataclasses.field(kw_only=False)
+    P: Vec = dataclasses.field(kw_only=False)
+    diff: Vec
+    d2: Array
+    mask: Array | None
+    nearest: int = 0
+    centred: Vec
+    nbr: Vec
+    obstacles: Array
+    target: Vec
+    predict: Callable[[], tuple[Vec, Callable[[Vec], Vec] | None]]
+    pairs: Array | None = None
+    _predator: tuple | None = dataclasses.field(default=None, init=False, repr=False)
 
     def predator(self) -> tuple[Vec, Callable[[Vec], Vec] | None]:
         """Predicted predator positions per component and their pullback.
@@ -243,7 +235,7 @@ class Planar:
         not depend on the agents). Computed on first use, once per objective evaluation.
         """
         if self._predator is None:
-            self._predator = self._predict()
+            self._predator = self.predict()
         return self._predator
 
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -137,14 +138,23 @@ def encode(
     return jnp.concatenate([per_slot, *extra], axis=-1)
 
 
+class ControlSteps(NamedTuple):
+    """Stored runs at the start of their control steps, what :func:`encode_trajectory`
+    encodes: ``pos``, ``vel`` ``(B, K, n, d)`` the agents, ``pred_pos``, ``pred_vel``
+    ``(B, K, P, d)`` the predator, ``obstacles`` ``(B, M, 6)`` and ``target`` ``(B, d)``
+    (constant over a run)."""
+
+    pos: Array
+    vel: Array
+    pred_pos: Array
+    pred_vel: Array
+    obstacles: Array
+    target: Array
+
+
 @partial(jax.jit, static_argnames=("scenario", "encoding", "neighbors", "radius"))
 def encode_trajectory(
-    pos: Array,
-    vel: Array,
-    pred_pos: Array,
-    pred_vel: Array,
-    obstacles: Array,
-    target: Array,
+    runs: ControlSteps,
     *,
     scenario: Scenario,
     encoding: str = "relative",
@@ -153,14 +163,10 @@ def encode_trajectory(
 ) -> Array:
     """Features of every agent at every stored control step, in one jitted call.
 
-    Rebuilds the :class:`FlockState` of each control step from stored trajectories and
+    Rebuilds the :class:`FlockState` of each control step from the stored ``runs`` and
     maps :func:`encode` over the steps (``jax.vmap``), so data generation and the
     neural controller share one encoder.
 
-    Args:
-      pos, vel: ``(B, K, n, d)`` agents at the start of control steps.
-      pred_pos, pred_vel: ``(B, K, P, d)`` the predator at the same steps.
-      obstacles: ``(B, M, 6)``; target: ``(B, d)`` (constant over a run).
     Returns:
       ``(B, K, n, F)``.
     """
@@ -172,12 +178,14 @@ def encode_trajectory(
             pred_pos=pp,
             pred_vel=pv,
             pred_acc=jnp.zeros_like(pp),
-            obstacles=obstacles,
-            target=target,
+            obstacles=runs.obstacles,
+            target=runs.target,
         )
         return encode(state, scenario, encoding, neighbors, radius)
 
-    return jax.vmap(at_step, in_axes=1, out_axes=1)(pos, vel, pred_pos, pred_vel)
+    return jax.vmap(at_step, in_axes=1, out_axes=1)(
+        runs.pos, runs.vel, runs.pred_pos, runs.pred_vel
+    )
 
 
 def hazard_distance(

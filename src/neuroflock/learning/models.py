@@ -1,6 +1,6 @@
 """The distributed neural controllers' networks (flax nnx), paper Sec. III-B and IV.
 
-Architectures (:func:`paper_spec`):
+Architectures (:func:`paper_spec`, :func:`set_spec`):
 
 - **DNN** (2D scenarios): 5 hidden layers x 64 units, sigmoid, linear head of d = 2.
 - **3D DNN** (paper Sec. V-A): 5 hidden layers x 84 units, ReLU, linear head of d = 3.
@@ -66,6 +66,7 @@ __all__ = [
     "lstm_step",
     "paper_spec",
     "param_count",
+    "set_spec",
     "to_tensors",
 ]
 
@@ -92,30 +93,16 @@ def paper_spec(
     layers: int | None = None,
     activation: str | None = None,
     window: int = 16,
-    tokens: int = 0,
-    phi_inputs: str = "pv",
-    hazard_tokens: int = 0,
 ) -> ModelSpec:
     """The paper's architecture for ``arch`` (``dnn`` or ``lstm``), fields overridable.
 
     ``dnn`` picks 5 x 64 sigmoid in 2D (``outputs == 2``) and 5 x 84 ReLU in 3D
     (``outputs == 3``, paper Sec. V-A). ``lstm`` is 2 x 34 with a sigmoid cell
     activation, trained on windows of ``window`` control steps. ``set`` (not the
-    paper's) is phi (1 x 64) and rho (2 x 64) ReLU over ``tokens`` neighbour tokens,
-    phi seeing ``phi_inputs`` of each.
+    paper's) is :func:`set_spec` with no tokens (which its checks refuse).
     """
     if arch == "set":
-        return ModelSpec(
-            arch=arch,
-            inputs=inputs,
-            outputs=outputs,
-            hidden=hidden or 64,
-            layers=layers or 2,
-            activation=activation or "relu",
-            tokens=tokens,
-            phi_inputs=phi_inputs,
-            hazard_tokens=hazard_tokens,
-        )
+        return set_spec(inputs, outputs, hidden=hidden, layers=layers, activation=activation)
     if arch == "dnn":
         h, n, act = (84, 5, "relu") if outputs == 3 else (64, 5, "sigmoid")
         window = 0
@@ -131,6 +118,33 @@ def paper_spec(
         layers=layers or n,
         activation=activation or act,
         window=window,
+    )
+
+
+def set_spec(
+    inputs: int,
+    outputs: int,
+    *,
+    tokens: int = 0,
+    phi_inputs: str = "pv",
+    hazard_tokens: int = 0,
+    hidden: int | None = None,
+    layers: int | None = None,
+    activation: str | None = None,
+) -> ModelSpec:
+    """The ``set`` architecture (not the paper's): phi (1 x 64) and rho (2 x 64) ReLU
+    over ``tokens`` neighbour tokens and ``hazard_tokens`` world tokens, phi seeing
+    ``phi_inputs`` of each; ``hidden``, ``layers``, ``activation`` override."""
+    return ModelSpec(
+        arch="set",
+        inputs=inputs,
+        outputs=outputs,
+        hidden=hidden or 64,
+        layers=layers or 2,
+        activation=activation or "relu",
+        tokens=tokens,
+        phi_inputs=phi_inputs,
+        hazard_tokens=hazard_tokens,
     )
 
 

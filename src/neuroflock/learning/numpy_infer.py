@@ -12,7 +12,8 @@ next to a model folder and run on a robot. It reproduces the JAX controller
 >>> acc, carry = policy.step(feats, carry)                      # (n, d), |acc| <= amax
 
 A ``set`` model (``policy.arch == "set"``) takes :func:`encode_tokens` instead
-(``tokens=policy.tokens, radius=policy.radius``).
+(``tokens=policy.tokens, radius=policy.radius``, what else the agents sense as
+:class:`Surroundings`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import hashlib
 import json
 import struct
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -321,6 +322,26 @@ def encode(
     return np.concatenate(feats, axis=-1).astype(np.float32)
 
 
+class Surroundings(NamedTuple):
+    """What one flock's agents sense beyond each other (:func:`encode_tokens`); None:
+    not in the scenario. (A NamedTuple: the standalone copy of this file is loaded
+    without a module entry, which a dataclass needs.)
+
+    Attributes:
+      obstacle_points: ``(n, d)`` every agent's closest obstacle point.
+      target: ``(d,)``.
+      pred_pos, pred_vel: ``(d,)`` the predator.
+      obstacle_parts: ``(dist (n, M), point (n, M, d))``, every agent's distance to
+        each obstacle and its closest boundary point (what a range sensor gives).
+    """
+
+    obstacle_points: np.ndarray | None = None
+    target: np.ndarray | None = None
+    pred_pos: np.ndarray | None = None
+    pred_vel: np.ndarray | None = None
+    obstacle_parts: tuple[np.ndarray, np.ndarray] | None = None
+
+
 def encode_tokens(
     pos: np.ndarray,
     vel: np.ndarray,
@@ -328,25 +349,45 @@ def encode_tokens(
     tokens: int,
     radius: float,
     floor: int = 5,
-    obstacle_points: np.ndarray | None = None,
-    target: np.ndarray | None = None,
-    pred_pos: np.ndarray | None = None,
-    pred_vel: np.ndarray | None = None,
-    obstacle_parts: tuple[np.ndarray, np.ndarray] | None = None,
     hazards: int = 4,
+    world: Surroundings | None = None,
 ) -> np.ndarray:
     """Token features ``(n, F)`` of one flock, the layout of ``neuroflock.learning.tokens``.
 
     Every agent's ``tokens`` nearest others (ties to the lower index), those beyond
     ``radius`` past the ``floor`` nearest masked out, as ``[mask, p_j - p_i, v_j - v_i]``;
-    then, with ``obstacle_parts = (dist (n, M), point (n, M, d))`` (every agent's
-    distance to each obstacle and its closest boundary point, what a range sensor
-    gives), ``hazards`` tokens ``[mask, q - p_i, -v_i]`` of its nearest obstacles within
-    ``radius``; with ``pred_pos``, the predator's token ``[1, p_pred - p_i, v_pred - v_i]``;
-    then ``[v_i, count / tokens]`` and the world blocks (as :func:`encode`).
+    then, with ``world.obstacle_parts``, ``hazards`` tokens ``[mask, q - p_i, -v_i]`` of
+    its nearest obstacles within ``radius``; with ``world.pred_pos``, the predator's
+    token ``[1, p_pred - p_i, v_pred - v_i]``; then ``[v_i, count / tokens]`` and the
+    world blocks (as :func:`encode`).
     """
+    w = world if world is not None else Surroundings()
     pos = np.asarray(pos, np.float32)
     vel = np.asarray(vel, np.float32)
+    n, d = pos.shape
+    tok, mask = _neighbour_tokens(pos, vel, tokens, radius, floor)
+    feats = [tok.reshape(n, -1)]
+    if w.obstacle_parts is not None:
+        feats.append(_hazard_tokens(pos, vel, w.obstacle_parts, hazards, radius))
+    if w.pred_pos is not None:  # the predator's token, always in view
+        pp, pv = np.asarray(w.pred_pos, np.float32), np.asarray(w.pred_vel, np.float32)
+        feats.append(np.concatenate([np.ones((n, 1), np.float32), pp - pos, pv - vel], -1))
+    feats += [vel, mask.sum(axis=1, keepdims=True) / np.float32(tokens)]
+    if w.obstacle_points is not None:
+        feats.append(np.asarray(w.obstacle_points, np.float32) - pos)
+    if w.target is not None:
+        feats.append(np.asarray(w.target, np.float32)[None, :] - pos)
+    if w.pred_pos is not None:
+        feats.append(np.asarray(w.pred_pos, np.float32)[None, :] - pos)
+        feats.append(np.broadcast_to(np.asarray(w.pred_vel, np.float32), (n, d)))
+    return np.concatenate(feats, axis=-1).astype(np.float32)
+
+
+def _neighbour_tokens(
+    pos: np.ndarray, vel: np.ndarray, tokens: int, radius: float, floor: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The neighbour tokens ``(n, tokens, 1 + 2 d)`` (padded past n - 1) and their mask
+    ``(n, min(tokens, n - 1))`` of :func:`encode_tokens`."""
     n, d = pos.shape
     k = min(tokens, n - 1)
     diff = pos[:, None, :] - pos[None, :, :]
@@ -359,27 +400,25 @@ def encode_tokens(
     mask = ((np.arange(k)[None, :] < floor) | (dist2 <= np.float32(radius) ** 2)).astype(np.float32)
     tok = np.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
     tok = np.concatenate([tok, np.zeros((n, tokens - k, 1 + 2 * d), np.float32)], axis=1)
-    feats = [tok.reshape(n, -1)]
-    if obstacle_parts is not None:
-        dist = np.asarray(obstacle_parts[0], np.float32)
-        point = np.asarray(obstacle_parts[1], np.float32)
-        h = min(hazards, dist.shape[1])
-        near = np.argsort(dist, axis=1, kind="stable")[:, :h]
-        q = np.take_along_axis(point, near[..., None], axis=1) - pos[:, None, :]
-        seen = (np.take_along_axis(dist, near, axis=1) <= np.float32(radius)).astype(np.float32)
-        rel = np.broadcast_to(-vel[:, None, :], q.shape)
-        otok = np.concatenate([seen[..., None], q, rel], axis=-1) * seen[..., None]
-        otok = np.concatenate([otok, np.zeros((n, hazards - h, 1 + 2 * d), np.float32)], axis=1)
-        feats.append(otok.reshape(n, -1))
-    if pred_pos is not None:  # the predator's token, always in view
-        pp, pv = np.asarray(pred_pos, np.float32), np.asarray(pred_vel, np.float32)
-        feats.append(np.concatenate([np.ones((n, 1), np.float32), pp - pos, pv - vel], -1))
-    feats += [vel, mask.sum(axis=1, keepdims=True) / np.float32(tokens)]
-    if obstacle_points is not None:
-        feats.append(np.asarray(obstacle_points, np.float32) - pos)
-    if target is not None:
-        feats.append(np.asarray(target, np.float32)[None, :] - pos)
-    if pred_pos is not None:
-        feats.append(np.asarray(pred_pos, np.float32)[None, :] - pos)
-        feats.append(np.broadcast_to(np.asarray(pred_vel, np.float32), (n, d)))
-    return np.concatenate(feats, axis=-1).astype(np.float32)
+    return tok, mask
+
+
+def _hazard_tokens(
+    pos: np.ndarray,
+    vel: np.ndarray,
+    parts: tuple[np.ndarray, np.ndarray],
+    hazards: int,
+    radius: float,
+) -> np.ndarray:
+    """The obstacle tokens ``(n, hazards (1 + 2 d))`` of :func:`encode_tokens`."""
+    n, d = pos.shape
+    dist = np.asarray(parts[0], np.float32)
+    point = np.asarray(parts[1], np.float32)
+    h = min(hazards, dist.shape[1])
+    near = np.argsort(dist, axis=1, kind="stable")[:, :h]
+    q = np.take_along_axis(point, near[..., None], axis=1) - pos[:, None, :]
+    seen = (np.take_along_axis(dist, near, axis=1) <= np.float32(radius)).astype(np.float32)
+    rel = np.broadcast_to(-vel[:, None, :], q.shape)
+    otok = np.concatenate([seen[..., None], q, rel], axis=-1) * seen[..., None]
+    otok = np.concatenate([otok, np.zeros((n, hazards - h, 1 + 2 * d), np.float32)], axis=1)
+    return otok.reshape(n, -1)

@@ -31,6 +31,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 import numpy as np
@@ -410,19 +411,36 @@ def _atomic_write(out: Path, write: Callable[[Path], None]) -> Path:
     return out
 
 
+@dataclass(frozen=True)
+class Video:
+    """The form of an :func:`animate` file.
+
+    Attributes:
+      fps: frames per second of playback.
+      stride: time steps between frames; None gives one frame per control step (eta),
+        widened for long runs to at most ``max_frames`` frames (see
+        :func:`frame_steps`). The animation has ``S // stride + 1`` frames.
+      max_frames: frame budget of the default stride.
+      trail: length of the fading trails, in frames.
+      dpi: resolution; the figure is 6 x 6 inches (480 x 480 pixels at dpi 80).
+    """
+
+    fps: int = 20
+    stride: int | None = None
+    max_frames: int = MAX_FRAMES
+    trail: int = 15
+    dpi: int = 80
+
+
 def animate(
     traj: Trajectory,
     run: int,
     out: str | Path,
     *,
     has_target: bool,
-    fps: int = 20,
-    stride: int | None = None,
-    max_frames: int = MAX_FRAMES,
-    trail: int = 15,
+    video: Video = Video(),
     title: str = "",
     progress: bool = True,
-    dpi: int = 80,
 ) -> Path:
     """Render run ``run`` of ``traj`` as an animation file.
 
@@ -434,15 +452,9 @@ def animate(
       out: output path; ``.gif`` (Pillow) or ``.mp4`` (H.264 through the ffmpeg binary
         bundled with imageio-ffmpeg). Parent folders are created.
       has_target: draw the target as a star (only scenarios with a target have one).
-      fps: frames per second of playback.
-      stride: time steps between frames; None gives one frame per control step (eta),
-        widened for long runs to at most :data:`MAX_FRAMES` frames (see
-        :func:`frame_steps`). The animation has ``S // stride + 1`` frames.
-      max_frames: frame budget of the default stride.
-      trail: length of the fading trails, in frames.
+      video: frame rate, stride, trails and resolution (:class:`Video`).
       title: text shown before the time ``t = k * dt`` in each frame's title.
       progress: show a tqdm progress bar over frames on stderr.
-      dpi: resolution; the figure is 6 x 6 inches (480 x 480 pixels at dpi 80).
     Returns:
       The output path. It is written atomically: a hidden temporary file in the same
       folder is renamed into place once complete, and deleted on failure.
@@ -457,51 +469,51 @@ def animate(
             f"unsupported animation suffix {out.suffix!r} for {str(out)!r}: use .gif or .mp4"
         )
     _check_run(traj, run)
+    fps, trail, dpi = video.fps, video.trail, video.dpi
     if fps < 1:
         raise ValueError(f"fps must be >= 1, got {fps}")
     if trail < 0:
         raise ValueError(f"trail must be >= 0 frames, got {trail}")
     if dpi < 1:
         raise ValueError(f"dpi must be >= 1, got {dpi}")
-    idx = _frame_states(traj, stride, max_frames)
+    idx = _frame_states(traj, video.stride, video.max_frames)
     scene = _scene(traj, run, idx, has_target, max(1, round(_SMOOTH_SECONDS * fps)))
     renderer = _Renderer(scene, trail=trail, title=title, dpi=dpi)
+    bar = {"desc": f"animate {out.name}", "disable": not progress}
+    return _atomic_write(out, lambda tmp: _write_frames(renderer, len(idx), tmp, fps, dpi, bar))
 
-    def write(tmp: Path) -> None:
-        rc: dict[str, str] = {}
-        if suffix == ".mp4":
-            # No system ffmpeg: point matplotlib at imageio-ffmpeg's static binary, scoped
-            # to this call so global rcParams stay untouched.
-            import imageio_ffmpeg
 
-            rc["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
-            writer = FFMpegWriter(fps=fps)
-        else:
-            writer = PillowWriter(fps=fps)
-        # Not writer.saving(): its finish() also runs after an error, where Pillow then
-        # fails on an empty frame list and hides the original exception.
-        with matplotlib.rc_context({**rc, "savefig.bbox": None}):
-            writer.setup(renderer.fig, str(tmp), dpi)
-            try:
-                with progress_bar(
-                    total=len(idx),
-                    desc=f"animate {out.name}",
-                    unit="frame",
-                    file=sys.stderr,
-                    disable=not progress,
-                ) as bar:
-                    for i in range(len(idx)):
-                        renderer.draw(i)
-                        writer.grab_frame()
-                        bar.update(1)
-            except BaseException:
-                # Still reap an ffmpeg subprocess; the partial file is deleted by the caller.
-                with contextlib.suppress(Exception):
-                    writer.finish()
-                raise
-            writer.finish()
+def _write_frames(
+    renderer: _Renderer, frames: int, tmp: Path, fps: int, dpi: int, bar: dict[str, Any]
+) -> None:
+    """Draw ``frames`` frames into ``tmp`` (its suffix picks the writer) at ``fps`` and
+    ``dpi``, with a progress bar of ``bar``'s ``desc`` and ``disable``."""
+    rc: dict[str, str] = {}
+    if tmp.suffix.lower() == ".mp4":
+        # No system ffmpeg: point matplotlib at imageio-ffmpeg's static binary, scoped
+        # to this call so global rcParams stay untouched.
+        import imageio_ffmpeg
 
-    return _atomic_write(out, write)
+        rc["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
+        writer = FFMpegWriter(fps=fps)
+    else:
+        writer = PillowWriter(fps=fps)
+    # Not writer.saving(): its finish() also runs after an error, where Pillow then
+    # fails on an empty frame list and hides the original exception.
+    with matplotlib.rc_context({**rc, "savefig.bbox": None}):
+        writer.setup(renderer.fig, str(tmp), dpi)
+        try:
+            with progress_bar(total=frames, unit="frame", file=sys.stderr, **bar) as pbar:
+                for i in range(frames):
+                    renderer.draw(i)
+                    writer.grab_frame()
+                    pbar.update(1)
+        except BaseException:
+            # Still reap an ffmpeg subprocess; the partial file is deleted by the caller.
+            with contextlib.suppress(Exception):
+                writer.finish()
+            raise
+        writer.finish()
 
 
 def snapshot(

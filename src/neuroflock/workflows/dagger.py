@@ -54,11 +54,8 @@ from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
 from neuroflock.simulation import make_dynamics, world_step
 from neuroflock.workflows.train.config import SESSION_FIELDS, TrainConfig, config_identity
-from neuroflock.workflows.train.fit import fit
-from neuroflock.workflows.train.recipe import DaggerRecipe
-
-_SETTINGS = DaggerRecipe()
-"""The DAgger settings' defaults: the recipe's, defined once."""
+from neuroflock.workflows.train.fit import FitStart, fit
+from neuroflock.workflows.train.recipe import DaggerRecipe, parse_agents
 
 ROUNDS_DIR = "dagger"
 ROUND_FORMAT = "neuroflock-dagger-round-v1"
@@ -109,71 +106,86 @@ def rollout_and_label(model: TrainedModel, cfg: Any) -> tuple[np.ndarray, np.nda
     return feats, labels, err
 
 
+@dataclasses.dataclass(frozen=True)
+class FitInputs:
+    """What the first fit was given where it is not the dataset's own.
+
+    Attributes:
+      features: the dataset's features re-encoded (None: ``ds.features``).
+      meta: the dataset metadata as given to :func:`~neuroflock.workflows.train.fit.fit`
+        (None: ``ds.meta``).
+    """
+
+    features: Any = None
+    meta: dict[str, Any] | None = None
+
+
 def dagger(
     model: TrainedModel,
     ds: Any,
     cfg: TrainConfig,
     out: str | Path | None,
+    settings: DaggerRecipe,
     *,
-    rounds: int,
-    runs: int = _SETTINGS.runs,
-    epochs: int = _SETTINGS.epochs,
     progress: bool = True,
-    features: Any = None,
-    meta: dict[str, Any] | None = None,
+    given: FitInputs | None = None,
     fresh: bool = False,
-    perturb: PerturbConfig | None = None,
-    perturb_every: int = _SETTINGS.perturb_every,
-    agents: int | Sequence[int] = 0,
 ) -> TrainedModel:
-    """``rounds`` DAgger rounds from ``model`` trained on dataset ``ds``.
+    """``settings.rounds`` DAgger rounds from ``model`` trained on dataset ``ds``.
 
     Args:
       model: the model trained on ``ds`` (its split is kept).
       ds: the dataset (``neuroflock.workflows.dataset.reader.Dataset``): config and labels.
       cfg: the :class:`~neuroflock.workflows.train.config.TrainConfig` of every retraining.
       out: model folder for the final model (None: not saved).
-      rounds, runs, epochs, perturb, perturb_every: the recipe's DAgger settings
-        (:class:`~neuroflock.workflows.train.recipe.DaggerRecipe`, their defaults).
-      rounds, runs: number of rounds and new runs of n agents per round (a round of
-        larger flocks of N agents flies ``max(1, round(runs n / N))`` of them).
-      epochs: epoch budget of each retraining (0: ``cfg.epochs``).
-      features: the dataset's features if re-encoded (default ``ds.features``).
-      meta: the dataset metadata as given to :func:`~neuroflock.workflows.train.fit.fit`.
+      settings: the recipe's DAgger settings
+        (:class:`~neuroflock.workflows.train.recipe.DaggerRecipe`):
+
+        - ``rounds``, ``runs``: number of rounds and new runs of n agents per round (a
+          round of larger flocks of N agents flies ``max(1, round(runs n / N))`` of them);
+        - ``epochs``: epoch budget of each retraining (0: ``cfg.epochs``);
+        - ``perturb``: the learner flies its rollouts under these perturbations (sensing
+          noise, delay, dropout, actuation noise, wind) and is trained on what it
+          sensed; CMPC labels the true state (issue #29, docs/robustness.md);
+        - ``perturb_every``: only every k-th round (1, 1+k, ...) flies perturbed, the
+          others clean, so the aggregate keeps both distributions (1: every round);
+        - ``agents``: flock size of every round's rollouts, or one per round ('': the
+          dataset's n; :func:`~neuroflock.workflows.train.recipe.parse_agents`),
+          multiples of n (:func:`round_plan`, :func:`split_flocks`): in a larger flock
+          an agent's K tokens cut off the rest, which 30-agent data never show (issue
+          #27). Kept rounds record their size; another one is refused.
+      given: the features and metadata the first fit was given where they are not
+        ``ds``'s own (:class:`FitInputs`).
       fresh: discard the finished rounds kept in ``out`` instead of resuming them.
-      perturb: the learner flies its rollouts under these perturbations (sensing
-        noise, delay, dropout, actuation noise, wind) and is trained on what it
-        sensed; CMPC labels the true state (issue #29, docs/robustness.md).
-      perturb_every: only every k-th round (1, 1+k, ...) flies perturbed, the others
-        clean, so the aggregate keeps both distributions (1: every round).
-      agents: flock size of every round's rollouts, or one per round (0: the dataset's
-        n), multiples of n (:func:`round_plan`, :func:`split_flocks`): in a larger
-        flock an agent's K tokens cut off the rest, which 30-agent data never show
-        (issue #27). Kept rounds record their size; another one is refused.
     Returns:
       The retrained model after the last round.
     """
-
-    if epochs:
-        cfg = dataclasses.replace(cfg, epochs=epochs)
+    features, meta = (given.features, given.meta) if given is not None else (None, None)
+    rounds, runs, perturb, every = (
+        settings.rounds,
+        settings.runs,
+        settings.perturb,
+        settings.perturb_every,
+    )
+    if settings.epochs:
+        cfg = dataclasses.replace(cfg, epochs=settings.epochs)
     base = ds.config
     if model.encoding != (meta or ds.meta).get("encoding", model.encoding):
         raise ValueError("model and dataset encodings differ")
     n = int(ds.labels.shape[2])
-    sizes, flocks, new_rows = round_plan(agents, rounds, runs, n)
+    sizes, flocks, new_rows = round_plan(parse_agents(settings.agents, rounds), rounds, runs, n)
     feat_buf, label_buf, filled = _aggregate(ds, features, sum(new_rows))
     meta = dict(meta or ds.meta)
     seeds = dict(meta.get("seeds", {}))
     pool = _Pool.start(feat_buf, label_buf, filled, model, seeds, base)
-    perturb = perturb or PerturbConfig()
-    if perturb_every < 1:
-        raise ConfigError(f"perturb_every must be at least 1, got {perturb_every}")
-    tag = _fingerprint(model, cfg, runs, perturb, perturb_every)
+    if every < 1:
+        raise ConfigError(f"perturb_every must be at least 1, got {every}")
+    tag = _fingerprint(model, cfg, runs, perturb, every)
     base_wall = _training_wall(model)
     kept = _kept_rounds(Path(out) / ROUNDS_DIR, tag, fresh) if out is not None else []
     history = []
     for r in range(rounds):
-        flown = perturb if r % perturb_every == 0 else PerturbConfig()
+        flown = perturb if r % every == 0 else PerturbConfig()
         rc = _round_config(base, flocks[r], sizes[r], pool.next_run, flown)
         rdir = Path(out) / ROUNDS_DIR / f"round-{r + 1:03d}" if out is not None else None
         resumed = r < len(kept)
@@ -188,9 +200,8 @@ def dagger(
                 print(f"dagger round {r + 1}/{rounds}: kept from {rdir}", flush=True)
             continue
         meta_r = dict(meta, seeds=seeds, dagger_rounds=r + 1)
-        model = fit(
-            feats, labels, meta_r, cfg, None, progress=progress, init=model, split=pool.split()
-        )
+        start = FitStart(init=model, split=pool.split())
+        model = fit(feats, labels, meta_r, cfg, None, progress=progress, start=start)
         m = model.meta["metrics"]
         entry = _round_entry(r, rc.first_run, flocks[r], on_policy, m, time.perf_counter() - t0)
         entry.update({"agents": sizes[r]} if sizes[r] != n else {})
@@ -204,7 +215,7 @@ def dagger(
                 flush=True,
             )
     model = dataclasses.replace(
-        model, meta=_final_meta(model.meta, history, perturb, perturb_every, base_wall)
+        model, meta=_final_meta(model.meta, history, perturb, every, base_wall)
     )
     if out is not None:
         save_model(out, model)

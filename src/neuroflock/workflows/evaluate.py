@@ -33,7 +33,7 @@ from neuroflock.core.io import atomic_path, write_json, write_text
 from neuroflock.learning.modelio import read_meta, seed_blocks
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
-from neuroflock.viz.animate import animate
+from neuroflock.viz.animate import Video, animate
 from neuroflock.workflows.stats import bootstrap_mean, paired_difference
 
 if TYPE_CHECKING:
@@ -356,10 +356,9 @@ def evaluate(
                 # Small enough to embed in one self-contained report: about 0.4 MB for
                 # 30 agents (334 frames at dpi 80 with 15-frame trails were 5.5 MB; 60
                 # frames at dpi 45, 0.65 MB).
-                max_frames=ANIMATION_FRAMES,
-                dpi=ANIMATION_DPI,
-                fps=ANIMATION_FPS,
-                trail=5,
+                video=Video(
+                    fps=ANIMATION_FPS, max_frames=ANIMATION_FRAMES, trail=5, dpi=ANIMATION_DPI
+                ),
             )
     broken = [
         f"{label}: {r.nonfinite_message(out / label)}"

@@ -68,50 +68,89 @@ def checked_amax(model: TrainedModel, amax: float | None = None) -> float:
     return float(value)
 
 
-def _set_graph(spec: Any, x: str, op: Any, const: Any, dense: Any, act: str) -> str:
-    """The set network's nodes (``models.SetNet``) on normalised features ``x (N, F)``."""
-    k, t = spec.tokens, spec.token_size
-    made: dict[str, str] = {}
-    new_const = const
+class _Graph:
+    """The nodes and initializers of one graph being built, with ``model``'s tensors.
 
-    def const(name: str, value: np.ndarray) -> str:  # one initializer per name
-        if name not in made:
-            made[name] = new_const(name, value)
-        return made[name]
+    Every node's output is named ``KIND_I`` (I counts the nodes made), so a graph's
+    names follow the order the nodes are made in.
+    """
 
-    def cut(v: str, lo: int, hi: int, axis: int) -> str:
-        return op(
+    def __init__(self, model: TrainedModel) -> None:
+        from onnx import helper, numpy_helper
+
+        self.helper, self.numpy_helper = helper, numpy_helper
+        self.tensors = model.tensors
+        self.act = _ACT_OP[model.spec.activation]
+        self.nodes: list[Any] = []
+        self.inits: list[Any] = []
+        self.count = 0
+        self.shared_names: dict[str, str] = {}
+
+    def const(self, name: str, value: np.ndarray) -> str:
+        """An initializer ``name`` holding ``value``."""
+        self.inits.append(self.numpy_helper.from_array(np.asarray(value), name))
+        return name
+
+    def shared(self, name: str, value: np.ndarray) -> str:
+        """The initializer ``name``, made on first use only (the set network's)."""
+        if name not in self.shared_names:
+            self.shared_names[name] = self.const(name, value)
+        return self.shared_names[name]
+
+    def node(self, kind: str, inputs: list[str], outputs: list[str], **attrs: Any) -> None:
+        """A node with named outputs."""
+        self.nodes.append(self.helper.make_node(kind, inputs, outputs, **attrs))
+
+    def op(self, kind: str, *inputs: str, **attrs: Any) -> str:
+        """A node of one output; returns the output's name."""
+        self.count += 1
+        out = f"{kind.lower()}_{self.count}"
+        self.node(kind, list(inputs), [out], **attrs)
+        return out
+
+    def dense(self, prefix: str, x: str) -> str:
+        """``x @ kernel + bias`` of the model's layer ``prefix``."""
+        k = self.const(f"{prefix}.kernel", self.tensors[f"{prefix}.kernel"])
+        b = self.const(f"{prefix}.bias", self.tensors[f"{prefix}.bias"])
+        return self.op("Add", self.op("MatMul", x, k), b)
+
+    def cut(self, v: str, lo: int, hi: int, axis: int) -> str:
+        """``v[lo:hi]`` along ``axis``."""
+        return self.op(
             "Slice",
             v,
-            const(f"lo_{axis}_{lo}", np.array([lo], np.int64)),
-            const(f"hi_{axis}_{hi}", np.array([hi], np.int64)),
-            const(f"axis_{axis}", np.array([axis], np.int64)),
+            self.shared(f"lo_{axis}_{lo}", np.array([lo], np.int64)),
+            self.shared(f"hi_{axis}_{hi}", np.array([hi], np.int64)),
+            self.shared(f"axis_{axis}", np.array([axis], np.int64)),
         )
 
+
+def _set_graph(g: _Graph, spec: Any, x: str) -> str:
+    """The set network's nodes (``models.SetNet``) on normalised features ``x (N, F)``."""
+    k, t = spec.tokens, spec.token_size
     hz = spec.hazard_tokens
-    ctx = cut(x, (k + hz) * t, spec.inputs, 1)
-    pools = _group(spec, cut(x, 0, k * t, 1), k, "phi.0", op, const, cut, dense, act)
+    ctx = g.cut(x, (k + hz) * t, spec.inputs, 1)
+    pools = _group(g, spec, g.cut(x, 0, k * t, 1), k, "phi.0")
     if hz:
-        block = cut(x, k * t, (k + hz) * t, 1)
-        pools += _group(spec, block, hz, "psi.0", op, const, cut, dense, act)
-    y = op("Concat", *pools, ctx, axis=-1)
+        block = g.cut(x, k * t, (k + hz) * t, 1)
+        pools += _group(g, spec, block, hz, "psi.0")
+    y = g.op("Concat", *pools, ctx, axis=-1)
     for i in range(spec.layers):
-        y = op(act, dense(f"rho.{i}", y))
+        y = g.op(g.act, g.dense(f"rho.{i}", y))
     return y
 
 
-def _group(
-    spec: Any, block: str, k: int, layer: str, op: Any, const: Any, cut: Any, dense: Any, act: str
-) -> list[str]:
+def _group(g: _Graph, spec: Any, block: str, k: int, layer: str) -> list[str]:
     """The pools of one token group (``models.SetNet``): ``block (N, k t)`` -> mean, max
     (and for ``geo`` the sum / k) of ``layer`` over the tokens in view, each ``(N, h)``."""
     t, f32 = spec.token_size, np.float32
+    op, const = g.op, g.shared
     tok = op("Reshape", block, const(f"token_shape_{k}", np.array([-1, k, t], np.int64)))
-    seen = op("Greater", cut(tok, 0, 1, 2), const("half", np.array(0.5, f32)))
-    z = cut(tok, 1, t, 2)
+    seen = op("Greater", g.cut(tok, 0, 1, 2), const("half", np.array(0.5, f32)))
+    z = g.cut(tok, 1, t, 2)
     if spec.phi_inputs == "geo":  # models.geo_inputs
         d = spec.outputs
-        p, v = cut(z, 0, d, 2), cut(z, d, 2 * d, 2)
+        p, v = g.cut(z, 0, d, 2), g.cut(z, d, 2 * d, 2)
         last = const("token_value_axis", np.array([2], np.int64))
         r2 = op(
             "Add",
@@ -121,7 +160,7 @@ def _group(
         r = op("Sqrt", r2)
         radial = op("Div", op("ReduceSum", op("Mul", p, v), last, keepdims=1), r)
         z = op("Concat", p, v, r, op("Div", p, r2), radial, axis=-1)
-    z = op(act, dense(layer, z))
+    z = op(g.act, g.dense(layer, z))
     zero = const("zero", np.array(0.0, f32))
     axis = const("token_axis", np.array([1], np.int64))
     count = op("ReduceSum", op("Cast", seen, to=1), axis, keepdims=0)  # (N, 1); to=FLOAT
@@ -144,6 +183,65 @@ def _group(
     return pools
 
 
+def _lstm_graph(g: _Graph, spec: Any, x: str) -> str:
+    """The LSTM's cells on normalised features ``x (N, F)`` from the carry ``h``, ``c``
+    ``(N, layers, hidden)``; the new carry is ``h_out``, ``c_out``. Returns the last
+    layer's output."""
+    op, const = g.op, g.const
+    split = const("gate_split", np.full(4, spec.hidden, np.int64))
+    axis1 = const("axis1", np.array([1], np.int64))
+    hs, cs = [], []
+    for i in range(spec.layers):
+        p = f"cells.{i}"
+        idx = const(f"layer{i}", np.array(i, np.int64))
+        h_i = op("Gather", "h", idx, axis=1)
+        c_i = op("Gather", "c", idx, axis=1)
+        z = op(
+            "Add",
+            op(
+                "Add",
+                op("MatMul", x, const(f"{p}.kernel", g.tensors[f"{p}.kernel"])),
+                op(
+                    "MatMul",
+                    h_i,
+                    const(f"{p}.recurrent_kernel", g.tensors[f"{p}.recurrent_kernel"]),
+                ),
+            ),
+            const(f"{p}.bias", g.tensors[f"{p}.bias"]),
+        )
+        gates = [f"{p}.gate_{gate}" for gate in "ifgo"]
+        g.node("Split", [z, split], gates, axis=-1)
+        gi, gf, gg, go = gates
+        c_new = op(
+            "Add",
+            op("Mul", op("Sigmoid", gf), c_i),
+            op("Mul", op("Sigmoid", gi), op(g.act, gg)),
+        )
+        x = op("Mul", op("Sigmoid", go), op(g.act, c_new))
+        hs.append(op("Unsqueeze", x, axis1))
+        cs.append(op("Unsqueeze", c_new, axis1))
+    g.node("Concat", hs, ["h_out"], axis=1)
+    g.node("Concat", cs, ["c_out"], axis=1)
+    return x
+
+
+def _bounded_head(g: _Graph, model: TrainedModel, x: str, amax: float) -> None:
+    """The head, denormalised, bounded in norm by ``amax`` into ``acceleration``."""
+    f32 = np.float32
+    y = g.op(
+        "Add",
+        g.op("Mul", g.dense("head", x), g.const("y_std", model.y_norm.std.astype(f32))),
+        g.const("y_mean", model.y_norm.mean.astype(f32)),
+    )
+    # bound_norm: rows with |y|^2 > amax^2 rescaled to length amax, others unchanged.
+    last = g.const("last_axis", np.array([-1], np.int64))
+    sq = g.op("ReduceSum", g.op("Mul", y, y), last, keepdims=1)
+    over = g.op("Greater", sq, g.const("amax_sq", np.array(amax * amax, f32)))
+    norm = g.op("Sqrt", g.op("Where", over, sq, g.const("one", np.array(1.0, f32))))
+    scaled = g.op("Mul", y, g.op("Div", g.const("amax", np.array(amax, f32)), norm))
+    g.node("Where", [over, scaled, y], ["acceleration"])
+
+
 def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
     """The ONNX ``ModelProto`` of one control step of ``model`` (see the module doc).
 
@@ -152,97 +250,34 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
     """
     amax = checked_amax(model, amax)
     onnx = _onnx()
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import TensorProto, helper
 
     spec = model.spec
-    nodes: list[Any] = []
-    inits: list[Any] = []
-    counter = [0]
-
-    def const(name: str, value: np.ndarray) -> str:
-        inits.append(numpy_helper.from_array(np.asarray(value), name))
-        return name
-
-    def op(kind: str, *inputs: str, **attrs: Any) -> str:
-        counter[0] += 1
-        out = f"{kind.lower()}_{counter[0]}"
-        nodes.append(helper.make_node(kind, list(inputs), [out], **attrs))
-        return out
-
-    def dense(prefix: str, x: str) -> str:
-        k = const(f"{prefix}.kernel", model.tensors[f"{prefix}.kernel"])
-        b = const(f"{prefix}.bias", model.tensors[f"{prefix}.bias"])
-        return op("Add", op("MatMul", x, k), b)
-
-    act = _ACT_OP[spec.activation]
+    g = _Graph(model)
     f32 = np.float32
-    x = op(
+    x = g.op(
         "Div",
-        op("Sub", "features", const("x_mean", model.x_norm.mean.astype(f32))),
-        const("x_std", model.x_norm.std.astype(f32)),
+        g.op("Sub", "features", g.const("x_mean", model.x_norm.mean.astype(f32))),
+        g.const("x_std", model.x_norm.std.astype(f32)),
     )
-    inputs = [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["N", spec.inputs])]
-    outputs = []
+
+    def value(name: str, shape: list[Any]) -> Any:
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
+
+    inputs = [value("features", ["N", spec.inputs])]
+    outputs = [value("acceleration", ["N", spec.outputs])]
     if spec.arch == "dnn":
         for i in range(spec.layers):
-            x = op(act, dense(f"hidden.{i}", x))
+            x = g.op(g.act, g.dense(f"hidden.{i}", x))
     elif spec.arch == "set":
-        x = _set_graph(spec, x, op, const, dense, act)
+        x = _set_graph(g, spec, x)
     else:
+        x = _lstm_graph(g, spec, x)
         carry = ["N", spec.layers, spec.hidden]
-        inputs += [helper.make_tensor_value_info(s, TensorProto.FLOAT, carry) for s in ("h", "c")]
-        split = const("gate_split", np.full(4, spec.hidden, np.int64))
-        axis1 = const("axis1", np.array([1], np.int64))
-        hs, cs = [], []
-        for i in range(spec.layers):
-            p = f"cells.{i}"
-            idx = const(f"layer{i}", np.array(i, np.int64))
-            h_i = op("Gather", "h", idx, axis=1)
-            c_i = op("Gather", "c", idx, axis=1)
-            z = op(
-                "Add",
-                op(
-                    "Add",
-                    op("MatMul", x, const(f"{p}.kernel", model.tensors[f"{p}.kernel"])),
-                    op(
-                        "MatMul",
-                        h_i,
-                        const(f"{p}.recurrent_kernel", model.tensors[f"{p}.recurrent_kernel"]),
-                    ),
-                ),
-                const(f"{p}.bias", model.tensors[f"{p}.bias"]),
-            )
-            gates = [f"{p}.gate_{g}" for g in "ifgo"]
-            nodes.append(helper.make_node("Split", [z, split], gates, axis=-1))
-            gi, gf, gg, go = gates
-            c_new = op(
-                "Add",
-                op("Mul", op("Sigmoid", gf), c_i),
-                op("Mul", op("Sigmoid", gi), op(act, gg)),
-            )
-            x = op("Mul", op("Sigmoid", go), op(act, c_new))
-            hs.append(op("Unsqueeze", x, axis1))
-            cs.append(op("Unsqueeze", c_new, axis1))
-        nodes.append(helper.make_node("Concat", hs, ["h_out"], axis=1))
-        nodes.append(helper.make_node("Concat", cs, ["c_out"], axis=1))
-        outputs += [
-            helper.make_tensor_value_info(s, TensorProto.FLOAT, carry) for s in ("h_out", "c_out")
-        ]
-    y = op(
-        "Add",
-        op("Mul", dense("head", x), const("y_std", model.y_norm.std.astype(f32))),
-        const("y_mean", model.y_norm.mean.astype(f32)),
-    )
-    # bound_norm: rows with |y|^2 > amax^2 rescaled to length amax, others unchanged.
-    sq = op("ReduceSum", op("Mul", y, y), const("last_axis", np.array([-1], np.int64)), keepdims=1)
-    over = op("Greater", sq, const("amax_sq", np.array(amax * amax, f32)))
-    norm = op("Sqrt", op("Where", over, sq, const("one", np.array(1.0, f32))))
-    scaled = op("Mul", y, op("Div", const("amax", np.array(amax, f32)), norm))
-    nodes.append(helper.make_node("Where", [over, scaled, y], ["acceleration"]))
-    outputs.insert(
-        0, helper.make_tensor_value_info("acceleration", TensorProto.FLOAT, ["N", spec.outputs])
-    )
-    graph = helper.make_graph(nodes, f"neuroflock_dnc_{spec.arch}", inputs, outputs, inits)
+        inputs += [value(s, carry) for s in ("h", "c")]
+        outputs += [value(s, carry) for s in ("h_out", "c_out")]
+    _bounded_head(g, model, x, amax)
+    graph = helper.make_graph(g.nodes, f"neuroflock_dnc_{spec.arch}", inputs, outputs, g.inits)
     proto = helper.make_model(
         graph,
         opset_imports=[helper.make_opsetid("", OPSET)],

@@ -39,16 +39,30 @@ MPC_MAX_AGENTS = 1000
 (CMPC on neighbour lists), and n^2 once per control step is still cheap at 1000."""
 
 
+@dataclasses.dataclass(frozen=True)
+class SweepLimits:
+    """What bounds a :func:`size_sweep`'s cost.
+
+    Attributes:
+      mpc_max_agents: CMPC/DMPC are skipped above this size (recorded as skipped).
+      large_runs: flocks per controller at sizes of at least ``large_from`` agents.
+      large_from: from this size on, ``large_runs`` flocks instead of the config's runs.
+      repeats: timed control steps per (controller, size).
+    """
+
+    mpc_max_agents: int = MPC_MAX_AGENTS
+    large_runs: int = 2
+    large_from: int = 500
+    repeats: int = 5
+
+
 def size_sweep(
     cfg: RunConfig,
     specs: Sequence[ControllerSpec],
     sizes: Sequence[int],
     out: str | Path,
     *,
-    mpc_max_agents: int = MPC_MAX_AGENTS,
-    large_runs: int = 2,
-    large_from: int = 500,
-    repeats: int = 5,
+    limits: SweepLimits = SweepLimits(),
     progress: Callable[..., Callable[[int], None] | None] | None = None,
 ) -> list[dict[str, Any]]:
     """Run every controller at every flock size; write ``sizes.json`` and ``sizes.md``.
@@ -58,9 +72,8 @@ def size_sweep(
       specs: the controllers.
       sizes: agents per flock, e.g. ``(30, 35, 100, 1000)``.
       out: output folder.
-      mpc_max_agents: CMPC/DMPC are skipped above this size (recorded as skipped).
-      large_runs: flocks per controller at sizes of at least ``large_from`` agents.
-      repeats: timed control steps per (controller, size).
+      limits: the MPC size cap, the flocks of large sizes and the timed steps
+        (:class:`SweepLimits`).
       progress: ``progress(label)`` returns a per-step callback for one (size,
         controller) run, e.g. a :class:`~neuroflock.core.progress.ControllerBars`.
     Returns:
@@ -72,12 +85,12 @@ def size_sweep(
     check_seeds(cfg, list(specs))
     rows: list[dict[str, Any]] = []
     for n in sizes:
-        runs = large_runs if n >= large_from else cfg.runs
+        runs = limits.large_runs if n >= limits.large_from else cfg.runs
         for spec in specs:
             row: dict[str, Any] = {"agents": int(n), "controller": spec.label, "runs": runs}
-            if spec.name in MPC_NAMES and n > mpc_max_agents:
+            if spec.name in MPC_NAMES and n > limits.mpc_max_agents:
                 row["skipped"] = (
-                    f"{spec.name} above {mpc_max_agents} agents (n^2 once per control step)"
+                    f"{spec.name} above {limits.mpc_max_agents} agents (n^2 once per control step)"
                 )
                 rows.append(row)
                 continue
@@ -90,7 +103,7 @@ def size_sweep(
             step = progress(f"{n} agents, {spec.label}") if progress else None
             summary = simulate(c, progress=step).summary()
             row.update({k: summary.get(k) for k in SIZE_KEYS})
-            row["step_ms"] = step_time_ms(c, flocks=1, repeats=repeats)
+            row["step_ms"] = step_time_ms(c, flocks=1, repeats=limits.repeats)
             rows.append(row)
     out = Path(out)
     write_json(out / "sizes.json", {"config": dataclasses.asdict(cfg), "rows": rows})

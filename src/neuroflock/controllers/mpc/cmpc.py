@@ -183,7 +183,7 @@ class CMPC(MPCBase):
             nbr=(),
             obstacles=ctx.obstacles,
             target=ctx.target,
-            predator=predator,
+            predict=predator,
             pairs=ctx.pairs,
         )
         val = jnp.zeros(P[0].shape[1], P[0].dtype)

@@ -199,7 +199,7 @@ class DMPC(MPCBase):
             nbr=ctx.nbr,
             obstacles=ctx.obstacles,
             target=ctx.target,
-            predator=lambda: (ctx.pred_path, None),
+            predict=lambda: (ctx.pred_path, None),
         )
         G = tuple(jnp.zeros_like(p) for p in P)
         stage, G = self._sum_terms(flock, 0.0, G)

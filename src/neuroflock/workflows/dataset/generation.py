@@ -25,10 +25,15 @@ from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.progress import progress_bar
-from neuroflock.learning.features import DEFAULT_NEIGHBORS, ENCODINGS, encode_trajectory
+from neuroflock.learning.features import (
+    DEFAULT_NEIGHBORS,
+    ENCODINGS,
+    ControlSteps,
+    encode_trajectory,
+)
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import Scenario, initial_state, scenario_of
-from neuroflock.simulation import make_dynamics, run_closed_loop
+from neuroflock.simulation import LoopOptions, make_dynamics, run_closed_loop
 from neuroflock.workflows.dataset.integrity import ChunkFiles, chunks_done, warn_no_records
 from neuroflock.workflows.dataset.layout import (
     config_of,
@@ -95,7 +100,9 @@ def compute_chunk(
         )
     k = cfg.control_steps
     step_progress = None if progress is None else (lambda steps: progress(count * steps / k))
-    traj = run_closed_loop(controller, params, state, dyn, k, progress=step_progress)
+    traj = run_closed_loop(
+        controller, params, state, dyn, k, options=LoopOptions(progress=step_progress)
+    )
     if traj.nonfinite is not None:
         # A diverging CMPC run would store NaN labels (or a short chunk): refuse it.
         runs = [cfg.first_run + start + b for b in traj.nonfinite["flocks"] if b < count]
@@ -106,13 +113,11 @@ def compute_chunk(
         )
     pos, vel = traj.control_pos(), traj.control_vel()
     pred_pos, pred_vel = traj.control_pred_pos(), traj.pred_vel[:, :: traj.eta]
+    steps = ControlSteps(
+        pos[:, :k], vel[:, :k], pred_pos[:, :k], pred_vel[:, :k], traj.obstacles, traj.target
+    )
     feats = encode_trajectory(
-        pos[:, :k],
-        vel[:, :k],
-        pred_pos[:, :k],
-        pred_vel[:, :k],
-        traj.obstacles,
-        traj.target,
+        steps,
         scenario=scen,
         encoding=encoding,
         neighbors=neighbors,

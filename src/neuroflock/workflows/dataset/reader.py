@@ -14,7 +14,7 @@ import numpy as np
 
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError, FileFormatError
-from neuroflock.learning.features import ENCODINGS, encode_trajectory
+from neuroflock.learning.features import ENCODINGS, ControlSteps, encode_trajectory
 from neuroflock.scenarios import Scenario, scenario_names, scenario_of
 from neuroflock.workflows.dataset.integrity import (
     ChunkFiles,
@@ -284,13 +284,16 @@ class Dataset:
             raise ConfigError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
         rows = runs if runs is not None else slice(None)
         k = self.layout.control_steps
-        feats = encode_trajectory(
+        steps = ControlSteps(
             np.asarray(self.pos[rows])[:, :k],
             np.asarray(self.vel[rows])[:, :k],
             np.asarray(self.pred_pos[rows])[:, :k],
             np.asarray(self.pred_vel[rows])[:, :k],
             np.asarray(self.obstacles[rows]),
             np.asarray(self.target[rows]),
+        )
+        feats = encode_trajectory(
+            steps,
             scenario=self.scenario,
             encoding=encoding,
             neighbors=int(neighbors or self.meta["neighbors"]),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,20 +41,51 @@ li.claim{margin:.4em 0}.evidence{color:#333}
 .anims figure{display:inline-block;margin:4px}.anims img{width:300px}"""
 
 
+@dataclass(frozen=True)
+class ReportExtras:
+    """What :func:`write_report` shows beside the evaluations (every field optional).
+
+    Attributes:
+      description: what the profile runs, from the profile itself
+        (:func:`~neuroflock.workflows.reproduce.profiles.profile_summary`), shown after
+        its name.
+      notes: lines of the Notes section.
+      timing_rows: ``{"label", "step_ms"}`` rows of the timing table.
+      sizes_rows: rows of the flock-size sweep.
+      sizes_plot: the size sweep's ms-per-step figure (``sizes_ms.png``), shown beside
+        its table.
+      models: DNC label (``dnc-NAME``) or model name (``NAME``) -> its model folder,
+        for the header's provenance. Models not given are found from each evaluation's
+        ``LABEL/config.toml`` (its ``model``), then ``root/models/NAME/model``.
+      shipped: DNC label or model name -> the name it ships under, for models that
+        came with the package; every other model is shown as trained in this run
+        unless its ``model.json`` provenance has ``shipped_as`` or its folder lies in
+        the package's shipped models.
+      chain: evaluation folder of the chain check (a small model trained end to end in
+        this run, :func:`~neuroflock.workflows.reproduce.orchestrate.reproduce`'s quick
+        profile): its own section and header rows, never a claim.
+      robustness: folder of the robustness sweeps
+        (:func:`~neuroflock.workflows.robustness.perturb_sweep`): a table and a figure
+        per ``robustness_KIND.json`` found there.
+    """
+
+    description: str = ""
+    notes: list[str] | None = None
+    timing_rows: list[dict[str, Any]] | None = None
+    sizes_rows: list[dict[str, Any]] | None = None
+    sizes_plot: Path | None = None
+    models: Mapping[str, str | Path] | None = None
+    shipped: Mapping[str, str] | None = None
+    chain: Path | None = None
+    robustness: Path | None = None
+
+
 def write_report(
     root: str | Path,
     evals: Mapping[str, Path],
     *,
     profile: str,
-    description: str = "",
-    notes: list[str] | None = None,
-    timing_rows: list[dict[str, Any]] | None = None,
-    sizes_rows: list[dict[str, Any]] | None = None,
-    models: Mapping[str, str | Path] | None = None,
-    shipped: Mapping[str, str] | None = None,
-    chain: Path | None = None,
-    sizes_plot: Path | None = None,
-    robustness: Path | None = None,
+    extras: ReportExtras = ReportExtras(),
 ) -> Path:
     """Write ``root/index.html`` from the evaluation folders ``evals`` (key -> folder).
 
@@ -65,28 +97,11 @@ def write_report(
         :func:`~neuroflock.workflows.evaluate.evaluate`; ``fig5`` -> a folder of
         :func:`~neuroflock.workflows.compare_plants.compare_plants`.
       profile: the profile's name, shown in the header.
-      description: what the profile runs, from the profile itself
-        (:func:`~neuroflock.workflows.reproduce.profiles.profile_summary`), shown after its name.
-      notes: lines of the Notes section.
-      timing_rows: ``{"label", "step_ms"}`` rows of the timing table.
-      sizes_rows: rows of the flock-size sweep.
-      models: DNC label (``dnc-NAME``) or model name (``NAME``) -> its model folder,
-        for the header's provenance. Models not given are found from each evaluation's
-        ``LABEL/config.toml`` (its ``model``), then ``root/models/NAME/model``.
-      shipped: DNC label or model name -> the name it ships under, for models that
-        came with the package; every other model is shown as trained in this run
-        unless its ``model.json`` provenance has ``shipped_as`` or its folder lies in
-        the package's shipped models.
-      chain: evaluation folder of the chain check (a small model trained end to end in
-        this run, :func:`~neuroflock.workflows.reproduce.orchestrate.reproduce`'s quick profile):
-        its own section and header rows, never a claim.
-      sizes_plot: the size sweep's ms-per-step figure (``sizes_ms.png``), shown beside
-        its table.
-      robustness: folder of the robustness sweeps
-        (:func:`~neuroflock.workflows.robustness.perturb_sweep`): a table and a figure
-        per ``robustness_KIND.json`` found there.
+      extras: the header's description and provenance, notes, timings, size sweep,
+        chain check and robustness sweeps (:class:`ReportExtras`).
     """
     root = Path(root)
+    x = extras
     folders = dict(evals)
     fig5 = folders.pop("fig5", None)
     loaded = {k: load_evaluation(p) for k, p in folders.items()}
@@ -102,45 +117,45 @@ def write_report(
         labels["fig5"] = list(fig5_table)
     # The chain check shows in the header (its model, its runs) but makes no claim.
     head_folders, head_loaded = dict(folders), dict(loaded)
-    if chain is not None:
-        head_folders["chain"] = chain
-        head_loaded["chain"] = load_evaluation(chain)
+    if x.chain is not None:
+        head_folders["chain"] = x.chain
+        head_loaded["chain"] = load_evaluation(x.chain)
         labels["chain"] = list(head_loaded["chain"]["rows"])
     infos = model_infos(
-        root, head_folders, labels, models or {}, shipped or {}, fig5_models(fig5, fig5_table)
+        root, head_folders, labels, x.models or {}, x.shipped or {}, fig5_models(fig5, fig5_table)
     )
-    parts = [header(profile, description, infos, head_folders, head_loaded, fig5, cl)]
+    parts = [header(profile, x.description, infos, head_folders, head_loaded, fig5, cl)]
     parts.append(_claims_section(cl, loaded, dmpc_cfgs))
-    parts.append(_tables_section(loaded, timing_rows, sizes_rows, sizes_plot))
-    if robustness is not None:
-        parts.append(html_section("robustness", "Robustness", robustness_blocks(robustness)))
-    if chain is not None:
-        chain_info = next((i for i in infos if "chain" in i.evaluations), None)
-        parts.append(
-            html_section(
-                "chain",
-                "Chain check: a model trained in this run",
-                chain_summary(head_loaded["chain"], chain_info)
-                + flocking_table("chain", head_loaded["chain"], "Chain check, basic flocking"),
-            )
-        )
+    parts.append(_tables_section(loaded, x.timing_rows, x.sizes_rows, x.sizes_plot))
+    if x.robustness is not None:
+        parts.append(html_section("robustness", "Robustness", robustness_blocks(x.robustness)))
+    if x.chain is not None:
+        parts.append(_chain_section(head_loaded["chain"], infos))
     parts.append(_figures_section(folders, fig5, fig5_table))
     # A few runs of every controller, chain check included (empty without trajectories).
     player = player_html(player_data(head_folders, labels))
     parts.append(html_section("player", "Trajectory player", player))
     parts.append(_animations_section(folders, labels))
-    if notes:
-        parts.append(
-            html_section(
-                "notes", "Notes", "<ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>"
-            )
-        )
+    if x.notes:
+        items = "".join(f"<li>{esc(n)}</li>" for n in x.notes)
+        parts.append(html_section("notes", "Notes", f"<ul>{items}</ul>"))
     page = (
         f"<!doctype html><html><head><meta charset='utf-8'><title>neuroflock report "
         f"({esc(profile)})</title><style>{CSS}{PLAYER_CSS}</style></head><body>{''.join(parts)}</body></html>"
     )
     write_text(root / "index.html", page)
     return root / "index.html"
+
+
+def _chain_section(chain: dict[str, Any], infos: list[Any]) -> str:
+    """The chain check's section: its summary and flocking table."""
+    chain_info = next((i for i in infos if "chain" in i.evaluations), None)
+    return html_section(
+        "chain",
+        "Chain check: a model trained in this run",
+        chain_summary(chain, chain_info)
+        + flocking_table("chain", chain, "Chain check, basic flocking"),
+    )
 
 
 def _dmpc_configs(

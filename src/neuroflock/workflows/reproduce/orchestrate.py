@@ -23,7 +23,7 @@ from neuroflock.core.config import TRAIN_SEED, RunConfig, run_identity
 from neuroflock.core.errors import ConfigError
 from neuroflock.learning.modelio import ARCHS, read_meta, shipped_models
 from neuroflock.workflows.evaluate import parse_controllers
-from neuroflock.workflows.report.page import write_report
+from neuroflock.workflows.report.page import ReportExtras, write_report
 from neuroflock.workflows.report.tables import SEED_SUFFIX
 from neuroflock.workflows.reproduce.profiles import (
     CHAIN_RUNS,
@@ -181,15 +181,17 @@ def _reproduce(
         root,
         evals,
         profile=profile.name,
-        description=profile_summary(profile),
-        notes=notes,
-        timing_rows=timings,
-        sizes_rows=sizes_rows,
-        sizes_plot=sizes_plot,
-        robustness=robust_folder,
-        models=given,
-        shipped=ships,
-        chain=chain,
+        extras=ReportExtras(
+            description=profile_summary(profile),
+            notes=notes,
+            timing_rows=timings,
+            sizes_rows=sizes_rows,
+            sizes_plot=sizes_plot,
+            models=given,
+            shipped=ships,
+            chain=chain,
+            robustness=robust_folder,
+        ),
     )
 
 

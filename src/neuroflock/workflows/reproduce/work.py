@@ -24,6 +24,7 @@ from neuroflock.workflows.robustness import parse_sweep, perturb_sweep
 from neuroflock.workflows.sizes import size_sweep
 from neuroflock.workflows.train.config import TrainConfig, config_identity
 from neuroflock.workflows.train.fit import fit
+from neuroflock.workflows.train.recipe import DaggerRecipe
 
 
 def _evaluate_stage(
@@ -111,7 +112,8 @@ def _train_work(
     ds = open_dataset(data_dir / "store")
     model = fit(ds.features, ds.labels, ds.meta, cfg, folder / "model")
     if rounds:
-        dagger(model, ds, cfg, folder / "model", rounds=rounds, runs=runs, epochs=epochs)
+        settings = DaggerRecipe(rounds=rounds, runs=runs, epochs=epochs)
+        dagger(model, ds, cfg, folder / "model", settings)
 
 
 def data_and_models(

@@ -92,8 +92,7 @@ class TrainConfig:
         """The architecture for ``inputs`` features and ``outputs`` values; ``hazards``:
         the set layout's world tokens (``tokens.hazard_tokens`` of the scenario)."""
         if self.arch == "set":
-            return models.paper_spec(
-                "set",
+            return models.set_spec(
                 inputs,
                 outputs,
                 hidden=self.hidden or None,

@@ -193,6 +193,23 @@ def data_info(meta: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+@dataclasses.dataclass(frozen=True)
+class FitStart:
+    """Where a :func:`fit` starts: fresh weights, a checkpoint in its folder, or a model.
+
+    Attributes:
+      fresh: discard a checkpoint in ``out`` made with another config or data.
+      require_checkpoint: fail unless ``out`` holds a checkpoint to resume.
+      init: start from this model's weights and normalisers (DAgger rounds).
+      split: explicit ``(train_runs, val_runs)`` indices instead of the seeded split.
+    """
+
+    fresh: bool = False
+    require_checkpoint: bool = False
+    init: TrainedModel | None = None
+    split: tuple[np.ndarray, np.ndarray] | None = None
+
+
 def fit(
     features: Any,
     labels: Any,
@@ -201,10 +218,7 @@ def fit(
     out: str | Path | None = None,
     *,
     progress: bool = True,
-    fresh: bool = False,
-    require_checkpoint: bool = False,
-    init: TrainedModel | None = None,
-    split: tuple[np.ndarray, np.ndarray] | None = None,
+    start: FitStart = FitStart(),
 ) -> TrainedModel:
     """Train a DNC on ``features (R, K, n, F)`` -> ``labels (R, K, n, d)``.
 
@@ -215,21 +229,20 @@ def fit(
       cfg: the training config.
       out: model folder: checkpoints every epoch, the final model at the end.
       progress: show a tqdm bar on stderr.
-      fresh: discard a checkpoint in ``out`` made with another config or data.
-      require_checkpoint: fail unless ``out`` holds a checkpoint to resume.
-      init: start from this model's weights and normalisers (DAgger rounds).
-      split: explicit ``(train_runs, val_runs)`` indices instead of the seeded split.
+      start: a checkpoint to resume or discard, a model to start from, a given split
+        (:class:`FitStart`).
     Returns:
       The model with the best validation loss; also saved to ``out`` if given.
     """
     check_train_config(cfg)
+    init = start.init
     shape = _check_shapes(features, labels)
     runs, k_steps, _, f = shape
     d = tuple(np.shape(labels))[-1]
     info = data_info(meta)
     spec = init.spec if init is not None else cfg.spec(f, d, _hazards(cfg, meta))
     _check_encoding(spec, info, cfg)
-    train_idx, val_idx = _split(runs, cfg, split)
+    train_idx, val_idx = _split(runs, cfg, start.split)
     xt, yt = _take_runs(features, train_idx), _take_runs(labels, train_idx)
     xv, yv = _take_runs(features, val_idx), _take_runs(labels, val_idx)
     x_norm, y_norm = _normalizers(xt, yt, spec, cfg, init)
@@ -246,10 +259,10 @@ def fit(
     decay = cfg.epochs * steps_per_epoch if cfg.lr_schedule == "cosine" else 0
     opt = Adam(cfg.lr, cfg.b1, cfg.b2, cfg.eps, decay)
     ckpt = Path(out) / CHECKPOINT_FILE if out is not None else None
-    resume = ckpt is not None and ckpt.is_file() and not fresh
+    resume = ckpt is not None and ckpt.is_file() and not start.fresh
     fingerprint = run_fingerprint(cfg, spec, shape, xt[:, :2], meta)
     state = _start(spec, cfg, opt, init, fingerprint, ckpt if resume else None)
-    if require_checkpoint and not resume:
+    if start.require_checkpoint and not resume:
         raise ConfigError(f"--resume: no checkpoint in {str(out)!r}")
     epoch_fn = make_epoch(
         spec, opt, per_step, k_steps if spec.arch == "lstm" else 0, cfg.epoch_steps
@@ -259,7 +272,9 @@ def fit(
     stopped = _epochs(state, epoch_fn, evaluate, data, cfg, spec.arch, ckpt, progress)
 
     hazard = hazard_fraction if weights is not None else None
-    metrics = _metrics(state, evaluate, stopped, y_norm, steps_per_epoch, shape, xt, xv, hazard)
+    per_run = k_steps * shape[2]  # samples per run: control steps x agents
+    samples = (int(xt.shape[0] * per_run), int(xv.shape[0] * per_run))
+    metrics = _metrics(state, evaluate, stopped, y_norm, steps_per_epoch, samples, hazard)
     if spec.arch == "lstm":
         # Stateful execution over whole runs, as the controller runs it (on at most
         # val_max samples' worth of sequences, so its cost is bounded too).
@@ -272,7 +287,11 @@ def fit(
         models.to_tensors(state["best"]),
         x_norm,
         y_norm,
-        _model_meta(info, meta, cfg, spec, shape, d, train_idx, val_idx, metrics, state),
+        {
+            **_sources_meta(info, shape[3], d),
+            "data": _data_meta(meta, shape, train_idx, val_idx),
+            **_fit_meta(meta, cfg, spec, metrics, state["history"]),
+        },
     )
     if out is not None:
         save_model(out, model)
@@ -479,15 +498,12 @@ def _metrics(
     stopped: str,
     y_norm: Normalizer,
     steps_per_epoch: int,
-    shape: tuple[int, int, int, int],
-    xt: np.ndarray,
-    xv: np.ndarray,
+    samples: tuple[int, int],
     hazard_fraction: float | None,
 ) -> dict[str, Any]:
     """The fit's ``metrics`` of ``model.json``: how it stopped, its losses and costs
-    (``hazard_fraction``: of the training samples weighted up, while hazard or pair
-    weighting is on)."""
-    _, k_steps, agents, _ = shape
+    (``samples``: the training and validation samples; ``hazard_fraction``: of the
+    training samples weighted up, while hazard or pair weighting is on)."""
     per_comp = evaluate(state["best"])
     history = state["history"]
     return {
@@ -501,28 +517,17 @@ def _metrics(
         "seconds_per_epoch": round(state["elapsed"] / max(1, len(history)), 4),
         "steps_per_epoch": steps_per_epoch,
         "optimizer_steps": steps_per_epoch * len(history),
-        "train_samples": int(xt.shape[0] * k_steps * agents),
-        "val_samples": int(xv.shape[0] * k_steps * agents),
+        "train_samples": samples[0],
+        "val_samples": samples[1],
         **({"hazard_fraction": hazard_fraction} if hazard_fraction is not None else {}),
         "device": str(jax.devices()[0].platform),
         "jax": jax.__version__,
     }
 
 
-def _model_meta(
-    info: dict[str, Any],
-    meta: dict[str, Any],
-    cfg: TrainConfig,
-    spec: ModelSpec,
-    shape: tuple[int, int, int, int],
-    d: int,
-    train_idx: np.ndarray,
-    val_idx: np.ndarray,
-    metrics: dict[str, Any],
-    state: dict[str, Any],
-) -> dict[str, Any]:
-    """The trained model's ``model.json`` fields beside its spec and normalisers."""
-    runs, k_steps, agents, f = shape
+def _sources_meta(info: dict[str, Any], f: int, d: int) -> dict[str, Any]:
+    """The trained model's ``features``, ``scenario`` and ``plant`` of ``model.json``
+    (``f`` features, ``d`` dimensions)."""
     return {
         "features": {
             "encoding": info["encoding"],
@@ -532,22 +537,45 @@ def _model_meta(
         },
         "scenario": {"name": info["scenario"], "dim": d},
         "plant": {k: info[k] for k in ("dt", "eta", "vmax", "amax")},
-        "data": {
-            "path": str(meta.get("path", "")),
-            "seeds": jsonable(meta.get("seeds", [])),
-            "runs": runs,
-            "control_steps": k_steps,
-            "agents": agents,
-            "train_runs": train_idx.tolist(),
-            "val_runs": val_idx.tolist(),
-            **({"dagger_rounds": meta["dagger_rounds"]} if "dagger_rounds" in meta else {}),
-            # The data's identity: their fingerprint and the run config that made them.
-            **({"fingerprint": meta["fingerprint"]} if meta.get("fingerprint") else {}),
-            **({"generate": jsonable(meta["config"])} if meta.get("config") else {}),
-        },
+    }
+
+
+def _data_meta(
+    meta: dict[str, Any],
+    shape: tuple[int, int, int, int],
+    train_idx: np.ndarray,
+    val_idx: np.ndarray,
+) -> dict[str, Any]:
+    """The ``data`` of ``model.json``: the dataset's seeds, size and split, its identity."""
+    runs, k_steps, agents, _ = shape
+    return {
+        "path": str(meta.get("path", "")),
+        "seeds": jsonable(meta.get("seeds", [])),
+        "runs": runs,
+        "control_steps": k_steps,
+        "agents": agents,
+        "train_runs": train_idx.tolist(),
+        "val_runs": val_idx.tolist(),
+        **({"dagger_rounds": meta["dagger_rounds"]} if "dagger_rounds" in meta else {}),
+        # The data's identity: their fingerprint and the run config that made them.
+        **({"fingerprint": meta["fingerprint"]} if meta.get("fingerprint") else {}),
+        **({"generate": jsonable(meta["config"])} if meta.get("config") else {}),
+    }
+
+
+def _fit_meta(
+    meta: dict[str, Any],
+    cfg: TrainConfig,
+    spec: ModelSpec,
+    metrics: dict[str, Any],
+    history: list[list[float]],
+) -> dict[str, Any]:
+    """The ``recipe``, ``training``, ``provenance``, ``metrics`` and ``history`` of
+    ``model.json``."""
+    return {
         **({"recipe": meta["recipe"]} if meta.get("recipe") else {}),
         "training": {**dataclasses.asdict(cfg), "parameters": param_count(spec)},
         "provenance": provenance(meta, cfg, float(metrics["wall_seconds"])),
         "metrics": metrics,
-        "history": state["history"],
+        "history": history,
     }

@@ -19,11 +19,11 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.fields import to_dict
 from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import TrainedModel, read_meta, resolve_model
-from neuroflock.workflows.dagger import dagger, round_plan
+from neuroflock.workflows.dagger import FitInputs, dagger, round_plan
 from neuroflock.workflows.dataset.generation import generate
 from neuroflock.workflows.dataset.reader import open_dataset
 from neuroflock.workflows.train.config import TrainConfig, check_train_config
-from neuroflock.workflows.train.fit import fit
+from neuroflock.workflows.train.fit import FitStart, fit
 from neuroflock.workflows.train.recipe import (
     Recipe,
     data_config,
@@ -139,25 +139,10 @@ def run(plan: Plan, out: str | Path, *, progress: bool, fresh: bool, resume: boo
         cfg,
         out,
         progress=progress,
-        fresh=fresh,
-        require_checkpoint=resume,
+        start=FitStart(fresh=fresh, require_checkpoint=resume),
     )
     d = r.dagger
     if d.rounds:
-        model = dagger(
-            model,
-            ds,
-            cfg,
-            out,
-            rounds=d.rounds,
-            runs=d.runs,
-            epochs=d.epochs,
-            progress=progress,
-            features=features,
-            meta=meta,
-            fresh=fresh,
-            perturb=d.perturb,
-            perturb_every=d.perturb_every,
-            agents=plan.agents,
-        )
+        given = FitInputs(features=features, meta=meta)
+        model = dagger(model, ds, cfg, out, d, progress=progress, given=given, fresh=fresh)
     return model
