@@ -17,20 +17,17 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from neuroflock.envs import make_env
-from neuroflock.envs.host import Host
+from neuroflock.envs.host import RENDER_MODES, Host
 
 
 class FlockGymEnv(gymnasium.Env):
     """A scenario as a Gymnasium ``Env`` (module docstring)."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": list(RENDER_MODES), "render_fps": 10}
 
     def __init__(self, scenario: str = "basic", render_mode: str | None = None, **options: Any):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.env = make_env(scenario, **options)
-        self.host = Host(self.env)
+        self.host = Host.open(scenario, render_mode, options)
+        self.env = self.host.env
         self.render_mode = render_mode
         n, d, f = self.env.agents, self.env.dim, self.env.obs_size
         self.observation_space = spaces.Box(-np.inf, np.inf, (n, f), np.float32)

@@ -33,8 +33,22 @@ def jitted(env: FlockEnv) -> tuple[Any, Any]:
     return fns
 
 
+RENDER_MODES = ["rgb_array"]
+"""The render modes of both wrappers (besides None)."""
+
+
 class Host:
     """One flock of ``env`` on the host (NumPy in, NumPy out)."""
+
+    @classmethod
+    def open(cls, scenario: str, render_mode: str | None, options: dict[str, Any]) -> Host:
+        """The host of ``make_env(scenario, **options)`` for a wrapper asked to render
+        in ``render_mode`` (ValueError unless None or one of :data:`RENDER_MODES`)."""
+        from neuroflock.envs import make_env  # the package's entry, defined after us
+
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        return cls(make_env(scenario, **options))
 
     def __init__(self, env: FlockEnv) -> None:
         self.env = env

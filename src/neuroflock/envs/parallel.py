@@ -18,8 +18,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from neuroflock.envs import make_env
-from neuroflock.envs.host import Host
+from neuroflock.envs.host import RENDER_MODES, Host
 
 
 class FlockParallelEnv(ParallelEnv):
@@ -27,15 +26,13 @@ class FlockParallelEnv(ParallelEnv):
 
     metadata: ClassVar[dict[str, Any]] = {
         "name": "neuroflock_v0",
-        "render_modes": ["rgb_array"],
+        "render_modes": list(RENDER_MODES),
         "is_parallelizable": True,
     }
 
     def __init__(self, scenario: str = "basic", render_mode: str | None = None, **options: Any):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.env = make_env(scenario, **options)
-        self.host = Host(self.env)
+        self.host = Host.open(scenario, render_mode, options)
+        self.env = self.host.env
         self.render_mode = render_mode
         self.possible_agents = [f"agent_{i}" for i in range(self.env.agents)]
         self.agents: list[str] = []

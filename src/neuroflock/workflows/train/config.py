@@ -91,26 +91,22 @@ class TrainConfig:
     def spec(self, inputs: int, outputs: int, hazards: int = 0) -> ModelSpec:
         """The architecture for ``inputs`` features and ``outputs`` values; ``hazards``:
         the set layout's world tokens (``tokens.hazard_tokens`` of the scenario)."""
+        # 0 / '': the architecture's own.
+        sizes = {
+            "hidden": self.hidden or None,
+            "layers": self.layers or None,
+            "activation": self.activation or None,
+        }
         if self.arch == "set":
             return models.set_spec(
                 inputs,
                 outputs,
-                hidden=self.hidden or None,
-                layers=self.layers or None,
-                activation=self.activation or None,
                 tokens=self.tokens,
                 phi_inputs=self.phi_inputs,
                 hazard_tokens=hazards,
+                **sizes,
             )
-        return models.paper_spec(
-            self.arch,
-            inputs,
-            outputs,
-            hidden=self.hidden or None,
-            layers=self.layers or None,
-            activation=self.activation or None,
-            window=self.window,
-        )
+        return models.paper_spec(self.arch, inputs, outputs, window=self.window, **sizes)
 
 
 def check_train_config(cfg: TrainConfig) -> TrainConfig:
