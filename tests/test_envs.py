@@ -147,15 +147,14 @@ def test_truncated_after_the_run_length():
 
 @partial(jax.jit, static_argnums=0)
 def _stage_of(ref, still):
-    return ref._stage_value_and_grad(tuple(p[None] for p in planes(still.pos)), ref.context(still))[
-        0
-    ]
+    planes_now = tuple(p[None] for p in planes(still.pos))
+    return ref._stage_value_and_grad(planes_now, ref.context(still))[0]
 
 
 def _stage_reference(env, state, acc):
-    """The distributed MPC's hand-derived stage cost (its ``_stage_value_and_grad``, the path its solver
-    runs) of every agent at ``state``, plus its effort on ``acc``, negated, minus the
-    event penalties computed here with NumPy."""
+    """The distributed MPC's hand-derived stage cost (its ``_stage_value_and_grad``, the
+    path its solver runs) of every agent at ``state``, plus its effort on ``acc``,
+    negated, minus the event penalties computed here with NumPy."""
     # Horizon 1 from a state at rest: DMPC's constant-velocity prediction of the
     # neighbours (and the predator) is then exactly where they are.
     ref = dataclasses.replace(env.dmpc, horizon=1, predator_model="constant_velocity")

@@ -20,7 +20,16 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("neuroflock.workflows",),  # datasets, training, DAgger, evaluation, sweeps, the pool
     ("neuroflock.api", "neuroflock.viz", "neuroflock.envs"),  # envs: the RL environments
     ("neuroflock.simulation",),
-    ("neuroflock.controllers",),
+    # The registry and the controllers it makes (DNC, Reynolds, CMPC, DMPC) ...
+    ("neuroflock.controllers", "neuroflock.controllers.mpc"),
+    # ... above the wrappers every controller may go through (the safety filter, the
+    # perturbations), the MPC solver and the filter's guarantee check.
+    (
+        "neuroflock.controllers.safety",
+        "neuroflock.controllers.perturb",
+        "neuroflock.controllers.solver",
+        "neuroflock.controllers.guarantee",
+    ),
     ("neuroflock.learning",),  # neural models, feature encoding, model files
     ("neuroflock.scenarios",),
     ("neuroflock.plants", "neuroflock.costs"),
@@ -118,3 +127,9 @@ def test_the_checker_sees_a_violation(tmp_path):
         ("neuroflock.io", True),
     ]
     assert layer_of("neuroflock.api") < layer_of("neuroflock.core.x")
+
+
+def test_every_declared_layer_names_a_module():
+    # A misspelt or removed package would otherwise declare nothing and pass.
+    missing = [name for names in LAYERS for name in names if name not in ALL]
+    assert not missing, f"declared but not in the package: {missing}"

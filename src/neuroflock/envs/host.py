@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from neuroflock.core.trajectory import Trajectory
+from neuroflock.envs import make_env
 from neuroflock.envs.core import EnvState, FlockEnv
 from neuroflock.viz.animate import frame_rgb
 
@@ -44,8 +45,6 @@ class Host:
     def open(cls, scenario: str, render_mode: str | None, options: dict[str, Any]) -> Host:
         """The host of ``make_env(scenario, **options)`` for a wrapper asked to render
         in ``render_mode`` (ValueError unless None or one of :data:`RENDER_MODES`)."""
-        from neuroflock.envs import make_env  # the package's entry, defined after us
-
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         return cls(make_env(scenario, **options))
