@@ -11,8 +11,8 @@ LOGS=$(mktemp -d)
 run() {  # run TREE NAME ROUND
   local tree=$1 name=$2 round=$3 args
   case $name in
-    safety) args="--sizes 30 300 --repeats 15 --steps 0" ;;
-    set) args="--agents 30 300 --repeats 100 --phi pv" ;;
+    safety) args="--sizes 30 --repeats 50 --steps 0" ;;
+    set) args="--agents 30 300 --repeats 50 --phi pv" ;;
     mpc) args="--batch 10 --repeats 15" ;;
   esac
   # shellcheck disable=SC2086
