@@ -1,0 +1,214 @@
+"""Learned message passing over the sensing graph (issue #41), beyond the paper.
+
+Every agent i senses the neighbour tokens of the ``set`` controller
+(:mod:`neuroflock.learning.tokens`: its K nearest, those within the radius or among
+the :data:`~neuroflock.learning.tokens.TOKEN_FLOOR` nearest in view). Per control step:
+
+1. **Encode.** ``phi`` maps every token in view (as :class:`~neuroflock.learning.models.SetNet`),
+   a masked mean and max pool them (and the sum / K for ``geo``; the world tokens by
+   their own ``psi``), and ``enc`` maps ``[pools, context, c_i]`` to ``h_i`` (width
+   ``hidden``), ``c_i`` the agent's carried message state (zeros without a carry).
+2. **M rounds** (one exchange each, the same weights every round): agent j sends
+   ``m_j = W_m h_j`` (width ``width``) to every agent that senses it; agent i maps each
+   received message with what it senses of the sender, ``e_ij = act(A [m_j, phi_ij])``
+   (``phi_ij``: the sender's token after ``phi``), pools the ``e_ij`` of its tokens in
+   view (masked mean and max) and updates ``h_i <- h_i + act(U [h_i, mean, max])``.
+3. **Decode.** ``rho`` (``layers`` x ``hidden``) and a linear head map ``h_i`` to the
+   (normalised) acceleration; with a carry, ``c_i <- tanh(W_c h_i)`` (width ``width``)
+   is kept for the next control step.
+
+Locality: ``h_i`` after encoding depends on agent i's view (one hop of the sensing
+graph: i senses j) and ``c_i``; each round adds one hop, so the output depends only
+on the agents within ``M + 1`` sensing hops of i in this step (one of sensing, M of
+messages) and on the carried states of those within M hops. Permutation invariant:
+every agent applies the same functions and pools over its neighbours. Padding tokens
+(mask 0: beyond the radius, beyond the flock) enter only through ``jnp.where`` gates.
+
+Bytes per agent per control step: ``4 width M`` (float32), broadcast to the agents
+that sense it.
+
+Arrays are batch first: features ``(B, n, F)`` in the set layout, the sensing graph's
+neighbour indices ``idx (B, n, k)`` (``k = min(K, n - 1)``, nearest first, the kNN of
+:func:`neuroflock.core.neighbors.knn` that built the tokens), carry ``(B, n, width)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from neuroflock.core.neighbors import gather
+from neuroflock.core.state import Array
+from neuroflock.learning.models import _ACT, _dense, geo_inputs
+
+
+@dataclasses.dataclass(frozen=True)
+class MessageSpec:
+    """Static architecture of a message-passing model (hashable).
+
+    ``inputs``: the set layout's feature size F (``tokens`` neighbour tokens and
+    ``hazard_tokens`` world tokens of ``1 + 2 d`` values, then the context);
+    ``outputs``: d; ``hidden``: width of phi, the state h and rho; ``layers``: rho's
+    hidden layers; ``rounds``: M exchanges per control step; ``width``: W, values per
+    message; ``carry``: whether a message state of width W is kept across steps.
+    """
+
+    inputs: int
+    outputs: int
+    tokens: int
+    hidden: int = 64
+    layers: int = 2
+    rounds: int = 2
+    width: int = 16
+    carry: bool = False
+    hazard_tokens: int = 0
+    phi_inputs: str = "geo"
+    activation: str = "relu"
+
+    def __post_init__(self) -> None:
+        if min(self.inputs, self.outputs, self.tokens, self.hidden, self.layers, self.width) < 1:
+            raise ValueError(f"message model sizes must be positive: {self}")
+        if self.rounds < 0 or self.hazard_tokens < 0:
+            raise ValueError(f"rounds and hazard_tokens must be >= 0: {self}")
+        if self.phi_inputs not in ("pv", "geo"):
+            raise ValueError(f"phi_inputs is pv or geo, got {self.phi_inputs!r}")
+        if self.context < 1:
+            raise ValueError(f"{self.inputs} inputs leave no context after the tokens")
+
+    @property
+    def token_size(self) -> int:
+        return 1 + 2 * self.outputs
+
+    @property
+    def phi_width(self) -> int:
+        return 2 * self.outputs + (self.outputs + 2 if self.phi_inputs == "geo" else 0)
+
+    @property
+    def pools(self) -> int:
+        return 3 if self.phi_inputs == "geo" else 2
+
+    @property
+    def context(self) -> int:
+        return self.inputs - (self.tokens + self.hazard_tokens) * self.token_size
+
+    @property
+    def bytes_per_step(self) -> int:
+        """Bytes an agent sends per control step (float32 messages, one per round)."""
+        return 4 * self.width * self.rounds
+
+
+class MessageNet(nnx.Module):
+    """The network of the module docstring; :meth:`__call__` is one control step."""
+
+    def __init__(self, spec: MessageSpec, *, rngs: nnx.Rngs):
+        h, w = spec.hidden, spec.width
+        groups = 1 + (spec.hazard_tokens > 0)
+        enc_in = groups * spec.pools * h + spec.context + (w if spec.carry else 0)
+        self.phi = _dense(spec.phi_width, h, rngs)
+        self.psi = nnx.List([_dense(spec.phi_width, h, rngs)] if spec.hazard_tokens else [])
+        self.enc = _dense(enc_in, h, rngs)
+        self.send = _dense(h, w, rngs)
+        self.edge = _dense(w + h, h, rngs)
+        self.update = _dense(3 * h, h, rngs)
+        rho = [h] * (spec.layers + 1)
+        self.rho = nnx.List([_dense(a, b, rngs) for a, b in itertools.pairwise(rho)])
+        self.head = _dense(h, spec.outputs, rngs)
+        self.keep = nnx.List([_dense(h, w, rngs)] if spec.carry else [])
+        self.spec = spec
+
+    def _tokens(self, x: Array, first: int, count: int, layer: Any) -> tuple[Array, Array]:
+        """phi of tokens ``first .. first + count - 1``: ``(..., count, h)`` and their
+        in-view gate ``(..., count, 1)``."""
+        s = self.spec
+        t = s.token_size
+        tok = x[..., first * t : (first + count) * t].reshape(*x.shape[:-1], count, t)
+        seen = tok[..., :1] > 0.5
+        z = geo_inputs(tok[..., 1:], jnp) if s.phi_inputs == "geo" else tok[..., 1:]
+        return _ACT[s.activation](layer(z)), seen
+
+    def __call__(self, x: Array, idx: Array, carry: Array | None) -> tuple[Array, Array | None]:
+        """``x (B, n, F)`` normalised features, ``idx (B, n, k)``, ``carry (B, n, W)``
+        or None -> ``(B, n, d)`` normalised accelerations and the new carry."""
+        s = self.spec
+        act = _ACT[s.activation]
+        k = idx.shape[-1]
+        z, seen = self._tokens(x, 0, s.tokens, self.phi)
+        groups = [(z, seen, s.tokens)]
+        if s.hazard_tokens:
+            groups.append((*self._tokens(x, s.tokens, s.hazard_tokens, self.psi[0]), s.hazard_tokens))
+        parts = []
+        for zg, sg, count in groups:
+            mean, top = _pool(zg, sg)
+            parts += [mean, top]
+            if s.phi_inputs == "geo":
+                parts.append(mean * jnp.sum(sg, axis=-2) / count)
+        parts.append(x[..., (s.tokens + s.hazard_tokens) * s.token_size :])
+        if s.carry:
+            parts.append(carry)
+        hid = act(self.enc(jnp.concatenate(parts, axis=-1)))
+        # Messages travel only along the kNN slots the tokens came from (the first k).
+        z_k, seen_k = z[..., :k, :], seen[..., :k, :]
+        for _ in range(s.rounds):
+            msg = gather(self.send(hid), idx)  # (B, n, k, W): what each sensed agent sent
+            e = act(self.edge(jnp.concatenate([msg, z_k], axis=-1)))
+            mean, top = _pool(e, seen_k)
+            hid = hid + act(self.update(jnp.concatenate([hid, mean, top], axis=-1)))
+        y = hid
+        for layer in self.rho:
+            y = act(layer(y))
+        new = jnp.tanh(self.keep[0](hid)) if s.carry else None
+        return self.head(y), new
+
+
+def _pool(z: Array, seen: Array) -> tuple[Array, Array]:
+    """Masked mean and max over axis -2 of ``z (..., k, h)`` (ReLU outputs >= 0, so a
+    0 in place of an unseen token changes no max; both 0 when none is seen)."""
+    zs = jnp.where(seen, z, 0.0)
+    count = jnp.maximum(jnp.sum(seen, axis=-2).astype(z.dtype), 1.0)
+    return jnp.sum(zs, axis=-2) / count, jnp.max(zs, axis=-2)
+
+
+def build(spec: MessageSpec, seed: int = 0) -> MessageNet:
+    """A freshly initialised network (seeded)."""
+    if spec.activation != "relu":
+        raise ValueError("the message model's pools assume ReLU (non-negative) activations")
+    return MessageNet(spec, rngs=nnx.Rngs(params=seed))
+
+
+def init_params(spec: MessageSpec, seed: int = 0) -> dict[str, Any]:
+    """Initial trainable arrays of ``spec`` as a nested dict."""
+    return nnx.to_pure_dict(nnx.state(build(spec, seed), nnx.Param))
+
+
+@functools.lru_cache(maxsize=16)
+def _graphdef(spec: MessageSpec) -> Any:
+    return nnx.split(nnx.eval_shape(lambda: build(spec)))[0]
+
+
+def apply(
+    spec: MessageSpec, params: dict[str, Any], x: Array, idx: Array, carry: Array | None
+) -> tuple[Array, Array | None]:
+    """Pure forward pass of :class:`MessageNet` (jittable, params as data)."""
+    return nnx.merge(_graphdef(spec), params)(x, idx, carry)
+
+
+def param_count(spec: MessageSpec) -> int:
+    """Trainable values of ``spec`` (closed form; tested against the module)."""
+    h, w, d = spec.hidden, spec.width, spec.outputs
+    groups = 1 + (spec.hazard_tokens > 0)
+    enc_in = groups * spec.pools * h + spec.context + (w if spec.carry else 0)
+    n = groups * (spec.phi_width + 1) * h + (enc_in + 1) * h
+    n += (h + 1) * w + (w + h + 1) * h + (3 * h + 1) * h  # send, edge, update
+    n += spec.layers * (h + 1) * h + (h + 1) * d
+    return n + ((h + 1) * w if spec.carry else 0)
+
+
+def count_leaves(params: dict[str, Any]) -> int:
+    """Values in a params pytree."""
+    return sum(int(a.size) for a in jax.tree.leaves(params))
