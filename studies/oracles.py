@@ -24,6 +24,9 @@ simplest way that needs no training:
   escape), the agents' differences from it their own. The agreement oracle.
 - ``blend:BETA``: ``(1 - BETA) a_i + BETA abar_cmpc``: the learner's command pulled
   toward CMPC's flock-mean command itself (at 1 every agent applies the same mean).
+- ``mix:BETA``: ``(1 - BETA) a_i + BETA a_i_cmpc``, each agent's command pulled toward
+  CMPC's own for that agent: not an exchange but the yardstick of how much of CMPC's
+  per-agent decision the learner lacks (at 1 it is CMPC).
 
 All are wrappers of this study only, not controllers of the package
 (docs/message_passing.md).
@@ -55,8 +58,8 @@ def _unit1(x: Array) -> Array:
 class Oracled:
     """``inner``'s accelerations ``(B, n, d)`` with one oracle's flock-level quantity.
 
-    ``kind`` is ``pull`` (``a`` = centroid gain, ``b`` = mean-velocity gain), ``shift``
-    or ``blend`` (``a`` = BETA; ``teacher`` runs beside it). The carry is
+    ``kind`` is ``pull`` (``a`` = centroid gain, ``b`` = mean-velocity gain), ``shift``,
+    ``blend`` or ``mix`` (``a`` = BETA; ``teacher`` runs beside it). The carry is
     ``(inner carry, teacher carry or ())``.
     """
 
@@ -82,17 +85,19 @@ class Oracled:
         t_mean = jnp.mean(t_acc, axis=1, keepdims=True)
         if self.kind == "shift":
             acc = acc + self.a * (t_mean - jnp.mean(acc, axis=1, keepdims=True))
+        elif self.kind == "mix":
+            acc = (1.0 - self.a) * acc + self.a * t_acc
         else:
             acc = (1.0 - self.a) * acc + self.a * t_mean
         return acc, (inner, t_carry)
 
 
 def parse_oracle(text: str) -> tuple[str, float, float]:
-    """``none`` | ``cmpc`` | ``pull:GC:GV`` | ``shift:BETA`` | ``blend:BETA`` -> (kind, a, b)."""
+    """An oracle argument (see the module docstring) -> (kind, a, b)."""
     kind, *vals = text.split(":")
-    need = {"none": 0, "cmpc": 0, "pull": 2, "shift": 1, "blend": 1}
+    need = {"none": 0, "cmpc": 0, "pull": 2, "shift": 1, "blend": 1, "mix": 1}
     if kind not in need or len(vals) != need[kind]:
-        raise ValueError(f"oracle {text!r}: none, cmpc, pull:GC:GV, shift:BETA or blend:BETA")
+        raise ValueError(f"oracle {text!r}: none, cmpc, pull:GC:GV, shift:, blend: or mix:BETA")
     nums = [float(v) for v in vals] + [0.0, 0.0]
     return kind, nums[0], nums[1]
 
@@ -108,7 +113,7 @@ def run_one(cfg: Any, kind: str, a: float, b: float) -> Any:
         inner, params = factory(c, scen)
         if kind == "none":
             return inner, params
-        teacher, t_params = teach(c, scen) if kind in ("shift", "blend") else (None, ())
+        teacher, t_params = teach(c, scen) if kind in ("shift", "blend", "mix") else (None, ())
         return Oracled(inner, kind, a, b, teacher), (params, t_params)
 
     controllers._REGISTRY["dnc"] = oracled

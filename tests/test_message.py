@@ -26,9 +26,7 @@ ROUNDS = 2
 def _spec(carry: bool) -> message.MessageSpec:
     scen = get_scenario("basic")
     f = feature_size(scen, K, "tokens")
-    return message.MessageSpec(
-        f, 2, K, hidden=16, layers=1, rounds=ROUNDS, width=4, carry=carry
-    )
+    return message.MessageSpec(f, 2, K, hidden=16, layers=1, rounds=ROUNDS, width=4, carry=carry)
 
 
 @pytest.fixture(scope="module", params=[False, True], ids=["no-carry", "carry"])
@@ -168,8 +166,8 @@ def test_padding_changes_nothing(ctrl):
         noise = jax.random.normal(jax.random.key(agents), tok.shape) * 5
         garbage = jnp.where(out_of_view, noise.at[..., 0].set(0.0), tok)
         feats_g = jnp.concatenate([garbage.reshape(*feats.shape[:-1], -1), feats[..., K * t :]], -1)
-        y, new = net(params, feats, idx, _carry(c, s))
-        y_g, new_g = net(params, feats_g, idx, _carry(c, s))
+        y, _ = net(params, feats, idx, _carry(c, s))
+        y_g, _ = net(params, feats_g, idx, _carry(c, s))
         assert bool(jnp.array_equal(y, y_g))
 
 

@@ -83,8 +83,6 @@ def message_params(
     }
 
 
-def make_message(
-    spec: MessageSpec, scenario: Scenario, radius: float, amax: float
-) -> MessageDNC:
+def make_message(spec: MessageSpec, scenario: Scenario, radius: float, amax: float) -> MessageDNC:
     """The controller object (static; hashable for ``jax.jit``)."""
     return MessageDNC(spec, scenario, float(radius), float(amax))

@@ -141,7 +141,8 @@ class MessageNet(nnx.Module):
         z, seen = self._tokens(x, 0, s.tokens, self.phi)
         groups = [(z, seen, s.tokens)]
         if s.hazard_tokens:
-            groups.append((*self._tokens(x, s.tokens, s.hazard_tokens, self.psi[0]), s.hazard_tokens))
+            z_h, seen_h = self._tokens(x, s.tokens, s.hazard_tokens, self.psi[0])
+            groups.append((z_h, seen_h, s.hazard_tokens))
         parts = []
         for zg, sg, count in groups:
             mean, top = _pool(zg, sg)
