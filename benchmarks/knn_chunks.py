@@ -1,4 +1,4 @@
-"""Block sizes of the strip kNN (``neuroflock.core.neighbors``): the first level's
+"""Block sizes of the strip kNN (``neuroflock.spatial.neighbors``): the first level's
 blocks and the passes that redo the agents it could not vouch for.
 
 Usage: python benchmarks/knn_chunks.py [--agents 10000] [--k 24 13] [--chunks 64 128 256 512]
@@ -49,7 +49,7 @@ def run(
     import numpy as np
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
-    from neuroflock.core import neighbors as nb
+    from neuroflock.spatial import neighbors as nb
 
     rng = np.random.default_rng(0)
     side = 30.0 * (agents / 30) ** (1 / dim)
@@ -64,7 +64,7 @@ def run(
     else:
         pts = rng.uniform(-side / 2, side / 2, (agents, dim))
     pos = jnp.asarray(pts[None].astype(np.float32))
-    own, own_fraction, own_window, own_plan = nb._chunk, nb.FIX_FRACTION, nb.WINDOW, nb._plan
+    own, own_fraction, own_window, own_plan = nb._block_rows, nb.FIX_FRACTION, nb.WINDOW, nb._plan
 
     def before(n: int, d: int, k: int):
         """The 2D search before 2026-12-24: the full window, no second level."""
@@ -83,7 +83,7 @@ def run(
     try:
         for k in ks:
             for label, ch, fraction, window, plan_fn in variants:
-                nb._chunk = own if ch is None else (lambda plan, k, ch=ch: ch)
+                nb._block_rows = own if ch is None else (lambda plan, k, ch=ch: ch)
                 nb.FIX_FRACTION = fraction
                 nb.WINDOW = own_window if window is None else window
                 nb._plan = plan_fn
@@ -100,7 +100,8 @@ def run(
                 h, w = plan.levels[0]
                 cands[key] = ((2 * h + 1) ** (dim - 1) * 2 * w, ours)
     finally:
-        nb._chunk, nb.FIX_FRACTION, nb.WINDOW, nb._plan = own, own_fraction, own_window, own_plan
+        nb._block_rows, nb.FIX_FRACTION = own, own_fraction
+        nb.WINDOW, nb._plan = own_window, own_plan
     times: dict[tuple, list[float]] = {key: [] for key in fns}
     for _ in range(repeats):
         for key, fn in fns.items():

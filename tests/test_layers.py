@@ -18,13 +18,14 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("neuroflock.workflows.reproduce",),  # profiles, stages and the chain that runs them
     ("neuroflock.workflows.report",),  # the HTML report, built from files on disk
     ("neuroflock.workflows",),  # datasets, training, DAgger, evaluation, sweeps, the pool
-    ("neuroflock.api", "neuroflock.viz"),
+    ("neuroflock.api", "neuroflock.viz", "neuroflock.envs"),  # envs: the RL environments
     ("neuroflock.simulation",),
     ("neuroflock.controllers",),
     ("neuroflock.learning",),  # neural models, feature encoding, model files
     ("neuroflock.scenarios",),
     ("neuroflock.plants", "neuroflock.costs"),
-    ("neuroflock.core",),  # config, io, state, trajectories, errors, metrics, kNN
+    ("neuroflock.spatial",),  # the kNN search and the flocking metrics
+    ("neuroflock.core",),  # config, io, state, trajectories, errors, locks, geometry, planar
 )
 ROOT = Path(neuroflock.__file__).parent
 

@@ -22,6 +22,7 @@ import neuroflock.commands.common as common
 import neuroflock.commands.evaluate as evaluate_cmd
 import neuroflock.commands.learn as learn
 import neuroflock.core.paths as paths
+import neuroflock.workflows.train.replay as replay
 from neuroflock.api import check_config, simulate
 from neuroflock.commands.cli import main
 from neuroflock.core import budget
@@ -78,7 +79,7 @@ def no_work(monkeypatch):
         (evaluate_cmd, "size_sweep"),
         (evaluate_cmd, "compare_plants"),
         (evaluate_cmd, "reproduce"),
-        (learn, "fit"),
+        (replay, "fit"),
         (learn, "export_onnx"),
     ):
         monkeypatch.setattr(module, name, forbidden)
@@ -210,14 +211,15 @@ def test_evaluate_out_a_regular_file_is_refused(here, no_work, capsys):
 
 def test_evaluate_sizes_and_compare_plants_check_the_out_first(here, no_work, capsys):
     Path("F").write_text("")
-    base = ["evaluate", "basic", "--controllers", "reynolds", *TINY, "--out", "F"]
+    # --sizes takes the place of --agents (they are refused together).
+    base = ["evaluate", "basic", "--controllers", "reynolds", *TINY[2:], "--out", "F"]
     fails(capsys, [*base, "--sizes", "6,8"], "exists and is not a folder")
     base3 = ["evaluate", "basic3d", "--controllers", "reynolds", *TINY, "--out", "F"]
     fails(capsys, [*base3, "--compare-plants"], "exists and is not a folder")
 
 
 def test_train_out_a_regular_file_is_refused(here, no_work, monkeypatch, capsys):
-    monkeypatch.setattr(learn, "open_dataset", lambda path: TinyDataset())
+    monkeypatch.setattr(replay, "open_dataset", lambda path: TinyDataset())
     Path("F").write_text("")
     argv = ["train", "DATA", "--out", "F", "--quiet"]
     fails(capsys, argv, "--out 'F' exists and is not a folder")
@@ -510,16 +512,16 @@ def test_evaluate_checks_every_controller_before_simulating(here, no_work, capsy
 def test_evaluate_checks_dnc_size_and_sizes_before_simulating(here, no_work, model, capsys):
     spec = f"reynolds,dnc:{model}"
     base = ["evaluate", "basic", "--controllers", spec, "--time", "1", "--out", "ev"]
-    fails(capsys, [*base, "--agents", "6", "--sizes", "8,4"], "at least 6 agents, got 4")
+    fails(capsys, [*base, "--sizes", "8,4"], "at least 6 agents, got 4")
     fails(capsys, [*base, "--agents", "6", "--sizes", ","], "--sizes")
     fails(capsys, [*base, "--model", str(model)], "--controllers dnc:MODEL")
     assert not Path("ev").exists()
 
 
 def test_train_lr_inf_is_refused(here, no_work, monkeypatch, capsys):
-    monkeypatch.setattr(learn, "open_dataset", lambda path: TinyDataset())
+    monkeypatch.setattr(replay, "open_dataset", lambda path: TinyDataset())
     fails(capsys, ["train", "DATA", "--lr", "inf", "--out", "m"], "lr must be a finite number")
-    fails(capsys, ["train", "DATA", "--seed", "-1", "--out", "m"], "seed must be a non-negative")
+    fails(capsys, ["train", "DATA", "--seed", "-1", "--out", "m"], "fit.seed must be >= 0, got -1")
     fails(capsys, ["train", "DATA", "--budget-minutes", "nan", "--out", "m"], "budget_minutes")
     assert not Path("m").exists()
 

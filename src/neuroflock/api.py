@@ -14,17 +14,18 @@ from pathlib import Path
 from typing import Any
 
 from neuroflock.controllers import controller_names, make_controller
+from neuroflock.controllers.guarantee import guarantee_entries, warn_without_guarantee
 from neuroflock.controllers.perturb import unwrap
 from neuroflock.controllers.safety import SafetyFiltered, safety_summary
 from neuroflock.core.config import RunConfig, dumps_toml, to_dict, validate
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import save_trajectory, write_json, write_text
-from neuroflock.core.metrics import Metrics, PairwiseStream, compute_metrics
 from neuroflock.core.trajectory import Trajectory
 from neuroflock.core.version import __version__
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of, world_metric_inputs
 from neuroflock.simulation import make_dynamics, run_closed_loop
+from neuroflock.spatial.metrics import Metrics, MetricSettings, PairwiseStream, compute_metrics
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,8 @@ class Result:
         """``metrics.json`` content: run identification plus the metric summary.
 
         ``control_steps`` is the run's requested number; a stopped run adds
-        ``nonfinite`` (its metrics cover control steps ``0..step-1``).
+        ``nonfinite`` (its metrics cover control steps ``0..step-1``); a filtered run
+        adds ``guarantee`` (``proved`` or ``none``) and ``guarantee_why``.
         """
         c = self.config
         head = {
@@ -63,6 +65,7 @@ class Result:
             "control_steps": c.control_steps,
             "seed": c.seed,
             "version": __version__,
+            **guarantee_entries(c),
         }
         if self.nonfinite is not None:
             head["nonfinite"] = self.nonfinite
@@ -94,7 +97,7 @@ def trajectory_metrics(
 ) -> Metrics:
     """Metrics of ``traj`` at control steps, with the thresholds of ``cfg``'s scenario;
     ``pairwise``: its pair statistics if already counted (a
-    :class:`~neuroflock.core.metrics.PairwiseStream` of the run, None if incomplete)."""
+    :class:`~neuroflock.spatial.metrics.PairwiseStream` of the run, None if incomplete)."""
     s = cfg.scenario
     scen = scenario_of(cfg)
     metrics = compute_metrics(
@@ -102,11 +105,13 @@ def trajectory_metrics(
         traj.control_vel(),
         pairwise=pairwise,
         **world_metric_inputs(scen, traj),
-        dmin=s.dmin,
-        dpred_min=s.dpred_min,
-        r=s.r,
-        target_radius=s.target_radius,
-        control_dt=cfg.plant.control_dt,
+        settings=MetricSettings(
+            dmin=s.dmin,
+            dpred_min=s.dpred_min,
+            r=s.r,
+            target_radius=s.target_radius,
+            control_dt=cfg.plant.control_dt,
+        ),
     )
     if scen.metrics is None:
         return metrics
@@ -144,6 +149,7 @@ def simulate(cfg: RunConfig, progress: Callable[[int], None] | None = None) -> R
         step (nothing finite to return).
     """
     check_config(cfg)
+    warn_without_guarantee(cfg)  # a filter outside its proof says so before it runs
     scen = scenario_of(cfg)
     controller, params = make_controller(cfg, scen)
     plant = make_plant(cfg.plant, scen.dim)

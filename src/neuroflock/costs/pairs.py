@@ -6,7 +6,7 @@ within the cutoff if its agents' *constant-velocity* paths come within the cutof
 how far any admissible plan can stray from them, so a list of such pairs, built once
 per control step, holds every pair any solver iterate can make interact.
 
-The drift bound (:func:`drift_bound`). The prediction (``controllers.mpc.rollout``)
+The drift bound (:func:`drift_bound`). The prediction (``controllers.mpc.rollout.rollout``)
 integrates ``u = v + dt a``, ``v <- bound(u, vmax)``, ``p <- p + dt v`` with every
 acceleration in the ``amax`` ball (the solver projects each iterate). The speed bound
 is a projection onto a convex ball, so it never increases the distance to a point of
@@ -40,9 +40,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from neuroflock.core import planar
+from neuroflock.core.planar import Vec
 from neuroflock.core.state import Array
-from neuroflock.costs import planar
-from neuroflock.costs.planar import Vec
 
 __all__ = ["SLACK", "PairList", "drift_bound", "pair_list", "segment_d2"]
 

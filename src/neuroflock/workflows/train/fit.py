@@ -26,12 +26,12 @@ Procedure (:func:`fit`):
   DAgger retraining as cheap as the first one (docs/learning.md).
 - **Stopping**: early stopping on the validation loss (``patience`` epochs without
   improvement; the best epoch's weights are kept), the epoch budget ``epochs`` and a
-  wall-clock budget ``budget_minutes`` (cumulative over resumed sessions; default 15
+  wall-clock budget ``budget_minutes`` (cumulative over resumed runs; default 15
   minutes for the DNN and 30 for the LSTM).
 - **Checkpoint** every epoch, atomically, into ``OUT/checkpoint.safetensors`` (current
   and best params, optimiser state, history; a fingerprint of the config and data).
   A later call with the same fingerprint resumes; a different one is refused unless
-  ``fresh``. Budgets and patience may change between sessions.
+  ``fresh``. Budgets and patience may change between resumed runs.
 
 LSTM: sequences are each agent's K control steps; training samples are windows of W
 (``window``) consecutive steps from the zero state, every output of the window in the
@@ -541,7 +541,11 @@ def _model_meta(
             "train_runs": train_idx.tolist(),
             "val_runs": val_idx.tolist(),
             **({"dagger_rounds": meta["dagger_rounds"]} if "dagger_rounds" in meta else {}),
+            # The data's identity: their fingerprint and the run config that made them.
+            **({"fingerprint": meta["fingerprint"]} if meta.get("fingerprint") else {}),
+            **({"generate": jsonable(meta["config"])} if meta.get("config") else {}),
         },
+        **({"recipe": meta["recipe"]} if meta.get("recipe") else {}),
         "training": {**dataclasses.asdict(cfg), "parameters": param_count(spec)},
         "provenance": provenance(meta, cfg, float(metrics["wall_seconds"])),
         "metrics": metrics,
