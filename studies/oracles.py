@@ -124,7 +124,7 @@ def run_one(cfg: Any, kind: str, a: float, b: float) -> Any:
 
 
 def row(label: str, m: Any, seconds: float) -> str:
-    """One markdown row of ``m`` (a :class:`~neuroflock.core.metrics.Metrics`)."""
+    """One markdown row of ``m`` (a :class:`~neuroflock.spatial.metrics.Metrics`)."""
     comp = np.asarray(m.per_run["components_final"])
     hazard = f"{100 * m.oc_rate:.2f}% / {100 * m.pc_rate:.2f}%"
     reached = m.target_arrived_fraction

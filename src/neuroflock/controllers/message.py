@@ -22,12 +22,12 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from neuroflock.core.neighbors import knn
 from neuroflock.core.state import Array, FlockState, bound_norm
 from neuroflock.learning import message
 from neuroflock.learning.message import MessageSpec
 from neuroflock.learning.tokens import encode_tokens
 from neuroflock.scenarios import Scenario
+from neuroflock.spatial.neighbors import knn
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ that sense it.
 
 Arrays are batch first: features ``(B, n, F)`` in the set layout, the sensing graph's
 neighbour indices ``idx (B, n, k)`` (``k = min(K, n - 1)``, nearest first, the kNN of
-:func:`neuroflock.core.neighbors.knn` that built the tokens), carry ``(B, n, width)``.
+:func:`neuroflock.spatial.neighbors.knn` that built the tokens), carry ``(B, n, width)``.
 """
 
 from __future__ import annotations
@@ -43,9 +43,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from neuroflock.core.neighbors import gather
 from neuroflock.core.state import Array
 from neuroflock.learning.models import _ACT, _dense, geo_inputs
+from neuroflock.spatial.neighbors import gather
 
 
 @dataclasses.dataclass(frozen=True)
