@@ -4,6 +4,7 @@ Usage: python studies/message_train.py --out runs/message/basic-m2 [--config CON
        [--rounds-m 2] [--width 16] [--tokens 24] [--radius 20] [--runs 40]
        [--steps 4000] [--dagger 4] [--dagger-runs 10] [--dagger-steps 1500]
        [--batch 32] [--lr 1e-3] [--seed 0] [--eval-runs 20] [--eval-seed 0]
+       [--baseline basic-set]
 
 Training by state (docs/message_passing.md): the data keep every agent of every visited
 state (positions, velocities, the world), and every optimizer step samples ``--batch``
@@ -18,7 +19,7 @@ the messages see the neighbours they will see when flown. Phases:
    labels every state it visits (warm-started along the learner's trajectory), the
    states join the data and the network trains ``--dagger-steps`` more steps;
 3. held-out: ``--eval-runs`` runs of ``--eval-seed`` (0) flown by CMPC, the shipped
-   ``basic-set`` and the trained model, on the same initial states.
+   ``--baseline`` (``basic-set``) and the trained model, on the same initial states.
 
 Each finished phase is saved in ``OUT/checkpoint.npz`` (weights, Adam state,
 normalisers, data, phase); run again with the same arguments, it resumes after the last
@@ -181,13 +182,16 @@ def load(out: Path, net, opt_state, data_like):
     return int(z["phase"]), fill(net, "net"), fill(opt_state, "opt"), norms, (states, z["labels"])
 
 
-def evaluate(cfg: Any, ctrl: MessageDNC, params: Any, runs: int, seed: int) -> list[str]:
-    """Rows for CMPC, basic-set and the model on ``runs`` held-out runs of ``seed``."""
+def evaluate(
+    cfg: Any, ctrl: MessageDNC, params: Any, runs: int, seed: int, baseline: str = "basic-set"
+) -> list[str]:
+    """Rows for CMPC, the shipped ``baseline`` and the model on ``runs`` held-out runs
+    of ``seed``."""
     over = {"runs": runs, "seed": seed, "record.final_only": True}
     ev = override(cfg, over)
     rows = []
     factory = controllers._REGISTRY["dnc"]
-    for label, model in (("cmpc", ""), ("dnc:basic-set", "basic-set"), ("message", "msg")):
+    for label, model in (("cmpc", ""), (f"dnc:{baseline}", baseline), ("message", "msg")):
         c = dataclasses.replace(ev, controller="cmpc" if not model else "dnc", model=model)
         if label == "message":
             controllers._REGISTRY["dnc"] = lambda *_: (ctrl, params)
@@ -224,6 +228,7 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--eval-runs", type=int, default=20)
     ap.add_argument("--eval-seed", type=int, default=0)
+    ap.add_argument("--baseline", default="basic-set", help="shipped model flown beside it")
     return ap.parse_args()
 
 
@@ -283,7 +288,7 @@ def main() -> int:
     print(f"training wall {wall:.0f} s (this invocation)", flush=True)
     print("| controller | D (SD) | VC | IC | components | one piece | s |")
     print("|---|---|---|---|---|---|---|")
-    evaluate(cfg, ctrl, {"net": net, **norms}, args.eval_runs, args.eval_seed)
+    evaluate(cfg, ctrl, {"net": net, **norms}, args.eval_runs, args.eval_seed, args.baseline)
     return 0
 
 
