@@ -45,11 +45,12 @@ from flax import nnx
 
 from neuroflock.core.state import Array
 from neuroflock.learning.models import _ACT, _dense, geo_inputs
+from neuroflock.learning.modelspec import TokenLayout
 from neuroflock.spatial.neighbors import gather
 
 
 @dataclasses.dataclass(frozen=True)
-class MessageSpec:
+class MessageSpec(TokenLayout):
     """Static architecture of a message-passing model (hashable).
 
     ``inputs``: the set layout's feature size F (``tokens`` neighbour tokens and
@@ -80,22 +81,6 @@ class MessageSpec:
             raise ValueError(f"phi_inputs is pv or geo, got {self.phi_inputs!r}")
         if self.context < 1:
             raise ValueError(f"{self.inputs} inputs leave no context after the tokens")
-
-    @property
-    def token_size(self) -> int:
-        return 1 + 2 * self.outputs
-
-    @property
-    def phi_width(self) -> int:
-        return 2 * self.outputs + (self.outputs + 2 if self.phi_inputs == "geo" else 0)
-
-    @property
-    def pools(self) -> int:
-        return 3 if self.phi_inputs == "geo" else 2
-
-    @property
-    def context(self) -> int:
-        return self.inputs - (self.tokens + self.hazard_tokens) * self.token_size
 
     @property
     def bytes_per_step(self) -> int:

@@ -57,8 +57,40 @@ MAX_MAGNITUDE = 1e6
 F32_MAX = float(np.finfo(np.float32).max)
 
 
+class TokenLayout:
+    """The token geometry of a set-style input, shared by :class:`ModelSpec` and the
+    message-passing spec: a subclass has ``inputs``, ``outputs``, ``tokens``,
+    ``hazard_tokens`` and ``phi_inputs``."""
+
+    inputs: int
+    outputs: int
+    tokens: int
+    hazard_tokens: int
+    phi_inputs: str
+
+    @property
+    def token_size(self) -> int:
+        """Values per neighbour token of a ``set`` model: mask, position, velocity."""
+        return 1 + 2 * self.outputs
+
+    @property
+    def phi_width(self) -> int:
+        """Values phi takes per token: ``2 d`` (``pv``) or ``3 d + 2`` (``geo``)."""
+        return 2 * self.outputs + (self.outputs + 2 if self.phi_inputs == "geo" else 0)
+
+    @property
+    def pools(self) -> int:
+        """Pools of phi over the tokens: mean and max, and for ``geo`` the sum / K."""
+        return 3 if self.phi_inputs == "geo" else 2
+
+    @property
+    def context(self) -> int:
+        """Context values after the tokens of a ``set`` model (own velocity, count, ...)."""
+        return self.inputs - (self.tokens + self.hazard_tokens) * self.token_size
+
+
 @dataclass(frozen=True)
-class ModelSpec:
+class ModelSpec(TokenLayout):
     """Static architecture of a distributed neural controller (hashable).
 
     ``arch``: ``dnn`` (``layers`` dense hidden layers of ``hidden`` units, then a linear
@@ -89,26 +121,6 @@ class ModelSpec:
     hazard_tokens: int = 0
     """World tokens after the neighbours' (a ``set`` model in a world with obstacles:
     ``tokens.HAZARD_TOKENS`` obstacle parts), mapped by their own phi (``psi``)."""
-
-    @property
-    def token_size(self) -> int:
-        """Values per neighbour token of a ``set`` model: mask, position, velocity."""
-        return 1 + 2 * self.outputs
-
-    @property
-    def phi_width(self) -> int:
-        """Values phi takes per token: ``2 d`` (``pv``) or ``3 d + 2`` (``geo``)."""
-        return 2 * self.outputs + (self.outputs + 2 if self.phi_inputs == "geo" else 0)
-
-    @property
-    def pools(self) -> int:
-        """Pools of phi over the tokens: mean and max, and for ``geo`` the sum / K."""
-        return 3 if self.phi_inputs == "geo" else 2
-
-    @property
-    def context(self) -> int:
-        """Context values after the tokens of a ``set`` model (own velocity, count, ...)."""
-        return self.inputs - (self.tokens + self.hazard_tokens) * self.token_size
 
     @property
     def rho_inputs(self) -> int:
