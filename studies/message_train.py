@@ -4,7 +4,7 @@ Usage: python studies/message_train.py --out runs/message/basic-m2 [--config CON
        [--rounds-m 2] [--width 16] [--tokens 24] [--radius 20] [--runs 40]
        [--steps 4000] [--dagger 4] [--dagger-runs 10] [--dagger-steps 1500]
        [--batch 32] [--lr 1e-3] [--seed 0] [--eval-runs 20] [--eval-seed 0]
-       [--baseline basic-set]
+       [--baseline basic-set] [--model-only]
 
 Training by state (docs/message_passing.md): the data keep every agent of every visited
 state (positions, velocities, the world), and every optimizer step samples ``--batch``
@@ -183,15 +183,22 @@ def load(out: Path, net, opt_state, data_like):
 
 
 def evaluate(
-    cfg: Any, ctrl: MessageDNC, params: Any, runs: int, seed: int, baseline: str = "basic-set"
+    cfg: Any,
+    ctrl: MessageDNC,
+    params: Any,
+    runs: int,
+    seed: int,
+    baseline: str = "basic-set",
+    model_only: bool = False,
 ) -> list[str]:
     """Rows for CMPC, the shipped ``baseline`` and the model on ``runs`` held-out runs
-    of ``seed``."""
+    of ``seed`` (only the model's with ``model_only``)."""
     over = {"runs": runs, "seed": seed, "record.final_only": True}
     ev = override(cfg, over)
     rows = []
     factory = controllers._REGISTRY["dnc"]
-    for label, model in (("cmpc", ""), (f"dnc:{baseline}", baseline), ("message", "msg")):
+    rows_of = (("cmpc", ""), (f"dnc:{baseline}", baseline), ("message", "msg"))
+    for label, model in rows_of[2:] if model_only else rows_of:
         c = dataclasses.replace(ev, controller="cmpc" if not model else "dnc", model=model)
         if label == "message":
             controllers._REGISTRY["dnc"] = lambda *_: (ctrl, params)
@@ -203,7 +210,8 @@ def evaluate(
         comp = np.asarray(m.per_run["components_final"])
         rows.append(
             f"| {label} | {m.final_diameter_mean:.2f} ({m.final_diameter_sd:.2f}) | "
-            f"{m.final_vc_mean:.4f} | {100 * m.ic_rate:.2f}% | {m.components_final_mean:.2f} | "
+            f"{m.final_vc_mean:.4f} | {100 * m.ic_rate:.2f}% | {100 * m.oc_rate:.2f}% | "
+            f"{100 * m.pc_rate:.2f}% | {m.components_final_mean:.2f} | "
             f"{np.mean(comp == 1):.2f} | {time.perf_counter() - t0:.0f} |"
         )
         print(rows[-1], flush=True)
@@ -229,6 +237,9 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--eval-runs", type=int, default=20)
     ap.add_argument("--eval-seed", type=int, default=0)
     ap.add_argument("--baseline", default="basic-set", help="shipped model flown beside it")
+    ap.add_argument(
+        "--model-only", action="store_true", help="evaluate only the trained model (no CMPC row)"
+    )
     return ap.parse_args()
 
 
@@ -286,9 +297,17 @@ def main() -> int:
         save(out, p, net, opt_state, norms, data, {"spec": dataclasses.asdict(spec)})
     wall = time.perf_counter() - t_start
     print(f"training wall {wall:.0f} s (this invocation)", flush=True)
-    print("| controller | D (SD) | VC | IC | components | one piece | s |")
-    print("|---|---|---|---|---|---|---|")
-    evaluate(cfg, ctrl, {"net": net, **norms}, args.eval_runs, args.eval_seed, args.baseline)
+    print("| controller | D (SD) | VC | IC | OC | PC | components | one piece | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    evaluate(
+        cfg,
+        ctrl,
+        {"net": net, **norms},
+        args.eval_runs,
+        args.eval_seed,
+        args.baseline,
+        args.model_only,
+    )
     return 0
 
 

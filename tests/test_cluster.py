@@ -214,6 +214,7 @@ def test_stages_run_as_tasks_on_both_nodes_and_rerun_skips(cluster, tmp_path):
     assert not any("on Ray" in m for m in said)  # no task at all
 
 
+@pytest.mark.slow  # 30-75 s on 2 cores; two other cluster tests keep Ray in the default run
 def test_local_starts_its_own_instance_beside_a_running_cluster(cluster, tmp_path):
     said: list[str] = []
     job = _job(tmp_path, "here", 0.1)
@@ -237,6 +238,7 @@ def test_a_stages_own_error_is_raised_not_retried(cluster, tmp_path):
     assert stage_done(ok.folder, ok.spec)  # the other stage ran to its end
 
 
+@pytest.mark.slow  # 30-75 s on 2 cores; two other cluster tests keep Ray in the default run
 def test_driver_killed_and_rerun_skips_finished_stages(cluster, tmp_path):
     def drive(seconds: float) -> subprocess.Popen:
         cmd = [sys.executable, str(TESTS / "cluster_jobs.py"), cluster.address, str(tmp_path)]
@@ -278,6 +280,7 @@ def _run_in_thread(
     return thread, errors
 
 
+@pytest.mark.slow  # 30-75 s on 2 cores; two other cluster tests keep Ray in the default run
 def test_a_lost_node_costs_only_its_task(cluster, tmp_path):
     """A node killed while it runs a stage: Ray runs the task again on the other node,
     which keeps the steps the first one finished; the finished stage is not redone."""

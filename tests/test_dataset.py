@@ -164,6 +164,7 @@ def test_two_workers_make_the_same_store(reference, tmp_path):
     assert_same_store(reference, out)
 
 
+@pytest.mark.slow  # 30-75 s on 2 cores; two other cluster tests keep Ray in the default run
 def test_ray_local_cluster_makes_the_same_store(reference, tmp_path):
     """``generate --ray local`` in a fresh process (Ray keeps its authentication state
     per process: one that met another cluster before cannot start a clean one) with

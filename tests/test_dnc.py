@@ -309,8 +309,10 @@ def test_cli_rejects_bad_and_mismatched_models_with_status_2(saved, tmp_path, ca
     out = ["--out", str(tmp_path / "sim"), "--quiet"]
     assert main([*run, "--model", str(bad), *out]) == 2
     assert "format" in _one_line_error(capsys)
-    assert main([*run, *out]) == 2
-    assert "--model" in _one_line_error(capsys)
+    # Without --model the recommended model flies (tests/test_catalogue.py); a name that
+    # is neither a shipped model nor a folder is refused, naming it.
+    assert main([*run, "--model", "no-such-model", *out]) == 2
+    assert "no-such-model" in _one_line_error(capsys)
     assert main(["simulate", "predator", *run[2:], "--model", str(saved["dnn"]), *out]) == 2
     assert "trained on scenario 'basic'" in _one_line_error(capsys)
     assert main(["export", str(bad), "--onnx", str(tmp_path / "x.onnx")]) == 2

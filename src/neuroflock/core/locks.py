@@ -34,6 +34,7 @@ import json
 import os
 import socket
 import sys
+import time
 from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
@@ -94,6 +95,16 @@ def _read_holder(fd: int) -> LockHolder | None:
         )
     except (OSError, ValueError, KeyError, TypeError):
         return None
+
+
+def _await_holder(fd: int, seconds: float = 1.0) -> LockHolder | None:
+    """The holder of a lock held elsewhere: its details are written just after its
+    flock is taken, so a reader that came in between waits up to ``seconds`` for them
+    (the error can then name the pid); None if they never come."""
+    deadline = time.monotonic() + seconds
+    while (holder := _read_holder(fd)) is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return holder
 
 
 def _alive(pid: int) -> bool:
@@ -159,7 +170,7 @@ def _acquire(folder: Path, lockfile: Path, what: str) -> tuple[int, LockHolder |
         try:
             locked = _try_flock(fd)
             if locked is False:
-                raise _held_error(folder, lockfile, _read_holder(fd), what)
+                raise _held_error(folder, lockfile, _await_holder(fd), what)
             if not _same_file(fd, lockfile):
                 os.close(fd)  # unlinked by its holder meanwhile: try the new file
                 continue
