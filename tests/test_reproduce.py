@@ -101,9 +101,9 @@ def test_quick_extends_paper_and_train_overrides_only_what_differs():
     # Set in quick.toml ...
     assert (quick.data_runs, quick.train_seeds, quick.lstm_dagger_rounds) == (10, 1, 2)
     assert quick.lstm_scenarios == ("basic", "collision")
-    # ... and inherited from paper.toml.
+    # ... and inherited from paper.toml (or, the sizes, set in both).
     assert quick.evaluations == paper.evaluations and len(paper.evaluations) == 6
-    assert quick.sizes == paper.sizes == (30, 35, 100, 1000)
+    assert paper.sizes == (30, 35, 100, 1000) and quick.sizes == (30, 35, 100)
     assert quick.dnn_dagger_epochs == 10 and paper.dnn_dagger_rounds == 45
     assert quick.lstm_dagger_epochs == 10 and paper.lstm_dagger_epochs == 5
     assert (quick.dagger_runs, paper.dagger_runs) == (6, 10)
