@@ -10,7 +10,8 @@ row is what ``neuroflock simulate SCEN --controller C [--model M] --agents N --r
 --seed 0 --time 100 [--obstacles K] --safety cbf|none`` writes to metrics.json, cut to
 the table's columns); ``--only`` keeps the jobs whose tag ``scenario:obstacles:
 controller:model`` contains one of the words; rerun after a kill, it skips the rows
-OUT already holds. ``table`` prints the markdown table.
+OUT already holds; it writes ``stamp.json`` (version, commit, machine) beside OUT for
+the results pages. ``table`` prints the markdown table.
 Run it with one XLA thread on a shared machine.
 """
 
@@ -23,6 +24,7 @@ from pathlib import Path
 
 from neuroflock import RunConfig, ScenarioConfig, simulate
 from neuroflock.core.config import SafetyConfig
+from neuroflock.core.version import run_stamp
 
 JOBS = [
     ("basic", 5, "dnc", "basic-dnn"),
@@ -95,6 +97,10 @@ def _key(r: dict) -> tuple:
 def run(out: Path, runs: int, agents: int, only: list[str] | None) -> None:
     # Rerunning the same command after a kill skips the rows OUT already holds.
     done = {k[:5] for k in _done(out) if k[5:] == (agents, runs)}
+    # The results pages (scripts/results_pages.py --safety) stamp the table with it.
+    stamp = out.parent / "stamp.json"
+    if not stamp.exists():
+        stamp.write_text(json.dumps(run_stamp(), indent=1) + "\n")
     for scen, obstacles, ctrl, model in JOBS:
         tag = f"{scen}:{obstacles}:{ctrl}:{model}"
         if only and not any(w in tag for w in only):
