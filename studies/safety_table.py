@@ -105,6 +105,9 @@ def run(out: Path, runs: int, agents: int, only: list[str] | None) -> None:
         tag = f"{scen}:{obstacles}:{ctrl}:{model}"
         if only and not any(w in tag for w in only):
             continue
+        if model.startswith("runs/") and not Path(model).exists():
+            print(f"skipped {tag}: {model} is not trained here (see the comment in JOBS)")
+            continue
         for filt in ("none", "cbf"):
             if (scen, obstacles, ctrl, model, filt) in done:
                 continue
