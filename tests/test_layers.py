@@ -27,6 +27,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     (
         "neuroflock.controllers.safety",
         "neuroflock.controllers.perturb",
+        "neuroflock.controllers.latency",
         "neuroflock.controllers.solver",
         "neuroflock.controllers.guarantee",
     ),

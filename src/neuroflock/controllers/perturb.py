@@ -48,7 +48,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from neuroflock.controllers.latency import Ahead, extrapolate, push, roll_forward
 from neuroflock.core.state import Array, FlockState
+from neuroflock.plants.point_mass import PointMass
 from neuroflock.spatial.neighbors import gather, knn
 
 Params = Any
@@ -73,6 +75,16 @@ class Perturbation:
     hazards: bool = True
     view: int = 16
     mode: str = "views"
+    predict: str = "none"
+    """Delay compensation (:mod:`~neuroflock.controllers.latency`); ``none``: today's."""
+    plant: PointMass | None = None
+    """The plant the observer rolls its own commands through (``predict`` only)."""
+
+    @property
+    def per_observer(self) -> bool:
+        """Whether every agent gets a view of its own: noise or dropout, or a prediction
+        (each agent rolls itself forward by its own commands, the others by velocity)."""
+        return self.sensing or (self.mode == "views" and self.predict != "none")
 
 
 def sensing_levels(pos_noise: float = 0.0, vel_noise: float = 0.0, dropout: float = 0.0) -> Array:
@@ -107,9 +119,11 @@ class Perturbed:
 
     Params: ``(inner params, base key (2,) uint32, first run (uint32 scalar), levels
     (3,) float32)`` (:func:`sensing_levels`).
-    Carry: ``(inner carry, flock keys (B, 2), step (int32), buffer, held)``; the
+    Carry: ``(inner carry, flock keys (B, 2), step (int32), buffer, held, cmds)``; the
     buffer holds the last ``delay + 1`` true ``(pos, vel, pred_pos, pred_vel)``, newest
-    first; ``held`` the broadcast mode's last received ``(pos, vel)``.
+    first; ``held`` the broadcast mode's last received ``(pos, vel)``; ``cmds`` the
+    last ``delay`` commands issued ``(delay, B, n, d)``, newest first (``()`` without
+    ``predict``).
     """
 
     inner: Any
@@ -129,47 +143,70 @@ class Perturbed:
         buf = tuple(jnp.broadcast_to(x, (self.p.delay + 1, *x.shape)) for x in now)
         held = (state.pos, state.vel)
         step = jnp.zeros((), jnp.int32)
-        obs, _ = self._observe(state, keys, step, buf, held, levels)
-        return (self.inner.init(inner_params, obs), keys, step, buf, held)
+        shape = (self.p.delay, *state.pos.shape)
+        cmds = () if self.p.predict == "none" else jnp.zeros(shape, state.pos.dtype)
+        obs, _ = self._observe(state, (keys, step, cmds), buf, held, levels)
+        return (self.inner.init(inner_params, obs), keys, step, buf, held, cmds)
 
     def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
-        inner_carry, keys, k, _, _ = carry
+        inner_carry, keys, k, _, _, cmds = carry
         obs, buf, held = self.observation(params, state, carry)
         acc, inner_carry = self.inner.step(params[0], obs, inner_carry)
-        return self.own_rows(acc, state), (inner_carry, keys, k + 1, buf, held)
+        acc = self.own_rows(acc, state)
+        if self.p.predict != "none":
+            cmds = push(cmds, acc.astype(state.pos.dtype))
+        return acc, (inner_carry, keys, k + 1, buf, held, cmds)
 
     def observation(
         self, params: Params, state: FlockState, carry: Carry
     ) -> tuple[FlockState, tuple, tuple]:
         """What the controller sees this step (a state of ``B`` flocks, or ``B * n``
         local views), with the carry's new buffer and held broadcasts."""
-        _, keys, k, buf, held = carry
+        _, keys, k, buf, held, cmds = carry
         now = self._sensed(state)
         # Newest first: after the push, entry `delay` is the state `delay` steps old
         # (the initial state, repeated, until that many steps have passed).
         buf = tuple(jnp.concatenate([x[None], b[:-1]]) for x, b in zip(now, buf, strict=True))
-        obs, held = self._observe(state, keys, k, buf, held, params[3])
+        obs, held = self._observe(state, (keys, k, cmds), buf, held, params[3])
         return obs, buf, held
 
     def own_rows(self, per_view: Array, state: FlockState) -> Array:
         """``(B, n, ...)`` from a per-agent output of the observation: each agent's own
         row of its local view (views mode), or the output as it is."""
-        if self.p.mode == "views" and self.p.sensing:
+        if self.p.mode == "views" and self.p.per_observer:
             b, n = state.pos.shape[:2]
             return per_view[:, 0].reshape(b, n, *per_view.shape[2:])
         return per_view
 
     def _observe(
-        self, state: FlockState, keys: Array, k: Array, buf: tuple, held: tuple, levels: Array
+        self, state: FlockState, clock: tuple, buf: tuple, held: tuple, levels: Array
     ) -> tuple[FlockState, tuple]:
+        """``clock``: ``(flock keys, step, cmds)``."""
+        keys, k, cmds = clock
         pos, vel, pp, pv = (b[self.p.delay] for b in buf)
         old = state.replace(pos=pos, vel=vel, pred_pos=pp, pred_vel=pv)
-        if not self.p.sensing:
+        ahead = None
+        if self.p.predict != "none":
+            ahead = Ahead(cmds, jnp.minimum(k, self.p.delay).astype(jnp.int32))
+        if self.p.mode == "broadcast":
+            if self.p.sensing:
+                step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
+                old, held = _broadcast(self.p, levels, old, step_keys, held)
+            return (old if ahead is None else _forward(self.p, old, ahead)), held
+        if not self.p.per_observer:
             return old, held
         step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
-        if self.p.mode == "broadcast":
-            return _broadcast(self.p, levels, old, step_keys, held)
-        return _views(self.p, levels, old, step_keys), held
+        return _views(self.p, levels, old, step_keys, ahead), held
+
+
+def _forward(p: Perturbation, seen: FlockState, ahead: Ahead) -> FlockState:
+    """A broadcast moved to now: every agent by the commands the controller issued, the
+    predator at its sensed velocity (the reader knows each broadcast's age; one held
+    after a loss is moved as if it were ``delay`` old)."""
+    pos, vel = roll_forward(p.plant, seen.pos, seen.vel, ahead)
+    return seen.replace(
+        pos=pos, vel=vel, pred_pos=extrapolate(p.plant, seen.pred_pos, seen.pred_vel, ahead)
+    )
 
 
 def _broadcast(
@@ -220,8 +257,12 @@ def _noisy_obstacles(obs: Array, offset: Array) -> Array:
     return jnp.concatenate([obs[..., :1], centre, obs[..., 3:]], axis=-1)
 
 
-def _views(p: Perturbation, levels: Array, state: FlockState, keys: Array) -> FlockState:
-    """Every agent's local view: ``B * n`` flocks of ``V + 1`` agents, the observer first."""
+def _views(
+    p: Perturbation, levels: Array, state: FlockState, keys: Array, ahead: Ahead | None = None
+) -> FlockState:
+    """Every agent's local view: ``B * n`` flocks of ``V + 1`` agents, the observer first;
+    with ``ahead``, each moved to now (the observer by its commands, the rest by their
+    sensed velocity)."""
     pos_noise, vel_noise, dropout = levels[0], levels[1], levels[2]
     b, n, d = state.pos.shape
     v = min(p.view, n - 1)
@@ -249,6 +290,9 @@ def _views(p: Perturbation, levels: Array, state: FlockState, keys: Array) -> Fl
     me_p, me_v = vp[:, :, :1], vv[:, :, :1]
     nb_p = vp[:, :, 1:] + pos_noise * zp
     nb_v = vv[:, :, 1:] + vel_noise * zv
+    if ahead is not None:
+        me_p, me_v = (x[:, :, None] for x in roll_forward(p.plant, state.pos, state.vel, ahead))
+        nb_p = extrapolate(p.plant, nb_p, nb_v, ahead)
     drop = (u < dropout)[..., None]
     nb_p = jnp.where(drop, _far(me_p[:, :, 0], v), nb_p)
     nb_v = jnp.where(drop, me_v, nb_v)
@@ -260,6 +304,9 @@ def _views(p: Perturbation, levels: Array, state: FlockState, keys: Array) -> Fl
     if p.hazards:
         pred_p = pred_p + pos_noise * zpp
         pred_v = pred_v + vel_noise * zpv
+    if ahead is not None:
+        pred_p = extrapolate(p.plant, pred_p, pred_v, ahead)
+    if p.hazards:
         lost = uh < dropout
         # A predator out of sight is placed behind the observer (-x), FAR per slot.
         behind = 2 * me_p - _far(me_p[:, :, 0], npred)
@@ -362,6 +409,12 @@ def _params(inner_params: Params, cfg: Any, salt: int, levels: Array) -> Params:
     return (inner_params, jnp.asarray(base), first, levels)
 
 
+def _point_mass(plant: Any) -> PointMass:
+    """The point-mass plant of ``cfg.plant`` (its ``dim`` is not read by a roll-forward;
+    check_perturb refuses a prediction on another plant)."""
+    return PointMass(dt=plant.dt, eta=plant.eta, vmax=plant.vmax, amax=plant.amax)
+
+
 def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params]:
     """``controller`` behind :class:`Perturbed` when ``cfg.perturb`` perturbs what it
     senses (noise, delay, dropout); otherwise unchanged (bit-identical runs)."""
@@ -375,9 +428,12 @@ def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Pa
         hazards=bool(q.hazards),
         view=int(q.view),
         mode="broadcast" if cfg.controller in CENTRALIZED else "views",
+        # Without a delay there is nothing to predict: the run stays today's to the bit.
+        predict=str(q.predict) if q.delay else "none",
+        plant=None if q.predict == "none" else _point_mass(cfg.plant),
     )
     levels = sensing_levels(q.pos_noise, q.vel_noise, q.dropout)
-    if p.mode == "views" and p.sensing and hasattr(controller, "rows"):
+    if p.mode == "views" and p.per_observer and hasattr(controller, "rows"):
         # Only the observer's command of each view is used: a DNC computes that row alone
         # (its features still see the whole view), 17x less network work per step.
         controller = dataclasses.replace(controller, rows=1)

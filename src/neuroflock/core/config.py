@@ -324,6 +324,8 @@ PERTURB_MAX_DELAY = 1000
 """Most control steps of sensing delay (the buffer holds delay + 1 states)."""
 PERTURB_MAX_LEVEL = 1e3
 """Largest noise SD and actuation/wind fraction: beyond, a float32 position is noise."""
+PREDICTORS: tuple[str, ...] = ("none", "constant_velocity")
+"""Delay compensation (:mod:`neuroflock.controllers.latency`)."""
 
 
 @dataclass(frozen=True)
@@ -354,6 +356,10 @@ class PerturbConfig:
     """Neighbours in each agent's local view (the candidates it senses), >= 1."""
     seed: int = setting(0, ge=0)
     """Seed of the perturbations, mixed with the run's seed and index, >= 0."""
+    predict: str = setting("none", choices=PREDICTORS)
+    """Delay compensation: none, or constant_velocity (neighbours and hazards moved on by
+    their sensed velocity times their age; an agent's own state, and every state a
+    centralized controller reads, rolled through the plant with its own last commands)."""
 
 
 def check_perturb(q: PerturbConfig, plant_kind: str = "point") -> PerturbConfig:
@@ -363,6 +369,11 @@ def check_perturb(q: PerturbConfig, plant_kind: str = "point") -> PerturbConfig:
         raise ConfigError(
             "perturb.actuation and perturb.wind act on the point-mass plant only "
             f"(plant.kind is {plant_kind!r}); sensing noise, delay and dropout work with any"
+        )
+    if plant_kind != "point" and q.predict != "none":
+        raise ConfigError(
+            f"perturb.predict {q.predict!r} rolls states through the point-mass plant only "
+            f"(plant.kind is {plant_kind!r})"
         )
     return q
 
@@ -553,6 +564,8 @@ OUTPUT_ONLY: tuple[str, ...] = ("record",)
 LATER_SECTIONS: tuple[str, ...] = ("safety", "perturb")
 """RunConfig sections added after datasets and reproduce folders were first written:
 left out of :func:`run_identity` while at their defaults, so those still match."""
+LATER_FIELDS: tuple[tuple[str, str], ...] = (("perturb", "predict"),)
+"""Fields added to a section later, left out of :func:`run_identity` the same way."""
 
 
 def run_identity(cfg: RunConfig) -> dict[str, Any]:
@@ -561,9 +574,13 @@ def run_identity(cfg: RunConfig) -> dict[str, Any]:
     cache compares to tell two runs apart (a run that kept every 10th time step
     computed what a run that kept all did)."""
     default = to_dict(RunConfig())
+    out = to_dict(cfg)
+    for section, key in LATER_FIELDS:
+        if out[section][key] == default[section][key]:
+            del out[section][key], default[section][key]
     return {
         k: v
-        for k, v in to_dict(cfg).items()
+        for k, v in out.items()
         if k not in OUTPUT_ONLY and not (k in LATER_SECTIONS and v == default[k])
     }
 

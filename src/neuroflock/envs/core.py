@@ -40,6 +40,7 @@ from neuroflock.controllers.mpc import make_dmpc
 from neuroflock.controllers.perturb import Disturbed, Perturbed, wrap_command, wrap_observation
 from neuroflock.controllers.safety import SafetyFiltered, wrap
 from neuroflock.core.config import RunConfig
+from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import Array, FlockState, bound_norm
 from neuroflock.envs import rewards
 from neuroflock.envs.options import EnvOptions
@@ -138,6 +139,9 @@ class FlockEnv:
     def __init__(self, config: RunConfig, options: EnvOptions) -> None:
         cfg = check_config(config)
         self.config, self.options = cfg, options
+        if cfg.perturb.predict != "none":
+            # The observer here encodes features; the commands are the caller's actions.
+            raise ConfigError("perturb.predict is not available in the environments yet")
         self.scenario = scen = scenario_of(cfg)
         self.plant = make_plant(cfg.plant, scen.dim)
         self.dyn = make_dynamics(self.plant, scen, cfg.scenario.predator_factor)

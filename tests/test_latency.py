@@ -1,0 +1,181 @@
+"""Delay compensation (issue #42): ``[perturb] predict`` moves what a controller senses
+late on to now; ``none`` keeps today's runs."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from neuroflock.api import simulate
+from neuroflock.commands.cli import main
+from neuroflock.controllers import make_controller
+from neuroflock.controllers.perturb import Perturbation, Perturbed, base_key, sensing_levels
+from neuroflock.core.config import PerturbConfig, RunConfig, ScenarioConfig, run_identity
+from neuroflock.core.errors import ConfigError
+from neuroflock.envs import make_env
+from neuroflock.plants import make_plant
+from neuroflock.plants.point_mass import PointMass
+from neuroflock.scenarios import get_scenario, initial_state
+from neuroflock.simulation import LoopOptions, make_dynamics, run_closed_loop
+
+CFG = RunConfig(scenario=ScenarioConfig(name="basic", agents=8), runs=2, time=3.0, seed=5)
+"""10 control steps of 2 flocks of 8 agents."""
+STEPS = CFG.control_steps
+PLANT = PointMass(dt=CFG.plant.dt, eta=CFG.plant.eta, vmax=CFG.plant.vmax, amax=CFG.plant.amax)
+
+
+@dataclass(frozen=True)
+class Tap:
+    """``inner`` (or no command at all), keeping as its carry the positions and
+    velocities it was last shown, and the command it gave."""
+
+    inner: Any = None
+    name: str = "tap"
+
+    def init(self, params, state):
+        inner = () if self.inner is None else self.inner.init(params, state)
+        return (inner, state.pos, state.vel)
+
+    def step(self, params, state, carry):
+        if self.inner is None:  # a command that varies with what it sees
+            acc, inner = 0.8 * jnp.sin(3.0 * state.pos[..., ::-1]), ()
+        else:
+            acc, inner = self.inner.step(params, state, carry[0])
+        return acc, (inner, state.pos, state.vel)
+
+
+@dataclass(frozen=True)
+class Still:
+    """No command: every agent keeps its velocity (constant motion)."""
+
+    name: str = "still"
+
+    def init(self, params, state):
+        return state.pos
+
+    def step(self, params, state, carry):
+        return jnp.zeros_like(state.pos), state.pos
+
+
+def _run(controller, params, steps=STEPS, cfg=CFG):
+    scen = get_scenario(cfg.scenario.name)
+    dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)
+    return run_closed_loop(
+        controller,
+        params,
+        initial_state(cfg),
+        dyn,
+        steps,
+        options=LoopOptions(chunk=4),
+        return_carry=True,
+    )
+
+
+def _params(inner=(), levels=None):
+    levels = sensing_levels() if levels is None else jnp.asarray(levels, jnp.float32)
+    key = jnp.asarray(base_key(0, CFG.seed, 1))
+    return (inner, key, jnp.asarray(0, jnp.uint32), levels)
+
+
+def _cfg(**perturb) -> RunConfig:
+    return dataclasses.replace(CFG, perturb=PerturbConfig(**perturb))
+
+
+def test_predict_none_keeps_todays_runs_and_identity():
+    # The field at its default is left out of a run's identity: perturbed datasets,
+    # sweep rows and reproduce stages written before it still match.
+    old = run_identity(_cfg(delay=2, pos_noise=0.1))
+    assert "predict" not in old["perturb"] and old["perturb"]["delay"] == 2
+    new = run_identity(_cfg(delay=2, predict="constant_velocity"))
+    assert new["perturb"]["predict"] == "constant_velocity"
+    assert run_identity(_cfg(predict="none")) == run_identity(CFG)
+    # predict none builds today's wrapper: no command history in its carry.
+    ctrl, params = make_controller(_cfg(delay=2), get_scenario("basic"))
+    assert isinstance(ctrl, Perturbed) and ctrl.p.predict == "none" and ctrl.p.plant is None
+    assert ctrl.init(params, initial_state(CFG))[5] == ()
+    # Without a delay there is nothing to predict: the run is the unpredicted one, to
+    # the bit (its sensing noise drawn as before).
+    noisy = _cfg(pos_noise=0.2, dropout=0.1)
+    both = simulate(_cfg(pos_noise=0.2, dropout=0.1, predict="constant_velocity"))
+    np.testing.assert_array_equal(both.trajectory.pos, simulate(noisy).trajectory.pos)
+
+
+@pytest.mark.parametrize("k", [3])
+def test_a_neighbour_in_constant_motion_seen_late_is_predicted_to_now(k):
+    p = Perturbation(delay=k, predict="constant_velocity", plant=PLANT, mode="views")
+    for steps in (STEPS, 2):  # 2 < k = 3: the observation is the initial state, age 2
+        traj, carry = _run(Perturbed(Still(), p), _params(), steps=steps)
+        now = traj.pos[:, (steps - 1) * CFG.plant.eta]  # the last control step's state
+        b, n, d = now.shape
+        views = np.asarray(carry[0]).reshape(b, n, -1, d)
+        np.testing.assert_allclose(views[:, :, 0], now, rtol=0, atol=1e-5)  # itself
+        # Every neighbour row is some agent where it is now, to round-off.
+        gap = np.linalg.norm(views[:, :, 1:, None] - now[:, None, None], axis=-1).min(-1)
+        assert gap.max() < 1e-5, gap.max()
+    # Unpredicted, the same views are k steps behind (the check can fail).
+    traj, carry = _run(Perturbed(Still(), Perturbation(delay=k, sensing=True)), _params())
+    views = np.asarray(carry[0]).reshape(b, n, -1, d)
+    now = traj.pos[:, (STEPS - 1) * CFG.plant.eta]
+    assert np.abs(views[:, :, 0] - now).max() > 0.05
+
+
+@pytest.mark.parametrize("mode", ["views", "broadcast"])
+def test_own_state_is_rolled_forward_by_the_commands_it_issued(mode):
+    p = Perturbation(delay=3, predict="constant_velocity", plant=PLANT, mode=mode)
+    traj, carry = _run(Perturbed(Tap(), p), _params())
+    now = traj.pos[:, (STEPS - 1) * CFG.plant.eta]
+    seen = np.asarray(carry[0][1])
+    own = seen.reshape(*now.shape[:2], -1, 2)[:, :, 0] if mode == "views" else seen
+    np.testing.assert_allclose(own, now, rtol=0, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def cmpc():
+    cfg = dataclasses.replace(CFG, controller="cmpc")
+    return make_controller(cfg, get_scenario("basic"))
+
+
+def test_cmpc_broadcast_rolled_forward_is_the_true_state(cmpc):
+    inner, params = cmpc
+    steps = 6
+    ahead = Perturbation(delay=2, predict="constant_velocity", plant=PLANT, mode="broadcast")
+    traj, carry = _run(Perturbed(Tap(inner), ahead), _params(params), steps=steps)
+    now = traj.pos[:, (steps - 1) * CFG.plant.eta]
+    np.testing.assert_allclose(np.asarray(carry[0][1]), now, rtol=0, atol=1e-5)
+    vel = np.asarray(carry[0][2])
+    assert np.abs(vel).max() > 0.1  # it moved: the check is not trivially of a still flock
+    # Unpredicted it reads the broadcast two steps old, visibly elsewhere.
+    late = Perturbation(delay=2, mode="broadcast")
+    _, old = _run(Perturbed(Tap(inner), late), _params(params), steps=steps)
+    assert np.abs(np.asarray(old[0][1]) - now).max() > 1e-2
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--set", "perturb.predict=sideways"], "perturb.predict must be one of none, "),
+        (["--set", "perturb.predict=1"], "perturb.predict"),
+    ],
+)
+def test_bad_predict_is_refused_on_one_line(tmp_path, capsys, args, needle):
+    rc = main(["simulate", "basic", *args, "--quiet", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("neuroflock: error: "), err
+    assert needle in err[0], err[0]
+
+
+def test_predict_needs_the_point_mass_plant_and_a_simulation():
+    quad = dataclasses.replace(
+        _cfg(delay=2, predict="constant_velocity"),
+        scenario=ScenarioConfig(name="basic3d", agents=4),
+        plant=dataclasses.replace(CFG.plant, kind="quadrotor"),
+    )
+    with pytest.raises(ConfigError, match="point-mass plant only"):
+        simulate(quad)
+    with pytest.raises(ConfigError, match="not available in the environments"):
+        make_env("basic", agents=4, perturb={"delay": 2, "predict": "constant_velocity"})
