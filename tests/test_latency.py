@@ -51,15 +51,17 @@ class Tap:
 
 @dataclass(frozen=True)
 class Still:
-    """No command: every agent keeps its velocity (constant motion)."""
+    """One command for every agent (none by default: constant motion), keeping as its
+    carry the positions it was last shown."""
 
+    push: float = 0.0
     name: str = "still"
 
     def init(self, params, state):
         return state.pos
 
     def step(self, params, state, carry):
-        return jnp.zeros_like(state.pos), state.pos
+        return jnp.full_like(state.pos, self.push), state.pos
 
 
 def _run(controller, params, steps=STEPS, cfg=CFG):
@@ -105,23 +107,41 @@ def test_predict_none_keeps_todays_runs_and_identity():
     np.testing.assert_array_equal(both.trajectory.pos, simulate(noisy).trajectory.pos)
 
 
-@pytest.mark.parametrize("k", [3])
-def test_a_neighbour_in_constant_motion_seen_late_is_predicted_to_now(k):
-    p = Perturbation(delay=k, predict="constant_velocity", plant=PLANT, mode="views")
-    for steps in (STEPS, 2):  # 2 < k = 3: the observation is the initial state, age 2
-        traj, carry = _run(Perturbed(Still(), p), _params(), steps=steps)
-        now = traj.pos[:, (steps - 1) * CFG.plant.eta]  # the last control step's state
-        b, n, d = now.shape
-        views = np.asarray(carry[0]).reshape(b, n, -1, d)
+def _views_now(predict, k, push=0.0, steps=STEPS):
+    """Every agent's last view ``(B, n, V+1, d)`` and the true state it was taken at."""
+    p = Perturbation(delay=k, predict=predict, plant=PLANT, mode="views")
+    traj, carry = _run(Perturbed(Still(push), p), _params(), steps=steps)
+    now = traj.pos[:, (steps - 1) * CFG.plant.eta]  # the last control step's state
+    return np.asarray(carry[0]).reshape(*now.shape[:2], -1, now.shape[-1]), now
+
+
+def _gap(views, now):
+    """Largest distance from a neighbour row of a view to the nearest agent now."""
+    return np.linalg.norm(views[:, :, 1:, None] - now[:, None, None], axis=-1).min(-1).max()
+
+
+@pytest.mark.parametrize("predict", ["constant_velocity", "relative_velocity"])
+def test_a_neighbour_in_constant_motion_seen_late_is_predicted_to_now(predict):
+    k = 3
+    for steps in (STEPS, 2):  # 2 < k: the observation is the initial state, age 2
+        views, now = _views_now(predict, k, steps=steps)
         np.testing.assert_allclose(views[:, :, 0], now, rtol=0, atol=1e-5)  # itself
         # Every neighbour row is some agent where it is now, to round-off.
-        gap = np.linalg.norm(views[:, :, 1:, None] - now[:, None, None], axis=-1).min(-1)
-        assert gap.max() < 1e-5, gap.max()
+        assert _gap(views, now) < 1e-5
     # Unpredicted, the same views are k steps behind (the check can fail).
     traj, carry = _run(Perturbed(Still(), Perturbation(delay=k, sensing=True)), _params())
-    views = np.asarray(carry[0]).reshape(b, n, -1, d)
+    views = np.asarray(carry[0]).reshape(*now.shape[:2], -1, 2)
     now = traj.pos[:, (STEPS - 1) * CFG.plant.eta]
-    assert np.abs(views[:, :, 0] - now).max() > 0.05
+    assert np.abs(views[:, :, 0] - now).max() > 0.05 and _gap(views, now) > 0.05
+
+
+def test_relative_velocity_follows_a_turn_the_whole_flock_makes():
+    # Every agent accelerates alike: the observer's own commands say how its
+    # neighbours moved; a constant-velocity guess misses by a T^2 / 2.
+    views, now = _views_now("relative_velocity", 3, push=0.05)
+    assert _gap(views, now) < 1e-5
+    views, now = _views_now("constant_velocity", 3, push=0.05)
+    assert _gap(views, now) > 0.01  # |a| 0.07 for 0.9 time units: a T^2 / 2 = 0.029
 
 
 @pytest.mark.parametrize("mode", ["views", "broadcast"])

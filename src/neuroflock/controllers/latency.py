@@ -66,3 +66,21 @@ def extrapolate(plant: PointMass, pos: Array, vel: Array, ahead: Ahead) -> Array
     ``vel (..., d)`` at constant velocity (``age * eta * dt`` time units)."""
     horizon = ahead.age.astype(pos.dtype) * (plant.eta * plant.dt)
     return pos + horizon * vel
+
+
+def neighbours_now(
+    predict: str, plant: PointMass, seen: tuple[Array, Array], own: tuple, ahead: Ahead
+) -> tuple[Array, Array]:
+    """Sensed neighbours ``seen = (pos, vel)`` ``(B, n, V, d)`` moved to now.
+
+    ``constant_velocity``: each by its own velocity. ``relative_velocity``: each keeps
+    its velocity relative to the observer, whose motion since is known (``own = (pos
+    then, vel then, pos now, vel now)``, each ``(B, n, 1, d)``): the neighbours are taken
+    to have accelerated as the observer did, the common mode of a flock's turns.
+    """
+    pos, vel = seen
+    moved = extrapolate(plant, pos, vel, ahead)
+    if predict == "constant_velocity":
+        return moved, vel
+    p0, v0, p1, v1 = own
+    return moved + (p1 - extrapolate(plant, p0, v0, ahead)), vel + (v1 - v0)

@@ -48,7 +48,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.controllers.latency import Ahead, extrapolate, push, roll_forward
+from neuroflock.controllers.latency import (
+    Ahead,
+    extrapolate,
+    neighbours_now,
+    push,
+    roll_forward,
+)
 from neuroflock.core.state import Array, FlockState
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.spatial.neighbors import gather, knn
@@ -291,8 +297,10 @@ def _views(
     nb_p = vp[:, :, 1:] + pos_noise * zp
     nb_v = vv[:, :, 1:] + vel_noise * zv
     if ahead is not None:
-        me_p, me_v = (x[:, :, None] for x in roll_forward(p.plant, state.pos, state.vel, ahead))
-        nb_p = extrapolate(p.plant, nb_p, nb_v, ahead)
+        now_p, now_v = (x[:, :, None] for x in roll_forward(p.plant, state.pos, state.vel, ahead))
+        own = (me_p, me_v, now_p, now_v)
+        nb_p, nb_v = neighbours_now(p.predict, p.plant, (nb_p, nb_v), own, ahead)
+        me_p, me_v = now_p, now_v
     drop = (u < dropout)[..., None]
     nb_p = jnp.where(drop, _far(me_p[:, :, 0], v), nb_p)
     nb_v = jnp.where(drop, me_v, nb_v)
