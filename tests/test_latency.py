@@ -14,7 +14,14 @@ import pytest
 from neuroflock.api import simulate
 from neuroflock.commands.cli import main
 from neuroflock.controllers import make_controller
-from neuroflock.controllers.perturb import Perturbation, Perturbed, base_key, sensing_levels
+from neuroflock.controllers.disturbance import Compensated
+from neuroflock.controllers.perturb import (
+    Disturbed,
+    Perturbation,
+    Perturbed,
+    base_key,
+    sensing_levels,
+)
 from neuroflock.core.config import PerturbConfig, RunConfig, ScenarioConfig, run_identity
 from neuroflock.core.errors import ConfigError
 from neuroflock.envs import make_env
@@ -180,6 +187,8 @@ def test_cmpc_broadcast_rolled_forward_is_the_true_state(cmpc):
     [
         (["--set", "perturb.predict=sideways"], "perturb.predict must be one of none, "),
         (["--set", "perturb.predict=1"], "perturb.predict"),
+        (["--set", "perturb.observer=1.5"], "perturb.observer must be in [0, 1]"),
+        (["--set", "perturb.observer=-0.1"], "perturb.observer must be in [0, 1]"),
     ],
 )
 def test_bad_predict_is_refused_on_one_line(tmp_path, capsys, args, needle):
@@ -187,6 +196,34 @@ def test_bad_predict_is_refused_on_one_line(tmp_path, capsys, args, needle):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("neuroflock: error: "), err
     assert needle in err[0], err[0]
+
+
+@pytest.mark.parametrize("gain", [0.5, 0.2])
+def test_the_disturbance_observer_converges_on_a_constant_wind(gain):
+    # After control step k the estimate has taken k residuals, each exactly the wind
+    # (semi-implicit Euler, speeds under vmax): its error is (1 - gain)^k of the wind.
+    c = CFG.plant
+    observer = Compensated(Still(), gain, c.amax, c.vmax, c.control_dt)
+    ctrl = Disturbed(observer, 0.0, c.amax, c.control_dt)
+    traj, carry = _run(ctrl, _params(_params(), levels=[0.0, 0.3]))
+    wind = np.asarray(carry[4])  # Disturbed's push this step: (B, n, d)
+    est = np.asarray(carry[0][1])  # the observer's estimate
+    err = np.linalg.norm(est - wind, axis=-1) / np.linalg.norm(wind, axis=-1)
+    np.testing.assert_allclose(err, (1 - gain) ** (STEPS - 1), rtol=1e-3)
+    assert np.linalg.norm(wind, axis=-1).min() == pytest.approx(0.3 * c.amax, rel=1e-5)
+    # ... so the agents stop drifting: the last step's change of velocity is the residual
+    # wind, (1 - gain)^(K-1) of what an uncompensated agent would get.
+    dv = traj.vel[:, -1] - traj.vel[:, -1 - c.eta]
+    want = (1 - gain) ** (STEPS - 1) * np.linalg.norm(wind, axis=-1) * c.control_dt
+    np.testing.assert_allclose(np.linalg.norm(dv, axis=-1), want, rtol=2e-2, atol=1e-6)
+
+
+def test_the_observer_at_zero_builds_no_wrapper():
+    ctrl, _ = make_controller(_cfg(wind=0.3, observer=0.0), get_scenario("basic"))
+    assert isinstance(ctrl, Disturbed) and not isinstance(ctrl.inner, Compensated)
+    ctrl, _ = make_controller(_cfg(wind=0.3, observer=0.5), get_scenario("basic"))
+    assert isinstance(ctrl.inner, Compensated) and ctrl.inner.gain == 0.5
+    assert "observer" not in run_identity(_cfg(wind=0.3))["perturb"]
 
 
 def test_predict_needs_the_point_mass_plant_and_a_simulation():

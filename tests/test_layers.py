@@ -28,6 +28,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
         "neuroflock.controllers.safety",
         "neuroflock.controllers.perturb",
         "neuroflock.controllers.latency",
+        "neuroflock.controllers.disturbance",
         "neuroflock.controllers.solver",
         "neuroflock.controllers.guarantee",
     ),

@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from neuroflock.controllers.disturbance import compensate
 from neuroflock.controllers.perturb import wrap_command, wrap_observation
 from neuroflock.controllers.safety import wrap
 from neuroflock.core.config import RunConfig
@@ -78,6 +79,8 @@ def make_controller(cfg: RunConfig, scenario: Scenario) -> tuple[Controller, Par
         ) from None
     controller, params = factory(cfg, scenario)
     # Perturbed observations feed the controller; the filter (which senses the true
-    # state: docs/robustness.md) checks its command; the plant adds the disturbance.
+    # state: docs/robustness.md) checks its command; a disturbance observer subtracts
+    # its estimate from what the filter passed; the plant adds the disturbance.
     controller, params = wrap_observation(controller, params, cfg)
-    return wrap_command(wrap(controller, cfg, scenario), params, cfg)
+    controller, params = compensate(wrap(controller, cfg, scenario), params, cfg)
+    return wrap_command(controller, params, cfg)

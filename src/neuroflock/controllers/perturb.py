@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from neuroflock.controllers.disturbance import Compensated
 from neuroflock.controllers.latency import (
     Ahead,
     extrapolate,
@@ -405,6 +406,8 @@ def observed_features(controller: Any, params: Params, state: FlockState, carry:
     them: the learner flies perturbed, the teacher labels the true state)."""
     if isinstance(controller, Disturbed):
         return observed_features(controller.inner, params[0], state, carry[0])
+    if isinstance(controller, Compensated):
+        return observed_features(controller.inner, params, state, carry[0])
     if isinstance(controller, Perturbed):
         obs, _, _ = controller.observation(params, state, carry)
         return controller.own_rows(controller.inner.features(obs), state)
@@ -465,8 +468,9 @@ def wrap_command(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params
 
 
 def unwrap(controller: Any, carry: Carry) -> tuple[Any, Carry]:
-    """The controller inside any :class:`Disturbed` and its carry (to read, e.g., a
-    safety filter's counts)."""
-    while isinstance(controller, Disturbed):
+    """The controller inside any :class:`Disturbed` and
+    :class:`~neuroflock.controllers.disturbance.Compensated`, and its carry (to read,
+    e.g., a safety filter's counts)."""
+    while isinstance(controller, Disturbed | Compensated):
         controller, carry = controller.inner, carry[0]
     return controller, carry

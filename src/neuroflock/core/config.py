@@ -360,6 +360,9 @@ class PerturbConfig:
     """Delay compensation: none, or constant_velocity (neighbours and hazards moved on by
     their sensed velocity times their age; an agent's own state, and every state a
     centralized controller reads, rolled through the plant with its own last commands)."""
+    observer: float = setting(0.0, ge=0, le=1)
+    """Gain of each agent's disturbance observer (wind, actuation bias), fed forward, in
+    [0, 1]: the fraction of the measured residual taken per control step; 0: none."""
 
 
 def check_perturb(q: PerturbConfig, plant_kind: str = "point") -> PerturbConfig:
@@ -370,9 +373,9 @@ def check_perturb(q: PerturbConfig, plant_kind: str = "point") -> PerturbConfig:
             "perturb.actuation and perturb.wind act on the point-mass plant only "
             f"(plant.kind is {plant_kind!r}); sensing noise, delay and dropout work with any"
         )
-    if plant_kind != "point" and q.predict != "none":
+    if plant_kind != "point" and (q.predict != "none" or q.observer > 0):
         raise ConfigError(
-            f"perturb.predict {q.predict!r} rolls states through the point-mass plant only "
+            "perturb.predict and perturb.observer model the point-mass plant only "
             f"(plant.kind is {plant_kind!r})"
         )
     return q
@@ -564,7 +567,7 @@ OUTPUT_ONLY: tuple[str, ...] = ("record",)
 LATER_SECTIONS: tuple[str, ...] = ("safety", "perturb")
 """RunConfig sections added after datasets and reproduce folders were first written:
 left out of :func:`run_identity` while at their defaults, so those still match."""
-LATER_FIELDS: tuple[tuple[str, str], ...] = (("perturb", "predict"),)
+LATER_FIELDS: tuple[tuple[str, str], ...] = (("perturb", "predict"), ("perturb", "observer"))
 """Fields added to a section later, left out of :func:`run_identity` the same way."""
 
 

@@ -139,9 +139,11 @@ class FlockEnv:
     def __init__(self, config: RunConfig, options: EnvOptions) -> None:
         cfg = check_config(config)
         self.config, self.options = cfg, options
-        if cfg.perturb.predict != "none":
+        if cfg.perturb.predict != "none" or cfg.perturb.observer > 0:
             # The observer here encodes features; the commands are the caller's actions.
-            raise ConfigError("perturb.predict is not available in the environments yet")
+            raise ConfigError(
+                "perturb.predict and perturb.observer are not available in the environments yet"
+            )
         self.scenario = scen = scenario_of(cfg)
         self.plant = make_plant(cfg.plant, scen.dim)
         self.dyn = make_dynamics(self.plant, scen, cfg.scenario.predator_factor)

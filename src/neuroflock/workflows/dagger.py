@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from neuroflock.controllers import make_controller
+from neuroflock.controllers.disturbance import compensate
 from neuroflock.controllers.dnc import make_dnc
 from neuroflock.controllers.perturb import observed_features, wrap_command, wrap_observation
 from neuroflock.core.config import PerturbConfig
@@ -96,7 +97,7 @@ def rollout_and_label(model: TrainedModel, cfg: Any) -> tuple[np.ndarray, np.nda
     # cfg.perturb (if any) perturbs the learner's flight, never the teacher's view.
     as_dnc = dataclasses.replace(cfg, controller="dnc")
     learner, l_params = wrap_observation(learner, l_params, as_dnc)
-    learner, l_params = wrap_command(learner, l_params, cfg)
+    learner, l_params = wrap_command(*compensate(learner, l_params, cfg), cfg)
     dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)
     feats, labels, acts = _fly_and_label(
         learner, teacher, dyn, cfg.control_steps, l_params, t_params, initial_state(cfg)
