@@ -127,7 +127,9 @@ def _gap(views, now):
     return np.linalg.norm(views[:, :, 1:, None] - now[:, None, None], axis=-1).min(-1).max()
 
 
-@pytest.mark.parametrize("predict", ["constant_velocity", "relative_velocity"])
+@pytest.mark.parametrize(
+    "predict", ["constant_velocity", "constant_acceleration", "relative_velocity"]
+)
 def test_a_neighbour_in_constant_motion_seen_late_is_predicted_to_now(predict):
     k = 3
     for steps in (STEPS, 2):  # 2 < k: the observation is the initial state, age 2
@@ -142,10 +144,12 @@ def test_a_neighbour_in_constant_motion_seen_late_is_predicted_to_now(predict):
     assert np.abs(views[:, :, 0] - now).max() > 0.05 and _gap(views, now) > 0.05
 
 
-def test_relative_velocity_follows_a_turn_the_whole_flock_makes():
-    # Every agent accelerates alike: the observer's own commands say how its
-    # neighbours moved; a constant-velocity guess misses by a T^2 / 2.
-    views, now = _views_now("relative_velocity", 3, push=0.05)
+@pytest.mark.parametrize("predict", ["constant_acceleration", "relative_velocity"])
+def test_a_turn_the_whole_flock_makes_is_followed(predict):
+    # Every agent accelerates alike and steadily: the last sensed change of velocity
+    # and the observer's own commands both say how its neighbours moved since; a
+    # constant-velocity guess misses by a T^2 / 2.
+    views, now = _views_now(predict, 3, push=0.05)
     assert _gap(views, now) < 1e-5
     views, now = _views_now("constant_velocity", 3, push=0.05)
     assert _gap(views, now) > 0.01  # |a| 0.07 for 0.9 time units: a T^2 / 2 = 0.029

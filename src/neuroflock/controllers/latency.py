@@ -35,6 +35,9 @@ class Ahead(NamedTuple):
     the run had issued them)."""
     age: Array
     """int32 scalar: control steps between the observation and now, ``min(step, k)``."""
+    older_vel: Array | None = None
+    """``(B, n, d)`` the true velocities one control step before the observation
+    (``constant_acceleration`` only: the sensed ones are drawn from them)."""
 
 
 def push(cmds: Array, acc: Array) -> Array:
@@ -69,18 +72,25 @@ def extrapolate(plant: PointMass, pos: Array, vel: Array, ahead: Ahead) -> Array
 
 
 def neighbours_now(
-    predict: str, plant: PointMass, seen: tuple[Array, Array], own: tuple, ahead: Ahead
+    predict: str, plant: PointMass, seen: tuple, own: tuple, ahead: Ahead
 ) -> tuple[Array, Array]:
-    """Sensed neighbours ``seen = (pos, vel)`` ``(B, n, V, d)`` moved to now.
+    """Sensed neighbours ``seen = (pos, vel, vel a step earlier)`` ``(B, n, V, d)``
+    moved to now.
 
-    ``constant_velocity``: each by its own velocity. ``relative_velocity``: each keeps
+    ``constant_velocity``: each by its own velocity. ``constant_acceleration``: each
+    keeps the acceleration of its last step, ``(vel - vel earlier) / (eta dt)``, through
+    the plant's ``age * eta`` Euler steps (unbounded). ``relative_velocity``: each keeps
     its velocity relative to the observer, whose motion since is known (``own = (pos
     then, vel then, pos now, vel now)``, each ``(B, n, 1, d)``): the neighbours are taken
     to have accelerated as the observer did, the common mode of a flock's turns.
     """
-    pos, vel = seen
+    pos, vel, earlier = seen
     moved = extrapolate(plant, pos, vel, ahead)
     if predict == "constant_velocity":
         return moved, vel
+    if predict == "constant_acceleration":
+        acc = (vel - earlier) / (plant.eta * plant.dt)
+        m = ahead.age.astype(pos.dtype) * plant.eta  # Euler steps since
+        return moved + (plant.dt**2 * m * (m + 1) / 2) * acc, vel + (plant.dt * m) * acc
     p0, v0, p1, v1 = own
     return moved + (p1 - extrapolate(plant, p0, v0, ahead)), vel + (v1 - v0)

@@ -88,6 +88,11 @@ class Perturbation:
     """The plant the observer rolls its own commands through (``predict`` only)."""
 
     @property
+    def depth(self) -> int:
+        """States the buffer holds: ``delay + 1``, one more for an acceleration."""
+        return self.delay + 1 + (self.predict == "constant_acceleration")
+
+    @property
     def per_observer(self) -> bool:
         """Whether every agent gets a view of its own: noise or dropout, or a prediction
         (each agent rolls itself forward by its own commands, the others by velocity)."""
@@ -147,7 +152,7 @@ class Perturbed:
         inner_params, base, first, levels = params
         keys = run_keys(base, first, state.batch)
         now = self._sensed(state)
-        buf = tuple(jnp.broadcast_to(x, (self.p.delay + 1, *x.shape)) for x in now)
+        buf = tuple(jnp.broadcast_to(x, (self.p.depth, *x.shape)) for x in now)
         held = (state.pos, state.vel)
         step = jnp.zeros((), jnp.int32)
         shape = (self.p.delay, *state.pos.shape)
@@ -194,7 +199,8 @@ class Perturbed:
         old = state.replace(pos=pos, vel=vel, pred_pos=pp, pred_vel=pv)
         ahead = None
         if self.p.predict != "none":
-            ahead = Ahead(cmds, jnp.minimum(k, self.p.delay).astype(jnp.int32))
+            older = buf[1][-1] if self.p.depth > self.p.delay + 1 else None
+            ahead = Ahead(cmds, jnp.minimum(k, self.p.delay).astype(jnp.int32), older)
         if self.p.mode == "broadcast":
             if self.p.sensing:
                 step_keys = jax.vmap(lambda key: jax.random.fold_in(key, k))(keys)
@@ -300,7 +306,12 @@ def _views(
     if ahead is not None:
         now_p, now_v = (x[:, :, None] for x in roll_forward(p.plant, state.pos, state.vel, ahead))
         own = (me_p, me_v, now_p, now_v)
-        nb_p, nb_v = neighbours_now(p.predict, p.plant, (nb_p, nb_v), own, ahead)
+        earlier = None
+        if ahead.older_vel is not None:  # sensed a step before, with a draw of its own
+            z = jax.vmap(lambda key: jax.random.normal(jax.random.fold_in(key, 11), (n, v, d)))
+            earlier = gather(ahead.older_vel, slots)[:, :, 1:] + vel_noise * z(keys).astype(dt)
+        seen = (nb_p, nb_v, earlier)
+        nb_p, nb_v = neighbours_now(p.predict, p.plant, seen, own, ahead)
         me_p, me_v = now_p, now_v
     drop = (u < dropout)[..., None]
     nb_p = jnp.where(drop, _far(me_p[:, :, 0], v), nb_p)

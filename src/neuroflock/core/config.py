@@ -324,7 +324,12 @@ PERTURB_MAX_DELAY = 1000
 """Most control steps of sensing delay (the buffer holds delay + 1 states)."""
 PERTURB_MAX_LEVEL = 1e3
 """Largest noise SD and actuation/wind fraction: beyond, a float32 position is noise."""
-PREDICTORS: tuple[str, ...] = ("none", "constant_velocity", "relative_velocity")
+PREDICTORS: tuple[str, ...] = (
+    "none",
+    "constant_velocity",
+    "constant_acceleration",
+    "relative_velocity",
+)
 """Delay compensation (:mod:`neuroflock.controllers.latency`)."""
 
 
