@@ -33,6 +33,12 @@ per agent, component and control step) and wind (a uniform field of magnitude
 time ``wind_tau``) are added to the bounded command; the plant applies the sum
 (:meth:`disturbance`, read by the runner).
 
+With ``predict`` (:mod:`~neuroflock.controllers.latency`) the delayed observation is
+moved on to now: each agent's own state (every state, in a broadcast) rolled through
+the plant by the commands issued since, kept in the carry; neighbours and the predator
+extrapolated from what was sensed of them. In views mode a prediction gives every agent
+a view of its own even without noise (it alone knows its commands).
+
 Randomness is seeded like the initial states: run i of seed s draws from
 ``fold_in(fold_in(key(perturb.seed), s), i)``, then one key per control step, so a
 run's perturbations are the same alone or in a batch.
