@@ -240,3 +240,21 @@ def test_predict_needs_the_point_mass_plant_and_a_simulation():
         simulate(quad)
     with pytest.raises(ConfigError, match="not available in the environments"):
         make_env("basic", agents=4, perturb={"delay": 2, "predict": "constant_velocity"})
+
+
+@pytest.mark.slow  # 30 s of eager feature building on two loaded cores
+def test_dagger_reads_the_features_through_the_observer():
+    from neuroflock.controllers.dnc import make_dnc
+    from neuroflock.controllers.perturb import observed_features, unwrap
+    from neuroflock.learning.modelio import load_model, shipped_models
+
+    c = CFG.plant
+    dnc, params = make_dnc(load_model(shipped_models()["basic-dnn"]), get_scenario("basic"), c.amax)
+    state = initial_state(CFG)
+    seen = Perturbed(dnc, Perturbation(delay=2, predict="constant_velocity", plant=PLANT))
+    observed = Compensated(seen, 0.5, c.amax, c.vmax, c.control_dt)
+    sp = _params(params)
+    want = observed_features(seen, sp, state, seen.init(sp, state))
+    got = observed_features(observed, sp, state, observed.init(sp, state))
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert unwrap(observed, observed.init(sp, state))[0] is seen
