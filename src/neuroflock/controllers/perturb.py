@@ -305,7 +305,8 @@ def _views(
         )
 
     zp, zv, u, zpp, zpv, uh = jax.vmap(draws)(keys)
-    # The observer's own slot (0) stays exact; its neighbours are sensed.
+    # The observer's own slot (0) is noise-free (moved to now by a prediction); its
+    # neighbours are sensed.
     me_p, me_v = vp[:, :, :1], vv[:, :, :1]
     nb_p = vp[:, :, 1:] + pos_noise * zp
     nb_v = vv[:, :, 1:] + vel_noise * zv
@@ -450,15 +451,16 @@ def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Pa
     sensing = q.pos_noise > 0 or q.vel_noise > 0 or q.dropout > 0
     if not (sensing or q.delay):
         return controller, params
+    # Without a delay there is nothing to predict: the run stays today's to the bit.
+    predict = str(q.predict) if q.delay else "none"
     p = Perturbation(
         sensing=bool(sensing),
         delay=int(q.delay),
         hazards=bool(q.hazards),
         view=int(q.view),
         mode="broadcast" if cfg.controller in CENTRALIZED else "views",
-        # Without a delay there is nothing to predict: the run stays today's to the bit.
-        predict=str(q.predict) if q.delay else "none",
-        plant=None if q.predict == "none" else _point_mass(cfg.plant),
+        predict=predict,
+        plant=None if predict == "none" else _point_mass(cfg.plant),
     )
     levels = sensing_levels(q.pos_noise, q.vel_noise, q.dropout)
     if p.mode == "views" and p.per_observer and hasattr(controller, "rows"):
