@@ -23,6 +23,9 @@ member on the same features and applies the mean of their accelerations (bounded
 after the mean); the members must share architecture, features and scenario. Its
 params are the members' pytrees stacked on a leading axis, an LSTM's carry gains that
 axis too.
+
+A model folder of arch ``message`` (the message-passing model of issue #41) is flown by
+the same factory as :class:`~neuroflock.controllers.message.MessageDNC`, alone.
 """
 
 from __future__ import annotations
@@ -37,13 +40,14 @@ import jax
 import jax.numpy as jnp
 
 from neuroflock.controllers.base import register_controller
+from neuroflock.controllers.message import MessageDNC, message_model
 from neuroflock.core.config import RunConfig
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import Array, FlockState, bound_norm
 from neuroflock.learning import models
 from neuroflock.learning.catalogue import ensemble_members
 from neuroflock.learning.features import encode, feature_size
-from neuroflock.learning.modelio import ModelSpec, TrainedModel, load_model
+from neuroflock.learning.modelio import MESSAGE_ARCH, ModelSpec, TrainedModel, load_model
 from neuroflock.learning.models import from_tensors
 from neuroflock.learning.tokens import hazard_tokens
 from neuroflock.scenarios import Scenario
@@ -224,11 +228,20 @@ def make_ensemble(
 
 
 @register_controller("dnc")
-def _make_dnc(cfg: RunConfig, scenario: Scenario) -> tuple[DNC, dict[str, Any]]:
+def _make_dnc(cfg: RunConfig, scenario: Scenario) -> tuple[DNC | MessageDNC, dict[str, Any]]:
     if not cfg.model:
         raise ConfigError("controller dnc needs a trained model: --model MODEL")
     names = member_models(cfg.model)
     members = [load_model(name) for name in names]
     for name, model in zip(names, members, strict=True):
         check_compatible(model, scenario, cfg.scenario.agents, name)
+    # A message-passing model (arch "message") flies alone, as MessageDNC.
+    message = [n for n, m in zip(names, members, strict=True) if m.spec.arch == MESSAGE_ARCH]
+    if message and len(members) > 1:
+        raise ConfigError(
+            f"model {message[0]!r} is a message-passing model: it flies alone, not in an "
+            f"ensemble ({cfg.model!r})"
+        )
+    if message:
+        return message_model(members[0], scenario, cfg.plant.amax)
     return make_ensemble(members, scenario, cfg.plant.amax, names)

@@ -11,8 +11,10 @@ same kNN (computed once per step, reused by every round), and applies
           \\mathcal{N}_i, c_i) + \\mu_y\\big)
 
 with the set model's normalisers. The carry is the agents' message states ``(B, n, W)``
-(zeros at the start) or ``()`` without one. Not yet registered as a controller name: a
-study builds it with :func:`make_message` (docs/message_passing.md).
+(zeros at the start) or ``()`` without one. A model folder of arch ``message``
+(:mod:`neuroflock.learning.modelio`) flies as ``--controller dnc --model FOLDER``: the
+dnc factory builds it with :func:`message_model`; a study builds one in memory with
+:func:`make_message` (docs/message_passing.md).
 """
 
 from __future__ import annotations
@@ -21,10 +23,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 from neuroflock.core.state import Array, FlockState, bound_norm
 from neuroflock.learning import message
 from neuroflock.learning.message import MessageSpec
+from neuroflock.learning.models import to_tensors
+from neuroflock.learning.modelspec import Normalizer, TrainedModel
 from neuroflock.learning.tokens import encode_tokens
 from neuroflock.scenarios import Scenario
 from neuroflock.spatial.neighbors import knn
@@ -39,6 +44,12 @@ class MessageDNC:
     radius: float
     amax: float
     name: str = "message"
+
+    @property
+    def exchanges(self) -> bool:
+        """Its agents exchange messages: a wrapper that builds per-agent local views
+        (``controllers/perturb.py``) cannot run it (see :func:`wrap_observation`)."""
+        return True
 
     def init(self, params: dict[str, Any], state: FlockState) -> Array | tuple:
         if not self.spec.carry:
@@ -86,3 +97,50 @@ def message_params(
 def make_message(spec: MessageSpec, scenario: Scenario, radius: float, amax: float) -> MessageDNC:
     """The controller object (static; hashable for ``jax.jit``)."""
     return MessageDNC(spec, scenario, float(radius), float(amax))
+
+
+def message_model(
+    model: TrainedModel, scenario: Scenario, amax: float
+) -> tuple[MessageDNC, dict[str, Any]]:
+    """The controller and its params for a loaded model of arch ``message`` (its radius
+    from ``features.radius``; compatibility with ``scenario`` checked by the caller)."""
+    spec = model.spec
+    if not isinstance(spec, MessageSpec):
+        raise TypeError(f"not a message-passing model: {spec}")
+    net = message.from_tensors(spec, model.tensors)
+    norms = ((model.x_norm.mean, model.x_norm.std), (model.y_norm.mean, model.y_norm.std))
+    return make_message(spec, scenario, model.radius, amax), message_params(net, *norms)
+
+
+def to_model(
+    ctrl: MessageDNC, params: dict[str, Any], plant: Any, meta: dict[str, Any] | None = None
+) -> TrainedModel:
+    """The in-memory model file of ``ctrl`` flown with ``params`` (:func:`message_params`):
+    tensors named as :meth:`MessageSpec.tensor_shapes`, the normalisers (std floor
+    1e-3, as the study fits them), ``features`` (tokens, K, F, the radius),
+    ``scenario``, ``plant`` (``dt``, ``eta``, ``vmax``, ``amax`` of ``plant``, a
+    PlantConfig) and the sections of ``meta`` (``provenance``, ``training``, ...).
+    Save it with :func:`neuroflock.learning.modelio.save_model`."""
+    s = ctrl.spec
+
+    def norm(key: str) -> Normalizer:
+        mean, std = (np.asarray(params[f"{key}_{m}"], np.float32) for m in ("mean", "std"))
+        return Normalizer(mean, std, 1e-3)
+
+    doc = {
+        "features": {
+            "encoding": "tokens",
+            "neighbors": s.tokens,
+            "size": s.inputs,
+            "radius": ctrl.radius,
+        },
+        "scenario": {"name": ctrl.scenario.name, "dim": s.outputs},
+        "plant": {
+            "dt": float(plant.dt),
+            "eta": int(plant.eta),
+            "vmax": float(plant.vmax),
+            "amax": float(plant.amax),
+        },
+        **(meta or {}),
+    }
+    return TrainedModel(s, to_tensors(params["net"]), norm("x"), norm("y"), doc)

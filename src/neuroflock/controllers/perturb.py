@@ -10,7 +10,9 @@ and what its command does.
 a buffer of the last ``delay + 1`` states and builds the controller's observation from
 the state ``delay`` control steps old (the initial state while fewer have passed):
 
-- distributed controllers (DNC of any architecture, Reynolds; ``mode = "views"``):
+- distributed controllers (DNC of the dnn, lstm and set architectures, Reynolds;
+  ``mode = "views"``; a message-passing model is refused: its messages would be
+  exchanged inside each view):
   every agent i gets a **local view**, a flock of its own ``V + 1`` agents: itself
   (exact: an agent knows its own state), then its ``V = view`` nearest neighbours by
   the true (delayed) positions, each sensed with its own Gaussian noise (SD
@@ -62,6 +64,7 @@ from neuroflock.controllers.latency import (
     push,
     roll_forward,
 )
+from neuroflock.core.errors import ConfigError
 from neuroflock.core.state import Array, FlockState
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.spatial.neighbors import gather, knn
@@ -463,6 +466,13 @@ def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Pa
         plant=None if predict == "none" else _point_mass(cfg.plant),
     )
     levels = sensing_levels(q.pos_noise, q.vel_noise, q.dropout)
+    if p.mode == "views" and p.per_observer and getattr(controller, "exchanges", False):
+        # A local view is one agent's flock: the messages would be exchanged inside each
+        # view (carried states of other views' agents), not between the agents.
+        raise ConfigError(
+            f"model {cfg.model!r} exchanges messages: sensing noise, dropout and predict "
+            "(per-agent local views) are not modelled for it yet; delay, actuation and wind are"
+        )
     if p.mode == "views" and p.per_observer and hasattr(controller, "rows"):
         # Only the observer's command of each view is used: a DNC computes that row alone
         # (its features still see the whole view), 17x less network work per step.

@@ -34,7 +34,6 @@ neighbour indices ``idx (B, n, k)`` (``k = min(K, n - 1)``, nearest first, the k
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import itertools
 from typing import Any
@@ -45,47 +44,8 @@ from flax import nnx
 
 from neuroflock.core.state import Array
 from neuroflock.learning.models import _ACT, _dense, geo_inputs
-from neuroflock.learning.modelspec import TokenLayout
+from neuroflock.learning.modelspec import MessageSpec, check_tensors
 from neuroflock.spatial.neighbors import gather
-
-
-@dataclasses.dataclass(frozen=True)
-class MessageSpec(TokenLayout):
-    """Static architecture of a message-passing model (hashable).
-
-    ``inputs``: the set layout's feature size F (``tokens`` neighbour tokens and
-    ``hazard_tokens`` world tokens of ``1 + 2 d`` values, then the context);
-    ``outputs``: d; ``hidden``: width of phi, the state h and rho; ``layers``: rho's
-    hidden layers; ``rounds``: M exchanges per control step; ``width``: W, values per
-    message; ``carry``: whether a message state of width W is kept across steps.
-    """
-
-    inputs: int
-    outputs: int
-    tokens: int
-    hidden: int = 64
-    layers: int = 2
-    rounds: int = 2
-    width: int = 16
-    carry: bool = False
-    hazard_tokens: int = 0
-    phi_inputs: str = "geo"
-    activation: str = "relu"
-
-    def __post_init__(self) -> None:
-        if min(self.inputs, self.outputs, self.tokens, self.hidden, self.layers, self.width) < 1:
-            raise ValueError(f"message model sizes must be positive: {self}")
-        if self.rounds < 0 or self.hazard_tokens < 0:
-            raise ValueError(f"rounds and hazard_tokens must be >= 0: {self}")
-        if self.phi_inputs not in ("pv", "geo"):
-            raise ValueError(f"phi_inputs is pv or geo, got {self.phi_inputs!r}")
-        if self.context < 1:
-            raise ValueError(f"{self.inputs} inputs leave no context after the tokens")
-
-    @property
-    def bytes_per_step(self) -> int:
-        """Bytes an agent sends per control step (float32 messages, one per round)."""
-        return 4 * self.width * self.rounds
 
 
 class MessageNet(nnx.Module):
@@ -198,3 +158,16 @@ def param_count(spec: MessageSpec) -> int:
 def count_leaves(params: dict[str, Any]) -> int:
     """Values in a params pytree."""
     return sum(int(a.size) for a in jax.tree.leaves(params))
+
+
+def from_tensors(spec: MessageSpec, tensors: dict[str, Any]) -> dict[str, Any]:
+    """The params dict of ``spec`` filled from a model file's flat tensors
+    (``rho.0.kernel``: :meth:`MessageSpec.tensor_shapes`; names and shapes checked)."""
+    check_tensors(spec, tensors)
+    template = nnx.to_pure_dict(nnx.state(nnx.eval_shape(lambda: build(spec)), nnx.Param))
+
+    def fill(path: tuple, leaf: Any) -> Array:
+        name = ".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+        return jnp.asarray(tensors[name], jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(fill, template)

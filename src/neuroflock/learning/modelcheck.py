@@ -19,10 +19,10 @@ from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.fields import from_dict, setting, show
 from neuroflock.learning.modelspec import (
     ACTIVATIONS,
-    ARCHS,
     DIMS,
     ENCODINGS,
     F32_MAX,
+    FILE_ARCHS,
     MAX_ETA,
     MAX_HIDDEN,
     MAX_INPUTS,
@@ -31,10 +31,12 @@ from neuroflock.learning.modelspec import (
     MAX_NEIGHBORS,
     MAX_PARAMETERS,
     MAX_WINDOW,
+    MESSAGE_ARCH,
     META_FILE,
     MODEL_FORMAT,
     MODEL_VERSION,
     PHI_INPUTS,
+    MessageSpec,
     ModelSpec,
     Normalizer,
     TrainedModel,
@@ -48,7 +50,7 @@ from neuroflock.learning.modelspec import (
 class ArchitectureDoc:
     """``architecture``: the network's shape (:class:`ModelSpec`) and its size."""
 
-    arch: str = setting(choices=ARCHS)
+    arch: str = setting(choices=FILE_ARCHS)
     inputs: int = setting(ge=1, le=MAX_INPUTS)
     outputs: int = setting(ge=min(DIMS), le=max(DIMS))
     hidden: int = setting(ge=1, le=MAX_HIDDEN)
@@ -60,6 +62,31 @@ class ArchitectureDoc:
     hazard_tokens: int = setting(0, ge=0, le=MAX_NEIGHBORS)
     parameters: int = setting(0, ge=0)
     """Informational: the weights file is checked against the shapes."""
+
+
+MAX_ROUNDS = 64
+"""Most message rounds per control step a message model file may state."""
+
+
+@dataclass(frozen=True)
+class MessageArchDoc:
+    """``architecture`` of a message-passing model (:class:`MessageSpec`); its
+    ``parameters`` must equal the count the other fields imply."""
+
+    arch: str = setting(choices=(MESSAGE_ARCH,))
+    inputs: int = setting(ge=1, le=MAX_INPUTS)
+    outputs: int = setting(ge=min(DIMS), le=max(DIMS))
+    tokens: int = setting(ge=1, le=MAX_NEIGHBORS)
+    hidden: int = setting(ge=1, le=MAX_HIDDEN)
+    layers: int = setting(ge=1, le=MAX_LAYERS)
+    rounds: int = setting(ge=0, le=MAX_ROUNDS)
+    width: int = setting(ge=1, le=MAX_HIDDEN)
+    carry: bool = setting()
+    activation: str = setting(choices=("relu",))
+    """The pools assume non-negative activations: ReLU only."""
+    parameters: int = setting(ge=0)
+    hazard_tokens: int = setting(0, ge=0, le=MAX_NEIGHBORS)
+    phi_inputs: str = setting("pv", choices=PHI_INPUTS)
 
 
 @dataclass(frozen=True)
@@ -154,6 +181,14 @@ class ModelDoc:
     held_out: dict[str, Any] | None = None
 
 
+@dataclass(frozen=True)
+class MessageModelDoc(ModelDoc):
+    """``model.json`` of a message-passing model: :class:`ModelDoc` with its own
+    ``architecture``."""
+
+    architecture: MessageArchDoc = setting()
+
+
 def _bad(path: str, problem: str) -> ConfigError:
     return ConfigError(f"{path} {problem}")
 
@@ -197,9 +232,27 @@ def _spec(a: ArchitectureDoc) -> ModelSpec:
     return spec
 
 
-def _consistent(d: ModelDoc) -> tuple[ModelSpec, Normalizer, Normalizer]:
+def _message_spec(a: MessageArchDoc) -> MessageSpec:
+    """A message model's spec; its stated parameter count must be the implied one."""
+    if a.inputs <= (a.tokens + a.hazard_tokens) * (1 + 2 * a.outputs):
+        raise _bad("architecture.inputs", f"is {a.inputs}: the tokens leave no context")
+    fields = {k: v for k, v in asdict(a).items() if k not in ("arch", "parameters")}
+    spec = MessageSpec(**fields)
+    count = param_count(spec)
+    if count > MAX_PARAMETERS:
+        raise _bad(
+            "architecture",
+            f"implies {count:,} parameters, more than the {MAX_PARAMETERS:,} this loader accepts",
+        )
+    if a.parameters != count:
+        raise _bad("architecture.parameters", f"is {a.parameters:,}, the spec implies {count:,}")
+    return spec
+
+
+def _consistent(d: ModelDoc) -> tuple[ModelSpec | MessageSpec, Normalizer, Normalizer]:
     """The rules across sections; returns the spec and the two normalisers."""
-    spec = _spec(d.architecture)
+    a = d.architecture
+    spec = _message_spec(a) if isinstance(a, MessageArchDoc) else _spec(a)
     norms = []
     for key, size in (("inputs", spec.inputs), ("outputs", spec.outputs)):
         n: NormDoc = getattr(d.normalizer, key)
@@ -207,11 +260,12 @@ def _consistent(d: ModelDoc) -> tuple[ModelSpec, Normalizer, Normalizer]:
         std = _vector(n.std, f"normalizer.{key}.std", size, positive=True)
         norms.append(Normalizer(mean, std, n.floor))
     f = d.features
-    if (f.encoding == "tokens") != (spec.arch == "set"):
+    tokens = spec.arch in ("set", MESSAGE_ARCH)
+    if (f.encoding == "tokens") != tokens:
         raise _bad("features.encoding", f"is {f.encoding!r}, which a {spec.arch} model cannot take")
-    if spec.arch == "set" and f.neighbors != spec.tokens:
+    if tokens and f.neighbors != spec.tokens:
         raise _bad("features.neighbors", f"is {f.neighbors}, but the network takes {spec.tokens}")
-    if spec.arch == "set" and not f.radius > 0:
+    if tokens and not f.radius > 0:
         raise _bad("features.radius", f"must be > 0 for a set model, got {f.radius!r}")
     if f.size != spec.inputs:
         raise _bad("features.size", f"is {f.size}, but the network takes {spec.inputs} inputs")
@@ -234,13 +288,20 @@ def _consistent(d: ModelDoc) -> tuple[ModelSpec, Normalizer, Normalizer]:
     return spec, norms[0], norms[1]
 
 
-def parse_meta(doc: Any) -> tuple[ModelSpec, Normalizer, Normalizer]:
+def _doc_class(doc: Any) -> type[ModelDoc]:
+    """:class:`MessageModelDoc` for a document whose architecture names the message
+    arch, else :class:`ModelDoc`."""
+    a = doc.get("architecture") if isinstance(doc, dict) else None
+    return MessageModelDoc if isinstance(a, dict) and a.get("arch") == MESSAGE_ARCH else ModelDoc
+
+
+def parse_meta(doc: Any) -> tuple[ModelSpec | MessageSpec, Normalizer, Normalizer]:
     """Check a parsed ``model.json`` (format and version checked by the caller);
     ConfigError naming the first bad field."""
-    return _consistent(from_dict(ModelDoc, doc, check=True))
+    return _consistent(from_dict(_doc_class(doc), doc, check=True))
 
 
-def check_meta(doc: Any, where: str = META_FILE) -> ModelSpec:
+def check_meta(doc: Any, where: str = META_FILE) -> ModelSpec | MessageSpec:
     """Check a parsed ``model.json``; returns its :class:`ModelSpec`.
 
     Checked: format and version; every section's fields (:class:`ModelDoc`: types,
@@ -266,6 +327,13 @@ def check_meta(doc: Any, where: str = META_FILE) -> ModelSpec:
     return spec
 
 
+def _arch_doc(spec: ModelSpec | MessageSpec) -> dict[str, Any]:
+    """The ``architecture`` section of ``spec`` (a message model's with its count)."""
+    if isinstance(spec, MessageSpec):
+        return {"arch": MESSAGE_ARCH, **asdict(spec), "parameters": param_count(spec)}
+    return asdict(spec)
+
+
 def check_model(model: TrainedModel) -> None:
     """ValueError (one line, naming the field) unless the in-memory ``model`` is sound.
 
@@ -277,7 +345,7 @@ def check_model(model: TrainedModel) -> None:
         "format": MODEL_FORMAT,
         "format_version": MODEL_VERSION,
         **model.meta,
-        "architecture": {**asdict(model.spec)},
+        "architecture": _arch_doc(model.spec),
         "normalizer": {"inputs": model.x_norm.to_json(), "outputs": model.y_norm.to_json()},
         "weights_sha256": "0" * 64,
     }

@@ -10,7 +10,10 @@ Layout of ``MODEL/``:
   Safetensors is a flat header plus raw buffers: reading it executes no code.
 - ``model.json``: ``format`` (:data:`MODEL_FORMAT`) and ``format_version``
   (:data:`MODEL_VERSION`), the package version, ``architecture`` (arch, inputs,
-  outputs, hidden, layers, activation, window, parameter count), ``normalizer``
+  outputs, hidden, layers, activation, window, parameter count; a message-passing
+  model, arch ``message``, has the fields of
+  :class:`~neuroflock.learning.modelspec.MessageSpec` instead, and its parameter count
+  must be the one they imply), ``normalizer``
   (per-feature mean and std of inputs and outputs, fitted on the training runs only,
   and the std floor), ``features`` (encoding, neighbours, size), ``scenario`` (name,
   dim), ``plant`` (dt, eta, vmax, amax of the training data), ``data`` (path, seeds,
@@ -61,12 +64,14 @@ from neuroflock.learning.modelspec import (
     MAX_JSON_DEPTH,
     MAX_MAGNITUDE,
     MAX_META_BYTES,
+    MESSAGE_ARCH,
     META_FILE,
     MODEL_FORMAT,
     MODEL_VERSION,
     PAPER_ARCHS,
     PHI_INPUTS,
     WEIGHTS_FILE,
+    MessageSpec,
     ModelSpec,
     Normalizer,
     TrainedModel,
@@ -83,12 +88,14 @@ __all__ = [
     "GEO_EPS",
     "MAX_HEADER_BYTES",
     "MAX_MAGNITUDE",
+    "MESSAGE_ARCH",
     "META_FILE",
     "MODEL_FORMAT",
     "MODEL_VERSION",
     "PAPER_ARCHS",
     "PHI_INPUTS",
     "WEIGHTS_FILE",
+    "MessageSpec",
     "ModelSpec",
     "Normalizer",
     "TrainedModel",
@@ -121,7 +128,7 @@ def save_model(path: str | Path, model: TrainedModel) -> Path:
     tensors = {k: np.ascontiguousarray(v, np.float32) for k, v in model.tensors.items()}
     with atomic_path(out / WEIGHTS_FILE) as tmp:
         tmp.write_bytes(save(tensors, metadata={"format": MODEL_FORMAT}))
-    arch = asdict(model.spec)
+    arch = {"arch": model.spec.arch, **asdict(model.spec)}  # a MessageSpec's is a property
     if not arch["tokens"]:
         del arch["tokens"]  # DNN and LSTM files stay as they were
     if arch["phi_inputs"] == "pv":

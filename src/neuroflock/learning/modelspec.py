@@ -22,7 +22,12 @@ META_FILE = "model.json"
 PAPER_ARCHS = ("dnn", "lstm")
 """The paper's learned controllers (DNC-DNN, DNC-LSTM): those ``reproduce`` trains."""
 ARCHS = (*PAPER_ARCHS, "set")
-"""Every model architecture (``set``: neighbourhood tokens, not the paper's)."""
+"""The architectures of :class:`ModelSpec` (``set``: neighbourhood tokens, not the paper's),
+those the package's training recipes build."""
+MESSAGE_ARCH = "message"
+"""The message-passing model's arch (:class:`MessageSpec`, trained by a study)."""
+FILE_ARCHS = (*ARCHS, MESSAGE_ARCH)
+"""Every arch a model file may name."""
 ACTIVATIONS = ("sigmoid", "relu", "tanh")
 ENCODINGS = ("absolute", "relative", "tokens")
 """Feature encodings (as :data:`neuroflock.learning.features.ENCODINGS`; repeated here so
@@ -183,7 +188,70 @@ class ModelSpec(TokenLayout):
         return shapes
 
 
-def param_count(spec: ModelSpec) -> int:
+@dataclass(frozen=True)
+class MessageSpec(TokenLayout):
+    """Static architecture of a message-passing model (hashable; the network is
+    :class:`neuroflock.learning.message.MessageNet`).
+
+    ``inputs``: the set layout's feature size F (``tokens`` neighbour tokens and
+    ``hazard_tokens`` world tokens of ``1 + 2 d`` values, then the context);
+    ``outputs``: d; ``hidden``: width of phi, the state h and rho; ``layers``: rho's
+    hidden layers; ``rounds``: M exchanges per control step; ``width``: W, values per
+    message; ``carry``: whether a message state of width W is kept across steps.
+    """
+
+    inputs: int
+    outputs: int
+    tokens: int
+    hidden: int = 64
+    layers: int = 2
+    rounds: int = 2
+    width: int = 16
+    carry: bool = False
+    hazard_tokens: int = 0
+    phi_inputs: str = "geo"
+    activation: str = "relu"
+
+    def __post_init__(self) -> None:
+        if min(self.inputs, self.outputs, self.tokens, self.hidden, self.layers, self.width) < 1:
+            raise ValueError(f"message model sizes must be positive: {self}")
+        if self.rounds < 0 or self.hazard_tokens < 0:
+            raise ValueError(f"rounds and hazard_tokens must be >= 0: {self}")
+        if self.phi_inputs not in PHI_INPUTS:
+            raise ValueError(f"phi_inputs is pv or geo, got {self.phi_inputs!r}")
+        if self.context < 1:
+            raise ValueError(f"{self.inputs} inputs leave no context after the tokens")
+
+    @property
+    def arch(self) -> str:
+        return MESSAGE_ARCH
+
+    @property
+    def bytes_per_step(self) -> int:
+        """Bytes an agent sends per control step (float32 messages, one per round)."""
+        return 4 * self.width * self.rounds
+
+    def tensor_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Name -> shape of every trainable tensor (the flax module's paths)."""
+        h, w = self.hidden, self.width
+        groups = 1 + (self.hazard_tokens > 0)
+        enc_in = groups * self.pools * h + self.context + (w if self.carry else 0)
+        layers = [("phi", self.phi_width, h)]
+        if self.hazard_tokens:
+            layers.append(("psi.0", self.phi_width, h))
+        layers += [("enc", enc_in, h), ("send", h, w), ("edge", w + h, h), ("update", 3 * h, h)]
+        layers += [(f"rho.{i}", h, h) for i in range(self.layers)]
+        layers.append(("head", h, self.outputs))
+        if self.carry:
+            layers.append(("keep.0", h, w))
+        shapes = {}
+        for name, fan_in, fan_out in layers:
+            shapes[f"{name}.kernel"] = (fan_in, fan_out)
+            shapes[f"{name}.bias"] = (fan_out,)
+        return shapes
+
+
+def param_count(spec: ModelSpec | MessageSpec) -> int:
     """Number of trainable parameters of ``spec``.
 
     DNN: ``F h + h + (L-1)(h^2 + h) + h d + d``; with h = 64, L = 5, d = 2 that is
@@ -240,7 +308,7 @@ class TrainedModel:
     ``data``, ``training``, ``metrics``).
     """
 
-    spec: ModelSpec
+    spec: ModelSpec | MessageSpec
     tensors: dict[str, np.ndarray]
     x_norm: Normalizer
     y_norm: Normalizer
@@ -268,7 +336,7 @@ class TrainedModel:
         return float(self.meta["plant"]["amax"])
 
 
-def check_tensors(spec: ModelSpec, tensors: dict[str, np.ndarray]) -> None:
+def check_tensors(spec: ModelSpec | MessageSpec, tensors: dict[str, np.ndarray]) -> None:
     """Raise ValueError unless ``tensors`` has exactly the names and shapes of ``spec``."""
     want = spec.tensor_shapes()
     missing = sorted(set(want) - set(tensors))
