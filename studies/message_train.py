@@ -4,7 +4,7 @@ Usage: python studies/message_train.py --out runs/message/basic-m2 [--config CON
        [--rounds-m 2] [--width 16] [--tokens 24] [--radius 20] [--runs 40]
        [--steps 4000] [--dagger 4] [--dagger-runs 10] [--dagger-steps 1500]
        [--batch 32] [--lr 1e-3] [--seed 0] [--eval-runs 20] [--eval-seed 0]
-       [--baseline basic-set] [--model-only]
+       [--baseline basic-set] [--model-only] [--export-only]
 
 Training by state (docs/message_passing.md): the data keep every agent of every visited
 state (positions, velocities, the world), and every optimizer step samples ``--batch``
@@ -23,13 +23,19 @@ the messages see the neighbours they will see when flown. Phases:
 
 Each finished phase is saved in ``OUT/checkpoint.npz`` (weights, Adam state,
 normalisers, data, phase); run again with the same arguments, it resumes after the last
-finished phase. Not yet the package's ``train`` command.
+finished phase. At the end of training the model is written as a model folder,
+``OUT/model/`` (arch ``message``: flown by ``neuroflock simulate ... --controller dnc
+--model OUT/model``). ``--export-only`` writes that folder from an existing
+``OUT/checkpoint.npz`` without training or evaluating: the spec comes from the
+checkpoint's meta, the scenario and plant from ``--config``, the radius from
+``--radius``. Not yet the package's ``train`` command.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import sys
 import time
@@ -45,12 +51,12 @@ import optax
 from neuroflock import simulate
 from neuroflock.controllers import base as controllers
 from neuroflock.controllers import make_controller
-from neuroflock.controllers.message import MessageDNC, make_message, message_params
+from neuroflock.controllers.message import MessageDNC, make_message, message_params, to_model
 from neuroflock.core.config import load_config, override
 from neuroflock.core.state import bound_norm
 from neuroflock.learning import message
 from neuroflock.learning.features import feature_size
-from neuroflock.learning.modelio import Normalizer
+from neuroflock.learning.modelio import Normalizer, save_model
 from neuroflock.learning.tokens import fit_token_normalizer, hazard_tokens
 from neuroflock.plants import make_plant
 from neuroflock.scenarios import initial_state, scenario_of
@@ -182,6 +188,66 @@ def load(out: Path, net, opt_state, data_like):
     return int(z["phase"]), fill(net, "net"), fill(opt_state, "opt"), norms, (states, z["labels"])
 
 
+def checkpoint_spec(path: Path, scen: Any) -> message.MessageSpec:
+    """The spec saved in the checkpoint ``path``'s meta; SystemExit (one line) when the
+    scenario of ``--config`` gives other features than it takes."""
+    if not path.is_file():
+        raise SystemExit(f"{path}: no checkpoint to export")
+    saved = json.loads(str(np.load(path, allow_pickle=False)["meta"]))["spec"]
+    spec = message.MessageSpec(**saved)
+    want = feature_size(scen, spec.tokens, "tokens"), hazard_tokens(scen), scen.dim
+    if (spec.inputs, spec.hazard_tokens, spec.outputs) != want:
+        raise SystemExit(
+            f"{path}: the model takes {spec.inputs} features, {spec.hazard_tokens} world "
+            f"tokens, {spec.outputs}D; scenario {scen.name!r} gives {want[0]}, {want[1]}, "
+            f"{want[2]}D (pass its --config)"
+        )
+    return spec
+
+
+def export(out: Path, cfg: Any, ctrl: MessageDNC, args: argparse.Namespace) -> Path:
+    """Write ``OUT/model/`` from ``OUT/checkpoint.npz``: its network and normalisers as a
+    model folder of arch ``message``, with the training runs (seed 1, runs 0 .. N - 1:
+    N = the checkpoint's states / control steps, as :func:`fly` numbers them) so that
+    evaluation refuses them, and the checkpoint's identity."""
+    path = out / "checkpoint.npz"
+    z = np.load(path, allow_pickle=False)
+    template = message.init_params(ctrl.spec)
+    leaves, tdef = jax.tree.flatten(template)
+    net = jax.tree.unflatten(tdef, [jnp.asarray(z[f"net{i}"]) for i in range(len(leaves))])
+    norms = {k[5:]: jnp.asarray(z[k]) for k in z.files if k.startswith("norm_")}
+    states, phase = int(z["labels"].shape[0]), int(z["phase"])
+    runs, rest = divmod(states, cfg.control_steps)
+    if rest:
+        raise SystemExit(f"{path}: {states} states are not whole runs of {cfg.control_steps}")
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    meta = {
+        "data": {
+            "seeds": {"seed": 1, "runs": list(range(runs)), "rule": "initial_state(cfg, run)"},
+            "runs": runs,
+            "control_steps": cfg.control_steps,
+            "agents": cfg.scenario.agents,
+            "dagger_rounds": phase,
+        },
+        "training": {
+            "parameters": message.param_count(ctrl.spec),
+            "bytes_per_step": ctrl.spec.bytes_per_step,
+            "phases_done": phase + 1,
+        },
+        "provenance": {
+            "study": "studies/message_train.py",
+            "checkpoint": str(path),
+            "checkpoint_sha256": digest,
+            "config": args.config,
+            "args": json.loads(str(z["meta"])).get("args"),
+        },
+    }
+    model = to_model(ctrl, {"net": net, **norms}, cfg.plant, meta)
+    dest = save_model(out / "model", model)
+    print(f"wrote {dest}: {model.meta['training']['parameters']:,} parameters, {runs} runs")
+    return dest
+
+
 def evaluate(
     cfg: Any,
     ctrl: MessageDNC,
@@ -240,6 +306,11 @@ def parse() -> argparse.Namespace:
     ap.add_argument(
         "--model-only", action="store_true", help="evaluate only the trained model (no CMPC row)"
     )
+    ap.add_argument(
+        "--export-only",
+        action="store_true",
+        help="write OUT/model/ from OUT/checkpoint.npz (no training, no evaluation)",
+    )
     return ap.parse_args()
 
 
@@ -259,8 +330,13 @@ def main() -> int:
         width=args.width,
         hazard_tokens=hazard_tokens(scen),
     )
+    if args.export_only:
+        spec = checkpoint_spec(out / "checkpoint.npz", scen)
     ctrl = make_message(spec, scen, args.radius, cfg.plant.amax)
     print(f"{spec}: {message.param_count(spec)} parameters, {spec.bytes_per_step} B/step")
+    if args.export_only:
+        export(out, cfg, ctrl, args)
+        return 0
     total = args.steps + args.dagger * args.dagger_steps
     opt = optax.adam(optax.cosine_decay_schedule(args.lr, total))
     net = message.init_params(spec, args.seed)
@@ -294,9 +370,11 @@ def main() -> int:
         net, opt_state = train(
             ctrl, step, net, opt_state, norms, data, steps, args.batch, args.seed * 1000 + p
         )
-        save(out, p, net, opt_state, norms, data, {"spec": dataclasses.asdict(spec)})
+        meta = {"spec": dataclasses.asdict(spec), "args": vars(args)}
+        save(out, p, net, opt_state, norms, data, meta)
     wall = time.perf_counter() - t_start
     print(f"training wall {wall:.0f} s (this invocation)", flush=True)
+    export(out, cfg, ctrl, args)
     print("| controller | D (SD) | VC | IC | OC | PC | components | one piece | s |")
     print("|---|---|---|---|---|---|---|---|---|")
     evaluate(
