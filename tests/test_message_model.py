@@ -1,0 +1,205 @@
+"""A message-passing model as a model folder (issue #41): the ``message`` arch of
+``model.json`` (schema, parameter count, weights shapes), an exact round trip, and the
+folder flown by ``--controller dnc --model FOLDER`` (simulate, evaluate, the safety
+filter, delay; local-view perturbations and ensembles refused)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from neuroflock import simulate
+from neuroflock.commands.cli import main
+from neuroflock.controllers import make_controller
+from neuroflock.controllers.message import MessageDNC, make_message, message_params, to_model
+from neuroflock.core.config import PlantConfig, RunConfig, ScenarioConfig
+from neuroflock.core.errors import ConfigError, FileFormatError
+from neuroflock.core.fields import override
+from neuroflock.learning import message
+from neuroflock.learning.features import feature_size
+from neuroflock.learning.modelio import META_FILE, load_model, param_count, save_model
+from neuroflock.learning.models import to_tensors
+from neuroflock.scenarios import get_scenario, initial_state
+
+K = 6
+RADIUS = 4.0
+AMAX = 1.5
+
+
+def _spec(scenario: str = "basic", **kw) -> message.MessageSpec:
+    scen = get_scenario(scenario)
+    f = feature_size(scen, K, "tokens")
+    base = dict(hidden=8, layers=1, rounds=2, width=4, carry=True)
+    return message.MessageSpec(f, scen.dim, K, **(base | kw))
+
+
+def _params(spec: message.MessageSpec) -> dict:
+    rng = np.random.default_rng(0)
+    f = spec.inputs
+    x_norm = (rng.normal(size=f) * 0.1, 1.0 + rng.random(f))
+    y_norm = (rng.normal(size=spec.outputs) * 0.1, 1.0 + rng.random(spec.outputs))
+    return message_params(message.init_params(spec, 3), x_norm, y_norm)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A random-init message model (carry on) saved as a folder; its in-memory twin."""
+    spec = _spec()
+    ctrl = make_message(spec, get_scenario("basic"), RADIUS, AMAX)
+    params = _params(spec)
+    folder = tmp_path_factory.mktemp("msg") / "model"
+    save_model(folder, to_model(ctrl, params, PlantConfig(amax=AMAX), {"provenance": {"t": 1}}))
+    return folder, ctrl, params
+
+
+@pytest.mark.parametrize(
+    "scenario,kw",
+    [("basic", {}), ("predator", {"carry": False, "phi_inputs": "pv", "layers": 3})],
+)
+def test_tensor_shapes_are_the_modules(scenario, kw):
+    """The file's tensor names and shapes are the flax module's, its count the closed form."""
+    spec = _spec(scenario, **kw)
+    got = {k: v.shape for k, v in to_tensors(message.init_params(spec)).items()}
+    assert got == spec.tensor_shapes()
+    assert param_count(spec) == message.param_count(spec)
+    assert spec.arch == "message"
+
+
+def test_round_trip_is_exact(tiny):
+    folder, ctrl, params = tiny
+    model = load_model(folder)
+    assert model.spec == ctrl.spec and model.radius == RADIUS and model.scenario == "basic"
+    assert model.meta["provenance"] == {"t": 1}
+    back = message.from_tensors(model.spec, model.tensors)
+    for a, b in zip(jax.tree.leaves(params["net"]), jax.tree.leaves(back), strict=True):
+        assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b))
+    for key in ("x_mean", "x_std", "y_mean", "y_std"):
+        norm = model.x_norm if key[0] == "x" else model.y_norm
+        assert np.array_equal(getattr(norm, key[2:]), np.asarray(params[key]))
+    doc = json.loads((folder / META_FILE).read_text())
+    assert doc["architecture"]["parameters"] == message.param_count(ctrl.spec)
+
+
+def test_the_dnc_factory_builds_the_same_controller(tiny):
+    """``controller = dnc, model = FOLDER`` gives MessageDNC, bit-equal steps (carry too)."""
+    folder, ctrl, params = tiny
+    cfg = RunConfig(
+        controller="dnc", model=str(folder), scenario=ScenarioConfig(agents=8), runs=2, seed=4
+    )
+    cfg = override(cfg, {"plant.amax": AMAX})
+    got, got_params = make_controller(cfg, get_scenario("basic"))
+    assert isinstance(got, MessageDNC) and got == ctrl
+    state = initial_state(cfg)
+    ca, cb = got.init(got_params, state), ctrl.init(params, state)
+    step_a, step_b = jax.jit(got.step), jax.jit(ctrl.step)
+    for _ in range(3):
+        (a, ca), (b, cb) = step_a(got_params, state, ca), step_b(params, state, cb)
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+        assert np.array_equal(np.asarray(ca), np.asarray(cb))
+
+
+def _edit(folder, tmp_path, change):
+    """A copy of ``folder`` with its model.json changed by ``change(doc)``."""
+    out = tmp_path / "edited"
+    out.mkdir()
+    for p in folder.iterdir():
+        (out / p.name).write_bytes(p.read_bytes())
+    doc = json.loads((folder / META_FILE).read_text())
+    change(doc)
+    (out / META_FILE).write_text(json.dumps(doc))
+    return out
+
+
+def _hidden9(doc):
+    """Another hidden width, its count consistent: the weights no longer fit."""
+    a = doc["architecture"]
+    a["hidden"] = 9
+    fields = {k: v for k, v in a.items() if k not in ("arch", "parameters")}
+    a["parameters"] = param_count(message.MessageSpec(**fields))
+
+
+@pytest.mark.parametrize(
+    "change,expect",
+    [
+        (lambda d: d["architecture"].pop("width"), "architecture.width is missing"),
+        (lambda d: d["architecture"].pop("parameters"), "architecture.parameters is missing"),
+        (lambda d: d["architecture"].update(carry=1), "architecture.carry expects"),
+        (lambda d: d["architecture"].update(rounds=-1), "architecture.rounds must be"),
+        (lambda d: d["architecture"].update(activation="tanh"), "architecture.activation"),
+        (lambda d: d["architecture"].update(nope=1), "unknown config key 'architecture.nope'"),
+        (
+            lambda d: d["architecture"].update(parameters=d["architecture"]["parameters"] + 1),
+            "architecture.parameters is 795, the spec implies 794",
+        ),
+        (lambda d: d["features"].update(radius=0.0), "features.radius must be > 0"),
+        (lambda d: d["features"].update(neighbors=5), "features.neighbors is 5"),
+        (lambda d: d["normalizer"]["inputs"]["mean"].pop(), "normalizer.inputs.mean must be"),
+        (_hidden9, "does not fit its architecture: tensor"),
+    ],
+)
+def test_a_bad_file_is_one_line(tiny, tmp_path, change, expect):
+    folder, _, _ = tiny
+    bad = _edit(folder, tmp_path, change)
+    with pytest.raises(FileFormatError) as err:
+        load_model(bad)
+    assert expect in str(err.value) and "\n" not in str(err.value)
+
+
+def test_cli_simulate_and_evaluate_fly_the_folder(tiny, tmp_path):
+    """``neuroflock simulate basic --controller dnc --model DIR``: 0, metrics, bounded,
+    the first command the in-memory controller's; ``evaluate --controllers dnc:DIR``."""
+    from neuroflock.core.io import load_trajectory
+
+    folder, ctrl, params = tiny
+    run = ["basic", "--agents", "8", "--time", "1", "--amax", str(AMAX), "--quiet"]
+    out = tmp_path / "sim"
+    sim = ["simulate", *run, "--controller", "dnc", "--model", str(folder), "--out", str(out)]
+    assert main(sim) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["controller"] == "dnc" and math.isfinite(metrics["final_diameter_mean"])
+    traj, _ = load_trajectory(out / "trajectories.npz")
+    assert np.max(np.linalg.norm(traj.acc, axis=-1)) <= AMAX * (1 + 1e-6)
+    cfg = RunConfig(scenario=ScenarioConfig(agents=8), runs=traj.acc.shape[0])
+    state = initial_state(cfg)
+    acc0, _ = ctrl.step(params, state, ctrl.init(params, state))
+    np.testing.assert_allclose(traj.acc[:, 0], np.asarray(acc0), atol=1e-6)
+    ev = tmp_path / "ev"
+    cmd = ["evaluate", *run, "--controllers", f"dnc:{folder}", "--runs", "1"]
+    assert main([*cmd, "--no-animation", "--out", str(ev)]) == 0
+    assert (ev / "table.md").is_file()
+
+
+def test_safety_filter_and_delay_fly_it(tiny):
+    folder, _, _ = tiny
+    cfg = RunConfig(controller="dnc", model=str(folder), scenario=ScenarioConfig(agents=8), runs=1)
+    cfg = override(
+        cfg,
+        {"time": 1.0, "safety.filter": "cbf", "perturb.delay": 2, "perturb.wind": 0.1},
+    )
+    m = simulate(cfg).metrics
+    assert math.isfinite(m.final_diameter_mean)
+
+
+@pytest.mark.parametrize(
+    "over,expect",
+    [
+        ({"perturb.dropout": 0.3}, "exchanges messages: sensing noise and dropout"),
+        ({"perturb.pos_noise": 0.1}, "exchanges messages: sensing noise and dropout"),
+    ],
+)
+def test_local_views_are_refused(tiny, over, expect):
+    folder, _, _ = tiny
+    cfg = override(RunConfig(controller="dnc", model=str(folder)), over)
+    with pytest.raises(ConfigError, match=expect):
+        make_controller(cfg, get_scenario("basic"))
+
+
+def test_an_ensemble_of_message_models_is_refused(tiny):
+    folder, _, _ = tiny
+    cfg = RunConfig(controller="dnc", model=f"{folder}+{folder}")
+    with pytest.raises(ConfigError, match="is a message-passing model: it flies alone"):
+        make_controller(cfg, get_scenario("basic"))
