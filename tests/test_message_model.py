@@ -203,3 +203,14 @@ def test_an_ensemble_of_message_models_is_refused(tiny):
     cfg = RunConfig(controller="dnc", model=f"{folder}+{folder}")
     with pytest.raises(ConfigError, match="is a message-passing model: it flies alone"):
         make_controller(cfg, get_scenario("basic"))
+
+
+def test_onnx_and_numpy_reference_refuse_it(tiny, tmp_path):
+    from neuroflock.learning.numpy_infer import NumpyPolicy
+    from neuroflock.workflows.export import export_onnx
+
+    folder, _, _ = tiny
+    with pytest.raises(ConfigError, match=r"message-passing model .* no per-agent ONNX"):
+        export_onnx(load_model(folder), tmp_path / "m.onnx")
+    with pytest.raises(FileFormatError, match="message-passing model has no NumPy reference"):
+        NumpyPolicy.load(folder)

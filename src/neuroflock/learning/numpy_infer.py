@@ -191,6 +191,8 @@ class NumpyPolicy:
             weights = (folder / "weights.safetensors").read_bytes()
             if hashlib.sha256(weights).hexdigest() != meta.get("weights_sha256"):
                 raise ValueError("weights.safetensors does not match model.json")
+            if meta["architecture"].get("arch") == "message":
+                raise ValueError("a message-passing model has no NumPy reference yet")
             tensors = read_safetensors(folder / "weights.safetensors")
             want = _tensor_shapes(meta["architecture"])
             got = {k: v.shape for k, v in tensors.items()}

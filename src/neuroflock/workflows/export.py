@@ -26,7 +26,13 @@ import numpy as np
 
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import atomic_path
-from neuroflock.learning.modelio import GEO_EPS, MAX_MAGNITUDE, TrainedModel, check_model
+from neuroflock.learning.modelio import (
+    GEO_EPS,
+    MAX_MAGNITUDE,
+    MESSAGE_ARCH,
+    TrainedModel,
+    check_model,
+)
 from neuroflock.learning.numpy_infer import NumpyPolicy
 
 OPSET = 17
@@ -56,6 +62,12 @@ def checked_amax(model: TrainedModel, amax: float | None = None) -> float:
         check_model(model)
     except ValueError as exc:
         raise ConfigError(f"cannot export the model: {exc}") from None
+    if model.spec.arch == MESSAGE_ARCH:
+        # Its agents exchange messages: one step is not a function of one agent's features.
+        raise ConfigError(
+            "cannot export the model: a message-passing model (arch message) has no "
+            "per-agent ONNX export yet"
+        )
     value = model.amax if amax is None else amax
     ok = isinstance(value, int | float | np.floating) and not isinstance(value, bool)
     # The graph squares amax in float32: keep amax^2 finite there too.
