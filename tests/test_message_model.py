@@ -214,3 +214,49 @@ def test_onnx_and_numpy_reference_refuse_it(tiny, tmp_path):
         export_onnx(load_model(folder), tmp_path / "m.onnx")
     with pytest.raises(FileFormatError, match="message-passing model has no NumPy reference"):
         NumpyPolicy.load(folder)
+
+
+def _study():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "studies" / "message_train.py"
+    spec = importlib.util.spec_from_file_location("message_train", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_study_exports_a_checkpoint(tmp_path, monkeypatch):
+    """``message_train.py --export-only``: the checkpoint's spec, weights and normalisers,
+    the radius of ``--radius``, the training runs (whole runs of its states) refused by
+    evaluate."""
+    import dataclasses
+    from pathlib import Path
+
+    from neuroflock.core.config import load_config
+    from neuroflock.workflows.evaluate import ControllerSpec, check_seeds
+
+    study = _study()
+    config = Path(__file__).resolve().parents[1] / "src/neuroflock/configs/paper/table1_basic.toml"
+    cfg = load_config(config)
+    spec = _spec(carry=False)
+    params = _params(spec)
+    norms = {k: v for k, v in params.items() if k != "net"}
+    labels = np.zeros((3 * cfg.control_steps, 4, 2), np.float32)  # three runs' states
+    meta = {"spec": dataclasses.asdict(spec)}
+    study.save(tmp_path, 1, params["net"], (), norms, ({}, labels), meta)
+    argv = ["message_train.py", "--out", str(tmp_path), "--config", str(config)]
+    monkeypatch.setattr("sys.argv", [*argv, "--export-only", "--radius", "4"])
+    assert study.main() == 0
+    model = load_model(tmp_path / "model")
+    assert model.spec == spec and model.radius == 4.0 and model.amax == cfg.plant.amax
+    assert model.meta["data"]["seeds"]["runs"] == [0, 1, 2]
+    assert model.meta["data"]["dagger_rounds"] == 1
+    back = message.from_tensors(spec, model.tensors)
+    for a, b in zip(jax.tree.leaves(params["net"]), jax.tree.leaves(back), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert np.array_equal(model.x_norm.std, np.asarray(params["x_std"]))
+    run = RunConfig(controller="dnc", model=str(tmp_path / "model"), seed=1, runs=5)
+    with pytest.raises(ConfigError, match=r"seed 1 runs 0\.\.2 were used to train"):
+        check_seeds(run, [ControllerSpec("dnc", str(tmp_path / "model"))])
