@@ -260,3 +260,12 @@ def test_the_study_exports_a_checkpoint(tmp_path, monkeypatch):
     run = RunConfig(controller="dnc", model=str(tmp_path / "model"), seed=1, runs=5)
     with pytest.raises(ConfigError, match=r"seed 1 runs 0\.\.2 were used to train"):
         check_seeds(run, [ControllerSpec("dnc", str(tmp_path / "model"))])
+
+
+def test_its_models_row_names_the_rounds(tiny):
+    from neuroflock.commands.models import model_summary
+    from neuroflock.learning.modelio import read_meta
+
+    row = model_summary("m", read_meta(tiny[0]))
+    assert row["arch"] == "MESSAGE K 6, M 2 x W 4, carry, rho 1 x 8 relu, phi geo"
+    assert row["parameters"] == message.param_count(tiny[1].spec)

@@ -40,8 +40,11 @@ def model_summary(name: str, doc: dict[str, Any]) -> dict[str, Any]:
     shape = f"{arch['layers']} x {arch['hidden']} {arch['activation']}"
     if arch["arch"] == "set":  # phi is one layer; rho has `layers`
         shape = f"K {arch['tokens']}, rho {shape}"
-        if arch.get("phi_inputs", "pv") != "pv":
-            shape += f", phi {arch['phi_inputs']}"
+    elif arch["arch"] == "message":  # M rounds of width-W messages, then rho
+        carry = ", carry" if arch["carry"] else ""
+        shape = f"K {arch['tokens']}, M {arch['rounds']} x W {arch['width']}{carry}, rho {shape}"
+    if arch.get("phi_inputs", "pv") != "pv":  # set and message models only
+        shape += f", phi {arch['phi_inputs']}"
     return {
         "name": name,
         "scenario": doc["scenario"]["name"],
