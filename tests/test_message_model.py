@@ -187,8 +187,12 @@ def test_safety_filter_and_delay_fly_it(tiny):
 @pytest.mark.parametrize(
     "over,expect",
     [
-        ({"perturb.dropout": 0.3}, "exchanges messages: sensing noise and dropout"),
-        ({"perturb.pos_noise": 0.1}, "exchanges messages: sensing noise and dropout"),
+        ({"perturb.dropout": 0.3}, "exchanges messages: sensing noise, dropout and predict"),
+        ({"perturb.pos_noise": 0.1}, "exchanges messages: sensing noise, dropout and predict"),
+        (
+            {"perturb.delay": 2, "perturb.predict": "constant_velocity"},
+            "exchanges messages: sensing noise, dropout and predict",
+        ),
     ],
 )
 def test_local_views_are_refused(tiny, over, expect):
