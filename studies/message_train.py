@@ -4,7 +4,7 @@ Usage: python studies/message_train.py --out runs/message/basic-m2 [--config CON
        [--rounds-m 2] [--width 16] [--tokens 24] [--radius 20] [--runs 40]
        [--steps 4000] [--dagger 4] [--dagger-runs 10] [--dagger-steps 1500]
        [--batch 32] [--lr 1e-3] [--seed 0] [--eval-runs 20] [--eval-seed 0]
-       [--baseline basic-set] [--model-only] [--export-only]
+       [--baseline basic-set] [--model-only] [--export-only] [--near-weight 0] [--near 12]
 
 Training by state (docs/message_passing.md): the data keep every agent of every visited
 state (positions, velocities, the world), and every optimizer step samples ``--batch``
@@ -118,15 +118,25 @@ def fit_norms(ctrl: MessageDNC, states: Any, labels: np.ndarray) -> tuple[Normal
     return x, Normalizer.fit(labels, 1e-3)
 
 
-def make_train_step(ctrl: MessageDNC, opt: Any):
-    """A jitted ``(params, opt_state, states, labels) -> (params, opt_state, loss)``."""
+def make_train_step(ctrl: MessageDNC, opt: Any, near_weight: float = 0.0, near: float = 12.0):
+    """A jitted ``(params, opt_state, states, labels) -> (params, opt_state, loss)``.
+
+    ``near_weight`` > 0: an agent within ``near`` [length] of a predator counts
+    ``1 + near_weight`` times in the mean (the escape states are a few per cent of the
+    agents on CMPC's flights)."""
 
     def loss_fn(net, norms, states, labels):
         feats, idx = ctrl.graph(states)
         x = (feats - norms["x_mean"]) / norms["x_std"]
         y, _ = message.apply(ctrl.spec, net, x, idx, None)
         target = (labels - norms["y_mean"]) / norms["y_std"]
-        return jnp.mean((y - target) ** 2)
+        err = jnp.mean((y - target) ** 2, axis=-1)  # (B, n)
+        if near_weight <= 0 or states.pred_pos.shape[-2] == 0:
+            return jnp.mean(err)
+        gap = states.pos[:, :, None, :] - states.pred_pos[:, None, :, :]
+        close = jnp.any(jnp.sum(gap * gap, axis=-1) < near * near, axis=-1)
+        w = 1.0 + near_weight * close
+        return jnp.sum(w * err) / jnp.sum(w)
 
     @jax.jit
     def step(net, opt_state, norms, states, labels):
@@ -304,6 +314,13 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--eval-seed", type=int, default=0)
     ap.add_argument("--baseline", default="basic-set", help="shipped model flown beside it")
     ap.add_argument(
+        "--near-weight",
+        type=float,
+        default=0.0,
+        help="extra loss weight of agents within --near of a predator (0: none)",
+    )
+    ap.add_argument("--near", type=float, default=12.0, help="[length] for --near-weight")
+    ap.add_argument(
         "--model-only", action="store_true", help="evaluate only the trained model (no CMPC row)"
     )
     ap.add_argument(
@@ -341,7 +358,7 @@ def main() -> int:
     opt = optax.adam(optax.cosine_decay_schedule(args.lr, total))
     net = message.init_params(spec, args.seed)
     opt_state = opt.init(net)
-    step = make_train_step(ctrl, opt)
+    step = make_train_step(ctrl, opt, args.near_weight, args.near)
     first, phase = 0, -1
     data, norms = None, None
     state_like = initial_state(cfg, runs=1)
