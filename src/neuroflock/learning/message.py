@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from neuroflock.core.state import Array
-from neuroflock.learning.models import _ACT, _dense, geo_inputs
+from neuroflock.learning.models import _ACT, _dense, geo_inputs, params_from_tensors
 from neuroflock.learning.modelspec import MessageSpec, check_tensors
 from neuroflock.spatial.neighbors import gather
 
@@ -164,10 +164,4 @@ def from_tensors(spec: MessageSpec, tensors: dict[str, Any]) -> dict[str, Any]:
     """The params dict of ``spec`` filled from a model file's flat tensors
     (``rho.0.kernel``: :meth:`MessageSpec.tensor_shapes`; names and shapes checked)."""
     check_tensors(spec, tensors)
-    template = nnx.to_pure_dict(nnx.state(nnx.eval_shape(lambda: build(spec)), nnx.Param))
-
-    def fill(path: tuple, leaf: Any) -> Array:
-        name = ".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-        return jnp.asarray(tensors[name], jnp.float32)
-
-    return jax.tree_util.tree_map_with_path(fill, template)
+    return params_from_tensors(lambda: build(spec), tensors)

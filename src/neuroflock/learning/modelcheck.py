@@ -223,13 +223,18 @@ def _spec(a: ArchitectureDoc) -> ModelSpec:
         raise _bad("architecture.inputs", f"is {a.inputs}: the tokens leave no context")
     fields = {k: v for k, v in asdict(a).items() if k != "parameters"}
     spec = ModelSpec(**fields)
-    count = param_count(spec)
+    _check_cap(param_count(spec))
+    return spec
+
+
+def _check_cap(count: int) -> None:
+    """A model file whose architecture implies more parameters than the loader accepts
+    is refused before anything is allocated."""
     if count > MAX_PARAMETERS:
         raise _bad(
             "architecture",
             f"implies {count:,} parameters, more than the {MAX_PARAMETERS:,} this loader accepts",
         )
-    return spec
 
 
 def _message_spec(a: MessageArchDoc) -> MessageSpec:
@@ -239,11 +244,7 @@ def _message_spec(a: MessageArchDoc) -> MessageSpec:
     fields = {k: v for k, v in asdict(a).items() if k not in ("arch", "parameters")}
     spec = MessageSpec(**fields)
     count = param_count(spec)
-    if count > MAX_PARAMETERS:
-        raise _bad(
-            "architecture",
-            f"implies {count:,} parameters, more than the {MAX_PARAMETERS:,} this loader accepts",
-        )
+    _check_cap(count)
     if a.parameters != count:
         raise _bad("architecture.parameters", f"is {a.parameters:,}, the spec implies {count:,}")
     return spec

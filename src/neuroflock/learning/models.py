@@ -432,7 +432,14 @@ def from_tensors(spec: ModelSpec, tensors: dict[str, np.ndarray]) -> Params:
     """The params dict of ``spec`` filled from flat tensors (names and shapes checked)."""
 
     check_tensors(spec, tensors)
-    template = nnx.to_pure_dict(nnx.state(nnx.eval_shape(lambda: build(spec)), nnx.Param))
+    return params_from_tensors(lambda: build(spec), tensors)
+
+
+def params_from_tensors(make: Any, tensors: dict[str, Any]) -> Params:
+    """The params dict of the module ``make()`` builds (shapes only, nothing run), each
+    leaf taken from ``tensors`` by its dotted path (``rho.0.kernel``); the caller has
+    checked the names and shapes."""
+    template = nnx.to_pure_dict(nnx.state(nnx.eval_shape(make), nnx.Param))
 
     def fill(path: tuple, leaf: Any) -> Array:
         name = ".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
