@@ -3,6 +3,7 @@ the jitted value-and-gradient pair of the MPC tests."""
 
 from __future__ import annotations
 
+import gc
 import importlib
 import os
 from functools import partial
@@ -20,6 +21,17 @@ _CACHE = os.environ.get("NEUROFLOCK_JAX_CACHE") or str(
 )
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs():
+    """Drop every compiled program after each test module. Each XLA CPU executable
+    holds memory maps of its own; the whole suite in one process reached Linux's
+    default limit of 65,530 maps (vm.max_map_count) near its end and died with a
+    segmentation fault. Modules share their jitted functions within the module."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 def require(module: str) -> ModuleType:
