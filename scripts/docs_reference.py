@@ -18,21 +18,19 @@ and DMPC's different defaults both show).
 from __future__ import annotations
 
 import argparse
-import ast
 import contextlib
 import dataclasses
 import functools
 import importlib
 import inspect
-import itertools
 import re
 import sys
-import textwrap
 import typing
 from collections.abc import Iterator
 from typing import Any
 
 from neuroflock.core.errors import ConfigError
+from neuroflock.core.fields import field_docs
 
 CONFIG_MODULES: tuple[str, ...] = ("neuroflock.core.config", "neuroflock.workflows.train.config")
 """Modules whose dataclasses are config (their fields are what users set)."""
@@ -172,26 +170,6 @@ def range_of(text: str) -> str:
     return "; ".join(dict.fromkeys(found))
 
 
-def _attribute_docs(cls: type) -> dict[str, str]:
-    """Field name -> the string literal that follows its declaration in ``cls``'s body."""
-    try:
-        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    except (OSError, TypeError):
-        return {}
-    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-    docs = {}
-    for prev, node in itertools.pairwise(body):
-        if (
-            isinstance(prev, ast.AnnAssign)
-            and isinstance(prev.target, ast.Name)
-            and isinstance(node, ast.Expr)
-            and isinstance(node.value, ast.Constant)
-            and isinstance(node.value.value, str)
-        ):
-            docs[prev.target.id] = inspect.cleandoc(node.value.value)
-    return docs
-
-
 @dataclasses.dataclass(frozen=True)
 class FieldDoc:
     """One documented config field."""
@@ -325,7 +303,7 @@ def config_fields() -> dict[str, list[FieldDoc]]:
 
 
 def _walk(cls: type, inst: Any, prefix: str, title: str, sections: dict, root: Any) -> None:
-    docs, hints = _attribute_docs(cls), _hints(cls)
+    docs, hints = field_docs(cls), _hints(cls)
     rows = sections.setdefault(title, [])
     later = []
     for f in dataclasses.fields(cls):

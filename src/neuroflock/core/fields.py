@@ -102,9 +102,9 @@ def show(value: Any) -> str:
 
 
 @functools.cache
-def field_help(cls: type) -> dict[str, str]:
-    """Field name -> its docstring (the string literal under it), one line, for help
-    text generated from the fields. Read from the class's source with :mod:`ast`."""
+def field_docs(cls: type) -> dict[str, str]:
+    """Field name -> its docstring (the string literal under it), as written (indent
+    removed). Read from the class's source with :mod:`ast`; empty where there is none."""
     try:
         tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     except (OSError, TypeError):
@@ -119,8 +119,15 @@ def field_help(cls: type) -> dict[str, str]:
             and isinstance(after.value, ast.Constant)
             and isinstance(after.value.value, str)
         ):
-            out[node.target.id] = " ".join(after.value.value.split())
+            out[node.target.id] = inspect.cleandoc(after.value.value)
     return out
+
+
+@functools.cache
+def field_help(cls: type) -> dict[str, str]:
+    """Field name -> its docstring on one line, for help text generated from the
+    fields (:func:`field_docs`)."""
+    return {k: " ".join(v.split()) for k, v in field_docs(cls).items()}
 
 
 def _field_types(cls: type) -> dict[str, Any]:
