@@ -5,6 +5,7 @@ Usage: python studies/message_train.py --out runs/message/basic-m2 [--config CON
        [--steps 4000] [--dagger 4] [--dagger-runs 10] [--dagger-steps 1500]
        [--batch 32] [--lr 1e-3] [--seed 0] [--eval-runs 20] [--eval-seed 0]
        [--baseline basic-set] [--model-only] [--export-only] [--near-weight 0] [--near 12]
+       [--teacher scenario.dpred_min=6 ...]
 
 Training by state (docs/message_passing.md): the data keep every agent of every visited
 state (positions, velocities, the world), and every optimizer step samples ``--batch``
@@ -89,10 +90,17 @@ def flatten_states(states: Any) -> Any:
     )
 
 
-def fly(cfg: Any, learner: Any, l_params: Any, runs: int, first: int) -> tuple[Any, np.ndarray]:
-    """States and CMPC labels of ``runs`` flocks (runs ``first ..`` of ``cfg.seed``)."""
+def fly(
+    cfg: Any, learner: Any, l_params: Any, runs: int, first: int, teacher_over: dict | None = None
+) -> tuple[Any, np.ndarray]:
+    """States and CMPC labels of ``runs`` flocks (runs ``first ..`` of ``cfg.seed``).
+
+    ``teacher_over``: dotted config fields of the labelling CMPC only (its cost, e.g. a
+    ``scenario.dpred_min`` margin, as the profiles' ``[teacher]``); the world flown is
+    ``cfg``'s."""
     scen = scenario_of(cfg)
-    teacher, t_params = make_controller(dataclasses.replace(cfg, controller="cmpc"), scen)
+    t_cfg = override(dataclasses.replace(cfg, controller="cmpc"), teacher_over or {})
+    teacher, t_params = make_controller(t_cfg, scenario_of(t_cfg))
     if learner is None:
         learner, l_params = teacher, t_params
     dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)
@@ -321,6 +329,14 @@ def parse() -> argparse.Namespace:
     )
     ap.add_argument("--near", type=float, default=12.0, help="[length] for --near-weight")
     ap.add_argument(
+        "--teacher",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config field of the labelling CMPC only, e.g. scenario.dpred_min=6 "
+        "(repeatable; the profiles' [teacher] margins)",
+    )
+    ap.add_argument(
         "--model-only", action="store_true", help="evaluate only the trained model (no CMPC row)"
     )
     ap.add_argument(
@@ -336,6 +352,10 @@ def main() -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    bad = [t for t in args.teacher if "=" not in t]
+    if bad:
+        raise SystemExit(f"--teacher expects KEY=VALUE, got {bad[0]!r}")
+    teacher_over = dict(t.split("=", 1) for t in args.teacher)
     cfg = override(load_config(args.config), {"seed": 1, "record.final_only": True})
     scen = scenario_of(cfg)
     f = feature_size(scen, args.tokens, "tokens")
@@ -371,13 +391,13 @@ def main() -> int:
             continue
         first = args.runs + (p - 1) * args.dagger_runs if p else 0
         if p == 0:
-            data = fly(cfg, None, None, args.runs, 0)
+            data = fly(cfg, None, None, args.runs, 0, teacher_over)
             x_norm, y_norm = fit_norms(ctrl, *data)
             norms = message_params({}, (x_norm.mean, x_norm.std), (y_norm.mean, y_norm.std))
             del norms["net"]
         else:
             params = {"net": net, **norms}
-            new = fly(cfg, ctrl, params, args.dagger_runs, first)
+            new = fly(cfg, ctrl, params, args.dagger_runs, first, teacher_over)
             data = (
                 jax.tree.map(lambda a, b: np.concatenate([a, b]), data[0], new[0]),
                 np.concatenate([data[1], new[1]]),
