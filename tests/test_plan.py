@@ -47,9 +47,10 @@ def test_quick_plan_names_the_run_folders():
         "models/chain-basic-dnn",
         "eval/basic",
         "eval/chain",
-        "eval/sizes",
-        "eval/robustness",
     }
+    # The sweeps are the paper profile's (quick leaves them out).
+    paper = {s.name for s in build_plan("paper", only=("basic",)).stages}
+    assert {"eval/sizes", "eval/robustness"} <= paper
 
 
 @pytest.mark.parametrize("name", ["quick", "paper"])

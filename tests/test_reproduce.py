@@ -92,8 +92,8 @@ def test_profiles_keep_at_least_ten_runs_and_configs_exist():
             cfg = eval_config(key, profile)
             assert cfg.runs == profile.eval_runs
     assert PROFILES["paper"].data_runs == 100 and PROFILES["paper"].eval_runs == 100
-    assert eval_config("collision_n35", PROFILES["quick"]).scenario.agents == 35
-    assert eval_config("obstacles_m10", PROFILES["quick"]).scenario.obstacles == 10
+    assert eval_config("collision_n35", PROFILES["paper"]).scenario.agents == 35
+    assert eval_config("obstacles_m10", PROFILES["paper"]).scenario.obstacles == 10
 
 
 def test_quick_extends_paper_and_train_overrides_only_what_differs():
@@ -102,8 +102,13 @@ def test_quick_extends_paper_and_train_overrides_only_what_differs():
     assert (quick.data_runs, quick.train_seeds, quick.lstm_dagger_rounds) == (10, 1, 2)
     assert quick.lstm_scenarios == ("basic", "collision")
     # ... and inherited from paper.toml (or, the sizes, set in both).
-    assert quick.evaluations == paper.evaluations and len(paper.evaluations) == 6
-    assert paper.sizes == (30, 35, 100, 1000) and quick.sizes == (30, 35, 100)
+    # quick drops the variants (an empty [evaluations] entry) and the sweeps.
+    variants = {"collision_n35", "obstacles_m10"}
+    assert set(quick.evaluations) == set(paper.evaluations) - variants
+    assert len(paper.evaluations) == 6 and variants <= set(paper.evaluations)
+    assert all(quick.evaluations[k] == paper.evaluations[k] for k in quick.evaluations)
+    assert paper.sizes == (30, 35, 100, 1000) and quick.sizes == ()
+    assert quick.robustness_sweeps == () and quick.filtered_evaluations == ()
     assert quick.dnn_dagger_epochs == 10 and paper.dnn_dagger_rounds == 45
     assert quick.lstm_dagger_epochs == 10 and paper.lstm_dagger_epochs == 5
     assert (quick.dagger_runs, paper.dagger_runs) == (6, 10)
@@ -236,7 +241,7 @@ def test_micro_chain_writes_every_section(tmp_path):
 def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     quick, paper = PROFILES["quick"], PROFILES["paper"]
     assert quick.shipped and quick.chain_check and not paper.shipped
-    assert quick.eval_runs >= 20 and quick.eval_time == paper.eval_time
+    assert quick.eval_runs >= 10 and quick.eval_time == paper.eval_time
     scenarios = list(quick.scenarios)
     shipped = shipped_for(quick, scenarios)
     assert shipped_for(paper, scenarios) == {}
@@ -263,15 +268,15 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
         "predator-set-seed2",
     ]
     keys = list(quick.evaluations)
-    n = planned_stages(quick, scenarios, keys, True, shipped, True, True, True)
+    n = planned_stages(quick, scenarios, keys, True, shipped, False, True, False)
     unshipped = [s for s in scenarios if s not in shipped]
     models = sum(len(model_names(quick, s)) for s in unshipped)
     fig5 = 1 if "basic3d" in shipped else 3
-    # data and models, evaluations, sizes, robustness, Fig. 5, the chain's three
-    assert n == len(unshipped) + models + len(keys) + 1 + 1 + fig5 + 3
+    # data and models, evaluations, Fig. 5, the chain's three (no sweep)
+    assert n == len(unshipped) + models + len(keys) + fig5 + 3
     assert quick.robustness_evaluation == "basic" and quick.robustness_runs >= 10
     # The paper profile trains everything: data and models of every scenario.
-    m = planned_stages(paper, scenarios, keys, True, {}, True, False)
+    m = planned_stages(paper, scenarios, list(paper.evaluations), True, {}, True, False)
     assert m == len(scenarios) + sum(len(model_names(paper, s)) for s in scenarios) + 10
 
 

@@ -186,12 +186,16 @@ def load_profile(name: str) -> Profile:
     missing = sorted({f.name for f in dataclasses.fields(Profile)} - set(data))
     if missing:
         raise ConfigError(f"profile {name!r} lacks {', '.join(missing)}")
-    evals = data["evaluations"]
+    # An empty entry drops an evaluation the extended profile has (tables merge key by
+    # key, so a profile could not leave one out otherwise).
+    evals = {k: v for k, v in data["evaluations"].items() if v != []}
     if not all(
         isinstance(v, list) and len(v) == 2 and all(isinstance(x, str) for x in v)
         for v in evals.values()
     ):
-        raise ConfigError(f"profile {name!r}: each evaluation is [config file, scenario]")
+        raise ConfigError(
+            f"profile {name!r}: each evaluation is [config file, scenario] ([] drops one)"
+        )
     data["evaluations"] = {k: (v[0], v[1]) for k, v in evals.items()}
     for table in ("scenario_train", "scenario_budget", "teacher"):
         data.setdefault(table, {})
