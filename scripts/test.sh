@@ -11,4 +11,8 @@ if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 \
 fi
 .venv/bin/ruff check src tests benchmarks studies examples scripts
 .venv/bin/ruff format --check src tests benchmarks studies examples scripts
-.venv/bin/python -m pytest "$@"
+# One pytest worker per core (pytest-xdist), a test module's tests on one worker so that
+# its module-scoped fixtures (shared compiled functions, a Ray cluster) are built once:
+# 361 s for the default suite on 2 cores against 610 s in one process.
+# PYTEST_WORKERS=0 runs it in one process.
+.venv/bin/python -m pytest -n "${PYTEST_WORKERS:-auto}" --dist loadfile "$@"
