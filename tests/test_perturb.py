@@ -244,12 +244,27 @@ def test_wind_on_the_quadrotor_is_refused():
         ("gust=0,1", "KIND one of noise, delay"),
         ("noise=a,b", "must be numbers"),
         ("delay=0,1.5", "whole control steps"),
+        ("delay+predict=2.5", "whole control steps"),
         ("noise=", "at least one level"),
     ],
 )
 def test_bad_sweeps_are_refused(text, needle):
     with pytest.raises(ConfigError, match=re.escape(needle)):
         parse_sweep(text)
+
+
+def test_compensated_sweeps_set_the_level_and_their_compensation():
+    from neuroflock.workflows.robustness import perturbed
+
+    assert parse_sweep("delay+predict=2,4") == ("delay+predict", [2.0, 4.0])
+    q = perturbed(CFG, "delay+predict", 2.0).perturb
+    assert (q.delay, q.predict, q.observer) == (2, "constant_velocity", 0.0)
+    assert isinstance(q.delay, int)
+    q = perturbed(CFG, "wind+observer", 0.3).perturb
+    assert (q.wind, q.observer, q.predict) == (0.3, 0.5, "none")
+    # The plain kinds leave the compensation off.
+    q = perturbed(CFG, "delay", 2.0).perturb
+    assert (q.delay, q.predict, q.observer) == (2, "none", 0.0)
 
 
 def test_sweep_writes_rows_and_resumes(tmp_path, monkeypatch):

@@ -47,10 +47,11 @@ def test_quick_plan_names_the_run_folders():
         "models/chain-basic-dnn",
         "eval/basic",
         "eval/chain",
+        "eval/robustness",
     }
-    # The sweeps are the paper profile's (quick leaves them out).
+    # The size sweep is the paper profile's (quick leaves it out).
     paper = {s.name for s in build_plan("paper", only=("basic",)).stages}
-    assert {"eval/sizes", "eval/robustness"} <= paper
+    assert "eval/sizes" in paper
 
 
 @pytest.mark.parametrize("name", ["quick", "paper"])

@@ -108,7 +108,13 @@ def test_quick_extends_paper_and_train_overrides_only_what_differs():
     assert len(paper.evaluations) == 6 and variants <= set(paper.evaluations)
     assert all(quick.evaluations[k] == paper.evaluations[k] for k in quick.evaluations)
     assert paper.sizes == (30, 35, 100, 1000) and quick.sizes == ()
-    assert quick.robustness_sweeps == () and quick.filtered_evaluations == ()
+    assert quick.filtered_evaluations == ()
+    assert [t.split("=")[0] for t in quick.robustness_sweeps] == [
+        "delay",
+        "delay+predict",
+        "wind",
+        "wind+observer",
+    ]
     assert quick.dnn_dagger_epochs == 10 and paper.dnn_dagger_rounds == 45
     assert quick.lstm_dagger_epochs == 10 and paper.lstm_dagger_epochs == 5
     assert (quick.dagger_runs, paper.dagger_runs) == (6, 10)
@@ -268,13 +274,13 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
         "predator-set-seed2",
     ]
     keys = list(quick.evaluations)
-    n = planned_stages(quick, scenarios, keys, True, shipped, False, True, False)
+    n = planned_stages(quick, scenarios, keys, True, shipped, False, True, True)
     unshipped = [s for s in scenarios if s not in shipped]
     models = sum(len(model_names(quick, s)) for s in unshipped)
     fig5 = 1 if "basic3d" in shipped else 3
-    # data and models, evaluations, Fig. 5, the chain's three (no sweep)
-    assert n == len(unshipped) + models + len(keys) + fig5 + 3
-    assert quick.robustness_evaluation == "basic" and quick.robustness_runs >= 10
+    # data and models, evaluations, robustness, Fig. 5, the chain's three (no size sweep)
+    assert n == len(unshipped) + models + len(keys) + 1 + fig5 + 3
+    assert quick.robustness_evaluation == "basic" and quick.robustness_runs >= 1
     # The paper profile trains everything: data and models of every scenario.
     m = planned_stages(paper, scenarios, list(paper.evaluations), True, {}, True, False)
     assert m == len(scenarios) + sum(len(model_names(paper, s)) for s in scenarios) + 10

@@ -276,8 +276,9 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         "--sweep",
         metavar="KIND=LEVELS",
         help="robustness sweep instead of one table, e.g. noise=0,0.1,0.2,0.5 (KIND: "
-        "noise, delay, dropout, wind, actuation; docs/robustness.md): metrics per "
-        "controller and level, resumable",
+        "noise, delay, dropout, wind, actuation, and delay+predict, wind+observer with "
+        "their compensation on; docs/robustness.md): metrics per controller and level, "
+        "resumable",
     )
     p.add_argument(
         "--mpc-max-agents",

@@ -4,11 +4,13 @@
 seeded initial states at every level of one perturbation of ``[perturb]``
 (:data:`SWEEPS`: ``noise`` sets the position SD to L and the velocity SD to L as
 well, in length / time; ``delay`` in control steps; ``dropout`` a probability;
-``wind`` and ``actuation`` fractions of amax), the other perturbations as the config
-has them. Each (level, controller) row is written to ``rows/`` when it finishes
-(atomically, with its config, named by the hash of the run's identity), so a killed
-sweep resumes where it stopped, a row whose config changed is recomputed, and sweeps
-of several kinds into one folder share their level-0 rows. Each sweep writes
+``wind`` and ``actuation`` fractions of amax; ``delay+predict`` and ``wind+observer``
+the same levels with their compensation on, :data:`COMPENSATION`), the other
+perturbations as the config has them. Each (level, controller) row is written to
+``rows/`` when it finishes (atomically, with its config, named by the hash of the
+run's identity), so a killed sweep resumes where it stopped, a row whose config
+changed is recomputed, and sweeps of several kinds into one folder share their
+level-0 rows. Each sweep writes
 ``robustness_KIND.json``, ``robustness_KIND.md`` and ``robustness_KIND.png`` (one
 panel per metric, one line per controller).
 """
@@ -42,8 +44,16 @@ SWEEPS: dict[str, tuple[str, ...]] = {
     "dropout": ("dropout",),
     "wind": ("wind",),
     "actuation": ("actuation",),
+    "delay+predict": ("delay",),
+    "wind+observer": ("wind",),
 }
 """Sweep kinds and the ``[perturb]`` fields each sets to the level."""
+COMPENSATION: dict[str, dict[str, Any]] = {
+    "delay+predict": {"predict": "constant_velocity"},
+    "wind+observer": {"observer": 0.5},
+}
+"""The compensated kinds: the ``[perturb]`` fields each also sets, whatever the level
+(docs/robustness.md: constant-velocity prediction; the disturbance observer at gain 0.5)."""
 ROBUST_KEYS = (
     "final_diameter_mean",
     "final_diameter_sd",
@@ -78,15 +88,16 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
         raise ConfigError(f"--sweep levels must be numbers, got {rest!r}") from None
     if not levels:
         raise ConfigError(f"--sweep {kind} needs at least one level")
-    if kind == "delay" and any(x != int(x) for x in levels):
+    if SWEEPS[kind] == ("delay",) and any(x != int(x) for x in levels):
         raise ConfigError(f"--sweep delay levels are whole control steps, got {rest!r}")
     return kind, levels
 
 
 def perturbed(cfg: RunConfig, kind: str, level: float) -> RunConfig:
     """``cfg`` with the ``[perturb]`` fields of sweep ``kind`` at ``level`` (validated)."""
-    value: float | int = int(level) if kind == "delay" else float(level)
-    changes = dict.fromkeys(SWEEPS[kind], value)
+    value: float | int = int(level) if SWEEPS[kind] == ("delay",) else float(level)
+    changes: dict[str, Any] = dict.fromkeys(SWEEPS[kind], value)
+    changes.update(COMPENSATION.get(kind, {}))
     c = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, **changes))
     return validate(c)
 

@@ -75,7 +75,9 @@ def robustness_blocks(folder: Path) -> str:
         "initial states (seed 0); the metrics read the true state. noise: the SD of "
         "sensed neighbours' positions (length) and velocities (length / time); delay: "
         "control steps; dropout: probability a sensed neighbour is lost per control "
-        "step; wind: fraction of amax (docs/robustness.md).</p>"
+        "step; wind: fraction of amax; delay+predict: the delay with each agent's "
+        "constant-velocity prediction, wind+observer: the wind with its disturbance "
+        "observer (docs/robustness.md).</p>"
     ]
     for path in sorted(folder.glob("robustness_*.json")):
         doc = read_json(path)
