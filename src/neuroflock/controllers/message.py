@@ -119,7 +119,8 @@ def to_model(
     tensors named as :meth:`MessageSpec.tensor_shapes`, the normalisers (std floor
     1e-3, as the study fits them), ``features`` (tokens, K, F, the radius),
     ``scenario``, ``plant`` (``dt``, ``eta``, ``vmax``, ``amax`` of ``plant``, a
-    PlantConfig) and the sections of ``meta`` (``provenance``, ``training``, ...).
+    PlantConfig), ``messages`` (rounds, width, float32, the bytes an agent sends per
+    control step) and the sections of ``meta`` (``provenance``, ``training``, ...).
     Save it with :func:`neuroflock.learning.modelio.save_model`."""
     s = ctrl.spec
 
@@ -135,6 +136,12 @@ def to_model(
             "radius": ctrl.radius,
         },
         "scenario": {"name": ctrl.scenario.name, "dim": s.outputs},
+        "messages": {
+            "rounds": s.rounds,
+            "width": s.width,
+            "dtype": "float32",
+            "bytes_per_step": s.bytes_per_step,
+        },
         "plant": {
             "dt": float(plant.dt),
             "eta": int(plant.eta),

@@ -90,6 +90,18 @@ class MessageArchDoc:
 
 
 @dataclass(frozen=True)
+class MessagesDoc:
+    """``messages`` of a message model, its cost on the wire: per control step an agent
+    broadcasts ``rounds`` messages of ``width`` float32 values, ``bytes_per_step``
+    (``4 width rounds``) bytes; checked against the architecture."""
+
+    rounds: int = setting(ge=0, le=MAX_ROUNDS)
+    width: int = setting(ge=1, le=MAX_HIDDEN)
+    bytes_per_step: int = setting(ge=0)
+    dtype: str = setting("float32", choices=("float32",))
+
+
+@dataclass(frozen=True)
 class NormDoc:
     """One normaliser: per-feature mean and std (float32-finite, std > 0), std floor."""
 
@@ -187,6 +199,7 @@ class MessageModelDoc(ModelDoc):
     ``architecture``."""
 
     architecture: MessageArchDoc = setting()
+    messages: MessagesDoc | None = None
 
 
 def _bad(path: str, problem: str) -> ConfigError:
@@ -250,6 +263,17 @@ def _message_spec(a: MessageArchDoc) -> MessageSpec:
     return spec
 
 
+def _check_messages(m: MessagesDoc, spec: MessageSpec) -> None:
+    """The ``messages`` entry must state what the architecture sends."""
+    for key, want in (
+        ("rounds", spec.rounds),
+        ("width", spec.width),
+        ("bytes_per_step", spec.bytes_per_step),
+    ):
+        if getattr(m, key) != want:
+            raise _bad(f"messages.{key}", f"is {getattr(m, key)}, the architecture's is {want}")
+
+
 def _consistent(d: ModelDoc) -> tuple[ModelSpec | MessageSpec, Normalizer, Normalizer]:
     """The rules across sections; returns the spec and the two normalisers."""
     a = d.architecture
@@ -260,6 +284,8 @@ def _consistent(d: ModelDoc) -> tuple[ModelSpec | MessageSpec, Normalizer, Norma
         mean = _vector(n.mean, f"normalizer.{key}.mean", size, positive=False)
         std = _vector(n.std, f"normalizer.{key}.std", size, positive=True)
         norms.append(Normalizer(mean, std, n.floor))
+    if isinstance(d, MessageModelDoc) and d.messages is not None:
+        _check_messages(d.messages, spec)
     f = d.features
     tokens = spec.arch in ("set", MESSAGE_ARCH)
     if (f.encoding == "tokens") != tokens:

@@ -100,6 +100,24 @@ def read_safetensors(path: str | Path) -> dict[str, np.ndarray]:
         raise FileFormatError(f"{str(path)!r} is not a readable safetensors file: {exc}") from None
 
 
+def read_meta(folder: Path) -> dict[str, Any]:
+    """The parsed ``model.json`` of a model folder, after its format, version and the
+    weights' SHA-256 are checked (ValueError or OSError otherwise; nothing executed)."""
+    if (folder / "model.json").stat().st_size > MAX_FILE_BYTES:
+        raise ValueError(f"model.json is larger than {MAX_FILE_BYTES} bytes")
+    meta = json.loads((folder / "model.json").read_text())
+    if not isinstance(meta, dict) or meta.get("format") != "neuroflock-model":
+        raise ValueError("not a neuroflock-model file")
+    if meta.get("format_version") != 1 or not isinstance(meta.get("architecture"), dict):
+        raise ValueError("not a neuroflock-model version 1 with an architecture")
+    if (folder / "weights.safetensors").stat().st_size > MAX_FILE_BYTES:
+        raise ValueError(f"weights.safetensors is larger than {MAX_FILE_BYTES} bytes")
+    weights = (folder / "weights.safetensors").read_bytes()
+    if hashlib.sha256(weights).hexdigest() != meta.get("weights_sha256"):
+        raise ValueError("weights.safetensors does not match model.json")
+    return meta
+
+
 def _tensor_shapes(a: dict[str, Any]) -> dict[str, tuple[int, ...]]:
     """Expected tensor shapes of an ``architecture`` entry (as ``ModelSpec.tensor_shapes``)."""
     f, h, n, d = int(a["inputs"]), int(a["hidden"]), int(a["layers"]), int(a["outputs"])
@@ -183,16 +201,12 @@ class NumpyPolicy:
         """Read ``model.json`` and ``weights.safetensors`` of a model folder."""
         folder = Path(folder)
         try:
-            if (folder / "model.json").stat().st_size > MAX_FILE_BYTES:
-                raise ValueError(f"model.json is larger than {MAX_FILE_BYTES} bytes")
-            meta = json.loads((folder / "model.json").read_text())
-            if meta.get("format") != "neuroflock-model" or meta.get("format_version") != 1:
-                raise ValueError("not a neuroflock-model version 1")
-            weights = (folder / "weights.safetensors").read_bytes()
-            if hashlib.sha256(weights).hexdigest() != meta.get("weights_sha256"):
-                raise ValueError("weights.safetensors does not match model.json")
+            meta = read_meta(folder)
             if meta["architecture"].get("arch") == "message":
-                raise ValueError("a message-passing model has no NumPy reference yet")
+                raise ValueError(
+                    "a message-passing model: load it with numpy_message.MessagePolicy "
+                    "(its agents exchange messages)"
+                )
             tensors = read_safetensors(folder / "weights.safetensors")
             want = _tensor_shapes(meta["architecture"])
             got = {k: v.shape for k, v in tensors.items()}

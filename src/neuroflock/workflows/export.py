@@ -13,7 +13,9 @@ N (agents) is a symbolic dimension. Every operation mirrors the JAX controller o
 one (same matmul order, same bound: rows with ``|y|^2 > amax^2`` are rescaled), so
 onnxruntime reproduces it to float32 round-off; :func:`check_onnx` measures that.
 The graph's ``metadata_props`` carry the encoding, neighbours (a set model's token
-cap; its radius too), scenario and amax.
+cap; its radius too), scenario and amax. A message-passing model's agents exchange
+messages inside a step: it exports as four per-agent graphs instead
+(:mod:`neuroflock.workflows.message_export`, built with this module's helpers).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ OPSET = 17
 _ACT_OP = {"sigmoid": "Sigmoid", "relu": "Relu", "tanh": "Tanh"}
 
 
-def _onnx() -> Any:
+def require_onnx() -> Any:
     try:
         import onnx
     except ImportError:
@@ -62,12 +64,6 @@ def checked_amax(model: TrainedModel, amax: float | None = None) -> float:
         check_model(model)
     except ValueError as exc:
         raise ConfigError(f"cannot export the model: {exc}") from None
-    if model.spec.arch == MESSAGE_ARCH:
-        # Its agents exchange messages: one step is not a function of one agent's features.
-        raise ConfigError(
-            "cannot export the model: a message-passing model (arch message) has no "
-            "per-agent ONNX export yet"
-        )
     value = model.amax if amax is None else amax
     ok = isinstance(value, int | float | np.floating) and not isinstance(value, bool)
     # The graph squares amax in float32: keep amax^2 finite there too.
@@ -80,7 +76,7 @@ def checked_amax(model: TrainedModel, amax: float | None = None) -> float:
     return float(value)
 
 
-class _Graph:
+class Graph:
     """The nodes and initializers of one graph being built, with ``model``'s tensors.
 
     Every node's output is named ``KIND_I`` (I counts the nodes made), so a graph's
@@ -137,7 +133,7 @@ class _Graph:
         )
 
 
-def _set_graph(g: _Graph, spec: Any, x: str) -> str:
+def _set_graph(g: Graph, spec: Any, x: str) -> str:
     """The set network's nodes (``models.SetNet``) on normalised features ``x (N, F)``."""
     k, t = spec.tokens, spec.token_size
     hz = spec.hazard_tokens
@@ -152,12 +148,35 @@ def _set_graph(g: _Graph, spec: Any, x: str) -> str:
     return y
 
 
-def _group(g: _Graph, spec: Any, block: str, k: int, layer: str) -> list[str]:
+def _group(g: Graph, spec: Any, block: str, k: int, layer: str) -> list[str]:
     """The pools of one token group (``models.SetNet``): ``block (N, k t)`` -> mean, max
     (and for ``geo`` the sum / k) of ``layer`` over the tokens in view, each ``(N, h)``."""
+    z, seen = token_phi(g, spec, block, k, layer)
+    mean, top, count = masked_pools(g, z, seen)
+    pools = [mean, top]
+    if spec.phi_inputs == "geo":  # the sum / k
+        k_f = g.shared(f"tokens_{k}", np.array(float(k), np.float32))
+        pools.append(g.op("Div", g.op("Mul", mean, count), k_f))
+    return pools
+
+
+def token_phi(
+    g: Graph, spec: Any, block: str, k: int, layer: str, first: str | None = None
+) -> tuple[str, str]:
+    """``layer`` (phi or psi, then the activation) of the ``k`` tokens of ``block (N, k t)``:
+    ``(N, k, h)`` and their in-view gate ``(N, k, 1)`` (bool). ``first``: an int64
+    ``[j]`` tensor, keep only the first j tokens (a shape read at run time)."""
     t, f32 = spec.token_size, np.float32
     op, const = g.op, g.shared
     tok = op("Reshape", block, const(f"token_shape_{k}", np.array([-1, k, t], np.int64)))
+    if first is not None:
+        tok = op(
+            "Slice",
+            tok,
+            const("lo_1_0", np.array([0], np.int64)),
+            first,
+            const("axis_1", np.array([1], np.int64)),
+        )
     seen = op("Greater", g.cut(tok, 0, 1, 2), const("half", np.array(0.5, f32)))
     z = g.cut(tok, 1, t, 2)
     if spec.phi_inputs == "geo":  # models.geo_inputs
@@ -172,7 +191,14 @@ def _group(g: _Graph, spec: Any, block: str, k: int, layer: str) -> list[str]:
         r = op("Sqrt", r2)
         radial = op("Div", op("ReduceSum", op("Mul", p, v), last, keepdims=1), r)
         z = op("Concat", p, v, r, op("Div", p, r2), radial, axis=-1)
-    z = op(g.act, g.dense(layer, z))
+    return op(g.act, g.dense(layer, z)), seen
+
+
+def masked_pools(g: Graph, z: str, seen: str) -> tuple[str, str, str]:
+    """Masked mean and max over axis 1 of ``z (N, k, h)`` by ``seen (N, k, 1)`` (both 0
+    when none is seen), and the count in view ``(N, 1)``."""
+    f32 = np.float32
+    op, const = g.op, g.shared
     zero = const("zero", np.array(0.0, f32))
     axis = const("token_axis", np.array([1], np.int64))
     count = op("ReduceSum", op("Cast", seen, to=1), axis, keepdims=0)  # (N, 1); to=FLOAT
@@ -187,15 +213,10 @@ def _group(g: _Graph, spec: Any, block: str, k: int, layer: str) -> list[str]:
         axes=[1],
         keepdims=0,
     )
-    top = op("Where", op("Greater", count, zero), top, zero)
-    pools = [mean, top]
-    if spec.phi_inputs == "geo":  # the sum / k
-        k_f = const(f"tokens_{k}", np.array(float(k), f32))
-        pools.append(op("Div", op("Mul", mean, count), k_f))
-    return pools
+    return mean, op("Where", op("Greater", count, zero), top, zero), count
 
 
-def _lstm_graph(g: _Graph, spec: Any, x: str) -> str:
+def _lstm_graph(g: Graph, spec: Any, x: str) -> str:
     """The LSTM's cells on normalised features ``x (N, F)`` from the carry ``h``, ``c``
     ``(N, layers, hidden)``; the new carry is ``h_out``, ``c_out``. Returns the last
     layer's output."""
@@ -237,7 +258,7 @@ def _lstm_graph(g: _Graph, spec: Any, x: str) -> str:
     return x
 
 
-def _bounded_head(g: _Graph, model: TrainedModel, x: str, amax: float) -> None:
+def bounded_head(g: Graph, model: TrainedModel, x: str, amax: float) -> None:
     """The head, denormalised, bounded in norm by ``amax`` into ``acceleration``."""
     f32 = np.float32
     y = g.op(
@@ -254,6 +275,23 @@ def _bounded_head(g: _Graph, model: TrainedModel, x: str, amax: float) -> None:
     g.node("Where", [over, scaled, y], ["acceleration"])
 
 
+def normalised(g: Graph, model: TrainedModel, features: str = "features") -> str:
+    """The input ``features (N, F)`` normalised by the model's stored input normaliser."""
+    f32 = np.float32
+    return g.op(
+        "Div",
+        g.op("Sub", features, g.const("x_mean", model.x_norm.mean.astype(f32))),
+        g.const("x_std", model.x_norm.std.astype(f32)),
+    )
+
+
+def add_metadata(proto: Any, meta: dict[str, Any]) -> None:
+    """Write ``meta`` into ``proto.metadata_props`` (values as strings)."""
+    for k, v in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, str(v)
+
+
 def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
     """The ONNX ``ModelProto`` of one control step of ``model`` (see the module doc).
 
@@ -261,17 +299,19 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
     (:func:`checked_amax`).
     """
     amax = checked_amax(model, amax)
-    onnx = _onnx()
+    if model.spec.arch == MESSAGE_ARCH:
+        # Its agents exchange messages: one step is not a function of one agent's features.
+        raise ConfigError(
+            "a message-passing model (arch message) exports as per-agent graphs: "
+            "workflows.message_export.export_message_onnx, or neuroflock export MODEL "
+            "--onnx FOLDER"
+        )
+    onnx = require_onnx()
     from onnx import TensorProto, helper
 
     spec = model.spec
-    g = _Graph(model)
-    f32 = np.float32
-    x = g.op(
-        "Div",
-        g.op("Sub", "features", g.const("x_mean", model.x_norm.mean.astype(f32))),
-        g.const("x_std", model.x_norm.std.astype(f32)),
-    )
+    g = Graph(model)
+    x = normalised(g, model)
 
     def value(name: str, shape: list[Any]) -> Any:
         return helper.make_tensor_value_info(name, TensorProto.FLOAT, shape)
@@ -288,7 +328,7 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
         carry = ["N", spec.layers, spec.hidden]
         inputs += [value(s, carry) for s in ("h", "c")]
         outputs += [value(s, carry) for s in ("h_out", "c_out")]
-    _bounded_head(g, model, x, amax)
+    bounded_head(g, model, x, amax)
     graph = helper.make_graph(g.nodes, f"neuroflock_dnc_{spec.arch}", inputs, outputs, g.inits)
     proto = helper.make_model(
         graph,
@@ -305,9 +345,7 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
         "amax": repr(amax),
         "inputs": "raw features (normalised inside the graph)",
     }
-    for k, v in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = k, str(v)
+    add_metadata(proto, meta)
     onnx.checker.check_model(proto)
     return proto
 
