@@ -209,14 +209,16 @@ def test_an_ensemble_of_message_models_is_refused(tiny):
         make_controller(cfg, get_scenario("basic"))
 
 
-def test_onnx_and_numpy_reference_refuse_it(tiny, tmp_path):
+def test_the_one_flock_exports_point_to_the_per_agent_ones(tiny, tmp_path):
+    """The single-graph ONNX export and the DNC's NumPy policy name the per-agent
+    exports a message model has instead (tests/test_message_deploy.py)."""
     from neuroflock.learning.numpy_infer import NumpyPolicy
     from neuroflock.workflows.export import export_onnx
 
     folder, _, _ = tiny
-    with pytest.raises(ConfigError, match=r"message-passing model .* no per-agent ONNX"):
+    with pytest.raises(ConfigError, match=r"message-passing model .* per-agent graphs"):
         export_onnx(load_model(folder), tmp_path / "m.onnx")
-    with pytest.raises(FileFormatError, match="message-passing model has no NumPy reference"):
+    with pytest.raises(FileFormatError, match=r"load it with numpy_message\.MessagePolicy"):
         NumpyPolicy.load(folder)
 
 

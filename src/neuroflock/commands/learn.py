@@ -22,9 +22,10 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.fields import parse_sets
 from neuroflock.core.locks import folder_lock
 from neuroflock.core.paths import check_output_dir, check_output_file
-from neuroflock.learning.modelio import load_model
+from neuroflock.learning.modelio import MESSAGE_ARCH, TrainedModel, load_model
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.export import check_onnx, export_onnx
+from neuroflock.workflows.message_export import check_message_onnx, export_message_onnx
 from neuroflock.workflows.train.recipe import SECTIONS, Recipe, apply
 from neuroflock.workflows.train.replay import data_path, ensure_data, model_recipe, prepare, run
 
@@ -75,11 +76,18 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
         help="export one control step of a trained model to ONNX",
         description="Write an ONNX graph of one control step: raw features (N, F) in, "
         "bounded accelerations (N, d) out (LSTM: h, c in and h_out, c_out out); the "
-        "normalisers are inside the graph. Checked against the NumPy reference with "
-        "onnxruntime when it is installed.",
+        "normalisers are inside the graph. A message-passing model's agents exchange "
+        "messages inside a step: --onnx is then a folder of its per-agent graphs "
+        "encode.onnx, send.onnx, receive.onnx and decode.onnx. Checked against the NumPy "
+        "reference with onnxruntime when it is installed.",
     )
     p.add_argument("model", metavar="MODEL", help="model folder (neuroflock train)")
-    p.add_argument("--onnx", required=True, metavar="FILE", help="ONNX file to write")
+    p.add_argument(
+        "--onnx",
+        required=True,
+        metavar="FILE|FOLDER",
+        help="ONNX file to write (a message-passing model: the folder of its graphs)",
+    )
     p.add_argument("--amax", type=float, help="acceleration bound (default: the model's)")
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime check")
     p.add_argument("--quiet", action="store_true", help="no summary")
@@ -140,15 +148,20 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    """``neuroflock export MODEL --onnx FILE``."""
+    """``neuroflock export MODEL --onnx FILE`` (a message model: ``--onnx FOLDER``)."""
 
     model = load_model(args.model)
     if args.amax is not None and not (math.isfinite(args.amax) and args.amax > 0):
         raise ConfigError(f"--amax must be a positive finite number, got {args.amax}")
     # The graph holds the weights as constants: their size, twice for headroom.
     weights = sum(int(getattr(t, "nbytes", 0)) for t in model.tensors.values())
-    check_output_file(args.onnx, 2 * weights + 2**20, what="--onnx")
-    path = export_onnx(model, args.onnx, args.amax)
+    message = model.spec.arch == MESSAGE_ARCH
+    if message:  # four graphs, each with the weights it uses
+        check_output_dir(args.onnx, 2 * weights + 2**22, what="--onnx")
+        path = export_message_onnx(model, args.onnx, args.amax)[0].parent
+    else:
+        check_output_file(args.onnx, 2 * weights + 2**20, what="--onnx")
+        path = export_onnx(model, args.onnx, args.amax)
     note = "not checked"
     if not args.no_check:
         try:
@@ -156,10 +169,22 @@ def cmd_export(args: argparse.Namespace) -> int:
         except ImportError:
             note = "not checked: onnxruntime is not installed"
         else:
-            worst = check_onnx(model, path, args.amax)
+            check = check_message_onnx if message else check_onnx
+            worst = check(model, path, args.amax)
             if worst > 1e-4:
                 raise ConfigError(f"ONNX check failed: max difference {worst:.3g}")
             note = f"onnxruntime matches the NumPy reference to {worst:.2g}"
     if not args.quiet:
-        print(f"wrote {path} ({model.spec.arch}, {note})", file=sys.stdout)
+        print(f"wrote {_written(model, path)} ({model.spec.arch}, {note})", file=sys.stdout)
     return 0
+
+
+def _written(model: TrainedModel, path: Path) -> str:
+    """What the export wrote, in words (a message model's cost on the wire too)."""
+    if model.spec.arch != MESSAGE_ARCH:
+        return str(path)
+    s = model.spec
+    return (
+        f"{path}/{{encode,send,receive,decode}}.onnx: {s.rounds} rounds of {s.width} "
+        f"float32, {s.bytes_per_step} bytes an agent sends per control step"
+    )
