@@ -345,17 +345,19 @@ def test_bad_dagger_perturb_is_refused(text, needle):
     assert parse_perturb("pos_noise=0.2,delay=1") == PerturbConfig(pos_noise=0.2, delay=1)
 
 
-@pytest.mark.parametrize("name", ["basic-dnn", "basic-lstm"])
+@pytest.mark.parametrize("name", ["dnc:basic-dnn", "dnc:basic-lstm", "dnc:basic-set", "reynolds"])
 def test_views_run_only_the_observers_network(name):
-    """make_controller gives the DNC inside noisy views rows = 1 (the observer's row is
-    the only one used); its commands and LSTM carry equal computing every row's."""
+    """make_controller gives the DNC (Reynolds) inside noisy views rows = 1 (the
+    observer's row is the only one used); its commands and LSTM carry equal computing
+    every row's."""
     from neuroflock.controllers.perturb import unwrap
 
+    controller, _, model = name.partition(":")
     cfg = dataclasses.replace(
         CFG,
         scenario=ScenarioConfig(name="basic", agents=10),
-        controller="dnc",
-        model=name,
+        controller=controller,
+        model=model,
         perturb=PerturbConfig(pos_noise=0.2, vel_noise=0.2, dropout=0.1),
     )
     ctrl, params = make_controller(cfg, get_scenario("basic"))
@@ -368,7 +370,25 @@ def test_views_run_only_the_observers_network(name):
         a, a_carry = ctrl.step(params, state, a_carry)
         b, b_carry = full.step(params, state, b_carry)
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
-    if name == "basic-lstm":  # the observer's carry is row 0 of the full one
+    if name == "dnc:basic-lstm":  # the observer's carry is row 0 of the full one
         np.testing.assert_allclose(
             np.asarray(a_carry[0][0]), np.asarray(b_carry[0][0][:, :1]), rtol=0, atol=1e-6
         )
+
+
+@pytest.mark.parametrize("scenario", ["obstacles", "predator"])
+@pytest.mark.parametrize("encoding", ["relative", "tokens"])
+def test_features_of_the_first_rows_are_those_of_every_row(scenario, encoding):
+    """encode(rows=q), what a view's observer computes (DNC.rows), is exactly the first q
+    rows of every agent's features, world elements included; likewise the kNN."""
+    from neuroflock.learning.features import encode
+    from neuroflock.spatial.neighbors import knn
+
+    cfg = dataclasses.replace(CFG, scenario=ScenarioConfig(name=scenario, agents=17))
+    state, scen = initial_state(cfg), get_scenario(scenario)
+    assert np.array_equal(knn(state.pos, 16, 3), knn(state.pos, 16)[:, :3])
+    every = encode(state, scen, encoding, 16, 10.0)
+    for q in (1, 3):
+        first = encode(state, scen, encoding, 16, 10.0, rows=q)
+        assert first.shape == (3, q, every.shape[-1])
+        assert np.array_equal(np.asarray(first), np.asarray(every[:, :q]))

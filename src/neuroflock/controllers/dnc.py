@@ -70,7 +70,8 @@ class DNC:
     rows: int = 0
     """Command only each flock's first ``rows`` agents (0: all). A local view of the
     perturbation model (``controllers/perturb.py``) is a flock whose row 0 is the
-    observer and only its command is used: the others' networks need not run."""
+    observer and only its command is used: the others' features (their kNN within the
+    view) and networks need not be computed."""
 
     def init(self, params: dict[str, Any], state: FlockState) -> tuple:
         if self.spec.arch != "lstm":
@@ -88,8 +89,11 @@ class DNC:
         return 0 if self.encoding == "tokens" else self.neighbors
 
     def features(self, state: FlockState, idx: Array | None = None) -> Array:
-        """Raw (unnormalised) features ``(B, n, F)``; ``idx``: see :meth:`step`."""
-        return encode(state, self.scenario, self.encoding, self.neighbors, self.radius, idx)
+        """Raw (unnormalised) features ``(B, n, F)`` (``(B, rows, F)`` with :attr:`rows`);
+        ``idx``: see :meth:`step`."""
+        return encode(
+            state, self.scenario, self.encoding, self.neighbors, self.radius, idx, self.rows
+        )
 
     def step(
         self, params: dict[str, Any], state: FlockState, carry: tuple, idx: Array | None = None
@@ -98,8 +102,6 @@ class DNC:
         ``idx (B, n, K)``, ``K >=`` :attr:`knn_slots`: the flock's kNN if the caller
         has it (the same slots)."""
         feats = self.features(state, idx)
-        if self.rows:
-            feats = feats[:, : self.rows]
         if self.members == 1:
             acc, carry = self._network(params, feats, carry)
         else:

@@ -474,8 +474,10 @@ def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Pa
             "(per-agent local views) are not modelled for it yet; delay, actuation and wind are"
         )
     if p.mode == "views" and p.per_observer and hasattr(controller, "rows"):
-        # Only the observer's command of each view is used: a DNC computes that row alone
-        # (its features still see the whole view), 17x less network work per step.
+        # Only the observer's command of each view is used: a DNC (Reynolds) computes that
+        # row alone, its kNN within the view, features and network (its neighbours are
+        # still the whole view's agents): at 10,000 agents the views' kNN of every row
+        # cost more than the rest of the step (benchmarks/perturbed_step.py).
         controller = dataclasses.replace(controller, rows=1)
     return Perturbed(controller, p), _params(params, cfg, 1, levels)
 

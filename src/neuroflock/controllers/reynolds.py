@@ -34,19 +34,24 @@ class Reynolds:
     cohesion: float
     alignment: float
     name: str = "reynolds"
+    rows: int = 0
+    """Command only each flock's first ``rows`` agents (0: all), ``(B, rows, d)``: a
+    local view's observer (``controllers/perturb.py``; see ``DNC.rows``)."""
 
     def init(self, params: tuple, state: FlockState) -> tuple:
         return ()
 
     def step(self, params: tuple, state: FlockState, carry: tuple) -> tuple[Array, tuple]:
-        idx = knn(state.pos, self.neighbors)
-        npos = gather(state.pos, idx)  # (B, n, N, d)
+        q = min(self.rows, state.agents) if self.rows else state.agents
+        idx = knn(state.pos, self.neighbors, q)  # (B, q, N), among all n agents
+        pos, vel = state.pos[:, :q], state.vel[:, :q]
+        npos = gather(state.pos, idx)  # (B, q, N, d)
         nvel = gather(state.vel, idx)
-        rel = state.pos[:, :, None, :] - npos
+        rel = pos[:, :, None, :] - npos
         d2 = jnp.maximum(jnp.sum(rel * rel, axis=-1, keepdims=True), 1e-6)
         sep = jnp.sum(rel / d2, axis=2)
-        coh = jnp.mean(npos, axis=2) - state.pos
-        ali = jnp.mean(nvel, axis=2) - state.vel
+        coh = jnp.mean(npos, axis=2) - pos
+        ali = jnp.mean(nvel, axis=2) - vel
         acc = self.separation * sep + self.cohesion * coh + self.alignment * ali
         return acc, carry
 

@@ -75,16 +75,18 @@ def feature_names(
     return names
 
 
-def neighbor_slots(pos: Array, neighbors: int, idx: Array | None = None) -> Array:
+def neighbor_slots(pos: Array, neighbors: int, idx: Array | None = None, rows: int = 0) -> Array:
     """Agent indices of every agent's slots ``(B, n, N+1)``: itself first, then neighbours.
 
     ``pos``: ``(B, n, d)``; neighbours are nearest first, equidistant ones by lower index.
     ``idx (B, n, K)``, ``K >= N``: the flock's kNN when the caller has it already (the
     safety filter computes one for both); its first N slots are ``knn(pos, N)``.
+    ``rows``: the slots of each flock's first ``rows`` agents only, ``(B, rows, N+1)``.
     """
     b, n, _ = pos.shape
-    own = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :, None], (b, n, 1))
-    near = knn(pos, neighbors) if idx is None else idx[..., :neighbors]
+    q = min(rows, n) if rows else n
+    own = jnp.broadcast_to(jnp.arange(q, dtype=jnp.int32)[None, :, None], (b, q, 1))
+    near = knn(pos, neighbors, q) if idx is None else idx[:, :q, :neighbors]
     return jnp.concatenate([own, near.astype(jnp.int32)], axis=-1)
 
 
@@ -95,6 +97,7 @@ def encode(
     neighbors: int = DEFAULT_NEIGHBORS,
     radius: float = _tokens.DEFAULT_RADIUS,
     idx: Array | None = None,
+    rows: int = 0,
 ) -> Array:
     """Feature vectors of every agent of every flock.
 
@@ -108,25 +111,29 @@ def encode(
       radius: the sensing radius of ``tokens`` (unused by the slot encodings).
       idx: ``(B, n, K)`` kNN indices with ``K >= N`` (:func:`neighbor_slots`), or None
         to compute them; unused by ``tokens``.
+      rows: the features of each flock's first ``rows`` agents only (0: all), the same
+        values as ``encode(...)[:, :rows]`` (a local view's observer: ``DNC.rows``).
     Returns:
-      ``(B, n, F)`` with F = :func:`feature_size`, in the dtype of ``state.pos``.
+      ``(B, n, F)`` (``(B, rows, F)``) with F = :func:`feature_size`, in the dtype of
+      ``state.pos``.
     """
     if encoding not in ENCODINGS:
         raise ValueError(f"unknown encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
     if encoding == "tokens":
-        return _tokens.encode_tokens(state, scenario, neighbors, radius)
+        return _tokens.encode_tokens(state, scenario, neighbors, radius, rows)
     pos, vel = state.pos, state.vel
-    b, n, d = pos.shape
+    b, _, d = pos.shape
     if d != scenario.dim:
         raise ValueError(f"state has dimension {d}, scenario {scenario.name!r} has {scenario.dim}")
-    slots = neighbor_slots(pos, neighbors, idx)  # (B, n, S)
-    # (B, n, 1, d): every agent's own position, or the origin for the paper's encoding
-    origin = pos[:, :, None, :] if encoding == "relative" else jnp.zeros((b, n, 1, d), pos.dtype)
+    slots = neighbor_slots(pos, neighbors, idx, rows)  # (B, q, S)
+    q = slots.shape[1]
+    # (B, q, 1, d): every agent's own position, or the origin for the paper's encoding
+    origin = pos[:, :q, None, :] if encoding == "relative" else jnp.zeros((b, q, 1, d), pos.dtype)
     blocks = [gather(pos, slots) - origin, gather(vel, slots)]
     for element in scenario.elements:
         for value, is_position in element.slot_features(state):
             blocks.append(gather(value, slots) - origin if is_position else gather(value, slots))
-    per_slot = jnp.concatenate(blocks, axis=-1).reshape(b, n, -1)
+    per_slot = jnp.concatenate(blocks, axis=-1).reshape(b, q, -1)
     extra = [
         value - origin[:, :, 0] if is_position else value
         for element in scenario.elements
@@ -134,7 +141,7 @@ def encode(
     ]
     if not extra:
         return per_slot
-    extra = [jnp.broadcast_to(e, (b, n, e.shape[-1])).astype(pos.dtype) for e in extra]
+    extra = [jnp.broadcast_to(e, (b, q, e.shape[-1])).astype(pos.dtype) for e in extra]
     return jnp.concatenate([per_slot, *extra], axis=-1)
 
 

@@ -88,7 +88,9 @@ def token_names(scenario: Scenario, tokens: int) -> list[str]:
     return names
 
 
-def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: float) -> Array:
+def encode_tokens(
+    state: FlockState, scenario: Scenario, tokens: int, radius: float, rows: int = 0
+) -> Array:
     """Token features of every agent of every flock (see the module docstring).
 
     Args:
@@ -97,8 +99,10 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
       tokens: K, the most neighbour tokens (``n - 1`` fewer: the rest is padding).
       radius: sensing radius [length]; the :data:`TOKEN_FLOOR` nearest are in view
         beyond it.
+      rows: the features of each flock's first ``rows`` agents only (0: all), the same
+        values (their neighbours are still all ``n`` agents).
     Returns:
-      ``(B, n, K (1 + 2 d) + C)`` in the dtype of ``state.pos``.
+      ``(B, n, K (1 + 2 d) + C)`` (``(B, rows, ...)``) in the dtype of ``state.pos``.
     """
     pos, vel = state.pos, state.vel
     b, n, d = pos.shape
@@ -107,27 +111,32 @@ def encode_tokens(state: FlockState, scenario: Scenario, tokens: int, radius: fl
     if n < 2 or tokens < 1:
         raise ValueError(f"token features need 2 agents and 1 token, got {n} and {tokens}")
     k = min(tokens, n - 1)
-    idx = knn(pos, k).astype(jnp.int32)  # (B, n, k), nearest first
-    rel_p = gather(pos, idx) - pos[:, :, None, :]
-    rel_v = gather(vel, idx) - vel[:, :, None, :]
+    q = min(rows, n) if rows else n
+    idx = knn(pos, k, q).astype(jnp.int32)  # (B, q, k), nearest first
+    # Neighbours are gathered from every agent; the observers are the first q.
+    every_p, every_v, pos, vel = pos, vel, pos[:, :q], vel[:, :q]
+    rel_p = gather(every_p, idx) - pos[:, :, None, :]
+    rel_v = gather(every_v, idx) - vel[:, :, None, :]
     dist2 = jnp.sum(rel_p * rel_p, axis=-1)
     rank = jnp.arange(k)[None, None, :]
     mask = ((rank < TOKEN_FLOOR) | (dist2 <= radius * radius)).astype(pos.dtype)
     tok = jnp.concatenate([mask[..., None], rel_p, rel_v], axis=-1) * mask[..., None]
     if k < tokens:
         tok = jnp.pad(tok, ((0, 0), (0, 0), (0, tokens - k), (0, 0)))
-    parts = [tok.reshape(b, n, -1)]
+    parts = [tok.reshape(b, q, -1)]
     for e in scenario.elements:
         if e.token_block:
-            tok_e = _part_tokens(e.token_points(state), pos, vel, radius, e.token_count)
-            parts.append(tok_e.reshape(b, n, -1))
+            dist, point, part_vel = e.token_points(state)
+            seen = (dist[:, :q], point[:, :q], part_vel)
+            tok_e = _part_tokens(seen, pos, vel, radius, e.token_count)
+            parts.append(tok_e.reshape(b, q, -1))
     parts += [vel, jnp.sum(mask, axis=-1, keepdims=True) / tokens]
     for e in scenario.elements:
         for value, is_position in e.slot_features(state):
-            parts.append(value - pos if is_position else value)
+            parts.append(value[:, :q] - pos if is_position else value[:, :q])
     for e in scenario.elements:
         for value, is_position in e.flock_features(state):
-            v = value - pos if is_position else jnp.broadcast_to(value, (b, n, d))
+            v = value - pos if is_position else jnp.broadcast_to(value, (b, q, d))
             parts.append(v)
     return jnp.concatenate([p.astype(pos.dtype) for p in parts], axis=-1)
 

@@ -476,18 +476,27 @@ def _knn_one(points: Array, k: int) -> Array:
     return _knn_strips(points, k)
 
 
-def knn(pos: Array, k: int) -> Array:
+def knn(pos: Array, k: int, rows: int = 0) -> Array:
     """Indices of each agent's k nearest other agents, nearest first.
 
     Args:
       pos: ``(B, n, d)`` positions [length].
       k: neighbourhood size, ``1 <= k <= n - 1``.
+      rows: only each flock's first ``rows`` agents (0: all): ``knn(pos, k)[:, :rows]``,
+        the same indices, searched for those agents alone in a small flock (a local view
+        of ``controllers/perturb.py``, whose observer is row 0).
     Returns:
-      ``(B, n, k)`` int32 agent indices; equidistant neighbours by lower index.
+      ``(B, n, k)`` (``(B, rows, k)``) int32 agent indices; equidistant neighbours by
+      lower index.
     """
     n = pos.shape[1]
     if not 1 <= k <= n - 1:
         raise ValueError(f"need 1 <= k <= n - 1 neighbours, got k={k} for n={n}")
+    if rows and rows < n:
+        if n > DENSE_MAX:
+            return knn(pos, k)[:, :rows]
+        first = jnp.arange(rows)
+        return jax.vmap(lambda p: _knn_rows(p[:rows], first, p, k).astype(jnp.int32))(pos)
     if n <= DENSE_MAX:
         return jax.vmap(lambda p: _knn_one(p, k))(pos)
     # lax.map, not vmap: under vmap the while loops that redo failed agents would run
