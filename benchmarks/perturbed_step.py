@@ -1,8 +1,8 @@
 """Cost of a perturbed control step (issue #42): distributed controllers, perturbed
 against unperturbed, at 30 and 10,000 agents.
 
-Usage: python benchmarks/perturbed_step.py [--agents 30 10000] [--repeats 200]
-    [--threads 1] [--controllers reynolds dnc:basic-set] [--view 16]
+Usage: python benchmarks/perturbed_step.py [--agents 30 10000] [--repeats 300]
+    [--threads 1] [--controllers reynolds dnc:basic-set dnc:basic-dnn] [--view 16]
 
 Each controller is built the way a simulation builds it, by
 :func:`neuroflock.controllers.make_controller` from a run config with a ``[perturb]``
@@ -143,12 +143,12 @@ def run(agents: list[int], repeats: int, threads: int, controllers: list[str], v
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, nargs="+", default=[30, 10_000])
-    ap.add_argument("--repeats", type=int, default=200, help="rounds at 30 agents")
+    ap.add_argument("--repeats", type=int, default=300, help="rounds at 30 agents")
     ap.add_argument("--threads", type=int, default=1, help="pin XLA to N threads (0: all)")
     ap.add_argument(
         "--controllers",
         nargs="+",
-        default=["reynolds", "dnc:basic-set"],
+        default=["reynolds", "dnc:basic-set", "dnc:basic-dnn"],
         help="reynolds, dnc:MODEL (e.g. dnc:basic-dnn)",
     )
     ap.add_argument("--view", type=int, default=16, help="[perturb] view (candidates sensed)")
