@@ -2,8 +2,8 @@
 # Set up and run the main job: the quick profile of `neuroflock reproduce` (the paper's
 # controllers and the shipped models on Tables I-III and Fig. 5, 10 runs each; latency
 # and wind with and without compensation; a small model trained end to end as a chain
-# check; the self-contained report), within 6
-# minutes on 2 cores, setup included. Output: runs/report (index.html).
+# check; the self-contained report), within 6 minutes on 2 cores, setup included.
+# Output: runs/report (index.html).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
