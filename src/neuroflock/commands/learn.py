@@ -105,7 +105,7 @@ def train_recipe(args: argparse.Namespace) -> tuple[Recipe, dict[str, Any] | Non
     dotted = {**given_fields(args, base), **parse_sets(args.set)}
     arch = dotted.get("arch.arch", base.arch.arch)
     own = sorted(k for k in dotted if k in SET_ONLY)
-    if arch != "set" and own:
+    if arch not in ("set", MESSAGE_ARCH) and own:
         raise ConfigError(f"{', '.join(own)}: the set arch's fields; add --arch set")
     if args.data:
         dotted["data.path"] = args.data
@@ -117,13 +117,16 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.resume and args.fresh:
         raise ConfigError("--resume and --fresh exclude each other")
-    if not args.data and not args.recipe:
-        raise ConfigError("train needs DATA (a dataset folder) or --recipe MODEL|FILE")
     recipe, generate_cfg = train_recipe(args)
+    message = recipe.arch.arch == MESSAGE_ARCH
+    if not args.data and not args.recipe and not message:
+        raise ConfigError("train needs DATA (a dataset folder) or --recipe MODEL|FILE")
     out = args.out or (f"runs/models/{Path(args.recipe).stem}" if args.recipe else None)
     if out is None:
         raise ConfigError("train needs --out MODEL (the model folder to write)")
     load_scenario_module(args.scenario_module or "")
+    if message:
+        return _train_message(args, recipe, generate_cfg, out)
     data = data_path(recipe)
     if args.recipe and not args.data:
         note = ensure_data(recipe, data, generate_cfg, args.quiet)
@@ -143,6 +146,37 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"parameters, {m['epochs']} epochs (stopped: {m['stopped']}, best "
             f"{m['best_epoch']}), val loss {m['val_loss']:.4g} (normalised), val MSE "
             f"{m['val_mse']:.4g} (accel^2), {m['wall_seconds']:.0f} s"
+        )
+    return 0
+
+
+def _train_message(
+    args: argparse.Namespace, recipe: Recipe, generate_cfg: dict[str, Any] | None, out: str
+) -> int:
+    """``train`` of arch message: by state, on flocks it flies (no DATA)."""
+    from neuroflock.workflows.train.message import message_estimate, message_job, train_message
+
+    job = message_job(recipe, generate_cfg)
+    estimate = message_estimate(job)
+    check_budget(estimate)
+    check_output_dir(out, estimate.disk)
+
+    def log(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    if not args.quiet:
+        s = job.ctrl.spec
+        log(f"{s}: {job.ctrl.spec.bytes_per_step} B/step; {estimate.what}")
+    with folder_lock(out, what="train"):
+        model = train_message(
+            job, out, log=None if args.quiet else log, fresh=args.fresh, resume=args.resume
+        )
+    if not args.quiet and model is not None:
+        m, t = model.meta["metrics"], model.meta["training"]
+        print(
+            f"wrote {out}: message {t['parameters']:,} parameters, {t['phases_done']} "
+            f"phases, last loss {m['phase_losses'][-1]:.4g} (normalised), "
+            f"{m['wall_seconds']:.0f} s"
         )
     return 0
 

@@ -29,7 +29,7 @@ from neuroflock.core.fields import (
     setting,
     to_dict,
 )
-from neuroflock.learning.modelio import ACTIVATIONS, ARCHS, PHI_INPUTS
+from neuroflock.learning.modelspec import ACTIVATIONS, FILE_ARCHS, MESSAGE_ARCH, PHI_INPUTS
 
 SCHEDULES = ("constant", "cosine")
 """Learning-rate schedules of the fit."""
@@ -67,23 +67,30 @@ class DataRecipe:
 class ArchRecipe:
     """The network (paper Sec. IV; set: neighbourhood tokens, not the paper's)."""
 
-    arch: str = setting("dnn", choices=ARCHS)
-    """dnn, lstm (the paper's) or set (tokens within radius, at most tokens, pooled)."""
+    arch: str = setting("dnn", choices=FILE_ARCHS)
+    """dnn, lstm (the paper's), set (tokens within radius, at most tokens, pooled) or
+    message (the set model's tokens plus learned messages, trained by state)."""
     hidden: int = setting(0, ge=0, le=4096)
-    """Units per hidden layer; 0: the paper's (DNN 64, 3D DNN 84, LSTM 34)."""
+    """Units per hidden layer; 0: the paper's (DNN 64, 3D DNN 84, LSTM 34; message 64)."""
     layers: int = setting(0, ge=0, le=64)
-    """Hidden layers; 0: the paper's (DNN 5, LSTM 2)."""
+    """Hidden layers; 0: the paper's (DNN 5, LSTM 2; message: rho's, 2)."""
     activation: str = setting("", choices=("", *ACTIVATIONS))
     """Hidden (DNN) or cell (LSTM) activation; '': the paper's (sigmoid; 3D DNN relu)."""
     window: int = setting(16, ge=1, le=100_000, unit="control steps")
     """LSTM training window W."""
     tokens: int = setting(24, ge=1, le=1024)
-    """set: the most neighbour tokens K an agent sees."""
+    """set, message: the most neighbour tokens K an agent sees."""
     radius: float = setting(20.0, gt=0, le=1e6, unit="length")
-    """set: sensing radius; the 5 nearest are in view beyond it."""
+    """set, message: sensing radius; the 5 nearest are in view beyond it."""
     phi_inputs: str = setting("geo", choices=PHI_INPUTS)
     """set: what phi sees of a token: geo (also distance, inverse-distance vector, radial
     speed, a sum pool) or pv (position and velocity only, the first set models)."""
+    rounds: int = setting(2, ge=0, le=64, flag="message-rounds")
+    """message: rounds M of message exchange per control step (0: the set view only)."""
+    width: int = setting(16, ge=1, le=4096, flag="message-width")
+    """message: values W (float32) of each message an agent sends."""
+    carry: bool = setting(False, flag="message-carry")
+    """message: keep a message state of width W from one control step to the next."""
 
 
 @dataclass(frozen=True)
@@ -93,7 +100,8 @@ class FitRecipe:
     lr: float = setting(1e-4, gt=0, le=1.0)
     """Adam learning rate (the paper's 1e-4)."""
     lr_schedule: str = setting("constant", choices=SCHEDULES)
-    """constant (the paper's) or cosine decay over the epochs to 1% of lr."""
+    """constant (the paper's) or cosine decay over the epochs to 1% of lr (message:
+    over all its steps, the fit's and DAgger's, to 0)."""
     b1: float = setting(0.9, ge=0, lt=1)
     """Adam's first-moment decay."""
     b2: float = setting(0.999, ge=0, lt=1)
@@ -101,7 +109,8 @@ class FitRecipe:
     eps: float = setting(1e-8, gt=0, le=1)
     """Adam's epsilon."""
     batch: int = setting(500, ge=1)
-    """Minibatch size in (state, action) samples (LSTM: batch // window windows)."""
+    """Minibatch size in (state, action) samples (LSTM: batch // window windows;
+    message: batch // n whole flock states of n agents, at least one)."""
     epochs: int = setting(10_000, ge=1)
     """Epoch budget of the first fit (the paper's 10,000)."""
     budget_minutes: float = setting(0.0, ge=0, unit="minutes")
@@ -120,6 +129,8 @@ class FitRecipe:
     """Optimiser steps per epoch, minibatches drawn from all the data; 0: one pass."""
     val_max: int = setting(0, ge=0)
     """Validation samples per epoch at most, a seeded subset; 0: all."""
+    steps: int = setting(4000, ge=1, le=10_000_000)
+    """message: optimiser steps of the first fit (it trains by steps, not epochs)."""
 
 
 @dataclass(frozen=True)
@@ -150,6 +161,8 @@ class DaggerRecipe:
     at N each (summing to rounds); '': the data's n."""
     epochs: int = setting(0, ge=0)
     """Epoch budget of each retraining; 0: fit.epochs."""
+    steps: int = setting(1500, ge=1, le=10_000_000, flag="dagger-steps")
+    """message: optimiser steps of each retraining."""
     perturb_every: int = setting(1, ge=1)
     """Only rounds 1, 1+K, ... fly perturbed, the others clean."""
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
@@ -216,6 +229,66 @@ def parse_perturb(text: str) -> PerturbConfig:
     return q
 
 
+MESSAGE_ONLY = ("arch.rounds", "arch.width", "arch.carry", "fit.steps", "dagger.steps")
+"""Recipe fields only the message arch reads."""
+MESSAGE_UNREAD = (
+    "data.path",
+    "data.fingerprint",
+    "arch.window",
+    "fit.epochs",
+    "fit.budget_minutes",
+    "fit.patience",
+    "fit.val_fraction",
+    "fit.eval_chunk",
+    "fit.epoch_steps",
+    "fit.val_max",
+    "hazard.pair_weight",
+    "hazard.pair_radius",
+    "dagger.agents",
+    "dagger.epochs",
+    "dagger.perturb_every",
+    "dagger.perturb",
+)
+"""Recipe fields the message arch's trainer (by state: it flies its own flocks, trains
+by steps) does not read: given, a mistake."""
+
+
+def _field(r: Any, dotted: str) -> Any:
+    section, name = dotted.split(".")
+    return getattr(getattr(r, section), name)
+
+
+def check_message(r: Recipe) -> None:
+    """The rules of the message arch (trained by state, :mod:`.message`); ConfigError."""
+    base = Recipe()
+    if r.arch.arch != MESSAGE_ARCH:
+        own = [k for k in MESSAGE_ONLY if _field(r, k) != _field(base, k)]
+        if own:
+            raise ConfigError(f"{', '.join(own)}: the message arch's fields; add --arch message")
+        return
+    unread = [k for k in MESSAGE_UNREAD if _field(r, k) != _field(base, k)]
+    if unread:
+        raise ConfigError(
+            f"{', '.join(unread)}: not read by the message arch (it trains by state on "
+            "flocks it flies itself, by steps); leave them out"
+        )
+    if r.arch.activation not in ("", "relu"):
+        raise ConfigError(f"arch message takes relu only, not arch.activation {r.arch.activation}")
+    if r.data.encoding not in ("", "tokens"):
+        raise ConfigError(f"arch message takes token features, not data.encoding {r.data.encoding}")
+
+
+def recipe_dict(r: Recipe) -> dict[str, Any]:
+    """The recipe as stored in ``model.json``: another arch's without the message
+    arch's fields (so its dict, and a fit's identity, stay as before they existed)."""
+    out = to_dict(r)
+    if r.arch.arch != MESSAGE_ARCH:
+        for key in MESSAGE_ONLY:
+            section, name = key.split(".")
+            out[section].pop(name, None)
+    return out
+
+
 def check_recipe(r: Recipe) -> Recipe:
     """Every field's type, range and allowed value, then the rules across fields;
     ConfigError (one line). Returns ``r``."""
@@ -230,8 +303,9 @@ def check_recipe(r: Recipe) -> Recipe:
     parse_agents(r.dagger.agents, r.dagger.rounds)
     if r.arch.arch == "set" and r.data.encoding not in ("", "tokens"):
         raise ConfigError(f"arch set takes token features, not data.encoding {r.data.encoding}")
-    if r.arch.arch != "set" and r.data.encoding == "tokens":
+    if r.arch.arch not in ("set", MESSAGE_ARCH) and r.data.encoding == "tokens":
         raise ConfigError("data.encoding tokens is the set arch's: set arch.arch = set")
+    check_message(r)
     return r
 
 
@@ -287,9 +361,13 @@ def data_config(r: Recipe, generate: dict[str, Any] | None = None) -> RunConfig:
 def train_fields(r: Recipe) -> dict[str, Any]:
     """The flat fields of ``workflows.train.config.TrainConfig`` the recipe gives."""
     h = r.hazard
+    arch, fit = to_dict(r.arch), to_dict(r.fit)
+    for key in MESSAGE_ONLY:  # the message arch's, not TrainConfig's
+        section, name = key.split(".")
+        {"arch": arch, "fit": fit}.get(section, {}).pop(name, None)
     return {
-        **to_dict(r.arch),
-        **to_dict(r.fit),
+        **arch,
+        **fit,
         "hazard_weight": h.weight,
         "hazard_radius": h.radius,
         "pair_weight": h.pair_weight,

@@ -30,6 +30,7 @@ from neuroflock.workflows.train.recipe import (
     data_config,
     load_recipe,
     parse_agents,
+    recipe_dict,
     recipe_from_dict,
     train_fields,
 )
@@ -130,7 +131,7 @@ def run(plan: Plan, out: str | Path, *, progress: bool, fresh: bool, resume: boo
     recorded = dataclasses.replace(
         r, data=dataclasses.replace(r.data, path=str(plan.data), fingerprint=fingerprint)
     )
-    meta = dict(ds.meta, path=str(plan.data), recipe=to_dict(recorded))
+    meta = dict(ds.meta, path=str(plan.data), recipe=recipe_dict(recorded))
     features: Any = ds.features
     if cfg.arch == "set":
         features = ds.encode("tokens", neighbors=cfg.tokens, radius=cfg.radius)
