@@ -19,7 +19,13 @@ from neuroflock.core.config import RunConfig, from_dict, validate
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.fields import dumps_toml
 from neuroflock.learning.modelio import META_FILE, load_model, read_meta, shipped_models
-from neuroflock.workflows.train.recipe import Recipe, check_recipe, load_recipe, recipe_from_dict
+from neuroflock.workflows.train.recipe import (
+    MESSAGE_ONLY,
+    Recipe,
+    check_recipe,
+    load_recipe,
+    recipe_from_dict,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = shipped_models()
@@ -39,7 +45,8 @@ def _missing(data: dict, cls: type, where: str = "") -> list[str]:
 @pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_every_shipped_recipe_parses_and_names_every_field(name):
     doc = read_meta(SHIPPED[name])
-    assert _missing(doc["recipe"], Recipe) == []  # no default fills a gap
+    # No default fills a gap (the message arch's own fields are not another arch's).
+    assert sorted(_missing(doc["recipe"], Recipe)) == sorted(MESSAGE_ONLY)
     recipe = recipe_from_dict(doc["recipe"])
     # Its fit is the model's last fit (DAgger retrains with the DAgger epochs).
     training = {k: v for k, v in doc["training"].items() if k != "parameters"}

@@ -26,6 +26,7 @@ from neuroflock.learning.modelio import MESSAGE_ARCH, TrainedModel, load_model
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.export import check_onnx, export_onnx
 from neuroflock.workflows.message_export import check_message_onnx, export_message_onnx
+from neuroflock.workflows.train.message import message_estimate, message_job, train_message
 from neuroflock.workflows.train.recipe import SECTIONS, Recipe, apply
 from neuroflock.workflows.train.replay import data_path, ensure_data, model_recipe, prepare, run
 
@@ -154,8 +155,6 @@ def _train_message(
     args: argparse.Namespace, recipe: Recipe, generate_cfg: dict[str, Any] | None, out: str
 ) -> int:
     """``train`` of arch message: by state, on flocks it flies (no DATA)."""
-    from neuroflock.workflows.train.message import message_estimate, message_job, train_message
-
     job = message_job(recipe, generate_cfg)
     estimate = message_estimate(job)
     check_budget(estimate)
