@@ -7,29 +7,26 @@ Usage: python studies/message_train.py --out runs/message/basic-m2 [--config CON
        [--baseline basic-set] [--model-only] [--export-only] [--near-weight 0] [--near 12]
        [--teacher scenario.dpred_min=6 ...]
 
-Training by state (docs/message_passing.md): the data keep every agent of every visited
-state (positions, velocities, the world), and every optimizer step samples ``--batch``
-whole flock states, builds their tokens and kNN inside the jitted loss and fits all
-agents' accelerations to CMPC's labels (mean squared error in normalised units), so
-the messages see the neighbours they will see when flown. Phases:
+A thin wrapper over the package's trainer (``neuroflock train --arch message``,
+:mod:`neuroflock.workflows.train.message`: training by state, DAgger, phase
+checkpoints), then a held-out table. The flags map onto a recipe: ``--runs`` data.runs,
+``--rounds-m``/``--width``/``--tokens``/``--radius`` the arch's, ``--steps`` fit.steps,
+``--batch`` whole flock states (fit.batch = batch x agents), ``--lr`` with
+``lr_schedule = cosine`` over all steps, ``--seed`` fit.seed, ``--dagger``,
+``--dagger-runs``, ``--dagger-steps`` the dagger section's, ``--near-weight``/``--near``
+hazard.weight/radius (agents near the predator), ``--teacher`` data.set (the run config
+of the labelling CMPC; the world flown takes it too, as the set models' data do).
 
-1. CMPC flies ``--runs`` flocks of the training seed 1 (runs 0 ..); each state and
-   its CMPC acceleration is kept; the normalisers are fitted (the set model's: one mean
-   and std per token value, geo scaling) and the network trains ``--steps`` steps;
-2. ``--dagger`` rounds: the learner flies ``--dagger-runs`` new flocks of seed 1, CMPC
-   labels every state it visits (warm-started along the learner's trajectory), the
-   states join the data and the network trains ``--dagger-steps`` more steps;
-3. held-out: ``--eval-runs`` runs of ``--eval-seed`` (0) flown by CMPC, the shipped
-   ``--baseline`` (``basic-set``) and the trained model, on the same initial states.
+The model folder is ``OUT/model/`` (its recipe in model.json: ``neuroflock train
+--recipe OUT/model`` replays it), with the checkpoint ``OUT/model/checkpoint.npz``;
+run again with the same flags, training resumes after the last finished phase. Then
+held-out: ``--eval-runs`` runs of ``--eval-seed`` (0) flown by CMPC, the shipped
+``--baseline`` (``basic-set``) and the trained model, on the same initial states.
 
-Each finished phase is saved in ``OUT/checkpoint.npz`` (weights, Adam state,
-normalisers, data, phase); run again with the same arguments, it resumes after the last
-finished phase. At the end of training the model is written as a model folder,
-``OUT/model/`` (arch ``message``: flown by ``neuroflock simulate ... --controller dnc
---model OUT/model``). ``--export-only`` writes that folder from an existing
-``OUT/checkpoint.npz`` without training or evaluating: the spec comes from the
-checkpoint's meta, the scenario and plant from ``--config``, the radius from
-``--radius``. Not yet the package's ``train`` command.
+``--export-only`` writes ``OUT/model/`` from a checkpoint of this study before it used
+the package's trainer, ``OUT/checkpoint.npz`` (its format: :func:`save`), without
+training or evaluating: the spec comes from the checkpoint's meta, the scenario and
+plant from ``--config``, the radius from ``--radius``.
 """
 
 from __future__ import annotations
@@ -40,144 +37,29 @@ import hashlib
 import json
 import sys
 import time
-from functools import partial
 from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from neuroflock import simulate
 from neuroflock.controllers import base as controllers
-from neuroflock.controllers import make_controller
-from neuroflock.controllers.message import MessageDNC, make_message, message_params, to_model
+from neuroflock.controllers.message import MessageDNC, make_message, message_model, to_model
 from neuroflock.core.config import load_config, override
-from neuroflock.core.state import bound_norm
 from neuroflock.learning import message
 from neuroflock.learning.features import feature_size
-from neuroflock.learning.modelio import Normalizer, save_model
-from neuroflock.learning.tokens import fit_token_normalizer, hazard_tokens
-from neuroflock.plants import make_plant
-from neuroflock.scenarios import initial_state, scenario_of
-from neuroflock.simulation import make_dynamics, world_step
-
-
-@partial(jax.jit, static_argnames=("learner", "teacher", "dyn", "steps"))
-def rollout(learner, teacher, dyn, steps, l_params, t_params, state):
-    """Fly ``learner``; ``teacher`` labels every state. Returns the states (a FlockState
-    of leaves ``(steps, B, ...)``), labels ``(steps, B, n, d)`` and the learner's
-    bounded actions."""
-
-    def body(c, _):
-        s, lc, tc = c
-        acc, lc = learner.step(l_params, s, lc)
-        label, tc = teacher.step(t_params, s, tc)
-        label = bound_norm(label, dyn.plant.amax)
-        nxt, _ = world_step(dyn, s, acc)
-        return (nxt, lc, tc), (s, label, bound_norm(acc, dyn.plant.amax))
-
-    carry = (state, learner.init(l_params, state), teacher.init(t_params, state))
-    _, out = jax.lax.scan(body, carry, None, length=steps)
-    return out
-
-
-def flatten_states(states: Any) -> Any:
-    """``(steps, B, ...)`` leaves -> ``(steps * B, ...)``: one batch of flock states."""
-    return jax.tree.map(
-        lambda a: np.asarray(a).reshape(a.shape[0] * a.shape[1], *a.shape[2:]), states
-    )
-
-
-def fly(
-    cfg: Any, learner: Any, l_params: Any, runs: int, first: int, teacher_over: dict | None = None
-) -> tuple[Any, np.ndarray]:
-    """States and CMPC labels of ``runs`` flocks (runs ``first ..`` of ``cfg.seed``).
-
-    ``teacher_over``: dotted config fields of the labelling CMPC only (its cost, e.g. a
-    ``scenario.dpred_min`` margin, as the profiles' ``[teacher]``); the world flown is
-    ``cfg``'s."""
-    scen = scenario_of(cfg)
-    t_cfg = override(dataclasses.replace(cfg, controller="cmpc"), teacher_over or {})
-    teacher, t_params = make_controller(t_cfg, scenario_of(t_cfg))
-    if learner is None:
-        learner, l_params = teacher, t_params
-    dyn = make_dynamics(make_plant(cfg.plant, scen.dim), scen, cfg.scenario.predator_factor)
-    state = initial_state(cfg, runs=runs, first_run=first)
-    states, labels, acts = rollout(
-        learner, teacher, dyn, cfg.control_steps, l_params, t_params, state
-    )
-    labels = np.asarray(labels, np.float32)
-    err = float(np.mean(np.sum((np.asarray(acts) - labels) ** 2, axis=-1)) / labels.shape[-1])
-    print(f"  flew {runs} flocks from run {first}: on-policy MSE {err:.5f}", flush=True)
-    return flatten_states(states), labels.reshape(-1, *labels.shape[2:])
-
-
-def fit_norms(ctrl: MessageDNC, states: Any, labels: np.ndarray) -> tuple[Normalizer, Normalizer]:
-    """The set model's input normaliser (geo) and the labels' on a sample of states."""
-    pick = np.random.default_rng(0).choice(labels.shape[0], min(2000, labels.shape[0]), False)
-    sub = take(states, pick)
-    feats = np.asarray(jax.jit(ctrl.graph)(sub)[0])
-    s = ctrl.spec
-    x = fit_token_normalizer(
-        feats, s.tokens, s.outputs, 1e-3, s.phi_inputs == "geo", s.hazard_tokens
-    )
-    return x, Normalizer.fit(labels, 1e-3)
-
-
-def make_train_step(ctrl: MessageDNC, opt: Any, near_weight: float = 0.0, near: float = 12.0):
-    """A jitted ``(params, opt_state, states, labels) -> (params, opt_state, loss)``.
-
-    ``near_weight`` > 0: an agent within ``near`` [length] of a predator counts
-    ``1 + near_weight`` times in the mean (the escape states are a few per cent of the
-    agents on CMPC's flights)."""
-
-    def loss_fn(net, norms, states, labels):
-        feats, idx = ctrl.graph(states)
-        x = (feats - norms["x_mean"]) / norms["x_std"]
-        y, _ = message.apply(ctrl.spec, net, x, idx, None)
-        target = (labels - norms["y_mean"]) / norms["y_std"]
-        err = jnp.mean((y - target) ** 2, axis=-1)  # (B, n)
-        if near_weight <= 0 or states.pred_pos.shape[-2] == 0:
-            return jnp.mean(err)
-        gap = states.pos[:, :, None, :] - states.pred_pos[:, None, :, :]
-        close = jnp.any(jnp.sum(gap * gap, axis=-1) < near * near, axis=-1)
-        w = 1.0 + near_weight * close
-        return jnp.sum(w * err) / jnp.sum(w)
-
-    @jax.jit
-    def step(net, opt_state, norms, states, labels):
-        loss, grad = jax.value_and_grad(loss_fn)(net, norms, states, labels)
-        upd, opt_state = opt.update(grad, opt_state, net)
-        return optax.apply_updates(net, upd), opt_state, loss
-
-    return step
-
-
-def take(states: Any, pick: np.ndarray) -> Any:
-    """The states ``pick`` of a flattened batch, as device arrays."""
-    return jax.tree.map(lambda a: jnp.asarray(a[pick]), states)
-
-
-def train(ctrl, step, net, opt_state, norms, data, steps, batch, seed):
-    """``steps`` optimizer steps on minibatches of ``batch`` whole states."""
-    states, labels = data
-    total = labels.shape[0]
-    rng = np.random.default_rng(seed)
-    losses = []
-    for i in range(steps):
-        pick = rng.integers(0, total, batch)
-        sb = take(states, pick)
-        net, opt_state, loss = step(net, opt_state, norms, sb, jnp.asarray(labels[pick]))
-        losses.append(float(loss))
-        if (i + 1) % 500 == 0:
-            print(f"  step {i + 1}/{steps}: loss {np.mean(losses[-500:]):.4f}", flush=True)
-    return net, opt_state
+from neuroflock.learning.modelio import save_model
+from neuroflock.learning.tokens import hazard_tokens
+from neuroflock.scenarios import scenario_of
+from neuroflock.workflows.train.message import message_job, train_message
+from neuroflock.workflows.train.recipe import PAPER_CONFIGS, Recipe, apply, check_recipe
 
 
 def save(out: Path, phase: int, net, opt_state, norms, data, meta) -> None:
-    """Everything to resume after ``phase`` (written to a temporary file, then moved)."""
+    """The study's former checkpoint ``OUT/checkpoint.npz`` (what ``--export-only``
+    reads), written to a temporary file, then moved."""
     leaves = {f"net{i}": np.asarray(a) for i, a in enumerate(jax.tree.leaves(net))}
     leaves |= {f"opt{i}": np.asarray(a) for i, a in enumerate(jax.tree.leaves(opt_state))}
     leaves |= {f"norm_{k}": np.asarray(v) for k, v in norms.items()}
@@ -185,25 +67,6 @@ def save(out: Path, phase: int, net, opt_state, norms, data, meta) -> None:
     tmp = out / "checkpoint.tmp.npz"
     np.savez(tmp, labels=data[1], phase=phase, meta=json.dumps(meta), **leaves)
     tmp.replace(out / "checkpoint.npz")
-
-
-def load(out: Path, net, opt_state, data_like):
-    """The saved phase, weights, Adam state, normalisers and data (None: no checkpoint)."""
-    path = out / "checkpoint.npz"
-    if not path.exists():
-        return None
-    z = np.load(path, allow_pickle=False)
-
-    def fill(tree, tag):
-        leaves, tdef = jax.tree.flatten(tree)
-        return jax.tree.unflatten(tdef, [jnp.asarray(z[f"{tag}{i}"]) for i in range(len(leaves))])
-
-    norms = {k[5:]: jnp.asarray(z[k]) for k in z.files if k.startswith("norm_")}
-    states = jax.tree.unflatten(
-        jax.tree.structure(data_like),
-        [z[f"state{i}"] for i in range(len(jax.tree.leaves(data_like)))],
-    )
-    return int(z["phase"]), fill(net, "net"), fill(opt_state, "opt"), norms, (states, z["labels"])
 
 
 def checkpoint_spec(path: Path, scen: Any) -> message.MessageSpec:
@@ -347,82 +210,70 @@ def parse() -> argparse.Namespace:
     return ap.parse_args()
 
 
+def config_name(path: str) -> str:
+    """A paper config by its file name (as the shipped recipes name it), else the path."""
+    p = Path(path).resolve()
+    return p.name if p.parent == Path(str(PAPER_CONFIGS)).resolve() else str(p)
+
+
+def recipe_of(args: argparse.Namespace) -> Recipe:
+    """The package recipe of the study's flags (``--batch`` whole states: ``fit.batch``
+    is in agents' samples; ``--teacher``: ``data.set``; cosine decay over all steps)."""
+    bad = [t for t in args.teacher if "=" not in t]
+    if bad:
+        raise SystemExit(f"--teacher expects KEY=VALUE, got {bad[0]!r}")
+    cfg = load_config(args.config)
+    dotted = {
+        "data.config": config_name(args.config),
+        "data.scenario": cfg.scenario.name,
+        "data.time": repr(cfg.time),
+        "data.runs": str(args.runs),
+        "data.seed": "1",
+        "arch.arch": "message",
+        "arch.rounds": str(args.rounds_m),
+        "arch.width": str(args.width),
+        "arch.tokens": str(args.tokens),
+        "arch.radius": repr(args.radius),
+        "fit.steps": str(args.steps),
+        "fit.batch": str(args.batch * cfg.scenario.agents),
+        "fit.lr": repr(args.lr),
+        "fit.lr_schedule": "cosine",
+        "fit.seed": str(args.seed),
+        "hazard.weight": repr(args.near_weight),
+        "hazard.radius": repr(args.near),
+        "dagger.rounds": str(args.dagger),
+        "dagger.runs": str(args.dagger_runs),
+        "dagger.steps": str(args.dagger_steps),
+    }
+    recipe = apply(Recipe(), dotted)
+    return dataclasses.replace(
+        recipe, data=dataclasses.replace(recipe.data, set=tuple(args.teacher))
+    )
+
+
 def main() -> int:
     args = parse()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
-    bad = [t for t in args.teacher if "=" not in t]
-    if bad:
-        raise SystemExit(f"--teacher expects KEY=VALUE, got {bad[0]!r}")
-    teacher_over = dict(t.split("=", 1) for t in args.teacher)
     cfg = override(load_config(args.config), {"seed": 1, "record.final_only": True})
     scen = scenario_of(cfg)
-    f = feature_size(scen, args.tokens, "tokens")
-    spec = message.MessageSpec(
-        f,
-        scen.dim,
-        args.tokens,
-        rounds=args.rounds_m,
-        width=args.width,
-        hazard_tokens=hazard_tokens(scen),
-    )
     if args.export_only:
         spec = checkpoint_spec(out / "checkpoint.npz", scen)
-    ctrl = make_message(spec, scen, args.radius, cfg.plant.amax)
-    print(f"{spec}: {message.param_count(spec)} parameters, {spec.bytes_per_step} B/step")
-    if args.export_only:
-        export(out, cfg, ctrl, args)
+        export(out, cfg, make_message(spec, scen, args.radius, cfg.plant.amax), args)
         return 0
-    total = args.steps + args.dagger * args.dagger_steps
-    opt = optax.adam(optax.cosine_decay_schedule(args.lr, total))
-    net = message.init_params(spec, args.seed)
-    opt_state = opt.init(net)
-    step = make_train_step(ctrl, opt, args.near_weight, args.near)
-    first, phase = 0, -1
-    data, norms = None, None
-    state_like = initial_state(cfg, runs=1)
-    got = load(out, net, opt_state, state_like)
-    if got is not None:
-        phase, net, opt_state, norms, data = got
-        print(f"resumed after phase {phase}")
-    for p in range(args.dagger + 1):
-        if p <= phase:
-            continue
-        first = args.runs + (p - 1) * args.dagger_runs if p else 0
-        if p == 0:
-            data = fly(cfg, None, None, args.runs, 0, teacher_over)
-            x_norm, y_norm = fit_norms(ctrl, *data)
-            norms = message_params({}, (x_norm.mean, x_norm.std), (y_norm.mean, y_norm.std))
-            del norms["net"]
-        else:
-            params = {"net": net, **norms}
-            new = fly(cfg, ctrl, params, args.dagger_runs, first, teacher_over)
-            data = (
-                jax.tree.map(lambda a, b: np.concatenate([a, b]), data[0], new[0]),
-                np.concatenate([data[1], new[1]]),
-            )
-        steps = args.steps if p == 0 else args.dagger_steps
-        print(f"phase {p}: {data[1].shape[0]} states, {steps} steps", flush=True)
-        net, opt_state = train(
-            ctrl, step, net, opt_state, norms, data, steps, args.batch, args.seed * 1000 + p
-        )
-        meta = {"spec": dataclasses.asdict(spec), "args": vars(args)}
-        save(out, p, net, opt_state, norms, data, meta)
-    wall = time.perf_counter() - t_start
-    print(f"training wall {wall:.0f} s (this invocation)", flush=True)
-    export(out, cfg, ctrl, args)
+    recipe = check_recipe(recipe_of(args))
+    job = message_job(recipe)
+    spec = job.ctrl.spec
+    print(f"{spec}: {message.param_count(spec)} parameters, {spec.bytes_per_step} B/step")
+    t_start = time.perf_counter()
+    folder = out / "model"
+    model = train_message(job, folder, log=lambda line: print(line, flush=True))
+    print(f"training wall {time.perf_counter() - t_start:.0f} s (this invocation)", flush=True)
+    print(f"wrote {folder}: replay with `neuroflock train --recipe {folder}`")
+    ctrl, params = message_model(model, scen, cfg.plant.amax)
     print("| controller | D (SD) | VC | IC | OC | PC | components | one piece | s |")
     print("|---|---|---|---|---|---|---|---|---|")
-    evaluate(
-        cfg,
-        ctrl,
-        {"net": net, **norms},
-        args.eval_runs,
-        args.eval_seed,
-        args.baseline,
-        args.model_only,
-    )
+    evaluate(cfg, ctrl, params, args.eval_runs, args.eval_seed, args.baseline, args.model_only)
     return 0
 
 

@@ -16,7 +16,6 @@ from typing import Any
 
 from neuroflock.core.budget import RUNTIME_BYTES, Estimate
 from neuroflock.core.errors import ConfigError
-from neuroflock.core.fields import to_dict
 from neuroflock.learning.catalogue import ensemble_members
 from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import TrainedModel, read_meta, resolve_model
