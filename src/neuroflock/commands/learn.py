@@ -173,8 +173,8 @@ def _train_message(
     if not args.quiet and model is not None:
         m, t = model.meta["metrics"], model.meta["training"]
         print(
-            f"wrote {out}: message {t['parameters']:,} parameters, {t['phases_done']} "
-            f"phases, last loss {m['phase_losses'][-1]:.4g} (normalised), "
+            f"wrote {out}: message {t['parameters']:,} parameters, phases done "
+            f"{t['phases_done']}, last loss {m['phase_losses'][-1]:.4g} (normalised), "
             f"{m['wall_seconds']:.0f} s"
         )
     return 0
