@@ -179,3 +179,14 @@ def test_the_trained_folder_flies_as_a_dnc(trained, tmp_path, capsys):
     argv += ["--agents", "8", "--time", "2", "--out", str(out), "--quiet"]
     assert main(argv) == 0, capsys.readouterr().err
     assert any(out.iterdir())
+
+
+def test_a_model_with_a_carry_trains_with_a_zero_carry_in_the_loss(tmp_path):
+    """The carry is not unrolled in the loss (zero there); the DAgger round flies the
+    learner with its carry."""
+    job = message_job(apply(Recipe(), {**FLAT, "arch.carry": "true"}))
+    lines: list[str] = []
+    model = train_message(job, tmp_path / "carry", log=lines.append)
+    assert model.spec.carry and load_model(tmp_path / "carry").spec.carry
+    assert np.isfinite(model.meta["metrics"]["phase_losses"]).all()
+    assert any("flew 1 flocks from run 2" in line for line in lines)

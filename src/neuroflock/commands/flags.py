@@ -12,7 +12,7 @@ from typing import Any
 from neuroflock.core.errors import ConfigError
 from neuroflock.core.fields import field_help, range_text
 
-_METAVARS = {int: "N", float: "X", str: "TEXT"}
+_METAVARS = {int: "N", float: "X", str: "TEXT", bool: "true|false"}
 
 
 def _default_text(value: Any) -> str:

@@ -35,14 +35,15 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     """Add the ``train`` and ``export`` subcommands to the subparsers ``sub``."""
     p = sub.add_parser(
         "train",
-        help="train a distributed neural controller (DNN, LSTM or set) on CMPC data",
+        help="train a distributed neural controller (DNN, LSTM, set or message) on CMPC data",
         description="Supervised learning of a DNC from a dataset made by `neuroflock "
         "generate`, then optional DAgger rounds: split by run, normalisers fitted on the "
         "training runs, Adam, early stopping and a wall-clock budget. Checkpoints every "
         "epoch into MODEL and resumes from it when run again with the same recipe. "
         "--recipe replays a shipped model's (or a file's) recipe, generating its data "
         "where they are absent; every flag below is a recipe field (--set SECTION.FIELD=V "
-        "sets any, data included).",
+        "sets any, data included). --arch message trains by state on flocks that CMPC and "
+        "then the learner fly (no DATA), by steps, and resumes after each finished phase.",
     )
     p.add_argument("data", nargs="?", metavar="DATA", help="dataset folder (generate)")
     p.add_argument(

@@ -252,7 +252,9 @@ def train_step(ctrl: MessageDNC, hyper: Hyper, net, opt_state, norms, states, la
     def loss_fn(net):
         feats, idx = ctrl.graph(states)
         x = (feats - norms["x_mean"]) / norms["x_std"]
-        y, _ = message.apply(ctrl.spec, net, x, idx, None)
+        # The carry is not unrolled: zero in the loss (a state's first control step).
+        zero = jnp.zeros((*x.shape[:2], ctrl.spec.width), x.dtype) if ctrl.spec.carry else None
+        y, _ = message.apply(ctrl.spec, net, x, idx, zero)
         target = (labels - norms["y_mean"]) / norms["y_std"]
         err = jnp.mean((y - target) ** 2, axis=-1)  # (B, n)
         if hyper.near_weight <= 0 or states.pred_pos.shape[-2] == 0:
