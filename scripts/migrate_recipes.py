@@ -39,6 +39,7 @@ from neuroflock.workflows.train.recipe import (
     Recipe,
     check_recipe,
     data_config,
+    recipe_dict,
     recipe_of_training,
 )
 
@@ -154,7 +155,7 @@ def main() -> int:
         )
         if args.check:
             continue
-        doc["recipe"] = to_dict(recipe)
+        doc["recipe"] = recipe_dict(recipe)
         doc["data"]["fingerprint"] = recipe.data.fingerprint
         doc["data"]["generate"] = to_dict(data_config(recipe))
         prov = doc.setdefault("provenance", {})
