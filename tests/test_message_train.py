@@ -190,3 +190,30 @@ def test_a_model_with_a_carry_trains_with_a_zero_carry_in_the_loss(tmp_path):
     assert model.spec.carry and load_model(tmp_path / "carry").spec.carry
     assert np.isfinite(model.meta["metrics"]["phase_losses"]).all()
     assert any("flew 1 flocks from run 2" in line for line in lines)
+
+
+@pytest.mark.slow
+def test_a_training_killed_mid_phase_resumes_to_the_uninterrupted_weights(tmp_path):
+    """SIGKILL during the DAgger round: the checkpoint of phase 0 is whole (written to
+    a temporary file, then renamed) and the rerun ends on the weights of one run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = [*TINY, "--dagger-steps", "4000"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "src")}
+    cmd = [sys.executable, "-c", "from neuroflock.commands.cli import main; main()", "train"]
+    log = tmp_path / "log"
+    with log.open("w") as fh:
+        proc = subprocess.Popen([*cmd, *argv, "--out", str(tmp_path / "k")], stderr=fh, env=env)
+        deadline = time.monotonic() + 240
+        while "phase 1:" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert "phase 1:" in log.read_text() and not (tmp_path / "k" / "weights.safetensors").exists()
+    assert main(["train", *argv, "--out", str(tmp_path / "k"), "--quiet"]) == 0
+    assert main(["train", *argv, "--out", str(tmp_path / "one"), "--quiet"]) == 0
+    assert same(weights(tmp_path / "k"), weights(tmp_path / "one"))
