@@ -53,7 +53,7 @@ from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import save_model
 from neuroflock.learning.tokens import hazard_tokens
 from neuroflock.scenarios import scenario_of
-from neuroflock.workflows.train.message import message_job, train_message
+from neuroflock.workflows.train.message import CHECKPOINT, message_job, train_message
 from neuroflock.workflows.train.recipe import PAPER_CONFIGS, Recipe, apply, check_recipe
 
 
@@ -261,12 +261,17 @@ def main() -> int:
         spec = checkpoint_spec(out / "checkpoint.npz", scen)
         export(out, cfg, make_message(spec, scen, args.radius, cfg.plant.amax), args)
         return 0
+    folder = out / "model"
+    if (out / "checkpoint.npz").is_file() and not (folder / CHECKPOINT).is_file():
+        raise SystemExit(
+            f"{out / 'checkpoint.npz'}: a checkpoint of the former study, which this one "
+            "does not resume: --export-only writes its model, or pass another --out"
+        )
     recipe = check_recipe(recipe_of(args))
     job = message_job(recipe)
     spec = job.ctrl.spec
     print(f"{spec}: {message.param_count(spec)} parameters, {spec.bytes_per_step} B/step")
     t_start = time.perf_counter()
-    folder = out / "model"
     model = train_message(job, folder, log=lambda line: print(line, flush=True))
     print(f"training wall {time.perf_counter() - t_start:.0f} s (this invocation)", flush=True)
     print(f"wrote {folder}: replay with `neuroflock train --recipe {folder}`")
