@@ -26,6 +26,7 @@ from neuroflock.learning.modelio import MESSAGE_ARCH, TrainedModel, load_model
 from neuroflock.scenarios import load_scenario_module
 from neuroflock.workflows.export import check_onnx, export_onnx
 from neuroflock.workflows.message_export import check_message_onnx, export_message_onnx
+from neuroflock.workflows.train.message import message_estimate, message_job, train_message
 from neuroflock.workflows.train.recipe import SECTIONS, Recipe, apply
 from neuroflock.workflows.train.replay import data_path, ensure_data, model_recipe, prepare, run
 
@@ -34,14 +35,15 @@ def register(sub: Any, add_run_flags: Callable[[argparse.ArgumentParser], None])
     """Add the ``train`` and ``export`` subcommands to the subparsers ``sub``."""
     p = sub.add_parser(
         "train",
-        help="train a distributed neural controller (DNN, LSTM or set) on CMPC data",
+        help="train a distributed neural controller (DNN, LSTM, set or message) on CMPC data",
         description="Supervised learning of a DNC from a dataset made by `neuroflock "
         "generate`, then optional DAgger rounds: split by run, normalisers fitted on the "
         "training runs, Adam, early stopping and a wall-clock budget. Checkpoints every "
         "epoch into MODEL and resumes from it when run again with the same recipe. "
         "--recipe replays a shipped model's (or a file's) recipe, generating its data "
         "where they are absent; every flag below is a recipe field (--set SECTION.FIELD=V "
-        "sets any, data included).",
+        "sets any, data included). --arch message trains by state on flocks that CMPC and "
+        "then the learner fly (no DATA), by steps, and resumes after each finished phase.",
     )
     p.add_argument("data", nargs="?", metavar="DATA", help="dataset folder (generate)")
     p.add_argument(
@@ -105,7 +107,7 @@ def train_recipe(args: argparse.Namespace) -> tuple[Recipe, dict[str, Any] | Non
     dotted = {**given_fields(args, base), **parse_sets(args.set)}
     arch = dotted.get("arch.arch", base.arch.arch)
     own = sorted(k for k in dotted if k in SET_ONLY)
-    if arch != "set" and own:
+    if arch not in ("set", MESSAGE_ARCH) and own:
         raise ConfigError(f"{', '.join(own)}: the set arch's fields; add --arch set")
     if args.data:
         dotted["data.path"] = args.data
@@ -117,13 +119,16 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.resume and args.fresh:
         raise ConfigError("--resume and --fresh exclude each other")
-    if not args.data and not args.recipe:
-        raise ConfigError("train needs DATA (a dataset folder) or --recipe MODEL|FILE")
     recipe, generate_cfg = train_recipe(args)
+    message = recipe.arch.arch == MESSAGE_ARCH
+    if not args.data and not args.recipe and not message:
+        raise ConfigError("train needs DATA (a dataset folder) or --recipe MODEL|FILE")
     out = args.out or (f"runs/models/{Path(args.recipe).stem}" if args.recipe else None)
     if out is None:
         raise ConfigError("train needs --out MODEL (the model folder to write)")
     load_scenario_module(args.scenario_module or "")
+    if message:
+        return _train_message(args, recipe, generate_cfg, out)
     data = data_path(recipe)
     if args.recipe and not args.data:
         note = ensure_data(recipe, data, generate_cfg, args.quiet)
@@ -143,6 +148,35 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"parameters, {m['epochs']} epochs (stopped: {m['stopped']}, best "
             f"{m['best_epoch']}), val loss {m['val_loss']:.4g} (normalised), val MSE "
             f"{m['val_mse']:.4g} (accel^2), {m['wall_seconds']:.0f} s"
+        )
+    return 0
+
+
+def _train_message(
+    args: argparse.Namespace, recipe: Recipe, generate_cfg: dict[str, Any] | None, out: str
+) -> int:
+    """``train`` of arch message: by state, on flocks it flies (no DATA)."""
+    job = message_job(recipe, generate_cfg)
+    estimate = message_estimate(job)
+    check_budget(estimate)
+    check_output_dir(out, estimate.disk)
+
+    def log(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    if not args.quiet:
+        s = job.ctrl.spec
+        log(f"{s}: {job.ctrl.spec.bytes_per_step} B/step; {estimate.what}")
+    with folder_lock(out, what="train"):
+        model = train_message(
+            job, out, log=None if args.quiet else log, fresh=args.fresh, resume=args.resume
+        )
+    if not args.quiet and model is not None:
+        m, t = model.meta["metrics"], model.meta["training"]
+        print(
+            f"wrote {out}: message {t['parameters']:,} parameters, phases done "
+            f"{t['phases_done']}, last loss {m['phase_losses'][-1]:.4g} (normalised), "
+            f"{m['wall_seconds']:.0f} s"
         )
     return 0
 
