@@ -148,6 +148,11 @@ def main() -> int:
     args = ap.parse_args()
     for folder in sorted(p for p in SHIPPED.iterdir() if (p / META_FILE).is_file()):
         doc = read_meta(folder)
+        if "recipe" in doc:
+            # Migrated already: its command now replays the recipe, and the first fit's
+            # epochs it was read from are gone (recomputing would guess them).
+            print(f"{folder.name}: holds its recipe already, left as it is")
+            continue
         recipe = recipe_of(doc)
         print(
             f"{folder.name}: {recipe.arch.arch}, {recipe.dagger.rounds} DAgger rounds, "
