@@ -342,11 +342,13 @@ def _compare_runs(local: Path, ray: Path) -> dict[str, object]:
         out[rel] = [
             k for k in sorted(set(a) | set(b)) if k in keep and a.get(k) != b.get(k)
         ] or True
-    for rel, key in (
-        ("eval/basic/evaluation.json", "rows"),
-        ("eval/chain/evaluation.json", "rows"),
-        ("eval/sizes/sizes.json", "rows"),
-    ):
+    evals = ["eval/basic/evaluation.json", "eval/chain/evaluation.json"]
+    # The size sweep where the profile has one (the quick profile leaves it to paper's).
+    from neuroflock.workflows.reproduce.profiles import PROFILES
+
+    evals += ["eval/sizes/sizes.json"] if PROFILES["quick"].sizes else []
+    for rel in evals:
+        key = "rows"
         a = _metrics(json.loads((local / rel).read_text())[key])
         b = _metrics(json.loads((ray / rel).read_text())[key])
         out[rel] = True if a == b else {"local": a, "ray": b}
