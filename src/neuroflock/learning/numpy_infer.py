@@ -46,6 +46,22 @@ def _check_policy(p: NumpyPolicy) -> None:
         raise ValueError(f"plant.amax must be a finite number > 0, got {p.amax}")
     if p.encoding not in ("relative", "absolute", "tokens") or p.neighbors < 1:
         raise ValueError(f"unknown features {p.encoding!r} with {p.neighbors} neighbours")
+    check_normalizers(p)
+
+
+def read_normalizers(p: Any, meta: dict[str, Any]) -> None:
+    """Set ``p.x_mean``, ``p.x_std``, ``p.y_mean``, ``p.y_std`` (float32) from
+    ``meta["normalizer"]`` (checked by :func:`check_normalizers`)."""
+    norm = meta["normalizer"]
+    p.x_mean = np.asarray(norm["inputs"]["mean"], np.float32)
+    p.x_std = np.asarray(norm["inputs"]["std"], np.float32)
+    p.y_mean = np.asarray(norm["outputs"]["mean"], np.float32)
+    p.y_std = np.asarray(norm["outputs"]["std"], np.float32)
+
+
+def check_normalizers(p: Any) -> None:
+    """ValueError unless ``p``'s normalizers are ``p.inputs`` / ``p.outputs`` finite
+    numbers each, with stds > 0."""
     for name, v, size in (
         ("inputs mean", p.x_mean, p.inputs),
         ("inputs std", p.x_std, p.inputs),
@@ -189,11 +205,7 @@ class NumpyPolicy:
         self.neighbors: int = int(meta["features"]["neighbors"])
         self.radius: float = float(meta["features"].get("radius", 0.0))
         self.amax: float = float(meta["plant"]["amax"])
-        norm = meta["normalizer"]
-        self.x_mean = np.asarray(norm["inputs"]["mean"], np.float32)
-        self.x_std = np.asarray(norm["inputs"]["std"], np.float32)
-        self.y_mean = np.asarray(norm["outputs"]["mean"], np.float32)
-        self.y_std = np.asarray(norm["outputs"]["std"], np.float32)
+        read_normalizers(self, meta)
         self.t = tensors
 
     @classmethod

@@ -38,14 +38,18 @@ try:  # inside the package
     from neuroflock.learning.numpy_infer import (
         FileFormatError,
         bound_norm,
+        check_normalizers,
         read_meta,
+        read_normalizers,
         read_safetensors,
     )
 except ImportError:  # a standalone copy beside numpy_infer.py
     from numpy_infer import (  # type: ignore[no-redef]
         FileFormatError,
         bound_norm,
+        check_normalizers,
         read_meta,
+        read_normalizers,
         read_safetensors,
     )
 
@@ -120,11 +124,7 @@ class MessagePolicy:
         self.radius = float(meta["features"]["radius"])
         self.amax = float(meta["plant"]["amax"])
         self.scenario = str(meta.get("scenario", {}).get("name", ""))
-        norm = meta["normalizer"]
-        self.x_mean = np.asarray(norm["inputs"]["mean"], np.float32)
-        self.x_std = np.asarray(norm["inputs"]["std"], np.float32)
-        self.y_mean = np.asarray(norm["outputs"]["mean"], np.float32)
-        self.y_std = np.asarray(norm["outputs"]["std"], np.float32)
+        read_normalizers(self, meta)
         self.t = tensors
         self._check(meta)
 
@@ -134,16 +134,7 @@ class MessagePolicy:
             raise ValueError(f"plant.amax must be a finite number > 0, got {self.amax}")
         if not (np.isfinite(self.radius) and self.radius > 0):
             raise ValueError(f"features.radius must be a finite number > 0, got {self.radius}")
-        for name, v, size in (
-            ("inputs mean", self.x_mean, self.inputs),
-            ("inputs std", self.x_std, self.inputs),
-            ("outputs mean", self.y_mean, self.outputs),
-            ("outputs std", self.y_std, self.outputs),
-        ):
-            if v.shape != (size,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"normalizer {name} must be {size} finite numbers")
-        if np.any(self.x_std <= 0) or np.any(self.y_std <= 0):
-            raise ValueError("normalizer stds must be > 0")
+        check_normalizers(self)
         card = meta.get("messages")
         if card is not None and card.get("bytes_per_step") != self.bytes_per_step:
             raise ValueError(
