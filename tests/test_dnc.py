@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import jax
@@ -16,6 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import require
+from model_files import run_without_jax
 from neuroflock.commands.cli import main
 from neuroflock.controllers.dnc import compile_step, make_dnc
 from neuroflock.core.config import RunConfig, ScenarioConfig
@@ -377,14 +375,9 @@ def test_numpy_inference_needs_neither_jax_nor_neuroflock(saved):
     rng = np.random.default_rng(0)
     feats = (model.x_norm.mean + model.x_norm.std * rng.normal(size=(7, 24))).astype(np.float32)
     want, _ = NumpyPolicy.from_trained(model).step(feats, ())
-    code = textwrap.dedent(
+    out = run_without_jax(
         f"""
-        import importlib.abc, importlib.util, sys, numpy as np
-        class Block(importlib.abc.MetaPathFinder):
-            def find_spec(self, name, path, target=None):
-                if name.split(".")[0] in ("jax", "jaxlib", "flax", "neuroflock", "safetensors"):
-                    raise ImportError(name)
-        sys.meta_path.insert(0, Block())
+        import importlib.util, numpy as np
         spec = importlib.util.spec_from_file_location("numpy_infer", {str(src)!r})
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
@@ -393,8 +386,7 @@ def test_numpy_inference_needs_neither_jax_nor_neuroflock(saved):
         print(repr(acc.tolist()))
         """
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    np.testing.assert_allclose(np.array(eval(out.stdout)), want, atol=1e-6)
+    np.testing.assert_allclose(np.array(eval(out)), want, atol=1e-6)
 
 
 def test_numpy_encoder_matches_jax_with_a_predator():

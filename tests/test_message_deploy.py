@@ -7,9 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import jax
@@ -18,13 +15,14 @@ import numpy as np
 import pytest
 
 from conftest import require
+from model_files import edited_copy, hidden9, run_without_jax
 from neuroflock.commands.cli import main
 from neuroflock.controllers.message import make_message, message_params, to_model
 from neuroflock.core.config import PlantConfig, RunConfig, ScenarioConfig
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.learning import message
 from neuroflock.learning.features import feature_size
-from neuroflock.learning.modelio import GEO_EPS, META_FILE, load_model, param_count, save_model
+from neuroflock.learning.modelio import GEO_EPS, META_FILE, load_model, save_model
 from neuroflock.learning.numpy_infer import NumpyPolicy, Surroundings, encode_tokens
 from neuroflock.learning.numpy_message import (
     GEO_EPS as NP_GEO_EPS,
@@ -215,14 +213,9 @@ def test_the_standalone_reference_needs_neither_jax_nor_neuroflock(case):
     """numpy_message.py beside numpy_infer.py runs with JAX and neuroflock unimportable."""
     src = Path(__file__).parents[1] / "src" / "neuroflock" / "learning"
     feats, idx, acc, carry, _ = case["steps"][0]
-    code = textwrap.dedent(
+    out = run_without_jax(
         f"""
-        import importlib.abc, sys, numpy as np
-        class Block(importlib.abc.MetaPathFinder):
-            def find_spec(self, name, path, target=None):
-                if name.split(".")[0] in ("jax", "jaxlib", "flax", "neuroflock", "safetensors"):
-                    raise ImportError(name)
-        sys.meta_path.insert(0, Block())
+        import sys, numpy as np
         sys.path.insert(0, {str(src)!r})
         import numpy_message
         agent = numpy_message.MessagePolicy.load({str(case["folder"])!r})
@@ -232,8 +225,7 @@ def test_the_standalone_reference_needs_neither_jax_nor_neuroflock(case):
         print(repr(acc.tolist()))
         """
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    np.testing.assert_allclose(np.array(eval(out.stdout)), acc[0], rtol=0, atol=TOL * case["amax"])
+    np.testing.assert_allclose(np.array(eval(out)), acc[0], rtol=0, atol=TOL * case["amax"])
 
 
 def test_the_file_readers_agree_with_the_package():
@@ -245,25 +237,6 @@ def test_the_file_readers_agree_with_the_package():
         assert message_shapes(arch) == spec.tensor_shapes()
 
 
-def _edit(folder: Path, out: Path, change) -> Path:
-    out.mkdir()
-    for p in folder.iterdir():
-        (out / p.name).write_bytes(p.read_bytes())
-    doc = json.loads((folder / META_FILE).read_text())
-    change(doc)
-    (out / META_FILE).write_text(json.dumps(doc))
-    return out
-
-
-def _hidden9(doc):
-    """Another hidden width, its count consistent: the weights no longer fit."""
-    a = doc["architecture"]
-    a["hidden"] = 9
-    a["parameters"] = param_count(
-        message.MessageSpec(**{k: v for k, v in a.items() if k not in ("arch", "parameters")})
-    )
-
-
 @pytest.mark.parametrize(
     "change,numpy_says,package_says",
     [
@@ -273,7 +246,7 @@ def _hidden9(doc):
             "messages.bytes_per_step is 64, the architecture's is 32",
         ),
         (
-            _hidden9,
+            hidden9,
             "tensors do not fit the architecture: edge.bias, edge.kernel",
             "does not fit its architecture",
         ),
@@ -291,7 +264,7 @@ def _hidden9(doc):
 )
 @ONE
 def test_a_bad_model_file_is_refused_in_one_line(case, tmp_path, change, numpy_says, package_says):
-    bad = _edit(case["folder"], tmp_path / "bad", change)
+    bad = edited_copy(case["folder"], tmp_path / "bad", change)
     with pytest.raises(FileFormatError) as err:
         MessagePolicy.load(bad)
     assert numpy_says in str(err.value) and "\n" not in str(err.value)
@@ -308,7 +281,7 @@ def test_the_wrong_reader_or_wrong_inputs_say_so(case, tmp_path):
     folder = case["folder"]
     with pytest.raises(FileFormatError, match=r"load it with numpy_message\.MessagePolicy"):
         NumpyPolicy.load(folder)
-    set_like = _edit(folder, tmp_path / "set", lambda d: d["architecture"].update(arch="set"))
+    set_like = edited_copy(folder, tmp_path / "set", lambda d: d["architecture"].update(arch="set"))
     with pytest.raises(FileFormatError, match="'set' is not a message-passing model"):
         MessagePolicy.load(set_like)
     with pytest.raises(ConfigError, match="exports as per-agent graphs"):

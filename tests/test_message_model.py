@@ -12,6 +12,7 @@ import jax
 import numpy as np
 import pytest
 
+from model_files import edited_copy, hidden9
 from neuroflock import simulate
 from neuroflock.commands.cli import main
 from neuroflock.controllers import make_controller
@@ -102,26 +103,6 @@ def test_the_dnc_factory_builds_the_same_controller(tiny):
         assert np.array_equal(np.asarray(ca), np.asarray(cb))
 
 
-def _edit(folder, tmp_path, change):
-    """A copy of ``folder`` with its model.json changed by ``change(doc)``."""
-    out = tmp_path / "edited"
-    out.mkdir()
-    for p in folder.iterdir():
-        (out / p.name).write_bytes(p.read_bytes())
-    doc = json.loads((folder / META_FILE).read_text())
-    change(doc)
-    (out / META_FILE).write_text(json.dumps(doc))
-    return out
-
-
-def _hidden9(doc):
-    """Another hidden width, its count consistent: the weights no longer fit."""
-    a = doc["architecture"]
-    a["hidden"] = 9
-    fields = {k: v for k, v in a.items() if k not in ("arch", "parameters")}
-    a["parameters"] = param_count(message.MessageSpec(**fields))
-
-
 @pytest.mark.parametrize(
     "change,expect",
     [
@@ -138,12 +119,12 @@ def _hidden9(doc):
         (lambda d: d["features"].update(radius=0.0), "features.radius must be > 0"),
         (lambda d: d["features"].update(neighbors=5), "features.neighbors is 5"),
         (lambda d: d["normalizer"]["inputs"]["mean"].pop(), "normalizer.inputs.mean must be"),
-        (_hidden9, "does not fit its architecture: tensor"),
+        (hidden9, "does not fit its architecture: tensor"),
     ],
 )
 def test_a_bad_file_is_one_line(tiny, tmp_path, change, expect):
     folder, _, _ = tiny
-    bad = _edit(folder, tmp_path, change)
+    bad = edited_copy(folder, tmp_path / "edited", change)
     with pytest.raises(FileFormatError) as err:
         load_model(bad)
     assert expect in str(err.value) and "\n" not in str(err.value)
