@@ -285,11 +285,25 @@ def normalised(g: Graph, model: TrainedModel, features: str = "features") -> str
     )
 
 
-def add_metadata(proto: Any, meta: dict[str, Any]) -> None:
-    """Write ``meta`` into ``proto.metadata_props`` (values as strings)."""
+def checked_proto(
+    g: Graph, name: str, inputs: list[Any], outputs: list[Any], meta: dict[str, Any]
+) -> Any:
+    """The checked ONNX ``ModelProto`` of graph ``g`` (opset :data:`OPSET`, IR version 8:
+    readable by onnxruntime releases of the last years), ``meta`` in its
+    ``metadata_props`` (values as strings)."""
+    onnx = require_onnx()
+    from onnx import helper
+
+    graph = helper.make_graph(g.nodes, name, inputs, outputs, g.inits)
+    proto = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="neuroflock"
+    )
+    proto.ir_version = 8
     for k, v in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, str(v)
+    onnx.checker.check_model(proto)
+    return proto
 
 
 def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
@@ -306,7 +320,7 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
             "workflows.message_export.export_message_onnx, or neuroflock export MODEL "
             "--onnx FOLDER"
         )
-    onnx = require_onnx()
+    require_onnx()  # the clear error before the import below
     from onnx import TensorProto, helper
 
     spec = model.spec
@@ -329,13 +343,6 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
         inputs += [value(s, carry) for s in ("h", "c")]
         outputs += [value(s, carry) for s in ("h_out", "c_out")]
     bounded_head(g, model, x, amax)
-    graph = helper.make_graph(g.nodes, f"neuroflock_dnc_{spec.arch}", inputs, outputs, g.inits)
-    proto = helper.make_model(
-        graph,
-        opset_imports=[helper.make_opsetid("", OPSET)],
-        producer_name="neuroflock",
-    )
-    proto.ir_version = 8  # readable by onnxruntime releases of the last years
     meta = {
         "arch": spec.arch,
         "encoding": model.encoding,
@@ -345,9 +352,7 @@ def build_onnx(model: TrainedModel, amax: float | None = None) -> Any:
         "amax": repr(amax),
         "inputs": "raw features (normalised inside the graph)",
     }
-    add_metadata(proto, meta)
-    onnx.checker.check_model(proto)
-    return proto
+    return checked_proto(g, f"neuroflock_dnc_{spec.arch}", inputs, outputs, meta)
 
 
 def export_onnx(model: TrainedModel, path: str | Path, amax: float | None = None) -> Path:

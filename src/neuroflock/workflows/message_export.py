@@ -46,11 +46,10 @@ from neuroflock.core.io import atomic_path
 from neuroflock.learning.modelio import MESSAGE_ARCH, TrainedModel
 from neuroflock.learning.numpy_message import MessagePolicy, flock_step
 from neuroflock.workflows.export import (
-    OPSET,
     Graph,
-    add_metadata,
     bounded_head,
     checked_amax,
+    checked_proto,
     masked_pools,
     normalised,
     require_onnx,
@@ -145,7 +144,7 @@ def build_message_onnx(model: TrainedModel, amax: float | None = None) -> dict[s
     amax = checked_amax(model, amax)
     if model.spec.arch != MESSAGE_ARCH:
         raise ConfigError(f"not a message-passing model: arch {model.spec.arch}")
-    onnx = require_onnx()
+    require_onnx()  # the clear error before the import below
     from onnx import TensorProto, helper
 
     s = model.spec
@@ -178,14 +177,8 @@ def build_message_onnx(model: TrainedModel, amax: float | None = None) -> dict[s
     for name, (build, inputs, outputs) in plans.items():
         g = Graph(model)
         build(g)
-        graph = helper.make_graph(g.nodes, f"neuroflock_message_{name}", inputs, outputs, g.inits)
-        proto = helper.make_model(
-            graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="neuroflock"
-        )
-        proto.ir_version = 8  # as export.build_onnx: readable by older onnxruntime
-        add_metadata(proto, _metadata(model, name, amax))
-        onnx.checker.check_model(proto)
-        out[name] = proto
+        meta = _metadata(model, name, amax)
+        out[name] = checked_proto(g, f"neuroflock_message_{name}", inputs, outputs, meta)
     return out
 
 
