@@ -112,7 +112,6 @@ def export(out: Path, cfg: Any, ctrl: MessageDNC, args: argparse.Namespace) -> P
         },
         "training": {
             "parameters": message.param_count(ctrl.spec),
-            "bytes_per_step": ctrl.spec.bytes_per_step,
             "phases_done": phase + 1,
         },
         "provenance": {

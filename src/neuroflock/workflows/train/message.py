@@ -414,7 +414,6 @@ def export(job: Job, out: Path, prog: Progress) -> TrainedModel:
         "recipe": recipe_dict(r),
         "training": {
             "parameters": message.param_count(job.ctrl.spec),
-            "bytes_per_step": job.ctrl.spec.bytes_per_step,
             "phases_done": prog.phase + 1,
             "states_per_step": job.states_per_step,
         },
