@@ -45,8 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from neuroflock import simulate
-from neuroflock.controllers import base as controllers
-from neuroflock.controllers.message import MessageDNC, make_message, message_model, to_model
+from neuroflock.controllers.message import MessageDNC, make_message, to_model
 from neuroflock.core.config import load_config, override
 from neuroflock.learning import message
 from neuroflock.learning.features import feature_size
@@ -130,29 +129,23 @@ def export(out: Path, cfg: Any, ctrl: MessageDNC, args: argparse.Namespace) -> P
 
 def evaluate(
     cfg: Any,
-    ctrl: MessageDNC,
-    params: Any,
+    model_dir: Path,
     runs: int,
     seed: int,
     baseline: str = "basic-set",
     model_only: bool = False,
 ) -> list[str]:
-    """Rows for CMPC, the shipped ``baseline`` and the model on ``runs`` held-out runs
-    of ``seed`` (only the model's with ``model_only``)."""
+    """Rows for CMPC, the shipped ``baseline`` and the model folder ``model_dir`` on
+    ``runs`` held-out runs of ``seed`` (only the model's with ``model_only``), each flown
+    as a user flies it (``--controller dnc --model DIR``)."""
     over = {"runs": runs, "seed": seed, "record.final_only": True}
     ev = override(cfg, over)
     rows = []
-    factory = controllers._REGISTRY["dnc"]
-    rows_of = (("cmpc", ""), (f"dnc:{baseline}", baseline), ("message", "msg"))
+    rows_of = (("cmpc", ""), (f"dnc:{baseline}", baseline), ("message", str(model_dir)))
     for label, model in rows_of[2:] if model_only else rows_of:
         c = dataclasses.replace(ev, controller="cmpc" if not model else "dnc", model=model)
-        if label == "message":
-            controllers._REGISTRY["dnc"] = lambda *_: (ctrl, params)
-        try:
-            t0 = time.perf_counter()
-            m = simulate(c).metrics
-        finally:
-            controllers._REGISTRY["dnc"] = factory
+        t0 = time.perf_counter()
+        m = simulate(c).metrics
         comp = np.asarray(m.per_run["components_final"])
         rows.append(
             f"| {label} | {m.final_diameter_mean:.2f} ({m.final_diameter_sd:.2f}) | "
@@ -271,13 +264,12 @@ def main() -> int:
     spec = job.ctrl.spec
     print(f"{spec}: {message.param_count(spec)} parameters, {spec.bytes_per_step} B/step")
     t_start = time.perf_counter()
-    model = train_message(job, folder, log=lambda line: print(line, flush=True))
+    train_message(job, folder, log=lambda line: print(line, flush=True))
     print(f"training wall {time.perf_counter() - t_start:.0f} s (this invocation)", flush=True)
     print(f"wrote {folder}: replay with `neuroflock train --recipe {folder}`")
-    ctrl, params = message_model(model, scen, cfg.plant.amax)
     print("| controller | D (SD) | VC | IC | OC | PC | components | one piece | s |")
     print("|---|---|---|---|---|---|---|---|---|")
-    evaluate(cfg, ctrl, params, args.eval_runs, args.eval_seed, args.baseline, args.model_only)
+    evaluate(cfg, folder, args.eval_runs, args.eval_seed, args.baseline, args.model_only)
     return 0
 
 
