@@ -35,6 +35,7 @@ import os
 import statistics
 import time
 
+from _flock import one_flock
 from _pin import pin_threads
 
 PERTURBATIONS: dict[str, dict[str, float | int | str]] = {
@@ -47,25 +48,6 @@ PERTURBATIONS: dict[str, dict[str, float | int | str]] = {
     "combined": {"pos_noise": 0.2, "vel_noise": 0.2, "delay": 2, "dropout": 0.1, "wind": 0.1},
 }
 """``[perturb]`` fields of each case; ``none`` is the unperturbed step."""
-
-
-def _state(agents: int):
-    """One flock of ``agents`` agents: the basic scenario's initial state at 30 or fewer,
-    else uniform at SPEC's initial density (as ``benchmarks/set.py``)."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    from neuroflock.core.config import RunConfig, ScenarioConfig
-    from neuroflock.scenarios import initial_state
-
-    small = initial_state(RunConfig(scenario=ScenarioConfig(agents=min(agents, 30)), runs=1))
-    if agents <= 30:
-        return small
-    rng = np.random.default_rng(0)
-    side = 30.0 * np.sqrt(agents / 30)
-    pos = rng.uniform(-side / 2, side / 2, (1, agents, 2)).astype(np.float32)
-    vel = rng.uniform(-1, 1, (1, agents, 2)).astype(np.float32)
-    return small.replace(pos=jnp.asarray(pos), vel=jnp.asarray(vel))
 
 
 def _compiled(name: str, agents: int, view: int, fields: dict, state):
@@ -120,7 +102,7 @@ def run(agents: list[int], repeats: int, threads: int, controllers: list[str], v
         f"{'min us':>12s} {'steps/s':>9s} {'ratio':>6s}"
     )
     for n in agents:
-        state = _state(n)
+        state = one_flock(n)
         rounds = repeats if n <= 30 else max(5, repeats // 30)
         for name in controllers:
             t0 = time.perf_counter()

@@ -25,6 +25,7 @@ import os
 import statistics
 import time
 
+from _flock import one_flock
 from _pin import pin_threads
 
 
@@ -46,15 +47,13 @@ def run(
     import jax
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)
-    import jax.numpy as jnp
     import numpy as np
 
     from neuroflock.controllers.dnc import compile_step, make_dnc
-    from neuroflock.core.config import RunConfig, ScenarioConfig
     from neuroflock.learning import models
     from neuroflock.learning.features import feature_size
     from neuroflock.learning.modelio import Normalizer, TrainedModel
-    from neuroflock.scenarios import get_scenario, initial_state
+    from neuroflock.scenarios import get_scenario
 
     scen = get_scenario("basic")
     out = Normalizer(np.zeros(2, np.float32), np.ones(2, np.float32), 1e-3)
@@ -77,16 +76,8 @@ def run(
         f"jax {jax.__version__}, {os.cpu_count()} CPUs, {pinned}, sync dispatch, "
         f"K in {views}, radius {radius}"
     )
-    small = initial_state(RunConfig(scenario=ScenarioConfig(agents=30), runs=1))
     for agents in sizes:
-        if agents <= 30:
-            state = initial_state(RunConfig(scenario=ScenarioConfig(agents=agents), runs=1))
-        else:
-            rng = np.random.default_rng(0)
-            side = 30.0 * np.sqrt(agents / 30)
-            pos = rng.uniform(-side / 2, side / 2, (1, agents, 2)).astype(np.float32)
-            vel = rng.uniform(-1, 1, (1, agents, 2)).astype(np.float32)
-            state = small.replace(pos=jnp.asarray(pos), vel=jnp.asarray(vel))
+        state = one_flock(agents)
         reps = repeats if agents <= 30 else max(5, repeats // (30 if agents <= 10_000 else 100))
         for tokens in views:
             ctrl = ctrls[f"{phis[0]}-K{tokens}"][0]
