@@ -163,6 +163,10 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--config", default="src/neuroflock/configs/paper/table1_basic.toml")
     ap.add_argument("--rounds-m", type=int, default=2, help="message rounds M per step")
     ap.add_argument("--width", type=int, default=16, help="message width W")
+    ap.add_argument("--carry", action="store_true", help="carry a message state W wide")
+    ap.add_argument(
+        "--window", type=int, default=16, help="with --carry: control steps the loss unrolls"
+    )
     ap.add_argument("--tokens", type=int, default=24)
     ap.add_argument("--radius", type=float, default=20.0)
     ap.add_argument("--runs", type=int, default=40)
@@ -224,6 +228,7 @@ def recipe_of(args: argparse.Namespace) -> Recipe:
         "arch.arch": "message",
         "arch.rounds": str(args.rounds_m),
         "arch.width": str(args.width),
+        **({"arch.carry": "true", "arch.window": str(args.window)} if args.carry else {}),
         "arch.tokens": str(args.tokens),
         "arch.radius": repr(args.radius),
         "fit.steps": str(args.steps),

@@ -9,14 +9,26 @@ import json
 import re
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
 from neuroflock.commands.cli import main
-from neuroflock.core.errors import ConfigError
+from neuroflock.core.errors import ConfigError, FileFormatError
+from neuroflock.learning.message import init_params
 from neuroflock.learning.modelio import load_model
-from neuroflock.workflows.train.message import CHECKPOINT, message_job, train_message
+from neuroflock.workflows.train.message import (
+    CHECKPOINT,
+    fit_norms,
+    fly,
+    message_job,
+    take,
+    train_message,
+    train_step,
+    train_window_step,
+    window_starts,
+)
 from neuroflock.workflows.train.recipe import Recipe, apply
 
 # 8 agents, 2 CMPC runs of 3 time units (10 control steps each), 6 + 3 steps, 1 round.
@@ -181,15 +193,63 @@ def test_the_trained_folder_flies_as_a_dnc(trained, tmp_path, capsys):
     assert any(out.iterdir())
 
 
-def test_a_model_with_a_carry_trains_with_a_zero_carry_in_the_loss(tmp_path):
-    """The carry is not unrolled in the loss (zero there); the DAgger round flies the
-    learner with its carry."""
-    job = message_job(apply(Recipe(), {**FLAT, "arch.carry": "true"}))
+def carry_job(window: int):
+    return message_job(apply(Recipe(), {**FLAT, "arch.carry": "true", "arch.window": str(window)}))
+
+
+def test_a_model_with_a_carry_trains_through_windows_of_consecutive_steps(tmp_path):
+    """Trained through windows of 4 control steps; the DAgger round flies the learner
+    with its carry."""
+    job = carry_job(4)
+    assert job.window == 4 and job.windows_per_step == 1  # 16 // (8 agents x 4)
     lines: list[str] = []
     model = train_message(job, tmp_path / "carry", log=lines.append)
     assert model.spec.carry and load_model(tmp_path / "carry").spec.carry
+    assert model.meta["recipe"]["arch"]["window"] == 4
     assert np.isfinite(model.meta["metrics"]["phase_losses"]).all()
     assert any("flew 1 flocks from run 2" in line for line in lines)
+
+
+def test_windows_follow_one_flight_step_by_step():
+    """Every window's rows are consecutive control steps of one flight: each next
+    state is at most vmax x control_dt (+ round-off) from the one before, while the
+    flights of a phase start apart; a window never runs past its flight's end."""
+    job = carry_job(4)
+    states, _ = fly(job.cfg, None, None, 2, 0)
+    starts, strides = window_starts(job, 2 * job.cfg.control_steps)
+    assert starts.shape == (2 * (job.cfg.control_steps - 3),) and set(strides) == {2}
+    pos = np.asarray(states.pos)
+    reach = job.cfg.plant.vmax * job.cfg.plant.control_dt + 1e-5
+    for a, b in zip(starts, strides, strict=True):
+        rows = a + b * np.arange(4)
+        assert rows[-1] < pos.shape[0]
+        assert np.max(np.linalg.norm(np.diff(pos[rows], axis=0), axis=-1)) <= reach
+    assert np.max(np.linalg.norm(pos[1] - pos[0], axis=-1)) > reach  # two flights
+    with pytest.raises(FileFormatError, match="not whole flights"):
+        window_starts(job, 2 * job.cfg.control_steps + 1)
+
+
+def test_the_carry_gets_a_gradient_only_through_a_window():
+    """The carry's output layer (``keep``) acts on the loss only through the next
+    step's input: zero gradient at window 1 (the carry zero in the loss), not at 4."""
+    job = carry_job(4)
+    states, labels = fly(job.cfg, None, None, 1, 0)
+    norms = fit_norms(job.ctrl, states, labels, 1e-3)
+    net = init_params(job.ctrl.spec, 0)
+    opt = job.hyper.optimizer().init(net)
+    rows = np.arange(4)[:, None]
+    one = take(states, rows[:1, 0]), jnp.asarray(labels[rows[:1, 0]])
+    moved, _, _ = train_step(job.ctrl, job.hyper, net, opt, norms, *one)
+    assert np.array_equal(moved["keep"][0]["kernel"], net["keep"][0]["kernel"])
+    win = take(states, rows), jnp.asarray(labels[rows])
+    moved, _, loss = train_window_step(job.ctrl, job.hyper, net, opt, norms, *win)
+    assert np.isfinite(float(loss))
+    assert not np.array_equal(moved["keep"][0]["kernel"], net["keep"][0]["kernel"])
+
+
+def test_a_window_longer_than_a_flight_is_refused():
+    with pytest.raises(ConfigError, match=re.escape("arch.window 11 is longer than a flight")):
+        carry_job(11)
 
 
 @pytest.mark.slow

@@ -113,6 +113,17 @@ class Job:
         """Whole flock states per minibatch: ``fit.batch // n``, at least one."""
         return max(1, self.recipe.fit.batch // self.agents)
 
+    @property
+    def window(self) -> int:
+        """Consecutive control steps the loss unrolls the carry through: the recipe's
+        ``arch.window`` with a carry, 1 (single states, no carry) without."""
+        return self.recipe.arch.window if self.ctrl.spec.carry else 1
+
+    @property
+    def windows_per_step(self) -> int:
+        """Windows per minibatch: ``fit.batch // (n window)``, at least one."""
+        return max(1, self.recipe.fit.batch // (self.agents * self.window))
+
 
 def _check_hazard(r: Recipe, scen: Any) -> None:
     """Hazard weighting here reads the predator's position from the state."""
@@ -151,6 +162,10 @@ def message_job(r: Recipe, generate: dict[str, Any] | None = None) -> Job:
         )
     except ValueError as exc:
         raise ConfigError(f"arch: {exc}") from None
+    if a.carry and a.window > cfg.control_steps:
+        raise ConfigError(
+            f"arch.window {a.window} is longer than a flight ({cfg.control_steps} control steps)"
+        )
     f, h = r.fit, r.hazard
     total = f.steps + r.dagger.rounds * r.dagger.steps
     hyper = Hyper(f.lr, f.lr_schedule, total, f.b1, f.b2, f.eps, h.weight, h.radius)
@@ -269,15 +284,76 @@ def train_step(ctrl: MessageDNC, hyper: Hyper, net, opt_state, norms, states, la
     return optax.apply_updates(net, upd), opt_state, loss
 
 
+@partial(jax.jit, static_argnames=("ctrl", "hyper"))
+def train_window_step(ctrl: MessageDNC, hyper: Hyper, net, opt_state, norms, states, labels):
+    """One Adam step on windows of consecutive flock states: ``states`` leaves
+    ``(W, B, ...)`` (W control steps of B flights), labels ``(W, B, n, d)``. The
+    carry starts at zero at each window's first state and is carried through the
+    window, so the loss's gradient reaches back through it (truncated
+    backpropagation through time). Returns ``(net, opt_state, loss)``."""
+
+    def point(net, carry, st, lab):
+        feats, idx = ctrl.graph(st)
+        y, new = message.apply(
+            ctrl.spec, net, (feats - norms["x_mean"]) / norms["x_std"], idx, carry
+        )
+        err = jnp.mean((y - (lab - norms["y_mean"]) / norms["y_std"]) ** 2, axis=-1)  # (B, n)
+        w = jnp.ones_like(err)
+        if hyper.near_weight > 0 and st.pred_pos.shape[-2] > 0:
+            gap = st.pos[:, :, None, :] - st.pred_pos[:, None, :, :]
+            close = jnp.any(jnp.sum(gap * gap, axis=-1) < hyper.near**2, axis=-1)
+            w = 1.0 + hyper.near_weight * close
+        return new, (jnp.sum(w * err), jnp.sum(w))
+
+    def loss_fn(net):
+        zero = jnp.zeros((*labels.shape[1:3], ctrl.spec.width), labels.dtype)
+        body = lambda c, xs: point(net, c, *xs)  # noqa: E731
+        _, (num, den) = jax.lax.scan(body, zero, (states, labels))
+        return jnp.sum(num) / jnp.sum(den)
+
+    loss, grad = jax.value_and_grad(loss_fn)(net)
+    upd, opt_state = hyper.optimizer().update(grad, opt_state, net)
+    return optax.apply_updates(net, upd), opt_state, loss
+
+
+def window_starts(job: Job, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where windows of ``job.window`` consecutive control steps start in the data
+    (``count`` states, flattened as :func:`flatten_states` lays out each phase's
+    flights: step-major, so a flight's next state is ``B`` rows on, B the flights of
+    its phase): the first row of every window and its stride ``B``, both ``(S,)``."""
+    r, steps, w = job.recipe, job.cfg.control_steps, job.window
+    rounds = (count // steps - r.data.runs) // max(1, r.dagger.runs)
+    sizes = [r.data.runs] + [r.dagger.runs] * rounds
+    if sum(sizes) * steps != count:
+        raise FileFormatError(f"{count} states are not whole flights of {steps} control steps")
+    starts, strides, first = [], [], 0
+    for b in sizes:
+        rows = first + np.arange((steps - w + 1) * b)
+        starts.append(rows)
+        strides.append(np.full(rows.shape, b))
+        first += b * steps
+    return np.concatenate(starts), np.concatenate(strides)
+
+
 def train_steps(job: Job, net, opt_state, norms, data, steps: int, seed: int, log: Log):
-    """``steps`` optimiser steps on minibatches of whole states drawn with ``seed``;
-    returns ``(net, opt_state, mean loss of the last steps)``."""
+    """``steps`` optimiser steps on minibatches of whole states (windows of them, for
+    a carry trained through time) drawn with ``seed``; returns ``(net, opt_state,
+    mean loss of the last steps)``."""
     states, labels = data
     rng = np.random.default_rng(seed)
     losses: list[float] = []
+    if job.window > 1:
+        starts, strides = window_starts(job, labels.shape[0])
+        ahead = np.arange(job.window)[:, None]
     for i in range(steps):
-        pick = rng.integers(0, labels.shape[0], job.states_per_step)
-        net, opt_state, loss = train_step(
+        if job.window > 1:
+            at = rng.integers(0, starts.shape[0], job.windows_per_step)
+            pick = starts[at][None, :] + ahead * strides[at][None, :]  # (W, B)
+            step = train_window_step
+        else:
+            pick = rng.integers(0, labels.shape[0], job.states_per_step)
+            step = train_step
+        net, opt_state, loss = step(
             job.ctrl,
             job.hyper,
             net,

@@ -77,7 +77,8 @@ class ArchRecipe:
     activation: str = setting("", choices=("", *ACTIVATIONS))
     """Hidden (DNN) or cell (LSTM) activation; '': the paper's (sigmoid; 3D DNN relu)."""
     window: int = setting(16, ge=1, le=100_000, unit="control steps")
-    """LSTM training window W."""
+    """LSTM training window W; message with a carry: the consecutive control steps the
+    loss unrolls the carry through (1: single states, the carry zero in the loss)."""
     tokens: int = setting(24, ge=1, le=1024)
     """set, message: the most neighbour tokens K an agent sees."""
     radius: float = setting(20.0, gt=0, le=1e6, unit="length")
@@ -266,7 +267,9 @@ def check_message(r: Recipe) -> None:
         if own:
             raise ConfigError(f"{', '.join(own)}: the message arch's fields; add --arch message")
         return
-    unread = [k for k in MESSAGE_UNREAD if _field(r, k) != _field(base, k)]
+    # The window is read only to unroll a carry through time.
+    skip = ("arch.window",) if r.arch.carry else ()
+    unread = [k for k in MESSAGE_UNREAD if k not in skip and _field(r, k) != _field(base, k)]
     if unread:
         raise ConfigError(
             f"{', '.join(unread)}: not read by the message arch (it trains by state on "
