@@ -9,6 +9,7 @@ import json
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -17,9 +18,11 @@ from neuroflock import simulate
 from neuroflock.commands.cli import main
 from neuroflock.controllers import make_controller
 from neuroflock.controllers.message import MessageDNC, make_message, message_params, to_model
+from neuroflock.controllers.perturb import LossyLinks, Perturbed
 from neuroflock.core.config import PlantConfig, RunConfig, ScenarioConfig
 from neuroflock.core.errors import ConfigError, FileFormatError
 from neuroflock.core.fields import override
+from neuroflock.core.state import bound_norm
 from neuroflock.learning import message
 from neuroflock.learning.features import feature_size
 from neuroflock.learning.modelio import META_FILE, load_model, param_count, save_model
@@ -168,11 +171,14 @@ def test_safety_filter_and_delay_fly_it(tiny):
 @pytest.mark.parametrize(
     "over,expect",
     [
-        ({"perturb.dropout": 0.3}, "exchanges messages: sensing noise, dropout and predict"),
-        ({"perturb.pos_noise": 0.1}, "exchanges messages: sensing noise, dropout and predict"),
+        ({"perturb.pos_noise": 0.1}, "exchanges messages: sensing noise and predict"),
+        (
+            {"perturb.dropout": 0.3, "perturb.vel_noise": 0.1},
+            "exchanges messages: sensing noise and predict",
+        ),
         (
             {"perturb.delay": 2, "perturb.predict": "constant_velocity"},
-            "exchanges messages: sensing noise, dropout and predict",
+            "exchanges messages: sensing noise and predict",
         ),
     ],
 )
@@ -256,3 +262,46 @@ def test_its_models_row_names_the_rounds(tiny):
     row = model_summary("m", read_meta(tiny[0]))
     assert row["arch"] == "MESSAGE K 6, M 2 x W 4, carry, rho 1 x 8 relu, phi geo"
     assert row["parameters"] == message.param_count(tiny[1].spec)
+
+
+def _lossy(tiny, over: dict):
+    folder, _, _ = tiny
+    cfg = override(RunConfig(controller="dnc", model=str(folder), runs=2), over)
+    return make_controller(cfg, get_scenario("basic"))
+
+
+def _first_step(ctrl, params, state):
+    return jax.jit(ctrl.step)(params, state, jax.jit(ctrl.init)(params, state))[0]
+
+
+def test_lost_messages_are_links_not_views(tiny):
+    """dropout on a message model loses message links (seeded, per link and round):
+    all links kept is the clean step; all lost is the step with every link
+    cut; 30% differs from both and is the same on a rerun; with a delay the whole
+    flock is seen late around it."""
+    _, clean, params = tiny
+    state = initial_state(RunConfig(scenario=ScenarioConfig(agents=8)), runs=2)
+    feats, idx = clean.graph(state)
+    shape = (clean.spec.rounds, *idx.shape)
+    ref = {
+        v: np.asarray(
+            bound_norm(
+                clean.network(params, feats, idx, clean.init(params, state), jnp.full(shape, v))[0],
+                AMAX,
+            )
+        )
+        for v in (True, False)
+    }
+    # (Different graphs: equal to round-off, not to the bit.)
+    np.testing.assert_allclose(ref[True], _first_step(clean, params, state), atol=1e-6)
+    for rate in (1e-9, 1.0):
+        ctrl, p = _lossy(tiny, {"perturb.dropout": rate})
+        assert isinstance(ctrl, LossyLinks)
+        np.testing.assert_allclose(_first_step(ctrl, p, state), ref[rate < 0.5], atol=1e-6)
+    ctrl, p = _lossy(tiny, {"perturb.dropout": 0.3})
+    a, b = _first_step(ctrl, p, state), _first_step(ctrl, p, state)
+    assert np.array_equal(a, b)
+    assert np.abs(a - ref[True]).max() > 1e-3 and np.abs(a - ref[False]).max() > 1e-3
+    ctrl, _ = _lossy(tiny, {"perturb.dropout": 0.3, "perturb.delay": 2})
+    assert isinstance(ctrl, Perturbed) and isinstance(ctrl.inner, LossyLinks)
+    assert not ctrl.p.sensing

@@ -72,12 +72,18 @@ class MessageDNC:
         return bound_norm(y, self.amax), (() if new is None else new)
 
     def network(
-        self, params: dict[str, Any], feats: Array, idx: Array, carry: Array | tuple
+        self,
+        params: dict[str, Any],
+        feats: Array,
+        idx: Array,
+        carry: Array | tuple,
+        links: Array | None = None,
     ) -> tuple[Array, Array | None]:
-        """Unbounded accelerations ``(B, n, d)`` from raw features and the kNN."""
+        """Unbounded accelerations ``(B, n, d)`` from raw features and the kNN
+        (``links``: the messages received, :class:`~neuroflock.learning.message.MessageNet`)."""
         x = (feats - params["x_mean"]) / params["x_std"]
         c = carry if self.spec.carry else None
-        y, new = message.apply(self.spec, params["net"], x, idx, c)
+        y, new = message.apply(self.spec, params["net"], x, idx, c, links)
         return y * params["y_std"] + params["y_mean"], new
 
 

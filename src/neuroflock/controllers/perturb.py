@@ -65,7 +65,7 @@ from neuroflock.controllers.latency import (
     roll_forward,
 )
 from neuroflock.core.errors import ConfigError
-from neuroflock.core.state import Array, FlockState
+from neuroflock.core.state import Array, FlockState, bound_norm
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.spatial.neighbors import gather, knn
 
@@ -466,13 +466,21 @@ def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Pa
         plant=None if predict == "none" else _point_mass(cfg.plant),
     )
     levels = sensing_levels(q.pos_noise, q.vel_noise, q.dropout)
-    if p.mode == "views" and p.per_observer and getattr(controller, "exchanges", False):
+    exchanges = getattr(controller, "exchanges", False) and p.mode == "views"
+    if exchanges and (q.pos_noise > 0 or q.vel_noise > 0 or predict != "none"):
         # A local view is one agent's flock: the messages would be exchanged inside each
         # view (carried states of other views' agents), not between the agents.
         raise ConfigError(
-            f"model {cfg.model!r} exchanges messages: sensing noise, dropout and predict "
-            "(per-agent local views) are not modelled for it yet; delay, actuation and wind are"
+            f"model {cfg.model!r} exchanges messages: sensing noise and predict "
+            "(per-agent local views) are not modelled for it yet; dropout (of its "
+            "message links), delay, actuation and wind are"
         )
+    if exchanges and q.dropout > 0:
+        controller, params = LossyLinks(controller), _params(params, cfg, 1, levels)
+        if not q.delay:
+            return controller, params
+        # The delay alone is left to Perturbed: the whole flock seen late, no view.
+        p, levels = dataclasses.replace(p, sensing=False), sensing_levels()
     if p.mode == "views" and p.per_observer and hasattr(controller, "rows"):
         # Only the observer's command of each view is used: a DNC (Reynolds) computes that
         # row alone, its kNN within the view, features and network (its neighbours are
@@ -480,6 +488,42 @@ def wrap_observation(controller: Any, params: Params, cfg: Any) -> tuple[Any, Pa
         # cost more than the rest of the step (benchmarks/perturbed_step.py).
         controller = dataclasses.replace(controller, rows=1)
     return Perturbed(controller, p), _params(params, cfg, 1, levels)
+
+
+@dataclass(frozen=True)
+class LossyLinks:
+    """A message-passing controller whose messages are lost: each round, every message
+    agent i would receive from a neighbour it senses is lost with probability
+    ``dropout`` (independent per link, round, control step; the neighbour's token is
+    still sensed: the sensor and the radio are apart). Params as :class:`Perturbed`'s
+    (``levels[2]``: the dropout); carry ``(inner carry, flock keys (B, 2), step)``."""
+
+    inner: Any
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    @property
+    def exchanges(self) -> bool:
+        return True
+
+    def init(self, params: Params, state: FlockState) -> Carry:
+        inner_params, base, first, _ = params
+        keys = run_keys(base, first, state.batch)
+        return (self.inner.init(inner_params, state), keys, jnp.zeros((), jnp.int32))
+
+    def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
+        inner_carry, keys, k = carry
+        feats, idx = self.inner.graph(state)
+        shape = (self.inner.spec.rounds, *idx.shape[1:])  # (M, n, k)
+
+        def kept(key: Array) -> Array:
+            return jax.random.uniform(jax.random.fold_in(key, k), shape) >= params[3][2]
+
+        links = jnp.moveaxis(jax.vmap(kept)(keys), 0, 1)  # (M, B, n, k)
+        y, new = self.inner.network(params[0], feats, idx, inner_carry, links)
+        return bound_norm(y, self.inner.amax), (() if new is None else new, keys, k + 1)
 
 
 def wrap_command(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params]:

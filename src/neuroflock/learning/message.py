@@ -77,9 +77,14 @@ class MessageNet(nnx.Module):
         z = geo_inputs(tok[..., 1:], jnp) if s.phi_inputs == "geo" else tok[..., 1:]
         return _ACT[s.activation](layer(z)), seen
 
-    def __call__(self, x: Array, idx: Array, carry: Array | None) -> tuple[Array, Array | None]:
+    def __call__(
+        self, x: Array, idx: Array, carry: Array | None, links: Array | None = None
+    ) -> tuple[Array, Array | None]:
         """``x (B, n, F)`` normalised features, ``idx (B, n, k)``, ``carry (B, n, W)``
-        or None -> ``(B, n, d)`` normalised accelerations and the new carry."""
+        or None -> ``(B, n, d)`` normalised accelerations and the new carry.
+        ``links (M, B, n, k)`` bool, or None (all): whether agent i receives the message
+        of its neighbour in slot j in round r; a lost message leaves the pools as if
+        that neighbour had sent nothing (its token is still sensed)."""
         s = self.spec
         act = _ACT[s.activation]
         k = idx.shape[-1]
@@ -100,10 +105,11 @@ class MessageNet(nnx.Module):
         hid = act(self.enc(jnp.concatenate(parts, axis=-1)))
         # Messages travel only along the kNN slots the tokens came from (the first k).
         z_k, seen_k = z[..., :k, :], seen[..., :k, :]
-        for _ in range(s.rounds):
+        for r in range(s.rounds):
             msg = gather(self.send(hid), idx)  # (B, n, k, W): what each sensed agent sent
             e = act(self.edge(jnp.concatenate([msg, z_k], axis=-1)))
-            mean, top = _pool(e, seen_k)
+            got = seen_k if links is None else seen_k & links[r][..., None]
+            mean, top = _pool(e, got)
             hid = hid + act(self.update(jnp.concatenate([hid, mean, top], axis=-1)))
         y = hid
         for layer in self.rho:
@@ -138,10 +144,15 @@ def _graphdef(spec: MessageSpec) -> Any:
 
 
 def apply(
-    spec: MessageSpec, params: dict[str, Any], x: Array, idx: Array, carry: Array | None
+    spec: MessageSpec,
+    params: dict[str, Any],
+    x: Array,
+    idx: Array,
+    carry: Array | None,
+    links: Array | None = None,
 ) -> tuple[Array, Array | None]:
     """Pure forward pass of :class:`MessageNet` (jittable, params as data)."""
-    return nnx.merge(_graphdef(spec), params)(x, idx, carry)
+    return nnx.merge(_graphdef(spec), params)(x, idx, carry, links)
 
 
 def param_count(spec: MessageSpec) -> int:
