@@ -32,10 +32,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import time
 
-from _flock import one_flock
+from _flock import one_flock, round_robin
 from _pin import pin_threads
 
 PERTURBATIONS: dict[str, dict[str, float | int | str]] = {
@@ -73,21 +72,6 @@ def _compiled(name: str, agents: int, view: int, fields: dict, state):
     return step, params, carry
 
 
-def _round_robin(cases: dict, state, rounds: int) -> dict[str, tuple[float, float]]:
-    """Median and min seconds of one call of each case, one call of each per round."""
-    import jax
-
-    for step, params, carry in cases.values():
-        jax.block_until_ready(step(params, state, carry))  # warm-up
-    times: dict[str, list[float]] = {key: [] for key in cases}
-    for _ in range(rounds):
-        for key, (step, params, carry) in cases.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(step(params, state, carry))
-            times[key].append(time.perf_counter() - t0)
-    return {key: (statistics.median(t), min(t)) for key, t in times.items()}
-
-
 def run(agents: list[int], repeats: int, threads: int, controllers: list[str], view: int) -> None:
     import jax
 
@@ -111,7 +95,7 @@ def run(agents: list[int], repeats: int, threads: int, controllers: list[str], v
                 for key, fields in PERTURBATIONS.items()
             }
             built = time.perf_counter() - t0
-            res = _round_robin(cases, state, rounds)
+            res = round_robin(cases, state, rounds)
             base = res["none"][0]
             for key, (med, best) in res.items():
                 print(
