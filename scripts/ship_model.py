@@ -8,8 +8,10 @@ Only model.json and weights.safetensors are shipped (no checkpoint, no DAgger ro
 the per-epoch history is dropped (it stays in the source folder). ``--eval`` names an
 evaluation folder (``neuroflock evaluate`` or a reproduce stage) holding the model's row
 and CMPC's: their final diameter, VC, IC/OC/PC rates and runs become ``held_out``.
-Provenance the training did not record (models trained before it did) comes from the
-flags: ``--command``, ``--git-commit``.
+Provenance the training did not record (models trained before it did, and message
+models, whose trainer records neither) comes from the flags: ``--command``,
+``--git-commit``. A message model has no dataset: its ``checkpoint_sha256`` names its
+data.
 """
 
 from __future__ import annotations
@@ -133,11 +135,17 @@ def main() -> None:
     if not prov.get("command"):
         sys.exit("model.json records no training command: give --command")
     data = args.data or (Path(doc["data"]["path"]) if doc["data"].get("path") else None)
-    if not prov.get("dataset_fingerprint"):
+    message = doc["architecture"]["arch"] == "message"
+    if message and not prov.get("checkpoint_sha256"):
+        sys.exit("model.json records no checkpoint_sha256 (a message model's data)")
+    # A message model flies its own data (no dataset): the checkpoint that holds them
+    # (its SHA-256, recorded by the trainer) identifies them instead.
+    if not message and not prov.get("dataset_fingerprint"):
         if data is None or not data.exists():
             sys.exit("model.json names no dataset to fingerprint: give --data STORE")
         prov["dataset_fingerprint"] = open_dataset(data).fingerprint()
-    prov.setdefault("training_seeds", [int(doc["training"]["seed"])])
+    seed = doc["training"].get("seed", doc["recipe"]["fit"]["seed"])  # message: recipe's
+    prov.setdefault("training_seeds", [int(seed)])
     blocks = seed_blocks(doc["data"].get("seeds"))
     prov.setdefault("data_seed", sorted({int(b["seed"]) for b in blocks}))
     if "training_wall_seconds" not in prov:

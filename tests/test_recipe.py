@@ -46,8 +46,17 @@ def _missing(data: dict, cls: type, where: str = "") -> list[str]:
 def test_every_shipped_recipe_parses_and_names_every_field(name):
     doc = read_meta(SHIPPED[name])
     # No default fills a gap (the message arch's own fields are not another arch's).
-    assert sorted(_missing(doc["recipe"], Recipe)) == sorted(MESSAGE_ONLY)
+    message = doc["architecture"]["arch"] == "message"
+    assert sorted(_missing(doc["recipe"], Recipe)) == ([] if message else sorted(MESSAGE_ONLY))
     recipe = recipe_from_dict(doc["recipe"])
+    assert from_dict(RunConfig, doc["data"]["generate"]).scenario.name == recipe.data.scenario
+    if message:  # trained by state on the flocks it flew: no dataset, no epochs
+        arch = doc["architecture"]
+        for key in ("tokens", "rounds", "width", "carry", "phi_inputs"):
+            assert getattr(recipe.arch, key) == arch[key], key
+        assert recipe.dagger.rounds == doc["data"]["dagger_rounds"]
+        assert doc["data"]["runs"] == recipe.data.runs + recipe.dagger.rounds * recipe.dagger.runs
+        return
     # Its fit is the model's last fit (DAgger retrains with the DAgger epochs).
     training = {k: v for k, v in doc["training"].items() if k != "parameters"}
     for key in ("arch", "hidden", "layers", "activation", "lr", "lr_schedule", "batch", "seed"):
@@ -55,7 +64,6 @@ def test_every_shipped_recipe_parses_and_names_every_field(name):
         assert getattr(getattr(recipe, section), key) == training[key]
     assert recipe.dagger.rounds == len(doc.get("dagger") or [])
     assert doc["data"]["fingerprint"] == doc["provenance"]["dataset_fingerprint"]
-    assert from_dict(RunConfig, doc["data"]["generate"]).scenario.name == recipe.data.scenario
 
 
 def test_basic_set_pv_recipe_names_the_view_its_command_left_out():

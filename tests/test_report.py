@@ -1233,13 +1233,16 @@ def test_robustness_section_shows_each_sweep(tmp_path):
 
 
 def test_set_models_and_filtered_rows_keep_their_own_labels():
-    """A set model (#27) is not the paper's DNC-DNN: its rows carry no paper figure."""
+    """A set model (#27) or a message model (#41) is not the paper's DNC-DNN: its rows
+    carry no paper figure."""
     assert paper_name("dnc-basic-dnn") == "DNC-DNN"
     assert paper_name("dnc-basic-lstm-s1") == "DNC-LSTM"
-    for label in ("dnc-basic-set", "dnc-basic-set-s2", "dnc-basic-dnn@cbf"):
+    labels = ("dnc-basic-set", "dnc-basic-set-s2", "dnc-basic-dnn@cbf", "dnc-predator-message")
+    for label in labels:
         assert paper_name(label) == label
-    # "-set" inside a longer word is no set model.
+    # "-set" or "-message" inside a longer word is no set or message model.
     assert paper_name("dnc-my-settled-dnn") == "DNC-DNN"
+    assert paper_name("dnc-my-messages-dnn") == "DNC-DNN"
 
 
 def test_each_claim_is_judged_for_the_paper_style_and_the_recommended_model(tmp_path):

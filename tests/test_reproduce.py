@@ -21,6 +21,7 @@ from neuroflock.workflows.reproduce.orchestrate import (
     reproduce,
     seed_ensembles,
     shipped_for,
+    sweep_specs,
 )
 from neuroflock.workflows.reproduce.profiles import (
     CHAIN_RUNS,
@@ -188,6 +189,7 @@ def test_bad_profiles_are_clear_errors(tmp_path, monkeypatch):
         ('robustness_evaluation = "nope"\n', "robustness_evaluation names no evaluation"),
         ("robustness_runs = 0\n", "robustness_runs must be at least 1"),
         ('filtered_evaluations = ["nope"]\n', "filtered_evaluations names no evaluation nope"),
+        ('shipped_archs = ["gnn"]\n', r"shipped_archs names no architecture gnn \(known: dnn"),
     ):
         (tmp_path / "bad.toml").write_text('extends = "paper"\n' + body)
         with pytest.raises(ConfigError, match=match):
@@ -253,7 +255,7 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     assert shipped_for(paper, scenarios) == {}
     # The paper-style DNNs and LSTMs, then the scenario's recommended model (catalogue)
     # when it is one model; no variant, no ensemble member in a row of its own.
-    assert [m.name for m in shipped["basic"]] == ["basic-dnn", "basic-lstm", "basic-set"]
+    assert [m.name for m in shipped["basic"]][:3] == ["basic-dnn", "basic-lstm", "basic-set"]
     assert [m.name for m in shipped["collision"]][-1] == "collision-set"
     assert not any(m.name.endswith("-robust") for ms in shipped.values() for m in ms)
     from neuroflock.learning import catalogue
@@ -262,6 +264,18 @@ def test_quick_evaluates_the_shipped_models_and_counts_its_stages():
     assert {"obstacles-set-seed0", "predator-set-seed1"} <= members
     assert not members & {m.name for ms in shipped.values() for m in ms}
     assert [m.name for m in shipped["obstacles"]] == ["obstacles-dnn"]
+    # The shipped message models (quick's shipped_archs) fly in their scenario's table
+    # after the others, and in no sweep (a message model refuses the delay's prediction).
+    assert quick.shipped_archs == ("message",) and paper.shipped_archs == ()
+    assert [m.name for m in shipped["predator"]] == ["predator-dnn", "predator-message"]
+    assert [m.name for m in shipped["basic"]][3:] == [
+        e.name for e in catalogue.ENTRIES if e.name == "basic-message"
+    ]
+    assert f"dnc:{shipped['predator'][1]}" in eval_specs(quick, "predator", shipped["predator"])
+    swept = sweep_specs(quick, shipped["basic"])
+    assert swept == [*quick.baselines, *(f"dnc:{m}" for m in shipped["basic"][:3])]
+    no_message = dataclasses.replace(quick, shipped_archs=())
+    assert [m.name for m in shipped_for(no_message, ["predator"])["predator"]] == ["predator-dnn"]
     # ...the recommended ensemble has one, its members in the catalogue's order.
     ens = [s for s in eval_specs(quick, "obstacles", shipped["obstacles"]) if "+" in s]
     assert [[Path(m).name for m in e[4:].split("+")] for e in ens] == [

@@ -32,7 +32,10 @@ CONFIG = {
     "predator": "table3_predator.toml",
     "basic3d": "fig5_quadrotor.toml",
 }
-PROVENANCE = ("command", "git_commit", "dataset_fingerprint", "training_seeds", "data_seed")
+PROVENANCE = ("command", "git_commit", "training_seeds", "data_seed")
+# What names a model's training data: its dataset's fingerprint, or for a message
+# model (which flies its own data, no dataset) the checkpoint that holds them.
+DATA_IDENTITY = {"message": "checkpoint_sha256"}
 
 
 def test_the_paper_models_ship():
@@ -48,6 +51,7 @@ def test_shipped_model_loads_and_carries_its_provenance(name):
     doc = json.loads((folder / META_FILE).read_text())
     prov, held = doc["provenance"], doc["held_out"]
     assert all(prov.get(k) for k in PROVENANCE), prov
+    assert prov.get(DATA_IDENTITY.get(model.spec.arch, "dataset_fingerprint")), prov
     assert prov["shipped_as"] == name and prov["training_wall_seconds"] > 0
     assert name.startswith(model.meta["scenario"]["name"] + "-" + model.spec.arch)
     # Held out: evaluated on seed 0, which its training data never used.

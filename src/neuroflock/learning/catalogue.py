@@ -24,8 +24,9 @@ from neuroflock.core.errors import ConfigError
 
 SCENARIOS = ("basic", "basic3d", "collision", "obstacles", "predator")
 """Scenarios with shipped models (basic3d: the 3D basic flock, the paper's Fig. 5)."""
-ARCHS = ("dnn", "lstm", "set")
-"""Architectures a catalogue name may say."""
+ARCHS = ("dnn", "lstm", "set", "message")
+"""Architectures a catalogue name may say (``message``: the message-passing controller,
+docs/message_passing.md)."""
 NAME = re.compile(rf"^({'|'.join(SCENARIOS)})-({'|'.join(ARCHS)})(-[a-z][a-z0-9]*)?$")
 """A model's or an ensemble's name: SCENARIO-ARCH[-VARIANT]."""
 MEMBER = re.compile(r"^(?P<ensemble>.+)-seed(?P<seed>[0-9]+)$")
@@ -123,6 +124,13 @@ ENTRIES: tuple[Entry, ...] = (
         "--config table3_predator.toml --controllers dnc:predator-set --runs 100 --seed 0",
     ),
     *_seed_members("predator-set", "predator", (0, 1, 2)),
+    Entry(
+        "predator-message",
+        "predator",
+        "variant",
+        "message passing: 2 rounds of 16 values between sensed neighbours, 24 tokens "
+        "within 20, CMPC teacher margins 5/3",
+    ),
 )
 """Every entry, models and ensembles."""
 

@@ -28,8 +28,9 @@ from neuroflock.workflows.report.intervals import (
 
 DNC_NAMES = ("DNC-DNN", "DNC-LSTM")
 """The paper's names of the learned controllers, in its table order."""
-_SET_MODEL = re.compile(r"-set(?![a-z0-9])")
-"""A set model's label (``dnc-basic-set``, ``dnc-basic-set-s1``): ours, not the paper's."""
+_SET_MODEL = re.compile(r"-(?:set|message)(?![a-z0-9])")
+"""A set or message model's label (``dnc-basic-set``, ``dnc-basic-set-s1``,
+``dnc-predator-message``): ours, not the paper's."""
 TABLE_I_TOLERANCE = 0.10
 """Table I's claim: a DNC's final diameter within this fraction of CMPC's."""
 REFERENCES = {"basic": "CMPC", "collision": "DMPC"}

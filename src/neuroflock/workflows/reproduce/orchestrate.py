@@ -24,7 +24,8 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.io import write_json
 from neuroflock.core.version import STAMP_FILE, run_stamp
 from neuroflock.learning import catalogue
-from neuroflock.learning.modelio import ARCHS, read_meta, shipped_models
+from neuroflock.learning.modelio import read_meta, shipped_models
+from neuroflock.learning.modelspec import FILE_ARCHS
 from neuroflock.workflows.evaluate import parse_controllers
 from neuroflock.workflows.report.page import ReportExtras, write_report
 from neuroflock.workflows.report.tables import SEED_SUFFIX
@@ -343,8 +344,20 @@ def sweep_config(
 
 
 def sweep_specs(profile: Profile, models: list[Path]) -> list[str]:
-    """The controllers of a sweep stage: the baselines and every DNC of ``models``."""
-    return [*profile.baselines] + [f"dnc:{m}" for m in models]
+    """The controllers of a sweep stage: the baselines and every DNC of ``models`` but
+    the shipped ones of the profile's ``shipped_archs``, which fly in the scenario
+    tables only (a message model refuses the delay's prediction)."""
+    return [*profile.baselines] + [f"dnc:{m}" for m in models if not _extra_arch(profile, m)]
+
+
+def _extra_arch(profile: Profile, model: Path) -> bool:
+    """Whether ``model`` is a model folder of one of ``profile.shipped_archs``."""
+    meta = model / "model.json"
+    return (
+        bool(profile.shipped_archs)
+        and meta.is_file()
+        and (read_meta(model)["architecture"]["arch"] in profile.shipped_archs)
+    )
 
 
 def _sweep_stage(run: _Run, models: _Models, kind: str, extra: dict[str, Any]) -> Path:
@@ -471,11 +484,12 @@ def _model_name(model: Path) -> str:
 
 def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]:
     """Scenario -> the shipped model folders a ``shipped`` profile evaluates for it: the
-    paper-style models (the catalogue's role ``paper``: DNNs, then LSTMs) and the
+    paper-style models (the catalogue's role ``paper``: DNNs, then LSTMs), the
     scenario's recommended model when it is one model (an ensemble's row:
-    :func:`shipped_ensembles`); variants and ensemble members are the paper profile's
-    and the studies' (docs/results.md, docs/robustness.md). Empty for a profile that
-    trains its own."""
+    :func:`shipped_ensembles`) and every model of the profile's ``shipped_archs``
+    (message models after the others); the other variants and ensemble members are the
+    paper profile's and the studies' (docs/results.md, docs/robustness.md). Empty for a
+    profile that trains its own."""
     if not profile.shipped:
         return {}
     shipped = shipped_models()
@@ -483,9 +497,10 @@ def shipped_for(profile: Profile, scenarios: list[str]) -> dict[str, list[Path]]
     for e in catalogue.ENTRIES:
         if e.scenario not in scenarios or e.name not in shipped:
             continue
-        if e.role == "paper" or catalogue.RECOMMENDED.get(e.scenario) == e.name:
-            arch = ARCHS.index(read_meta(shipped[e.name])["architecture"]["arch"])
-            found.append((e.scenario, arch, e.name, shipped[e.name]))
+        arch = read_meta(shipped[e.name])["architecture"]["arch"]
+        extra = arch in profile.shipped_archs and e.role != "member"
+        if extra or e.role == "paper" or catalogue.RECOMMENDED.get(e.scenario) == e.name:
+            found.append((e.scenario, FILE_ARCHS.index(arch), e.name, shipped[e.name]))
     out: dict[str, list[Path]] = {}
     for scen, _, _, folder in sorted(found, key=lambda f: f[1:3]):
         out.setdefault(scen, []).append(folder)

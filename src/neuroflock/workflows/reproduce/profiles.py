@@ -18,6 +18,7 @@ from typing import Any
 from neuroflock.core.config import RunConfig, from_dict, load_config, override
 from neuroflock.core.errors import ConfigError
 from neuroflock.learning.modelio import PAPER_ARCHS
+from neuroflock.learning.modelspec import FILE_ARCHS
 from neuroflock.workflows.robustness import parse_sweep
 from neuroflock.workflows.train.config import TrainConfig, check_train_config
 
@@ -120,6 +121,10 @@ class Profile:
     """Evaluate the models that ship with the package (``neuroflock models``) instead of
     training them; a scenario with no shipped model trains its own at this profile's
     budgets."""
+    shipped_archs: tuple[str, ...]
+    """With ``shipped``: architectures whose every shipped catalogue entry (variants
+    included, ensemble members aside) also flies in its scenario's table, beside the
+    paper-style and recommended models (e.g. ``message``, docs/message_passing.md)."""
     chain_check: bool
     """Also train one small basic DNN end to end (data, fit, DAgger) and evaluate it, to
     show that the chain runs; reported apart from the paper's claims."""
@@ -241,6 +246,12 @@ def load_profile(name: str) -> Profile:
         parse_sweep(text)  # a bad sweep is an error on load, not after hours of work
     if profile.robustness_runs < 1:
         raise ConfigError(f"profile {name!r}: robustness_runs must be at least 1")
+    unknown = sorted(set(profile.shipped_archs) - set(FILE_ARCHS))
+    if unknown:
+        raise ConfigError(
+            f"profile {name!r}: shipped_archs names no architecture {', '.join(unknown)} "
+            f"(known: {', '.join(FILE_ARCHS)})"
+        )
     unknown = sorted(set(profile.filtered_evaluations) - set(profile.evaluations))
     if unknown:
         raise ConfigError(
