@@ -7,7 +7,9 @@ provenance and held-out figures in model.json.
 Only model.json and weights.safetensors are shipped (no checkpoint, no DAgger rounds);
 the per-epoch history is dropped (it stays in the source folder). ``--eval`` names an
 evaluation folder (``neuroflock evaluate`` or a reproduce stage) holding the model's row
-and CMPC's: their final diameter, VC, IC/OC/PC rates and runs become ``held_out``.
+and CMPC's: their final diameter, VC, IC/OC/PC rates, components and runs become
+``held_out`` (with ``one_piece``, the fraction of runs ending in one piece, where the
+folder kept the trajectories).
 Provenance the training did not record (models trained before it did, and message
 models, whose trainer records neither) comes from the flags: ``--command``,
 ``--git-commit``. A message model has no dataset: its ``checkpoint_sha256`` names its
@@ -20,8 +22,11 @@ import argparse
 import json
 import shutil
 import sys
+import tomllib
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from neuroflock.core.io import write_json
 from neuroflock.learning.modelio import (
@@ -31,6 +36,7 @@ from neuroflock.learning.modelio import (
     read_meta,
     seed_blocks,
 )
+from neuroflock.spatial.pairs import components
 from neuroflock.workflows.dataset.reader import open_dataset
 
 SHIPPED = Path(__file__).resolve().parents[1] / "src" / "neuroflock" / "learning" / "shipped"
@@ -66,6 +72,18 @@ def _row(rows: dict[str, Any], label: str | None, model: Path) -> tuple[str, dic
     return hits[0], rows[hits[0]]
 
 
+def one_piece(row: Path) -> float | None:
+    """The fraction of the row's runs whose flock ends in one piece (one component of
+    agents joined closer than the scenario's r, as ``components_final`` counts them),
+    from its ``trajectories.npz``; None when the row kept no trajectories."""
+    traj, config = row / "trajectories.npz", row / "config.toml"
+    if not (traj.is_file() and config.is_file()):
+        return None
+    r = float(tomllib.loads(config.read_text())["scenario"]["r"])
+    final = np.load(traj, allow_pickle=False)["pos"][:, -1]  # (runs, n, dim)
+    return float(np.mean([components(p, r) == 1 for p in final]))
+
+
 def held_out(folder: Path, label: str | None, model: Path, cmpc: Path | None) -> dict[str, Any]:
     """The ``held_out`` block of model.json from evaluation folder(s)."""
     doc = json.loads((folder / "evaluation.json").read_text())
@@ -85,6 +103,9 @@ def held_out(folder: Path, label: str | None, model: Path, cmpc: Path | None) ->
         "ic_rate": row["ic_rate"],
         "components": row["components_final_mean"],
     }
+    piece = one_piece(folder / name)
+    if piece is not None:
+        out["one_piece"] = piece
     # The scenario's own hazard: obstacles' OC rate, the predator's PC rate.
     key = {"obstacles": "oc_rate", "predator": "pc_rate"}.get(row["scenario"])
     if key is not None and row.get(key) is not None:
@@ -98,6 +119,9 @@ def held_out(folder: Path, label: str | None, model: Path, cmpc: Path | None) ->
             sys.exit("the CMPC row was not evaluated on the same runs as the model")
         out["cmpc_diameter"] = base["final_diameter_mean"]
         out["cmpc_ic_rate"] = base["ic_rate"]
+        base_piece = one_piece((cmpc or folder) / "cmpc")
+        if "one_piece" in out and base_piece is not None:
+            out["cmpc_one_piece"] = base_piece
         for key in ("oc_rate", "pc_rate"):
             if key in out:
                 out[f"cmpc_{key}"] = base[key]

@@ -125,3 +125,30 @@ def test_an_ensemble_replays_member_by_member():
         model_recipe("predator-set")
     recipe, _ = model_recipe("predator-set-seed1")
     assert recipe.fit.seed == 1
+
+
+def test_message_models_are_catalogued_variants_that_replay():
+    """The shipped message-passing models (#41): named SCENARIO-message, variants (on the
+    held-out runs they hold the flock together more often than the recommended set
+    models but let the predator in more, docs/message_passing.md), and their recipe
+    replays with ``neuroflock train --recipe NAME`` (the message trainer's job)."""
+    from neuroflock.workflows.train.message import message_job
+    from neuroflock.workflows.train.recipe import check_recipe
+    from neuroflock.workflows.train.replay import model_recipe
+
+    messages = [e for e in catalogue.ENTRIES if catalogue.NAME.match(e.name)[2] == "message"]
+    assert "predator-message" in {e.name for e in messages}
+    assert not name_problem(Entry("predator-message", "predator", "variant", ""))
+    assert name_problem(Entry("predator-messages", "predator", "variant", ""))
+    for e in messages:
+        doc = read_meta(SHIPPED[e.name])
+        assert e.role == "variant" and catalogue.RECOMMENDED[e.scenario] != e.name
+        assert doc["architecture"]["arch"] == "message" and doc["scenario"]["name"] == e.scenario
+        held = doc["held_out"]
+        assert 0 <= held["one_piece"] <= 1 and 0 <= held["cmpc_one_piece"] <= 1
+        recipe, generate = model_recipe(e.name)
+        job = message_job(check_recipe(recipe), generate)
+        assert job.ctrl.spec.rounds == doc["architecture"]["rounds"]
+        assert job.cfg.scenario.name == e.scenario
+    teacher = model_recipe("predator-message")[0].data.set
+    assert teacher == ("scenario.dpred_min=5", "scenario.dmin=3")
