@@ -129,15 +129,16 @@ def test_an_ensemble_replays_member_by_member():
 
 def test_message_models_are_catalogued_variants_that_replay():
     """The shipped message-passing models (#41): named SCENARIO-message, variants (on the
-    held-out runs they hold the flock together more often than the recommended set
-    models but let the predator in more, docs/message_passing.md), and their recipe
-    replays with ``neuroflock train --recipe NAME`` (the message trainer's job)."""
+    held-out runs none is better than its scenario's recommended entry: basic's flies
+    at the set model's distance from CMPC's D, the predator's lets the predator in,
+    docs/results.md), and their recipe replays with ``neuroflock train --recipe NAME``
+    (the message trainer's job)."""
     from neuroflock.workflows.train.message import message_job
     from neuroflock.workflows.train.recipe import check_recipe
     from neuroflock.workflows.train.replay import model_recipe
 
     messages = [e for e in catalogue.ENTRIES if catalogue.NAME.match(e.name)[2] == "message"]
-    assert "predator-message" in {e.name for e in messages}
+    assert {"basic-message", "predator-message"} <= {e.name for e in messages}
     assert not name_problem(Entry("predator-message", "predator", "variant", ""))
     assert name_problem(Entry("predator-messages", "predator", "variant", ""))
     for e in messages:

@@ -77,6 +77,13 @@ ENTRIES: tuple[Entry, ...] = (
         "the paper's DNN with DAgger under sensing noise, delay and dropout",
     ),
     Entry("basic-set", "basic", "set", "set model: 24 neighbour tokens within 20"),
+    Entry(
+        "basic-message",
+        "basic",
+        "variant",
+        "message passing: 2 rounds of 16 values between sensed neighbours, 24 tokens "
+        "within 20",
+    ),
     Entry("basic3d-dnn", "basic3d", "paper", "the paper's 3D DNN (Fig. 5)"),
     Entry("basic3d-set", "basic3d", "set", "set model in 3D: neighbour tokens, pooled"),
     Entry("collision-dnn", "collision", "paper", "the paper's DNN, its Table II row"),
