@@ -81,8 +81,7 @@ ENTRIES: tuple[Entry, ...] = (
         "basic-message",
         "basic",
         "variant",
-        "message passing: 2 rounds of 16 values between sensed neighbours, 24 tokens "
-        "within 20",
+        "message passing: 2 rounds of 16 values between sensed neighbours, 24 tokens within 20",
     ),
     Entry("basic3d-dnn", "basic3d", "paper", "the paper's 3D DNN (Fig. 5)"),
     Entry("basic3d-set", "basic3d", "set", "set model in 3D: neighbour tokens, pooled"),
