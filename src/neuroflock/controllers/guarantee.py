@@ -35,11 +35,30 @@ def filter_guarantee(cfg: Any) -> tuple[str, str] | None:
             f"the {cfg.plant.kind} plant (the proof covers the point mass only; "
             "docs/safety.md, assumption 4)"
         )
-    disturbed = [n for n in ("wind", "actuation") if getattr(cfg.perturb, n) > 0]
+    q, s = cfg.perturb, cfg.safety
+    disturbed = [n for n in ("wind", "actuation") if getattr(q, n) > 0]
+    if q.wind > 0 and q.actuation == 0 and q.wind <= s.wind_bound:
+        disturbed = []  # within the configured bound: the robust filter's case
+        if q.wind_tau > 0:
+            broken.append(
+                "perturb.wind_tau > 0 (a time-varying wind: the filter's measured "
+                "disturbance lags it by a control step; docs/safety.md, assumption 5)"
+            )
+        if q.observer > 0:
+            broken.append(
+                "perturb.observer > 0 with safety.wind_bound (the observer changes the "
+                "filter's command after it; docs/safety.md, assumption 5)"
+            )
     if disturbed:
+        bound = f" beyond safety.wind_bound {s.wind_bound:g}" if q.wind > s.wind_bound else ""
         broken.append(
-            f"perturb.{' and perturb.'.join(disturbed)} > 0 (an unmodelled acceleration; "
-            "docs/safety.md, assumption 5)"
+            f"perturb.{' and perturb.'.join(disturbed)} > 0{bound} (an unmodelled "
+            "acceleration; docs/safety.md, assumption 5)"
+        )
+    if s.sensing == "agent" and q.dropout > 0:
+        broken.append(
+            "perturb.dropout > 0 with safety.sensing = 'agent' (a lost neighbour is not "
+            "sensed at all; docs/safety.md, assumption 6)"
         )
     return (NONE, "; ".join(broken)) if broken else (PROVED, "")
 

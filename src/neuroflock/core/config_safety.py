@@ -9,6 +9,10 @@ from neuroflock.core.errors import ConfigError
 from neuroflock.core.fields import check_fields, setting
 
 SAFETY_FILTERS: tuple[str, ...] = ("none", "cbf")
+SAFETY_SENSING: tuple[str, ...] = ("exact", "agent")
+"""What the safety filter senses (``safety.sensing``)."""
+PERTURB_MAX_LEVEL = 1e3
+"""Largest noise SD and actuation/wind fraction: beyond, a float32 position is noise."""
 """Safety filters around the controller (:mod:`neuroflock.controllers.safety`)."""
 
 
@@ -37,14 +41,24 @@ class SafetyConfig:
     best effort, no guarantee: 3 gave the fewest PC on predator-dnn (docs/safety.md)."""
     predator_gamma: float = 0.3
     """Fraction of the predator barrier given up per control step, in (0, 1]."""
+    wind_bound: float = setting(0.0, ge=0, lt=1)
+    """Bound on the disturbance acceleration (wind, bias) on each agent, as a fraction
+    of amax, in [0, 1): the filter brakes with amax (1 - bound) and cancels its measured
+    disturbance with the rest (docs/safety.md); 0: still air assumed (today's filter)."""
+    sensing: str = setting("exact", choices=SAFETY_SENSING)
+    """exact: the filter reads the true state (its own range sensor); agent: each
+    agent's perturbed local view (noise, delay, its prediction), with margins from the
+    bounds of docs/safety.md."""
+    noise_bound: float = setting(3.0, ge=0, le=PERTURB_MAX_LEVEL)
+    """sensing = agent: the largest sensing noise the margins cover, in SDs of
+    perturb.pos_noise and perturb.vel_noise (a Gaussian draw exceeds it with
+    probability exp(-bound^2 / 2) per neighbour and step in 2D)."""
 
 
 SAFETY_MAX_SLOTS = 64
 """Most neighbour slots of the safety filter (each agent holds a constraint per slot)."""
 PERTURB_MAX_DELAY = 1000
 """Most control steps of sensing delay (the buffer holds delay + 1 states)."""
-PERTURB_MAX_LEVEL = 1e3
-"""Largest noise SD and actuation/wind fraction: beyond, a float32 position is noise."""
 PREDICTORS: tuple[str, ...] = (
     "none",
     "constant_velocity",

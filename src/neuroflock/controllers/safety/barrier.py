@@ -71,6 +71,28 @@ class CBFFilter:
     pred_amax: float
     pred_headway: float
     pred_gamma: float
+    wind: float = 0.0
+    """Bound W on the norm of a disturbance acceleration on each agent (acceleration
+    units; ``safety.wind_bound * amax``). Above 0 the filter brakes with ``amax - W``,
+    keeps the rest of ``amax`` to cancel its estimate of the disturbance and checks
+    every candidate with that estimate added (docs/safety.md, "Under a bounded
+    disturbance"); 0: today's filter, bit for bit."""
+    sense_pos: float = 0.0
+    """Bound on the error of a sensed neighbour's position (length): the filter on the
+    agent's own sensing (``safety.sensing = "agent"``; docs/safety.md)."""
+    sense_seg: float = 0.0
+    """Bound on the Hausdorff distance between a sensed neighbour's braking segment and
+    its true one (length)."""
+    sense_obs: float = 0.0
+    """Bound on the error of a sensed obstacle's position (length)."""
+    agent_sensing: bool = False
+    """Pairs by per-agent capsules (no agreement between the two agents' views needed)
+    instead of the split of the gap: the agent-sensing filter's form."""
+
+    @property
+    def brake_amax(self) -> float:
+        """Braking authority: ``amax - wind`` (``amax`` in still air)."""
+        return self.amax - self.wind if self.wind > 0 else self.amax
 
     @property
     def hold(self) -> float:
@@ -85,12 +107,12 @@ class CBFFilter:
     @property
     def sensing_radius(self) -> float:
         """Pairs farther apart than this cannot violate the barrier within one step."""
-        return self.dmin + self.margin + 2.0 * self.reach_max
+        return self.dmin + self.margin + 2.0 * self.reach_max + self.sense_pos
 
 
 def braking_acc(vel: Array, f: CBFFilter) -> Array:
     """The braking law ``(..., d)``: ``amax`` against ``vel``, or exactly what stops it."""
-    return -bound_norm(vel / f.hold, f.amax)
+    return -bound_norm(vel / f.hold, f.brake_amax)
 
 
 def braking_distance(speed: Any, f: CBFFilter, xp: Any = jnp) -> Any:
@@ -103,13 +125,27 @@ def braking_distance(speed: Any, f: CBFFilter, xp: Any = jnp) -> Any:
     way the remaining distance is the same formula (the segment shrinks into itself).
     """
     s = xp.maximum(xp.asarray(speed, xp.float32 if xp is jnp else xp.float64), 0.0)
-    ta = f.hold * f.amax
-    u = f.dt * f.amax
+    ta = f.hold * f.brake_amax
+    u = f.dt * f.brake_amax
     e = f.eta
     full = xp.maximum(xp.ceil(s / ta) - 1.0, 0.0)
     r = s - full * ta
     dist = e * full * s - e * ta * full * (full - 1.0) / 2.0 - full * u * e * (e + 1) / 2.0
     return f.dt * (dist + r * (e - 1) / 2.0)
+
+
+def segment_lipschitz(f: CBFFilter) -> float:
+    """Lipschitz constant of ``v -> S(|v|) v / |v|`` on ``|v| <= vmax`` (time units): a
+    velocity error ``e`` moves a braking segment's far end by at most ``L e``.
+
+    ``S`` is piecewise linear and convex (each control step of braking adds ``eta dt``
+    to its slope), so both the radial derivative ``S'`` and the tangential one ``S(s) /
+    s`` are at most the slope of the piece beyond ``vmax``: the chord over ``[vmax,
+    vmax + T a_b]`` bounds them.
+    """
+    ta = f.hold * f.brake_amax
+    top = float(braking_distance(f.vmax + ta, f, np)) - float(braking_distance(f.vmax, f, np))
+    return top / ta
 
 
 def closest_params(a: Array, b: Array, c: Array, e: Array, f: Array) -> tuple[Array, Array]:
@@ -142,5 +178,5 @@ def closest_params(a: Array, b: Array, c: Array, e: Array, f: Array) -> tuple[Ar
 
 def reach(speed: Array, f: CBFFilter) -> Array:
     """Bound on how far an agent's next braking segment reaches from where it is now."""
-    s1 = jnp.minimum(speed + f.hold * f.amax, f.vmax)
+    s1 = jnp.minimum(speed + f.hold * (f.amax + f.wind), f.vmax)
     return f.hold * s1 + braking_distance(s1, f)

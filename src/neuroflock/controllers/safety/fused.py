@@ -61,13 +61,19 @@ def knn_once(pos: Array, k: int) -> Array:
 
 
 def filter_accelerations(
-    f: CBFFilter, state: FlockState, acc: Array, idx: Array | None = None
+    f: CBFFilter,
+    state: FlockState,
+    acc: Array,
+    idx: Array | None = None,
+    wind: Array | None = None,
 ) -> tuple[Array, Array]:
     """Filter nominal accelerations ``acc (B, n, d)`` for ``state``.
 
     ``idx (B, n, K')``: the flock's kNN (:func:`neuroflock.spatial.neighbors.knn`),
     nearest first, with ``K' >= safety.neighbors + 1`` (or ``n - 1``) slots, when the
     caller already has it (a DNC's, computed once for both); otherwise computed here.
+    ``wind (B, n, d)``: each agent's estimate of the disturbance acceleration the plant
+    adds to its command (norm at most ``f.wind``; only with ``f.wind > 0``).
     Returns the safe accelerations ``(B, n, d)`` (norm at most amax) and per-flock
     counts ``(B, len(COUNT_KEYS))`` of this control step.
     """
@@ -81,7 +87,7 @@ def filter_accelerations(
         raise ValueError(f"the filter needs {slots} kNN slots, got {idx.shape[-1]}")
     idx = idx[..., :slots]
     nominal = bound_norm(acc, f.amax)
-    ok, uncertified = check_nominals(f, state, nominal, idx, k)
+    ok, uncertified = check_nominals(f, state, nominal, idx, k, wind)
 
     # Most agents of a flock that flies well need no change: the exact check of the
     # nominal is all they cost. Those that fail are gathered, `cap` per flock at a
@@ -97,7 +103,8 @@ def filter_accelerations(
         # Rows past the failing agents hold n: read as agent n - 1, their writes dropped.
         rows = jax.vmap(lambda t: jnp.nonzero(t, size=cap, fill_value=n)[0])(todo)
         at = jnp.minimum(rows, n - 1)
-        solved, sub_flags = solve_agents(f, state, at, pick(idx[..., :k], at), pick(acc, at))
+        w = None if wind is None else pick(wind, at)
+        solved, sub_flags = solve_agents(f, state, at, pick(idx[..., :k], at), pick(acc, at), w)
         out = out.at[b, rows].set(solved, mode="drop")
         flags = flags.at[b, rows].set(sub_flags, mode="drop")
         return out, flags, todo.at[b, rows].set(False, mode="drop")
@@ -113,6 +120,36 @@ def filter_accelerations(
         axis=1,
     )
     return out, per_flock
+
+
+def filter_views(
+    f: CBFFilter, views: FlockState, acc: Array, wind: Array | None = None
+) -> tuple[Array, Array]:
+    """The filter of each view's observer (row 0) on what it senses: ``views`` holds
+    ``B * n`` local views of ``V + 1`` agents (the observer first, at its true state),
+    ``acc (B * n, d)`` their nominals, ``wind (B * n, d)`` their disturbance estimates.
+
+    Returns the safe accelerations ``(B * n, d)`` and per-view flags ``(B * n, 5)``
+    (modified, |a - a_nom|, braking, infeasible, uncertified). Every observer is solved
+    (the nominal is the first candidate, so one that passes comes back unchanged).
+    """
+    m = views.agents
+    k = min(f.neighbors, m - 1)
+    slots = filter_slots(f, m)
+    idx = knn(views.pos, slots, rows=1)  # (B * n, 1, slots)
+    rows = jnp.zeros((views.batch, 1), jnp.int32)
+    w = None if wind is None else wind[:, None]
+    out, flags = solve_agents(f, views, rows, idx[..., :k], acc[:, None], w)
+    if slots > k:
+        take = jax.vmap(lambda x, r: x[r])
+        gap = views.pos[:, 0] - take(views.pos, idx[:, 0, k])
+        speed = jnp.linalg.norm(views.vel[:, 0], axis=-1)
+        need = f.dmin + f.margin + reach(speed, f) + f.reach_max + f.sense_pos
+        uncertified = jnp.linalg.norm(gap, axis=-1) <= need
+    else:
+        uncertified = jnp.zeros((views.batch,), bool)
+    flags = jnp.concatenate([flags[:, 0], uncertified[:, None].astype(jnp.float32)], -1)
+    return out[:, 0], flags
 
 
 def braking_segment(vel: Vec, f: CBFFilter) -> Vec:
@@ -185,17 +222,24 @@ def _obstacle_witness(p: Vec, seg: Vec, obs: Array) -> tuple[Vec, Array]:
 
 
 def _agent_constraints(
-    f: CBFFilter, state: FlockState, p: Vec, v: Vec, s: Vec, npos: Vec, nseg: Vec
+    f: CBFFilter,
+    state: FlockState,
+    own: tuple[Vec, Vec, Vec],
+    npos: Vec,
+    nseg: Vec,
+    wind: Vec | None = None,
 ) -> Callable[[Vec], tuple[Array, Array]]:
-    """The constraints of agents ``p``, ``v``, ``s`` (position, velocity, segment; ``(B,
+    """The constraints of agents ``own = (p, v, s)`` (position, velocity, segment; ``(B,
     m)`` each) with neighbours ``npos``, ``nseg`` (``(B, m, K)``), as in the reference's
-    ``agent_filter``.
+    ``agent_filter``; ``wind`` ``(B, m)`` each: the disturbance estimate the plant is
+    taken to add to every candidate (``f.wind > 0``).
 
     Returns ``values(a)``: for accelerations ``a`` of shape ``(B, m)`` or ``(B, m, C)``
     (C candidates each), the hard constraint values ``(..., K + M)`` (>= 0 holds;
     ``UNCONSTRAINED`` where a slot holds nothing) and the predator's ``(...)``
     (``UNCONSTRAINED`` without one).
     """
+    p, v, s = own
     D = f.dmin + f.margin
     d = f.dim
     first = (1.0,) + (0.0,) * (d - 1)
@@ -208,13 +252,22 @@ def _agent_constraints(
     hi_j = _seg_high(e_pair, npos, nseg)
     h_pair = lo_i - hi_j - D
     rhs_pair = jnp.where(h_pair >= 0, (1.0 - f.gamma) * h_pair, h_pair)
-    groups = [(e_pair, (lo_i + hi_j) / 2.0 + D / 2.0 + rhs_pair / 2.0, nmask)]
+    groups = []
+    if f.agent_sensing:
+        # Capsules: agent i stays within rho_i of its own segment, rho_i at most half of
+        # what each pair's barrier certainly holds (sensed minus its error bound), so
+        # rho_i + rho_j <= gamma h_ij whatever j sensed (docs/safety.md).
+        rho_ij = f.gamma * jnp.maximum(h_pair - f.sense_seg, 0.0) / 2.0
+        rho = jnp.min(jnp.where(nmask, rho_ij, UNCONSTRAINED), axis=-1)  # (B, m)
+    else:
+        groups.append((e_pair, (lo_i + hi_j) / 2.0 + D / 2.0 + rhs_pair / 2.0, nmask))
     if f.obstacles and state.obstacles.shape[1]:
         obs = state.obstacles[:, None]  # (B, 1, M, 6)
         e_obs, supp = _obstacle_witness(pe, se, obs)
-        h_obs = _seg_low(e_obs, pe, se) - supp - D
+        d_obs = D + f.sense_obs if f.sense_obs > 0 else D
+        h_obs = _seg_low(e_obs, pe, se) - supp - d_obs
         rhs_obs = jnp.where(h_obs >= 0, (1.0 - f.gamma) * h_obs, h_obs)
-        groups.append((e_obs, supp + D + rhs_obs, obs[..., 0] > -0.5))
+        groups.append((e_obs, supp + d_obs + rhs_obs, obs[..., 0] > -0.5))
     has_pred = f.predator and state.pred_pos.shape[1] > 0
 
     def values(a: Vec) -> tuple[Array, Array]:
@@ -226,6 +279,8 @@ def _agent_constraints(
         # The plant's substeps (the reference's `_substeps`: the acceleration bounded once
         # more there).
         acc = planar.bound(a, f.amax)
+        if wind is not None:  # what the plant applies: the command plus the disturbance
+            acc = planar.add(acc, tuple(lift(x) for x in wind))
         vs, pp, ps = tuple(lift(x) for x in v), tuple(lift(x) for x in p), []
         for _ in range(f.eta):
             vs = planar.bound(planar.add(vs, planar.scale(acc, f.dt)), f.vmax)
@@ -239,6 +294,13 @@ def _agent_constraints(
             for q in ps[:-1]:
                 low = jnp.minimum(planar.dot(e, tuple(x[..., None] for x in q)), low)
             hard.append(jnp.where(lift(mask), low - lift(bound), UNCONSTRAINED))
+        if f.agent_sensing:
+            own_p, own_s = tuple(lift(x) for x in p), tuple(lift(x) for x in s)
+            far = jnp.zeros_like(ps[0][0])
+            for q in [*ps, planar.add(ps[-1], braking_segment(vs, f))]:
+                far = jnp.maximum(far, _point_segment_distance(q, own_p, own_s))
+            r = lift(rho)
+            hard.insert(0, jnp.where(r < UNCONSTRAINED / 2, r - far, UNCONSTRAINED)[..., None])
         hard = jnp.concatenate(hard, -1) if len(hard) > 1 else hard[0]
         if not has_pred:
             return hard, jnp.full(hard.shape[:-1], UNCONSTRAINED, hard.dtype)
@@ -246,6 +308,14 @@ def _agent_constraints(
         return hard, _predator_value(f, lp, tuple(lift(x) for x in v), ps, vs, state, 2 + extra)
 
     return values
+
+
+def _point_segment_distance(q: Vec, p: Vec, s: Vec) -> Array:
+    """Distance from points ``q`` to the segments ``[p, p + s]`` (all broadcast)."""
+    r = planar.sub(q, p)
+    t = jnp.clip(planar.dot(r, s) / jnp.maximum(planar.dot(s, s), TINY), 0.0, 1.0)
+    gap = planar.sub(r, planar.scale(s, t))
+    return jnp.sqrt(planar.dot(gap, gap) + TINY)
 
 
 def _neighbourhood(
@@ -270,8 +340,10 @@ def check_nominals(
     a0: Array,
     idx: Array,
     k: int,
+    wind: Array | None = None,
 ) -> tuple[Array, Array]:
-    """The exact check of every agent's bounded nominal ``a0 (B, n, d)`` at once.
+    """The exact check of every agent's bounded nominal ``a0 (B, n, d)`` at once (with
+    the disturbance estimate ``wind (B, n, d)`` added, when given).
 
     ``idx (B, n, K')``: the kNN slots, nearest first, ``K' >= k``; the first ``k`` are
     the agent's constraints and slot ``k`` (when ``K' > k``) is the first agent left
@@ -285,15 +357,22 @@ def check_nominals(
         take = jax.vmap(lambda x, r: x[r])
         last = planar.sub(p, tuple(take(x, idx[..., k]) for x in p))
         need = f.dmin + f.margin + reach(jnp.sqrt(planar.dot(v, v)), f) + f.reach_max
+        need = need + f.sense_pos if f.sense_pos > 0 else need
         uncertified = jnp.sqrt(planar.dot(last, last)) <= need
     else:
         uncertified = jnp.zeros(state.pos.shape[:2], bool)
-    hard, pred = _agent_constraints(f, state, p, v, s, npos, nseg)(planar.planes(a0))
+    w = None if wind is None else planar.planes(wind)
+    hard, pred = _agent_constraints(f, state, (p, v, s), npos, nseg, w)(planar.planes(a0))
     return jnp.all(hard >= -ROUND_OFF, axis=-1) & (pred >= 0.0), uncertified
 
 
 def solve_agents(
-    f: CBFFilter, state: FlockState, rows: Array, nidx: Array, a_nom: Array
+    f: CBFFilter,
+    state: FlockState,
+    rows: Array,
+    nidx: Array,
+    a_nom: Array,
+    wind: Array | None = None,
 ) -> tuple[Array, Array]:
     """The filtered accelerations ``(B, m, d)`` and flags ``(B, m, 4)`` of agents ``rows
     (B, m)`` with slots ``nidx (B, m, K)`` and nominals ``a_nom (B, m, d)``: what
@@ -306,7 +385,8 @@ def solve_agents(
     """
     seg = braking_segment(planar.planes(state.vel), f)
     p, v, s, npos, nseg = _neighbourhood(f, state, seg, rows, nidx)
-    values = _agent_constraints(f, state, p, v, s, npos, nseg)
+    w = None if wind is None else planar.planes(wind)
+    values = _agent_constraints(f, state, (p, v, s), npos, nseg, w)
 
     def g_all(a: Vec) -> Array:
         hard, pred = values(a)
@@ -328,7 +408,9 @@ def solve_agents(
     b = jnp.where(active, g0 - lin - 1e-3, UNCONSTRAINED)
     a_qp = _dual_qp(a0, G, b, f.amax, f.iterations)
 
-    brake = tuple(-x for x in planar.bound(tuple(x / f.hold for x in v), f.amax))
+    brake = tuple(-x for x in planar.bound(tuple(x / f.hold for x in v), f.brake_amax))
+    if w is not None:  # the command that makes the plant brake: the estimate cancelled
+        brake = planar.sub(brake, w)
     cands = [a0, a_qp]
     cands += [
         planar.add(brake, planar.scale(planar.sub(a_qp, brake), t)) for t in (0.75, 0.5, 0.25)

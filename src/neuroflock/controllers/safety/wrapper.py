@@ -8,9 +8,15 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from neuroflock.controllers.safety.barrier import CBFFilter
-from neuroflock.controllers.safety.fused import filter_accelerations, filter_slots, knn_once
-from neuroflock.core.state import Array, FlockState
+from neuroflock.controllers.safety.barrier import CBFFilter, segment_lipschitz
+from neuroflock.controllers.safety.fused import (
+    filter_accelerations,
+    filter_slots,
+    filter_views,
+    knn_once,
+)
+from neuroflock.core.errors import ConfigError
+from neuroflock.core.state import Array, FlockState, bound_norm
 
 COUNT_KEYS: tuple[str, ...] = (
     "agent_steps",
@@ -37,12 +43,23 @@ SAFETY_SEP = "@"
 ``dnc:MODEL@cbf``); ``+`` stays the ensemble's."""
 
 
+AT_BOUND = 0.999
+"""Fraction of vmax above which a speed counts as clipped: no wind estimate that step."""
+EXPLAINED = 1e-4
+"""Velocity error [length / time] within which the last estimate explains a step (float32
+round-off of the plant's three substeps)."""
+
+
 @dataclass(frozen=True)
 class SafetyFiltered:
     """``inner`` with every acceleration passed through the CBF filter ``filt``.
 
     Same protocol as any controller: the carry is ``(inner carry, counts)`` with the
-    per-flock counts ``(B, len(COUNT_KEYS))`` summed over the control steps so far.
+    per-flock counts ``(B, len(COUNT_KEYS))`` summed over the control steps so far;
+    with ``filt.wind > 0`` a third entry ``(estimate, velocity then, command then,
+    started)`` (``(B, n, d)`` three times and a bool scalar): each agent's measured
+    disturbance (:meth:`estimate`). With ``filt.agent_sensing`` the filter reads the
+    local views of the :class:`~neuroflock.controllers.perturb.Perturbed` inside it.
     """
 
     inner: Controller
@@ -54,10 +71,21 @@ class SafetyFiltered:
 
     def init(self, params: Params, state: FlockState) -> Carry:
         counts = jnp.zeros((state.batch, len(COUNT_KEYS)), jnp.float32)
+        if self.filt.wind > 0:
+            zero = jnp.zeros_like(state.pos)
+            measured = (zero, state.vel, zero, jnp.zeros((), bool))
+            return (self.inner.init(params, state), counts, measured)
         return (self.inner.init(params, state), counts)
 
     def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
-        inner_carry, counts = carry
+        inner_carry, counts = carry[0], carry[1]
+        wind = None
+        if self.filt.wind > 0:
+            est, v_then, u_then, started = carry[2]
+            wind = jnp.where(started, self.estimate(est, v_then, state.vel, u_then), est)
+        views = None
+        if self.filt.agent_sensing and hasattr(self.inner, "observation"):
+            views = self.inner.observation(params, state, inner_carry)[0]
         # A controller that reads kNN slots (a DNC: `knn_slots`) takes the filter's:
         # one kNN of the larger count serves both, since the first N slots of a kNN
         # of K >= N are the kNN of N (nearest first, ties by index: spatial/neighbors).
@@ -68,8 +96,53 @@ class SafetyFiltered:
         else:
             idx = None
             acc, inner_carry = self.inner.step(params, state, inner_carry)
-        safe, step_counts = filter_accelerations(self.filt, state, acc, idx)
-        return safe, (inner_carry, counts + step_counts)
+        if views is None:
+            safe, step_counts = filter_accelerations(self.filt, state, acc, idx, wind)
+        else:
+            safe, step_counts = self._on_views(state, views, acc, wind)
+        if wind is None:
+            return safe, (inner_carry, counts + step_counts)
+        measured = (wind, state.vel, safe, jnp.ones((), bool))
+        return safe, (inner_carry, counts + step_counts, measured)
+
+    def estimate(self, est: Array, v_then: Array, v_now: Array, u_then: Array) -> Array:
+        """Each agent's disturbance ``(B, n, d)`` measured over the last control step:
+        ``(v_now - v_then) / (eta dt) - u_then``, exact while the speed stays below
+        vmax (semi-implicit Euler with a held acceleration), bounded by ``filt.wind``;
+        ``est`` kept where the speed was at the bound."""
+        f = self.filt
+        # The estimate explains the step (the plant's clipped substeps under the command
+        # plus the estimate land where the agent is): keep it, also through a turn at
+        # vmax that the formula below would misread.
+        v = v_then
+        for _ in range(f.eta):
+            v = bound_norm(v + f.dt * (u_then + est), f.vmax)
+        explained = jnp.linalg.norm(v - v_now, axis=-1, keepdims=True) <= EXPLAINED
+        residual = bound_norm((v_now - v_then) / f.hold - u_then, f.wind)
+        top = f.vmax * AT_BOUND
+        free = (jnp.linalg.norm(v_now, axis=-1, keepdims=True) < top) & (
+            jnp.linalg.norm(v_then, axis=-1, keepdims=True) < top
+        )
+        return jnp.where(free & ~explained, residual, est)
+
+    def _on_views(
+        self, state: FlockState, views: FlockState, acc: Array, wind: Array | None
+    ) -> tuple[Array, Array]:
+        """The filter on every agent's own view (its row 0 set to its true state: its
+        own inertial sensing); the per-flock counts as :func:`filter_accelerations`'s."""
+        b, n, d = state.pos.shape
+        own_p, own_v = state.pos.reshape(b * n, d), state.vel.reshape(b * n, d)
+        views = views.replace(
+            pos=views.pos.at[:, 0].set(own_p.astype(views.pos.dtype)),
+            vel=views.vel.at[:, 0].set(own_v.astype(views.vel.dtype)),
+        )
+        w = None if wind is None else wind.reshape(b * n, d)
+        nominal = jnp.where(jnp.isfinite(acc), acc, 0.0).reshape(b * n, d)
+        safe, flags = filter_views(self.filt, views, nominal, w)
+        per_flock = jnp.concatenate(
+            [jnp.full((b, 1), n, jnp.float32), flags.reshape(b, n, -1).sum(axis=1)], axis=1
+        )
+        return safe.reshape(b, n, d), per_flock
 
 
 def make_filter(cfg: Any, scenario: Any) -> CBFFilter:
@@ -93,13 +166,59 @@ def make_filter(cfg: Any, scenario: Any) -> CBFFilter:
         pred_amax=float(sc.predator_factor * p.amax),
         pred_headway=float(s.predator_headway),
         pred_gamma=float(s.predator_gamma),
+        wind=float(s.wind_bound * p.amax),
+        **_sensing_bounds(cfg),
     )
+
+
+def _sensing_bounds(cfg: Any) -> dict[str, Any]:
+    """The error bounds of the agent-sensing filter (docs/safety.md, "On the agent's own
+    sensing"): a neighbour sensed ``k = delay`` control steps ago with noise at most
+    ``noise_bound`` SDs, moved on by its sensed velocity (``predict``
+    ``constant_velocity``) or not at all (``none``), under an acceleration of at most
+    ``amax + wind``."""
+    s, q, p = cfg.safety, cfg.perturb, cfg.plant
+    if s.sensing == "exact":
+        return {}
+    if q.delay and q.predict not in ("none", "constant_velocity"):
+        raise ConfigError(
+            "safety.sensing = 'agent' bounds the error of perturb.predict = 'none' or "
+            f"'constant_velocity', got {q.predict!r}"
+        )
+    ep, ev = s.noise_bound * q.pos_noise, s.noise_bound * q.vel_noise
+    age = q.delay * p.eta * p.dt  # time units
+    acc = p.amax * (1.0 + s.wind_bound)
+    if q.delay and q.predict == "constant_velocity":
+        m = q.delay * p.eta  # plant steps since the neighbour was sensed
+        e_pos = ep + age * ev + p.dt**2 * acc * m * (m + 1) / 2.0
+        e_vel = ev + age * acc
+    else:
+        e_pos = ep + age * p.vmax
+        e_vel = ev + min(age * acc, 2.0 * p.vmax)
+    probe = CBFFilter(
+        dim=2, dt=float(p.dt), eta=int(p.eta), vmax=float(p.vmax), amax=float(p.amax),
+        dmin=1.0, dpred_min=1.0, margin=1.0, gamma=1.0, neighbors=1, iterations=1,
+        obstacles=False, predator=False, pred_vmax=1.0, pred_amax=1.0, pred_headway=0.0,
+        pred_gamma=1.0, wind=float(s.wind_bound * p.amax),
+    )  # fmt: skip
+    return {
+        "sense_pos": float(e_pos),
+        "sense_seg": float(e_pos + segment_lipschitz(probe) * e_vel),
+        "sense_obs": float(ep if q.hazards else 0.0),
+        "agent_sensing": True,
+    }
 
 
 def wrap(controller: Controller, cfg: Any, scenario: Any) -> Controller:
     """``controller`` behind the filter when ``cfg.safety.filter`` asks for one."""
     if cfg.safety.filter == "none":
         return controller
+    p = getattr(controller, "p", None)
+    if cfg.safety.sensing == "agent" and p is not None and p.mode != "views":
+        raise ConfigError(
+            "safety.sensing = 'agent' reads each agent's local view: the distributed "
+            f"controllers' (reynolds, dnc); {cfg.controller} reads one broadcast"
+        )
     return SafetyFiltered(controller, make_filter(cfg, scenario))
 
 
