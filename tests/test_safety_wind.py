@@ -65,9 +65,9 @@ def wind_loops():
     """Per obstacle count: the filter, a jitted barrier and a jitted closed loop of the
     filtered plant under a per-agent constant disturbance ``(B, n, d)``."""
     out = {}
+    dyn = Dynamics(PointMass(dim=2), 2.5, 1.875, False)
     for n_obs in (0, 3):
         f = wind_filter(n_obs)
-        dyn = Dynamics(PointMass(dim=2), 2.5, 1.875, False)
 
         @partial(jax.jit, static_argnums=(0, 1, 2))
         def loop(f, n_obs, mode, state, wind):
