@@ -265,6 +265,7 @@ def test_segment_lipschitz_bounds_the_far_end():
     assert np.all(moved <= lip * np.linalg.norm(v1 - v2, axis=-1) + 1e-9)
 
 
+@pytest.mark.slow
 def test_agent_sensing_keeps_pairs_apart_under_noise_and_delay():
     """A tight flock, noise 0.2 and delay 2 with the constant-velocity predictor: the
     filter on the agents' own views keeps every pair at least dmin apart."""
@@ -288,5 +289,10 @@ def test_agent_sensing_keeps_pairs_apart_under_noise_and_delay():
     gap = np.linalg.norm(pos[:, :, :, None] - pos[:, :, None], axis=-1)
     gap[:, :, np.arange(10), np.arange(10)] = np.inf
     assert gap.min() >= DMIN
-    with pytest.raises(ConfigError, match="broadcast"):
-        make_controller(override(cfg, {"controller": "dmpc"}), scenario_of(cfg))
+    # Delay alone (one delayed state shared by all): every agent filters its own copy.
+    quiet = {"perturb.pos_noise": 0.0, "perturb.vel_noise": 0.0, "perturb.predict": "none"}
+    shared = simulate(override(cfg, {**quiet, "time": 6.0}))
+    pos = np.asarray(shared.trajectory.pos)
+    gap = np.linalg.norm(pos[:, :, :, None] - pos[:, :, None], axis=-1)
+    gap[:, :, np.arange(10), np.arange(10)] = np.inf
+    assert gap.min() >= DMIN

@@ -264,10 +264,14 @@ def _agent_constraints(
     if f.obstacles and state.obstacles.shape[1]:
         obs = state.obstacles[:, None]  # (B, 1, M, 6)
         e_obs, supp = _obstacle_witness(pe, se, obs)
-        d_obs = D + f.sense_obs if f.sense_obs > 0 else D
-        h_obs = _seg_low(e_obs, pe, se) - supp - d_obs
-        rhs_obs = jnp.where(h_obs >= 0, (1.0 - f.gamma) * h_obs, h_obs)
-        groups.append((e_obs, supp + d_obs + rhs_obs, obs[..., 0] > -0.5))
+        h_obs = _seg_low(e_obs, pe, se) - supp - D
+        real = obs[..., 0] > -0.5
+        if f.agent_sensing:  # an obstacle does not move: the whole certain barrier
+            rho_o = f.gamma * jnp.maximum(h_obs - f.sense_obs, 0.0)
+            rho = jnp.minimum(rho, jnp.min(jnp.where(real, rho_o, UNCONSTRAINED), axis=-1))
+        else:
+            rhs_obs = jnp.where(h_obs >= 0, (1.0 - f.gamma) * h_obs, h_obs)
+            groups.append((e_obs, supp + D + rhs_obs, real))
     has_pred = f.predator and state.pred_pos.shape[1] > 0
 
     def values(a: Vec) -> tuple[Array, Array]:

@@ -131,6 +131,8 @@ class SafetyFiltered:
         """The filter on every agent's own view (its row 0 set to its true state: its
         own inertial sensing); the per-flock counts as :func:`filter_accelerations`'s."""
         b, n, d = state.pos.shape
+        if views.batch == b:  # one observation shared by every agent (a broadcast)
+            views = _shared_views(views)
         own_p, own_v = state.pos.reshape(b * n, d), state.vel.reshape(b * n, d)
         views = views.replace(
             pos=views.pos.at[:, 0].set(own_p.astype(views.pos.dtype)),
@@ -143,6 +145,30 @@ class SafetyFiltered:
             [jnp.full((b, 1), n, jnp.float32), flags.reshape(b, n, -1).sum(axis=1)], axis=1
         )
         return safe.reshape(b, n, d), per_flock
+
+
+def _shared_views(obs: FlockState) -> FlockState:
+    """``B * n`` views of one observation ``(B, n, ...)`` shared by its agents: agent
+    i's view has i in row 0 (rows 0 and i swapped) so that each can be filtered as the
+    observer of a local view."""
+    n = obs.agents
+    perm = np.tile(np.arange(n), (n, 1))
+    perm[np.arange(n), 0] = np.arange(n)
+    perm[np.arange(n), np.arange(n)] = 0
+    perm[0, 0] = 0
+
+    def each(x: Array) -> Array:  # every agent's view of a per-flock array
+        return jnp.repeat(x, n, axis=0)
+
+    return FlockState(
+        pos=obs.pos[:, perm].reshape(obs.batch * n, n, -1),
+        vel=obs.vel[:, perm].reshape(obs.batch * n, n, -1),
+        pred_pos=each(obs.pred_pos),
+        pred_vel=each(obs.pred_vel),
+        pred_acc=each(obs.pred_acc),
+        obstacles=each(obs.obstacles),
+        target=each(obs.target),
+    )
 
 
 def make_filter(cfg: Any, scenario: Any) -> CBFFilter:
@@ -213,12 +239,6 @@ def wrap(controller: Controller, cfg: Any, scenario: Any) -> Controller:
     """``controller`` behind the filter when ``cfg.safety.filter`` asks for one."""
     if cfg.safety.filter == "none":
         return controller
-    p = getattr(controller, "p", None)
-    if cfg.safety.sensing == "agent" and p is not None and p.mode != "views":
-        raise ConfigError(
-            "safety.sensing = 'agent' reads each agent's local view: the distributed "
-            f"controllers' (reynolds, dnc); {cfg.controller} reads one broadcast"
-        )
     return SafetyFiltered(controller, make_filter(cfg, scenario))
 
 
