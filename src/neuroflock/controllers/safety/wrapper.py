@@ -214,6 +214,10 @@ def _sensing_bounds(cfg: Any) -> dict[str, Any]:
     ep, ev = s.noise_bound * q.pos_noise, s.noise_bound * q.vel_noise
     age = q.delay * p.eta * p.dt  # time units
     acc = p.amax * (1.0 + s.wind_bound)
+    if cfg.controller in ("cmpc", "dmpc"):
+        # A broadcast is rolled forward by the commands the controller issued, not the
+        # ones the filter applied: what is left is at most their difference and the wind.
+        acc = p.amax * (2.0 + s.wind_bound)
     if q.delay and q.predict == "constant_velocity":
         m = q.delay * p.eta  # plant steps since the neighbour was sensed
         e_pos = ep + age * ev + p.dt**2 * acc * m * (m + 1) / 2.0
