@@ -265,7 +265,6 @@ def test_segment_lipschitz_bounds_the_far_end():
     assert np.all(moved <= lip * np.linalg.norm(v1 - v2, axis=-1) + 1e-9)
 
 
-@pytest.mark.slow
 def test_agent_sensing_keeps_pairs_apart_under_noise_and_delay():
     """A tight flock, noise 0.2 and delay 2 with the constant-velocity predictor: the
     filter on the agents' own views keeps every pair at least dmin apart."""
