@@ -134,8 +134,8 @@ ENTRIES: tuple[Entry, ...] = (
         "predator-message",
         "predator",
         "variant",
-        "message passing: 2 rounds of 16 values between sensed neighbours, 24 tokens "
-        "within 20, CMPC teacher margins 5/3",
+        "message passing: 2 rounds of 16 values between sensed neighbours and a carried "
+        "state trained through time, 24 tokens within 20, CMPC teacher margins 6/3",
     ),
 )
 """Every entry, models and ensembles."""
