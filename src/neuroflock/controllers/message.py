@@ -58,9 +58,9 @@ class MessageDNC:
 
     def graph(self, state: FlockState) -> tuple[Array, Array]:
         """Raw set features ``(B, n, F)`` and the kNN ``(B, n, k)`` they were built from."""
-        feats = encode_tokens(state, self.scenario, self.spec.tokens, self.radius)
-        # The same kNN as encode_tokens' (deterministic: ties by lower index).
+        # One kNN for the tokens and the rounds (at 10,000 agents it is most of the step).
         idx = knn(state.pos, min(self.spec.tokens, state.agents - 1)).astype(jnp.int32)
+        feats = encode_tokens(state, self.scenario, self.spec.tokens, self.radius, neighbours=idx)
         return feats, idx
 
     def step(

@@ -89,7 +89,12 @@ def token_names(scenario: Scenario, tokens: int) -> list[str]:
 
 
 def encode_tokens(
-    state: FlockState, scenario: Scenario, tokens: int, radius: float, rows: int = 0
+    state: FlockState,
+    scenario: Scenario,
+    tokens: int,
+    radius: float,
+    rows: int = 0,
+    neighbours: Array | None = None,
 ) -> Array:
     """Token features of every agent of every flock (see the module docstring).
 
@@ -101,6 +106,9 @@ def encode_tokens(
         beyond it.
       rows: the features of each flock's first ``rows`` agents only (0: all), the same
         values (their neighbours are still all ``n`` agents).
+      neighbours: the kNN ``(B, q, min(K, n - 1))`` int32 of these positions, when
+        the caller has it already (the message model's rounds reuse it); None:
+        computed here.
     Returns:
       ``(B, n, K (1 + 2 d) + C)`` (``(B, rows, ...)``) in the dtype of ``state.pos``.
     """
@@ -112,7 +120,7 @@ def encode_tokens(
         raise ValueError(f"token features need 2 agents and 1 token, got {n} and {tokens}")
     k = min(tokens, n - 1)
     q = min(rows, n) if rows else n
-    idx = knn(pos, k, q).astype(jnp.int32)  # (B, q, k), nearest first
+    idx = knn(pos, k, q).astype(jnp.int32) if neighbours is None else neighbours  # nearest first
     # Neighbours are gathered from every agent; the observers are the first q.
     every_p, every_v, pos, vel = pos, vel, pos[:, :q], vel[:, :q]
     rel_p = gather(every_p, idx) - pos[:, :, None, :]
