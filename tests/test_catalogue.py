@@ -151,5 +151,8 @@ def test_message_models_are_catalogued_variants_that_replay():
         job = message_job(check_recipe(recipe), generate)
         assert job.ctrl.spec.rounds == doc["architecture"]["rounds"]
         assert job.cfg.scenario.name == e.scenario
-    teacher = model_recipe("predator-message")[0].data.set
-    assert teacher == ("scenario.dpred_min=5", "scenario.dmin=3")
+    recipe = model_recipe("predator-message")[0]
+    assert recipe.data.set == ("scenario.dpred_min=6", "scenario.dmin=3")
+    # The predator's model carries a message state trained through 16-step windows.
+    assert recipe.arch.carry and recipe.arch.window == 16
+    assert message_job(check_recipe(recipe), None).window == 16
