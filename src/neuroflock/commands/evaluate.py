@@ -294,7 +294,7 @@ def register(sub: argparse._SubParsersAction, add_run_flags: Callable) -> None:
         "--profile",
         choices=profile_names(),
         default="quick",
-        help="a profile of src/neuroflock/configs/profiles/: quick (the shipped models, 20 runs "
+        help="a profile of src/neuroflock/configs/profiles/: quick (the shipped models, 10 runs "
         "per controller) or paper (the paper's sizes)",
     )
     p.add_argument("--out", metavar="REPORT", help="report folder (required unless --plan)")
