@@ -225,19 +225,20 @@ def test_wind_bound_must_leave_braking_authority():
 
 # --- on the agent's own sensing ------------------------------------------------------
 
+AGENT_SENSING = {
+    "safety.filter": "cbf",
+    "safety.sensing": "agent",
+    "perturb.pos_noise": 0.2,
+    "perturb.vel_noise": 0.2,
+    "perturb.delay": 2,
+    "perturb.predict": "constant_velocity",
+}
+"""Noise 0.2 and delay 2 with the constant-velocity predictor, the filter on the
+agent's own sensing."""
+
 
 def test_agent_sensing_margins_follow_the_stated_bounds():
-    cfg = override(
-        RunConfig(),
-        {
-            "safety.filter": "cbf",
-            "safety.sensing": "agent",
-            "perturb.pos_noise": 0.2,
-            "perturb.vel_noise": 0.2,
-            "perturb.delay": 2,
-            "perturb.predict": "constant_velocity",
-        },
-    )
+    cfg = override(RunConfig(), AGENT_SENSING)
     f = make_filter(cfg, scenario_of(cfg))
     # 3 SDs of noise, moved on 0.6 time units by a velocity 3 SDs off, and what an
     # acceleration of amax over 6 plant steps leaves of constant velocity.
@@ -275,12 +276,7 @@ def test_agent_sensing_keeps_pairs_apart_under_noise_and_delay():
             "scenario.agents": 10,
             "runs": 2,
             "time": 12.0,
-            "safety.filter": "cbf",
-            "safety.sensing": "agent",
-            "perturb.pos_noise": 0.2,
-            "perturb.vel_noise": 0.2,
-            "perturb.delay": 2,
-            "perturb.predict": "constant_velocity",
+            **AGENT_SENSING,
         },
     )
     r = simulate(cfg)

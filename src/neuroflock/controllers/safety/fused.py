@@ -144,12 +144,18 @@ def filter_views(
         take = jax.vmap(lambda x, r: x[r])
         gap = views.pos[:, 0] - take(views.pos, idx[:, 0, k])
         speed = jnp.linalg.norm(views.vel[:, 0], axis=-1)
-        need = f.dmin + f.margin + reach(speed, f) + f.reach_max + f.sense_pos
-        uncertified = jnp.linalg.norm(gap, axis=-1) <= need
+        uncertified = jnp.linalg.norm(gap, axis=-1) <= _certified_reach(f, speed)
     else:
         uncertified = jnp.zeros((views.batch,), bool)
     flags = jnp.concatenate([flags[:, 0], uncertified[:, None].astype(jnp.float32)], -1)
     return out[:, 0], flags
+
+
+def _certified_reach(f: CBFFilter, speed: Array) -> Array:
+    """The distance within which the first agent left out of an agent's slots (at
+    ``speed``) could make a barrier negative this step: that agent uncertified."""
+    need = f.dmin + f.margin + reach(speed, f) + f.reach_max
+    return need + f.sense_pos if f.sense_pos > 0 else need
 
 
 def braking_segment(vel: Vec, f: CBFFilter) -> Vec:
@@ -360,8 +366,7 @@ def check_nominals(
     if idx.shape[-1] > k:
         take = jax.vmap(lambda x, r: x[r])
         last = planar.sub(p, tuple(take(x, idx[..., k]) for x in p))
-        need = f.dmin + f.margin + reach(jnp.sqrt(planar.dot(v, v)), f) + f.reach_max
-        need = need + f.sense_pos if f.sense_pos > 0 else need
+        need = _certified_reach(f, jnp.sqrt(planar.dot(v, v)))
         uncertified = jnp.sqrt(planar.dot(last, last)) <= need
     else:
         uncertified = jnp.zeros(state.pos.shape[:2], bool)

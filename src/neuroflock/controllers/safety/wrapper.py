@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -155,7 +156,6 @@ def _shared_views(obs: FlockState) -> FlockState:
     perm = np.tile(np.arange(n), (n, 1))
     perm[np.arange(n), 0] = np.arange(n)
     perm[np.arange(n), np.arange(n)] = 0
-    perm[0, 0] = 0
 
     def each(x: Array) -> Array:  # every agent's view of a per-flock array
         return jnp.repeat(x, n, axis=0)
@@ -174,7 +174,7 @@ def _shared_views(obs: FlockState) -> FlockState:
 def make_filter(cfg: Any, scenario: Any) -> CBFFilter:
     """The :class:`CBFFilter` of a run config's ``safety`` section for ``scenario``."""
     s, p, sc = cfg.safety, cfg.plant, cfg.scenario
-    return CBFFilter(
+    filt = CBFFilter(
         dim=scenario.dim,
         dt=float(p.dt),
         eta=int(p.eta),
@@ -193,19 +193,20 @@ def make_filter(cfg: Any, scenario: Any) -> CBFFilter:
         pred_headway=float(s.predator_headway),
         pred_gamma=float(s.predator_gamma),
         wind=float(s.wind_bound * p.amax),
-        **_sensing_bounds(cfg),
     )
+    if s.sensing == "exact":
+        return filt
+    return dataclasses.replace(filt, **_sensing_bounds(cfg, filt))
 
 
-def _sensing_bounds(cfg: Any) -> dict[str, Any]:
+def _sensing_bounds(cfg: Any, filt: CBFFilter) -> dict[str, Any]:
     """The error bounds of the agent-sensing filter (docs/safety.md, "On the agent's own
     sensing"): a neighbour sensed ``k = delay`` control steps ago with noise at most
     ``noise_bound`` SDs, moved on by its sensed velocity (``predict``
     ``constant_velocity``) or not at all (``none``), under an acceleration of at most
-    ``amax + wind``."""
+    ``amax + wind``; ``filt``: the filter they are added to (its braking law sets the
+    segment's Lipschitz constant)."""
     s, q, p = cfg.safety, cfg.perturb, cfg.plant
-    if s.sensing == "exact":
-        return {}
     if q.delay and q.predict not in ("none", "constant_velocity"):
         raise ConfigError(
             "safety.sensing = 'agent' bounds the error of perturb.predict = 'none' or "
@@ -225,15 +226,9 @@ def _sensing_bounds(cfg: Any) -> dict[str, Any]:
     else:
         e_pos = ep + age * p.vmax
         e_vel = ev + min(age * acc, 2.0 * p.vmax)
-    probe = CBFFilter(
-        dim=2, dt=float(p.dt), eta=int(p.eta), vmax=float(p.vmax), amax=float(p.amax),
-        dmin=1.0, dpred_min=1.0, margin=1.0, gamma=1.0, neighbors=1, iterations=1,
-        obstacles=False, predator=False, pred_vmax=1.0, pred_amax=1.0, pred_headway=0.0,
-        pred_gamma=1.0, wind=float(s.wind_bound * p.amax),
-    )  # fmt: skip
     return {
         "sense_pos": float(e_pos),
-        "sense_seg": float(e_pos + segment_lipschitz(probe) * e_vel),
+        "sense_seg": float(e_pos + segment_lipschitz(filt) * e_vel),
         "sense_obs": float(ep if q.hazards else 0.0),
         "agent_sensing": True,
     }

@@ -259,6 +259,16 @@ def fit_norms(ctrl: MessageDNC, states: Any, labels: np.ndarray, floor: float) -
     return norms
 
 
+def near_weights(hyper: Hyper, states: Any) -> Any:
+    """Each agent's loss weight ``(B, n)``: ``1 + near_weight`` nearer than ``near`` to
+    a predator, else 1; None when nothing is weighted (no weight, no predator)."""
+    if hyper.near_weight <= 0 or states.pred_pos.shape[-2] == 0:
+        return None
+    gap = states.pos[:, :, None, :] - states.pred_pos[:, None, :, :]
+    close = jnp.any(jnp.sum(gap * gap, axis=-1) < hyper.near**2, axis=-1)
+    return 1.0 + hyper.near_weight * close
+
+
 @partial(jax.jit, static_argnames=("ctrl", "hyper"))
 def train_step(ctrl: MessageDNC, hyper: Hyper, net, opt_state, norms, states, labels):
     """One Adam step on whole flock states ``states`` (B of them) and their labels
@@ -272,12 +282,8 @@ def train_step(ctrl: MessageDNC, hyper: Hyper, net, opt_state, norms, states, la
         y, _ = message.apply(ctrl.spec, net, x, idx, zero)
         target = (labels - norms["y_mean"]) / norms["y_std"]
         err = jnp.mean((y - target) ** 2, axis=-1)  # (B, n)
-        if hyper.near_weight <= 0 or states.pred_pos.shape[-2] == 0:
-            return jnp.mean(err)
-        gap = states.pos[:, :, None, :] - states.pred_pos[:, None, :, :]
-        close = jnp.any(jnp.sum(gap * gap, axis=-1) < hyper.near**2, axis=-1)
-        w = 1.0 + hyper.near_weight * close
-        return jnp.sum(w * err) / jnp.sum(w)
+        w = near_weights(hyper, states)
+        return jnp.mean(err) if w is None else jnp.sum(w * err) / jnp.sum(w)
 
     loss, grad = jax.value_and_grad(loss_fn)(net)
     upd, opt_state = hyper.optimizer().update(grad, opt_state, net)
@@ -298,11 +304,8 @@ def train_window_step(ctrl: MessageDNC, hyper: Hyper, net, opt_state, norms, sta
             ctrl.spec, net, (feats - norms["x_mean"]) / norms["x_std"], idx, carry
         )
         err = jnp.mean((y - (lab - norms["y_mean"]) / norms["y_std"]) ** 2, axis=-1)  # (B, n)
-        w = jnp.ones_like(err)
-        if hyper.near_weight > 0 and st.pred_pos.shape[-2] > 0:
-            gap = st.pos[:, :, None, :] - st.pred_pos[:, None, :, :]
-            close = jnp.any(jnp.sum(gap * gap, axis=-1) < hyper.near**2, axis=-1)
-            w = 1.0 + hyper.near_weight * close
+        w = near_weights(hyper, st)
+        w = jnp.ones_like(err) if w is None else w
         return new, (jnp.sum(w * err), jnp.sum(w))
 
     def loss_fn(net):
