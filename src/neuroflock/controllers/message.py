@@ -64,11 +64,16 @@ class MessageDNC:
         return feats, idx
 
     def step(
-        self, params: dict[str, Any], state: FlockState, carry: Array | tuple
+        self,
+        params: dict[str, Any],
+        state: FlockState,
+        carry: Array | tuple,
+        links: Array | None = None,
     ) -> tuple[Array, Array | tuple]:
-        """Bounded accelerations ``(B, n, d)`` and the new carry."""
+        """Bounded accelerations ``(B, n, d)`` and the new carry (``links``: the
+        messages received, ``(M, B, n, min(K, n - 1))``; None: all)."""
         feats, idx = self.graph(state)
-        y, new = self.network(params, feats, idx, carry)
+        y, new = self.network(params, feats, idx, carry, links)
         return bound_norm(y, self.amax), (() if new is None else new)
 
     def network(

@@ -65,7 +65,7 @@ from neuroflock.controllers.latency import (
     roll_forward,
 )
 from neuroflock.core.errors import ConfigError
-from neuroflock.core.state import Array, FlockState, bound_norm
+from neuroflock.core.state import Array, FlockState
 from neuroflock.plants.point_mass import PointMass
 from neuroflock.spatial.neighbors import gather, knn
 
@@ -515,15 +515,15 @@ class LossyLinks:
 
     def step(self, params: Params, state: FlockState, carry: Carry) -> tuple[Array, Carry]:
         inner_carry, keys, k = carry
-        feats, idx = self.inner.graph(state)
-        shape = (self.inner.spec.rounds, *idx.shape[1:])  # (M, n, k)
+        spec, n = self.inner.spec, state.agents
+        shape = (spec.rounds, n, min(spec.tokens, n - 1))  # (M, n, k): the kNN's slots
 
         def kept(key: Array) -> Array:
             return jax.random.uniform(jax.random.fold_in(key, k), shape) >= params[3][2]
 
         links = jnp.moveaxis(jax.vmap(kept)(keys), 0, 1)  # (M, B, n, k)
-        y, new = self.inner.network(params[0], feats, idx, inner_carry, links)
-        return bound_norm(y, self.inner.amax), (() if new is None else new, keys, k + 1)
+        acc, inner_carry = self.inner.step(params[0], state, inner_carry, links)
+        return acc, (inner_carry, keys, k + 1)
 
 
 def wrap_command(controller: Any, params: Params, cfg: Any) -> tuple[Any, Params]:
